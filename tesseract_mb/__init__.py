@@ -1,0 +1,66 @@
+"""tesseract-mb: model-based multi-agent RL with low-rank (CP) tensors.
+
+Model-based Tesseract (Mahajan et al., ICML 2021): finite MMDPs whose reward and transition
+tensors have low CP rank, a vectorised sampler, estimators of R and P from samples, and the
+tools to check the paper's theorems. The pipeline, in the order data flows:
+:mod:`~tesseract_mb.cp` (CP algebra), :mod:`~tesseract_mb.mmdp` (model and generators),
+:mod:`~tesseract_mb.policies`, :mod:`~tesseract_mb.sampling`,
+:mod:`~tesseract_mb.estimators`, :mod:`~tesseract_mb.cli`.
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .cp import DenseSizeError
+from .estimators import (
+    ModelErrors,
+    SparseTensor,
+    TabularModel,
+    fit_tabular,
+    model_errors,
+)
+from .mmdp import MMDP, generate_mmdp, load_mmdp, save_mmdp, tensor_game
+from .policies import (
+    check_policy,
+    deterministic_policy,
+    expected_rewards,
+    joint_probability,
+    random_policy,
+    state_transition_matrix,
+    stationary_distribution,
+    uniform_policy,
+)
+from .sampling import Dataset, load_dataset, sample_transitions, save_dataset
+
+try:
+    __version__ = version("tesseract-mb")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0+unknown"
+
+__all__ = [
+    "MMDP",
+    "Dataset",
+    "DenseSizeError",
+    "ModelErrors",
+    "SparseTensor",
+    "TabularModel",
+    "__version__",
+    "check_policy",
+    "deterministic_policy",
+    "expected_rewards",
+    "fit_tabular",
+    "generate_mmdp",
+    "joint_probability",
+    "load_dataset",
+    "load_mmdp",
+    "model_errors",
+    "random_policy",
+    "sample_transitions",
+    "save_dataset",
+    "save_mmdp",
+    "state_transition_matrix",
+    "stationary_distribution",
+    "tensor_game",
+    "uniform_policy",
+]

@@ -1,0 +1,63 @@
+"""Files: atomic writes and validated ``.npz`` reads (never unpickling anything)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["atomic_write", "open_npz"]
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None]) -> Path:
+    """Write a file through ``write(fileobj)`` into a temporary file, then rename it into place.
+
+    Nothing is left half-written: on any error the temporary file is removed and the target
+    (if it existed) is untouched.
+    """
+    target = Path(path)
+    directory = target.parent if str(target.parent) else Path(".")
+    if not directory.is_dir():
+        raise ValueError(f"The directory {str(directory)!r} of the output file does not exist.")
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return target
+
+
+def open_npz(path: str | Path, fmt: str, version: int, what: str) -> dict[str, NDArray[Any]]:
+    """Read every array of a ``.npz`` file and check its format tag and version."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"The {what} file {str(p)!r} does not exist.")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(
+            f"{str(p)!r} is not a tesseract-mb {what} file (not a readable .npz): {exc}"
+        ) from exc
+    except Exception as exc:  # zipfile.BadZipFile and friends
+        raise ValueError(f"{str(p)!r} is not a tesseract-mb {what} file: {exc}") from exc
+    got = str(data.get("format", np.array("")))
+    if got != fmt:
+        raise ValueError(
+            f"{str(p)!r} is not a tesseract-mb {what} file (format tag {got!r}, expected {fmt!r})."
+        )
+    ver = data.get("format_version")
+    if ver is None or ver.shape != () or int(ver) != version:
+        raise ValueError(
+            f"{str(p)!r} has {what} format version {None if ver is None else ver.tolist()!r}; "
+            f"this version of tesseract-mb reads version {version}."
+        )
+    return data

@@ -1,0 +1,387 @@
+"""CP algebra on tensorly's :class:`~tensorly.cp_tensor.CPTensor`, without densifying.
+
+A CP tensor of order n and rank k is ``T = sum_r w_r a_{r,1} (x) ... (x) a_{r,n}`` (the paper's
+Eq. 2); ``factors[i]`` has shape ``(I_i, k)``. Everything here costs a polynomial in the mode
+sizes, the rank and the number of queried entries, never the number of entries ``prod_i I_i``
+(DESIGN.md, "Never densify"). The only dense operations, :func:`to_dense` and
+:func:`max_entry`, sit behind :func:`check_dense_size`, a single guard that raises
+:class:`DenseSizeError` naming the size.
+
+tensorly provides the container, ``cp_to_tensor`` (used by :func:`to_dense`), ``cp_norm``
+and ``cp_mode_dot``; this module fills its gaps: the inner product of two different CP tensors,
+distances, inner products with rank-1 tensors, evaluation at a list of entries and fibres, and
+validation with messages that name the parameter.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import tensorly as tl
+from numpy.typing import ArrayLike, NDArray
+from tensorly.cp_tensor import CPTensor
+
+from ._validation import check_int
+
+__all__ = [
+    "DEFAULT_MAX_DENSE",
+    "CPTensor",
+    "DenseSizeError",
+    "as_cp",
+    "check_dense_size",
+    "concatenate",
+    "contract",
+    "cp_rank",
+    "cp_shape",
+    "distance",
+    "evaluate",
+    "evaluate_fibers",
+    "inner",
+    "inner_rank1",
+    "make_cp",
+    "max_entry",
+    "norm",
+    "random_cp",
+    "relative_error",
+    "scale",
+    "to_dense",
+]
+
+#: Largest number of entries that a dense reference may allocate unless told otherwise.
+DEFAULT_MAX_DENSE = 10**7
+
+
+class DenseSizeError(ValueError):
+    """Raised when an operation would allocate a dense array above the size limit."""
+
+
+def check_dense_size(
+    shape: Sequence[int], max_entries: int | None = None, *, what: str = "tensor"
+) -> int:
+    """Return ``prod(shape)`` or raise :class:`DenseSizeError` if it exceeds ``max_entries``.
+
+    Every dense code path in the package goes through this one function, so a test can prove
+    that a pipeline never densifies by patching it.
+    """
+    limit = DEFAULT_MAX_DENSE if max_entries is None else max_entries
+    size = math.prod(int(s) for s in shape)
+    if size > limit:
+        raise DenseSizeError(
+            f"Refusing to densify a {what} of shape {tuple(int(s) for s in shape)} "
+            f"({size:.3g} entries > max_entries={limit:.3g}); dense code is a reference "
+            "for small problems only."
+        )
+    return size
+
+
+def make_cp(
+    weights: ArrayLike | None, factors: Sequence[ArrayLike], *, name: str = "cp"
+) -> CPTensor:
+    """Build a validated float ``CPTensor`` from weights (``None`` means ones) and factors."""
+    return as_cp((weights, list(factors)), name=name)
+
+
+def as_cp(cp: Any, *, name: str = "cp") -> CPTensor:
+    """Validate ``cp`` (a ``CPTensor`` or a ``(weights, factors)`` pair) and return a CPTensor.
+
+    Factors are converted to 2-d float arrays; every factor must have the same number of
+    columns (the rank), weights must have shape ``(rank,)`` and all values must be finite.
+
+    Raises
+    ------
+    TypeError
+        If ``cp`` is not a pair of weights and a sequence of factors.
+    ValueError
+        On mismatched shapes or non-finite values.
+    """
+    try:
+        weights, factors = cp
+    except (TypeError, ValueError) as exc:
+        raise TypeError(
+            f"The {name!r} parameter must be a CPTensor or a (weights, factors) pair. "
+            f"Got {type(cp).__name__} instead."
+        ) from exc
+    if isinstance(factors, np.ndarray) or not isinstance(factors, Sequence) or len(factors) == 0:
+        raise TypeError(
+            f"The factors of {name!r} must be a non-empty list of 2-d arrays. "
+            f"Got {type(factors).__name__} instead."
+        )
+    mats = []
+    for i, f in enumerate(factors):
+        arr = np.asarray(f, dtype=float)
+        if arr.ndim != 2:
+            raise ValueError(
+                f"factors[{i}] of {name!r} must be a 2-d array of shape (mode size, rank). "
+                f"Got shape {arr.shape} instead."
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"factors[{i}] of {name!r} contains NaN or infinity.")
+        mats.append(arr)
+    rank = mats[0].shape[1]
+    for i, arr in enumerate(mats):
+        if arr.shape[1] != rank:
+            raise ValueError(
+                f"All factors of {name!r} must have the same number of columns (the rank): "
+                f"factors[0] has {rank}, factors[{i}] has {arr.shape[1]}."
+            )
+        if arr.shape[0] < 1:
+            raise ValueError(f"factors[{i}] of {name!r} has an empty mode.")
+    if weights is None:
+        w = np.ones(rank)
+    else:
+        w = np.asarray(weights, dtype=float)
+        if w.shape != (rank,):
+            raise ValueError(
+                f"The weights of {name!r} must have shape ({rank},) to match the factors. "
+                f"Got shape {w.shape} instead."
+            )
+        if not np.all(np.isfinite(w)):
+            raise ValueError(f"The weights of {name!r} contain NaN or infinity.")
+    return CPTensor((w, mats))
+
+
+def cp_shape(cp: CPTensor) -> tuple[int, ...]:
+    """Shape of the full tensor."""
+    return tuple(int(f.shape[0]) for f in cp.factors)
+
+
+def cp_rank(cp: CPTensor) -> int:
+    """Number of components (the rank of the decomposition, an upper bound on the CP rank)."""
+    return int(cp.factors[0].shape[1])
+
+
+def _check_same_shape(a: CPTensor, b: CPTensor) -> None:
+    if cp_shape(a) != cp_shape(b):
+        raise ValueError(f"CP tensors have different shapes: {cp_shape(a)} and {cp_shape(b)}.")
+
+
+def inner_rank1(cp: CPTensor, vectors: Sequence[ArrayLike]) -> float:
+    """``<T, v_1 (x) ... (x) v_n> = sum_r w_r prod_i <a_{r,i}, v_i>``, in O(n k I).
+
+    ``vectors[i]`` has length ``I_i``; a factorised policy is such a rank-1 tensor.
+    """
+    cp = as_cp(cp)
+    if len(vectors) != len(cp.factors):
+        raise ValueError(
+            f"The 'vectors' parameter must hold one vector per mode ({len(cp.factors)}). "
+            f"Got {len(vectors)} instead."
+        )
+    prod = cp.weights.copy()
+    for i, (f, v) in enumerate(zip(cp.factors, vectors, strict=True)):
+        v = np.asarray(v, dtype=float)
+        if v.shape != (f.shape[0],):
+            raise ValueError(
+                f"vectors[{i}] must have shape ({f.shape[0]},) to match mode {i}. "
+                f"Got shape {v.shape} instead."
+            )
+        prod *= v @ f
+    return float(prod.sum())
+
+
+def _gram_product(a: CPTensor, b: CPTensor) -> NDArray[np.float64]:
+    """Hadamard product over modes of ``A_i^T B_i``, scaled by ``w_a w_b^T``: shape (ka, kb)."""
+    g = np.outer(a.weights, b.weights)
+    for fa, fb in zip(a.factors, b.factors, strict=True):
+        g *= fa.T @ fb
+    return g
+
+
+def inner(a: CPTensor, b: CPTensor) -> float:
+    """Frobenius inner product ``<A, B> = sum_{r,q} w_r v_q prod_i (A_i^T B_i)_{rq}``.
+
+    Costs O(n k^2 I), never the number of entries.
+    """
+    a, b = as_cp(a, name="a"), as_cp(b, name="b")
+    _check_same_shape(a, b)
+    return float(_gram_product(a, b).sum())
+
+
+def norm(cp: CPTensor) -> float:
+    """Frobenius norm through the Gram matrices (tensorly's ``cp_norm``), O(n k^2 I)."""
+    cp = as_cp(cp)
+    # cp_norm can return a tiny negative square before the root through rounding; clamp it.
+    return float(np.sqrt(max(float(_gram_product(cp, cp).sum()), 0.0)))
+
+
+def distance(a: CPTensor, b: CPTensor) -> float:
+    """Frobenius distance ``||A - B||_F`` through Gram matrices, never densifying.
+
+    Computed as ``sqrt(||A||^2 + ||B||^2 - 2 <A, B>)`` (clamped at zero), so its absolute
+    accuracy is about ``1e-8 * max(||A||, ||B||)``.
+    """
+    a, b = as_cp(a, name="a"), as_cp(b, name="b")
+    _check_same_shape(a, b)
+    sq = _gram_product(a, a).sum() + _gram_product(b, b).sum() - 2.0 * _gram_product(a, b).sum()
+    return float(np.sqrt(max(float(sq), 0.0)))
+
+
+def relative_error(estimate: CPTensor, truth: CPTensor) -> float:
+    """``||estimate - truth||_F / ||truth||_F`` (infinite if the truth is zero and they differ)."""
+    d = distance(estimate, truth)
+    t = norm(truth)
+    if t == 0.0:
+        return 0.0 if d == 0.0 else math.inf
+    return d / t
+
+
+def concatenate(*cps: CPTensor) -> CPTensor:
+    """The sum ``A + B + ...`` as one CP tensor whose components are all of theirs."""
+    if not cps:
+        raise ValueError("concatenate needs at least one CP tensor.")
+    parts = [as_cp(c, name=f"cps[{i}]") for i, c in enumerate(cps)]
+    for p in parts[1:]:
+        _check_same_shape(parts[0], p)
+    weights = np.concatenate([p.weights for p in parts])
+    factors = [
+        np.concatenate([p.factors[i] for p in parts], axis=1) for i in range(len(parts[0].factors))
+    ]
+    return CPTensor((weights, factors))
+
+
+def scale(cp: CPTensor, c: float) -> CPTensor:
+    """``c * T``, by scaling the weights."""
+    cp = as_cp(cp)
+    if not np.isfinite(c):
+        raise ValueError(f"The scale 'c' must be finite. Got {c!r} instead.")
+    return CPTensor((cp.weights * float(c), [f.copy() for f in cp.factors]))
+
+
+def contract(cp: CPTensor, mode: int, vector: ArrayLike) -> CPTensor | float:
+    """Contract one mode with a vector: ``T x_mode v``, an order n-1 CP tensor of the same rank.
+
+    The factor ``v^T A_mode`` is folded into the weights, so the other factors are unchanged
+    (tensorly's ``cp_mode_dot`` folds it into a neighbouring factor and, unless asked to copy,
+    modifies its input). Contracting the only mode of an order-1 tensor returns a float.
+    """
+    cp = as_cp(cp)
+    order = len(cp.factors)
+    mode = check_int(mode, "mode", low=-order, high=order - 1)
+    mode %= order
+    v = np.asarray(vector, dtype=float)
+    size = cp.factors[mode].shape[0]
+    if v.shape != (size,):
+        raise ValueError(
+            f"The 'vector' parameter must have shape ({size},) to contract mode {mode}. "
+            f"Got shape {v.shape} instead."
+        )
+    w = cp.weights * (v @ cp.factors[mode])
+    if order == 1:
+        return float(w.sum())
+    return CPTensor((w, [f.copy() for i, f in enumerate(cp.factors) if i != mode]))
+
+
+def _check_indices(cp: CPTensor, indices: ArrayLike, modes: Sequence[int]) -> NDArray[np.intp]:
+    idx = np.asarray(indices)
+    if idx.ndim == 1 and len(modes) > 0:
+        idx = idx.reshape(1, -1) if idx.size == len(modes) else idx
+    if idx.ndim != 2 or idx.shape[1] != len(modes):
+        raise ValueError(
+            f"The 'indices' parameter must have shape (N, {len(modes)}). "
+            f"Got shape {idx.shape} instead."
+        )
+    if idx.size and not np.issubdtype(idx.dtype, np.integer):
+        raise TypeError(
+            f"The 'indices' parameter must hold integers. Got dtype {idx.dtype} instead."
+        )
+    idx = idx.astype(np.intp, copy=False)
+    for col, m in enumerate(modes):
+        size = cp.factors[m].shape[0]
+        if idx.shape[0] and (idx[:, col].min() < 0 or idx[:, col].max() >= size):
+            raise ValueError(
+                f"Column {col} of 'indices' (mode {m}) must lie in [0, {size - 1}]. "
+                f"Got values in [{idx[:, col].min()}, {idx[:, col].max()}] instead."
+            )
+    return idx
+
+
+def _row_products(cp: CPTensor, idx: NDArray[np.intp], modes: Sequence[int]) -> NDArray[np.float64]:
+    """``w_r * prod_{m in modes} A_m[idx[:, m], r]`` for every row: shape (N, k), O(N n k)."""
+    out = np.broadcast_to(cp.weights, (idx.shape[0], cp.weights.shape[0])).copy()
+    for col, m in enumerate(modes):
+        out *= cp.factors[m][idx[:, col]]
+    return out
+
+
+def evaluate(cp: CPTensor, indices: ArrayLike) -> NDArray[np.float64]:
+    """Entries ``T[indices[j]]`` for an ``(N, order)`` integer array, in O(N n k)."""
+    cp = as_cp(cp)
+    modes = list(range(len(cp.factors)))
+    idx = _check_indices(cp, indices, modes)
+    return _row_products(cp, idx, modes).sum(axis=1)
+
+
+def evaluate_fibers(cp: CPTensor, indices: ArrayLike, mode: int = -1) -> NDArray[np.float64]:
+    """Mode-``mode`` fibres at the given indices of the other modes: shape ``(N, I_mode)``.
+
+    For a transition tensor P(s) with the next state as the last mode, ``evaluate_fibers(P,
+    actions)`` returns the next-state distributions ``P(s)(u_j, .)``; O(N n k + N k I_mode).
+    """
+    cp = as_cp(cp)
+    order = len(cp.factors)
+    mode = check_int(mode, "mode", low=-order, high=order - 1) % order
+    modes = [m for m in range(order) if m != mode]
+    idx = _check_indices(cp, indices, modes)
+    return _row_products(cp, idx, modes) @ cp.factors[mode].T
+
+
+def to_dense(cp: CPTensor, *, max_entries: int | None = None) -> NDArray[np.float64]:
+    """The full array (tensorly's ``cp_to_tensor``), refused above ``max_entries`` entries."""
+    cp = as_cp(cp)
+    check_dense_size(cp_shape(cp), max_entries, what="CP tensor")
+    return np.asarray(tl.cp_to_tensor(cp), dtype=float)
+
+
+def max_entry(
+    cp: CPTensor, *, max_entries: int | None = 10**8, chunk: int = 2**20
+) -> tuple[float, tuple[int, ...]]:
+    """Largest entry and its index, by exhaustive search in chunks of ``chunk`` entries.
+
+    Memory stays O(chunk k) but time is O(prod_i I_i n k): a reference for small joint spaces
+    (the tensor games of Appendix C.3), guarded by ``max_entries`` entries.
+    """
+    cp = as_cp(cp)
+    shape = cp_shape(cp)
+    total = check_dense_size(shape, max_entries, what="CP tensor (exhaustive max)")
+    # Split the modes into a head enumerated densely (at most `chunk` entries) and a tail
+    # enumerated by a loop over its joint indices.
+    head = 0
+    size = 1
+    while head < len(shape) and size * shape[head] <= max(chunk, shape[0]):
+        size *= shape[head]
+        head += 1
+    head = max(head, 1)
+    head_shape = shape[:head]
+    tail_shape = shape[head:]
+    head_kr = tl.tenalg.khatri_rao(list(cp.factors[:head])) if head > 1 else cp.factors[0]
+    best, best_idx = -math.inf, (0,) * len(shape)
+    for tail in np.ndindex(*tail_shape) if tail_shape else [()]:
+        coef = cp.weights.copy()
+        for m, t in zip(range(head, len(shape)), tail, strict=True):
+            coef *= cp.factors[m][t]
+        vals = head_kr @ coef
+        j = int(np.argmax(vals))
+        if vals[j] > best:
+            best = float(vals[j])
+            best_idx = tuple(int(x) for x in np.unravel_index(j, head_shape)) + tuple(tail)
+    del total
+    return best, best_idx
+
+
+def random_cp(
+    shape: Sequence[int],
+    rank: int,
+    *,
+    rng: np.random.Generator,
+    nonnegative: bool = False,
+) -> CPTensor:
+    """A random CP tensor with weights one and Gaussian (uniform [0, 1) if nonnegative) factors."""
+    rank = check_int(rank, "rank", low=1, func="random_cp")
+    shape = [check_int(s, "shape", low=1, func="random_cp") for s in shape]
+    if nonnegative:
+        factors = [rng.random((s, rank)) for s in shape]
+    else:
+        factors = [rng.standard_normal((s, rank)) for s in shape]
+    return CPTensor((np.ones(rank), factors))

@@ -1,0 +1,674 @@
+"""Finite multi-agent MDPs with low-CP-rank rewards and transitions, generators and files.
+
+An :class:`MMDP` holds, for every state s, the reward tensor R(s) (order n, over joint actions)
+and the transition tensor P(s) (order n+1, the next state as the last mode) as CP tensors
+(Assumptions 1-2 of the paper). The factors of all states are stacked into arrays
+``(|S|, |U|, K)`` so that the sampler evaluates R(s_t, u_t) and P(s_t)(u_t, .) for many chains
+in one vectorised step; :meth:`MMDP.reward` and :meth:`MMDP.transition` give the per-state
+``CPTensor`` views.
+
+Generators (DESIGN.md, "Generator"): :func:`generate_mmdp` with the ``"mixture"`` or
+``"independent"`` transition structure, and :func:`tensor_game` (Appendix C.3).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._io import atomic_write, open_npz
+from ._validation import (
+    as_generator,
+    check_choice,
+    check_float,
+    check_int,
+)
+from .cp import CPTensor, as_cp, cp_shape, max_entry
+
+__all__ = [
+    "MMDP",
+    "STRUCTURES",
+    "generate_mmdp",
+    "load_mmdp",
+    "save_mmdp",
+    "tensor_game",
+]
+
+Structure = Literal["mixture", "independent"]
+STRUCTURES: tuple[str, ...] = ("mixture", "independent")
+
+#: Format tag and version written into every MMDP file.
+MMDP_FORMAT = "tesseract-mb/mmdp"
+MMDP_FORMAT_VERSION = 1
+
+#: Tolerance of the probability and range checks.
+PROB_TOL = 1e-12
+#: Joint-action spaces up to this size are checked exhaustively; larger ones on random entries.
+EXHAUSTIVE_CHECK_LIMIT = 2**17
+RANDOM_CHECK_ENTRIES = 4096
+
+
+def _frozen(a: NDArray[Any]) -> NDArray[Any]:
+    a = np.array(a, dtype=float, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+def _stacked_rows(
+    weights: NDArray[np.float64],
+    factors: Sequence[NDArray[np.float64]],
+    states: NDArray[np.intp],
+    actions: NDArray[np.intp],
+) -> NDArray[np.float64]:
+    """``w[s_j, r] prod_i F_i[s_j, u_{j,i}, r]`` for every sample j: shape (N, K), O(N n K)."""
+    out = weights[states].copy()
+    for i, f in enumerate(factors):
+        out *= f[states, actions[:, i]]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class MMDP:
+    """A finite MMDP whose R(s) and P(s) are CP tensors; immutable and validated.
+
+    Parameters
+    ----------
+    reward_weights : array, shape (|S|, K1)
+    reward_factors : tuple of n arrays, shape (|S|, |U|, K1)
+        R(s) = sum_r reward_weights[s, r] (x)_i reward_factors[i][s, :, r].
+    transition_weights : array, shape (|S|, K2)
+    transition_factors : tuple of n arrays, shape (|S|, |U|, K2)
+    next_state_factors : array, shape (|S|, |S|, K2)
+        P(s) = sum_r transition_weights[s, r] (x)_i transition_factors[i][s, :, r]
+        (x) next_state_factors[s, :, r]; its slice at s' is the paper's P(s, s').
+    gamma : float in [0, 1)
+    reward_rank : int >= 1
+        Declared k1 (Assumption 1): a bound on the CP rank of every R(s).
+    transition_rank : int >= 1
+        Declared k2 (Assumption 2): a bound on the CP rank of every slice P(s, s').
+    structure : str
+        How it was built: "mixture", "independent", "game" or "custom".
+
+    The constructor checks shapes, finiteness, gamma, the ranks, that every P(s)(u, .) is a
+    distribution and that rewards lie in [0, 1] (exhaustively for small joint spaces, on
+    random joint actions plus a Gram-matrix test of the normalisation otherwise).
+    """
+
+    reward_weights: NDArray[np.float64]
+    reward_factors: tuple[NDArray[np.float64], ...]
+    transition_weights: NDArray[np.float64]
+    transition_factors: tuple[NDArray[np.float64], ...]
+    next_state_factors: NDArray[np.float64]
+    gamma: float
+    reward_rank: int
+    transition_rank: int
+    structure: str = "custom"
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "reward_weights", _frozen(self._arr(self.reward_weights, "reward_weights", 2)))
+        set_(
+            self,
+            "transition_weights",
+            _frozen(self._arr(self.transition_weights, "transition_weights", 2)),
+        )
+        set_(
+            self,
+            "next_state_factors",
+            _frozen(self._arr(self.next_state_factors, "next_state_factors", 3)),
+        )
+        for name in ("reward_factors", "transition_factors"):
+            facs = getattr(self, name)
+            if isinstance(facs, np.ndarray) or not isinstance(facs, Sequence) or len(facs) == 0:
+                raise TypeError(
+                    f"The {name!r} parameter of MMDP must be a non-empty tuple of arrays."
+                )
+            set_(
+                self,
+                name,
+                tuple(_frozen(self._arr(f, f"{name}[{i}]", 3)) for i, f in enumerate(facs)),
+            )
+        set_(
+            self,
+            "gamma",
+            check_float(self.gamma, "gamma", low=0.0, high=1.0, high_open=True, func="MMDP"),
+        )
+        set_(self, "reward_rank", check_int(self.reward_rank, "reward_rank", low=1, func="MMDP"))
+        set_(
+            self,
+            "transition_rank",
+            check_int(self.transition_rank, "transition_rank", low=1, func="MMDP"),
+        )
+        if not isinstance(self.structure, str):
+            raise TypeError("The 'structure' parameter of MMDP must be a string.")
+        self._check_shapes()
+        self._check_values()
+
+    @staticmethod
+    def _arr(value: Any, name: str, ndim: int) -> NDArray[np.float64]:
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"The {name!r} parameter of MMDP must be a float array.") from exc
+        if arr.ndim != ndim:
+            raise ValueError(
+                f"The {name!r} parameter of MMDP must be a {ndim}-d array. Got shape {arr.shape}."
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"The {name!r} parameter of MMDP contains NaN or infinity.")
+        return arr
+
+    # ------------------------------------------------------------------ shapes and sizes
+    def _check_shapes(self) -> None:
+        n_states, k1 = self.reward_weights.shape
+        if n_states < 1 or k1 < 1:
+            raise ValueError(
+                f"reward_weights must have shape (|S| >= 1, K1 >= 1). Got {(n_states, k1)}."
+            )
+        n = len(self.reward_factors)
+        if len(self.transition_factors) != n:
+            raise ValueError(
+                f"reward_factors has {n} agents but transition_factors has "
+                f"{len(self.transition_factors)}; both need one factor per agent."
+            )
+        n_actions = self.reward_factors[0].shape[1]
+        if n_actions < 1:
+            raise ValueError("Every agent needs at least one action.")
+        for i, f in enumerate(self.reward_factors):
+            if f.shape != (n_states, n_actions, k1):
+                raise ValueError(
+                    f"reward_factors[{i}] must have shape {(n_states, n_actions, k1)} "
+                    f"(|S|, |U|, K1). Got {f.shape}."
+                )
+        ns2, k2 = self.transition_weights.shape
+        if ns2 != n_states or k2 < 1:
+            raise ValueError(
+                f"transition_weights must have shape ({n_states}, K2 >= 1). Got {(ns2, k2)}."
+            )
+        for i, f in enumerate(self.transition_factors):
+            if f.shape != (n_states, n_actions, k2):
+                raise ValueError(
+                    f"transition_factors[{i}] must have shape {(n_states, n_actions, k2)} "
+                    f"(|S|, |U|, K2). Got {f.shape}."
+                )
+        if self.next_state_factors.shape != (n_states, n_states, k2):
+            raise ValueError(
+                f"next_state_factors must have shape {(n_states, n_states, k2)} "
+                f"(|S|, |S'|, K2). Got {self.next_state_factors.shape}."
+            )
+        used = np.count_nonzero(self.reward_weights, axis=1).max()
+        if used > self.reward_rank:
+            raise ValueError(
+                f"The 'reward_rank' parameter of MMDP ({self.reward_rank}) must be at least the "
+                f"number of reward components in use ({used}); the declared rank has to bound "
+                "the rank of every R(s)."
+            )
+        slice_rank = self.slice_component_counts().max()
+        if slice_rank > self.transition_rank:
+            raise ValueError(
+                f"The 'transition_rank' parameter of MMDP ({self.transition_rank}) must be at "
+                f"least the number of components of the largest slice P(s, s') ({slice_rank})."
+            )
+
+    @property
+    def n_states(self) -> int:
+        """|S|."""
+        return int(self.reward_weights.shape[0])
+
+    @property
+    def n_agents(self) -> int:
+        """n."""
+        return len(self.reward_factors)
+
+    @property
+    def n_actions(self) -> int:
+        """|U| (every agent has the same number of actions)."""
+        return int(self.reward_factors[0].shape[1])
+
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        """Shape of the joint action space, (|U|,) * n."""
+        return (self.n_actions,) * self.n_agents
+
+    @property
+    def n_joint_actions(self) -> int:
+        """|U|^n, as a Python int (never allocated)."""
+        return self.n_actions**self.n_agents
+
+    def slice_component_counts(self) -> NDArray[np.intp]:
+        """For every (s, s'), how many components of P(s) touch the slice P(s, s'): (|S|, |S|).
+
+        Each count bounds the CP rank of that slice.
+        """
+        active = (self.next_state_factors != 0) & (self.transition_weights[:, None, :] != 0)
+        return np.count_nonzero(active, axis=2)
+
+    # ------------------------------------------------------------------ per-state views
+    def _state(self, s: int) -> int:
+        return check_int(s, "s", low=0, high=self.n_states - 1)
+
+    def reward(self, s: int) -> CPTensor:
+        """R(s) as an order-n ``CPTensor`` (a copy)."""
+        s = self._state(s)
+        return CPTensor((self.reward_weights[s].copy(), [f[s].copy() for f in self.reward_factors]))
+
+    def transition(self, s: int) -> CPTensor:
+        """P(s) as an order-(n+1) ``CPTensor`` with the next state as the last mode (a copy)."""
+        s = self._state(s)
+        factors = [f[s].copy() for f in self.transition_factors] + [
+            self.next_state_factors[s].copy()
+        ]
+        return CPTensor((self.transition_weights[s].copy(), factors))
+
+    def transition_slice(self, s: int, s_next: int) -> CPTensor:
+        """The paper's P(s, s'): order-n ``CPTensor`` of P(s)(u, s') over joint actions u."""
+        s = self._state(s)
+        s_next = check_int(s_next, "s_next", low=0, high=self.n_states - 1)
+        w = self.transition_weights[s] * self.next_state_factors[s, s_next]
+        return CPTensor((w, [f[s].copy() for f in self.transition_factors]))
+
+    @property
+    def rewards(self) -> list[CPTensor]:
+        """[R(s) for s in S]."""
+        return [self.reward(s) for s in range(self.n_states)]
+
+    @property
+    def transitions(self) -> list[CPTensor]:
+        """[P(s) for s in S]."""
+        return [self.transition(s) for s in range(self.n_states)]
+
+    # ------------------------------------------------------------------ batched evaluation
+    def _check_batch(
+        self, states: ArrayLike, actions: ArrayLike
+    ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        st = np.asarray(states)
+        ac = np.asarray(actions)
+        if st.ndim != 1 or ac.ndim != 2 or ac.shape != (st.shape[0], self.n_agents):
+            raise ValueError(
+                f"'states' must have shape (N,) and 'actions' shape (N, {self.n_agents}). "
+                f"Got {st.shape} and {ac.shape}."
+            )
+        if st.size and (
+            not np.issubdtype(st.dtype, np.integer) or st.min() < 0 or st.max() >= self.n_states
+        ):
+            raise ValueError(f"'states' must hold integers in [0, {self.n_states - 1}].")
+        if ac.size and (
+            not np.issubdtype(ac.dtype, np.integer) or ac.min() < 0 or ac.max() >= self.n_actions
+        ):
+            raise ValueError(f"'actions' must hold integers in [0, {self.n_actions - 1}].")
+        return st.astype(np.intp, copy=False), ac.astype(np.intp, copy=False)
+
+    def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """Mean rewards R(s_j)(u_j) for a batch: shape (N,), O(N n K1)."""
+        st, ac = self._check_batch(states, actions)
+        return self._reward_at(st, ac)
+
+    def _reward_at(self, st: NDArray[np.intp], ac: NDArray[np.intp]) -> NDArray[np.float64]:
+        return _stacked_rows(self.reward_weights, self.reward_factors, st, ac).sum(axis=1)
+
+    def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """Next-state distributions P(s_j)(u_j, .): shape (N, |S|), O(N K2 (n + |S|))."""
+        st, ac = self._check_batch(states, actions)
+        return self._next_state_probs(st, ac)
+
+    def _next_state_probs(self, st: NDArray[np.intp], ac: NDArray[np.intp]) -> NDArray[np.float64]:
+        rows = _stacked_rows(self.transition_weights, self.transition_factors, st, ac)
+        return np.einsum("nk,nsk->ns", rows, self.next_state_factors[st], optimize=True)
+
+    # ------------------------------------------------------------------ validation
+    def _check_values(self) -> None:
+        rng = np.random.default_rng(0)  # fixed: validation must be deterministic
+        n, u, ns = self.n_agents, self.n_actions, self.n_states
+        exhaustive = self.n_joint_actions <= EXHAUSTIVE_CHECK_LIMIT
+        if exhaustive:
+            joint = np.stack(
+                np.unravel_index(np.arange(self.n_joint_actions), self.action_shape), axis=1
+            )
+        else:
+            joint = rng.integers(0, u, size=(RANDOM_CHECK_ENTRIES, n))
+        for s in range(ns):
+            st = np.full(joint.shape[0], s, dtype=np.intp)
+            r = self._reward_at(st, joint)
+            if r.min() < -PROB_TOL or r.max() > 1 + PROB_TOL:
+                bad = joint[np.argmax((r < -PROB_TOL) | (r > 1 + PROB_TOL))]
+                raise ValueError(
+                    f"Rewards must lie in [0, 1]: R(s={s}) at joint action {tuple(bad.tolist())} "
+                    f"is {r[np.argmax((r < -PROB_TOL) | (r > 1 + PROB_TOL))]:.6g}."
+                )
+            p = self._next_state_probs(st, joint)
+            if p.min() < -PROB_TOL:
+                j, sn = np.unravel_index(np.argmin(p), p.shape)
+                raise ValueError(
+                    "Transition probabilities must be non-negative: "
+                    f"P(s={s})(u={tuple(joint[j].tolist())}, s'={sn}) = {p[j, sn]:.6g}."
+                )
+            dev = np.abs(p.sum(axis=1) - 1.0)
+            if dev.max() > PROB_TOL:
+                j = int(np.argmax(dev))
+                raise ValueError(
+                    f"Transition probabilities must sum to one over s': for s={s}, "
+                    f"u={tuple(joint[j].tolist())} they sum to {p[j].sum():.15g}."
+                )
+            if not exhaustive:
+                self._check_normalisation_gram(s)
+
+    def _check_normalisation_gram(self, s: int) -> None:
+        """Test that sum_{s'} P(s)(u, s') = 1 for every u at once, through Gram matrices."""
+        w = self.transition_weights[s] * self.next_state_factors[s].sum(axis=0)
+        facs = [f[s] for f in self.transition_factors]
+        ones = [np.ones(self.n_actions) for _ in facs]
+        g = np.outer(w, w)
+        for f in facs:
+            g *= f.T @ f
+        sq = g.sum()
+        cross = float(np.sum(w * np.prod([o @ f for o, f in zip(ones, facs, strict=True)], axis=0)))
+        total = float(self.n_joint_actions)
+        mean_sq_dev = max(sq - 2.0 * cross + total, 0.0) / total
+        if mean_sq_dev > 1e-10:
+            raise ValueError(
+                f"Transition probabilities must sum to one over s': for s={s} the mean squared "
+                f"deviation over all joint actions is {mean_sq_dev:.3g}."
+            )
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_cp(
+        cls,
+        rewards: Sequence[Any],
+        transitions: Sequence[Any],
+        gamma: float,
+        *,
+        reward_rank: int | None = None,
+        transition_rank: int | None = None,
+        structure: str = "custom",
+    ) -> MMDP:
+        """Build an MMDP from per-state CP tensors, padding ranks with zero-weight components.
+
+        ``rewards[s]`` is an order-n CP tensor over joint actions; ``transitions[s]`` an
+        order-(n+1) CP tensor whose last mode is the next state. The declared ranks default
+        to the largest number of components in use.
+        """
+        if len(rewards) == 0 or len(rewards) != len(transitions):
+            raise ValueError(
+                "The 'rewards' and 'transitions' parameters of MMDP.from_cp need one CP tensor "
+                f"per state. Got {len(rewards)} and {len(transitions)}."
+            )
+        n_states = len(rewards)
+        rs = [as_cp(r, name=f"rewards[{s}]") for s, r in enumerate(rewards)]
+        ps = [as_cp(p, name=f"transitions[{s}]") for s, p in enumerate(transitions)]
+        shape = cp_shape(rs[0])
+        for s, r in enumerate(rs):
+            if cp_shape(r) != shape or len(set(shape)) != 1:
+                raise ValueError(
+                    f"rewards[{s}] has shape {cp_shape(r)}; every R(s) must have shape "
+                    f"(|U|,) * n = {shape} with the same |U| for every agent."
+                )
+        for s, p in enumerate(ps):
+            if cp_shape(p) != (*shape, n_states):
+                raise ValueError(
+                    f"transitions[{s}] has shape {cp_shape(p)}; every P(s) must have shape "
+                    f"{(*shape, n_states)} (joint actions, then the next state)."
+                )
+        k1 = max(r.weights.shape[0] for r in rs)
+        k2 = max(p.weights.shape[0] for p in ps)
+
+        def pad(m: NDArray[np.float64], k: int) -> NDArray[np.float64]:
+            return np.pad(m, [(0, 0)] * (m.ndim - 1) + [(0, k - m.shape[-1])])
+
+        mmdp_kwargs: dict[str, Any] = {
+            "reward_weights": np.stack([pad(r.weights, k1) for r in rs]),
+            "reward_factors": tuple(
+                np.stack([pad(r.factors[i], k1) for r in rs]) for i in range(len(shape))
+            ),
+            "transition_weights": np.stack([pad(p.weights, k2) for p in ps]),
+            "transition_factors": tuple(
+                np.stack([pad(p.factors[i], k2) for p in ps]) for i in range(len(shape))
+            ),
+            "next_state_factors": np.stack([pad(p.factors[-1], k2) for p in ps]),
+        }
+        active = (mmdp_kwargs["next_state_factors"] != 0) & (
+            mmdp_kwargs["transition_weights"][:, None, :] != 0
+        )
+        slice_rank = int(active.sum(axis=2).max())
+        return cls(
+            **mmdp_kwargs,
+            gamma=gamma,
+            reward_rank=reward_rank
+            if reward_rank is not None
+            else int(max(np.count_nonzero(r.weights) for r in rs) or 1),
+            transition_rank=transition_rank if transition_rank is not None else max(slice_rank, 1),
+            structure=structure,
+        )
+
+    def config(self) -> dict[str, Any]:
+        """Sizes and declared ranks, for reports and JSON output."""
+        return {
+            "n_agents": self.n_agents,
+            "n_actions": self.n_actions,
+            "n_states": self.n_states,
+            "reward_rank": self.reward_rank,
+            "transition_rank": self.transition_rank,
+            "transition_components": int(self.transition_weights.shape[1]),
+            "gamma": self.gamma,
+            "structure": self.structure,
+        }
+
+
+# ---------------------------------------------------------------------- generators
+def _gate_factors(
+    rng: np.random.Generator, shape: tuple[int, ...], n_agents: int
+) -> NDArray[np.float64]:
+    """Nonnegative per-agent factors with maximum 1 and values in [1 - 1/sqrt(n), 1].
+
+    The range shrinks with n so that a product over n agents stays of order one (its mean is
+    about exp(-sqrt(n)/2)) instead of vanishing like 2^-n for uniform [0, 1] factors.
+    """
+    low = 1.0 - 1.0 / math.sqrt(max(n_agents, 1))
+    a = low + (1.0 - low) * rng.random(shape)
+    return a / a.max(axis=-2, keepdims=True)
+
+
+def generate_mmdp(
+    n_agents: int,
+    n_actions: int,
+    n_states: int,
+    *,
+    reward_rank: int = 2,
+    transition_rank: int = 2,
+    gamma: float = 0.9,
+    structure: str = "mixture",
+    min_prob: float = 1e-3,
+    rng: int | np.random.Generator | None = None,
+) -> MMDP:
+    """Generate a random MMDP with known CP ranks (DESIGN.md, "Generator").
+
+    Parameters
+    ----------
+    n_agents, n_actions, n_states : int >= 1
+        n, |U| and |S|.
+    reward_rank : int >= 1, default 2
+        k1: R(s) = sum_{r <= k1} w_r (x)_i a_{r,i} with nonnegative factors of maximum 1 and
+        weights summing to one, so every reward lies in [0, 1] without densifying.
+    transition_rank : int >= 1, default 2
+        k2, the rank bound of every slice P(s, s') (Assumption 2).
+    gamma : float in [0, 1), default 0.9
+    structure : {"mixture", "independent"}, default "mixture"
+        ``"mixture"``: P(s)(u, .) = q_0 + sum_{r=1}^{k2-1} g_r(u) (q_r - q_0) with rank-1 gates
+        g_r(u) = w_r prod_i a_{r,i}(u_i) >= 0 and sum_r g_r(u) <= 1: an order-(n+1) CP
+        tensor of rank k2 (k2 intrinsic factors of the joint action move the state).
+        ``"independent"``: P(s)(u, s') = sum_{r=1}^{k2} lambda_r B_r(u_{i_r}, s'), agent
+        i_r = r mod n voting with its own row-stochastic |U| x |S| matrix B_r. Every slice
+        has its own factors and rank at most k2, while P(s) as an order-(n+1) tensor has
+        k2 |S| components, so Q^pi(s) can reach Theorem 1's k1 + k2 |S|.
+    min_prob : float in [0, 1/|S|), default 1e-3
+        Every next-state probability is at least this (Assumption 3: the chain is ergodic).
+    rng : int, Generator or None
+        Seed; the same seed gives the same MMDP.
+
+    Returns
+    -------
+    MMDP
+
+    Examples
+    --------
+    >>> m = generate_mmdp(3, 4, 2, rng=0)
+    >>> m.n_agents, m.n_actions, m.n_states, m.reward_rank, m.transition_rank
+    (3, 4, 2, 2, 2)
+    """
+    f = "generate_mmdp"
+    n = check_int(n_agents, "n_agents", low=1, func=f)
+    u = check_int(n_actions, "n_actions", low=1, func=f)
+    ns = check_int(n_states, "n_states", low=1, func=f)
+    k1 = check_int(reward_rank, "reward_rank", low=1, func=f)
+    k2 = check_int(transition_rank, "transition_rank", low=1, func=f)
+    gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
+    structure = check_choice(structure, "structure", STRUCTURES, func=f)
+    min_prob = check_float(min_prob, "min_prob", low=0.0, high=1.0 / ns, high_open=True, func=f)
+    gen = as_generator(rng)
+    r_stream, p_stream = gen.spawn(2)
+
+    reward_weights = r_stream.dirichlet(np.ones(k1), size=ns)
+    reward_factors = tuple(_gate_factors(r_stream, (ns, u, k1), n) for _ in range(n))
+
+    def distributions(size: tuple[int, ...]) -> NDArray[np.float64]:
+        q = p_stream.dirichlet(np.ones(ns), size=size)
+        return min_prob + (1.0 - ns * min_prob) * q
+
+    if structure == "mixture":
+        q = distributions((ns, k2))  # (S, k2, S')
+        gates = _gate_factors(p_stream, (n, ns, u, k2), n)
+        gates[:, :, :, 0] = 1.0  # component 0 is the constant q_0
+        # Weights of the gates r >= 1 sum to less than one, so sum_r g_r(u) < 1 for every u.
+        mix = p_stream.dirichlet(np.ones(k2), size=ns)
+        t_weights = mix.copy()
+        t_weights[:, 0] = 1.0
+        nxt = q - q[:, :1, :]
+        nxt[:, 0, :] = q[:, 0, :]
+        next_state = np.transpose(nxt, (0, 2, 1))  # (S, S', k2)
+        t_factors = tuple(gates[i] for i in range(n))
+    else:
+        lam = p_stream.dirichlet(np.ones(k2), size=ns)  # (S, k2)
+        b = distributions((ns, k2, u))  # (S, k2, U, S'), rows are distributions over S'
+        agent_of = np.arange(k2) % n
+        # Component (r, s'): weight lambda_r, mode i_r factor B_r(:, s'), other modes ones,
+        # next-state factor e_{s'}.
+        kk = k2 * ns
+        t_weights = np.repeat(lam, ns, axis=1)  # index r * ns + s'
+        t_factors_l = [np.ones((ns, u, kk)) for _ in range(n)]
+        for r in range(k2):
+            cols = slice(r * ns, (r + 1) * ns)
+            t_factors_l[agent_of[r]][:, :, cols] = b[:, r]  # (S, U, S')
+        next_state = np.tile(np.eye(ns)[None, :, :], (ns, 1, k2))
+        t_factors = tuple(t_factors_l)
+    return MMDP(
+        reward_weights=reward_weights,
+        reward_factors=reward_factors,
+        transition_weights=t_weights,
+        transition_factors=t_factors,
+        next_state_factors=next_state,
+        gamma=gamma,
+        reward_rank=k1,
+        transition_rank=k2,
+        structure=structure,
+    )
+
+
+def tensor_game(
+    n_agents: int,
+    n_actions: int,
+    rank: int,
+    *,
+    rng: int | np.random.Generator | None = None,
+    max_entries: int | None = 10**8,
+) -> MMDP:
+    """The stateless tensor game of Appendix C.3: |S| = 1, gamma = 0.
+
+    The reward is T = sum_{r <= rank} (x)_i u_{i,r} with u_{i,r} drawn from |N(0, 1)|^|U|,
+    normalised so that its maximum entry is exactly 1. Finding that maximum needs an
+    exhaustive search, so the joint action space is limited to ``max_entries`` entries.
+
+    Examples
+    --------
+    >>> g = tensor_game(3, 4, 2, rng=0)
+    >>> g.n_states, g.gamma
+    (1, 0.0)
+    """
+    f = "tensor_game"
+    n = check_int(n_agents, "n_agents", low=1, func=f)
+    u = check_int(n_actions, "n_actions", low=1, func=f)
+    k = check_int(rank, "rank", low=1, func=f)
+    gen = as_generator(rng)
+    factors = [np.abs(gen.standard_normal((u, k))) for _ in range(n)]
+    best, _ = max_entry(CPTensor((np.ones(k), factors)), max_entries=max_entries)
+    weights = np.full(k, 1.0 / best)
+    return MMDP(
+        reward_weights=weights[None, :],
+        reward_factors=tuple(fct[None] for fct in factors),
+        transition_weights=np.ones((1, 1)),
+        transition_factors=tuple(np.ones((1, u, 1)) for _ in range(n)),
+        next_state_factors=np.ones((1, 1, 1)),
+        gamma=0.0,
+        reward_rank=k,
+        transition_rank=1,
+        structure="game",
+    )
+
+
+# ---------------------------------------------------------------------- files
+_MMDP_ARRAYS = ("reward_weights", "transition_weights", "next_state_factors")
+
+
+def save_mmdp(mmdp: MMDP, path: str | Path) -> Path:
+    """Save to a single ``.npz`` file (written to a temporary file, then renamed)."""
+    if not isinstance(mmdp, MMDP):
+        raise TypeError(f"The 'mmdp' parameter must be an MMDP. Got {type(mmdp).__name__}.")
+    arrays: dict[str, Any] = {
+        "format": np.array(MMDP_FORMAT),
+        "format_version": np.array(MMDP_FORMAT_VERSION),
+        "gamma": np.array(mmdp.gamma),
+        "reward_rank": np.array(mmdp.reward_rank),
+        "transition_rank": np.array(mmdp.transition_rank),
+        "structure": np.array(mmdp.structure),
+        "reward_factors": np.stack(mmdp.reward_factors),
+        "transition_factors": np.stack(mmdp.transition_factors),
+    }
+    for name in _MMDP_ARRAYS:
+        arrays[name] = getattr(mmdp, name)
+    return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
+
+
+def load_mmdp(path: str | Path) -> MMDP:
+    """Load and fully validate an MMDP saved by :func:`save_mmdp` (no pickles are read)."""
+    data = open_npz(path, MMDP_FORMAT, MMDP_FORMAT_VERSION, "MMDP")
+    needed = (
+        *_MMDP_ARRAYS,
+        "reward_factors",
+        "transition_factors",
+        "gamma",
+        "reward_rank",
+        "transition_rank",
+        "structure",
+    )
+    missing = [k for k in needed if k not in data]
+    if missing:
+        raise ValueError(f"MMDP file {str(path)!r} is missing the fields {missing}.")
+    try:
+        return MMDP(
+            reward_weights=data["reward_weights"],
+            reward_factors=tuple(data["reward_factors"]),
+            transition_weights=data["transition_weights"],
+            transition_factors=tuple(data["transition_factors"]),
+            next_state_factors=data["next_state_factors"],
+            gamma=float(data["gamma"]),
+            reward_rank=int(data["reward_rank"]),
+            transition_rank=int(data["transition_rank"]),
+            structure=str(data["structure"]),
+        )
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"MMDP file {str(path)!r} is invalid: {exc}") from exc

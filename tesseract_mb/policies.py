@@ -1,0 +1,207 @@
+"""Factorised policies: pi(u | s) = prod_i pi_i(u_i | s), stored as an array (|S|, n, |U|).
+
+A factorised policy is a rank-1 tensor over joint actions in every state, so every quantity
+the planner and the sampler need (the joint probability of sampled joint actions, the state
+chain P^pi, the expected reward R^pi) costs O(n |U| k) per state through CP inner products,
+never |U|^n.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._validation import as_generator, check_float, check_int
+from .cp import inner_rank1
+from .mmdp import MMDP
+
+__all__ = [
+    "check_policy",
+    "deterministic_policy",
+    "expected_rewards",
+    "joint_probability",
+    "mix_policies",
+    "random_policy",
+    "state_transition_matrix",
+    "stationary_distribution",
+    "uniform_policy",
+]
+
+POLICY_TOL = 1e-9
+
+
+def check_policy(
+    policy: ArrayLike,
+    *,
+    n_states: int | None = None,
+    n_agents: int | None = None,
+    n_actions: int | None = None,
+    name: str = "policy",
+) -> NDArray[np.float64]:
+    """Validate a factorised policy array of shape (|S|, n, |U|) and return it as floats.
+
+    Every ``policy[s, i]`` must be a distribution over agent i's actions: finite,
+    non-negative and summing to one (to 1e-9).
+    """
+    try:
+        pi = np.asarray(policy, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"The {name!r} parameter must be a float array (|S|, n, |U|).") from exc
+    want = (n_states, n_agents, n_actions)
+    if pi.ndim != 3 or any(w is not None and w != g for w, g in zip(want, pi.shape, strict=True)):
+        shown = tuple("*" if w is None else w for w in want)
+        raise ValueError(
+            f"The {name!r} parameter must have shape {shown} (|S|, n, |U|). Got {pi.shape} instead."
+        )
+    if not np.all(np.isfinite(pi)):
+        raise ValueError(f"The {name!r} parameter contains NaN or infinity.")
+    if pi.size and pi.min() < 0:
+        s, i, a = np.unravel_index(np.argmin(pi), pi.shape)
+        raise ValueError(
+            f"The {name!r} parameter must hold probabilities: {name}[{s}, {i}, {a}] = "
+            f"{pi[s, i, a]:.6g} is negative."
+        )
+    dev = np.abs(pi.sum(axis=2) - 1.0)
+    if dev.size and dev.max() > POLICY_TOL:
+        s, i = np.unravel_index(np.argmax(dev), dev.shape)
+        raise ValueError(
+            f"Every {name}[s, i] must sum to one over actions: {name}[{s}, {i}] sums to "
+            f"{pi[s, i].sum():.12g}."
+        )
+    return pi
+
+
+def _sizes(n_states: int, n_agents: int, n_actions: int, func: str) -> tuple[int, int, int]:
+    return (
+        check_int(n_states, "n_states", low=1, func=func),
+        check_int(n_agents, "n_agents", low=1, func=func),
+        check_int(n_actions, "n_actions", low=1, func=func),
+    )
+
+
+def uniform_policy(n_states: int, n_agents: int, n_actions: int) -> NDArray[np.float64]:
+    """Every agent picks each action with probability 1/|U| in every state.
+
+    Examples
+    --------
+    >>> uniform_policy(2, 3, 4).shape
+    (2, 3, 4)
+    """
+    ns, n, u = _sizes(n_states, n_agents, n_actions, "uniform_policy")
+    return np.full((ns, n, u), 1.0 / u)
+
+
+def random_policy(
+    n_states: int,
+    n_agents: int,
+    n_actions: int,
+    *,
+    delta: float = 0.0,
+    concentration: float = 1.0,
+    rng: int | np.random.Generator | None = None,
+) -> NDArray[np.float64]:
+    """A random factorised policy with every action's probability at least ``delta``.
+
+    ``pi_i(.|s) = delta + (1 - |U| delta) Dirichlet(concentration)``; ``delta`` lies in
+    [0, 1/|U|] (``delta = 1/|U|`` is the uniform policy). Theorem 2 asks the behaviour
+    policy for such a floor.
+    """
+    f = "random_policy"
+    ns, n, u = _sizes(n_states, n_agents, n_actions, f)
+    delta = check_float(delta, "delta", low=0.0, high=1.0 / u, func=f)
+    concentration = check_float(concentration, "concentration", low=0.0, low_open=True, func=f)
+    gen = as_generator(rng)
+    d = gen.dirichlet(np.full(u, concentration), size=(ns, n))
+    pi = delta + (1.0 - u * delta) * d
+    return pi / pi.sum(axis=2, keepdims=True)
+
+
+def deterministic_policy(actions: ArrayLike, n_actions: int) -> NDArray[np.float64]:
+    """One action per agent per state: ``actions`` has shape (|S|, n), result (|S|, n, |U|)."""
+    u = check_int(n_actions, "n_actions", low=1, func="deterministic_policy")
+    a = np.asarray(actions)
+    if a.ndim != 2 or not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(
+            "The 'actions' parameter of deterministic_policy must be an integer array of shape "
+            f"(|S|, n). Got {a.dtype} array of shape {a.shape}."
+        )
+    if a.size and (a.min() < 0 or a.max() >= u):
+        raise ValueError(f"The 'actions' parameter must hold actions in [0, {u - 1}].")
+    return np.eye(u)[a]
+
+
+def mix_policies(policy: ArrayLike, other: ArrayLike, weight: float) -> NDArray[np.float64]:
+    """Per-agent mixture ``(1 - weight) policy + weight other`` (e.g. epsilon-greedy)."""
+    pi = check_policy(policy)
+    pj = check_policy(
+        other, n_states=pi.shape[0], n_agents=pi.shape[1], n_actions=pi.shape[2], name="other"
+    )
+    w = check_float(weight, "weight", low=0.0, high=1.0, func="mix_policies")
+    return (1.0 - w) * pi + w * pj
+
+
+def joint_probability(
+    policy: ArrayLike, states: ArrayLike, actions: ArrayLike
+) -> NDArray[np.float64]:
+    """pi(u_j | s_j) = prod_i pi_i(u_{j,i} | s_j) for a batch: shape (N,), O(N n)."""
+    pi = check_policy(policy)
+    st = np.asarray(states)
+    ac = np.asarray(actions)
+    ns, n, u = pi.shape
+    if st.ndim != 1 or ac.shape != (st.shape[0], n):
+        raise ValueError(
+            f"'states' must have shape (N,) and 'actions' shape (N, {n}). "
+            f"Got {st.shape} and {ac.shape}."
+        )
+    if st.size and (not np.issubdtype(st.dtype, np.integer) or st.min() < 0 or st.max() >= ns):
+        raise ValueError(f"'states' must hold integers in [0, {ns - 1}].")
+    if ac.size and (not np.issubdtype(ac.dtype, np.integer) or ac.min() < 0 or ac.max() >= u):
+        raise ValueError(f"'actions' must hold integers in [0, {u - 1}].")
+    per_agent = pi[st[:, None], np.arange(n)[None, :], ac]
+    return per_agent.prod(axis=1)
+
+
+def _check_for(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64]:
+    if not isinstance(mmdp, MMDP):
+        raise TypeError(f"The 'mmdp' parameter must be an MMDP. Got {type(mmdp).__name__}.")
+    return check_policy(
+        policy, n_states=mmdp.n_states, n_agents=mmdp.n_agents, n_actions=mmdp.n_actions
+    )
+
+
+def state_transition_matrix(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64]:
+    """P^pi(s, s') = sum_u pi(u|s) P(s)(u, s'), through rank-1 inner products: (|S|, |S|)."""
+    pi = _check_for(mmdp, policy)
+    out = np.empty((mmdp.n_states, mmdp.n_states))
+    for s in range(mmdp.n_states):
+        coef = mmdp.transition_weights[s].copy()
+        for i, f in enumerate(mmdp.transition_factors):
+            coef *= pi[s, i] @ f[s]
+        out[s] = mmdp.next_state_factors[s] @ coef
+    return out
+
+
+def expected_rewards(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64]:
+    """R^pi(s) = <R(s), (x)_i pi_i(.|s)>: shape (|S|,)."""
+    pi = _check_for(mmdp, policy)
+    return np.array([inner_rank1(mmdp.reward(s), list(pi[s])) for s in range(mmdp.n_states)])
+
+
+def stationary_distribution(transition_matrix: ArrayLike) -> NDArray[np.float64]:
+    """The stationary distribution rho of a row-stochastic matrix: rho P = rho, sum rho = 1.
+
+    Solved as a least-squares system ``[P^T - I; 1^T] rho = [0; 1]`` (LAPACK), which is exact
+    for an ergodic chain (Assumption 3).
+    """
+    p = np.asarray(transition_matrix, dtype=float)
+    if p.ndim != 2 or p.shape[0] != p.shape[1]:
+        raise ValueError(f"The 'transition_matrix' must be square. Got shape {p.shape}.")
+    if not np.all(np.isfinite(p)) or p.min() < -1e-12 or np.abs(p.sum(axis=1) - 1).max() > 1e-9:
+        raise ValueError("The 'transition_matrix' must be row-stochastic (rows are distributions).")
+    ns = p.shape[0]
+    a = np.vstack([p.T - np.eye(ns), np.ones((1, ns))])
+    b = np.zeros(ns + 1)
+    b[-1] = 1.0
+    rho, *_ = np.linalg.lstsq(a, b, rcond=None)
+    rho = np.clip(rho, 0.0, None)
+    return rho / rho.sum()
