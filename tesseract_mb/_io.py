@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,10 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None]) -> 
     try:
         with os.fdopen(fd, "wb") as fh:
             write(fh)
+        # mkstemp creates the file 0600; give it the permissions a plain open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -40,6 +45,8 @@ def open_npz(path: str | Path, fmt: str, version: int, what: str) -> dict[str, N
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"The {what} file {str(p)!r} does not exist.")
+    if not zipfile.is_zipfile(p):
+        raise ValueError(f"{str(p)!r} is not a tesseract-mb {what} file (not an .npz archive).")
     try:
         with np.load(p, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
@@ -49,13 +56,14 @@ def open_npz(path: str | Path, fmt: str, version: int, what: str) -> dict[str, N
         ) from exc
     except Exception as exc:  # zipfile.BadZipFile and friends
         raise ValueError(f"{str(p)!r} is not a tesseract-mb {what} file: {exc}") from exc
-    got = str(data.get("format", np.array("")))
+    tag = data.get("format", np.array(""))
+    got = str(tag) if tag.shape == () and tag.dtype.kind == "U" else repr(tag)
     if got != fmt:
         raise ValueError(
             f"{str(p)!r} is not a tesseract-mb {what} file (format tag {got!r}, expected {fmt!r})."
         )
     ver = data.get("format_version")
-    if ver is None or ver.shape != () or int(ver) != version:
+    if ver is None or ver.shape != () or ver.dtype.kind not in "iu" or int(ver) != version:
         raise ValueError(
             f"{str(p)!r} has {what} format version {None if ver is None else ver.tolist()!r}; "
             f"this version of tesseract-mb reads version {version}."

@@ -59,6 +59,22 @@ def row_keys(rows: ArrayLike, shape: tuple[int, ...]) -> NDArray[Any]:
     return be.view(np.dtype((np.void, 8 * r.shape[1]))).ravel()
 
 
+def _as_rows(rows: ArrayLike, shape: tuple[int, ...], name: str) -> NDArray[np.int64]:
+    """``rows`` as an int64 (N, len(shape)) copy; one flat row or an empty list is accepted."""
+    n = len(shape)
+    raw = np.asarray(rows)
+    if raw.size and not np.issubdtype(raw.dtype, np.integer):
+        raise TypeError(f"SparseTensor {name!r} must hold integers. Got dtype {raw.dtype}.")
+    if raw.size == 0 or (raw.ndim == 1 and raw.size == n):
+        raw = raw.reshape(-1, n)
+    if raw.ndim != 2 or raw.shape[1] != n:
+        raise ValueError(
+            f"SparseTensor {name!r} must have shape (N, {n}) for the shape {shape}. "
+            f"Got shape {raw.shape}."
+        )
+    return np.array(raw, dtype=np.int64, copy=True)
+
+
 @dataclass(frozen=True, eq=False)
 class SparseTensor:
     """A tensor equal to ``values[j]`` at joint action ``coords[j]`` and ``fill`` elsewhere.
@@ -113,10 +129,15 @@ class SparseTensor:
         shape = tuple(int(s) for s in self.shape)
         if not shape or min(shape) < 1:
             raise ValueError(f"SparseTensor 'shape' must be non-empty positive sizes. Got {shape}.")
-        coords = np.array(self.coords, dtype=np.int64, copy=True).reshape(-1, len(shape))
+        coords = _as_rows(self.coords, shape, "coords")
         values = np.array(self.values, dtype=float, copy=True)
         if values.ndim == 1:
             values = values[:, None]
+        if values.ndim != 2:
+            raise ValueError(
+                f"SparseTensor 'values' must be a 1-d or 2-d array (m,) or (m, d). "
+                f"Got shape {values.shape}."
+            )
         fill = np.array(self.fill, dtype=float, copy=True).reshape(-1)
         if values.shape[0] != coords.shape[0] or values.shape[1] != fill.shape[0]:
             raise ValueError(
@@ -186,6 +207,27 @@ class SparseTensor:
         sq = self.norm_sq() + cp_norm(cp) ** 2 - 2.0 * self.inner_cp(cp)
         return math.sqrt(max(sq, 0.0))
 
+    def slice_distances_cp(self, cp: CPTensor) -> NDArray[np.float64]:
+        """``||X[..., j] - T[..., j]||_F`` for every index j of the trailing mode: shape (d,).
+
+        All d slices at once in O(m n k + m k d + n k^2 |U| + d k^2), never densifying.
+        """
+        if not self.trailing:
+            raise ValueError("Only a SparseTensor with a trailing mode has slice distances.")
+        cp = self._check_cp(cp)
+        *heads, last = cp.factors
+        total = float(math.prod(self.shape))
+        x_sq = np.sum(self.values**2, axis=0) + (total - self.nnz) * self.fill**2
+        at = evaluate_fibers(cp, self.coords, mode=-1)
+        coef = cp.weights.copy()
+        gram = np.outer(cp.weights, cp.weights)
+        for f in heads:
+            coef *= f.sum(axis=0)
+            gram *= f.T @ f
+        xt = np.sum((self.values - self.fill) * at, axis=0) + self.fill * (last @ coef)
+        t_sq = np.einsum("jr,rq,jq->j", last, gram, last)
+        return np.asarray(np.sqrt(np.maximum(x_sq + t_sq - 2.0 * xt, 0.0)), dtype=float)
+
     def slice(self, index: int) -> SparseTensor:
         """The order-n slice at ``index`` of the trailing mode (e.g. P-hat(s, s'))."""
         if not self.trailing:
@@ -203,7 +245,9 @@ class SparseTensor:
 
     def evaluate(self, indices: ArrayLike) -> NDArray[np.float64]:
         """Values at joint actions ``indices`` (N, n): shape (N,) or (N, d) with a trailing mode."""
-        idx = np.asarray(indices, dtype=np.int64).reshape(-1, len(self.shape))
+        idx = _as_rows(indices, self.shape, "indices")
+        if idx.size and (idx.min() < 0 or np.any(idx.max(axis=0) >= np.array(self.shape))):
+            raise ValueError(f"SparseTensor 'indices' must lie inside the shape {self.shape}.")
         keys = row_keys(self.coords, self.shape)
         order = np.argsort(keys, kind="stable")
         sorted_keys = keys[order]
@@ -232,7 +276,10 @@ def tensor_slice(t: Tensor, index: int) -> Tensor:
     if isinstance(t, SparseTensor):
         return t.slice(index)
     cp = as_cp(t)
-    e = np.zeros(cp.factors[-1].shape[0])
+    d = cp.factors[-1].shape[0]
+    if not 0 <= int(index) < d:
+        raise ValueError(f"Slice index must lie in [0, {d - 1}]. Got {index}.")
+    e = np.zeros(d)
     e[int(index)] = 1.0
     out = contract(cp, -1, e)
     if not isinstance(out, CPTensor):

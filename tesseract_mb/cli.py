@@ -1,0 +1,455 @@
+"""The ``tesseract-mb`` command line: generate, sample and estimate.
+
+stdout carries only the result (a table, or JSON with ``--json`` recording the seed, the full
+config and the package version); progress bars go to stderr and stay quiet when stderr is not
+a terminal or with ``--quiet``. Bad input gives a one-line error and exit status 2, never a
+traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+from . import __version__
+from .estimators import fit_tabular, model_errors
+from .mmdp import MMDP, STRUCTURES, generate_mmdp, load_mmdp, save_mmdp, tensor_game
+from .policies import random_policy, uniform_policy
+from .sampling import REWARD_NOISES, Dataset, load_dataset, sample_transitions, save_dataset
+
+__all__ = ["main"]
+
+PROG = "tesseract-mb"
+METHODS: tuple[str, ...] = ("tabular",)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a usage error as a single line (no usage dump, no traceback)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+
+
+def _int_at_least(low: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an int >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be an int >= {low}, got {text!r}")
+        return value
+
+    return parse
+
+
+def _float_in(low: float, high: float, *, high_open: bool = False) -> Callable[[str], float]:
+    right = ")" if high_open else "]"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"must be a number in [{low}, {high}{right}, got {text!r}"
+            ) from None
+        bad = not math.isfinite(value) or value < low or value > high
+        if bad or (high_open and value >= high):
+            raise argparse.ArgumentTypeError(
+                f"must be a number in [{low}, {high}{right}, got {text!r}"
+            )
+        return value
+
+    return parse
+
+
+def _methods(text: str) -> list[str]:
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError(f"must name at least one of {', '.join(METHODS)}")
+    for name in names:
+        if name not in METHODS:
+            raise argparse.ArgumentTypeError(
+                f"unknown method {name!r}; choose from {', '.join(METHODS)} (comma-separated)"
+            )
+    return names
+
+
+# ---------------------------------------------------------------------- option groups
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--seed", type=_int_at_least(0), default=0, help="seed of every random stream (default: 0)"
+    )
+    p.add_argument("--json", action="store_true", help="print machine-readable JSON on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress bars on stderr")
+
+
+def _add_model_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("model (generated)")
+    g.add_argument("--agents", type=_int_at_least(1), default=3, help="n, number of agents (3)")
+    g.add_argument("--actions", type=_int_at_least(1), default=8, help="|U|, actions per agent (8)")
+    g.add_argument("--states", type=_int_at_least(1), default=3, help="|S|, number of states (3)")
+    g.add_argument(
+        "--reward-rank",
+        type=_int_at_least(1),
+        default=2,
+        help="k1, CP rank of every R(s) (2); the game rank for --structure game",
+    )
+    g.add_argument(
+        "--transition-rank",
+        type=_int_at_least(1),
+        default=2,
+        help="k2, CP rank of every slice P(s, s') (2)",
+    )
+    g.add_argument(
+        "--structure",
+        choices=(*STRUCTURES, "game"),
+        default="mixture",
+        help="transition structure, or the stateless tensor game (mixture)",
+    )
+    g.add_argument(
+        "--gamma",
+        type=_float_in(0.0, 1.0, high_open=True),
+        default=0.9,
+        help="discount in [0, 1) (0.9)",
+    )
+
+
+def _add_sample_options(p: argparse.ArgumentParser, *, default_samples: int) -> None:
+    g = p.add_argument_group("sampling")
+    g.add_argument(
+        "--samples",
+        type=_int_at_least(1),
+        default=default_samples,
+        help=f"number of recorded transitions N ({default_samples})",
+    )
+    g.add_argument(
+        "--chains", type=_int_at_least(1), default=None, help="parallel chains (min(N, 1000))"
+    )
+    g.add_argument(
+        "--burn-in",
+        type=_int_at_least(0),
+        default=100,
+        help="unrecorded steps per chain before recording (100)",
+    )
+    g.add_argument(
+        "--policy",
+        choices=("uniform", "random"),
+        default="uniform",
+        help="behaviour policy (uniform)",
+    )
+    g.add_argument(
+        "--delta",
+        type=_float_in(0.0, 1.0),
+        default=None,
+        help="per-action probability floor of --policy random (default 1/(2|U|))",
+    )
+    g.add_argument(
+        "--reward-noise",
+        choices=REWARD_NOISES,
+        default="bernoulli",
+        help="observation noise of rewards (bernoulli)",
+    )
+    g.add_argument(
+        "--noise-scale",
+        type=_float_in(0.0, math.inf),
+        default=0.1,
+        help="standard deviation of gaussian reward noise (0.1)",
+    )
+
+
+def _build_parser() -> _Parser:
+    parser = _Parser(
+        prog=PROG,
+        description="Model-based multi-agent RL with low-rank tensors (model-based Tesseract).",
+    )
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    p = sub.add_parser(
+        "generate",
+        help="generate an MMDP and save it to .npz",
+        description="Generate a random MMDP with low-rank rewards and transitions "
+        "(or a tensor game) and save it to an .npz file.",
+    )
+    _add_model_options(p)
+    p.add_argument(
+        "--output",
+        "-o",
+        type=Path,
+        default=Path("mmdp.npz"),
+        help="where to write the MMDP (mmdp.npz)",
+    )
+    _add_common(p)
+    p.set_defaults(func=_cmd_generate)
+
+    p = sub.add_parser(
+        "sample",
+        help="sample transitions from a saved MMDP",
+        description="Sample transitions from a saved MMDP under a factorised "
+        "behaviour policy and save them to an .npz dataset.",
+    )
+    p.add_argument("--model", "-m", type=Path, required=True, help="MMDP file from 'generate'")
+    _add_sample_options(p, default_samples=10_000)
+    p.add_argument(
+        "--output",
+        "-o",
+        type=Path,
+        default=Path("dataset.npz"),
+        help="where to write the dataset (dataset.npz)",
+    )
+    _add_common(p)
+    p.set_defaults(func=_cmd_sample)
+
+    p = sub.add_parser(
+        "estimate",
+        help="estimate R and P from samples and report errors",
+        description="Estimate R-hat and P-hat with every method and print their "
+        "Frobenius errors against the true model. With no --model, an MMDP is "
+        "generated from the model options; with no --data, samples are drawn.",
+    )
+    p.add_argument("--model", "-m", type=Path, default=None, help="MMDP file (else generated)")
+    p.add_argument(
+        "--data",
+        "-d",
+        type=Path,
+        default=None,
+        help="dataset file from 'sample' (else sampled; needs --model)",
+    )
+    _add_model_options(p)
+    _add_sample_options(p, default_samples=20_000)
+    p.add_argument(
+        "--method",
+        type=_methods,
+        default=list(METHODS),
+        help=f"comma-separated methods to run, from: {', '.join(METHODS)} (all)",
+    )
+    _add_common(p)
+    p.set_defaults(func=_cmd_estimate)
+    return parser
+
+
+# ---------------------------------------------------------------------- commands
+def _streams(seed: int, k: int) -> list[np.random.Generator]:
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(k)]
+
+
+def _model_config(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "agents": args.agents,
+        "actions": args.actions,
+        "states": args.states,
+        "reward_rank": args.reward_rank,
+        "transition_rank": args.transition_rank,
+        "structure": args.structure,
+        "gamma": args.gamma,
+    }
+
+
+def _make_model(args: argparse.Namespace, rng: np.random.Generator) -> MMDP:
+    if args.structure == "game":
+        return tensor_game(args.agents, args.actions, args.reward_rank, rng=rng)
+    return generate_mmdp(
+        args.agents,
+        args.actions,
+        args.states,
+        reward_rank=args.reward_rank,
+        transition_rank=args.transition_rank,
+        gamma=args.gamma,
+        structure=args.structure,
+        rng=rng,
+    )
+
+
+def _behaviour(args: argparse.Namespace, mmdp: MMDP, rng: np.random.Generator) -> np.ndarray:
+    ns, n, u = mmdp.n_states, mmdp.n_agents, mmdp.n_actions
+    if args.policy == "uniform":
+        return uniform_policy(ns, n, u)
+    delta = 0.5 / u if args.delta is None else args.delta
+    return random_policy(ns, n, u, delta=delta, rng=rng)
+
+
+def _sample(args: argparse.Namespace, mmdp: MMDP, rng: np.random.Generator) -> Dataset:
+    pol_rng, sample_rng = rng.spawn(2)
+    return sample_transitions(
+        mmdp,
+        _behaviour(args, mmdp, pol_rng),
+        args.samples,
+        n_chains=args.chains,
+        burn_in=args.burn_in,
+        reward_noise=args.reward_noise,
+        noise_scale=args.noise_scale,
+        rng=sample_rng,
+        progress=_progress(args),
+    )
+
+
+def _sample_config(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "samples": args.samples,
+        "chains": args.chains,
+        "burn_in": args.burn_in,
+        "policy": args.policy,
+        "delta": args.delta,
+        "reward_noise": args.reward_noise,
+        "noise_scale": args.noise_scale,
+    }
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    return not args.quiet and not args.json and sys.stderr.isatty()
+
+
+def _emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
+    if args.json:
+        print(json.dumps({"tesseract_mb_version": __version__, **payload}, indent=2))
+    else:
+        print(text)
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    (rng,) = _streams(args.seed, 1)
+    mmdp = _make_model(args, rng)
+    path = save_mmdp(mmdp, args.output)
+    payload = {
+        "command": "generate",
+        "seed": args.seed,
+        "config": _model_config(args),
+        "model": mmdp.config(),
+        "output": str(path),
+    }
+    _emit(args, payload, f"wrote {path}: {_describe(mmdp)}")
+    return 0
+
+
+def _cmd_sample(args: argparse.Namespace) -> int:
+    mmdp = load_mmdp(args.model)
+    (rng,) = _streams(args.seed, 1)
+    data = _sample(args, mmdp, rng)
+    path = save_dataset(data, args.output)
+    payload = {
+        "command": "sample",
+        "seed": args.seed,
+        "model_file": str(args.model),
+        "model": mmdp.config(),
+        "config": _sample_config(args),
+        "output": str(path),
+        "state_counts": data.state_counts().tolist(),
+    }
+    _emit(args, payload, f"wrote {path}: {data.n_samples} transitions from {args.model}")
+    return 0
+
+
+def _describe(mmdp: MMDP) -> str:
+    c = mmdp.config()
+    return (
+        f"{c['n_agents']} agents x {c['n_actions']} actions ({mmdp.n_joint_actions:.3g} joint "
+        f"actions), {c['n_states']} states, k1={c['reward_rank']}, k2={c['transition_rank']}, "
+        f"structure={c['structure']}, gamma={c['gamma']}"
+    )
+
+
+def _cmd_estimate(args: argparse.Namespace) -> int:
+    if args.data is not None and args.model is None:
+        raise ValueError("--data needs --model: errors are measured against the true MMDP.")
+    model_rng, sample_rng = _streams(args.seed, 2)
+    mmdp = load_mmdp(args.model) if args.model is not None else _make_model(args, model_rng)
+    if args.data is not None:
+        data = load_dataset(args.data)
+        if (data.n_states, data.n_agents, data.n_actions) != (
+            mmdp.n_states,
+            mmdp.n_agents,
+            mmdp.n_actions,
+        ):
+            raise ValueError(
+                f"--data {args.data} has |S|, n, |U| = {data.n_states}, {data.n_agents}, "
+                f"{data.n_actions} but --model has {mmdp.n_states}, {mmdp.n_agents}, "
+                f"{mmdp.n_actions}."
+            )
+    else:
+        data = _sample(args, mmdp, sample_rng)
+
+    rows = []
+    for method in args.method:
+        start = time.perf_counter()
+        estimate = fit_tabular(data)
+        errors = model_errors(mmdp, estimate)
+        rows.append(
+            {
+                "method": method,
+                "samples": data.n_samples,
+                **errors.summary(),
+                "seconds": time.perf_counter() - start,
+            }
+        )
+    payload = {
+        "command": "estimate",
+        "seed": args.seed,
+        "config": {
+            "model": _model_config(args) if args.model is None else str(args.model),
+            "data": _sample_config(args) if args.data is None else str(args.data),
+            "methods": args.method,
+        },
+        "model": mmdp.config(),
+        "state_counts": data.state_counts().tolist(),
+        "results": rows,
+    }
+    _emit(args, payload, _describe(mmdp) + "\n" + _table(rows))
+    return 0
+
+
+def _table(rows: Sequence[dict[str, Any]]) -> str:
+    head = ("method", "samples", "||R^-R||_F", "rel", "||P^-P||_F", "rel", "seconds")
+    body = [
+        (
+            r["method"],
+            f"{r['samples']:d}",
+            f"{r['reward_error']:.4g}",
+            f"{r['reward_relative']:.4g}",
+            f"{r['transition_error']:.4g}",
+            f"{r['transition_relative']:.4g}",
+            f"{r['seconds']:.2f}",
+        )
+        for r in rows
+    ]
+    widths = [max(len(h), *(len(b[i]) for b in body)) for i, h in enumerate(head)]
+    line = "  ".join(
+        h.ljust(w) if i == 0 else h.rjust(w)
+        for i, (h, w) in enumerate(zip(head, widths, strict=True))
+    )
+    out = [line, "-" * len(line)]
+    for b in body:
+        out.append(
+            "  ".join(
+                c.ljust(w) if i == 0 else c.rjust(w)
+                for i, (c, w) in enumerate(zip(b, widths, strict=True))
+            )
+        )
+    return "\n".join(out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``tesseract-mb`` console script; returns the exit status."""
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (ValueError, TypeError, OSError) as exc:
+        print(f"{PROG} {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,326 @@
+"""The command line, run in-process through ``tesseract_mb.cli.main`` (and once as a script)."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import tesseract_mb as tm
+from tesseract_mb.cli import main
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def estimate_json(capsys: pytest.CaptureFixture[str], *extra: str) -> dict:
+    code, out, err = run(
+        capsys,
+        "estimate",
+        "--agents",
+        "3",
+        "--actions",
+        "4",
+        "--states",
+        "2",
+        "--samples",
+        "3000",
+        "--json",
+        *extra,
+    )
+    assert code == 0, err
+    return json.loads(out)
+
+
+def test_estimate_defaults_print_a_table(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = run(capsys, "estimate", "--agents", "3", "--actions", "8", "--quiet")
+    assert code == 0, err
+    lines = out.strip().splitlines()
+    header = next(line for line in lines if line.startswith("method"))
+    for col in ("samples", "||R^-R||_F", "rel", "||P^-P||_F", "seconds"):
+        assert col in header
+    row = next(line for line in lines if line.startswith("tabular"))
+    fields = row.split()
+    assert fields[1] == "20000"  # the default sample count
+    numbers = [float(x) for x in fields[2:]]
+    assert all(math.isfinite(x) and x >= 0 for x in numbers)
+    # 20000 samples over 512 joint actions in 3 states: the tabular relative errors are
+    # well below 1 but far from 0 (Bernoulli noise).
+    assert 0.05 < numbers[1] < 1.0
+    assert 0.05 < numbers[3] < 1.0
+    assert err == ""  # no progress bar when stderr is not a terminal
+
+
+def test_estimate_json_records_seed_config_version_and_errors(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    doc = estimate_json(capsys, "--seed", "7")
+    assert doc["tesseract_mb_version"] == tm.__version__
+    assert doc["seed"] == 7
+    assert doc["config"]["model"]["agents"] == 3
+    assert doc["config"]["data"]["samples"] == 3000
+    assert doc["model"]["n_states"] == 2
+    assert sum(doc["state_counts"]) == 3000
+    (row,) = doc["results"]
+    assert row["method"] == "tabular"
+    assert row["samples"] == 3000
+    for key in (
+        "reward_error",
+        "reward_relative",
+        "transition_error",
+        "transition_relative",
+        "epsilon",
+        "seconds",
+    ):
+        assert math.isfinite(row[key]), key
+        assert row[key] >= 0, key
+
+
+def _without_times(doc: dict) -> dict:
+    for row in doc["results"]:
+        row.pop("seconds")
+    return doc
+
+
+def test_estimate_is_reproducible_from_its_seed(capsys: pytest.CaptureFixture[str]) -> None:
+    a = _without_times(estimate_json(capsys, "--seed", "3"))
+    b = _without_times(estimate_json(capsys, "--seed", "3"))
+    c = _without_times(estimate_json(capsys, "--seed", "4"))
+    assert a == b
+    assert a["results"] != c["results"]
+
+
+def test_estimate_matches_the_library(capsys: pytest.CaptureFixture[str]) -> None:
+    """The CLI numbers are the library's numbers for the seeds it documents."""
+    doc = estimate_json(capsys, "--seed", "5", "--reward-noise", "none")
+    model_rng, sample_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(5).spawn(2))
+    mmdp = tm.generate_mmdp(3, 4, 2, rng=model_rng)
+    pol_rng, rng = sample_rng.spawn(2)
+    del pol_rng
+    data = tm.sample_transitions(
+        mmdp, tm.uniform_policy(2, 3, 4), 3000, reward_noise="none", rng=rng
+    )
+    errors = tm.model_errors(mmdp, tm.fit_tabular(data))
+    assert doc["results"][0]["reward_error"] == pytest.approx(errors.reward_error, rel=1e-12)
+    assert doc["results"][0]["transition_error"] == pytest.approx(
+        errors.transition_error, rel=1e-12
+    )
+
+
+def test_generate_sample_estimate_through_files(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    model = tmp_path / "m.npz"
+    data = tmp_path / "d.npz"
+    code, out, err = run(
+        capsys,
+        "generate",
+        "--agents",
+        "4",
+        "--actions",
+        "5",
+        "--states",
+        "3",
+        "--structure",
+        "independent",
+        "-o",
+        str(model),
+        "--json",
+    )
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["output"] == str(model)
+    mmdp = tm.load_mmdp(model)
+    assert mmdp.structure == "independent"
+    assert (mmdp.n_agents, mmdp.n_actions, mmdp.n_states) == (4, 5, 3)
+
+    code, out, err = run(
+        capsys,
+        "sample",
+        "-m",
+        str(model),
+        "--samples",
+        "2500",
+        "--policy",
+        "random",
+        "--delta",
+        "0.05",
+        "-o",
+        str(data),
+    )
+    assert code == 0, err
+    ds = tm.load_dataset(data)
+    assert ds.n_samples == 2500
+    assert ds.policies.min() >= 0.05 - 1e-12  # the --delta floor reached the policy
+
+    code, out, err = run(capsys, "estimate", "-m", str(model), "-d", str(data), "--json")
+    assert code == 0, err
+    row = json.loads(out)["results"][0]
+    expected = tm.model_errors(mmdp, tm.fit_tabular(ds))
+    assert row["reward_error"] == pytest.approx(expected.reward_error, rel=1e-12)
+    assert row["samples"] == 2500
+
+
+def test_generate_tensor_game(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    path = tmp_path / "g.npz"
+    code, _, err = run(
+        capsys,
+        "generate",
+        "--structure",
+        "game",
+        "--agents",
+        "3",
+        "--actions",
+        "4",
+        "--reward-rank",
+        "3",
+        "-o",
+        str(path),
+    )
+    assert code == 0, err
+    game = tm.load_mmdp(path)
+    assert game.n_states == 1
+    assert game.gamma == 0.0
+    assert tm.cp.to_dense(game.reward(0)).max() == pytest.approx(1.0, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("argv", "fragment"),
+    [
+        (["estimate", "--agents", "0"], "--agents"),
+        (["estimate", "--reward-rank", "0"], "--reward-rank"),
+        (["estimate", "--transition-rank", "-1"], "--transition-rank"),
+        (["estimate", "--gamma", "1"], "--gamma"),
+        (["estimate", "--gamma", "nan"], "--gamma"),
+        (["estimate", "--samples", "0"], "--samples"),
+        (["estimate", "--method", "foo"], "foo"),
+        (["estimate", "--structure", "bad"], "--structure"),
+        (["estimate", "--reward-noise", "laplace"], "--reward-noise"),
+        (["estimate", "--seed", "-3"], "--seed"),
+        (["sample"], "--model"),
+        (["frobnicate"], "frobnicate"),
+        (["estimate", "--policy", "random", "--delta", "0.9"], "delta"),
+    ],
+)
+def test_bad_options_give_one_line_errors(
+    capsys: pytest.CaptureFixture[str], argv: list[str], fragment: str
+) -> None:
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse usage errors exit through SystemExit
+        code = exc.code
+    _, err = capsys.readouterr()
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err
+    assert fragment in err
+
+
+def test_bad_files_give_one_line_errors(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"not an npz at all")
+    foreign = tmp_path / "foreign.npz"
+    np.savez(foreign, x=np.arange(3))
+    model = tmp_path / "m.npz"
+    other = tmp_path / "other.npz"
+    data = tmp_path / "d.npz"
+    assert (
+        main(["generate", "--agents", "2", "--actions", "3", "--states", "2", "-o", str(model)])
+        == 0
+    )
+    assert (
+        main(["generate", "--agents", "3", "--actions", "3", "--states", "2", "-o", str(other)])
+        == 0
+    )
+    assert main(["sample", "-m", str(model), "--samples", "100", "-o", str(data)]) == 0
+    capsys.readouterr()
+    cases = [
+        (["sample", "-m", str(garbage)], "not an .npz"),
+        (["sample", "-m", str(foreign)], "format tag"),
+        (["sample", "-m", str(tmp_path / "missing.npz")], "does not exist"),
+        (["estimate", "-m", str(data)], "format tag"),
+        (["estimate", "-d", str(data)], "--data needs --model"),
+        (["estimate", "-m", str(other), "-d", str(data)], "--data"),
+        (["generate", "-o", str(tmp_path / "no" / "such" / "dir.npz")], "does not exist"),
+    ]
+    for argv, fragment in cases:
+        code = main(argv)
+        _, err = capsys.readouterr()
+        assert code == 2, argv
+        assert len(err.strip().splitlines()) == 1, (argv, err)
+        assert fragment in err, (argv, err)
+    assert not (tmp_path / "no").exists()
+
+
+def test_failed_write_leaves_previous_file(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "m.npz"
+    assert main(["generate", "--agents", "2", "--actions", "3", "-o", str(path)]) == 0
+    before = path.read_bytes()
+
+    def boom(*args: object, **kwargs: object) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", boom)
+    code = main(["generate", "--agents", "3", "--actions", "3", "-o", str(path)])
+    _, err = capsys.readouterr()
+    assert code == 2
+    assert "disk full" in err
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.npz"]
+
+
+def test_help_and_version(capsys: pytest.CaptureFixture[str]) -> None:
+    for cmd in ("generate", "sample", "estimate"):
+        with pytest.raises(SystemExit) as exc:
+            main([cmd, "--help"])
+        assert exc.value.code == 0
+        out, _ = capsys.readouterr()
+        assert "--seed" in out
+        assert "--json" in out
+    with pytest.raises(SystemExit):
+        main(["--version"])
+    out, _ = capsys.readouterr()
+    assert tm.__version__ in out
+
+
+@pytest.mark.skipif(shutil.which("tesseract-mb") is None, reason="console script not installed")
+def test_console_script_errors_without_traceback(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.npz"
+    bad.write_text("hello")
+    proc = subprocess.run(
+        ["tesseract-mb", "sample", "-m", str(bad)], capture_output=True, text=True, check=False
+    )
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.count("\n") == 1
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tesseract_mb.cli",
+            "estimate",
+            "--agents",
+            "2",
+            "--actions",
+            "3",
+            "--samples",
+            "200",
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "tabular" in proc.stdout
