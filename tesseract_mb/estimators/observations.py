@@ -1,0 +1,148 @@
+"""Observations per state: the distinct joint actions seen, with sums over their samples.
+
+Every estimator starts here. One sort of the (s, u) keys of a :class:`~tesseract_mb.Dataset`
+groups its N samples into, for each state s, the m_s distinct joint actions that were observed
+together with their visit counts, reward sums, next-state counts and the importance-weighted
+sums that the moment tensors need. Everything is a scatter-sum (``np.bincount``) over the
+samples: O(N log N + N n) time, O(m n + m |S|) memory, never a |U|^n array.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..sampling import Dataset
+from ..sparse import row_keys
+
+__all__ = ["Observations", "StateObservations", "group_observations"]
+
+
+@dataclass(frozen=True, eq=False)
+class StateObservations:
+    """What was observed in one state s, per distinct joint action.
+
+    Attributes
+    ----------
+    state : int
+    shape : tuple of int
+        (|U|,) * n.
+    coords : int array (m, n)
+        Distinct joint actions observed in s, sorted lexicographically.
+    counts : int array (m,)
+        Visits of each.
+    reward_sum, reward_sq_sum : float arrays (m,)
+        Sums of the observed rewards and of their squares.
+    next_counts : int array (m, |S|)
+        How often each next state followed.
+    inv_prob_sum : float array (m,)
+        sum_t 1 / pi(u_t | s) over the samples of each joint action.
+    reward_ipw_sum : float array (m,)
+        sum_t r_t / pi(u_t | s).
+    next_ipw_sum : float array (m, |S|)
+        sum_t 1[s_{t+1} = s'] / pi(u_t | s).
+    """
+
+    state: int
+    shape: tuple[int, ...]
+    coords: NDArray[np.int64]
+    counts: NDArray[np.int64]
+    reward_sum: NDArray[np.float64]
+    reward_sq_sum: NDArray[np.float64]
+    next_counts: NDArray[np.int64]
+    inv_prob_sum: NDArray[np.float64]
+    reward_ipw_sum: NDArray[np.float64]
+    next_ipw_sum: NDArray[np.float64]
+
+    @property
+    def n_samples(self) -> int:
+        """N_s, the number of samples recorded in this state."""
+        return int(self.counts.sum())
+
+    @property
+    def n_distinct(self) -> int:
+        """m_s, the number of distinct joint actions observed."""
+        return int(self.coords.shape[0])
+
+    @property
+    def reward_mean(self) -> NDArray[np.float64]:
+        """Empirical mean reward of each observed joint action."""
+        return self.reward_sum / np.maximum(self.counts, 1)
+
+    @property
+    def next_freq(self) -> NDArray[np.float64]:
+        """Empirical next-state distribution of each observed joint action: (m, |S|)."""
+        return self.next_counts / np.maximum(self.counts, 1)[:, None]
+
+
+@dataclass(frozen=True, eq=False)
+class Observations:
+    """:class:`StateObservations` for every state of a dataset."""
+
+    states: tuple[StateObservations, ...]
+    n_states: int
+    n_agents: int
+    n_actions: int
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """(|U|,) * n."""
+        return (self.n_actions,) * self.n_agents
+
+    @property
+    def state_counts(self) -> NDArray[np.int64]:
+        """N_s for every state."""
+        return np.array([o.n_samples for o in self.states], dtype=np.int64)
+
+    def __getitem__(self, s: int) -> StateObservations:
+        return self.states[s]
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+
+def group_observations(dataset: Dataset) -> Observations:
+    """Group a dataset's samples by state and joint action (one sort, then scatter-sums)."""
+    if not isinstance(dataset, Dataset):
+        raise TypeError(
+            f"The 'dataset' parameter must be a Dataset. Got {type(dataset).__name__} instead."
+        )
+    ns, n, nu = dataset.n_states, dataset.n_agents, dataset.n_actions
+    shape = (nu,) * n
+    rows = np.concatenate([dataset.states[:, None], dataset.actions], axis=1)
+    keys = row_keys(rows, (ns, *shape))
+    _, first, inverse, counts = np.unique(
+        keys, return_index=True, return_inverse=True, return_counts=True
+    )
+    m = counts.shape[0]
+    inverse = inverse.ravel()
+    r = dataset.rewards
+    inv_p = 1.0 / dataset.behaviour_prob
+    sums = {
+        "reward_sum": np.bincount(inverse, weights=r, minlength=m),
+        "reward_sq_sum": np.bincount(inverse, weights=r * r, minlength=m),
+        "inv_prob_sum": np.bincount(inverse, weights=inv_p, minlength=m),
+        "reward_ipw_sum": np.bincount(inverse, weights=r * inv_p, minlength=m),
+    }
+    flat = inverse * ns + dataset.next_states
+    next_counts = np.bincount(flat, minlength=m * ns).reshape(m, ns)
+    next_ipw = np.bincount(flat, weights=inv_p, minlength=m * ns).reshape(m, ns)
+    key_state = dataset.states[first]  # unique keys are sorted by state first
+    bounds = np.searchsorted(key_state, np.arange(ns + 1))
+    per_state = []
+    for s in range(ns):
+        sl = slice(int(bounds[s]), int(bounds[s + 1]))
+        per_state.append(
+            StateObservations(
+                state=s,
+                shape=shape,
+                coords=dataset.actions[first[sl]],
+                counts=counts[sl].astype(np.int64),
+                next_counts=next_counts[sl].astype(np.int64),
+                next_ipw_sum=next_ipw[sl],
+                **{k: v[sl] for k, v in sums.items()},
+            )
+        )
+    return Observations(tuple(per_state), ns, n, nu)
