@@ -301,7 +301,7 @@ def _row_products(cp: CPTensor, idx: NDArray[np.intp], modes: Sequence[int]) -> 
     """``w_r * prod_{m in modes} A_m[idx[:, m], r]`` for every row: shape (N, k), O(N n k)."""
     out = np.broadcast_to(cp.weights, (idx.shape[0], cp.weights.shape[0])).copy()
     for col, m in enumerate(modes):
-        out *= cp.factors[m][idx[:, col]]
+        out *= np.take(cp.factors[m], idx[:, col], axis=0)  # much faster than fancy rows
     return out
 
 

@@ -381,12 +381,20 @@ def load_dataset(path: str | Path) -> Dataset:
     ]
     if missing:
         raise ValueError(f"Dataset file {str(path)!r} is missing the fields {missing}.")
+    for key in ("n_states", "n_actions", "reward_noise"):
+        if data[key].shape != ():
+            raise ValueError(
+                f"Dataset file {str(path)!r} is invalid: the field {key!r} must be a scalar. "
+                f"Got shape {data[key].shape}."
+            )
     try:
+        # .item() hands Dataset the stored Python scalar, so its type checks apply (a size of
+        # 3.5, "3" or True is rejected instead of being truncated or coerced by int()).
         return Dataset(
             **{name: data[name] for name in _DATASET_FIELDS},
-            n_states=int(data["n_states"]),
-            n_actions=int(data["n_actions"]),
-            reward_noise=str(data["reward_noise"]),
+            n_states=data["n_states"].item(),
+            n_actions=data["n_actions"].item(),
+            reward_noise=data["reward_noise"].item(),
         )
     except (TypeError, ValueError) as exc:
         raise ValueError(f"Dataset file {str(path)!r} is invalid: {exc}") from exc

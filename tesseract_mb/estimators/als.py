@@ -24,6 +24,7 @@ gap this module fills.
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 from typing import Any
@@ -33,10 +34,20 @@ import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_generator, check_choice, check_float, check_int
-from ..cp import CPTensor, as_cp, cp_shape
+from ..cp import CPTensor, as_cp, cp_shape, evaluate, evaluate_fibers
 from ..sparse import row_keys
 
-__all__ = ["INITS", "CPFit", "ConvergenceWarning", "fit_cp_als", "unfolding_gram"]
+__all__ = [
+    "INITS",
+    "RIDGE_GRID",
+    "CPFit",
+    "CVFit",
+    "ConvergenceWarning",
+    "fit_cp_als",
+    "fit_cp_als_cv",
+    "ridge_unit",
+    "unfolding_gram",
+]
 
 INITS: tuple[str, ...] = ("svd", "random")
 
@@ -168,13 +179,15 @@ def _objective(
     c: NDArray[np.float64],
     ridge: float,
     trailing: bool,
-) -> float:
+) -> tuple[float, NDArray[np.float64]]:
+    """The objective and the fitted values at the observed entries."""
     z = _row_product(st.a, cols, skip=-1)
-    resid = y - st.q0[None, :] - z @ st.c.T
+    pred = st.q0[None, :] + z @ st.c.T
+    resid = y - pred
     pen = sum(float(np.sum(f * f)) for f in st.a)
     if trailing:
         pen += float(np.sum(st.c * st.c))
-    return float(np.sum(c[:, None] * resid * resid)) + ridge * pen
+    return float(np.sum(c[:, None] * resid * resid)) + ridge * pen, pred
 
 
 def _rebalance(st: _State, trailing: bool) -> None:
@@ -371,7 +384,8 @@ def fit_cp_als(
         Independent fits; the lowest objective wins.
     max_iter : int >= 1, default 500
     tol : float > 0, default 1e-8
-        Stop when the objective changes by less than ``tol`` relative to its value.
+        Stop when a sweep changes the fitted values at the observed entries by less than
+        ``tol`` relative to their norm (count-weighted).
     rng : int, Generator or None
 
     Returns
@@ -422,15 +436,19 @@ def fit_cp_als(
         st = _init_state(
             init if r == 0 else "random", idx, y, c, shape, rank, trailing, simplex_rows, stream
         )
-        losses = [_objective(st, cols, y, c, ridge, trailing)]
-        # An exact fit drives the objective to rounding level, where relative changes stay
-        # large: count that as converged too.
-        floor = 1e-26 * float(np.sum(c[:, None] * y * y))
+        loss, pred = _objective(st, cols, y, c, ridge, trailing)
+        losses = [loss]
         converged = False
         for _ in range(max_iter):
             _sweep(st, cols, onehots, y, c, ridge, trailing, simplex_rows)
-            losses.append(_objective(st, cols, y, c, ridge, trailing))
-            if losses[-1] <= floor or abs(losses[-2] - losses[-1]) <= tol * abs(losses[-1]):
+            loss, new = _objective(st, cols, y, c, ridge, trailing)
+            losses.append(loss)
+            # Stop on the relative change of the fitted values: with noisy data the loss is
+            # dominated by the noise and barely moves while the fit still does.
+            change = float(np.sum(c[:, None] * (new - pred) ** 2))
+            size = float(np.sum(c[:, None] * new * new))
+            pred = new
+            if change <= tol * tol * size:
                 converged = True
                 break
         if best is None or losses[-1] < best[1][-1]:
@@ -439,9 +457,8 @@ def fit_cp_als(
     st, losses, converged, r = best
     if not converged:
         warnings.warn(
-            f"fit_cp_als stopped at max_iter={max_iter} before the objective changed by less "
-            f"than tol={tol:g} (last relative change "
-            f"{abs(losses[-2] - losses[-1]) / max(abs(losses[-1]), 1e-300):.2g}).",
+            f"fit_cp_als stopped at max_iter={max_iter} before the fitted values changed by "
+            f"less than tol={tol:g} (relative) in a sweep.",
             ConvergenceWarning,
             stacklevel=2,
         )
@@ -453,3 +470,220 @@ def fit_cp_als(
         ridge=ridge,
         restart=r,
     )
+
+
+@dataclass(frozen=True)
+class CVFit:
+    """Result of :func:`fit_cp_als_cv`: the refit on all data and the validation curve.
+
+    Attributes
+    ----------
+    fit : CPFit
+        Fit on every observation with the selected ridge.
+    ridges, scores : float arrays
+        The candidates' ridges and held-out count-weighted squared errors; candidate 0
+        (ridge ``inf``) is the constant tensor.
+    ridge : float
+        The selected ridge (``inf`` if the constant tensor won).
+    """
+
+    fit: CPFit
+    ridges: NDArray[np.float64]
+    scores: NDArray[np.float64]
+    ridge: float
+
+    @property
+    def cp(self) -> CPTensor:
+        """The fitted tensor."""
+        return self.fit.cp
+
+
+#: Default ridge grid, in units of mean(y^2) / tau^2 (tau: the typical factor entry).
+RIDGE_GRID: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0, 0.3, 0.1, 0.01, 1e-9)
+
+
+def ridge_unit(values: ArrayLike, counts: ArrayLike | None, rank: int, order: int) -> float:
+    """The natural scale of the ridge: mean(y^2) / tau^2 with tau = (rms(y) / rank)^(1/order).
+
+    With balanced factors, each factor entry of a rank-k order-n tensor whose entries have
+    root mean square rms is about (rms / k)^(1/n); a ridge of this unit weighs one squared
+    factor entry like one squared observation.
+    """
+    y = np.asarray(values, dtype=float)
+    y2 = np.sum(y * y, axis=1) if y.ndim == 2 else y * y
+    c = np.ones(y2.shape[0]) if counts is None else np.asarray(counts, dtype=float)
+    power = float(np.average(y2, weights=c)) if c.sum() > 0 else 0.0
+    if power <= 0:
+        return 1.0
+    tau2 = (np.sqrt(power) / rank) ** (2.0 / order)
+    return power / tau2
+
+
+def fit_cp_als_cv(
+    coords: ArrayLike,
+    values: ArrayLike,
+    shape: tuple[int, ...],
+    rank: int,
+    *,
+    counts: ArrayLike | None = None,
+    ridges: ArrayLike | None = None,
+    holdout: float = 0.2,
+    simplex_rows: bool = False,
+    init: str | CPTensor = "svd",
+    max_iter: int = 300,
+    tol: float = 1e-7,
+    rng: int | np.random.Generator | None = None,
+) -> CVFit:
+    """CP-ALS with the ridge chosen on held-out observed entries, then refit on all of them.
+
+    Scarce, noisy data is where plain ALS overfits and blows up (ALGORITHMS.md section 8):
+    the ridge has to grow with the noise. A random ``holdout`` fraction of the distinct
+    observed joint actions is set aside; each ridge of the grid (descending, warm-started)
+    is fitted on the rest and scored by the count-weighted squared error on the held-out
+    entries; the best is refitted on everything, warm-started from its training fit.
+
+    Parameters
+    ----------
+    ridges : array, optional
+        Absolute ridge values to try; default :data:`RIDGE_GRID` times :func:`ridge_unit`.
+    holdout : float in (0, 0.5], default 0.2
+    Other parameters are those of :func:`fit_cp_als`.
+
+    Returns
+    -------
+    CVFit
+    """
+    f = "fit_cp_als_cv"
+    shape = tuple(check_int(s, "shape", low=1, func=f) for s in shape)
+    rank = check_int(rank, "rank", low=1, func=f)
+    idx, y, c, trailing = _check_problem(coords, values, shape, counts)
+    holdout = check_float(holdout, "holdout", low=0.0, high=0.5, low_open=True, func=f)
+    order = len(shape) + (1 if trailing else 0)
+    if ridges is None:
+        unit = ridge_unit(y if trailing else y[:, 0], c, rank, order)
+        grid = np.array(RIDGE_GRID) * unit
+    else:
+        grid = np.sort(np.asarray(ridges, dtype=float))[::-1]
+        if grid.ndim != 1 or grid.size == 0 or not np.all(np.isfinite(grid)) or grid.min() < 0:
+            raise ValueError(f"The 'ridges' parameter of {f} must be non-negative finite numbers.")
+    gen = as_generator(rng)
+    split_rng, fit_rng = gen.spawn(2)
+    vals = y if trailing else y[:, 0]
+    m = idx.shape[0]
+    n_val = int(round(holdout * m))
+    if n_val < 1 or m - n_val < 1:
+        fit = fit_cp_als(
+            idx,
+            vals,
+            shape,
+            rank,
+            counts=c,
+            ridge=float(grid[-1]),
+            simplex_rows=simplex_rows,
+            init=init,
+            max_iter=max_iter,
+            tol=tol,
+            rng=fit_rng,
+        )
+        return CVFit(fit, grid, np.full(grid.shape, np.nan), float(grid[-1]))
+    perm = split_rng.permutation(m)
+    val, train = perm[:n_val], perm[n_val:]
+    data_norm = float(np.sum(c[train, None] * y[train] ** 2))
+    # Candidate 0 is the constant tensor (the mean, or q_0 for simplex rows): a rank-1
+    # estimate that scarce data can always afford, and the fallback when every ALS fit
+    # overfits or collapses towards zero (a fixed point of ridge ALS).
+    const = _constant_cp(y[train], c[train], shape, trailing, simplex_rows)
+    scores = [_score(const, idx[val], y[val], c[val], trailing)]
+    candidates: list[CPTensor | CPFit] = [const]
+    warm: str | CPTensor = init
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        for lam in grid:
+            # A live warm start continues the path; otherwise (first ridge, or after a
+            # collapse) try the deterministic and a random initialisation.
+            starts = [warm] if not isinstance(warm, str) else [warm, "random"]
+            tries = [
+                fit_cp_als(
+                    idx[train],
+                    vals[train],
+                    shape,
+                    rank,
+                    counts=c[train],
+                    ridge=float(lam),
+                    simplex_rows=simplex_rows,
+                    init=start,
+                    max_iter=max_iter,
+                    tol=tol,
+                    rng=fit_rng,
+                )
+                for start in starts
+            ]
+            fit = min(tries, key=lambda t: t.loss)
+            scores.append(_score(fit.cp, idx[val], y[val], c[val], trailing))
+            candidates.append(fit)
+            alive = _fit_power(fit.cp, idx[train], c[train], trailing) > 1e-6 * data_norm
+            warm = fit.cp if alive else init
+    best = int(np.argmin(scores))
+    all_ridges = np.concatenate([[np.inf], grid])
+    chosen = candidates[best]
+    if isinstance(chosen, CPFit):
+        fit = fit_cp_als(
+            idx,
+            vals,
+            shape,
+            rank,
+            counts=c,
+            ridge=float(all_ridges[best]),
+            simplex_rows=simplex_rows,
+            init=chosen.cp,
+            max_iter=max_iter,
+            tol=tol,
+            rng=fit_rng,
+        )
+    else:
+        full = _constant_cp(y, c, shape, trailing, simplex_rows)
+        fit = CPFit(
+            cp=full, n_iter=0, losses=np.array([np.nan]), converged=True, ridge=math.inf, restart=0
+        )
+    return CVFit(fit, all_ridges, np.asarray(scores), float(all_ridges[best]))
+
+
+def _constant_cp(
+    y: NDArray[np.float64],
+    c: NDArray[np.float64],
+    shape: tuple[int, ...],
+    trailing: bool,
+    simplex_rows: bool,
+) -> CPTensor:
+    """The best constant fit: mean(y) everywhere (the mean fibre with a trailing mode)."""
+    mean = (c @ y) / c.sum()
+    if simplex_rows:
+        mean = mean + (1.0 - mean.sum()) / mean.shape[0]
+    factors = [np.ones((s, 1)) for s in shape]
+    if trailing:
+        return CPTensor((np.ones(1), [*factors, mean[:, None]]))
+    return CPTensor((np.array([float(mean[0])]), factors))
+
+
+def _score(
+    cp: CPTensor,
+    coords: NDArray[np.int64],
+    y: NDArray[np.float64],
+    c: NDArray[np.float64],
+    trailing: bool,
+) -> float:
+    pred = _predict(cp, coords, trailing)
+    return float(np.sum(c[:, None] * (y - pred) ** 2))
+
+
+def _predict(cp: CPTensor, coords: NDArray[np.int64], trailing: bool) -> NDArray[np.float64]:
+    if trailing:
+        return evaluate_fibers(cp, coords, mode=-1)
+    return evaluate(cp, coords)[:, None]
+
+
+def _fit_power(
+    cp: CPTensor, coords: NDArray[np.int64], c: NDArray[np.float64], trailing: bool
+) -> float:
+    pred = _predict(cp, coords, trailing)
+    return float(np.sum(c[:, None] * pred * pred))

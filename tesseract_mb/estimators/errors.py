@@ -10,6 +10,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from ..cp import CPTensor, as_cp, cp_shape, evaluate, evaluate_fibers
 from ..mmdp import MMDP
 from ..sparse import SparseTensor, Tensor, frobenius_distance, frobenius_norm, tensor_slice
 
@@ -70,23 +71,88 @@ def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else (0.0 if a == 0 else math.inf)
 
 
-def _slice_distances(estimate: Tensor, truth: Any) -> NDArray[np.float64]:
-    if isinstance(estimate, SparseTensor):
-        return estimate.slice_distances_cp(truth)
-    d = truth.factors[-1].shape[0]
-    return np.array(
-        [frobenius_distance(tensor_slice(estimate, i), tensor_slice(truth, i)) for i in range(d)]
+def _sparse_sq_distances(estimate: SparseTensor, truth: CPTensor) -> NDArray[np.float64]:
+    """Squared distances ``||X(., s') - T(., s')||^2`` of every trailing slice (one if none).
+
+    Split into the observed joint actions, summed entry by entry (exact, no cancellation),
+    and the others, ``||fill - T||^2`` minus its observed part through Gram matrices. With
+    every joint action observed the second part is exactly zero, so a perfect estimate gets
+    error 0 rather than the ``sqrt(eps) ||T||`` of ``||X||^2 + ||T||^2 - 2 <X, T>``. One
+    evaluation of T at the m observed joint actions serves every slice: O(m n k + n k^2 |U|).
+    """
+    cp = as_cp(truth)
+    if cp_shape(cp) != estimate.full_shape:
+        raise ValueError(
+            f"The estimate has shape {estimate.full_shape} but the true tensor has shape "
+            f"{cp_shape(cp)}."
+        )
+    if estimate.trailing:
+        weights = cp.weights[None, :] * cp.factors[-1]  # slice s' has weights w * C[s', :]
+        factors = cp.factors[:-1]
+        at = evaluate_fibers(cp, estimate.coords, mode=-1) if estimate.nnz else None
+    else:
+        weights = cp.weights[None, :]
+        factors = cp.factors
+        at = evaluate(cp, estimate.coords)[:, None] if estimate.nnz else None
+    fill = estimate.fill
+    if at is None:
+        observed = np.zeros_like(fill)
+        fill_observed = np.zeros_like(fill)
+    else:
+        observed = np.sum((estimate.values - at) ** 2, axis=0)
+        fill_observed = np.sum((fill[None, :] - at) ** 2, axis=0)
+    total = math.prod(estimate.shape)
+    if estimate.nnz == total:
+        return observed
+    gram = np.ones((weights.shape[1], weights.shape[1]))
+    sums = np.ones(weights.shape[1])
+    for f in factors:
+        gram *= f.T @ f
+        sums *= f.sum(axis=0)
+    t_sq = np.einsum("dr,rq,dq->d", weights, gram, weights)
+    t_sum = weights @ sums
+    fill_sq = float(total) * fill**2 - 2.0 * fill * t_sum + t_sq  # ||fill - T(., s')||^2
+    out: NDArray[np.float64] = observed + np.maximum(fill_sq - fill_observed, 0.0)
+    return out
+
+
+def _errors_one_state(
+    r_hat: Tensor, p_hat: Tensor, r_true: CPTensor, p_true: CPTensor, ns: int
+) -> tuple[float, float, NDArray[np.float64]]:
+    """(||R-hat - R||, ||P-hat - P||, [||P-hat(s') - P(s')|| for s']) for one state."""
+    if isinstance(r_hat, SparseTensor):
+        r_err = math.sqrt(float(_sparse_sq_distances(r_hat, r_true)[0]))
+    else:
+        r_err = frobenius_distance(r_hat, r_true)
+    if isinstance(p_hat, SparseTensor):
+        if not p_hat.trailing:
+            raise ValueError("A sparse transition estimate needs its next-state (trailing) mode.")
+        sq = _sparse_sq_distances(p_hat, p_true)
+        # ||P-hat - P||^2 is the sum of the squared slice distances, exactly.
+        return r_err, math.sqrt(float(sq.sum())), np.sqrt(sq)
+    p_err = frobenius_distance(p_hat, p_true)
+    slices = np.array(
+        [frobenius_distance(tensor_slice(p_hat, sn), tensor_slice(p_true, sn)) for sn in range(ns)]
     )
+    return r_err, p_err, slices
 
 
 def model_errors(mmdp: MMDP, estimate: ModelEstimate) -> ModelErrors:
     """Compare an estimate (CP or sparse tensors per state) with the true MMDP.
 
     Every distance is computed in CP / sparse form (O(m n k) or O(n k^2 |U|) per state).
+    For a sparse estimate the m observed joint actions are compared entry by entry, so an
+    estimate that is exact wherever it has data has error exactly 0 once every joint action
+    is observed.
     """
     if not isinstance(mmdp, MMDP):
         raise TypeError(f"The 'mmdp' parameter must be an MMDP. Got {type(mmdp).__name__}.")
     ns = mmdp.n_states
+    if not (hasattr(estimate, "rewards") and hasattr(estimate, "transitions")):
+        raise TypeError(
+            "The 'estimate' parameter must have per-state 'rewards' and 'transitions' "
+            f"sequences (e.g. a TabularModel). Got {type(estimate).__name__}."
+        )
     if len(estimate.rewards) != ns or len(estimate.transitions) != ns:
         raise ValueError(
             f"The estimate must hold one reward and one transition tensor per state ({ns}). "
@@ -99,14 +165,11 @@ def model_errors(mmdp: MMDP, estimate: ModelEstimate) -> ModelErrors:
     slices = np.empty((ns, ns))
     for s in range(ns):
         r_true, p_true = mmdp.reward(s), mmdp.transition(s)
-        r_err[s] = frobenius_distance(estimate.rewards[s], r_true)
-        p_err[s] = frobenius_distance(estimate.transitions[s], p_true)
+        r_err[s], p_err[s], slices[s] = _errors_one_state(
+            estimate.rewards[s], estimate.transitions[s], r_true, p_true, ns
+        )
         r_norm[s] = frobenius_norm(r_true)
         p_norm[s] = frobenius_norm(p_true)
-        for sn in range(ns):
-            slices[s, sn] = frobenius_distance(
-                tensor_slice(estimate.transitions[s], sn), mmdp.transition_slice(s, sn)
-            )
     r_tot = math.sqrt(float(r_err @ r_err))
     p_tot = math.sqrt(float(p_err @ p_err))
     return ModelErrors(

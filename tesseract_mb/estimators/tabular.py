@@ -122,9 +122,12 @@ def fit_tabular(
             tf = np.full(ns, 1.0 / ns)
         else:
             tf = np.zeros(ns)
-        rewards.append(SparseTensor(shape, coords, reward_sum[sl] / c, np.array([rf])))
+        # The coords are distinct by construction (np.unique), so skip the O(m log m) checks.
+        rewards.append(
+            SparseTensor._trusted(shape, coords, reward_sum[sl] / c, np.array([rf]), False)
+        )
         transitions.append(
-            SparseTensor(shape, coords, next_counts[sl] / c[:, None], tf, trailing=True)
+            SparseTensor._trusted(shape, coords, next_counts[sl] / c[:, None], tf, True)
         )
         visit_counts.append(c.astype(np.int64))
     return TabularModel(
