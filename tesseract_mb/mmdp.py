@@ -658,17 +658,25 @@ def load_mmdp(path: str | Path) -> MMDP:
     missing = [k for k in needed if k not in data]
     if missing:
         raise ValueError(f"MMDP file {str(path)!r} is missing the fields {missing}.")
+    for key in ("gamma", "reward_rank", "transition_rank", "structure"):
+        if data[key].shape != ():
+            raise ValueError(
+                f"MMDP file {str(path)!r} is invalid: the field {key!r} must be a scalar. "
+                f"Got shape {data[key].shape}."
+            )
     try:
+        # .item() hands MMDP the stored Python scalar, so its type checks apply (a rank of
+        # 2.5 or a string gamma is rejected instead of being truncated or coerced by int()).
         return MMDP(
             reward_weights=data["reward_weights"],
             reward_factors=tuple(data["reward_factors"]),
             transition_weights=data["transition_weights"],
             transition_factors=tuple(data["transition_factors"]),
             next_state_factors=data["next_state_factors"],
-            gamma=float(data["gamma"]),
-            reward_rank=int(data["reward_rank"]),
-            transition_rank=int(data["transition_rank"]),
-            structure=str(data["structure"]),
+            gamma=data["gamma"].item(),
+            reward_rank=data["reward_rank"].item(),
+            transition_rank=data["transition_rank"].item(),
+            structure=data["structure"].item(),
         )
     except (TypeError, ValueError) as exc:
         raise ValueError(f"MMDP file {str(path)!r} is invalid: {exc}") from exc

@@ -49,7 +49,7 @@ def check_policy(
         raise TypeError(f"The {name!r} parameter must be a float array (|S|, n, |U|).") from exc
     want = (n_states, n_agents, n_actions)
     if pi.ndim != 3 or any(w is not None and w != g for w, g in zip(want, pi.shape, strict=True)):
-        shown = tuple("*" if w is None else w for w in want)
+        shown = "(" + ", ".join("*" if w is None else str(w) for w in want) + ")"
         raise ValueError(
             f"The {name!r} parameter must have shape {shown} (|S|, n, |U|). Got {pi.shape} instead."
         )
@@ -65,8 +65,8 @@ def check_policy(
     if dev.size and dev.max() > POLICY_TOL:
         s, i = np.unravel_index(np.argmax(dev), dev.shape)
         raise ValueError(
-            f"Every {name}[s, i] must sum to one over actions: {name}[{s}, {i}] sums to "
-            f"{pi[s, i].sum():.12g}."
+            f"The {name!r} parameter must hold distributions: every {name}[s, i] must sum to "
+            f"one over actions: {name}[{s}, {i}] sums to {pi[s, i].sum():.12g}."
         )
     return pi
 
@@ -194,8 +194,10 @@ def stationary_distribution(transition_matrix: ArrayLike) -> NDArray[np.float64]
     for an ergodic chain (Assumption 3).
     """
     p = np.asarray(transition_matrix, dtype=float)
-    if p.ndim != 2 or p.shape[0] != p.shape[1]:
-        raise ValueError(f"The 'transition_matrix' must be square. Got shape {p.shape}.")
+    if p.ndim != 2 or p.shape[0] != p.shape[1] or p.shape[0] < 1:
+        raise ValueError(
+            f"The 'transition_matrix' must be square with at least one state. Got shape {p.shape}."
+        )
     if not np.all(np.isfinite(p)) or p.min() < -1e-12 or np.abs(p.sum(axis=1) - 1).max() > 1e-9:
         raise ValueError("The 'transition_matrix' must be row-stochastic (rows are distributions).")
     ns = p.shape[0]

@@ -560,7 +560,9 @@ def fit_cp_als_cv(
     holdout = check_float(holdout, "holdout", low=0.0, high=0.5, low_open=True, func=f)
     order = len(shape) + (1 if trailing else 0)
     if ridges is None:
-        unit = ridge_unit(y if trailing else y[:, 0], c, rank, order)
+        # With simplex rows the free components fit y - q_0, so that is the signal's scale.
+        target = y - (c @ y)[None, :] / c.sum() if simplex_rows else y
+        unit = ridge_unit(target if trailing else target[:, 0], c, rank, order)
         grid = np.array(RIDGE_GRID) * unit
     else:
         grid = np.sort(np.asarray(ridges, dtype=float))[::-1]

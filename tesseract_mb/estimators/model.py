@@ -1,0 +1,474 @@
+"""Estimating a whole model: R-hat(s) and P-hat(s) for every state, in CP form.
+
+:func:`estimate_model` groups a dataset by state (:func:`group_observations`) and fits, for
+each state s:
+
+- R-hat(s), an order-n CP tensor of rank ``reward_rank``, by ridge-CV CP-ALS on the observed
+  mean rewards (:func:`~tesseract_mb.estimators.als.fit_cp_als_cv`);
+- P-hat(s), an order-(n+1) CP tensor with ``transition_rank`` components, one of them the
+  intercept q_0, fitted to the observed next-state frequencies with every fibre constrained
+  to sum to one over s' (``simplex_rows``), so sum_{s'} P-hat(s)(u, s') = 1 for EVERY joint
+  action u, not only the observed ones.
+
+``method="als-mom"`` adds median-of-means boosting (Theorem 2's proof): the samples of each
+state are split into ``n_folds`` folds, each fold is fitted, and one fit is selected by the
+ball or cluster rule (:func:`~tesseract_mb.estimators.mom.select_median_of_means`).
+
+Fallbacks (each announced by an :class:`InsufficientDataWarning` naming the state): a state
+never visited gets the mean reward of the whole dataset and its overall next-state
+frequencies; a state whose distinct observed joint actions are fewer than the degrees of
+freedom D(k) = k (n |U| - n + 1) of the requested rank is fitted at the largest rank the data
+can identify (the constant tensor if even rank 1 is too much).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._validation import as_generator, check_choice, check_float, check_int
+from ..cp import CPTensor, evaluate_fibers
+from ..sampling import Dataset
+from .als import RIDGE_GRID, fit_cp_als_cv, ridge_unit
+from .mom import MOM_RULES, select_median_of_means
+from .observations import StateObservations, group_observations
+
+__all__ = [
+    "CP_METHODS",
+    "CPModel",
+    "InsufficientDataWarning",
+    "ModelDiagnostics",
+    "degrees_of_freedom",
+    "estimate_model",
+    "row_sum_deviation",
+]
+
+CP_METHODS: tuple[str, ...] = ("als", "als-mom")
+
+
+class InsufficientDataWarning(UserWarning):
+    """A state has too few samples for the requested fit; a documented fallback was used."""
+
+
+def degrees_of_freedom(rank: int, n_agents: int, n_actions: int) -> int:
+    """D = k (n |U| - n + 1): parameters of a rank-k order-n CP tensor up to scalings."""
+    return rank * (n_agents * n_actions - n_agents + 1)
+
+
+@dataclass(frozen=True)
+class ModelDiagnostics:
+    """What the fit saw and how close P-hat is to a distribution.
+
+    Attributes
+    ----------
+    state_counts, distinct_counts : int arrays (|S|,)
+        Samples and distinct joint actions observed per state.
+    unvisited : tuple of int
+        States with no sample.
+    fallback_states : tuple of int
+        States fitted by a fallback (see the module docstring).
+    reward_ranks, transition_ranks : int arrays (|S|,)
+        Ranks actually fitted (after any reduction).
+    reward_ridges, transition_ridges : float arrays (|S|,)
+        Ridges chosen by validation (inf: the constant tensor won; nan: not fitted).
+    row_sum_rms : float array (|S|,)
+        RMS over ALL joint actions of sum_{s'} P-hat(s)(u, s') - 1, computed in CP form.
+    min_probability : float array (|S|,)
+        Smallest entry of P-hat(s) over the observed joint actions and 1024 random ones.
+    f_range : float array (|S|, 2)
+        Lemma 1's f = 1 / sum_{s'} P-hat(s)(u, s'), min and max over the same joint actions.
+    """
+
+    state_counts: NDArray[np.int64]
+    distinct_counts: NDArray[np.int64]
+    unvisited: tuple[int, ...]
+    fallback_states: tuple[int, ...]
+    reward_ranks: NDArray[np.int64]
+    transition_ranks: NDArray[np.int64]
+    reward_ridges: NDArray[np.float64]
+    transition_ridges: NDArray[np.float64]
+    row_sum_rms: NDArray[np.float64]
+    min_probability: NDArray[np.float64]
+    f_range: NDArray[np.float64]
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready scalars."""
+        return {
+            "unvisited_states": list(self.unvisited),
+            "fallback_states": list(self.fallback_states),
+            "max_row_sum_rms": float(np.max(self.row_sum_rms)),
+            "min_probability": float(np.min(self.min_probability)),
+            "f_min": float(np.min(self.f_range[:, 0])),
+            "f_max": float(np.max(self.f_range[:, 1])),
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class CPModel:
+    """Estimated R-hat(s) (order n) and P-hat(s) (order n + 1) for every state, as CP tensors."""
+
+    rewards: tuple[CPTensor, ...]
+    transitions: tuple[CPTensor, ...]
+    method: str
+    reward_rank: int
+    transition_rank: int
+    diagnostics: ModelDiagnostics = field(repr=False)
+
+
+def row_sum_deviation(p: CPTensor) -> float:
+    """RMS over all joint actions of ``sum_{s'} P(u, s') - 1`` for an order-(n+1) CP tensor.
+
+    The row sums form an order-n CP tensor; components whose action factors are constant
+    are merged into one scalar before the Gram-matrix norm, so an exactly normalised
+    intercept-plus-zero-sum fit gives a deviation at rounding level instead of the
+    cancellation error of ||X||^2 - 2 <X, 1> + |U|^n.
+    """
+    *acts, last = p.factors
+    coef = p.weights * last.sum(axis=0)
+    const = np.ones(coef.shape[0], dtype=bool)
+    level = np.ones(coef.shape[0])
+    for f in acts:
+        spread = f.max(axis=0) - f.min(axis=0)
+        const &= spread <= 1e-15 * np.maximum(np.abs(f).max(axis=0), 1e-300)
+        level *= f[0]
+    c0 = float(np.sum(coef[const] * level[const])) - 1.0
+    w = coef[~const]
+    facs = [f[:, ~const] for f in acts]
+    total = float(np.prod([f.shape[0] for f in acts], dtype=float))
+    # ||c0 * 1 + X||^2 = c0^2 |U|^n + 2 c0 <X, 1> + ||X||^2
+    x_sq = 0.0
+    x_one = 0.0
+    if w.size:
+        g = np.outer(w, w)
+        ones_prod = w.copy()
+        for f in facs:
+            g *= f.T @ f
+            ones_prod *= f.sum(axis=0)
+        x_sq = float(g.sum())
+        x_one = float(ones_prod.sum())
+    sq = c0 * c0 * total + 2.0 * c0 * x_one + x_sq
+    return float(np.sqrt(max(sq, 0.0) / total))
+
+
+def _constant_reward(mean: float, shape: tuple[int, ...]) -> CPTensor:
+    return CPTensor((np.array([mean]), [np.ones((s, 1)) for s in shape]))
+
+
+def _constant_transition(dist: NDArray[np.float64], shape: tuple[int, ...]) -> CPTensor:
+    return CPTensor((np.ones(1), [*[np.ones((s, 1)) for s in shape], dist[:, None]]))
+
+
+def _identifiable_rank(rank: int, distinct: int, n: int, u: int) -> int:
+    k = rank
+    while k >= 1 and degrees_of_freedom(k, n, u) > distinct:
+        k -= 1
+    return k
+
+
+@dataclass
+class _StateFit:
+    reward: CPTensor
+    transition: CPTensor
+    reward_ridge: float
+    transition_ridge: float
+    reward_rank: int
+    transition_rank: int
+    fallback: bool
+
+
+def _fit_state(
+    obs: StateObservations,
+    reward_rank: int,
+    transition_rank: int,
+    n_states: int,
+    holdout: float,
+    rng: np.random.Generator,
+    global_reward: float,
+    global_next: NDArray[np.float64],
+    warn: bool,
+    ridges: tuple[float, float] | None = None,
+) -> _StateFit:
+    """Fit one state; with ``ridges`` given, skip the validation path and use them."""
+    shape = obs.shape
+    n, u = len(shape), shape[0]
+    s = obs.state
+    if obs.n_samples == 0:
+        if warn:
+            warnings.warn(
+                f"State {s} was never visited: R-hat({s}) is the dataset's mean reward and "
+                f"P-hat({s}) its overall next-state frequencies.",
+                InsufficientDataWarning,
+                stacklevel=4,
+            )
+        return _StateFit(
+            _constant_reward(global_reward, shape),
+            _constant_transition(global_next, shape),
+            np.nan,
+            np.nan,
+            0,
+            1,
+            True,
+        )
+    mean_r = float(obs.reward_sum.sum() / obs.n_samples)
+    marginal = obs.next_counts.sum(axis=0) / obs.n_samples
+    k1 = _identifiable_rank(reward_rank, obs.n_distinct, n, u)
+    # The intercept q_0 is one component of P-hat; the others carry the action dependence.
+    k2 = _identifiable_rank(transition_rank - 1, obs.n_distinct, n, u)
+    fallback = k1 < reward_rank or k2 < transition_rank - 1
+    if fallback and warn:
+        warnings.warn(
+            f"State {s} has {obs.n_distinct} distinct joint actions ({obs.n_samples} samples), "
+            f"fewer than the degrees of freedom of the requested ranks (D = "
+            f"{degrees_of_freedom(reward_rank, n, u)} for reward rank {reward_rank}): fitting "
+            f"R-hat({s}) at rank {max(k1, 0)} and P-hat({s}) with {max(k2, 0) + 1} components "
+            "(rank 0 means the constant tensor).",
+            InsufficientDataWarning,
+            stacklevel=4,
+        )
+    r_stream, p_stream = rng.spawn(2)
+    r_fixed, p_fixed = (None, None) if ridges is None else ridges
+    if k1 >= 1 and not (r_fixed is not None and np.isinf(r_fixed)):
+        rfit = _fit_cp(obs, obs.reward_mean, k1, False, holdout, r_stream, r_fixed)
+        reward, r_ridge = rfit
+    else:
+        reward, r_ridge = _constant_reward(mean_r, shape), np.inf
+    if k2 >= 1 and n_states > 1 and not (p_fixed is not None and np.isinf(p_fixed)):
+        transition, p_ridge = _fit_cp(obs, obs.next_freq, k2, True, holdout, p_stream, p_fixed)
+    else:
+        transition, p_ridge = _constant_transition(marginal, shape), np.inf
+    return _StateFit(reward, transition, r_ridge, p_ridge, max(k1, 0), max(k2, 0) + 1, fallback)
+
+
+def _fit_cp(
+    obs: StateObservations,
+    values: NDArray[np.float64],
+    rank: int,
+    simplex_rows: bool,
+    holdout: float,
+    rng: np.random.Generator,
+    ridge: float | None,
+) -> tuple[CPTensor, float]:
+    """Ridge-CV ALS over the default grid, or (``ridge`` given) over a short grid from it.
+
+    A fold of median-of-means has less data than the full set, so it needs at least the
+    ridge validated on all of it: the short grid is that ridge and the next larger ones.
+    """
+    ridges = None
+    if ridge is not None:
+        grid = np.sort(np.array(RIDGE_GRID))
+        unit = ridge_unit(values, obs.counts, rank, len(obs.shape) + values.ndim - 1)
+        grid = grid * unit
+        start = int(np.argmin(np.abs(np.log(grid) - np.log(ridge))))
+        ridges = grid[start : start + 4]
+    cv = fit_cp_als_cv(
+        obs.coords,
+        values,
+        obs.shape,
+        rank,
+        counts=obs.counts,
+        ridges=ridges,
+        simplex_rows=simplex_rows,
+        holdout=holdout,
+        rng=rng,
+    )
+    return cv.cp, cv.ridge
+
+
+def _split_folds(dataset: Dataset, n_folds: int, rng: np.random.Generator) -> list[Dataset]:
+    fold = rng.permutation(dataset.n_samples) % n_folds
+    return [dataset.subset(fold == i) for i in range(n_folds)]
+
+
+def estimate_model(
+    dataset: Dataset,
+    *,
+    reward_rank: int,
+    transition_rank: int,
+    method: str = "als",
+    n_folds: int = 5,
+    rule: str = "ball",
+    eps: float | None = None,
+    holdout: float = 0.2,
+    rng: int | np.random.Generator | None = None,
+) -> CPModel:
+    """Estimate R-hat(s) and P-hat(s) for every state of ``dataset`` in CP form.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    reward_rank : int >= 1
+        k1, the CP rank of every R-hat(s).
+    transition_rank : int >= 1
+        Number of CP components of every P-hat(s), the intercept q_0 included (the
+        "mixture" generator's P(s) has ``transition_rank`` components in this sense).
+    method : {"als", "als-mom"}, default "als"
+    n_folds : int >= 3, default 5
+        M of median-of-means (``"als-mom"`` only).
+    rule : {"ball", "cluster"}, default "ball"
+        Median-of-means selection rule; ``"cluster"`` needs ``eps``.
+    eps : float > 0, optional
+        Target Frobenius accuracy of the cluster rule.
+    holdout : float in (0, 0.5], default 0.2
+        Fraction of distinct observed joint actions held out to choose each ridge.
+    rng : int, Generator or None
+
+    Returns
+    -------
+    CPModel
+        Every P-hat(s)(u, .) sums to one over s' for every joint action u (the diagnostics
+        report the RMS deviation, computed without densifying).
+
+    Warns
+    -----
+    InsufficientDataWarning
+        For states with no samples or too few distinct joint actions (see the module
+        docstring for the fallbacks).
+
+    Examples
+    --------
+    >>> from tesseract_mb import generate_mmdp, sample_transitions, uniform_policy
+    >>> m = generate_mmdp(3, 4, 2, rng=0)
+    >>> data = sample_transitions(m, uniform_policy(2, 3, 4), 4000, rng=1)
+    >>> est = estimate_model(data, reward_rank=2, transition_rank=2, rng=2)
+    >>> len(est.rewards), bool(est.diagnostics.row_sum_rms.max() < 1e-9)
+    (2, True)
+    """
+    f = "estimate_model"
+    if not isinstance(dataset, Dataset):
+        raise TypeError(
+            f"The 'dataset' parameter of {f} must be a Dataset. "
+            f"Got {type(dataset).__name__} instead."
+        )
+    reward_rank = check_int(reward_rank, "reward_rank", low=1, func=f)
+    transition_rank = check_int(transition_rank, "transition_rank", low=1, func=f)
+    check_choice(method, "method", CP_METHODS, func=f)
+    n_folds = check_int(n_folds, "n_folds", low=3, func=f)
+    check_choice(rule, "rule", MOM_RULES, func=f)
+    if rule == "cluster" and method == "als-mom":
+        if eps is None:
+            raise ValueError("The 'cluster' rule of estimate_model needs 'eps'.")
+        eps = check_float(eps, "eps", low=0.0, low_open=True, func=f)
+    holdout = check_float(holdout, "holdout", low=0.0, high=0.5, low_open=True, func=f)
+    gen = as_generator(rng)
+    ns = dataset.n_states
+    if dataset.n_samples == 0:
+        raise ValueError("The 'dataset' parameter of estimate_model holds no samples.")
+    global_reward = float(dataset.rewards.mean())
+    global_next = np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples
+    obs = group_observations(dataset)
+
+    state_streams = gen.spawn(ns)
+    if method == "als":
+        fits = [
+            _fit_state(
+                obs[s],
+                reward_rank,
+                transition_rank,
+                ns,
+                holdout,
+                state_streams[s],
+                global_reward,
+                global_next,
+                warn=True,
+            )
+            for s in range(ns)
+        ]
+    else:
+        (fold_rng,) = gen.spawn(1)
+        folds = [group_observations(d) for d in _split_folds(dataset, n_folds, fold_rng)]
+        fits = []
+        for s in range(ns):
+            streams = state_streams[s].spawn(n_folds + 1)
+            full = _fit_state(
+                obs[s],
+                reward_rank,
+                transition_rank,
+                ns,
+                holdout,
+                streams[-1],
+                global_reward,
+                global_next,
+                warn=True,
+            )
+            if full.fallback or obs[s].n_samples == 0:
+                fits.append(full)  # too little data to split further
+                continue
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", InsufficientDataWarning)
+                # Every fold validates only ridges at least as large as the one chosen on all
+                # the data, which keeps M folds at a few fits each.
+                per_fold = [
+                    _fit_state(
+                        folds[i][s],
+                        reward_rank,
+                        transition_rank,
+                        ns,
+                        holdout,
+                        streams[i],
+                        global_reward,
+                        global_next,
+                        warn=False,
+                        ridges=(full.reward_ridge, full.transition_ridge),
+                    )
+                    for i in range(n_folds)
+                ]
+            r_sel = select_median_of_means([p.reward for p in per_fold], rule=rule, eps=eps)
+            p_sel = select_median_of_means([p.transition for p in per_fold], rule=rule, eps=eps)
+            chosen_r, chosen_p = per_fold[r_sel.index], per_fold[p_sel.index]
+            fits.append(
+                _StateFit(
+                    chosen_r.reward,
+                    chosen_p.transition,
+                    chosen_r.reward_ridge,
+                    chosen_p.transition_ridge,
+                    chosen_r.reward_rank,
+                    chosen_p.transition_rank,
+                    False,
+                )
+            )
+
+    diag = _diagnostics(obs, fits, gen)
+    return CPModel(
+        rewards=tuple(fit.reward for fit in fits),
+        transitions=tuple(fit.transition for fit in fits),
+        method=method,
+        reward_rank=reward_rank,
+        transition_rank=transition_rank,
+        diagnostics=diag,
+    )
+
+
+def _diagnostics(obs: Any, fits: list[_StateFit], rng: np.random.Generator) -> ModelDiagnostics:
+    ns = len(fits)
+    shape = obs.shape
+    probe = rng.integers(0, shape[0], size=(1024, len(shape)))
+    row_rms = np.empty(ns)
+    min_p = np.empty(ns)
+    f_rng = np.empty((ns, 2))
+    for s, fit in enumerate(fits):
+        row_rms[s] = row_sum_deviation(fit.transition)
+        pts = np.concatenate([obs[s].coords, probe]) if obs[s].n_distinct else probe
+        fib = evaluate_fibers(fit.transition, pts, mode=-1)
+        min_p[s] = float(fib.min())
+        sums = fib.sum(axis=1)
+        with np.errstate(divide="ignore"):
+            inv = 1.0 / sums
+        f_rng[s] = (float(inv.min()), float(inv.max()))
+    counts = obs.state_counts
+    return ModelDiagnostics(
+        state_counts=counts,
+        distinct_counts=np.array([o.n_distinct for o in obs.states], dtype=np.int64),
+        unvisited=tuple(int(s) for s in np.flatnonzero(counts == 0)),
+        fallback_states=tuple(s for s, fit in enumerate(fits) if fit.fallback),
+        reward_ranks=np.array([fit.reward_rank for fit in fits], dtype=np.int64),
+        transition_ranks=np.array([fit.transition_rank for fit in fits], dtype=np.int64),
+        reward_ridges=np.array([fit.reward_ridge for fit in fits]),
+        transition_ridges=np.array([fit.transition_ridge for fit in fits]),
+        row_sum_rms=row_rms,
+        min_probability=min_p,
+        f_range=f_rng,
+    )
