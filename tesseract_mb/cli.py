@@ -13,14 +13,18 @@ import json
 import math
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from . import __version__
 from .estimators import fit_tabular, model_errors
+from .estimators.als import ConvergenceWarning
+from .estimators.model import InsufficientDataWarning, estimate_model
 from .mmdp import MMDP, STRUCTURES, generate_mmdp, load_mmdp, save_mmdp, tensor_game
 from .policies import random_policy, uniform_policy
 from .sampling import REWARD_NOISES, Dataset, load_dataset, sample_transitions, save_dataset
@@ -28,7 +32,7 @@ from .sampling import REWARD_NOISES, Dataset, load_dataset, sample_transitions, 
 __all__ = ["main"]
 
 PROG = "tesseract-mb"
-METHODS: tuple[str, ...] = ("tabular",)
+METHODS: tuple[str, ...] = ("tabular", "als", "als-mom")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -227,6 +231,25 @@ def _build_parser() -> _Parser:
     )
     _add_model_options(p)
     _add_sample_options(p, default_samples=20_000)
+    g = p.add_argument_group("estimation")
+    g.add_argument(
+        "--fit-reward-rank",
+        type=_int_at_least(1),
+        default=None,
+        help="CP rank of R-hat(s) (default: the model's declared k1)",
+    )
+    g.add_argument(
+        "--fit-transition-rank",
+        type=_int_at_least(1),
+        default=None,
+        help="CP components of P-hat(s), intercept included (default: those of the model)",
+    )
+    g.add_argument(
+        "--folds",
+        type=_int_at_least(3),
+        default=5,
+        help="median-of-means folds M of als-mom (5)",
+    )
     p.add_argument(
         "--method",
         type=_methods,
@@ -379,16 +402,25 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
         data = _sample(args, mmdp, sample_rng)
 
     rows = []
-    for method in args.method:
+    k1 = args.fit_reward_rank or mmdp.reward_rank
+    k2 = args.fit_transition_rank or int(mmdp.transition_weights.shape[1])
+    fit_rng = np.random.default_rng(np.random.SeedSequence(args.seed).spawn(3)[2])
+    bar = tqdm(
+        args.method, desc="estimating", unit="method", disable=not _progress(args), leave=False
+    )
+    for method in bar:
+        bar.set_postfix_str(method)
         start = time.perf_counter()
-        estimate = fit_tabular(data)
+        estimate = _fit(method, data, k1, k2, args.folds, fit_rng)
         errors = model_errors(mmdp, estimate)
+        diag = estimate.diagnostics.summary() if hasattr(estimate, "diagnostics") else None
         rows.append(
             {
                 "method": method,
                 "samples": data.n_samples,
                 **errors.summary(),
                 "seconds": time.perf_counter() - start,
+                "diagnostics": diag,
             }
         )
     payload = {
@@ -405,6 +437,18 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     }
     _emit(args, payload, _describe(mmdp) + "\n" + _table(rows))
     return 0
+
+
+def _fit(method: str, data: Dataset, k1: int, k2: int, folds: int, rng: np.random.Generator) -> Any:
+    if method == "tabular":
+        return fit_tabular(data)
+    with warnings.catch_warnings():
+        # Fallback states are listed in the JSON diagnostics; the table is not the place.
+        warnings.simplefilter("ignore", InsufficientDataWarning)
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        return estimate_model(
+            data, reward_rank=k1, transition_rank=k2, method=method, n_folds=folds, rng=rng
+        )
 
 
 def _table(rows: Sequence[dict[str, Any]]) -> str:

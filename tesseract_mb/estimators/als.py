@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -96,6 +96,43 @@ class _State:
     q0: NDArray[np.float64]
 
 
+@dataclass
+class _Problem:
+    """Validated observations with the per-mode index columns and one-hot matrices built once."""
+
+    idx: NDArray[np.int64]
+    y: NDArray[np.float64]
+    c: NDArray[np.float64]
+    shape: tuple[int, ...]
+    trailing: bool
+    simplex_rows: bool
+    cols: list[NDArray[np.int64]] = field(init=False)
+    onehots: list[scipy.sparse.csr_matrix] = field(init=False)
+    _svd_dirs: dict[int, NDArray[np.float64]] = field(init=False, default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.cols = [np.ascontiguousarray(self.idx[:, i]) for i in range(len(self.shape))]
+        self.onehots = [_one_hot(col, s) for col, s in zip(self.cols, self.shape, strict=True)]
+
+    def subset(self, rows: NDArray[np.intp]) -> _Problem:
+        return _Problem(
+            self.idx[rows], self.y[rows], self.c[rows], self.shape, self.trailing, self.simplex_rows
+        )
+
+    def intercept(self) -> NDArray[np.float64]:
+        """q_0 of the constant fit: the count-weighted mean row (renormalised)."""
+        q0 = (self.c @ self.y) / self.c.sum()
+        return q0 + (1.0 - q0.sum()) / q0.shape[0]
+
+    def svd_directions(self, mode: int) -> NDArray[np.float64]:
+        """Eigenvectors (descending) of the Gram matrix of the zero-filled unfolding, cached."""
+        if mode not in self._svd_dirs:
+            target = self.y - self.intercept()[None, :] if self.simplex_rows else self.y
+            g = unfolding_gram(self.idx, target, self.shape, mode)
+            self._svd_dirs[mode] = np.linalg.eigh(g)[1][:, ::-1]
+        return self._svd_dirs[mode]
+
+
 def _check_problem(
     coords: ArrayLike, values: ArrayLike, shape: tuple[int, ...], counts: ArrayLike | None
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], bool]:
@@ -135,6 +172,13 @@ def _check_problem(
                 f"The 'counts' parameter of fit_cp_als must be {m} finite non-negative weights."
             )
     return idx.astype(np.int64, copy=False), y, c, trailing
+
+
+def _check_simplex(y: NDArray[np.float64], simplex_rows: bool, trailing: bool) -> None:
+    if simplex_rows and not trailing:
+        raise ValueError("simplex_rows=True needs values of shape (m, d) with a trailing mode.")
+    if simplex_rows and np.abs(y.sum(axis=1) - 1.0).max() > 1e-9:
+        raise ValueError("simplex_rows=True needs every observed row of 'values' to sum to one.")
 
 
 def _row_product(
@@ -266,25 +310,12 @@ def unfolding_gram(
     return out
 
 
-def _init_state(
-    init: Any,
-    coords: NDArray[np.int64],
-    y: NDArray[np.float64],
-    c: NDArray[np.float64],
-    shape: tuple[int, ...],
-    rank: int,
-    trailing: bool,
-    simplex_rows: bool,
-    rng: np.random.Generator,
-) -> _State:
+def _init_state(init: Any, pb: _Problem, rank: int, rng: np.random.Generator) -> _State:
+    y, c, shape, trailing = pb.y, pb.c, pb.shape, pb.trailing
     d = y.shape[1]
     order = len(shape) + (1 if trailing else 0)
-    q0 = np.zeros(d)
-    target = y
-    if simplex_rows:
-        q0 = (c @ y) / c.sum()
-        q0 += (1.0 - q0.sum()) / d
-        target = y - q0[None, :]
+    q0 = pb.intercept() if pb.simplex_rows else np.zeros(d)
+    target = y - q0[None, :]
     rms = float(np.sqrt(np.average(np.sum(target**2, axis=1), weights=c) / max(d, 1))) or 1.0
     scale = (rms / rank) ** (1.0 / order)
     if isinstance(init, str) and init == "random":
@@ -293,9 +324,7 @@ def _init_state(
     elif isinstance(init, str):  # "svd": leading eigenvectors of each unfolding's Gram matrix
         a = []
         for j, s in enumerate(shape):
-            g = unfolding_gram(coords, target, shape, j)
-            vals, vecs = np.linalg.eigh(g)
-            lead = vecs[:, ::-1][:, :rank]
+            lead = pb.svd_directions(j)[:, :rank]
             if lead.shape[1] < rank:  # fewer actions than the rank: pad randomly
                 lead = np.hstack([lead, rng.uniform(0.2, 1.0, (s, rank - lead.shape[1]))])
             lead = lead * np.where(lead.sum(axis=0) < 0, -1.0, 1.0)
@@ -308,7 +337,9 @@ def _init_state(
             raise ValueError(f"The 'init' CP tensor has shape {cp_shape(cp)}; expected {want}.")
         w = cp.weights
         factors = [f.copy() for f in cp.factors]
-        if simplex_rows:  # drop an intercept-like component 0 if present, keep the rest
+        if pb.simplex_rows:  # component 0 is the intercept: keep its q_0, fit the rest
+            q0 = w[0] * factors[-1][:, 0] * np.prod([f[0, 0] for f in factors[:-1]])
+            q0 = q0 + (1.0 - q0.sum()) / d
             factors = [f[:, 1:] for f in factors]
             w = w[1:]
         if factors[0].shape[1] != rank:
@@ -318,7 +349,7 @@ def _init_state(
         factors[0] = factors[0] * w[None, :]
         a = factors[: len(shape)]
         cm = factors[-1] if trailing else np.ones((1, rank))
-    if simplex_rows:
+    if pb.simplex_rows:
         cm = cm - cm.mean(axis=0, keepdims=True)
     st = _State(a=[np.array(f, dtype=float) for f in a], c=np.array(cm, dtype=float), q0=q0)
     _rebalance(st, trailing)
@@ -422,26 +453,33 @@ def fit_cp_als(
     tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
     if isinstance(init, str):
         check_choice(init, "init", INITS, func=f)
-    if simplex_rows and not trailing:
-        raise ValueError("simplex_rows=True needs values of shape (m, d) with a trailing mode.")
-    if simplex_rows and np.abs(y.sum(axis=1) - 1.0).max() > 1e-9:
-        raise ValueError("simplex_rows=True needs every observed row of 'values' to sum to one.")
-    gen = as_generator(rng)
-    streams = gen.spawn(n_restarts)
-    cols = [np.ascontiguousarray(idx[:, i]) for i in range(len(shape))]
-    onehots = [_one_hot(col, size) for col, size in zip(cols, shape, strict=True)]
+    _check_simplex(y, simplex_rows, trailing)
+    pb = _Problem(idx, y, c, shape, trailing, simplex_rows)
+    return _fit(pb, rank, ridge, init, n_restarts, max_iter, tol, as_generator(rng), warn=True)
 
+
+def _fit(
+    pb: _Problem,
+    rank: int,
+    ridge: float,
+    init: Any,
+    n_restarts: int,
+    max_iter: int,
+    tol: float,
+    rng: np.random.Generator,
+    *,
+    warn: bool,
+) -> CPFit:
+    y, c, trailing = pb.y, pb.c, pb.trailing
     best: tuple[_State, list[float], bool, int] | None = None
-    for r, stream in enumerate(streams):
-        st = _init_state(
-            init if r == 0 else "random", idx, y, c, shape, rank, trailing, simplex_rows, stream
-        )
-        loss, pred = _objective(st, cols, y, c, ridge, trailing)
+    for r, stream in enumerate(rng.spawn(n_restarts)):
+        st = _init_state(init if r == 0 else "random", pb, rank, stream)
+        loss, pred = _objective(st, pb.cols, y, c, ridge, trailing)
         losses = [loss]
         converged = False
         for _ in range(max_iter):
-            _sweep(st, cols, onehots, y, c, ridge, trailing, simplex_rows)
-            loss, new = _objective(st, cols, y, c, ridge, trailing)
+            _sweep(st, pb.cols, pb.onehots, y, c, ridge, trailing, pb.simplex_rows)
+            loss, new = _objective(st, pb.cols, y, c, ridge, trailing)
             losses.append(loss)
             # Stop on the relative change of the fitted values: with noisy data the loss is
             # dominated by the noise and barely moves while the fit still does.
@@ -455,15 +493,15 @@ def fit_cp_als(
             best = (st, losses, converged, r)
     assert best is not None  # n_restarts >= 1
     st, losses, converged, r = best
-    if not converged:
+    if not converged and warn:
         warnings.warn(
             f"fit_cp_als stopped at max_iter={max_iter} before the fitted values changed by "
             f"less than tol={tol:g} (relative) in a sweep.",
             ConvergenceWarning,
-            stacklevel=2,
+            stacklevel=3,
         )
     return CPFit(
-        cp=_to_cp(st, trailing, simplex_rows),
+        cp=_to_cp(st, trailing, pb.simplex_rows),
         n_iter=len(losses) - 1,
         losses=np.asarray(losses),
         converged=converged,
@@ -532,6 +570,7 @@ def fit_cp_als_cv(
     init: str | CPTensor = "svd",
     max_iter: int = 300,
     tol: float = 1e-7,
+    path_tol: float = 1e-4,
     rng: int | np.random.Generator | None = None,
 ) -> CVFit:
     """CP-ALS with the ridge chosen on held-out observed entries, then refit on all of them.
@@ -547,6 +586,9 @@ def fit_cp_als_cv(
     ridges : array, optional
         Absolute ridge values to try; default :data:`RIDGE_GRID` times :func:`ridge_unit`.
     holdout : float in (0, 0.5], default 0.2
+    path_tol : float > 0, default 1e-4
+        Looser tolerance (and at most 100 sweeps) for the fits along the ridge path: they
+        only rank the ridges; the final refit uses ``tol`` and ``max_iter``.
     Other parameters are those of :func:`fit_cp_als`.
 
     Returns
@@ -568,28 +610,23 @@ def fit_cp_als_cv(
         grid = np.sort(np.asarray(ridges, dtype=float))[::-1]
         if grid.ndim != 1 or grid.size == 0 or not np.all(np.isfinite(grid)) or grid.min() < 0:
             raise ValueError(f"The 'ridges' parameter of {f} must be non-negative finite numbers.")
+    _check_simplex(y, simplex_rows, trailing)
+    max_iter = check_int(max_iter, "max_iter", low=1, func=f)
+    tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
+    path_tol = check_float(path_tol, "path_tol", low=0.0, low_open=True, func=f)
+    if isinstance(init, str):
+        check_choice(init, "init", INITS, func=f)
     gen = as_generator(rng)
     split_rng, fit_rng = gen.spawn(2)
-    vals = y if trailing else y[:, 0]
+    full_pb = _Problem(idx, y, c, shape, trailing, simplex_rows)
     m = idx.shape[0]
     n_val = int(round(holdout * m))
     if n_val < 1 or m - n_val < 1:
-        fit = fit_cp_als(
-            idx,
-            vals,
-            shape,
-            rank,
-            counts=c,
-            ridge=float(grid[-1]),
-            simplex_rows=simplex_rows,
-            init=init,
-            max_iter=max_iter,
-            tol=tol,
-            rng=fit_rng,
-        )
+        fit = _fit(full_pb, rank, float(grid[-1]), init, 1, max_iter, tol, fit_rng, warn=True)
         return CVFit(fit, grid, np.full(grid.shape, np.nan), float(grid[-1]))
     perm = split_rng.permutation(m)
     val, train = perm[:n_val], perm[n_val:]
+    train_pb = full_pb.subset(train)
     data_norm = float(np.sum(c[train, None] * y[train] ** 2))
     # Candidate 0 is the constant tensor (the mean, or q_0 for simplex rows): a rank-1
     # estimate that scarce data can always afford, and the fallback when every ALS fit
@@ -598,49 +635,35 @@ def fit_cp_als_cv(
     scores = [_score(const, idx[val], y[val], c[val], trailing)]
     candidates: list[CPTensor | CPFit] = [const]
     warm: str | CPTensor = init
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        for lam in grid:
-            # A live warm start continues the path; otherwise (first ridge, or after a
-            # collapse) try the deterministic and a random initialisation.
-            starts = [warm] if not isinstance(warm, str) else [warm, "random"]
-            tries = [
-                fit_cp_als(
-                    idx[train],
-                    vals[train],
-                    shape,
-                    rank,
-                    counts=c[train],
-                    ridge=float(lam),
-                    simplex_rows=simplex_rows,
-                    init=start,
-                    max_iter=max_iter,
-                    tol=tol,
-                    rng=fit_rng,
-                )
-                for start in starts
-            ]
-            fit = min(tries, key=lambda t: t.loss)
-            scores.append(_score(fit.cp, idx[val], y[val], c[val], trailing))
-            candidates.append(fit)
-            alive = _fit_power(fit.cp, idx[train], c[train], trailing) > 1e-6 * data_norm
-            warm = fit.cp if alive else init
+    for lam in grid:
+        # A live warm start continues the path; otherwise (first ridge, or after a
+        # collapse) try the deterministic and a random initialisation.
+        starts = [warm] if not isinstance(warm, str) else [warm, "random"]
+        tries = [
+            _fit(
+                train_pb,
+                rank,
+                float(lam),
+                start,
+                1,
+                min(max_iter, 100),
+                max(tol, path_tol),
+                fit_rng,
+                warn=False,
+            )
+            for start in starts
+        ]
+        fit = min(tries, key=lambda t: t.loss)
+        scores.append(_score(fit.cp, idx[val], y[val], c[val], trailing))
+        candidates.append(fit)
+        alive = _fit_power(fit.cp, idx[train], c[train], trailing) > 1e-6 * data_norm
+        warm = fit.cp if alive else init
     best = int(np.argmin(scores))
     all_ridges = np.concatenate([[np.inf], grid])
     chosen = candidates[best]
     if isinstance(chosen, CPFit):
-        fit = fit_cp_als(
-            idx,
-            vals,
-            shape,
-            rank,
-            counts=c,
-            ridge=float(all_ridges[best]),
-            simplex_rows=simplex_rows,
-            init=chosen.cp,
-            max_iter=max_iter,
-            tol=tol,
-            rng=fit_rng,
+        fit = _fit(
+            full_pb, rank, float(all_ridges[best]), chosen.cp, 1, max_iter, tol, fit_rng, warn=True
         )
     else:
         full = _constant_cp(y, c, shape, trailing, simplex_rows)

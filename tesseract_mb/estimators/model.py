@@ -263,7 +263,7 @@ def _fit_cp(
         unit = ridge_unit(values, obs.counts, rank, len(obs.shape) + values.ndim - 1)
         grid = grid * unit
         start = int(np.argmin(np.abs(np.log(grid) - np.log(ridge))))
-        ridges = grid[start : start + 4]
+        ridges = grid[start : start + 2]
     cv = fit_cp_als_cv(
         obs.coords,
         values,
