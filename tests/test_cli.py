@@ -23,6 +23,8 @@ def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
 
 
 def estimate_json(capsys: pytest.CaptureFixture[str], *extra: str) -> dict:
+    if "--method" not in extra:
+        extra = (*extra, "--method", "tabular")
     code, out, err = run(
         capsys,
         "estimate",
@@ -48,6 +50,7 @@ def test_estimate_defaults_print_a_table(capsys: pytest.CaptureFixture[str]) -> 
     header = next(line for line in lines if line.startswith("method"))
     for col in ("samples", "||R^-R||_F", "rel", "||P^-P||_F", "seconds"):
         assert col in header
+    assert [line.split()[0] for line in lines[-3:]] == ["tabular", "als", "als-mom"]
     row = next(line for line in lines if line.startswith("tabular"))
     fields = row.split()
     assert fields[1] == "20000"  # the default sample count
@@ -83,6 +86,22 @@ def test_estimate_json_records_seed_config_version_and_errors(
     ):
         assert math.isfinite(row[key]), key
         assert row[key] >= 0, key
+
+
+def test_estimate_runs_every_method_and_als_beats_tabular(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    doc = estimate_json(capsys, "--method", "tabular,als,als-mom", "--samples", "6000")
+    rows = {r["method"]: r for r in doc["results"]}
+    assert set(rows) == {"tabular", "als", "als-mom"}
+    # 6000 samples over 64 joint actions in 2 states: the rank-2 fit pools information
+    # across joint actions and must beat the per-entry means clearly.
+    assert rows["als"]["reward_relative"] < 0.7 * rows["tabular"]["reward_relative"]
+    assert rows["als"]["transition_relative"] < 0.7 * rows["tabular"]["transition_relative"]
+    assert rows["tabular"]["diagnostics"] is None
+    diag = rows["als"]["diagnostics"]
+    assert diag["max_row_sum_rms"] < 1e-9  # P-hat rows sum to one for every joint action
+    assert diag["unvisited_states"] == []
 
 
 def _without_times(doc: dict) -> dict:
@@ -162,7 +181,9 @@ def test_generate_sample_estimate_through_files(
     assert ds.n_samples == 2500
     assert ds.policies.min() >= 0.05 - 1e-12  # the --delta floor reached the policy
 
-    code, out, err = run(capsys, "estimate", "-m", str(model), "-d", str(data), "--json")
+    code, out, err = run(
+        capsys, "estimate", "-m", str(model), "-d", str(data), "--json", "--method", "tabular"
+    )
     assert code == 0, err
     row = json.loads(out)["results"][0]
     expected = tm.model_errors(mmdp, tm.fit_tabular(ds))
