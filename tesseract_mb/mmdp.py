@@ -350,10 +350,10 @@ class MMDP:
                 )
             dev = np.abs(p.sum(axis=1) - 1.0)
             if dev.max() > PROB_TOL:
-                j = int(np.argmax(dev))
+                worst = int(np.argmax(dev))
                 raise ValueError(
                     f"Transition probabilities must sum to one over s': for s={s}, "
-                    f"u={tuple(joint[j].tolist())} they sum to {p[j].sum():.15g}."
+                    f"u={tuple(joint[worst].tolist())} they sum to {p[worst].sum():.15g}."
                 )
             if not exhaustive:
                 self._check_normalisation_gram(s)

@@ -299,7 +299,7 @@ def sample_transitions(
     def step(s: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         acts = _draw_categorical(cum_pi[s], gen.random((s.shape[0], n)))
         probs = mmdp._next_state_probs(s, acts)
-        nxt = _draw_categorical(np.cumsum(probs, axis=1), gen.random(s.shape[0]))
+        nxt = _draw_categorical(np.cumsum(probs, axis=1), gen.random((s.shape[0],)))
         return acts, nxt
 
     n_steps = math.ceil(n_samples / chains)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -268,7 +268,8 @@ class SparseTensor:
         return out if self.trailing else out[..., 0]
 
 
-Tensor = CPTensor | SparseTensor
+#: Either kind of tensor the estimators return.
+Tensor: TypeAlias = CPTensor | SparseTensor
 
 
 def tensor_slice(t: Tensor, index: int) -> Tensor:
@@ -300,7 +301,7 @@ def frobenius_distance(a: Tensor, b: Tensor) -> float:
     if isinstance(a, SparseTensor) and isinstance(b, SparseTensor):
         raise TypeError("frobenius_distance needs at least one CP tensor; got two SparseTensors.")
     if isinstance(a, SparseTensor):
-        return a.distance_cp(b)  # type: ignore[arg-type]
+        return a.distance_cp(b)
     if isinstance(b, SparseTensor):
         return b.distance_cp(a)
     return distance(a, b)
