@@ -14,9 +14,11 @@ from importlib.metadata import PackageNotFoundError, version
 
 from .cp import DenseSizeError
 from .estimators import (
+    CPModel,
     ModelErrors,
     SparseTensor,
     TabularModel,
+    estimate_model,
     fit_tabular,
     model_errors,
 )
@@ -40,6 +42,7 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 __all__ = [
     "MMDP",
+    "CPModel",
     "Dataset",
     "DenseSizeError",
     "ModelErrors",
@@ -48,6 +51,7 @@ __all__ = [
     "__version__",
     "check_policy",
     "deterministic_policy",
+    "estimate_model",
     "expected_rewards",
     "fit_tabular",
     "generate_mmdp",

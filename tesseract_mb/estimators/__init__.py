@@ -1,20 +1,56 @@
-"""Estimators of R(s) and P(s) from samples: the tabular baseline and error measures.
+"""Estimators of R(s) and P(s) from samples, one module per algorithm.
 
-Each estimator is a function ``fit_*(dataset, ...)`` returning per-state tensors; errors
-against the truth come from :func:`model_errors`, computed in CP / sparse form.
+- :mod:`.observations`: samples grouped per state and joint action (the input of all).
+- :mod:`.tabular`: the baseline that ignores tensor structure.
+- :mod:`.als`: CP-ALS on observed entries, with a validated ridge.
+- :mod:`.rtpm`: whitening + robust tensor power method on the moment tensors.
+- :mod:`.mom`: median-of-means selection rules.
+- :mod:`.model`: :func:`estimate_model`, R-hat and P-hat for every state.
+- :mod:`.errors`: Frobenius errors against the truth, computed in CP / sparse form.
 """
 
 from __future__ import annotations
 
 from ..sparse import SparseTensor
+from .als import ConvergenceWarning, CPFit, CVFit, fit_cp_als, fit_cp_als_cv
 from .errors import ModelErrors, ModelEstimate, model_errors
+from .model import (
+    CPModel,
+    InsufficientDataWarning,
+    ModelDiagnostics,
+    degrees_of_freedom,
+    estimate_model,
+)
+from .mom import MoMSelection, select_median_of_means
+from .observations import Observations, StateObservations, group_observations
+from .rtpm import RTPMFit, RTPMResult, moment_entries, symmetric_rtpm, whitened_rtpm
 from .tabular import TabularModel, fit_tabular
 
 __all__ = [
+    "CPFit",
+    "CPModel",
+    "CVFit",
+    "ConvergenceWarning",
+    "InsufficientDataWarning",
+    "ModelDiagnostics",
     "ModelErrors",
     "ModelEstimate",
+    "MoMSelection",
+    "Observations",
+    "RTPMFit",
+    "RTPMResult",
     "SparseTensor",
+    "StateObservations",
     "TabularModel",
+    "degrees_of_freedom",
+    "estimate_model",
+    "fit_cp_als",
+    "fit_cp_als_cv",
     "fit_tabular",
+    "group_observations",
     "model_errors",
+    "moment_entries",
+    "select_median_of_means",
+    "symmetric_rtpm",
+    "whitened_rtpm",
 ]
