@@ -32,7 +32,7 @@ from .sampling import REWARD_NOISES, Dataset, load_dataset, sample_transitions, 
 __all__ = ["main"]
 
 PROG = "tesseract-mb"
-METHODS: tuple[str, ...] = ("tabular", "als", "als-mom")
+METHODS: tuple[str, ...] = ("tabular", "rtpm", "als", "als-mom")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -245,6 +245,18 @@ def _build_parser() -> _Parser:
         help="CP components of P-hat(s), intercept included (default: those of the model)",
     )
     g.add_argument(
+        "--fit-slice-rank",
+        type=_int_at_least(1),
+        default=None,
+        help="rank of every slice P-hat(s, s') for rtpm (default: the model's declared k2)",
+    )
+    g.add_argument(
+        "--fold-mode",
+        choices=("random", "contiguous"),
+        default="random",
+        help="how als-mom splits the samples into folds (random)",
+    )
+    g.add_argument(
         "--folds",
         type=_int_at_least(3),
         default=5,
@@ -411,7 +423,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     for method in bar:
         bar.set_postfix_str(method)
         start = time.perf_counter()
-        estimate = _fit(method, data, k1, k2, args.folds, fit_rng)
+        estimate = _fit(method, data, mmdp, k1, k2, args, fit_rng)
         errors = model_errors(mmdp, estimate)
         diag = estimate.diagnostics.summary() if hasattr(estimate, "diagnostics") else None
         rows.append(
@@ -439,7 +451,15 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fit(method: str, data: Dataset, k1: int, k2: int, folds: int, rng: np.random.Generator) -> Any:
+def _fit(
+    method: str,
+    data: Dataset,
+    mmdp: MMDP,
+    k1: int,
+    k2: int,
+    args: argparse.Namespace,
+    rng: np.random.Generator,
+) -> Any:
     if method == "tabular":
         return fit_tabular(data)
     with warnings.catch_warnings():
@@ -447,7 +467,14 @@ def _fit(method: str, data: Dataset, k1: int, k2: int, folds: int, rng: np.rando
         warnings.simplefilter("ignore", InsufficientDataWarning)
         warnings.simplefilter("ignore", ConvergenceWarning)
         return estimate_model(
-            data, reward_rank=k1, transition_rank=k2, method=method, n_folds=folds, rng=rng
+            data,
+            reward_rank=k1,
+            transition_rank=k2,
+            method=method,
+            n_folds=args.folds,
+            fold_mode=args.fold_mode,
+            slice_rank=args.fit_slice_rank or mmdp.transition_rank,
+            rng=rng,
         )
 
 

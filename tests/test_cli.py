@@ -50,7 +50,7 @@ def test_estimate_defaults_print_a_table(capsys: pytest.CaptureFixture[str]) -> 
     header = next(line for line in lines if line.startswith("method"))
     for col in ("samples", "||R^-R||_F", "rel", "||P^-P||_F", "seconds"):
         assert col in header
-    assert [line.split()[0] for line in lines[-3:]] == ["tabular", "als", "als-mom"]
+    assert [line.split()[0] for line in lines[-4:]] == ["tabular", "rtpm", "als", "als-mom"]
     row = next(line for line in lines if line.startswith("tabular"))
     fields = row.split()
     assert fields[1] == "20000"  # the default sample count
@@ -91,9 +91,9 @@ def test_estimate_json_records_seed_config_version_and_errors(
 def test_estimate_runs_every_method_and_als_beats_tabular(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    doc = estimate_json(capsys, "--method", "tabular,als,als-mom", "--samples", "6000")
+    doc = estimate_json(capsys, "--method", "tabular,rtpm,als,als-mom", "--samples", "6000")
     rows = {r["method"]: r for r in doc["results"]}
-    assert set(rows) == {"tabular", "als", "als-mom"}
+    assert set(rows) == {"tabular", "rtpm", "als", "als-mom"}
     # 6000 samples over 64 joint actions in 2 states: the rank-2 fit pools information
     # across joint actions and must beat the per-entry means clearly.
     assert rows["als"]["reward_relative"] < 0.7 * rows["tabular"]["reward_relative"]
@@ -102,6 +102,10 @@ def test_estimate_runs_every_method_and_als_beats_tabular(
     diag = rows["als"]["diagnostics"]
     assert diag["max_row_sum_rms"] < 1e-9  # P-hat rows sum to one for every joint action
     assert diag["unvisited_states"] == []
+    # RTPM estimates every slice separately: its rows are not normalised, and it says so.
+    assert rows["rtpm"]["diagnostics"]["max_row_sum_rms"] > 1e-6
+    # With ~90 samples per joint action, tabular is good here; RTPM is consistent but noisy.
+    assert rows["rtpm"]["reward_relative"] < 0.5
 
 
 def _without_times(doc: dict) -> dict:

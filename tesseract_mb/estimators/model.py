@@ -31,14 +31,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._validation import as_generator, check_choice, check_float, check_int
-from ..cp import CPTensor, evaluate_fibers
+from ..cp import CPTensor, concatenate, evaluate_fibers
 from ..sampling import Dataset
 from .als import RIDGE_GRID, fit_cp_als_cv, ridge_unit
 from .mom import MOM_RULES, select_median_of_means
 from .observations import StateObservations, group_observations
+from .rtpm import moment_entries, whitened_rtpm
 
 __all__ = [
     "CP_METHODS",
+    "FOLD_MODES",
     "CPModel",
     "InsufficientDataWarning",
     "ModelDiagnostics",
@@ -47,7 +49,8 @@ __all__ = [
     "row_sum_deviation",
 ]
 
-CP_METHODS: tuple[str, ...] = ("als", "als-mom")
+CP_METHODS: tuple[str, ...] = ("als", "als-mom", "rtpm")
+FOLD_MODES: tuple[str, ...] = ("random", "contiguous")
 
 
 class InsufficientDataWarning(UserWarning):
@@ -278,8 +281,74 @@ def _fit_cp(
     return cv.cp, cv.ridge
 
 
-def _split_folds(dataset: Dataset, n_folds: int, rng: np.random.Generator) -> list[Dataset]:
-    fold = rng.permutation(dataset.n_samples) % n_folds
+def _fit_state_rtpm(
+    obs: StateObservations,
+    reward_rank: int,
+    slice_rank: int,
+    n_states: int,
+    rng: np.random.Generator,
+    global_reward: float,
+    global_next: NDArray[np.float64],
+) -> _StateFit:
+    """Whitened RTPM on the importance-weighted moments: R-hat(s) and every slice P-hat(s, s').
+
+    P-hat(s) is assembled from the |S| slice estimates (each of rank ``slice_rank``) with
+    e_{s'} as next-state factors, as in the proof of Theorem 2; its fibres need not sum to one
+    (the diagnostics report Lemma 1's f).
+    """
+    shape = obs.shape
+    s = obs.state
+    streams = rng.spawn(n_states + 1)
+
+    def fit(target: Any, rank: int, stream: np.random.Generator) -> CPTensor | None:
+        coords, values = moment_entries(obs, target)
+        try:
+            return whitened_rtpm(coords, values, shape, rank, rng=stream).cp
+        except ValueError:
+            return None
+
+    reward = fit("reward", reward_rank, streams[-1]) if obs.n_samples else None
+    slices = [fit(sn, slice_rank, streams[sn]) for sn in range(n_states)] if obs.n_samples else []
+    failed = reward is None or any(sl is None for sl in slices)
+    if failed:
+        warnings.warn(
+            f"Whitened RTPM could not fit state {s} ({obs.n_samples} samples, "
+            f"{obs.n_distinct} distinct joint actions): its pairwise moments do not have the "
+            "requested rank. Using the constant fit (mean reward, next-state frequencies).",
+            InsufficientDataWarning,
+            stacklevel=4,
+        )
+    n_s = obs.n_samples
+    mean_r = float(obs.reward_sum.sum() / n_s) if n_s else global_reward
+    marginal = obs.next_counts.sum(axis=0) / n_s if n_s else global_next
+    if reward is None:
+        reward = _constant_reward(mean_r, shape)
+    if any(sl is None for sl in slices) or not slices:
+        transition = _constant_transition(marginal, shape)
+    else:
+        parts = []
+        for sn, sl in enumerate(slices):
+            assert sl is not None
+            e = np.zeros((n_states, sl.weights.shape[0]))
+            e[sn] = 1.0
+            parts.append(CPTensor((sl.weights, [*sl.factors, e])))
+        transition = concatenate(*parts)
+    return _StateFit(reward, transition, np.nan, np.nan, reward_rank, slice_rank, failed)
+
+
+def _split_folds(
+    dataset: Dataset, n_folds: int, mode: str, rng: np.random.Generator
+) -> list[Dataset]:
+    """M folds of the samples: at random, or contiguous blocks of the recording order.
+
+    Contiguous folds keep a burst of corrupted data (bad episodes, a faulty sensor for a
+    while) inside few folds, which is what median-of-means can reject; random folds spread
+    it over all of them.
+    """
+    if mode == "random":
+        fold = rng.permutation(dataset.n_samples) % n_folds
+    else:
+        fold = np.arange(dataset.n_samples) * n_folds // dataset.n_samples
     return [dataset.subset(fold == i) for i in range(n_folds)]
 
 
@@ -290,9 +359,11 @@ def estimate_model(
     transition_rank: int,
     method: str = "als",
     n_folds: int = 5,
+    fold_mode: str = "random",
     rule: str = "ball",
     eps: float | None = None,
     holdout: float = 0.2,
+    slice_rank: int | None = None,
     rng: int | np.random.Generator | None = None,
 ) -> CPModel:
     """Estimate R-hat(s) and P-hat(s) for every state of ``dataset`` in CP form.
@@ -305,15 +376,22 @@ def estimate_model(
     transition_rank : int >= 1
         Number of CP components of every P-hat(s), the intercept q_0 included (the
         "mixture" generator's P(s) has ``transition_rank`` components in this sense).
-    method : {"als", "als-mom"}, default "als"
+    method : {"als", "als-mom", "rtpm"}, default "als"
+        ``"rtpm"``: whitened RTPM on the importance-weighted moments (R-hat(s) and every
+        slice P-hat(s, s') separately; rows are not renormalised).
     n_folds : int >= 3, default 5
         M of median-of-means (``"als-mom"`` only).
+    fold_mode : {"random", "contiguous"}, default "random"
+        How the samples are split into folds: at random, or in M contiguous blocks of the
+        recording order (robust to a burst of corrupted data in fewer than M/2 blocks).
     rule : {"ball", "cluster"}, default "ball"
         Median-of-means selection rule; ``"cluster"`` needs ``eps``.
     eps : float > 0, optional
         Target Frobenius accuracy of the cluster rule.
     holdout : float in (0, 0.5], default 0.2
         Fraction of distinct observed joint actions held out to choose each ridge.
+    slice_rank : int >= 1, optional
+        Rank of every slice P-hat(s, s') for ``"rtpm"`` (default ``transition_rank``).
     rng : int, Generator or None
 
     Returns
@@ -346,6 +424,9 @@ def estimate_model(
     reward_rank = check_int(reward_rank, "reward_rank", low=1, func=f)
     transition_rank = check_int(transition_rank, "transition_rank", low=1, func=f)
     check_choice(method, "method", CP_METHODS, func=f)
+    check_choice(fold_mode, "fold_mode", FOLD_MODES, func=f)
+    if slice_rank is not None:
+        slice_rank = check_int(slice_rank, "slice_rank", low=1, func=f)
     n_folds = check_int(n_folds, "n_folds", low=3, func=f)
     check_choice(rule, "rule", MOM_RULES, func=f)
     if rule == "cluster" and method == "als-mom":
@@ -362,7 +443,20 @@ def estimate_model(
     obs = group_observations(dataset)
 
     state_streams = gen.spawn(ns)
-    if method == "als":
+    if method == "rtpm":
+        fits = [
+            _fit_state_rtpm(
+                obs[s],
+                reward_rank,
+                slice_rank or transition_rank,
+                ns,
+                state_streams[s],
+                global_reward,
+                global_next,
+            )
+            for s in range(ns)
+        ]
+    elif method == "als":
         fits = [
             _fit_state(
                 obs[s],
@@ -379,7 +473,7 @@ def estimate_model(
         ]
     else:
         (fold_rng,) = gen.spawn(1)
-        folds = [group_observations(d) for d in _split_folds(dataset, n_folds, fold_rng)]
+        folds = [group_observations(d) for d in _split_folds(dataset, n_folds, fold_mode, fold_rng)]
         fits = []
         for s in range(ns):
             streams = state_streams[s].spawn(n_folds + 1)
