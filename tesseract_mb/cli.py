@@ -252,9 +252,10 @@ def _build_parser() -> _Parser:
     )
     g.add_argument(
         "--fold-mode",
-        choices=("random", "contiguous"),
-        default="random",
-        help="how als-mom splits the samples into folds (random)",
+        choices=("contiguous", "random"),
+        default="contiguous",
+        help="how als-mom splits the samples into folds: blocks of the recording order, "
+        "robust to a burst of bad data, or at random (contiguous)",
     )
     g.add_argument(
         "--folds",

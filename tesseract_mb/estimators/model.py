@@ -359,7 +359,7 @@ def estimate_model(
     transition_rank: int,
     method: str = "als",
     n_folds: int = 5,
-    fold_mode: str = "random",
+    fold_mode: str = "contiguous",
     rule: str = "ball",
     eps: float | None = None,
     holdout: float = 0.2,
@@ -381,7 +381,7 @@ def estimate_model(
         slice P-hat(s, s') separately; rows are not renormalised).
     n_folds : int >= 3, default 5
         M of median-of-means (``"als-mom"`` only).
-    fold_mode : {"random", "contiguous"}, default "random"
+    fold_mode : {"random", "contiguous"}, default "contiguous"
         How the samples are split into folds: at random, or in M contiguous blocks of the
         recording order (robust to a burst of corrupted data in fewer than M/2 blocks).
     rule : {"ball", "cluster"}, default "ball"
