@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 from . import __version__
 from .estimators import fit_tabular, model_errors
 from .estimators.als import ConvergenceWarning
+from .estimators.convex import estimate_square_deal, unfolding_shape
 from .estimators.model import InsufficientDataWarning, estimate_model
 from .mmdp import MMDP, STRUCTURES, generate_mmdp, load_mmdp, save_mmdp, tensor_game
 from .policies import random_policy, uniform_policy
@@ -32,7 +33,9 @@ from .sampling import REWARD_NOISES, Dataset, load_dataset, sample_transitions, 
 __all__ = ["main"]
 
 PROG = "tesseract-mb"
-METHODS: tuple[str, ...] = ("tabular", "rtpm", "als", "als-mom")
+METHODS: tuple[str, ...] = ("tabular", "rtpm", "als", "als-mom", "square-deal")
+#: Largest square unfolding for which ``estimate`` runs the convex reference by default.
+SQUARE_DEAL_MAX_ENTRIES = 20_000
 
 
 class _Parser(argparse.ArgumentParser):
@@ -258,6 +261,13 @@ def _build_parser() -> _Parser:
         "robust to a burst of bad data, or at random (contiguous)",
     )
     g.add_argument(
+        "--square-deal-max-entries",
+        type=_int_at_least(1),
+        default=SQUARE_DEAL_MAX_ENTRIES,
+        help="run the convex reference only if its dense square unfolding has at most this "
+        f"many entries ({SQUARE_DEAL_MAX_ENTRIES})",
+    )
+    g.add_argument(
         "--folds",
         type=_int_at_least(3),
         default=5,
@@ -421,8 +431,17 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     bar = tqdm(
         args.method, desc="estimating", unit="method", disable=not _progress(args), leave=False
     )
+    skipped = []
     for method in bar:
         bar.set_postfix_str(method)
+        if method == "square-deal":
+            rows_, cols_ = unfolding_shape(mmdp.action_shape)
+            if rows_ * cols_ > args.square_deal_max_entries:
+                skipped.append(
+                    f"square-deal skipped: its square unfolding is {rows_} x {cols_} "
+                    f"(> --square-deal-max-entries {args.square_deal_max_entries})"
+                )
+                continue
         start = time.perf_counter()
         estimate = _fit(method, data, mmdp, k1, k2, args, fit_rng)
         errors = model_errors(mmdp, estimate)
@@ -447,8 +466,9 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
         "model": mmdp.config(),
         "state_counts": data.state_counts().tolist(),
         "results": rows,
+        "skipped": skipped,
     }
-    _emit(args, payload, _describe(mmdp) + "\n" + _table(rows))
+    _emit(args, payload, "\n".join([_describe(mmdp), _table(rows), *skipped]))
     return 0
 
 
@@ -463,6 +483,8 @@ def _fit(
 ) -> Any:
     if method == "tabular":
         return fit_tabular(data)
+    if method == "square-deal":
+        return estimate_square_deal(data, max_entries=args.square_deal_max_entries, rng=rng)
     with warnings.catch_warnings():
         # Fallback states are listed in the JSON diagnostics; the table is not the place.
         warnings.simplefilter("ignore", InsufficientDataWarning)

@@ -273,8 +273,12 @@ Tensor: TypeAlias = CPTensor | SparseTensor
 
 
 def tensor_slice(t: Tensor, index: int) -> Tensor:
-    """Slice of the last mode at ``index`` (P(s, s') from P(s)), for CP or sparse tensors."""
-    if isinstance(t, SparseTensor):
+    """Slice of the last mode at ``index`` (P(s, s') from P(s)), for CP or sparse tensors.
+
+    Any other estimate type that has a ``slice(index)`` method (the dense-unfolding reference
+    estimates of :mod:`tesseract_mb.estimators.convex`) is sliced by it.
+    """
+    if isinstance(t, SparseTensor) or (not isinstance(t, CPTensor) and hasattr(t, "slice")):
         return t.slice(index)
     cp = as_cp(t)
     d = cp.factors[-1].shape[0]
@@ -300,6 +304,9 @@ def frobenius_distance(a: Tensor, b: Tensor) -> float:
     """
     if isinstance(a, SparseTensor) and isinstance(b, SparseTensor):
         raise TypeError("frobenius_distance needs at least one CP tensor; got two SparseTensors.")
+    # Other estimate types (dense-unfolding references) measure themselves against a CP tensor.
+    if not isinstance(a, (CPTensor, SparseTensor, tuple)) and hasattr(a, "distance_cp"):
+        return float(a.distance_cp(b))
     if isinstance(a, SparseTensor):
         return a.distance_cp(b)
     if isinstance(b, SparseTensor):

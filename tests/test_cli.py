@@ -50,7 +50,13 @@ def test_estimate_defaults_print_a_table(capsys: pytest.CaptureFixture[str]) -> 
     header = next(line for line in lines if line.startswith("method"))
     for col in ("samples", "||R^-R||_F", "rel", "||P^-P||_F", "seconds"):
         assert col in header
-    assert [line.split()[0] for line in lines[-4:]] == ["tabular", "rtpm", "als", "als-mom"]
+    assert [line.split()[0] for line in lines[-5:]] == [
+        "tabular",
+        "rtpm",
+        "als",
+        "als-mom",
+        "square-deal",
+    ]
     row = next(line for line in lines if line.startswith("tabular"))
     fields = row.split()
     assert fields[1] == "20000"  # the default sample count
@@ -106,6 +112,18 @@ def test_estimate_runs_every_method_and_als_beats_tabular(
     assert rows["rtpm"]["diagnostics"]["max_row_sum_rms"] > 1e-6
     # With ~90 samples per joint action, tabular is good here; RTPM is consistent but noisy.
     assert rows["rtpm"]["reward_relative"] < 0.5
+
+
+def test_square_deal_runs_where_the_size_allows(capsys: pytest.CaptureFixture[str]) -> None:
+    doc = estimate_json(capsys, "--method", "tabular,square-deal")
+    rows = {r["method"]: r for r in doc["results"]}
+    assert rows["square-deal"]["reward_relative"] < 1.0
+    assert doc["skipped"] == []
+    doc = estimate_json(
+        capsys, "--method", "tabular,square-deal", "--square-deal-max-entries", "10"
+    )
+    assert [r["method"] for r in doc["results"]] == ["tabular"]
+    assert "square-deal skipped" in doc["skipped"][0]
 
 
 def _without_times(doc: dict) -> dict:

@@ -45,7 +45,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_generator, check_choice, check_float, check_int
 from ..cp import CPTensor, DenseSizeError, as_cp, check_dense_size, cp_shape
+from ..sampling import Dataset
+from ..sparse import tensor_slice
 from .als import ConvergenceWarning
+from .observations import group_observations
 
 __all__ = [
     "AUTO_CVXPY_MAX_ENTRIES",
@@ -1042,3 +1045,86 @@ def _cv_path(
             if patience is not None and worse >= patience:
                 break
     return scores, best_x
+
+
+@dataclass(frozen=True)
+class SlicedEstimate:
+    """An order-(n+1) estimate P-hat(s) given by one fit per slice P-hat(s, s')."""
+
+    slices: tuple[ConvexFit, ...]
+
+    def slice(self, index: int) -> ConvexFit:
+        """The fit of slice ``index``."""
+        return self.slices[int(index)]
+
+    def distance_cp(self, cp: CPTensor) -> float:
+        """``||P-hat - P||_F`` for an order-(n+1) CP tensor P: the slices' distances combined."""
+        sq = sum(fit.distance_cp(tensor_slice(cp, i)) ** 2 for i, fit in enumerate(self.slices))
+        return float(np.sqrt(sq))
+
+
+@dataclass(frozen=True)
+class SquareDealModel:
+    """Square Deal estimates of R-hat(s) and of every slice P-hat(s, s'), for every state."""
+
+    rewards: tuple[ConvexFit, ...]
+    transitions: tuple[SlicedEstimate, ...]
+    method: str = "square-deal"
+
+
+def _fit_state(
+    o: Any, values: NDArray[np.float64], rng: np.random.Generator, max_entries: int | None
+) -> ConvexFit:
+    # Soft-Impute: cvxpy's interior/conic solvers are exact but far slower for a model-sized
+    # batch of fits (one per state and per next state).
+    return fit_square_deal_cv(
+        o.coords,
+        values,
+        o.shape,
+        counts=o.counts,
+        solver="soft-impute",
+        max_entries=max_entries,
+        rng=rng,
+    ).fit
+
+
+def estimate_square_deal(
+    dataset: Dataset,
+    *,
+    max_entries: int | None = DEFAULT_MAX_ENTRIES,
+    rng: int | np.random.Generator | None = None,
+) -> SquareDealModel:
+    """Square Deal (lam by held-out entries) for R(s) and every P(s, s') of every state.
+
+    A reference for small problems: each fit holds a dense square unfolding, refused above
+    ``max_entries`` entries (:class:`~tesseract_mb.cp.DenseSizeError`). Every state needs
+    at least two distinct observed joint actions.
+    """
+    if not isinstance(dataset, Dataset):
+        raise TypeError(
+            f"The 'dataset' parameter must be a Dataset. Got {type(dataset).__name__} instead."
+        )
+    obs = group_observations(dataset)
+    check_dense_size(unfolding_shape(obs.shape), max_entries, what="square unfolding")
+    streams = as_generator(rng).spawn(obs.n_states)
+    rewards, transitions = [], []
+    for s in range(obs.n_states):
+        o = obs[s]
+        if o.n_distinct < 2:
+            raise ValueError(
+                f"State {s} has {o.n_distinct} distinct observed joint actions; Square Deal "
+                "needs at least two per state."
+            )
+        r_stream, *p_streams = streams[s].spawn(obs.n_states + 1)
+
+        rewards.append(_fit_state(o, o.reward_mean, r_stream, max_entries))
+        freq = o.next_freq
+        transitions.append(
+            SlicedEstimate(
+                tuple(
+                    _fit_state(o, freq[:, sn], p_streams[sn], max_entries)
+                    for sn in range(obs.n_states)
+                )
+            )
+        )
+    return SquareDealModel(tuple(rewards), tuple(transitions))
