@@ -5,6 +5,7 @@
 - :mod:`.als`: CP-ALS on observed entries, with a validated ridge.
 - :mod:`.rtpm`: whitening + robust tensor power method on the moment tensors.
 - :mod:`.mom`: median-of-means selection rules.
+- :mod:`.convex`: Square Deal, the convex reference (nuclear norm of the square unfolding).
 - :mod:`.model`: :func:`estimate_model`, R-hat and P-hat for every state.
 - :mod:`.errors`: Frobenius errors against the truth, computed in CP / sparse form.
 """
@@ -13,6 +14,14 @@ from __future__ import annotations
 
 from ..sparse import SparseTensor
 from .als import ConvergenceWarning, CPFit, CVFit, fit_cp_als, fit_cp_als_cv
+from .convex import (
+    ConvexCVFit,
+    ConvexFit,
+    SquareDealModel,
+    estimate_square_deal,
+    fit_square_deal,
+    fit_square_deal_cv,
+)
 from .errors import ModelErrors, ModelEstimate, model_errors
 from .model import (
     CPModel,
@@ -28,6 +37,8 @@ from .tabular import TabularModel, fit_tabular
 
 __all__ = [
     "CPFit",
+    "ConvexCVFit",
+    "ConvexFit",
     "CPModel",
     "CVFit",
     "ConvergenceWarning",
@@ -40,12 +51,16 @@ __all__ = [
     "RTPMFit",
     "RTPMResult",
     "SparseTensor",
+    "SquareDealModel",
     "StateObservations",
     "TabularModel",
     "degrees_of_freedom",
     "estimate_model",
+    "estimate_square_deal",
     "fit_cp_als",
     "fit_cp_als_cv",
+    "fit_square_deal",
+    "fit_square_deal_cv",
     "fit_tabular",
     "group_observations",
     "model_errors",
