@@ -636,8 +636,9 @@ def fit_cp_als_cv(
     candidates: list[CPTensor | CPFit] = [const]
     warm: str | CPTensor = init
     for lam in grid:
-        # A live warm start continues the path; otherwise (first ridge, or after a
-        # collapse) try the deterministic and a random initialisation.
+        # A live warm start continues the path (its vanished components re-seeded, see
+        # _revive); otherwise (first ridge, or after a total collapse) try the
+        # deterministic and a random initialisation.
         starts = [warm] if not isinstance(warm, str) else [warm, "random"]
         tries = [
             _fit(
@@ -657,7 +658,8 @@ def fit_cp_als_cv(
         scores.append(_score(fit.cp, idx[val], y[val], c[val], trailing))
         candidates.append(fit)
         alive = _fit_power(fit.cp, idx[train], c[train], trailing) > 1e-6 * data_norm
-        warm = fit.cp if alive else init
+        revived = _revive(fit.cp, trailing, simplex_rows, fit_rng) if alive else None
+        warm = init if revived is None else revived
     best = int(np.argmin(scores))
     all_ridges = np.concatenate([[np.inf], grid])
     chosen = candidates[best]
@@ -671,6 +673,36 @@ def fit_cp_als_cv(
             cp=full, n_iter=0, losses=np.array([np.nan]), converged=True, ridge=math.inf, restart=0
         )
     return CVFit(fit, all_ridges, np.asarray(scores), float(all_ridges[best]))
+
+
+def _revive(
+    cp: CPTensor, trailing: bool, simplex_rows: bool, rng: np.random.Generator
+) -> CPTensor | None:
+    """Re-seed the free components that ridge ALS shrank to (numerically) zero.
+
+    A zero component is a fixed point of ALS: left in a warm start, it would keep the rest
+    of the ridge path and the final refit at a lower rank than asked for. Returns ``None``
+    if every free component vanished (start afresh instead).
+    """
+    start = 1 if simplex_rows else 0
+    w = np.abs(cp.weights[start:])
+    if w.size == 0 or float(w.max()) == 0.0:
+        return None
+    dead = np.flatnonzero(w <= 1e-8 * float(w.max())) + start
+    if dead.size == 0:
+        return cp
+    weights = cp.weights.copy()
+    weights[dead] = 0.1 * float(w.max())
+    factors = [f.copy() for f in cp.factors]
+    for i, f in enumerate(factors):
+        if trailing and i == len(factors) - 1:  # as in the random initialisation
+            new = rng.standard_normal((f.shape[0], dead.size))
+            if simplex_rows:
+                new -= new.mean(axis=0, keepdims=True)
+        else:
+            new = rng.uniform(0.2, 1.0, size=(f.shape[0], dead.size))
+        f[:, dead] = new / np.maximum(np.linalg.norm(new, axis=0), 1e-300)
+    return CPTensor((weights, factors))
 
 
 def _constant_cp(

@@ -120,15 +120,16 @@ def group_observations(dataset: Dataset) -> Observations:
     inverse = inverse.ravel()
     r = dataset.rewards
     inv_p = 1.0 / dataset.behaviour_prob
+    # np.bincount returns int64 for an empty input even with weights: cast the float sums.
     sums = {
-        "reward_sum": np.bincount(inverse, weights=r, minlength=m),
-        "reward_sq_sum": np.bincount(inverse, weights=r * r, minlength=m),
-        "inv_prob_sum": np.bincount(inverse, weights=inv_p, minlength=m),
-        "reward_ipw_sum": np.bincount(inverse, weights=r * inv_p, minlength=m),
+        "reward_sum": np.bincount(inverse, weights=r, minlength=m).astype(float),
+        "reward_sq_sum": np.bincount(inverse, weights=r * r, minlength=m).astype(float),
+        "inv_prob_sum": np.bincount(inverse, weights=inv_p, minlength=m).astype(float),
+        "reward_ipw_sum": np.bincount(inverse, weights=r * inv_p, minlength=m).astype(float),
     }
     flat = inverse * ns + dataset.next_states
     next_counts = np.bincount(flat, minlength=m * ns).reshape(m, ns)
-    next_ipw = np.bincount(flat, weights=inv_p, minlength=m * ns).reshape(m, ns)
+    next_ipw = np.bincount(flat, weights=inv_p, minlength=m * ns).astype(float).reshape(m, ns)
     key_state = dataset.states[first]  # unique keys are sorted by state first
     bounds = np.searchsorted(key_state, np.arange(ns + 1))
     per_state = []
