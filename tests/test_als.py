@@ -100,10 +100,10 @@ def recovery_errors(
 
 RECOVERY_TOL = 1e-6
 
-# Representative subset (the full grid is in the slow test below). Measured here with 3
-# restarts, tol 1e-9, 10 seeds: every one of these recovers to < 1e-7 in 10 of 10 seeds.
-# Gaussian factors are much harder at order >= 4 (see the slow table): at N = 8 D, 3/10
-# seeds recover for (4, 9, 3) and 0/10 for n = 5, so they are not asserted at 8 D.
+# Representative subset (the full grid is in the slow test below). Measured with 3
+# restarts, tol 1e-9, 10 seeds: each of these recovers to < 1e-7 in 10 of 10 seeds.
+# Gaussian factors are much harder at order >= 4 (see the slow tests): at N = 8 D only
+# 2-7 of 10 seeds recover at n = 4 and none at n = 5, so they are not asserted at 8 D.
 FAST_RECOVERY = [
     pytest.param(4, 8, 2, True, id="nonneg-n4-U8-k2"),
     pytest.param(5, 8, 2, True, id="nonneg-n5-U8-k2"),
@@ -133,6 +133,9 @@ def test_planted_recovery_full_grid() -> None:
 
     Asserted: >= 9/10 seeds below 1e-6 for nonnegative factors everywhere and for Gaussian
     factors at n = 3; the Gaussian n >= 4 counts are printed (they fall far short).
+    Measured (max_iter 1000, about 14 min): nonnegative 10/10 in 26 of the 27 configurations
+    and 9/10 at (3, 8, 4) (one seed at 1e-5, still creeping); Gaussian n = 3 10/10
+    everywhere, n = 4 2/10 to 7/10, n = 5 0/10 (errors up to 1e8: a diverging component).
     """
     rows = []
     failures = []
@@ -162,7 +165,12 @@ def test_planted_success_rate_table() -> None:
     for nonneg in (True, False):
         for n, nu, k in TABLE_CONFIGS:
             rates = [
-                int(np.sum(recovery_errors(n, nu, k, r, nonnegative=nonneg) < RECOVERY_TOL))
+                int(
+                    np.sum(
+                        recovery_errors(n, nu, k, r, nonnegative=nonneg, max_iter=1000)
+                        < RECOVERY_TOL
+                    )
+                )
                 for r in TABLE_RATIOS
             ]
             table[(nonneg, n, nu, k)] = rates
@@ -668,11 +676,20 @@ def noisy_table(ratios: tuple[float, ...], seeds: range, slope_from: float) -> f
 
 
 def test_noisy_recovery_acceptance() -> None:
-    """n = 5, |U| = 10, k = 2, Bernoulli rewards: measured in the docstring of the slow test."""
+    """n = 5, |U| = 10, k = 2, Bernoulli rewards, 2 seeds (the slow test has the full table)."""
     noisy_table((5, 20, 50, 200, 1000), range(2), slope_from=50)
 
 
 @pytest.mark.slow
 def test_noisy_recovery_acceptance_full() -> None:
-    """Measured (6 seeds): see the report; the slope is fitted over 50 D..2000 D."""
+    """6 seeds, slope fitted over 50 D..2000 D. Measured mean ALS error (floor):
+
+    5 D 0.307 (0.572), 20 D 0.236 (0.286), 50 D 0.135 (0.181), 100 D 0.090 (0.128),
+    200 D 0.073 (0.090), 500 D 0.048 (0.057), 1000 D 0.036 (0.040), 2000 D 0.032 (0.029);
+    ALS / floor <= 1.14 up to 1000 D, 0.85-1.37 at 2000 D; tabular 0.91-1.16 throughout;
+    slope -0.395 (the fast variant, 2 seeds over 50 D..1000 D: -0.444). The flattening at
+    2000 D comes from ALS on the nearly collinear generator factors: the validation keeps a
+    near rank-1 fit, and the least-squares rank-2 optimum takes ~15000 sweeps to reach
+    (started from the truth on one such case: 1.13 x floor, against 1.29 x for the fit).
+    """
     noisy_table((5, 20, 50, 100, 200, 500, 1000, 2000), range(6), slope_from=50)

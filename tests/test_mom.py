@@ -369,6 +369,17 @@ def check_outlier_rows(rows: list[dict[str, Any]]) -> None:
 
 
 def test_outlier_robustness_experiment() -> None:
+    """N = 8000, one seed. Measured with ``-m slow`` (N = 8000 and 32000, 3 seeds each):
+
+    clean:   ALS 0.035-0.097, ALS+MoM 0.054-0.207, chain-fold MoM 0.065-0.176
+    random:  ALS 1.74-1.88,   ALS+MoM 1.74-2.07,   chain-fold MoM 1.49-1.95
+    chains:  ALS 1.76-1.91,   ALS+MoM 1.54-2.05,   chain-fold MoM 0.072-0.197 (<= 1.63x clean)
+
+    So the acceptance claim (ALS+MoM within 2x of its outlier-free error while plain ALS
+    degrades by more than 2x) does not hold for the current random folds (a 10-30x
+    degradation, like plain ALS); it holds for folds of whole chains when the outliers come
+    from a minority of the chains.
+    """
     check_outlier_rows(outlier_experiment((8000,), range(1)))
 
 
