@@ -16,7 +16,8 @@ from numpy.typing import NDArray
 
 from .._validation import check_choice, check_float
 from ..sampling import Dataset
-from ..sparse import SparseTensor, row_keys
+from ..sparse import SparseTensor
+from .observations import group_observations
 
 __all__ = ["REWARD_FILLS", "TRANSITION_FILLS", "TabularModel", "fit_tabular"]
 
@@ -84,52 +85,29 @@ def fit_tabular(
     else:
         reward_fill = check_float(reward_fill, "reward_fill", func=f)
     check_choice(transition_fill, "transition_fill", TRANSITION_FILLS, func=f)
-    ns, n, nu = dataset.n_states, dataset.n_agents, dataset.n_actions
-    shape = (nu,) * n
-
-    rows = np.concatenate([dataset.states[:, None], dataset.actions], axis=1)
-    keys = row_keys(rows, (ns, *shape))
-    _, first, inverse, counts = np.unique(
-        keys, return_index=True, return_inverse=True, return_counts=True
-    )
-    m = counts.shape[0]
-    reward_sum = np.bincount(inverse, weights=dataset.rewards, minlength=m)
-    next_counts = np.bincount(inverse * ns + dataset.next_states, minlength=m * ns).reshape(m, ns)
-    key_state = dataset.states[first]  # unique keys are sorted by state first
-    bounds = np.searchsorted(key_state, np.arange(ns + 1))
-    state_counts = dataset.state_counts()
-    state_reward_sum = np.bincount(dataset.states, weights=dataset.rewards, minlength=ns)
-    state_next = np.bincount(dataset.states * ns + dataset.next_states, minlength=ns * ns).reshape(
-        ns, ns
-    )
-
+    obs = group_observations(dataset)
+    ns, shape = obs.n_states, obs.shape
+    state_counts = obs.state_counts
     rewards, transitions, visit_counts = [], [], []
     for s in range(ns):
-        sl = slice(bounds[s], bounds[s + 1])
-        coords = dataset.actions[first[sl]]
-        c = counts[sl]
+        o = obs[s]
         if isinstance(reward_fill, float):
             rf = reward_fill
         elif reward_fill == "mean" and state_counts[s]:
-            rf = state_reward_sum[s] / state_counts[s]
+            rf = float(o.reward_sum.sum()) / state_counts[s]
         else:
             rf = 0.0
-        if transition_fill == "uniform":
-            tf = np.full(ns, 1.0 / ns)
-        elif transition_fill == "marginal" and state_counts[s]:
-            tf = state_next[s] / state_counts[s]
-        elif transition_fill == "marginal":
-            tf = np.full(ns, 1.0 / ns)
-        else:
+        if transition_fill == "marginal" and state_counts[s]:
+            tf = o.next_counts.sum(axis=0) / state_counts[s]
+        elif transition_fill == "zero":
             tf = np.zeros(ns)
-        # The coords are distinct by construction (np.unique), so skip the O(m log m) checks.
-        rewards.append(
-            SparseTensor._trusted(shape, coords, reward_sum[sl] / c, np.array([rf]), False)
-        )
-        transitions.append(
-            SparseTensor._trusted(shape, coords, next_counts[sl] / c[:, None], tf, True)
-        )
-        visit_counts.append(c.astype(np.int64))
+        else:  # "uniform", or "marginal" in a state never visited
+            tf = np.full(ns, 1.0 / ns)
+        # The coords are distinct by construction (one np.unique), so skip the O(m log m)
+        # checks of the validated constructor.
+        rewards.append(SparseTensor._trusted(shape, o.coords, o.reward_mean, np.array([rf]), False))
+        transitions.append(SparseTensor._trusted(shape, o.coords, o.next_freq, tf, True))
+        visit_counts.append(o.counts.astype(np.int64))
     return TabularModel(
         tuple(rewards), tuple(transitions), tuple(visit_counts), state_counts.astype(np.int64)
     )
