@@ -159,7 +159,21 @@ TABLE_RATIOS = (1, 2, 4, 8, 16)
 
 @pytest.mark.slow
 def test_planted_success_rate_table() -> None:
-    """Success rate (error < 1e-6, 10 seeds, 3 restarts) as N/D goes over 1, 2, 4, 8, 16."""
+    """Success rate (error < 1e-6, 10 seeds, 3 restarts) as N/D goes over 1, 2, 4, 8, 16.
+
+    Measured (max_iter 1000, about 10 min; at max_iter 500 nonneg (3, 10, 3) drops to
+    8/10 at 8 D: slow convergence, not wrong minima)::
+
+        family  n |U| k   N= 1D  N= 2D  N= 4D  N= 8D  N=16D
+        nonneg  3  10 3      0/10   5/10  10/10  10/10  10/10
+        nonneg  4   9 3      0/10   7/10  10/10  10/10  10/10
+        nonneg  5  10 2      0/10   3/10   9/10  10/10  10/10
+        nonneg  5  10 4      0/10   8/10  10/10  10/10  10/10
+        gauss   3  10 3      0/10   1/10   9/10  10/10  10/10
+        gauss   4   9 3      0/10   0/10   0/10   2/10  10/10
+        gauss   5  10 2      0/10   0/10   0/10   0/10   1/10
+        gauss   5  10 4      0/10   0/10   0/10   0/10   0/10
+    """
     lines = ["family  n |U| k   " + "  ".join(f"N={r:>2d}D" for r in TABLE_RATIOS)]
     table: dict[tuple[bool, int, int, int], list[int]] = {}
     for nonneg in (True, False):

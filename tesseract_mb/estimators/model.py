@@ -263,7 +263,11 @@ def _fit_cp(
     ridges = None
     if ridge is not None:
         grid = np.sort(np.array(RIDGE_GRID))
-        unit = ridge_unit(values, obs.counts, rank, len(obs.shape) + values.ndim - 1)
+        # Same unit as fit_cp_als_cv: with simplex rows the free part fits values - q_0.
+        target = values
+        if simplex_rows:
+            target = values - (obs.counts @ values)[None, :] / obs.counts.sum()
+        unit = ridge_unit(target, obs.counts, rank, len(obs.shape) + values.ndim - 1)
         grid = grid * unit
         start = int(np.argmin(np.abs(np.log(grid) - np.log(ridge))))
         ridges = grid[start : start + 2]
