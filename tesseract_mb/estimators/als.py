@@ -536,6 +536,10 @@ class CVFit:
         return self.fit.cp
 
 
+#: Sweep cap of the fits along the ridge path: they only rank the ridges (the final refit
+#: runs to ``tol``), and a revived component can otherwise spend 100 sweeps per ridge.
+PATH_MAX_ITER = 30
+
 #: Default ridge grid, in units of mean(y^2) / tau^2 (tau: the typical factor entry).
 RIDGE_GRID: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0, 0.3, 0.1, 0.01, 1e-9)
 
@@ -587,8 +591,8 @@ def fit_cp_als_cv(
         Absolute ridge values to try; default :data:`RIDGE_GRID` times :func:`ridge_unit`.
     holdout : float in (0, 0.5], default 0.2
     path_tol : float > 0, default 1e-4
-        Looser tolerance (and at most 100 sweeps) for the fits along the ridge path: they
-        only rank the ridges; the final refit uses ``tol`` and ``max_iter``.
+        Looser tolerance (and at most ``PATH_MAX_ITER`` sweeps) for the fits along the
+        ridge path: they only rank the ridges; the final refit uses ``tol`` and ``max_iter``.
     Other parameters are those of :func:`fit_cp_als`.
 
     Returns
@@ -647,7 +651,7 @@ def fit_cp_als_cv(
                 float(lam),
                 start,
                 1,
-                min(max_iter, 100),
+                min(max_iter, PATH_MAX_ITER),
                 max(tol, path_tol),
                 fit_rng,
                 warn=False,
