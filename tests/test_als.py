@@ -699,11 +699,14 @@ def test_noisy_recovery_acceptance_full() -> None:
     """6 seeds, slope fitted over 50 D..2000 D. Measured mean ALS error (floor):
 
     5 D 0.307 (0.572), 20 D 0.236 (0.286), 50 D 0.135 (0.181), 100 D 0.090 (0.128),
-    200 D 0.073 (0.090), 500 D 0.048 (0.057), 1000 D 0.036 (0.040), 2000 D 0.032 (0.029);
-    ALS / floor <= 1.14 up to 1000 D, 0.85-1.37 at 2000 D; tabular 0.91-1.16 throughout;
-    slope -0.395 (the fast variant, 2 seeds over 50 D..1000 D: -0.444). The flattening at
-    2000 D comes from ALS on the nearly collinear generator factors: the validation keeps a
-    near rank-1 fit, and the least-squares rank-2 optimum takes ~15000 sweeps to reach
-    (started from the truth on one such case: 1.13 x floor, against 1.29 x for the fit).
+    200 D 0.073 (0.090), 500 D 0.048 (0.057), 1000 D 0.036 (0.040), 2000 D 0.031 (0.029);
+    ALS / floor 0.61-0.91 from 50 D to 200 D, <= 1.14 at 1000 D, 0.85-1.35 at 2000 D;
+    tabular 0.91-1.16 throughout; slope -0.405 (the fast variant, 2 seeds over
+    50 D..1000 D: -0.444). The flattening at 2000 D is the validation keeping a rank-1 fit
+    (second weight 0): the generator's second component (weight ~0.19, factors nearly
+    collinear with the first) does not pay for itself on held-out entries yet, and refits
+    of 5000 sweeps, or from the truth, end no better. Asserted: the acceptance range
+    [-0.6, -0.4] for the slope, besides the per-run bounds of noisy_table.
     """
-    noisy_table((5, 20, 50, 100, 200, 500, 1000, 2000), range(6), slope_from=50)
+    slope = noisy_table((5, 20, 50, 100, 200, 500, 1000, 2000), range(6), slope_from=50)
+    assert -0.6 <= slope <= -0.4, f"slope {slope:.3f}"

@@ -363,14 +363,16 @@ def _restarts_to_converge(
     first: CPTensor | None,
     coords: NDArray[np.int64],
     entries: NDArray[np.float64],
-    counts: NDArray[np.int64],
+    counts: NDArray[np.int64] | None,
     truth: CPTensor,
     rng: np.random.Generator,
     max_restarts: int = 8,
+    max_iter: int = 500,
 ) -> int:
     """Fits until one reaches relative error < 1e-6: ``first`` (if given), then random inits.
 
-    Returns the number of fits used (max_restarts + 1 if none succeeded).
+    Each fit may run ``max_iter`` sweeps. Returns the number of fits used (max_restarts + 1
+    if none succeeded).
     """
     shape = tuple(f.shape[0] for f in truth.factors)
     k = truth.factors[0].shape[1]
@@ -378,16 +380,84 @@ def _restarts_to_converge(
         init: str | CPTensor = first if (r == 0 and first is not None) else "random"
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)  # a failed restart may stall
-            fit = fit_cp_als(coords, entries, shape, k, counts=counts, init=init, rng=stream)
+            fit = fit_cp_als(
+                coords, entries, shape, k, counts=counts, init=init, max_iter=max_iter, rng=stream
+            )
         if relative_error(fit.cp, truth) < 1e-6:
             return r + 1
     return max_restarts + 1
 
 
+def _compare_inits_full(
+    n: int, nu: int, k: int, max_iter: int, seeds: range
+) -> tuple[list[int], list[int], list[float]]:
+    """Fully observed, noise-free nonnegative rank-k tensors: restarts from random inits and
+    from the whitened-RTPM fit (then random), each fit allowed ``max_iter`` sweeps."""
+    shape = (nu,) * n
+    coords = np.stack(np.unravel_index(np.arange(nu**n), shape), axis=1).astype(np.int64)
+    random_counts, rtpm_counts, rtpm_errors = [], [], []
+    for seed in seeds:
+        truth = random_cp(shape, k, rng=np.random.default_rng([n, nu, k, seed]), nonnegative=True)
+        entries = evaluate(truth, coords)
+        start = whitened_rtpm(coords, entries, shape, k, values_kind="entries", rng=seed).cp
+        rtpm_errors.append(relative_error(start, truth))
+        args = (coords, entries, None, truth)
+        for first, out in ((None, random_counts), (start, rtpm_counts)):
+            out.append(
+                _restarts_to_converge(first, *args, np.random.default_rng(seed), max_iter=max_iter)
+            )
+    return random_counts, rtpm_counts, rtpm_errors
+
+
+def test_rtpm_initialisation_of_als_needs_fewer_restarts() -> None:
+    """Whitened RTPM as the initialiser of CP-ALS on non-orthogonal (collinear) factors.
+
+    Uniform [0, 1) factors are strongly collinear (column cosines about 0.75), the regime
+    where ALS from random starts crawls through swamps. On the fully observed noise-free
+    tensor whitening makes RTPM exact (error < 1e-7), so ALS from it converges at once;
+    random starts need restarts when each fit gets a fixed sweep budget. Measured (``-m
+    slow``, 8 seeds each; restarts to reach error 1e-6, 9 = none of 8 succeeded)::
+
+        n |U| k  sweeps/fit   random init (mean)   RTPM init (mean)
+        3  10 3      100            7.0                 1.0
+        3  10 4      100            9.0                 1.0
+        3  10 5      100            9.0                 1.0
+        3  10 4      300            1.0                 1.0
+        4   8 4      100            3.0                 1.0
+
+    With 300 sweeps per fit the extrapolated ALS gets out of the swamps from random starts
+    too (plain ALS needed 4.1 restarts there), so the saving is in sweeps: 100 sweeps from
+    the RTPM start do what random starts need up to 300 for. Asserted here: n = 3, k = 4,
+    100 sweeps, 4 seeds.
+    """
+    random_counts, rtpm_counts, rtpm_errors = _compare_inits_full(3, 10, 4, 100, range(4))
+    print(f"restarts: random {random_counts}, RTPM init {rtpm_counts}, RTPM errors {rtpm_errors}")
+    assert max(rtpm_errors) < 1e-6, rtpm_errors
+    assert rtpm_counts == [1, 1, 1, 1], rtpm_counts
+    assert np.mean(random_counts) >= 2 * np.mean(rtpm_counts), (random_counts, rtpm_counts)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("n", "nu", "k", "max_iter"),
+    [(3, 10, 3, 100), (3, 10, 4, 100), (3, 10, 5, 100), (3, 10, 4, 300), (4, 8, 4, 100)],
+)
+def test_rtpm_initialisation_table_full_observation(n: int, nu: int, k: int, max_iter: int) -> None:
+    """The table above."""
+    random_counts, rtpm_counts, rtpm_errors = _compare_inits_full(n, nu, k, max_iter, range(8))
+    print(
+        f"n={n} |U|={nu} k={k} {max_iter} sweeps: random {np.mean(random_counts):.1f} "
+        f"{random_counts}, RTPM {np.mean(rtpm_counts):.1f}; RTPM error max {max(rtpm_errors):.1e}"
+    )
+    assert max(rtpm_counts) == 1, rtpm_counts
+    if max_iter <= 100:
+        assert np.mean(random_counts) > np.mean(rtpm_counts), random_counts
+
+
 def _compare_inits(
     n: int, nu: int, k: int, mult: int, n_seeds: int
 ) -> tuple[list[int], list[int], list[float]]:
-    """Restarts needed from random inits and from the RTPM fit; the RTPM fits' errors."""
+    """Sampled entries: restarts from random inits and from the RTPM fit of the IPW moment."""
     n_samples = mult * degrees_of_freedom(n, nu, k)
     random_counts, rtpm_counts, rtpm_errors = [], [], []
     for seed in range(n_seeds):
@@ -402,41 +472,17 @@ def _compare_inits(
     return random_counts, rtpm_counts, rtpm_errors
 
 
-def test_rtpm_initialisation_of_als_needs_no_more_restarts() -> None:
-    """Restarts of CP-ALS (noise-free sampled entries) to reach relative error < 1e-6.
-
-    Measured by ``-m slow`` (the test below), mean over 10 seeds, |U| = 10, ALS ``max_iter``
-    500, random init vs RTPM init (RTPM from the IPW moment; its median relative error in
-    brackets):
-
-    ============  =================  =================  =================  =================
-    n, k          N = 8 D            N = 20 D           N = 50 D           N = 150 D
-    ============  =================  =================  =================  =================
-    n = 4, k = 3  1.0 vs 1.2 (0.66)  1.0 vs 1.0 (0.51)  1.0 vs 1.0 (0.32)  1.0 vs 1.0 (0.18)
-    n = 5, k = 4  1.0 vs 1.6 (0.67)  1.0 vs 1.1 (0.48)  1.0 vs 1.0 (0.40)  1.0 vs 1.1 (0.31)
-    ============  =================  =================  =================  =================
-
-    Uniform positive random factors almost always succeed on these planted tensors, so the
-    RTPM start cannot save restarts here; at N = 8 D the moment estimate is a *worse* start.
-    Where it fails (n = 5, 150 D, seed 9) the RTPM fit has a non-positive whitening
-    eigenvalue and nearly cancelling components (weights of order 1e4), and ALS from it
-    needs 708 sweeps instead of converging within 500. This test asserts the N = 50 D tie
-    (n = 4, 6 seeds).
-    """
-    random_counts, rtpm_counts, rtpm_errors = _compare_inits(4, 10, 3, 50, n_seeds=6)
-    print(f"restarts: random {random_counts}, RTPM init {rtpm_counts}")
-    assert np.mean(rtpm_counts) <= np.mean(random_counts), (random_counts, rtpm_counts)
-    assert np.median(rtpm_errors) < 0.5, f"RTPM start errors {rtpm_errors}"
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("mult", [8, 20, 50, 150])
 @pytest.mark.parametrize(("n", "k"), [(4, 3), (5, 4)])
-def test_rtpm_initialisation_of_als_table(n: int, k: int, mult: int) -> None:
-    """The table above (10 seeds per cell).
+def test_rtpm_initialisation_of_als_sampled_entries(n: int, k: int, mult: int) -> None:
+    """Sampled noise-free entries (N = mult D), 500 sweeps per fit: a tie, not a win.
 
-    Asserted: the RTPM start followed by random restarts always converges within the budget,
-    and from N = 50 D on at most one seed in ten needs one restart more than random inits.
+    Here random positive starts almost always succeed at the first try, and the moment
+    estimate from N samples is rough (median relative error 0.2-0.7), so the RTPM start
+    saves nothing; with plain ALS it was a worse start at N = 8 D (1.2-1.6 restarts against
+    1.0). Asserted: the RTPM start followed by random restarts always converges within 8
+    restarts, and from N = 50 D on it needs at most one restart more in total over 10 seeds.
     """
     random_counts, rtpm_counts, rtpm_errors = _compare_inits(n, 10, k, mult, n_seeds=10)
     print(

@@ -418,6 +418,19 @@ def _init_state(init: Any, pb: _Problem, rank: int, rng: np.random.Generator) ->
     return st
 
 
+def _copy_state(st: _State) -> _State:
+    return _State(a=[f.copy() for f in st.a], c=st.c.copy(), q0=st.q0.copy())
+
+
+def _extrapolate(st: _State, prev: _State, beta: float) -> _State:
+    """st + beta (st - prev), factor by factor (keeps sum(q_0) = 1 and zero-sum columns)."""
+    return _State(
+        a=[f + beta * (f - g) for f, g in zip(st.a, prev.a, strict=True)],
+        c=st.c + beta * (st.c - prev.c),
+        q0=st.q0 + beta * (st.q0 - prev.q0),
+    )
+
+
 def _to_cp(st: _State, trailing: bool, simplex_rows: bool) -> CPTensor:
     mats = st.a + ([st.c] if trailing else [])
     norms = np.array([np.linalg.norm(f, axis=0) for f in mats])
@@ -531,6 +544,7 @@ def _fit(
     rng: np.random.Generator,
     *,
     warn: bool,
+    accelerate: bool = True,
 ) -> CPFit:
     c, trailing = pb.c, pb.trailing
     best: tuple[_State, list[float], bool, int] | None = None
@@ -539,8 +553,23 @@ def _fit(
         loss, pred = _objective(st, pb, ridge)
         losses = [loss]
         converged = False
+        beta, beta_max = 0.5, 1.0
         for _ in range(max_iter):
+            prev = _copy_state(st) if accelerate else None
             loss, new = _sweep(st, pb, ridge)
+            if prev is not None:
+                # Extrapolation (Ang & Gillis' HER): try st + beta (st - prev); keep it only
+                # if it lowers the objective, so the loss still never increases. It shortens
+                # the swamps of ALS on nearly collinear factors many-fold.
+                trial = _extrapolate(st, prev, beta)
+                t_loss, t_pred = _objective(trial, pb, ridge)
+                if t_loss < loss:
+                    st, loss, new = trial, t_loss, t_pred
+                    beta = min(beta_max, 1.05 * beta)
+                    beta_max = min(1.0, 1.01 * beta_max)
+                else:
+                    beta_max = beta
+                    beta = beta / 1.5
             losses.append(loss)
             # Stop on the relative change of the fitted values: with noisy data the loss is
             # dominated by the noise and barely moves while the fit still does.
