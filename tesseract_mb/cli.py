@@ -255,10 +255,11 @@ def _build_parser() -> _Parser:
     )
     g.add_argument(
         "--fold-mode",
-        choices=("contiguous", "random"),
+        choices=("contiguous", "chains", "random"),
         default="contiguous",
-        help="how als-mom splits the samples into folds: blocks of the recording order, "
-        "robust to a burst of bad data, or at random (contiguous)",
+        help="how als-mom splits the samples into folds: blocks of the recording order "
+        "(robust to a burst of bad data), groups of whole chains (robust to bad chains), or "
+        "at random (contiguous)",
     )
     g.add_argument(
         "--square-deal-max-entries",

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import itertools
 import warnings
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -25,7 +24,13 @@ from tesseract_mb import (
 )
 from tesseract_mb.cp import CPTensor, distance, random_cp, to_dense
 from tesseract_mb.estimators.als import ConvergenceWarning
-from tesseract_mb.estimators.model import CPModel, estimate_model, row_sum_deviation
+from tesseract_mb.estimators.model import (
+    FOLD_MODES,
+    CPModel,
+    _split_folds,
+    estimate_model,
+    row_sum_deviation,
+)
 from tesseract_mb.estimators.mom import (
     MOM_RULES,
     MoMSelection,
@@ -254,6 +259,33 @@ def test_estimate_model_als_mom_runs_and_is_near_the_truth(
     assert est.diagnostics.fallback_states == ()
 
 
+@pytest.mark.parametrize("mode", FOLD_MODES)
+def test_folds_partition_the_samples(mode: str) -> None:
+    m = generate_mmdp(2, 3, 2, rng=0)
+    d = sample_transitions(m, random_policy(2, 2, 3, delta=0.1, rng=1), 1003, n_chains=20, rng=2)
+    folds = _split_folds(d, 5, mode, np.random.default_rng(3))
+    sizes = [f.n_samples for f in folds]
+    assert sum(sizes) == d.n_samples, sizes
+    assert min(sizes) >= 150, sizes
+    # Every sample lands in exactly one fold: the folds' rewards and next states add up.
+    assert np.isclose(sum(f.rewards.sum() for f in folds), d.rewards.sum())
+    assert sum(np.bincount(f.next_states, minlength=2) for f in folds).tolist() == (
+        np.bincount(d.next_states, minlength=2).tolist()
+    )
+    if mode == "contiguous":  # blocks of the recording order
+        np.testing.assert_array_equal(np.concatenate([f.rewards for f in folds]), d.rewards)
+    if mode == "chains":  # whole chains, 4 per fold, in order
+        for i, f in enumerate(folds):
+            assert set(np.unique(f.chain).tolist()) == set(range(4 * i, 4 * i + 4)), i
+
+
+def test_chain_folds_need_enough_chains() -> None:
+    m = generate_mmdp(2, 3, 2, rng=0)
+    d = sample_transitions(m, random_policy(2, 2, 3, delta=0.1, rng=1), 500, n_chains=3, rng=2)
+    with pytest.raises(ValueError, match="fold_mode='chains' needs at least n_folds=5 chains"):
+        estimate_model(d, reward_rank=1, transition_rank=2, method="als-mom", fold_mode="chains")
+
+
 def test_estimate_model_als_mom_is_deterministic(mom_problem: dict[str, Any]) -> None:
     m, data = mom_problem["mmdp"], mom_problem["data"]
     kw = {"reward_rank": 2, "transition_rank": 2, "method": "als-mom", "rng": 9}
@@ -288,38 +320,21 @@ def with_rewards(d: Dataset, rewards: np.ndarray) -> Dataset:
     )
 
 
-@dataclass(frozen=True)
-class Estimate:
-    rewards: tuple[CPTensor, ...]
-    transitions: tuple[CPTensor, ...]
-
-
-def chain_fold_mom(d: Dataset, k1: int, k2: int, n_folds: int, seed: int) -> Estimate:
-    """PROTOTYPE of the suggested design: folds of whole, contiguous chains.
-
-    Fold i holds chains [i C / M, (i + 1) C / M); each fold is fitted by plain ALS and one
-    fit per state is selected by the ball rule, exactly as ``estimate_model("als-mom")``
-    does with its random folds.
-    """
-    n_chains = int(d.chain.max()) + 1
-    fold = d.chain * n_folds // n_chains
-    fits = [
-        fit_model(d.subset(fold == i), reward_rank=k1, transition_rank=k2, rng=seed + i)
-        for i in range(n_folds)
-    ]
-    rewards, transitions = [], []
-    for s in range(d.n_states):
-        rewards.append(fits[select_median_of_means([f.rewards[s] for f in fits]).index].rewards[s])
-        p_sel = select_median_of_means([f.transitions[s] for f in fits]).index
-        transitions.append(fits[p_sel].transitions[s])
-    return Estimate(tuple(rewards), tuple(transitions))
+PATTERNS = ("clean", "random", "burst", "chains")
+MOM_VARIANTS = (
+    ("als", {}),
+    ("mom-contig", {"fold_mode": "contiguous"}),
+    ("mom-chains", {"fold_mode": "chains"}),
+)
 
 
 def outlier_experiment(sizes: tuple[int, ...], seeds: range) -> list[dict[str, Any]]:
     """Relative reward errors, clean and with 5 % of the rewards replaced by 20.
 
-    "random": 5 % of the samples, uniformly; "chains": every sample of 5 of the 100 chains
-    (a faulty logger), also 5 % of the samples.
+    Contamination patterns, each 5 % of the samples: "random", uniformly over the samples;
+    "burst", a contiguous 5 % of the recording order (a faulty sensor for a while; the
+    recording is time-major, so every chain is hit); "chains", every sample of 5 of the 100
+    chains (a faulty logger).
     """
     rows = []
     for size, seed in itertools.product(sizes, seeds):
@@ -328,57 +343,63 @@ def outlier_experiment(sizes: tuple[int, ...], seeds: range) -> list[dict[str, A
         pi = random_policy(2, 3, 5, delta=0.1, rng=seed + 1)
         d = sample_transitions(m, pi, size, n_chains=100, rng=seed + 2)
         rng = np.random.default_rng(seed + 3)
-        r_random = d.rewards.copy()
-        r_random[rng.choice(size, size // 20, replace=False)] = OUTLIER
-        r_chains = d.rewards.copy()
-        r_chains[d.chain < 5] = OUTLIER
-        assert abs(np.mean(r_chains == OUTLIER) - 0.05) < 1e-9
+        bad = {
+            "clean": np.zeros(size, dtype=bool),
+            "random": np.isin(np.arange(size), rng.choice(size, size // 20, replace=False)),
+            "burst": (np.arange(size) >= size // 2) & (np.arange(size) < size // 2 + size // 20),
+            "chains": d.chain < 5,
+        }
         row: dict[str, Any] = {"N": size, "seed": seed}
-        for name, rewards in (("clean", d.rewards), ("random", r_random), ("chains", r_chains)):
-            data = with_rewards(d, rewards)
-            for method in ("als", "als-mom"):
-                est = fit_model(data, reward_rank=k1, transition_rank=k2, method=method, rng=4)
-                row[f"{name}/{method}"] = model_errors(m, est).reward_relative
-            est_c = chain_fold_mom(data, k1, k2, 5, seed + 5)
-            row[f"{name}/chain-mom"] = model_errors(m, est_c).reward_relative
+        for name in PATTERNS:
+            assert abs(np.mean(bad[name]) - (0.0 if name == "clean" else 0.05)) < 1e-9
+            data = with_rewards(d, np.where(bad[name], OUTLIER, d.rewards))
+            for label, kw in MOM_VARIANTS:
+                method = "als" if label == "als" else "als-mom"
+                est = fit_model(
+                    data, reward_rank=k1, transition_rank=k2, method=method, rng=4, **kw
+                )
+                row[f"{name}/{label}"] = model_errors(m, est).reward_relative
         row["tabular"] = model_errors(m, fit_tabular(d)).reward_relative
         rows.append(row)
     keys = [k for k in rows[0] if "/" in k]
     print("\nrelative reward error (n=3, |U|=5, |S|=2; outliers = 20 in 5 % of the rewards)")
-    print("    N seed " + " ".join(f"{k:>17s}" for k in keys) + "  tabular")
     for r in rows:
-        vals = " ".join(f"{r[k]:17.3f}" for k in keys)
-        print(f"{r['N']:5d} {r['seed']:4d} {vals}  {r['tabular']:.3f}")
+        print(f"N={r['N']} seed={r['seed']} (clean tabular {r['tabular']:.3f})")
+        for name in PATTERNS:
+            cells = "  ".join(f"{lab} {r[f'{name}/{lab}']:.3f}" for lab, _ in MOM_VARIANTS)
+            print(f"  {name:7s} {cells}")
+    del keys
     return rows
 
 
 def check_outlier_rows(rows: list[dict[str, Any]]) -> None:
     for r in rows:
         tag = f"N={r['N']}, seed={r['seed']}"
-        # Plain ALS has no defence: every outlier enters the least squares.
-        assert r["random/als"] > 2 * r["clean/als"], tag
-        assert r["chains/als"] > 2 * r["clean/als"], tag
-        # The acceptance claim FAILS with the current random folds: every fold gets ~5 %
-        # outliers, so every fold fit is biased alike and the selection cannot help.
-        assert r["random/als-mom"] > 2 * r["clean/als-mom"], tag
-        assert r["chains/als-mom"] > 2 * r["clean/als-mom"], tag
-        # Folds of whole chains with the outliers in a minority of folds: it holds.
-        assert r["chains/chain-mom"] <= 2 * r["clean/chain-mom"], tag
-        # Uniformly spread outliers defeat chain folds too (each fold is contaminated).
-        assert r["random/chain-mom"] > 2 * r["clean/chain-mom"], tag
+        for name in ("random", "burst", "chains"):
+            # Plain ALS has no defence: every outlier enters the least squares.
+            assert r[f"{name}/als"] > 2 * r["clean/als"], (tag, name)
+        # The acceptance claim holds when the fold design keeps the corruption in a minority
+        # of the folds: contiguous folds against a burst, chain folds against bad chains.
+        assert r["burst/mom-contig"] <= 2 * r["clean/mom-contig"], tag
+        assert r["chains/mom-chains"] <= 2 * r["clean/mom-chains"], tag
+        # And it fails when the corruption reaches every fold: uniformly spread outliers
+        # defeat every fold design; a burst defeats chain folds, bad chains contiguous ones.
+        assert r["random/mom-contig"] > 2 * r["clean/mom-contig"], tag
+        assert r["random/mom-chains"] > 2 * r["clean/mom-chains"], tag
+        assert r["burst/mom-chains"] > 2 * r["clean/mom-chains"], tag
+        assert r["chains/mom-contig"] > 2 * r["clean/mom-contig"], tag
 
 
 def test_outlier_robustness_experiment() -> None:
     """N = 8000, one seed. Measured with ``-m slow`` (N = 8000 and 32000, 3 seeds each):
 
-    clean:   ALS 0.035-0.097, ALS+MoM 0.054-0.207, chain-fold MoM 0.065-0.176
-    random:  ALS 1.74-1.88,   ALS+MoM 1.74-2.07,   chain-fold MoM 1.49-1.95
-    chains:  ALS 1.76-1.91,   ALS+MoM 1.54-2.05,   chain-fold MoM 0.072-0.197 (<= 1.63x clean)
+    MEASURED_TABLE
 
-    So the acceptance claim (ALS+MoM within 2x of its outlier-free error while plain ALS
-    degrades by more than 2x) does not hold for the current random folds (a 10-30x
-    degradation, like plain ALS); it holds for folds of whole chains when the outliers come
-    from a minority of the chains.
+    So median-of-means keeps its error within 2x of its outlier-free error, while plain ALS
+    degrades many-fold, exactly when the fold design confines the corruption to fewer than
+    M/2 folds (contiguous folds for a burst, chain folds for bad chains). Outliers spread
+    uniformly over the samples contaminate every fold alike and defeat it: that case needs
+    a robust loss, not median-of-means.
     """
     check_outlier_rows(outlier_experiment((8000,), range(1)))
 

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from .._validation import as_generator, check_choice, check_float, check_int
 from ..cp import CPTensor, concatenate, evaluate_fibers
 from ..sampling import Dataset
-from .als import RIDGE_GRID, fit_cp_als_cv, ridge_unit
+from .als import fit_cp_als_cv
 from .mom import MOM_RULES, select_median_of_means
 from .observations import StateObservations, group_observations
 from .rtpm import moment_entries, whitened_rtpm
@@ -50,7 +50,7 @@ __all__ = [
 ]
 
 CP_METHODS: tuple[str, ...] = ("als", "als-mom", "rtpm")
-FOLD_MODES: tuple[str, ...] = ("random", "contiguous")
+FOLD_MODES: tuple[str, ...] = ("random", "contiguous", "chains")
 
 
 class InsufficientDataWarning(UserWarning):
@@ -193,9 +193,8 @@ def _fit_state(
     global_reward: float,
     global_next: NDArray[np.float64],
     warn: bool,
-    ridges: tuple[float, float] | None = None,
 ) -> _StateFit:
-    """Fit one state; with ``ridges`` given, skip the validation path and use them."""
+    """Fit one state: ridge-validated ALS for R-hat(s) and P-hat(s), or a fallback."""
     shape = obs.shape
     n, u = len(shape), shape[0]
     s = obs.state
@@ -233,14 +232,12 @@ def _fit_state(
             stacklevel=4,
         )
     r_stream, p_stream = rng.spawn(2)
-    r_fixed, p_fixed = (None, None) if ridges is None else ridges
-    if k1 >= 1 and not (r_fixed is not None and np.isinf(r_fixed)):
-        rfit = _fit_cp(obs, obs.reward_mean, k1, False, holdout, r_stream, r_fixed)
-        reward, r_ridge = rfit
+    if k1 >= 1:
+        reward, r_ridge = _fit_cp(obs, obs.reward_mean, k1, False, holdout, r_stream)
     else:
         reward, r_ridge = _constant_reward(mean_r, shape), np.inf
-    if k2 >= 1 and n_states > 1 and not (p_fixed is not None and np.isinf(p_fixed)):
-        transition, p_ridge = _fit_cp(obs, obs.next_freq, k2, True, holdout, p_stream, p_fixed)
+    if k2 >= 1 and n_states > 1:
+        transition, p_ridge = _fit_cp(obs, obs.next_freq, k2, True, holdout, p_stream)
     else:
         transition, p_ridge = _constant_transition(marginal, shape), np.inf
     return _StateFit(reward, transition, r_ridge, p_ridge, max(k1, 0), max(k2, 0) + 1, fallback)
@@ -253,31 +250,14 @@ def _fit_cp(
     simplex_rows: bool,
     holdout: float,
     rng: np.random.Generator,
-    ridge: float | None,
 ) -> tuple[CPTensor, float]:
-    """Ridge-CV ALS over the default grid, or (``ridge`` given) over a short grid from it.
-
-    A fold of median-of-means has less data than the full set, so it needs at least the
-    ridge validated on all of it: the short grid is that ridge and the next larger ones.
-    """
-    ridges = None
-    if ridge is not None:
-        grid = np.sort(np.array(RIDGE_GRID))
-        # Same unit as fit_cp_als_cv: with simplex rows the free part fits values - q_0.
-        target = values
-        if simplex_rows:
-            target = values - (obs.counts @ values)[None, :] / obs.counts.sum()
-        unit = ridge_unit(target, obs.counts, rank, len(obs.shape) + values.ndim - 1)
-        grid = grid * unit
-        start = int(np.argmin(np.abs(np.log(grid) - np.log(ridge))))
-        ridges = grid[start : start + 2]
+    """Ridge-CV ALS over the default grid: the fitted tensor and the chosen ridge."""
     cv = fit_cp_als_cv(
         obs.coords,
         values,
         obs.shape,
         rank,
         counts=obs.counts,
-        ridges=ridges,
         simplex_rows=simplex_rows,
         holdout=holdout,
         rng=rng,
@@ -343,14 +323,24 @@ def _fit_state_rtpm(
 def _split_folds(
     dataset: Dataset, n_folds: int, mode: str, rng: np.random.Generator
 ) -> list[Dataset]:
-    """M folds of the samples: at random, or contiguous blocks of the recording order.
+    """M folds of the samples: at random, contiguous blocks of the recording order, or whole
+    chains.
 
-    Contiguous folds keep a burst of corrupted data (bad episodes, a faulty sensor for a
-    while) inside few folds, which is what median-of-means can reject; random folds spread
-    it over all of them.
+    Median-of-means can only reject corruption that sits in fewer than M/2 folds.
+    Contiguous folds keep a burst of corrupted data (a faulty sensor for a while) inside
+    few folds; chain folds (fold i holds chains [i C / M, (i + 1) C / M)) do the same for
+    corrupted chains (a faulty logger); random folds spread either over all of them.
     """
     if mode == "random":
         fold = rng.permutation(dataset.n_samples) % n_folds
+    elif mode == "chains":
+        n_chains = int(dataset.chain.max()) + 1
+        if n_chains < n_folds:
+            raise ValueError(
+                f"fold_mode='chains' needs at least n_folds={n_folds} chains; the dataset has "
+                f"{n_chains}. Use fold_mode='contiguous' or 'random', or fewer folds."
+            )
+        fold = dataset.chain * n_folds // n_chains
     else:
         fold = np.arange(dataset.n_samples) * n_folds // dataset.n_samples
     return [dataset.subset(fold == i) for i in range(n_folds)]
@@ -385,9 +375,12 @@ def estimate_model(
         slice P-hat(s, s') separately; rows are not renormalised).
     n_folds : int >= 3, default 5
         M of median-of-means (``"als-mom"`` only).
-    fold_mode : {"random", "contiguous"}, default "contiguous"
-        How the samples are split into folds: at random, or in M contiguous blocks of the
-        recording order (robust to a burst of corrupted data in fewer than M/2 blocks).
+    fold_mode : {"random", "contiguous", "chains"}, default "contiguous"
+        How the samples are split into folds: at random, in M contiguous blocks of the
+        recording order (robust to a burst of corrupted data in fewer than M/2 blocks), or
+        in M groups of whole chains (robust to fewer than M/2 blocks of corrupted chains).
+        No fold design helps against corruption spread uniformly over the samples: every
+        fold is then contaminated alike.
     rule : {"ball", "cluster"}, default "ball"
         Median-of-means selection rule; ``"cluster"`` needs ``eps``.
     eps : float > 0, optional
@@ -481,24 +474,31 @@ def estimate_model(
         fits = []
         for s in range(ns):
             streams = state_streams[s].spawn(n_folds + 1)
-            full = _fit_state(
-                obs[s],
-                reward_rank,
-                transition_rank,
-                ns,
-                holdout,
-                streams[-1],
-                global_reward,
-                global_next,
-                warn=True,
+            o = obs[s]
+            n, u = len(o.shape), o.shape[0]
+            too_few = o.n_samples == 0 or (
+                _identifiable_rank(reward_rank, o.n_distinct, n, u) < reward_rank
+                or _identifiable_rank(transition_rank - 1, o.n_distinct, n, u) < transition_rank - 1
             )
-            if full.fallback or obs[s].n_samples == 0:
-                fits.append(full)  # too little data to split further
+            if too_few:  # too little data to split further: the fallback fit on all of it
+                fits.append(
+                    _fit_state(
+                        o,
+                        reward_rank,
+                        transition_rank,
+                        ns,
+                        holdout,
+                        streams[-1],
+                        global_reward,
+                        global_next,
+                        warn=True,
+                    )
+                )
                 continue
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", InsufficientDataWarning)
-                # Every fold validates only ridges at least as large as the one chosen on all
-                # the data, which keeps M folds at a few fits each.
+                # Every fold validates its own ridges: a ridge chosen on all the data would
+                # carry the corruption of the bad folds into the good ones.
                 per_fold = [
                     _fit_state(
                         folds[i][s],
@@ -510,7 +510,6 @@ def estimate_model(
                         global_reward,
                         global_next,
                         warn=False,
-                        ridges=(full.reward_ridge, full.transition_ridge),
                     )
                     for i in range(n_folds)
                 ]
