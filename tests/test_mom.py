@@ -1,8 +1,8 @@
 """Median-of-means selection (ball and cluster rules), CP distances, and ALS+MoM models.
 
-The robustness experiment at the end measures what median-of-means over the current random
-folds buys against gross reward outliers, and what a fold design made of whole chains buys
-when the outliers are concentrated in a few chains; numbers are printed (run with ``-s``).
+The robustness experiment at the end measures what median-of-means buys against gross reward
+outliers under three contamination patterns (uniform, a burst in time, bad chains) and two
+fold designs (contiguous blocks, whole chains); numbers are printed (run with ``-s``).
 """
 
 from __future__ import annotations
@@ -393,7 +393,16 @@ def check_outlier_rows(rows: list[dict[str, Any]]) -> None:
 def test_outlier_robustness_experiment() -> None:
     """N = 8000, one seed. Measured with ``-m slow`` (N = 8000 and 32000, 3 seeds each):
 
-    MEASURED_TABLE
+    relative reward error, clean -> contaminated (ratio range over the 6 runs):
+
+    ============  ===================  ======================  =====================
+    pattern       ALS                  ALS+MoM, contiguous     ALS+MoM, chain folds
+    ============  ===================  ======================  =====================
+    clean         0.035-0.097          0.054-0.196             0.067-0.168
+    random        x19-x51              x11-x32 (fails)         x8.9-x26 (fails)
+    burst         x19-x52              x0.85-x1.18 (holds)     x11-x29 (fails)
+    chains        x19-x52              x7.6-x28 (fails)        x0.72-x1.19 (holds)
+    ============  ===================  ======================  =====================
 
     So median-of-means keeps its error within 2x of its outlier-free error, while plain ALS
     degrades many-fold, exactly when the fold design confines the corruption to fewer than
