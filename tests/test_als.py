@@ -363,6 +363,38 @@ def test_fit_is_the_minimiser_of_its_objective(variant: str) -> None:
     assert abs(res.fun - f0) <= 1e-8 * f0
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_extrapolation_saves_sweeps_and_keeps_the_loss_monotone(seed: int) -> None:
+    """Fully observed rank-4 tensors with collinear uniform factors, same random start.
+
+    Measured (6 seeds): 340-843 sweeps plain, 202-497 extrapolated (0.58-0.61x), both to
+    relative error < 1e-7.
+    """
+    shape = (10, 10, 10)
+    coords = np.stack(np.unravel_index(np.arange(1000), shape), axis=1).astype(np.int64)
+    truth = random_cp(shape, 4, rng=np.random.default_rng(seed), nonnegative=True)
+    values = evaluate(truth, coords)
+    fits = {
+        ex: fit_cp_als(
+            coords,
+            values,
+            shape,
+            4,
+            init="random",
+            max_iter=5000,
+            tol=1e-9,
+            extrapolate=ex,
+            rng=seed,
+        )
+        for ex in (False, True)
+    }
+    for fit in fits.values():
+        assert fit.converged
+        assert relative_error(fit.cp, truth) < 1e-6
+        assert np.all(np.diff(fit.losses) <= 1e-12 * fit.losses[:-1])
+    assert fits[True].n_iter <= 0.75 * fits[False].n_iter, (fits[True].n_iter, fits[False].n_iter)
+
+
 def test_more_restarts_never_hurt() -> None:
     pb = VARIANTS["scalar"]()
     one = fit_quietly(pb, 2, ridge=1e-3, n_restarts=1, max_iter=300, rng=4)

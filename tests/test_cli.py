@@ -367,3 +367,17 @@ def test_console_script_errors_without_traceback(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert "tabular" in proc.stdout
+
+
+def test_docs_cli_page_matches_help() -> None:
+    """docs/cli.md is the --help text of every command (regenerate: python docs/gen_cli.py)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "gen_cli.py"
+    spec = importlib.util.spec_from_file_location("gen_cli", path)
+    assert spec is not None
+    assert spec.loader is not None
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    assert gen.PAGE.read_text() == gen.render(), "docs/cli.md is stale: run python docs/gen_cli.py"
