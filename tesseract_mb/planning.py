@@ -1,0 +1,723 @@
+"""The tensorised Bellman planner: T^pi in CP form, exact evaluation, Pi_k, iteration, greedy steps.
+
+Every quantity over joint actions stays a CP tensor (DESIGN.md, "Planner"):
+
+- ``T^pi Q(s) = R(s) + gamma sum_{s'} V(s') P(s, s')`` with ``V(s') = <Q(s'), (x)_i pi_i(.|s')>``
+  is the concatenation of R(s) with P(s) contracted over s' by V, so its rank is at most
+  k1 + rank(P(s)) <= k1 + k2 |S| whatever Q was (Theorem 1): :func:`bellman_operator`.
+- Exact policy evaluation solves the |S| x |S| system ``(I - gamma P^pi) V = R^pi`` and
+  returns Q^pi(s) in that CP form: :func:`evaluate_policy`, O(|S|^2 n k |U| + |S|^3).
+- ``Pi_k``: the rank-k approximation of a CP tensor by ALS on the CP input, the MTTKRP
+  computed through Gram matrices ``A_i^T B_i`` (O(n |U| k K) per mode, never |U|^n):
+  :func:`project_rank`. tensorly's ``parafac`` needs the dense tensor: that is the gap.
+- ``Q_{t+1} = Pi_k T^pi Q_t`` with a fixed count or a tolerance on the change, returning the
+  trajectory of changes and of errors to Q^pi: :func:`bellman_iteration` (Figure 3).
+- The greedy joint action of a CP tensor, exactly (small joint spaces) or by alternating
+  per-agent best responses with restarts: :func:`greedy_actions`; deterministic, epsilon-greedy
+  and softmax policies from it: :func:`improve_policy`; and :func:`policy_iteration`.
+
+Models are anything with per-state ``rewards`` (order-n CP tensors) and ``transitions``
+(order-(n+1) CP tensors, next state last): an :class:`~tesseract_mb.mmdp.MMDP` (its gamma is
+used unless one is given) or an estimated :class:`~tesseract_mb.estimators.CPModel`.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._validation import as_generator, check_choice, check_float, check_int
+from .cp import (
+    CPTensor,
+    as_cp,
+    concatenate,
+    cp_rank,
+    cp_shape,
+    distance,
+    norm,
+    to_dense,
+)
+from .estimators.als import ConvergenceWarning
+from .policies import check_policy, deterministic_policy, uniform_policy
+
+__all__ = [
+    "IMPROVEMENTS",
+    "IterationResult",
+    "PlanningModel",
+    "PolicyEvaluation",
+    "PolicyIterationResult",
+    "ProjectionResult",
+    "as_planning_model",
+    "bellman_iteration",
+    "bellman_operator",
+    "evaluate_policy",
+    "greedy_actions",
+    "improve_policy",
+    "policy_iteration",
+    "policy_matrices",
+    "project_rank",
+    "q_distance",
+    "state_values",
+]
+
+IMPROVEMENTS: tuple[str, ...] = ("greedy", "epsilon-greedy", "softmax")
+
+
+# ---------------------------------------------------------------------- the model
+@dataclass(frozen=True, eq=False)
+class PlanningModel:
+    """R(s), P(s) for every state as CP tensors, and the discount (a validated view)."""
+
+    rewards: tuple[CPTensor, ...]
+    transitions: tuple[CPTensor, ...]
+    gamma: float
+
+    @property
+    def n_states(self) -> int:
+        return len(self.rewards)
+
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        return cp_shape(self.rewards[0])
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.action_shape)
+
+
+def as_planning_model(model: Any, gamma: float | None = None) -> PlanningModel:
+    """Validate ``model`` (an MMDP, a CPModel or a PlanningModel) and fix the discount.
+
+    Raises
+    ------
+    TypeError
+        If ``model`` has no per-state ``rewards`` and ``transitions``.
+    ValueError
+        On shapes that do not match, or gamma outside [0, 1) (or missing for a CPModel).
+    """
+    if isinstance(model, PlanningModel) and gamma is None:
+        return model
+    try:
+        rewards = tuple(as_cp(r, name="rewards") for r in model.rewards)
+        transitions = tuple(as_cp(p, name="transitions") for p in model.transitions)
+    except AttributeError as exc:
+        raise TypeError(
+            "The 'model' parameter must have per-state 'rewards' and 'transitions' CP tensors "
+            f"(an MMDP or a CPModel). Got {type(model).__name__}."
+        ) from exc
+    if gamma is None:
+        gamma = getattr(model, "gamma", None)
+        if gamma is None:
+            raise ValueError(
+                "The 'gamma' parameter is needed: the model does not carry a discount."
+            )
+    gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True)
+    ns = len(rewards)
+    if ns == 0 or len(transitions) != ns:
+        raise ValueError(
+            f"The model needs one reward and one transition tensor per state. Got {ns} rewards "
+            f"and {len(transitions)} transitions."
+        )
+    shape = cp_shape(rewards[0])
+    for s in range(ns):
+        if cp_shape(rewards[s]) != shape:
+            raise ValueError(f"R({s}) has shape {cp_shape(rewards[s])}; R(0) has {shape}.")
+        if cp_shape(transitions[s]) != (*shape, ns):
+            raise ValueError(
+                f"P({s}) has shape {cp_shape(transitions[s])}; expected {(*shape, ns)} "
+                "(the joint actions, then the next state)."
+            )
+    return PlanningModel(rewards, transitions, float(gamma))
+
+
+def _check_model_policy(
+    model: Any, policy: ArrayLike, gamma: float | None
+) -> tuple[PlanningModel, NDArray[np.float64]]:
+    pm = as_planning_model(model, gamma)
+    shape = pm.action_shape
+    if len(set(shape)) != 1:
+        raise ValueError(f"Factorised policies need equal action counts; got {shape}.")
+    pi = check_policy(policy, n_states=pm.n_states, n_agents=len(shape), n_actions=shape[0])
+    return pm, pi
+
+
+def _check_q(q: Sequence[CPTensor], pm: PlanningModel, name: str = "q") -> tuple[CPTensor, ...]:
+    if isinstance(q, CPTensor) or len(q) != pm.n_states:
+        raise ValueError(
+            f"The {name!r} parameter must hold one CP tensor per state ({pm.n_states})."
+        )
+    out = tuple(as_cp(x, name=name) for x in q)
+    for s, x in enumerate(out):
+        if cp_shape(x) != pm.action_shape:
+            raise ValueError(f"{name}[{s}] has shape {cp_shape(x)}; expected {pm.action_shape}.")
+    return out
+
+
+# ---------------------------------------------------------------------- Bellman operator
+def _rank1_coefficients(cp: CPTensor, vectors: NDArray[np.float64]) -> NDArray[np.float64]:
+    """w_r prod_i <a_{r,i}, v_i> over the first len(vectors) modes: (K,)."""
+    coef = cp.weights.copy()
+    for f, v in zip(cp.factors, vectors, strict=False):
+        coef = coef * (v @ f)
+    return coef
+
+
+def state_values(q: Sequence[CPTensor], policy: ArrayLike) -> NDArray[np.float64]:
+    """V(s) = <Q(s), (x)_i pi_i(.|s)> for every state, O(|S| n k |U|)."""
+    pi = check_policy(policy, n_states=len(q))
+    return np.array(
+        [float(_rank1_coefficients(as_cp(x, name="q"), pi[s]).sum()) for s, x in enumerate(q)]
+    )
+
+
+def policy_matrices(
+    model: Any, policy: ArrayLike, *, gamma: float | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """R^pi(s) = <R(s), (x)_i pi_i(.|s)> (|S|,) and P^pi(s, s') (|S|, |S|), in CP form."""
+    pm, pi = _check_model_policy(model, policy, gamma)
+    r_pi = np.array([_rank1_coefficients(r, pi[s]).sum() for s, r in enumerate(pm.rewards)])
+    p_pi = np.array(
+        [p.factors[-1] @ _rank1_coefficients(p, pi[s]) for s, p in enumerate(pm.transitions)]
+    )
+    return r_pi, p_pi
+
+
+def _backup(pm: PlanningModel, v: NDArray[np.float64]) -> list[CPTensor]:
+    """R(s) + gamma sum_{s'} v(s') P(s, s') for every s: rank K1(s) + K2(s)."""
+    out = []
+    for r, p in zip(pm.rewards, pm.transitions, strict=True):
+        w = pm.gamma * p.weights * (v @ p.factors[-1])
+        out.append(concatenate(r, CPTensor((w, [f.copy() for f in p.factors[:-1]]))))
+    return out
+
+
+def bellman_operator(
+    model: Any, q: Sequence[CPTensor], policy: ArrayLike, *, gamma: float | None = None
+) -> list[CPTensor]:
+    """T^pi Q(s) = R(s) + gamma sum_{s'} V(s') P(s, s') for every state, in CP form.
+
+    The result has rank(R(s)) + rank(P(s)) components whatever the rank of Q (Theorem 1),
+    and costs O(|S| (n k |U| + |S| k)): Q enters only through the |S| values V(s').
+
+    Examples
+    --------
+    >>> from tesseract_mb import generate_mmdp, uniform_policy
+    >>> m = generate_mmdp(3, 4, 2, rng=0)
+    >>> pi = uniform_policy(2, 3, 4)
+    >>> tq = bellman_operator(m, m.rewards, pi)
+    >>> [int(x.weights.shape[0]) for x in tq]  # k1 + k2 components per state
+    [4, 4]
+    """
+    pm, pi = _check_model_policy(model, policy, gamma)
+    q = _check_q(q, pm)
+    return _backup(pm, state_values(q, pi))
+
+
+@dataclass(frozen=True, eq=False)
+class PolicyEvaluation:
+    """Q^pi(s) in CP form with the quantities of the linear system.
+
+    Attributes
+    ----------
+    q : tuple of CPTensor
+        Q^pi(s) = R(s) + gamma sum_{s'} V^pi(s') P(s, s'), rank k1 + rank(P(s)).
+    v : float array (|S|,)
+        V^pi = (I - gamma P^pi)^{-1} R^pi.
+    r_pi, p_pi : float arrays (|S|,), (|S|, |S|)
+    """
+
+    q: tuple[CPTensor, ...]
+    v: NDArray[np.float64]
+    r_pi: NDArray[np.float64]
+    p_pi: NDArray[np.float64]
+
+
+def evaluate_policy(
+    model: Any, policy: ArrayLike, *, gamma: float | None = None
+) -> PolicyEvaluation:
+    """Exact policy evaluation in CP form through the |S| x |S| linear system (LAPACK).
+
+    Costs O(|S|^2 n k |U| + |S|^3), never |U|^n: with V^pi solved from
+    ``(I - gamma P^pi) V = R^pi``, Q^pi(s) is one Bellman backup of V^pi.
+
+    Examples
+    --------
+    >>> from tesseract_mb import generate_mmdp, uniform_policy
+    >>> m = generate_mmdp(10, 10, 3, rng=0)  # 10^10 joint actions
+    >>> ev = evaluate_policy(m, uniform_policy(3, 10, 10))
+    >>> ev.v.shape, [int(x.weights.shape[0]) for x in ev.q]
+    ((3,), [4, 4, 4])
+    """
+    pm, pi = _check_model_policy(model, policy, gamma)
+    r_pi, p_pi = policy_matrices(pm, pi)
+    v = np.linalg.solve(np.eye(pm.n_states) - pm.gamma * p_pi, r_pi)
+    return PolicyEvaluation(tuple(_backup(pm, v)), v, r_pi, p_pi)
+
+
+def q_distance(
+    a: Sequence[CPTensor], b: Sequence[CPTensor], weights: ArrayLike | None = None
+) -> float:
+    """sqrt(sum_s rho(s) ||A(s) - B(s)||_F^2): the paper's ||.||_{pi,F} with state weights rho.
+
+    ``weights`` default to ones (the plain Frobenius norm over all (s, u)).
+    """
+    if len(a) != len(b):
+        raise ValueError(f"Q tensors over different state counts: {len(a)} and {len(b)}.")
+    rho = np.ones(len(a)) if weights is None else np.asarray(weights, dtype=float)
+    if rho.shape != (len(a),) or not np.all(np.isfinite(rho)) or rho.min() < 0:
+        raise ValueError(f"The 'weights' parameter must be {len(a)} non-negative numbers.")
+    return math.sqrt(sum(float(w) * distance(x, y) ** 2 for w, x, y in zip(rho, a, b, strict=True)))
+
+
+# ---------------------------------------------------------------------- Pi_k
+@dataclass(frozen=True, eq=False)
+class ProjectionResult:
+    """Result of :func:`project_rank`.
+
+    Attributes
+    ----------
+    cp : CPTensor
+        The rank-k approximation (the input itself if its rank is at most k).
+    error : float
+        ||cp - input||_F.
+    relative_error : float
+        error / ||input||_F.
+    n_iter : int
+    converged : bool
+    """
+
+    cp: CPTensor
+    error: float
+    relative_error: float
+    n_iter: int
+    converged: bool
+
+
+def _projection_init(t: CPTensor, rank: int, rng: np.random.Generator, random: bool) -> list:
+    k_in = cp_rank(t)
+    if random:
+        return [rng.standard_normal((f.shape[0], rank)) for f in t.factors]
+    # The `rank` heaviest components (weight times factor norms), the rest random and small.
+    size = np.abs(t.weights) * np.prod([np.linalg.norm(f, axis=0) for f in t.factors], axis=0)
+    top = np.argsort(size)[::-1][: min(rank, k_in)]
+    factors = [f[:, top].copy() for f in t.factors]
+    factors[0] = factors[0] * t.weights[top][None, :]
+    if rank > top.size:
+        factors = [
+            np.hstack([f, 1e-3 * rng.standard_normal((f.shape[0], rank - top.size))])
+            for f in factors
+        ]
+    return factors
+
+
+def _project_als(t: CPTensor, factors: list, max_iter: int, tol: float) -> tuple[list, int, bool]:
+    """ALS for min ||X - T||_F over rank-k X: A_j = T_j diag(w) H_j (G_j)^+, Gram-matrix MTTKRP.
+
+    H_j = prod_{i != j} (T_i^T X_i) (K x k) and G_j = prod_{i != j} (X_i^T X_i) (k x k): a
+    mode update costs O(n |U| k K + k^3).
+    """
+    n = len(factors)
+    cross = [tf.T @ xf for tf, xf in zip(t.factors, factors, strict=True)]  # (K, k)
+    gram = [xf.T @ xf for xf in factors]
+    t_sq = float(
+        (np.outer(t.weights, t.weights) * np.prod([f.T @ f for f in t.factors], axis=0)).sum()
+    )
+    prev = math.inf
+    for it in range(1, max_iter + 1):
+        for j in range(n):
+            h = np.prod([cross[i] for i in range(n) if i != j], axis=0)
+            g = np.prod([gram[i] for i in range(n) if i != j], axis=0)
+            rhs = t.factors[j] @ (t.weights[:, None] * h)  # (|U_j|, k)
+            # lstsq: G is singular when components vanish or duplicate.
+            factors[j] = np.linalg.lstsq(g, rhs.T, rcond=None)[0].T
+            cross[j] = t.factors[j].T @ factors[j]
+            gram[j] = factors[j].T @ factors[j]
+        # ||X - T||^2 = ||X||^2 - 2 <X, T> + ||T||^2, all through the Gram matrices.
+        x_sq = float(np.prod(gram, axis=0).sum())
+        xt = float((t.weights[:, None] * np.prod(cross, axis=0)).sum())
+        err_sq = max(x_sq - 2 * xt + t_sq, 0.0)
+        if abs(prev - err_sq) <= tol * max(t_sq, 1e-300):
+            return factors, it, True
+        prev = err_sq
+    return factors, max_iter, False
+
+
+def project_rank(
+    cp: CPTensor,
+    rank: int,
+    *,
+    init: CPTensor | None = None,
+    n_restarts: int = 1,
+    max_iter: int = 500,
+    tol: float = 1e-14,
+    rng: int | np.random.Generator | None = None,
+) -> ProjectionResult:
+    """Pi_k: a rank-``rank`` approximation of a CP tensor by ALS on its factors, never densified.
+
+    A tensor with at most ``rank`` components is returned as it is (its own best rank-k
+    approximation). Otherwise the first fit starts from ``init`` (a warm start of ``rank``
+    components, e.g. the previous Bellman iterate) or from the ``rank`` heaviest input
+    components; further restarts start at random; the smallest error wins.
+
+    Parameters
+    ----------
+    cp : CPTensor
+    rank : int >= 1
+    init : CPTensor, optional
+    n_restarts : int >= 1, default 1
+    max_iter : int >= 1, default 500
+    tol : float > 0, default 1e-14
+        Stop when the squared error changes by less than ``tol * ||cp||^2`` in a sweep.
+    rng : int, Generator or None
+
+    Returns
+    -------
+    ProjectionResult
+
+    Examples
+    --------
+    >>> from tesseract_mb.cp import random_cp, concatenate
+    >>> t = random_cp((5, 5, 5), 2, rng=0)
+    >>> bool(project_rank(concatenate(t, t), 2).relative_error < 1e-10)  # rank 2 really
+    True
+    """
+    f = "project_rank"
+    t = as_cp(cp)
+    rank = check_int(rank, "rank", low=1, func=f)
+    n_restarts = check_int(n_restarts, "n_restarts", low=1, func=f)
+    max_iter = check_int(max_iter, "max_iter", low=1, func=f)
+    tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
+    if cp_rank(t) <= rank:
+        return ProjectionResult(t, 0.0, 0.0, 0, True)
+    gen = as_generator(rng)
+    t_norm = norm(t)
+    best: ProjectionResult | None = None
+    for r, stream in enumerate(gen.spawn(n_restarts)):
+        if r == 0 and init is not None:
+            w = as_cp(init, name="init")
+            if cp_shape(w) != cp_shape(t) or cp_rank(w) != rank:
+                raise ValueError(
+                    f"The 'init' of {f} must have shape {cp_shape(t)} and {rank} components. "
+                    f"Got {cp_shape(w)} with {cp_rank(w)}."
+                )
+            factors = [x.copy() for x in w.factors]
+            factors[0] = factors[0] * w.weights[None, :]
+        else:
+            factors = _projection_init(t, rank, stream, random=r > 0)
+        factors, it, conv = _project_als(t, factors, max_iter, tol)
+        x = CPTensor((np.ones(rank), factors))
+        err = distance(x, t)
+        res = ProjectionResult(x, err, err / t_norm if t_norm > 0 else 0.0, it, conv)
+        if best is None or res.error < best.error:
+            best = res
+    assert best is not None
+    return best
+
+
+# ---------------------------------------------------------------------- iteration
+@dataclass(frozen=True, eq=False)
+class IterationResult:
+    """Result of :func:`bellman_iteration`.
+
+    Attributes
+    ----------
+    q : tuple of CPTensor
+        The last iterate Q_T.
+    changes : float array (T,)
+        ||Q_{t+1} - Q_t|| (state-weighted Frobenius norm) after every iteration.
+    errors : float array (T + 1,)
+        ||Q_t - Q^pi|| for t = 0..T, Q^pi from :func:`evaluate_policy`.
+    projection_errors : float array (T,)
+        Largest relative error of Pi_k over the states at every iteration (0 when the
+        backup already had rank <= k).
+    converged : bool
+        Whether the ``tol`` rule stopped it (always False with ``tol=None``).
+    """
+
+    q: tuple[CPTensor, ...]
+    changes: NDArray[np.float64]
+    errors: NDArray[np.float64]
+    projection_errors: NDArray[np.float64]
+    converged: bool
+
+    @property
+    def n_iter(self) -> int:
+        return int(self.changes.shape[0])
+
+
+def _zero_q(pm: PlanningModel) -> list[CPTensor]:
+    return [CPTensor((np.zeros(1), [np.ones((s, 1)) for s in pm.action_shape]))] * pm.n_states
+
+
+def bellman_iteration(
+    model: Any,
+    policy: ArrayLike,
+    rank: int,
+    *,
+    gamma: float | None = None,
+    n_iter: int = 100,
+    tol: float | None = None,
+    q0: Sequence[CPTensor] | None = None,
+    state_weights: ArrayLike | None = None,
+    max_iter_projection: int = 200,
+    rng: int | np.random.Generator | None = None,
+) -> IterationResult:
+    """Q_{t+1} = Pi_k T^pi Q_t (the paper's Figure 3), from Q_0 = ``q0`` (default zero).
+
+    Runs ``n_iter`` iterations, or stops earlier once ||Q_{t+1} - Q_t|| <= ``tol``. Each
+    projection is warm-started from the previous iterate. With ``rank`` >= k1 + rank(P(s))
+    for every s (Theorem 1: k1 + k2 |S| always suffices) no projection is needed and
+    ||Q_t - Q^pi|| <= gamma^t ||Q_0 - Q^pi|| (Corollary 1.1); with a smaller rank the
+    iteration can stall at a residual error, which ``errors`` reports.
+
+    Parameters
+    ----------
+    state_weights : array (|S|,), optional
+        rho of the paper's ||.||_{pi,F} for ``changes``, ``errors`` and ``tol`` (default
+        ones). Pi_k acts state by state, so the weights change the norm, not the iterates.
+    """
+    f = "bellman_iteration"
+    pm, pi = _check_model_policy(model, policy, gamma)
+    rank = check_int(rank, "rank", low=1, func=f)
+    n_iter = check_int(n_iter, "n_iter", low=1, func=f)
+    if tol is not None:
+        tol = check_float(tol, "tol", low=0.0, func=f)
+    gen = as_generator(rng)
+    q = list(_check_q(q0, pm, "q0")) if q0 is not None else _zero_q(pm)
+    q_pi = evaluate_policy(pm, pi).q
+    errors = [q_distance(q, q_pi, state_weights)]
+    changes: list[float] = []
+    proj_errors: list[float] = []
+    converged = False
+    for _ in range(n_iter):
+        backup = _backup(pm, state_values(q, pi))
+        new, worst = [], 0.0
+        for s, t in enumerate(backup):
+            warm = q[s] if cp_rank(q[s]) == rank else None
+            res = project_rank(t, rank, init=warm, max_iter=max_iter_projection, rng=gen)
+            new.append(res.cp)
+            worst = max(worst, res.relative_error)
+        changes.append(q_distance(new, q, state_weights))
+        q = new
+        errors.append(q_distance(q, q_pi, state_weights))
+        proj_errors.append(worst)
+        if tol is not None and changes[-1] <= tol:
+            converged = True
+            break
+    return IterationResult(
+        tuple(q), np.array(changes), np.array(errors), np.array(proj_errors), converged
+    )
+
+
+# ---------------------------------------------------------------------- improvement
+def _best_responses(
+    cp: CPTensor, start: NDArray[np.intp], max_rounds: int
+) -> tuple[NDArray[np.intp], float]:
+    """Coordinate ascent over agents from ``start``: each agent takes its best action given
+    the others, until no agent changes (a local maximum); O(n k |U|) per agent update."""
+    u = start.copy()
+    n = len(cp.factors)
+    rows = np.array([cp.factors[i][u[i]] for i in range(n)])  # (n, k)
+    for _ in range(max_rounds):
+        changed = False
+        for i in range(n):
+            others = cp.weights * np.prod(np.delete(rows, i, axis=0), axis=0)
+            scores = cp.factors[i] @ others
+            a = int(np.argmax(scores))
+            if scores[a] > scores[u[i]] + 1e-15 * max(abs(scores[a]), 1.0):
+                u[i] = a
+                rows[i] = cp.factors[i][a]
+                changed = True
+        if not changed:
+            break
+    value = float((cp.weights * np.prod(rows, axis=0)).sum())
+    return u, value
+
+
+def greedy_actions(
+    q: Sequence[CPTensor],
+    *,
+    exact_max_entries: int = 10**6,
+    n_restarts: int = 16,
+    max_rounds: int = 100,
+    rng: int | np.random.Generator | None = None,
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """argmax_u Q(s)(u) for every state: the joint actions (|S|, n) and their values (|S|,).
+
+    Exact (the dense tensor, in chunks) when the joint space has at most
+    ``exact_max_entries`` entries; otherwise alternating per-agent best responses from the
+    heaviest component's per-agent argmax and ``n_restarts - 1`` random joint actions, the
+    best local maximum kept (not guaranteed global).
+    """
+    f = "greedy_actions"
+    exact_max_entries = check_int(exact_max_entries, "exact_max_entries", low=1, func=f)
+    n_restarts = check_int(n_restarts, "n_restarts", low=1, func=f)
+    max_rounds = check_int(max_rounds, "max_rounds", low=1, func=f)
+    gen = as_generator(rng)
+    acts, vals = [], []
+    for x in q:
+        cp = as_cp(x, name="q")
+        shape = cp_shape(cp)
+        if math.prod(shape) <= exact_max_entries:
+            dense = to_dense(cp, max_entries=exact_max_entries)
+            j = int(np.argmax(dense))
+            acts.append(np.array(np.unravel_index(j, shape), dtype=np.intp))
+            vals.append(float(dense.flat[j]))
+            continue
+        # Start 0: per agent, the argmax of the heaviest component (exact for rank 1 with
+        # nonnegative factors); the other starts are random joint actions.
+        size = np.abs(cp.weights) * np.prod([np.abs(a).max(axis=0) for a in cp.factors], axis=0)
+        heavy = int(np.argmax(size))
+        sign = 1.0 if cp.weights[heavy] >= 0 else -1.0
+        first = [
+            int(np.argmax((sign if i == 0 else 1.0) * a[:, heavy]))
+            for i, a in enumerate(cp.factors)
+        ]
+        starts = [np.array(first, dtype=np.intp)]
+        starts += [gen.integers(0, np.array(shape)).astype(np.intp) for _ in range(n_restarts - 1)]
+        best_u, best_v = None, -math.inf
+        for st in starts:
+            u, v = _best_responses(cp, st, max_rounds)
+            if v > best_v:
+                best_u, best_v = u, v
+        assert best_u is not None
+        acts.append(best_u)
+        vals.append(best_v)
+    return np.array(acts, dtype=np.intp), np.array(vals)
+
+
+def improve_policy(
+    q: Sequence[CPTensor],
+    *,
+    kind: str = "greedy",
+    epsilon: float = 0.1,
+    temperature: float = 1.0,
+    exact_max_entries: int = 10**6,
+    n_restarts: int = 16,
+    rng: int | np.random.Generator | None = None,
+) -> NDArray[np.float64]:
+    """A factorised policy (|S|, n, |U|) from Q: greedy, epsilon-greedy or softmax.
+
+    - ``"greedy"``: every agent plays its part of the greedy joint action (deterministic).
+    - ``"epsilon-greedy"``: each agent plays it with probability 1 - epsilon and a uniform
+      action otherwise, so every action keeps probability at least epsilon / |U|.
+    - ``"softmax"``: agent i plays a with probability proportional to
+      exp(Q(s)(a, u*_{-i}) / temperature), the other agents at the greedy joint action u*
+      (the factorised analogue of a Boltzmann policy).
+    """
+    f = "improve_policy"
+    check_choice(kind, "kind", IMPROVEMENTS, func=f)
+    epsilon = check_float(epsilon, "epsilon", low=0.0, high=1.0, func=f)
+    temperature = check_float(temperature, "temperature", low=0.0, low_open=True, func=f)
+    acts, _ = greedy_actions(q, exact_max_entries=exact_max_entries, n_restarts=n_restarts, rng=rng)
+    shape = cp_shape(as_cp(q[0], name="q"))
+    n_actions = shape[0]
+    greedy = deterministic_policy(acts, n_actions)
+    if kind == "greedy":
+        return greedy
+    if kind == "epsilon-greedy":
+        ns, n = acts.shape
+        return (1.0 - epsilon) * greedy + epsilon * uniform_policy(ns, n, n_actions)
+    out = np.empty_like(greedy)
+    for s, x in enumerate(q):
+        cp = as_cp(x, name="q")
+        rows = np.array([cp.factors[i][acts[s, i]] for i in range(len(shape))])
+        for i in range(len(shape)):
+            scores = cp.factors[i] @ (cp.weights * np.prod(np.delete(rows, i, axis=0), axis=0))
+            z = (scores - scores.max()) / temperature
+            e = np.exp(z)
+            out[s, i] = e / e.sum()
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class PolicyIterationResult:
+    """Result of :func:`policy_iteration`.
+
+    Attributes
+    ----------
+    policy : float array (|S|, n, |U|)
+        The final deterministic factorised policy.
+    actions : int array (|S|, n)
+        Its joint action per state.
+    evaluation : PolicyEvaluation
+        Q, V of the final policy.
+    values : list of float arrays
+        V^pi of every policy visited.
+    converged : bool
+        The greedy step returned the same joint actions (or no value improved).
+    """
+
+    policy: NDArray[np.float64]
+    actions: NDArray[np.intp]
+    evaluation: PolicyEvaluation
+    values: list[NDArray[np.float64]]
+    converged: bool
+
+    @property
+    def n_iter(self) -> int:
+        return len(self.values)
+
+
+def policy_iteration(
+    model: Any,
+    *,
+    gamma: float | None = None,
+    policy: ArrayLike | None = None,
+    max_iter: int = 100,
+    exact_max_entries: int = 10**6,
+    n_restarts: int = 16,
+    rng: int | np.random.Generator | None = None,
+) -> PolicyIterationResult:
+    """Policy iteration in CP form: exact evaluation, greedy joint action, until stable.
+
+    Deterministic joint policies are factorised, so the iteration stays in the policy class.
+    It starts from ``policy`` (default uniform). With the exact greedy step (joint spaces up
+    to ``exact_max_entries``) it ends at an optimal policy; with best responses the greedy
+    step is a local search, and the loop also stops when no state's value improves.
+
+    Warns
+    -----
+    ConvergenceWarning
+        If ``max_iter`` is reached.
+    """
+    f = "policy_iteration"
+    pm = as_planning_model(model, gamma)
+    shape = pm.action_shape
+    ns, n, nu = pm.n_states, len(shape), shape[0]
+    max_iter = check_int(max_iter, "max_iter", low=1, func=f)
+    gen = as_generator(rng)
+    pi = (
+        uniform_policy(ns, n, nu)
+        if policy is None
+        else check_policy(policy, n_states=ns, n_agents=n, n_actions=nu)
+    )
+    ev = evaluate_policy(pm, pi)
+    values = [ev.v]
+    acts = np.full((ns, n), -1, dtype=np.intp)
+    for _ in range(max_iter):
+        new_acts, _ = greedy_actions(
+            ev.q, exact_max_entries=exact_max_entries, n_restarts=n_restarts, rng=gen
+        )
+        new_pi = deterministic_policy(new_acts, nu)
+        new_ev = evaluate_policy(pm, new_pi)
+        stable = np.array_equal(new_acts, acts)
+        no_gain = np.all(new_ev.v <= ev.v + 1e-12 * max(1.0, float(np.abs(ev.v).max())))
+        if stable or (no_gain and acts.min() >= 0):
+            if not stable and no_gain:
+                new_acts, new_pi, new_ev = acts, pi, ev  # keep the policy that was not beaten
+            return PolicyIterationResult(new_pi, new_acts, new_ev, values, True)
+        acts, pi, ev = new_acts, new_pi, new_ev
+        values.append(ev.v)
+    warnings.warn(
+        f"policy_iteration stopped at max_iter={max_iter} with the policy still changing.",
+        ConvergenceWarning,
+        stacklevel=2,
+    )
+    return PolicyIterationResult(pi, acts, ev, values, False)
