@@ -299,6 +299,32 @@ class ProjectionResult:
     converged: bool
 
 
+def _merge_parallel(t: CPTensor, tol: float = 1e-10) -> CPTensor:
+    """The same tensor with parallel components (equal up to scale) merged into one.
+
+    Components r, q are parallel when the cosine prod_i <a_ri, a_qi> / (|a_ri| |a_qi|) of
+    their rank-1 terms is +-1 (to ``tol``); e.g. Bellman backups of a CP Q repeat the action
+    factors of P(s) state after state. O(K^2 n |U|). Zero components are dropped.
+    """
+    norms = np.prod([np.linalg.norm(f, axis=0) for f in t.factors], axis=0)
+    w = t.weights * norms
+    live = np.flatnonzero(np.abs(w) > 0)
+    if live.size == 0:
+        return CPTensor((np.zeros(1), [f[:, :1].copy() for f in t.factors]))
+    unit = [f[:, live] / np.linalg.norm(f[:, live], axis=0) for f in t.factors]
+    cos = np.prod([u.T @ u for u in unit], axis=0)
+    taken = np.zeros(live.size, dtype=bool)
+    keep, weights = [], []
+    for r in range(live.size):
+        if taken[r]:
+            continue
+        group = (~taken) & (np.abs(np.abs(cos[r]) - 1.0) <= tol)
+        taken |= group
+        keep.append(r)
+        weights.append(float(np.sum(w[live][group] * np.sign(cos[r][group]))))
+    return CPTensor((np.array(weights), [u[:, keep].copy() for u in unit]))
+
+
 def _projection_init(t: CPTensor, rank: int, rng: np.random.Generator, random: bool) -> list:
     k_in = cp_rank(t)
     if random:
@@ -361,7 +387,8 @@ def project_rank(
     """Pi_k: a rank-``rank`` approximation of a CP tensor by ALS on its factors, never densified.
 
     A tensor with at most ``rank`` components is returned as it is (its own best rank-k
-    approximation). Otherwise the first fit starts from ``init`` (a warm start of ``rank``
+    approximation), and so is one whose parallel components, once merged, are at most
+    ``rank``. Otherwise the first fit starts from ``init`` (a warm start of ``rank``
     components, e.g. the previous Bellman iterate) or from the ``rank`` heaviest input
     components; further restarts start at random; the smallest error wins.
 
@@ -382,10 +409,12 @@ def project_rank(
 
     Examples
     --------
+    >>> import numpy as np
     >>> from tesseract_mb.cp import random_cp, concatenate
-    >>> t = random_cp((5, 5, 5), 2, rng=0)
-    >>> bool(project_rank(concatenate(t, t), 2).relative_error < 1e-10)  # rank 2 really
-    True
+    >>> t = random_cp((5, 5, 5), 2, rng=np.random.default_rng(0))
+    >>> res = project_rank(concatenate(t, t), 2)  # 4 components, rank 2 really
+    >>> res.cp.weights.shape[0], bool(res.relative_error < 1e-7)
+    (2, True)
     """
     f = "project_rank"
     t = as_cp(cp)
@@ -395,6 +424,12 @@ def project_rank(
     tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
     if cp_rank(t) <= rank:
         return ProjectionResult(t, 0.0, 0.0, 0, True)
+    merged = _merge_parallel(t)
+    if cp_rank(merged) <= rank:
+        err = distance(merged, t)
+        t_norm = norm(t)
+        return ProjectionResult(merged, err, err / t_norm if t_norm > 0 else 0.0, 0, True)
+    t = merged
     gen = as_generator(rng)
     t_norm = norm(t)
     best: ProjectionResult | None = None

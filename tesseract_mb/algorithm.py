@@ -1,0 +1,292 @@
+"""Algorithm 1 of the paper (model-based Tesseract), end to end.
+
+For each episodic iteration: roll out the behaviour policy (``n_chains`` parallel episodes of
+``episode_length`` steps), add the transitions to the dataset D, re-estimate R-hat and P-hat
+in CP form from all of D (:func:`~tesseract_mb.estimators.estimate_model`), run the internal
+Bellman iterations Q <- Pi_k T^pi Q under the estimated model (or evaluate pi exactly), and
+improve pi greedily. The behaviour policy mixes the greedy policy with the uniform one so that
+every action keeps probability at least ``delta`` (Theorem 2's Delta).
+
+The true MMDP is the environment and the judge: every iteration records the samples so far,
+the Frobenius errors of the model, the value of the greedy policy under the true model and,
+where the optimum can be computed (exact greedy steps), the regret against it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ._validation import as_generator, check_choice, check_float, check_int
+from .cp import CPTensor, evaluate
+from .estimators import CPModel, InsufficientDataWarning, estimate_model, model_errors
+from .estimators.als import ConvergenceWarning
+from .estimators.model import CP_METHODS
+from .mmdp import MMDP
+from .planning import (
+    bellman_iteration,
+    evaluate_policy,
+    greedy_actions,
+    policy_iteration,
+)
+from .policies import deterministic_policy, uniform_policy
+from .sampling import REWARD_NOISES, Dataset, sample_transitions
+
+__all__ = ["EpisodeRecord", "TesseractResult", "run_tesseract"]
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One episodic iteration of Algorithm 1.
+
+    Attributes
+    ----------
+    episode : int
+    samples : int
+        Environment steps recorded so far (|D|).
+    reward_error, transition_error : float
+        Relative Frobenius errors of R-hat and P-hat over all states (model_errors).
+    value : float
+        Mean over states of V^pi under the TRUE model, pi the greedy policy after the step.
+    regret : float
+        Mean over states of V* - V^pi (nan if the optimum is not computable).
+    greedy_reward : float
+        Mean over states of the true R(s, u*(s)) at the greedy joint actions (for a tensor
+        game, the reward the greedy joint action earns).
+    seconds : float
+    """
+
+    episode: int
+    samples: int
+    reward_error: float
+    transition_error: float
+    value: float
+    regret: float
+    greedy_reward: float
+    seconds: float
+
+
+@dataclass(frozen=True, eq=False)
+class TesseractResult:
+    """Result of :func:`run_tesseract`.
+
+    Attributes
+    ----------
+    policy : float array (|S|, n, |U|)
+        The final greedy (deterministic, factorised) policy.
+    actions : int array (|S|, n)
+        Its joint action per state.
+    q : tuple of CPTensor
+        The final Q estimate under the estimated model.
+    model : CPModel
+        The last R-hat, P-hat.
+    dataset : Dataset
+        Everything sampled.
+    history : tuple of EpisodeRecord
+    optimal_value : float array (|S|,) or None
+        V* of the true model, when computable.
+    """
+
+    policy: NDArray[np.float64]
+    actions: NDArray[np.intp]
+    q: tuple[CPTensor, ...]
+    model: CPModel
+    dataset: Dataset
+    history: tuple[EpisodeRecord, ...]
+    optimal_value: NDArray[np.float64] | None
+
+    def history_columns(self) -> dict[str, list[float]]:
+        """The history as columns (JSON- and CSV-ready)."""
+        names = EpisodeRecord.__dataclass_fields__
+        return {k: [getattr(r, k) for r in self.history] for k in names}
+
+
+def _behaviour(greedy: NDArray[np.float64], delta: float) -> NDArray[np.float64]:
+    """(1 - delta |U|) greedy + delta |U| uniform: every action has probability >= delta."""
+    ns, n, nu = greedy.shape
+    mix = delta * nu
+    return (1.0 - mix) * greedy + mix * uniform_policy(ns, n, nu)
+
+
+def run_tesseract(
+    mmdp: MMDP,
+    *,
+    n_episodes: int = 10,
+    episode_length: int = 10,
+    n_chains: int = 100,
+    reward_rank: int | None = None,
+    transition_rank: int | None = None,
+    q_rank: int | None = None,
+    internal_iterations: int = 20,
+    delta: float | None = None,
+    method: str = "als",
+    reward_noise: str = "bernoulli",
+    exact_max_entries: int = 10**6,
+    rng: int | np.random.Generator | None = None,
+    callback: Callable[[EpisodeRecord], None] | None = None,
+) -> TesseractResult:
+    """Algorithm 1: rollouts, CP estimation of R and P, internal Bellman iterations, greedy steps.
+
+    Parameters
+    ----------
+    mmdp : MMDP
+        The environment (and the true model used only to report errors and values).
+    n_episodes : int >= 1, default 10
+        Episodic iterations.
+    episode_length : int >= 1, default 10
+        L, steps per episode; each iteration rolls out ``n_chains`` episodes in parallel, so
+        it adds ``n_chains * episode_length`` transitions to D.
+    n_chains : int >= 1, default 100
+    reward_rank, transition_rank : int >= 1, optional
+        Ranks of R-hat and P-hat (default: the MMDP's declared k1 and its number of P(s)
+        components).
+    q_rank : int >= 1, optional
+        k of Pi_k in the internal iterations Q <- Pi_k T^pi Q; default None evaluates pi
+        exactly under the estimated model (rank k1 + rank(P-hat(s)), Theorem 1).
+    internal_iterations : int >= 1, default 20
+        Bellman iterations per episodic iteration when ``q_rank`` is given (warm-started).
+    delta : float in (0, 1/|U|], default 1/(2|U|)
+        Probability floor of every action in the behaviour policy.
+    method : {"als", "als-mom", "rtpm"}, default "als"
+        Estimator of R-hat and P-hat.
+    reward_noise : {"bernoulli", "gaussian", "none"}, default "bernoulli"
+        How the environment reports rewards.
+    exact_max_entries : int, default 10^6
+        Joint spaces up to this size use the exact greedy step (and the optimum is computed
+        by exact policy iteration); larger ones use per-agent best responses.
+    rng : int, Generator or None
+    callback : callable, optional
+        Called with every EpisodeRecord (e.g. a progress bar).
+
+    Returns
+    -------
+    TesseractResult
+
+    Examples
+    --------
+    >>> from tesseract_mb import tensor_game
+    >>> game = tensor_game(3, 5, 2, rng=0)
+    >>> res = run_tesseract(game, n_episodes=3, episode_length=1, n_chains=100,
+    ...                     reward_noise="none", rng=1)
+    >>> len(res.history), res.history[-1].samples
+    (3, 300)
+    """
+    f = "run_tesseract"
+    if not isinstance(mmdp, MMDP):
+        raise TypeError(f"The 'mmdp' parameter of {f} must be an MMDP. Got {type(mmdp).__name__}.")
+    n_episodes = check_int(n_episodes, "n_episodes", low=1, func=f)
+    episode_length = check_int(episode_length, "episode_length", low=1, func=f)
+    n_chains = check_int(n_chains, "n_chains", low=1, func=f)
+    k1 = check_int(reward_rank or mmdp.reward_rank, "reward_rank", low=1, func=f)
+    k2 = check_int(
+        transition_rank or int(mmdp.transition_weights.shape[1]), "transition_rank", low=1, func=f
+    )
+    if q_rank is not None:
+        q_rank = check_int(q_rank, "q_rank", low=1, func=f)
+    internal_iterations = check_int(internal_iterations, "internal_iterations", low=1, func=f)
+    nu, ns, n = mmdp.n_actions, mmdp.n_states, mmdp.n_agents
+    delta = 0.5 / nu if delta is None else delta
+    delta = check_float(delta, "delta", low=0.0, high=1.0 / nu, low_open=True, func=f)
+    check_choice(method, "method", CP_METHODS, func=f)
+    check_choice(reward_noise, "reward_noise", REWARD_NOISES, func=f)
+    exact_max_entries = check_int(exact_max_entries, "exact_max_entries", low=1, func=f)
+    gen = as_generator(rng)
+    opt_rng, *streams = gen.spawn(1 + 3 * n_episodes)
+
+    optimal: NDArray[np.float64] | None = None
+    if mmdp.n_joint_actions <= exact_max_entries:
+        optimal = policy_iteration(
+            mmdp, exact_max_entries=exact_max_entries, rng=opt_rng
+        ).evaluation.v
+
+    greedy = uniform_policy(ns, n, nu)  # no estimate yet: the first rollouts are uniform
+    behaviour = greedy
+    states = gen.integers(0, ns, size=n_chains)
+    data: Dataset | None = None
+    q: tuple[CPTensor, ...] | None = None
+    model: CPModel | None = None
+    acts = np.zeros((ns, n), dtype=np.intp)
+    history = []
+    for ep in range(n_episodes):
+        start = time.perf_counter()
+        roll_rng, fit_rng, plan_rng = streams[3 * ep : 3 * ep + 3]
+        new = sample_transitions(
+            mmdp,
+            behaviour,
+            n_chains * episode_length,
+            n_chains=n_chains,
+            burn_in=0,
+            reward_noise=reward_noise,
+            initial_states=states,
+            rng=roll_rng,
+        )
+        # Episodes continue from where the last ones stopped (one long run per chain).
+        states = new.next_states[-n_chains:]
+        data = new if data is None else data.concatenate(new)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", InsufficientDataWarning)
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            model = estimate_model(
+                data, reward_rank=k1, transition_rank=k2, method=method, rng=fit_rng
+            )
+        q = _plan(model, mmdp.gamma, greedy, q, q_rank, internal_iterations, plan_rng)
+        acts, _ = greedy_actions(q, exact_max_entries=exact_max_entries, rng=plan_rng)
+        greedy = deterministic_policy(acts, nu)
+        behaviour = _behaviour(greedy, delta)
+        record = _record(mmdp, model, greedy, acts, optimal, ep, data.n_samples, start)
+        history.append(record)
+        if callback is not None:
+            callback(record)
+    assert model is not None
+    assert q is not None
+    assert data is not None
+    return TesseractResult(greedy, acts, q, model, data, tuple(history), optimal)
+
+
+def _plan(
+    model: CPModel,
+    gamma: float,
+    policy: NDArray[np.float64],
+    q: tuple[CPTensor, ...] | None,
+    q_rank: int | None,
+    iterations: int,
+    rng: np.random.Generator,
+) -> tuple[CPTensor, ...]:
+    """Q of ``policy`` under the estimated model: exact, or ``iterations`` of Pi_k T^pi."""
+    if q_rank is None:
+        return evaluate_policy(model, policy, gamma=gamma).q
+    warm = q if q is not None and all(x.weights.shape[0] == q_rank for x in q) else None
+    return bellman_iteration(
+        model, policy, q_rank, gamma=gamma, n_iter=iterations, q0=warm, rng=rng
+    ).q
+
+
+def _record(
+    mmdp: MMDP,
+    model: CPModel,
+    greedy: NDArray[np.float64],
+    acts: NDArray[np.intp],
+    optimal: NDArray[np.float64] | None,
+    episode: int,
+    samples: int,
+    start: float,
+) -> EpisodeRecord:
+    errors = model_errors(mmdp, model)
+    v = evaluate_policy(mmdp, greedy).v
+    r_star = np.array([float(evaluate(mmdp.reward(s), acts[s][None, :])[0]) for s in range(len(v))])
+    return EpisodeRecord(
+        episode=episode,
+        samples=samples,
+        reward_error=float(errors.reward_relative),
+        transition_error=float(errors.transition_relative),
+        value=float(v.mean()),
+        regret=float((optimal - v).mean()) if optimal is not None else math.nan,
+        greedy_reward=float(r_star.mean()),
+        seconds=time.perf_counter() - start,
+    )
