@@ -1,0 +1,128 @@
+"""Algorithm 1 end to end: tensor games (Appendix C.3) and small MMDPs against their optimum."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tesseract_mb import generate_mmdp, tensor_game
+from tesseract_mb.algorithm import run_tesseract
+from tesseract_mb.planning import evaluate_policy, policy_iteration
+
+# ---------------------------------------------------------------------- tensor games
+GAME = {"n_agents": 5, "n_actions": 10, "rank": 8}
+
+
+def game_run(seed: int, approx_rank: int, steps: int) -> list[float]:
+    """Greedy-joint-action rewards after every episode of 500 steps (deterministic rewards)."""
+    game = tensor_game(GAME["n_agents"], GAME["n_actions"], GAME["rank"], rng=seed)
+    res = run_tesseract(
+        game,
+        n_episodes=steps // 500,
+        episode_length=1,
+        n_chains=500,
+        reward_rank=approx_rank,
+        reward_noise="none",
+        rng=seed + 100,
+    )
+    assert [h.samples for h in res.history] == list(range(500, steps + 1, 500))
+    return [h.greedy_reward for h in res.history]
+
+
+def test_tensor_game_rank_8_finds_the_optimum() -> None:
+    """n = 5, |U| = 10, game rank 8, approximation rank 8: reward 1 within 5000 steps.
+
+    Measured (seeds 0-4): first optimal at 1000, 1000, 1500, 1000, 1000 steps; at 5000 steps
+    all five greedy joint actions earn 1.
+    """
+    finals = []
+    for seed in range(5):
+        curve = game_run(seed, 8, 5000)
+        finals.append(curve[-1])
+        print(f"seed {seed}: " + " ".join(f"{x:.3f}" for x in curve))
+    assert all(abs(x - 1.0) <= 1e-9 for x in finals), finals
+
+
+def test_tensor_game_rank_2_approximation() -> None:
+    """Approximation rank 2 (the paper's setting) on the rank-8 game, 10^4 steps.
+
+    Measured (seeds 0-4): final greedy rewards 0.985, 1, 0.894, 1, 1 (mean 0.976); the
+    adaptive behaviour policy concentrates samples where the rank-2 fit must be right.
+    """
+    finals = [game_run(seed, 2, 10_000)[-1] for seed in range(5)]
+    print("final greedy rewards", finals)
+    assert float(np.mean(finals)) >= 0.9, finals
+
+
+# ---------------------------------------------------------------------- small MMDPs
+@pytest.fixture(scope="module")
+def small_run() -> tuple[object, object]:
+    m = generate_mmdp(2, 3, 3, reward_rank=2, transition_rank=2, gamma=0.8, rng=0)
+    res = run_tesseract(m, n_episodes=8, episode_length=20, n_chains=100, rng=1)
+    return m, res
+
+
+def test_small_mmdp_reaches_low_regret(small_run: tuple) -> None:
+    m, res = small_run
+    opt = policy_iteration(m).evaluation.v
+    np.testing.assert_allclose(res.optimal_value, opt, atol=1e-12)
+    last = res.history[-1]
+    v = evaluate_policy(m, res.policy).v
+    assert last.value == pytest.approx(float(v.mean()), abs=1e-12)
+    assert last.regret == pytest.approx(float((opt - v).mean()), abs=1e-12)
+    assert last.regret <= 0.02 * float(opt.mean()), [h.regret for h in res.history]
+    # More data, better model: the last model beats the first one.
+    assert res.history[-1].reward_error < res.history[0].reward_error
+
+
+def test_history_and_behaviour_floor(small_run: tuple) -> None:
+    m, res = small_run
+    assert [h.samples for h in res.history] == [2000 * (i + 1) for i in range(8)]
+    assert res.dataset.n_samples == 16_000
+    # Every behaviour policy used keeps each action at probability >= delta = 1 / (2 |U|).
+    assert res.dataset.policies.min() >= 0.5 / m.n_actions - 1e-12
+    cols = res.history_columns()
+    assert set(cols) >= {"samples", "reward_error", "value", "regret", "greedy_reward"}
+    assert len(cols["samples"]) == 8
+    # The final policy is deterministic and factorised.
+    assert set(np.unique(res.policy).tolist()) <= {0.0, 1.0}
+    np.testing.assert_array_equal(res.policy.argmax(axis=2), res.actions)
+
+
+def test_internal_bellman_iterations_with_rank() -> None:
+    m = generate_mmdp(2, 3, 2, gamma=0.5, rng=3)
+    res = run_tesseract(
+        m, n_episodes=3, episode_length=10, n_chains=100, q_rank=2, internal_iterations=5, rng=4
+    )
+    assert all(x.weights.shape[0] <= 2 for x in res.q)
+    assert np.isfinite(res.history[-1].regret)
+
+
+def test_seeded() -> None:
+    m = generate_mmdp(2, 3, 2, rng=5)
+    a = run_tesseract(m, n_episodes=2, episode_length=5, n_chains=50, rng=6)
+    b = run_tesseract(m, n_episodes=2, episode_length=5, n_chains=50, rng=6)
+    np.testing.assert_array_equal(a.dataset.actions, b.dataset.actions)
+    assert [h.value for h in a.history] == [h.value for h in b.history]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"n_episodes": 0}, "'n_episodes'"),
+        ({"delta": 0.5}, "'delta'"),
+        ({"delta": 0.0}, "'delta'"),
+        ({"q_rank": 0}, "'q_rank'"),
+        ({"method": "nope"}, "'method'"),
+        ({"reward_noise": "loud"}, "'reward_noise'"),
+    ],
+)
+def test_bad_input(kwargs: dict, match: str) -> None:
+    m = generate_mmdp(2, 3, 2, rng=0)
+    with pytest.raises(ValueError, match=match):
+        run_tesseract(m, **kwargs)
+
+
+def test_needs_an_mmdp() -> None:
+    with pytest.raises(TypeError, match="'mmdp'"):
+        run_tesseract("game.npz")  # type: ignore[arg-type]
