@@ -1,4 +1,4 @@
-"""The ``tesseract-mb`` command line: generate, sample and estimate.
+"""The ``tesseract-mb`` command line: generate, sample, estimate, plan and run (Algorithm 1).
 
 stdout carries only the result (a table, or JSON with ``--json`` recording the seed, the full
 config and the package version); progress bars go to stderr and stay quiet when stderr is not
@@ -22,11 +22,13 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import __version__
+from .algorithm import EpisodeRecord, run_tesseract
 from .estimators import fit_tabular, model_errors
 from .estimators.als import ConvergenceWarning
 from .estimators.convex import estimate_square_deal, unfolding_shape
 from .estimators.model import InsufficientDataWarning, estimate_model
 from .mmdp import MMDP, STRUCTURES, generate_mmdp, load_mmdp, save_mmdp, tensor_game
+from .planning import bellman_iteration, evaluate_policy, policy_iteration
 from .policies import random_policy, uniform_policy
 from .sampling import REWARD_NOISES, Dataset, load_dataset, sample_transitions, save_dataset
 
@@ -282,6 +284,113 @@ def _build_parser() -> _Parser:
     )
     _add_common(p)
     p.set_defaults(func=_cmd_estimate)
+
+    p = sub.add_parser(
+        "plan",
+        help="evaluate a policy and find the optimal one on a saved or generated MMDP",
+        description="Plan in CP form on the true MMDP: exact evaluation of a factorised "
+        "policy, optionally the rank-k iteration Q <- Pi_k T^pi Q with its error to Q^pi at "
+        "every step, and policy iteration to the optimal greedy joint actions.",
+    )
+    p.add_argument("--model", "-m", type=Path, default=None, help="MMDP file (else generated)")
+    _add_model_options(p)
+    g = p.add_argument_group("planning")
+    g.add_argument(
+        "--policy",
+        choices=("uniform", "random"),
+        default="uniform",
+        help="the factorised policy to evaluate (uniform)",
+    )
+    g.add_argument(
+        "--rank",
+        type=_int_at_least(1),
+        default=None,
+        help="also run Q <- Pi_k T^pi Q at this rank k and report ||Q_t - Q^pi||",
+    )
+    g.add_argument(
+        "--iterations",
+        type=_int_at_least(1),
+        default=50,
+        help="Bellman iterations for --rank (50)",
+    )
+    g.add_argument(
+        "--no-improve",
+        action="store_true",
+        help="skip policy iteration (the optimal policy)",
+    )
+    _add_common(p)
+    p.set_defaults(func=_cmd_plan)
+
+    p = sub.add_parser(
+        "run",
+        help="run Algorithm 1 (model-based Tesseract) on an MMDP or a tensor game",
+        description="Algorithm 1: rollouts with the behaviour policy, CP estimation of "
+        "R-hat and P-hat from all samples, internal Bellman iterations, greedy improvement; "
+        "prints one row per episodic iteration, judged on the true model.",
+    )
+    p.add_argument("--model", "-m", type=Path, default=None, help="MMDP file (else generated)")
+    p.add_argument(
+        "--game",
+        choices=("tensor",),
+        default=None,
+        help="play the stateless tensor game of Appendix C.3 (same as --structure game)",
+    )
+    _add_model_options(p)
+    g = p.add_argument_group("algorithm 1")
+    g.add_argument("--episodes", type=_int_at_least(1), default=10, help="episodic iterations (10)")
+    g.add_argument(
+        "--episode-length", type=_int_at_least(1), default=10, help="steps per episode L (10)"
+    )
+    g.add_argument(
+        "--chains",
+        type=_int_at_least(1),
+        default=100,
+        help="episodes rolled out in parallel per iteration (100)",
+    )
+    g.add_argument(
+        "--fit-reward-rank",
+        type=_int_at_least(1),
+        default=None,
+        help="rank of R-hat(s) (default: the model's k1)",
+    )
+    g.add_argument(
+        "--fit-transition-rank",
+        type=_int_at_least(1),
+        default=None,
+        help="components of P-hat(s), intercept included (default: the model's)",
+    )
+    g.add_argument(
+        "--q-rank",
+        type=_int_at_least(1),
+        default=None,
+        help="k of the internal iterations Q <- Pi_k T^pi Q (default: exact evaluation)",
+    )
+    g.add_argument(
+        "--internal-iterations",
+        type=_int_at_least(1),
+        default=20,
+        help="Bellman iterations per episodic iteration with --q-rank (20)",
+    )
+    g.add_argument(
+        "--delta",
+        type=_float_in(0.0, 1.0),
+        default=None,
+        help="probability floor of every action in the behaviour policy (1/(2|U|))",
+    )
+    g.add_argument(
+        "--method",
+        choices=("als", "als-mom", "rtpm"),
+        default="als",
+        help="estimator of R-hat and P-hat (als)",
+    )
+    g.add_argument(
+        "--reward-noise",
+        choices=REWARD_NOISES,
+        default=None,
+        help="observation noise of rewards (none for a tensor game, else bernoulli)",
+    )
+    _add_common(p)
+    p.set_defaults(func=_cmd_run)
     return parser
 
 
@@ -530,6 +639,168 @@ def _table(rows: Sequence[dict[str, Any]]) -> str:
             )
         )
     return "\n".join(out)
+
+
+def _model_for(args: argparse.Namespace, rng: np.random.Generator) -> MMDP:
+    if getattr(args, "game", None) == "tensor":
+        args.structure = "game"
+    return load_mmdp(args.model) if args.model is not None else _make_model(args, rng)
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    model_rng, policy_rng, plan_rng = _streams(args.seed, 3)
+    mmdp = _model_for(args, model_rng)
+    ns, n, nu = mmdp.n_states, mmdp.n_agents, mmdp.n_actions
+    if args.policy == "uniform":
+        pi = uniform_policy(ns, n, nu)
+    else:
+        pi = random_policy(ns, n, nu, delta=0.5 / nu, rng=policy_rng)
+    start = time.perf_counter()
+    ev = evaluate_policy(mmdp, pi)
+    payload: dict[str, Any] = {
+        "command": "plan",
+        "seed": args.seed,
+        "config": {
+            "model": _model_config(args) if args.model is None else str(args.model),
+            "policy": args.policy,
+            "rank": args.rank,
+            "iterations": args.iterations,
+        },
+        "model": mmdp.config(),
+        "evaluation": {
+            "values": ev.v.tolist(),
+            "q_components": [int(q.weights.shape[0]) for q in ev.q],
+            "seconds": time.perf_counter() - start,
+        },
+    }
+    lines = [
+        _describe(mmdp),
+        f"V^pi ({args.policy} policy, exact, Q^pi(s) of rank <= "
+        f"{max(int(q.weights.shape[0]) for q in ev.q)}): " + _vec(ev.v),
+    ]
+    if args.rank is not None:
+        it = bellman_iteration(mmdp, pi, args.rank, n_iter=args.iterations, rng=plan_rng)
+        payload["iteration"] = {
+            "rank": args.rank,
+            "errors": it.errors.tolist(),
+            "changes": it.changes.tolist(),
+            "projection_errors": it.projection_errors.tolist(),
+        }
+        lines.append(
+            f"Q <- Pi_{args.rank} T^pi Q, {it.n_iter} iterations: ||Q_t - Q^pi|| from "
+            f"{it.errors[0]:.4g} to {it.errors[-1]:.4g} (largest relative Pi_k error "
+            f"{it.projection_errors.max():.3g})"
+        )
+    if not args.no_improve:
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            pi_res = policy_iteration(mmdp, rng=plan_rng)
+        exact = mmdp.n_joint_actions <= 10**6
+        payload["policy_iteration"] = {
+            "values": pi_res.evaluation.v.tolist(),
+            "actions": pi_res.actions.tolist(),
+            "iterations": pi_res.n_iter,
+            "converged": pi_res.converged,
+            "exact_greedy": exact,
+            "seconds": time.perf_counter() - start,
+        }
+        how = "exact greedy steps" if exact else "best-response greedy steps (local optimum)"
+        lines.append(
+            f"policy iteration ({pi_res.n_iter} steps, {how}): V = " + _vec(pi_res.evaluation.v)
+        )
+        for s in range(ns):
+            lines.append(f"  state {s}: joint action {pi_res.actions[s].tolist()}")
+    _emit(args, payload, "\n".join(lines))
+    return 0
+
+
+def _vec(v: np.ndarray) -> str:
+    return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    model_rng, run_rng = _streams(args.seed, 2)
+    mmdp = _model_for(args, model_rng)
+    noise = args.reward_noise or ("none" if mmdp.structure == "game" else "bernoulli")
+    bar = tqdm(
+        total=args.episodes,
+        desc="algorithm 1",
+        unit="episode",
+        disable=not _progress(args),
+        leave=False,
+    )
+
+    def tick(rec: EpisodeRecord) -> None:
+        bar.update(1)
+        bar.set_postfix_str(f"samples={rec.samples} value={rec.value:.4g}")
+
+    try:
+        res = run_tesseract(
+            mmdp,
+            n_episodes=args.episodes,
+            episode_length=args.episode_length,
+            n_chains=args.chains,
+            reward_rank=args.fit_reward_rank,
+            transition_rank=args.fit_transition_rank,
+            q_rank=args.q_rank,
+            internal_iterations=args.internal_iterations,
+            delta=args.delta,
+            method=args.method,
+            reward_noise=noise,
+            rng=run_rng,
+            callback=tick,
+        )
+    finally:
+        bar.close()
+    payload = {
+        "command": "run",
+        "seed": args.seed,
+        "config": {
+            "model": _model_config(args) if args.model is None else str(args.model),
+            "episodes": args.episodes,
+            "episode_length": args.episode_length,
+            "chains": args.chains,
+            "fit_reward_rank": args.fit_reward_rank,
+            "fit_transition_rank": args.fit_transition_rank,
+            "q_rank": args.q_rank,
+            "internal_iterations": args.internal_iterations,
+            "delta": args.delta,
+            "method": args.method,
+            "reward_noise": noise,
+        },
+        "model": mmdp.config(),
+        "history": res.history_columns(),
+        "final_actions": res.actions.tolist(),
+        "optimal_values": None if res.optimal_value is None else res.optimal_value.tolist(),
+    }
+    head = ("episode", "samples", "R rel", "P rel", "value", "regret", "greedy R", "seconds")
+    rows = [
+        (
+            str(h.episode),
+            str(h.samples),
+            f"{h.reward_error:.4g}",
+            f"{h.transition_error:.4g}",
+            f"{h.value:.6g}",
+            "n/a" if math.isnan(h.regret) else f"{h.regret:.4g}",
+            f"{h.greedy_reward:.6g}",
+            f"{h.seconds:.2f}",
+        )
+        for h in res.history
+    ]
+    text = "\n".join([_describe(mmdp), _grid(head, rows)])
+    _emit(args, payload, text)
+    return 0
+
+
+def _grid(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+    fmt = lambda cells: "  ".join(  # noqa: E731
+        c.ljust(w) if i == 0 else c.rjust(w)
+        for i, (c, w) in enumerate(zip(cells, widths, strict=True))
+    )
+    line = fmt(head)
+    return "\n".join([line, "-" * len(line), *(fmt(r) for r in rows)])
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -381,3 +381,107 @@ def test_docs_cli_page_matches_help() -> None:
     gen = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(gen)
     assert gen.PAGE.read_text() == gen.render(), "docs/cli.md is stale: run python docs/gen_cli.py"
+
+
+# ---------------------------------------------------------------------- plan and run
+def test_plan_matches_the_library(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    from tesseract_mb.planning import evaluate_policy, policy_iteration
+
+    path = tmp_path / "m.npz"
+    m = tm.generate_mmdp(3, 4, 2, rng=5)
+    tm.save_mmdp(m, path)
+    code, out, err = run(
+        capsys, "plan", "--model", str(path), "--rank", "2", "--iterations", "5", "--json"
+    )
+    assert code == 0, err
+    doc = json.loads(out)
+    ev = evaluate_policy(m, tm.uniform_policy(2, 3, 4))
+    np.testing.assert_allclose(doc["evaluation"]["values"], ev.v, rtol=1e-12)
+    assert len(doc["iteration"]["errors"]) == 6
+    opt = policy_iteration(m)
+    np.testing.assert_allclose(doc["policy_iteration"]["values"], opt.evaluation.v, rtol=1e-12)
+    assert doc["policy_iteration"]["actions"] == opt.actions.tolist()
+    assert doc["policy_iteration"]["exact_greedy"] is True
+
+
+def test_plan_table_at_ten_agents(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = run(
+        capsys, "plan", "--agents", "10", "--actions", "10", "--states", "3", "--quiet"
+    )
+    assert code == 0, err
+    assert "1e+10 joint actions" in out
+    assert "best-response greedy steps" in out
+    assert out.count("joint action [") == 3
+
+
+def test_run_tensor_game(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = run(
+        capsys,
+        "run",
+        "--game",
+        "tensor",
+        "--agents",
+        "4",
+        "--actions",
+        "5",
+        "--reward-rank",
+        "3",
+        "--episodes",
+        "4",
+        "--episode-length",
+        "1",
+        "--chains",
+        "300",
+        "--json",
+    )
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["model"]["structure"] == "game"
+    assert doc["config"]["reward_noise"] == "none"
+    assert doc["history"]["samples"] == [300, 600, 900, 1200]
+    assert doc["optimal_values"] == [pytest.approx(1.0)]
+    assert doc["history"]["greedy_reward"][-1] == pytest.approx(1.0)
+
+
+def test_run_mmdp_table(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = run(
+        capsys,
+        "run",
+        "--agents",
+        "2",
+        "--actions",
+        "3",
+        "--episodes",
+        "2",
+        "--chains",
+        "50",
+        "--q-rank",
+        "3",
+        "--quiet",
+    )
+    assert code == 0, err
+    assert out.splitlines()[1].split()[:3] == ["episode", "samples", "R"]
+    assert len(out.splitlines()) == 5  # description, header, rule, 2 episodes
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["run", "--delta", "0.9"], "'delta'"),
+        (["run", "--episodes", "0"], "--episodes"),
+        (["plan", "--gamma", "1"], "--gamma"),
+        (["plan", "--rank", "0"], "--rank"),
+    ],
+)
+def test_plan_and_run_bad_input(
+    capsys: pytest.CaptureFixture[str], argv: list[str], match: str
+) -> None:
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse usage errors
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    assert code == 2
+    assert match in err
+    assert "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
