@@ -5,13 +5,15 @@ tensors have low CP rank, a vectorised sampler, estimators of R and P from sampl
 tools to check the paper's theorems. The pipeline, in the order data flows:
 :mod:`~tesseract_mb.cp` (CP algebra), :mod:`~tesseract_mb.mmdp` (model and generators),
 :mod:`~tesseract_mb.policies`, :mod:`~tesseract_mb.sampling`,
-:mod:`~tesseract_mb.estimators`, :mod:`~tesseract_mb.cli`.
+:mod:`~tesseract_mb.estimators`, :mod:`~tesseract_mb.planning` (the CP Bellman planner),
+:mod:`~tesseract_mb.algorithm` (Algorithm 1), :mod:`~tesseract_mb.cli`.
 """
 
 from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
 
+from .algorithm import TesseractResult, run_tesseract
 from .cp import DenseSizeError
 from .estimators import (
     CPModel,
@@ -23,6 +25,15 @@ from .estimators import (
     model_errors,
 )
 from .mmdp import MMDP, generate_mmdp, load_mmdp, save_mmdp, tensor_game
+from .planning import (
+    bellman_iteration,
+    bellman_operator,
+    evaluate_policy,
+    greedy_actions,
+    improve_policy,
+    policy_iteration,
+    project_rank,
+)
 from .policies import (
     check_policy,
     deterministic_policy,
@@ -48,18 +59,27 @@ __all__ = [
     "ModelErrors",
     "SparseTensor",
     "TabularModel",
+    "TesseractResult",
     "__version__",
+    "bellman_iteration",
+    "bellman_operator",
     "check_policy",
     "deterministic_policy",
     "estimate_model",
+    "evaluate_policy",
     "expected_rewards",
     "fit_tabular",
     "generate_mmdp",
+    "greedy_actions",
+    "improve_policy",
     "joint_probability",
     "load_dataset",
     "load_mmdp",
     "model_errors",
+    "policy_iteration",
+    "project_rank",
     "random_policy",
+    "run_tesseract",
     "sample_transitions",
     "save_dataset",
     "save_mmdp",
