@@ -256,7 +256,7 @@ def evaluate_policy(
     """
     pm, pi = _check_model_policy(model, policy, gamma)
     r_pi, p_pi = policy_matrices(pm, pi)
-    v = np.linalg.solve(np.eye(pm.n_states) - pm.gamma * p_pi, r_pi)
+    v = np.asarray(np.linalg.solve(np.eye(pm.n_states) - pm.gamma * p_pi, r_pi), dtype=float)
     return PolicyEvaluation(tuple(_backup(pm, v)), v, r_pi, p_pi)
 
 
@@ -325,7 +325,9 @@ def _merge_parallel(t: CPTensor, tol: float = 1e-10) -> CPTensor:
     return CPTensor((np.array(weights), [u[:, keep].copy() for u in unit]))
 
 
-def _projection_init(t: CPTensor, rank: int, rng: np.random.Generator, random: bool) -> list:
+def _projection_init(
+    t: CPTensor, rank: int, rng: np.random.Generator, random: bool
+) -> list[NDArray[np.float64]]:
     k_in = cp_rank(t)
     if random:
         return [rng.standard_normal((f.shape[0], rank)) for f in t.factors]
@@ -342,7 +344,9 @@ def _projection_init(t: CPTensor, rank: int, rng: np.random.Generator, random: b
     return factors
 
 
-def _project_als(t: CPTensor, factors: list, max_iter: int, tol: float) -> tuple[list, int, bool]:
+def _project_als(
+    t: CPTensor, factors: list[NDArray[np.float64]], max_iter: int, tol: float
+) -> tuple[list[NDArray[np.float64]], int, bool]:
     """ALS for min ||X - T||_F over rank-k X: A_j = T_j diag(w) H_j (G_j)^+, Gram-matrix MTTKRP.
 
     H_j = prod_{i != j} (T_i^T X_i) (K x k) and G_j = prod_{i != j} (X_i^T X_i) (k x k): a

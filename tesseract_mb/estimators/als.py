@@ -308,7 +308,7 @@ def _sweep(
         z *= (np.prod(acc[:j], axis=0) * np.prod(acc[j + 1 :], axis=0))[:, None]
         gram, b = pb.groups[j].normal_equations(z, st.c.T @ centred)
         gram *= ctc[None, :, :]
-        st.a[j] = np.linalg.solve(gram + ridge * eye[None], b[..., None])[..., 0]
+        st.a[j] = np.asarray(np.linalg.solve(gram + ridge * eye[None], b[..., None])[..., 0])
         acc *= _rebalance(st, trailing)[:n]
         prefix *= _gather(st.a[j], cols[j])
         acc[j] = 1.0
