@@ -170,7 +170,13 @@ def _rank1_coefficients(cp: CPTensor, vectors: NDArray[np.float64]) -> NDArray[n
 
 def state_values(q: Sequence[CPTensor], policy: ArrayLike) -> NDArray[np.float64]:
     """V(s) = <Q(s), (x)_i pi_i(.|s)> for every state, O(|S| n k |U|)."""
-    pi = check_policy(policy, n_states=len(q))
+    shape = cp_shape(as_cp(q[0], name="q")) if len(q) else ()
+    pi = check_policy(
+        policy,
+        n_states=len(q),
+        n_agents=len(shape) or None,
+        n_actions=shape[0] if shape and len(set(shape)) == 1 else None,
+    )
     return np.array(
         [float(_rank1_coefficients(as_cp(x, name="q"), pi[s]).sum()) for s, x in enumerate(q)]
     )
@@ -261,7 +267,11 @@ def evaluate_policy(
 
 
 def q_distance(
-    a: Sequence[CPTensor], b: Sequence[CPTensor], weights: ArrayLike | None = None
+    a: Sequence[CPTensor],
+    b: Sequence[CPTensor],
+    weights: ArrayLike | None = None,
+    *,
+    name: str = "weights",
 ) -> float:
     """sqrt(sum_s rho(s) ||A(s) - B(s)||_F^2): the paper's ||.||_{pi,F} with state weights rho.
 
@@ -271,7 +281,7 @@ def q_distance(
         raise ValueError(f"Q tensors over different state counts: {len(a)} and {len(b)}.")
     rho = np.ones(len(a)) if weights is None else np.asarray(weights, dtype=float)
     if rho.shape != (len(a),) or not np.all(np.isfinite(rho)) or rho.min() < 0:
-        raise ValueError(f"The 'weights' parameter must be {len(a)} non-negative numbers.")
+        raise ValueError(f"The {name!r} parameter must be {len(a)} non-negative numbers.")
     return math.sqrt(sum(float(w) * distance(x, y) ** 2 for w, x, y in zip(rho, a, b, strict=True)))
 
 
@@ -511,9 +521,12 @@ def bellman_iteration(
 
     Runs ``n_iter`` iterations, or stops earlier once ||Q_{t+1} - Q_t|| <= ``tol``. Each
     projection is warm-started from the previous iterate. With ``rank`` >= k1 + rank(P(s))
-    for every s (Theorem 1: k1 + k2 |S| always suffices) no projection is needed and
-    ||Q_t - Q^pi|| <= gamma^t ||Q_0 - Q^pi|| (Corollary 1.1); with a smaller rank the
-    iteration can stall at a residual error, which ``errors`` reports.
+    for every s (Theorem 1: k1 + k2 |S| always suffices) no projection is needed and the
+    iteration is exact: T^pi is a gamma-contraction in the sup norm over (s, u) and in the
+    paper's ||.||_{pi,F} with rho the stationary distribution of P^pi (uniform pi), so
+    ``errors[t] <= C gamma^t errors[0]`` in any norm, with C = 1 in those two (Corollary 1.1;
+    in the plain Frobenius norm C can exceed 1, by about 1 % in the tests). With a smaller
+    rank the iteration can stall at a residual error, which ``errors`` reports.
 
     Parameters
     ----------
@@ -530,6 +543,8 @@ def bellman_iteration(
     gen = as_generator(rng)
     q = list(_check_q(q0, pm, "q0")) if q0 is not None else _zero_q(pm)
     q_pi = evaluate_policy(pm, pi).q
+    if state_weights is not None:
+        q_distance(q_pi, q_pi, state_weights, name="state_weights")  # validate once, here
     errors = [q_distance(q, q_pi, state_weights)]
     changes: list[float] = []
     proj_errors: list[float] = []
