@@ -133,9 +133,11 @@ def test_planted_recovery_full_grid() -> None:
 
     Asserted: >= 9/10 seeds below 1e-6 for nonnegative factors everywhere and for Gaussian
     factors at n = 3; the Gaussian n >= 4 counts are printed (they fall far short).
-    Measured (max_iter 1000, about 14 min): nonnegative 10/10 in 26 of the 27 configurations
-    and 9/10 at (3, 8, 4) (one seed at 1e-5, still creeping); Gaussian n = 3 10/10
-    everywhere, n = 4 2/10 to 7/10, n = 5 0/10 (errors up to 1e8: a diverging component).
+    Measured (max_iter 1000, extrapolated ALS, about 10 min): nonnegative 10/10 in 26 of
+    the 27 configurations and 9/10 at (5, 8, 4) (one seed in a wrong minimum, error 0.18);
+    Gaussian n = 3 10/10 everywhere, n = 4 2/10 to 8/10, n = 5 0/10 (errors up to 1e7:
+    diverging, cancelling components; random Gaussian restarts, ridge continuation,
+    reweighted least squares and Levenberg-Marquardt (scipy's trf) did no better at 8 D).
     """
     rows = []
     failures = []
@@ -161,12 +163,11 @@ TABLE_RATIOS = (1, 2, 4, 8, 16)
 def test_planted_success_rate_table() -> None:
     """Success rate (error < 1e-6, 10 seeds, 3 restarts) as N/D goes over 1, 2, 4, 8, 16.
 
-    Measured (max_iter 1000, about 10 min; at max_iter 500 nonneg (3, 10, 3) drops to
-    8/10 at 8 D: slow convergence, not wrong minima)::
+    Measured (max_iter 1000, extrapolated ALS, about 9 min)::
 
         family  n |U| k   N= 1D  N= 2D  N= 4D  N= 8D  N=16D
-        nonneg  3  10 3      0/10   5/10  10/10  10/10  10/10
-        nonneg  4   9 3      0/10   7/10  10/10  10/10  10/10
+        nonneg  3  10 3      0/10   9/10  10/10  10/10  10/10
+        nonneg  4   9 3      0/10   8/10  10/10  10/10  10/10
         nonneg  5  10 2      0/10   3/10   9/10  10/10  10/10
         nonneg  5  10 4      0/10   8/10  10/10  10/10  10/10
         gauss   3  10 3      0/10   1/10   9/10  10/10  10/10
