@@ -917,3 +917,23 @@ def test_seed_determinism():
     g2 = greedy_actions(q, exact_max_entries=1, n_restarts=5, rng=11)
     np.testing.assert_array_equal(g1[0], g2[0])
     np.testing.assert_array_equal(g1[1], g2[1])
+
+
+@pytest.mark.parametrize("structure", ["mixture", "independent"])
+@pytest.mark.parametrize("seed", range(3))
+def test_iteration_contracts_in_the_sup_norm(structure, seed):
+    """T^pi is a gamma-contraction in max_{s,u} |.|: C = 1 there, for any policy."""
+    m = generate_mmdp(2, 3, 3, gamma=0.8, structure=structure, rng=seed)
+    pi = random_policy(3, 2, 3, delta=0.05, rng=seed)
+    ev = evaluate_policy(m, pi)
+    rank = max(int(x.weights.shape[0]) for x in ev.q)
+    q_pi = np.stack([cp_mod.to_dense(x) for x in ev.q])
+    q = [np.zeros_like(q_pi)]
+    q_cp = None
+    for _ in range(15):
+        it = bellman_iteration(m, pi, rank, n_iter=1, q0=q_cp, rng=seed)
+        q_cp = it.q
+        q.append(np.stack([cp_mod.to_dense(x) for x in q_cp]))
+    sup = np.array([np.abs(x - q_pi).max() for x in q])
+    floor = 1e-12 * np.abs(q_pi).max()
+    assert np.all(sup[1:] <= 0.8 * sup[:-1] * (1 + 1e-9) + floor), sup
