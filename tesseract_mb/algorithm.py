@@ -33,12 +33,13 @@ from .planning import (
     bellman_iteration,
     evaluate_policy,
     greedy_actions,
+    improve_policy,
     policy_iteration,
 )
 from .policies import deterministic_policy, uniform_policy
 from .sampling import REWARD_NOISES, Dataset, sample_transitions
 
-__all__ = ["EpisodeRecord", "TesseractResult", "run_tesseract"]
+__all__ = ["BEHAVIOURS", "EpisodeRecord", "TesseractResult", "run_tesseract"]
 
 
 @dataclass(frozen=True)
@@ -107,11 +108,14 @@ class TesseractResult:
         return {k: [getattr(r, k) for r in self.history] for k in names}
 
 
-def _behaviour(greedy: NDArray[np.float64], delta: float) -> NDArray[np.float64]:
-    """(1 - delta |U|) greedy + delta |U| uniform: every action has probability >= delta."""
-    ns, n, nu = greedy.shape
+BEHAVIOURS: tuple[str, ...] = ("epsilon-greedy", "softmax")
+
+
+def _behaviour(base: NDArray[np.float64], delta: float) -> NDArray[np.float64]:
+    """(1 - delta |U|) base + delta |U| uniform: every action has probability >= delta."""
+    ns, n, nu = base.shape
     mix = delta * nu
-    return (1.0 - mix) * greedy + mix * uniform_policy(ns, n, nu)
+    return (1.0 - mix) * base + mix * uniform_policy(ns, n, nu)
 
 
 def run_tesseract(
@@ -126,6 +130,8 @@ def run_tesseract(
     internal_iterations: int = 20,
     delta: float | None = None,
     method: str = "als",
+    behaviour: str = "epsilon-greedy",
+    temperature: float = 0.1,
     reward_noise: str = "bernoulli",
     exact_max_entries: int = 10**6,
     rng: int | np.random.Generator | None = None,
@@ -155,6 +161,12 @@ def run_tesseract(
         Probability floor of every action in the behaviour policy.
     method : {"als", "als-mom", "rtpm"}, default "als"
         Estimator of R-hat and P-hat.
+    behaviour : {"epsilon-greedy", "softmax"}, default "epsilon-greedy"
+        The behaviour policy of the next rollouts, before the ``delta`` floor is mixed in:
+        the greedy policy (so epsilon = delta |U|), or the factorised softmax of
+        :func:`~tesseract_mb.planning.improve_policy` at ``temperature``.
+    temperature : float > 0, default 0.1
+        Of the softmax behaviour, in units of Q.
     reward_noise : {"bernoulli", "gaussian", "none"}, default "bernoulli"
         How the environment reports rewards.
     exact_max_entries : int, default 10^6
@@ -194,6 +206,8 @@ def run_tesseract(
     delta = 0.5 / nu if delta is None else delta
     delta = check_float(delta, "delta", low=0.0, high=1.0 / nu, low_open=True, func=f)
     check_choice(method, "method", CP_METHODS, func=f)
+    check_choice(behaviour, "behaviour", BEHAVIOURS, func=f)
+    temperature = check_float(temperature, "temperature", low=0.0, low_open=True, func=f)
     check_choice(reward_noise, "reward_noise", REWARD_NOISES, func=f)
     exact_max_entries = check_int(exact_max_entries, "exact_max_entries", low=1, func=f)
     gen = as_generator(rng)
@@ -206,7 +220,7 @@ def run_tesseract(
         ).evaluation.v
 
     greedy = uniform_policy(ns, n, nu)  # no estimate yet: the first rollouts are uniform
-    behaviour = greedy
+    rollout = greedy
     states = gen.integers(0, ns, size=n_chains)
     data: Dataset | None = None
     q: tuple[CPTensor, ...] | None = None
@@ -218,7 +232,7 @@ def run_tesseract(
         roll_rng, fit_rng, plan_rng = streams[3 * ep : 3 * ep + 3]
         new = sample_transitions(
             mmdp,
-            behaviour,
+            rollout,
             n_chains * episode_length,
             n_chains=n_chains,
             burn_in=0,
@@ -238,7 +252,17 @@ def run_tesseract(
         q = _plan(model, mmdp.gamma, greedy, q, q_rank, internal_iterations, plan_rng)
         acts, _ = greedy_actions(q, exact_max_entries=exact_max_entries, rng=plan_rng)
         greedy = deterministic_policy(acts, nu)
-        behaviour = _behaviour(greedy, delta)
+        if behaviour == "softmax":
+            base = improve_policy(
+                q,
+                kind="softmax",
+                temperature=temperature,
+                exact_max_entries=exact_max_entries,
+                rng=plan_rng,
+            )
+        else:
+            base = greedy
+        rollout = _behaviour(base, delta)
         record = _record(mmdp, model, greedy, acts, optimal, ep, data.n_samples, start)
         history.append(record)
         if callback is not None:

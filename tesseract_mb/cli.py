@@ -384,6 +384,19 @@ def _build_parser() -> _Parser:
         help="estimator of R-hat and P-hat (als)",
     )
     g.add_argument(
+        "--behaviour",
+        choices=("epsilon-greedy", "softmax"),
+        default="epsilon-greedy",
+        help="behaviour policy before the --delta floor: greedy, or the factorised softmax "
+        "of Q (epsilon-greedy)",
+    )
+    g.add_argument(
+        "--temperature",
+        type=_float_in(1e-12, math.inf),
+        default=0.1,
+        help="temperature of --behaviour softmax (0.1)",
+    )
+    g.add_argument(
         "--reward-noise",
         choices=REWARD_NOISES,
         default=None,
@@ -747,6 +760,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             internal_iterations=args.internal_iterations,
             delta=args.delta,
             method=args.method,
+            behaviour=args.behaviour,
+            temperature=args.temperature,
             reward_noise=noise,
             rng=run_rng,
             callback=tick,
@@ -767,6 +782,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             "internal_iterations": args.internal_iterations,
             "delta": args.delta,
             "method": args.method,
+            "behaviour": args.behaviour,
+            "temperature": args.temperature,
             "reward_noise": noise,
         },
         "model": mmdp.config(),

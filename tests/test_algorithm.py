@@ -98,6 +98,25 @@ def test_internal_bellman_iterations_with_rank() -> None:
     assert np.isfinite(res.history[-1].regret)
 
 
+def test_softmax_behaviour_keeps_the_floor() -> None:
+    m = generate_mmdp(2, 3, 2, gamma=0.5, rng=7)
+    res = run_tesseract(
+        m,
+        n_episodes=3,
+        episode_length=10,
+        n_chains=50,
+        behaviour="softmax",
+        temperature=0.5,
+        delta=0.05,
+        rng=8,
+    )
+    pols = res.dataset.policies
+    assert pols.min() >= 0.05 - 1e-12
+    # Not the epsilon-greedy mixture: some rollout policy has more than two distinct values.
+    assert max(len(np.unique(np.round(p, 12))) for p in pols[1:]) > 2
+    assert np.isfinite(res.history[-1].regret)
+
+
 def test_seeded() -> None:
     m = generate_mmdp(2, 3, 2, rng=5)
     a = run_tesseract(m, n_episodes=2, episode_length=5, n_chains=50, rng=6)
@@ -115,6 +134,8 @@ def test_seeded() -> None:
         ({"q_rank": 0}, "'q_rank'"),
         ({"method": "nope"}, "'method'"),
         ({"reward_noise": "loud"}, "'reward_noise'"),
+        ({"behaviour": "greedy"}, "'behaviour'"),
+        ({"temperature": 0.0}, "'temperature'"),
     ],
 )
 def test_bad_input(kwargs: dict, match: str) -> None:
