@@ -5,7 +5,8 @@ For each episodic iteration: roll out the behaviour policy (``n_chains`` paralle
 in CP form from all of D (:func:`~tesseract_mb.estimators.estimate_model`), run the internal
 Bellman iterations Q <- Pi_k T^pi Q under the estimated model (or evaluate pi exactly), and
 improve pi greedily. The behaviour policy mixes the greedy policy with the uniform one so that
-every action keeps probability at least ``delta`` (Theorem 2's Delta).
+every agent's every action keeps probability at least ``delta``; every joint action then has
+probability at least ``delta ** n``, which is Theorem 2's floor Delta on pi(u|s).
 
 The true MMDP is the environment and the judge: every iteration records the samples so far,
 the Frobenius errors of the model, the value of the greedy policy under the true model and,
@@ -124,6 +125,7 @@ def run_tesseract(
     n_episodes: int = 10,
     episode_length: int = 10,
     n_chains: int = 100,
+    reset: bool = False,
     reward_rank: int | None = None,
     transition_rank: int | None = None,
     q_rank: int | None = None,
@@ -149,6 +151,10 @@ def run_tesseract(
         L, steps per episode; each iteration rolls out ``n_chains`` episodes in parallel, so
         it adds ``n_chains * episode_length`` transitions to D.
     n_chains : int >= 1, default 100
+    reset : bool, default False
+        Start every iteration's episodes from uniformly drawn states (the paper's episodic
+        rollouts); by default each chain continues from where its last episode stopped (one
+        long run per chain, which keeps the state distribution near stationarity).
     reward_rank, transition_rank : int >= 1, optional
         Ranks of R-hat and P-hat (default: the MMDP's declared k1 and its number of P(s)
         components).
@@ -158,7 +164,8 @@ def run_tesseract(
     internal_iterations : int >= 1, default 20
         Bellman iterations per episodic iteration when ``q_rank`` is given (warm-started).
     delta : float in (0, 1/|U|], default 1/(2|U|)
-        Probability floor of every action in the behaviour policy.
+        Per-agent probability floor of every action in the behaviour policy (the joint
+        floor of Theorem 2 is ``delta ** n``).
     method : {"als", "als-mom", "rtpm"}, default "als"
         Estimator of R-hat and P-hat.
     behaviour : {"epsilon-greedy", "softmax"}, default "epsilon-greedy"
@@ -195,9 +202,14 @@ def run_tesseract(
     n_episodes = check_int(n_episodes, "n_episodes", low=1, func=f)
     episode_length = check_int(episode_length, "episode_length", low=1, func=f)
     n_chains = check_int(n_chains, "n_chains", low=1, func=f)
-    k1 = check_int(reward_rank or mmdp.reward_rank, "reward_rank", low=1, func=f)
+    k1 = check_int(
+        mmdp.reward_rank if reward_rank is None else reward_rank, "reward_rank", low=1, func=f
+    )
     k2 = check_int(
-        transition_rank or int(mmdp.transition_weights.shape[1]), "transition_rank", low=1, func=f
+        int(mmdp.transition_weights.shape[1]) if transition_rank is None else transition_rank,
+        "transition_rank",
+        low=1,
+        func=f,
     )
     if q_rank is not None:
         q_rank = check_int(q_rank, "q_rank", low=1, func=f)
@@ -240,8 +252,8 @@ def run_tesseract(
             initial_states=states,
             rng=roll_rng,
         )
-        # Episodes continue from where the last ones stopped (one long run per chain).
-        states = new.next_states[-n_chains:]
+        # By default episodes continue where the last ones stopped (a long run per chain).
+        states = gen.integers(0, ns, size=n_chains) if reset else new.next_states[-n_chains:]
         data = new if data is None else data.concatenate(new)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", InsufficientDataWarning)
@@ -253,13 +265,7 @@ def run_tesseract(
         acts, _ = greedy_actions(q, exact_max_entries=exact_max_entries, rng=plan_rng)
         greedy = deterministic_policy(acts, nu)
         if behaviour == "softmax":
-            base = improve_policy(
-                q,
-                kind="softmax",
-                temperature=temperature,
-                exact_max_entries=exact_max_entries,
-                rng=plan_rng,
-            )
+            base = improve_policy(q, kind="softmax", temperature=temperature, actions=acts)
         else:
             base = greedy
         rollout = _behaviour(base, delta)
@@ -287,7 +293,7 @@ def _plan(
         return evaluate_policy(model, policy, gamma=gamma).q
     warm = q if q is not None and all(x.weights.shape[0] == q_rank for x in q) else None
     return bellman_iteration(
-        model, policy, q_rank, gamma=gamma, n_iter=iterations, q0=warm, rng=rng
+        model, policy, q_rank, gamma=gamma, n_iter=iterations, q0=warm, track_errors=False, rng=rng
     ).q
 
 

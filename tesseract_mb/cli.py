@@ -9,6 +9,7 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -127,8 +128,9 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--gamma",
         type=_float_in(0.0, 1.0, high_open=True),
-        default=0.9,
-        help="discount in [0, 1) (0.9)",
+        default=None,
+        help="discount in [0, 1) (0.9; with --model, overrides the file's discount where "
+        "the command plans; a tensor game has 0)",
     )
 
 
@@ -333,7 +335,8 @@ def _build_parser() -> _Parser:
         "--game",
         choices=("tensor",),
         default=None,
-        help="play the stateless tensor game of Appendix C.3 (same as --structure game)",
+        help="play the stateless tensor game of Appendix C.3 (same as --structure game; "
+        "--states, --transition-rank and --gamma do not apply)",
     )
     _add_model_options(p)
     g = p.add_argument_group("algorithm 1")
@@ -420,12 +423,14 @@ def _model_config(args: argparse.Namespace) -> dict[str, Any]:
         "reward_rank": args.reward_rank,
         "transition_rank": args.transition_rank,
         "structure": args.structure,
-        "gamma": args.gamma,
+        "gamma": 0.0 if args.structure == "game" else (0.9 if args.gamma is None else args.gamma),
     }
 
 
 def _make_model(args: argparse.Namespace, rng: np.random.Generator) -> MMDP:
     if args.structure == "game":
+        if args.gamma not in (None, 0.0):
+            raise ValueError("--gamma does not apply to a tensor game: it is stateless, gamma 0.")
         return tensor_game(args.agents, args.actions, args.reward_rank, rng=rng)
     return generate_mmdp(
         args.agents,
@@ -433,7 +438,7 @@ def _make_model(args: argparse.Namespace, rng: np.random.Generator) -> MMDP:
         args.states,
         reward_rank=args.reward_rank,
         transition_rank=args.transition_rank,
-        gamma=args.gamma,
+        gamma=0.9 if args.gamma is None else args.gamma,
         structure=args.structure,
         rng=rng,
     )
@@ -478,9 +483,21 @@ def _progress(args: argparse.Namespace) -> bool:
     return not args.quiet and not args.json and sys.stderr.isatty()
 
 
+def _finite(x: Any) -> Any:
+    """NaN and infinities become null: strict JSON has no such numbers."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
+
+
 def _emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
     if args.json:
-        print(json.dumps({"tesseract_mb_version": __version__, **payload}, indent=2))
+        doc = _finite({"tesseract_mb_version": __version__, **payload})
+        print(json.dumps(doc, indent=2, allow_nan=False))
     else:
         print(text)
 
@@ -655,9 +672,20 @@ def _table(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def _model_for(args: argparse.Namespace, rng: np.random.Generator) -> MMDP:
+    """The MMDP of plan / run: from --model (its discount overridden by an explicit --gamma)
+    or generated from the model options (--game tensor: the tensor game)."""
     if getattr(args, "game", None) == "tensor":
+        if args.model is not None:
+            raise ValueError(
+                "--game tensor generates the game; it cannot be combined with --model."
+            )
         args.structure = "game"
-    return load_mmdp(args.model) if args.model is not None else _make_model(args, rng)
+    if args.model is None:
+        return _make_model(args, rng)
+    mmdp = load_mmdp(args.model)
+    if args.gamma is not None and args.gamma != mmdp.gamma:
+        mmdp = dataclasses.replace(mmdp, gamma=args.gamma)
+    return mmdp
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:

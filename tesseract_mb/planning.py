@@ -40,8 +40,8 @@ from .cp import (
     cp_rank,
     cp_shape,
     distance,
+    max_entry,
     norm,
-    to_dense,
 )
 from .estimators.als import ConvergenceWarning
 from .policies import check_policy, deterministic_policy, uniform_policy
@@ -171,6 +171,9 @@ def _rank1_coefficients(cp: CPTensor, vectors: NDArray[np.float64]) -> NDArray[n
 def state_values(q: Sequence[CPTensor], policy: ArrayLike) -> NDArray[np.float64]:
     """V(s) = <Q(s), (x)_i pi_i(.|s)> for every state, O(|S| n k |U|)."""
     shape = cp_shape(as_cp(q[0], name="q")) if len(q) else ()
+    for s, x in enumerate(q):
+        if cp_shape(as_cp(x, name="q")) != shape:
+            raise ValueError(f"q[{s}] has shape {cp_shape(as_cp(x))}; q[0] has {shape}.")
     pi = check_policy(
         policy,
         n_states=len(q),
@@ -273,7 +276,10 @@ def q_distance(
     *,
     name: str = "weights",
 ) -> float:
-    """sqrt(sum_s rho(s) ||A(s) - B(s)||_F^2): the paper's ||.||_{pi,F} with state weights rho.
+    """sqrt(sum_s rho(s) ||A(s) - B(s)||_F^2): a state-weighted Frobenius distance.
+
+    The paper's ||X||_{pi,F} (Section 3.2) is E_{s ~ rho} ||X(s)||_F; this is its
+    root-mean-square variant, the norm in which the contraction statements below hold.
 
     ``weights`` default to ones (the plain Frobenius norm over all (s, u)).
     """
@@ -309,7 +315,7 @@ class ProjectionResult:
     converged: bool
 
 
-def _merge_parallel(t: CPTensor, tol: float = 1e-10) -> CPTensor:
+def _merge_parallel(t: CPTensor, tol: float = 1e-13) -> CPTensor:
     """The same tensor with parallel components (equal up to scale) merged into one.
 
     Components r, q are parallel when the cosine prod_i <a_ri, a_qi> / (|a_ri| |a_qi|) of
@@ -438,14 +444,14 @@ def project_rank(
     tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
     if cp_rank(t) <= rank:
         return ProjectionResult(t, 0.0, 0.0, 0, True)
+    original = t
+    t_norm = norm(original)
     merged = _merge_parallel(t)
     if cp_rank(merged) <= rank:
-        err = distance(merged, t)
-        t_norm = norm(t)
+        err = distance(merged, original)
         return ProjectionResult(merged, err, err / t_norm if t_norm > 0 else 0.0, 0, True)
     t = merged
     gen = as_generator(rng)
-    t_norm = norm(t)
     best: ProjectionResult | None = None
     for r, stream in enumerate(gen.spawn(n_restarts)):
         if r == 0 and init is not None:
@@ -461,7 +467,7 @@ def project_rank(
             factors = _projection_init(t, rank, stream, random=r > 0)
         factors, it, conv = _project_als(t, factors, max_iter, tol)
         x = CPTensor((np.ones(rank), factors))
-        err = distance(x, t)
+        err = distance(x, original)  # against the input, not the merged tensor
         res = ProjectionResult(x, err, err / t_norm if t_norm > 0 else 0.0, it, conv)
         if best is None or res.error < best.error:
             best = res
@@ -481,7 +487,8 @@ class IterationResult:
     changes : float array (T,)
         ||Q_{t+1} - Q_t|| (state-weighted Frobenius norm) after every iteration.
     errors : float array (T + 1,)
-        ||Q_t - Q^pi|| for t = 0..T, Q^pi from :func:`evaluate_policy`.
+        ||Q_t - Q^pi|| for t = 0..T, Q^pi from :func:`evaluate_policy` (empty with
+        ``track_errors=False``).
     projection_errors : float array (T,)
         Largest relative error of Pi_k over the states at every iteration (0 when the
         backup already had rank <= k).
@@ -515,6 +522,7 @@ def bellman_iteration(
     q0: Sequence[CPTensor] | None = None,
     state_weights: ArrayLike | None = None,
     max_iter_projection: int = 200,
+    track_errors: bool = True,
     rng: int | np.random.Generator | None = None,
 ) -> IterationResult:
     """Q_{t+1} = Pi_k T^pi Q_t (the paper's Figure 3), from Q_0 = ``q0`` (default zero).
@@ -522,8 +530,8 @@ def bellman_iteration(
     Runs ``n_iter`` iterations, or stops earlier once ||Q_{t+1} - Q_t|| <= ``tol``. Each
     projection is warm-started from the previous iterate. With ``rank`` >= k1 + rank(P(s))
     for every s (Theorem 1: k1 + k2 |S| always suffices) no projection is needed and the
-    iteration is exact: T^pi is a gamma-contraction in the sup norm over (s, u) and in the
-    paper's ||.||_{pi,F} with rho the stationary distribution of P^pi (uniform pi), so
+    iteration is exact: T^pi is a gamma-contraction in the sup norm over (s, u), and for the
+    uniform pi in :func:`q_distance` with rho the stationary distribution of P^pi, so
     ``errors[t] <= C gamma^t errors[0]`` in any norm, with C = 1 in those two (Corollary 1.1;
     in the plain Frobenius norm C can exceed 1, by about 1 % in the tests). With a smaller
     rank the iteration can stall at a residual error, which ``errors`` reports.
@@ -531,8 +539,12 @@ def bellman_iteration(
     Parameters
     ----------
     state_weights : array (|S|,), optional
-        rho of the paper's ||.||_{pi,F} for ``changes``, ``errors`` and ``tol`` (default
-        ones). Pi_k acts state by state, so the weights change the norm, not the iterates.
+        State weights rho of :func:`q_distance` (the root-mean-square variant of the paper's
+        ||.||_{pi,F}) for ``changes``, ``errors`` and ``tol`` (default ones). Pi_k acts
+        state by state, so the weights change the norm, not the iterates.
+    track_errors : bool, default True
+        Compute Q^pi exactly (:func:`evaluate_policy`) and record ||Q_t - Q^pi||; switch it
+        off inside Algorithm 1, where the exact evaluation is what the iteration replaces.
     """
     f = "bellman_iteration"
     pm, pi = _check_model_policy(model, policy, gamma)
@@ -542,10 +554,10 @@ def bellman_iteration(
         tol = check_float(tol, "tol", low=0.0, func=f)
     gen = as_generator(rng)
     q = list(_check_q(q0, pm, "q0")) if q0 is not None else _zero_q(pm)
-    q_pi = evaluate_policy(pm, pi).q
     if state_weights is not None:
-        q_distance(q_pi, q_pi, state_weights, name="state_weights")  # validate once, here
-    errors = [q_distance(q, q_pi, state_weights)]
+        q_distance(q, q, state_weights, name="state_weights")  # validate once, here
+    q_pi = evaluate_policy(pm, pi).q if track_errors else None
+    errors = [q_distance(q, q_pi, state_weights)] if q_pi is not None else []
     changes: list[float] = []
     proj_errors: list[float] = []
     converged = False
@@ -559,7 +571,8 @@ def bellman_iteration(
             worst = max(worst, res.relative_error)
         changes.append(q_distance(new, q, state_weights))
         q = new
-        errors.append(q_distance(q, q_pi, state_weights))
+        if q_pi is not None:
+            errors.append(q_distance(q, q_pi, state_weights))
         proj_errors.append(worst)
         if tol is not None and changes[-1] <= tol:
             converged = True
@@ -604,7 +617,8 @@ def greedy_actions(
 ) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
     """argmax_u Q(s)(u) for every state: the joint actions (|S|, n) and their values (|S|,).
 
-    Exact (the dense tensor, in chunks) when the joint space has at most
+    Exact (an exhaustive search in chunks, :func:`~tesseract_mb.cp.max_entry`) when the
+    joint space has at most
     ``exact_max_entries`` entries; otherwise alternating per-agent best responses from the
     heaviest component's per-agent argmax and ``n_restarts - 1`` random joint actions, the
     best local maximum kept (not guaranteed global).
@@ -619,10 +633,9 @@ def greedy_actions(
         cp = as_cp(x, name="q")
         shape = cp_shape(cp)
         if math.prod(shape) <= exact_max_entries:
-            dense = to_dense(cp, max_entries=exact_max_entries)
-            j = int(np.argmax(dense))
-            acts.append(np.array(np.unravel_index(j, shape), dtype=np.intp))
-            vals.append(float(dense.flat[j]))
+            value, index = max_entry(cp, max_entries=exact_max_entries)
+            acts.append(np.array(index, dtype=np.intp))
+            vals.append(value)
             continue
         # Start 0: per agent, the argmax of the heaviest component (exact for rank 1 with
         # nonnegative factors); the other starts are random joint actions.
@@ -654,9 +667,13 @@ def improve_policy(
     temperature: float = 1.0,
     exact_max_entries: int = 10**6,
     n_restarts: int = 16,
+    actions: ArrayLike | None = None,
     rng: int | np.random.Generator | None = None,
 ) -> NDArray[np.float64]:
     """A factorised policy (|S|, n, |U|) from Q: greedy, epsilon-greedy or softmax.
+
+    ``actions`` (|S|, n), if given, are the greedy joint actions to build on (e.g. from a
+    :func:`greedy_actions` call already made); otherwise they are searched for.
 
     - ``"greedy"``: every agent plays its part of the greedy joint action (deterministic).
     - ``"epsilon-greedy"``: each agent plays it with probability 1 - epsilon and a uniform
@@ -669,8 +686,23 @@ def improve_policy(
     check_choice(kind, "kind", IMPROVEMENTS, func=f)
     epsilon = check_float(epsilon, "epsilon", low=0.0, high=1.0, func=f)
     temperature = check_float(temperature, "temperature", low=0.0, low_open=True, func=f)
-    acts, _ = greedy_actions(q, exact_max_entries=exact_max_entries, n_restarts=n_restarts, rng=rng)
     shape = cp_shape(as_cp(q[0], name="q"))
+    if actions is None:
+        acts, _ = greedy_actions(
+            q, exact_max_entries=exact_max_entries, n_restarts=n_restarts, rng=rng
+        )
+    else:
+        acts = np.asarray(actions)
+        if (
+            acts.shape != (len(q), len(shape))
+            or not np.issubdtype(acts.dtype, np.integer)
+            or acts.min() < 0
+            or np.any(acts >= np.array(shape))
+        ):
+            raise ValueError(
+                f"The 'actions' parameter of {f} must be {len(q)} joint actions of shape "
+                f"{shape} (int array ({len(q)}, {len(shape)}))."
+            )
     n_actions = shape[0]
     greedy = deterministic_policy(acts, n_actions)
     if kind == "greedy":

@@ -117,6 +117,36 @@ def test_softmax_behaviour_keeps_the_floor() -> None:
     assert np.isfinite(res.history[-1].regret)
 
 
+def test_softmax_behaviour_is_centred_on_the_greedy_actions() -> None:
+    """The softmax rollouts build on the greedy joint actions of the step before.
+
+    Streams are spawned per episode, so a one-episode run reproduces the first episode of a
+    two-episode run, and its final greedy actions are those the second rollout builds on.
+    """
+    m = generate_mmdp(6, 6, 2, gamma=0.5, rng=9)  # 46656 joint actions: best responses
+    kw = {
+        "episode_length": 5,
+        "n_chains": 100,
+        "behaviour": "softmax",
+        "temperature": 1e-6,
+        "exact_max_entries": 10,
+        "rng": 10,
+    }
+    one = run_tesseract(m, n_episodes=1, **kw)
+    two = run_tesseract(m, n_episodes=2, **kw)
+    np.testing.assert_array_equal(two.dataset.policies[-1].argmax(axis=2), one.actions)
+
+
+def test_reset_draws_fresh_start_states() -> None:
+    m = generate_mmdp(2, 3, 4, rng=11)
+    a = run_tesseract(m, n_episodes=2, episode_length=3, n_chains=200, reset=True, rng=12)
+    b = run_tesseract(m, n_episodes=2, episode_length=3, n_chains=200, rng=12)
+    first_a = a.dataset.states[600:800]
+    first_b = b.dataset.states[600:800]
+    np.testing.assert_array_equal(first_b, b.dataset.next_states[400:600])
+    assert not np.array_equal(first_a, a.dataset.next_states[400:600])
+
+
 def test_seeded() -> None:
     m = generate_mmdp(2, 3, 2, rng=5)
     a = run_tesseract(m, n_episodes=2, episode_length=5, n_chains=50, rng=6)
@@ -132,6 +162,8 @@ def test_seeded() -> None:
         ({"delta": 0.5}, "'delta'"),
         ({"delta": 0.0}, "'delta'"),
         ({"q_rank": 0}, "'q_rank'"),
+        ({"reward_rank": 0}, "'reward_rank'"),
+        ({"transition_rank": 0}, "'transition_rank'"),
         ({"method": "nope"}, "'method'"),
         ({"reward_noise": "loud"}, "'reward_noise'"),
         ({"behaviour": "greedy"}, "'behaviour'"),

@@ -485,3 +485,52 @@ def test_plan_and_run_bad_input(
     assert match in err
     assert "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_plan_gamma_overrides_the_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    from tesseract_mb.planning import evaluate_policy
+
+    path = tmp_path / "m.npz"
+    m = tm.generate_mmdp(2, 3, 2, gamma=0.5, rng=1)
+    tm.save_mmdp(m, path)
+    code, out, err = run(
+        capsys, "plan", "--model", str(path), "--gamma", "0.99", "--no-improve", "--json"
+    )
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["model"]["gamma"] == 0.99
+    want = evaluate_policy(m, tm.uniform_policy(2, 2, 3), gamma=0.99).v
+    np.testing.assert_allclose(doc["evaluation"]["values"], want, rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["run", "--game", "tensor", "--model", "m.npz"], "cannot be combined with --model"),
+        (["plan", "--structure", "game", "--gamma", "0.5"], "--gamma does not apply"),
+    ],
+)
+def test_conflicting_model_options(
+    capsys: pytest.CaptureFixture[str], argv: list[str], match: str
+) -> None:
+    code, out, err = run(capsys, *argv)
+    assert code == 2
+    assert match in err
+    assert out == ""
+
+
+def test_run_json_is_strict_when_regret_is_unknown(capsys: pytest.CaptureFixture[str]) -> None:
+    """Above 10^6 joint actions the optimum is not computed: regret is null, not NaN."""
+    code, out, err = run(
+        capsys,
+        *("run", "--agents", "7", "--actions", "8", "--states", "2", "--episodes", "1"),
+        *("--chains", "20", "--episode-length", "1", "--json"),
+    )
+    assert code == 0, err
+
+    def refuse(name: str) -> None:
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    doc = json.loads(out, parse_constant=refuse)
+    assert doc["history"]["regret"] == [None]
+    assert doc["optimal_values"] is None

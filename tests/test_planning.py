@@ -149,7 +149,7 @@ def forbid_dense(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(tensorly, "cp_to_tensor", refuse)
     monkeypatch.setattr(cp_mod, "check_dense_size", refuse)
     monkeypatch.setattr(cp_mod, "to_dense", refuse)
-    monkeypatch.setattr(planning_mod, "to_dense", refuse)
+    monkeypatch.setattr(planning_mod, "max_entry", refuse)  # the exact greedy search
 
 
 def small_mmdp(n, nu, ns, *, k1=2, k2=2, gamma=0.9, structure="mixture", seed=0, min_prob=1e-3):
@@ -937,3 +937,56 @@ def test_iteration_contracts_in_the_sup_norm(structure, seed):
     sup = np.array([np.abs(x - q_pi).max() for x in q])
     floor = 1e-12 * np.abs(q_pi).max()
     assert np.all(sup[1:] <= 0.8 * sup[:-1] * (1 + 1e-9) + floor), sup
+
+
+def test_improve_policy_builds_on_given_actions():
+    rng = np.random.default_rng(3)
+    q = [random_cp((4, 4, 4), 3, rng=rng, nonnegative=True) for _ in range(2)]
+    acts = np.array([[0, 1, 2], [3, 3, 0]])
+    soft = improve_policy(q, kind="softmax", temperature=1e-9, actions=acts)
+    greedy = improve_policy(q, kind="greedy", actions=acts)
+    np.testing.assert_array_equal(greedy.argmax(axis=2), acts)
+    # Each agent's softmax is its best response with the others at the given actions.
+    for s in range(2):
+        dense = to_dense(q[s])
+        for i in range(3):
+            idx = list(acts[s])
+            idx[i] = slice(None)
+            assert soft[s, i].argmax() == int(np.argmax(dense[tuple(idx)]))
+    with pytest.raises(ValueError, match="'actions'"):
+        improve_policy(q, kind="softmax", actions=np.array([[0, 1, 9], [0, 0, 0]]))
+    with pytest.raises(ValueError, match="'actions'"):
+        improve_policy(q, actions=np.zeros((2, 2), dtype=int))
+
+
+def test_state_values_rejects_q_of_mixed_shapes():
+    rng = np.random.default_rng(0)
+    q = [random_cp((3, 3), 2, rng=rng), random_cp((3, 3, 3), 2, rng=rng)]
+    with pytest.raises(ValueError, match=r"q\[1\]"):
+        state_values(q, uniform_policy(2, 2, 3))
+
+
+def test_projection_error_is_measured_against_the_input():
+    """Nearly parallel components are not merged away silently: the reported error is the
+    distance to the input itself."""
+    rng = np.random.default_rng(1)
+    a = [rng.standard_normal(5) for _ in range(3)]
+    a2 = [a[0] + 1e-5 * rng.standard_normal(5), a[1], a[2]]
+    b = [rng.standard_normal(5) for _ in range(3)]
+    c = [rng.standard_normal(5) for _ in range(3)]
+    facs = [np.stack([a[i], a2[i], b[i], c[i]], axis=1) for i in range(3)]
+    t = CPTensor((np.array([1.0, -1.0, 1.0, 1e-3]), facs))
+    res = project_rank(t, 2, n_restarts=3, rng=0)
+    true = float(np.linalg.norm(to_dense(res.cp) - to_dense(t)))
+    assert res.error == pytest.approx(true, abs=1e-7)  # Gram-based distance: ~1e-8 x norm
+    assert res.error > 0
+
+
+def test_iteration_without_error_tracking():
+    m = small_mmdp(2, 3, 2)
+    pi = uniform_policy(2, 2, 3)
+    it = bellman_iteration(m, pi, 2, n_iter=3, track_errors=False, rng=0)
+    assert it.errors.shape == (0,)
+    ref = bellman_iteration(m, pi, 2, n_iter=3, rng=0)
+    for x, y in zip(it.q, ref.q, strict=True):
+        np.testing.assert_array_equal(x.weights, y.weights)
