@@ -764,9 +764,6 @@ def fit_cp_als_cv(
                 max(tol, path_tol),
                 fit_rng,
                 warn=False,
-                # Plain sweeps along the path: these short, warm-started fits follow the
-                # ridge continuation; extrapolated steps could jump to another basin.
-                accelerate=False,
             )
             for start in starts
         ]
