@@ -6,6 +6,7 @@ Also the two helpers it rests on: ``row_sum_deviation`` (against dense row sums)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from typing import Any
@@ -289,15 +290,4 @@ def test_nan_rewards_cannot_be_built(bad: float) -> None:
     rewards = d.rewards.copy()
     rewards[3] = bad
     with pytest.raises(ValueError, match="'rewards'"):
-        Dataset(
-            states=d.states,
-            actions=d.actions,
-            rewards=rewards,
-            next_states=d.next_states,
-            behaviour_prob=d.behaviour_prob,
-            policies=d.policies,
-            policy_index=d.policy_index,
-            chain=d.chain,
-            n_states=d.n_states,
-            n_actions=d.n_actions,
-        )
+        dataclasses.replace(d, rewards=rewards)  # re-validated on construction

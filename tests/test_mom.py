@@ -7,6 +7,7 @@ fold designs (contiguous blocks, whole chains); numbers are printed (run with ``
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import warnings
 from typing import Any
@@ -305,19 +306,7 @@ OUTLIER = 20.0
 
 def with_rewards(d: Dataset, rewards: np.ndarray) -> Dataset:
     """A copy of ``d`` with other observed rewards (same states, actions, policies)."""
-    return Dataset(
-        states=d.states,
-        actions=d.actions,
-        rewards=rewards,
-        next_states=d.next_states,
-        behaviour_prob=d.behaviour_prob,
-        policies=d.policies,
-        policy_index=d.policy_index,
-        chain=d.chain,
-        n_states=d.n_states,
-        n_actions=d.n_actions,
-        reward_noise="none",
-    )
+    return dataclasses.replace(d, rewards=rewards, reward_noise="none")
 
 
 PATTERNS = ("clean", "random", "burst", "chains")
