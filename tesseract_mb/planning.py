@@ -618,10 +618,9 @@ def greedy_actions(
     """argmax_u Q(s)(u) for every state: the joint actions (|S|, n) and their values (|S|,).
 
     Exact (an exhaustive search in chunks, :func:`~tesseract_mb.cp.max_entry`) when the
-    joint space has at most
-    ``exact_max_entries`` entries; otherwise alternating per-agent best responses from the
-    heaviest component's per-agent argmax and ``n_restarts - 1`` random joint actions, the
-    best local maximum kept (not guaranteed global).
+    joint space has at most ``exact_max_entries`` entries; otherwise alternating per-agent
+    best responses from the heaviest component's per-agent argmax and ``n_restarts - 1``
+    random joint actions, the best local maximum kept (not guaranteed global).
     """
     f = "greedy_actions"
     exact_max_entries = check_int(exact_max_entries, "exact_max_entries", low=1, func=f)
