@@ -134,6 +134,22 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_fit_ranks(g: Any) -> None:
+    """The estimator ranks shared by ``estimate`` and ``run``."""
+    g.add_argument(
+        "--fit-reward-rank",
+        type=_int_at_least(1),
+        default=None,
+        help="CP rank of R-hat(s) (default: the model's declared k1)",
+    )
+    g.add_argument(
+        "--fit-transition-rank",
+        type=_int_at_least(1),
+        default=None,
+        help="CP components of P-hat(s), intercept included (default: those of the model)",
+    )
+
+
 def _add_sample_options(p: argparse.ArgumentParser, *, default_samples: int) -> None:
     g = p.add_argument_group("sampling")
     g.add_argument(
@@ -239,18 +255,7 @@ def _build_parser() -> _Parser:
     _add_model_options(p)
     _add_sample_options(p, default_samples=20_000)
     g = p.add_argument_group("estimation")
-    g.add_argument(
-        "--fit-reward-rank",
-        type=_int_at_least(1),
-        default=None,
-        help="CP rank of R-hat(s) (default: the model's declared k1)",
-    )
-    g.add_argument(
-        "--fit-transition-rank",
-        type=_int_at_least(1),
-        default=None,
-        help="CP components of P-hat(s), intercept included (default: those of the model)",
-    )
+    _add_fit_ranks(g)
     g.add_argument(
         "--fit-slice-rank",
         type=_int_at_least(1),
@@ -350,18 +355,7 @@ def _build_parser() -> _Parser:
         default=100,
         help="episodes rolled out in parallel per iteration (100)",
     )
-    g.add_argument(
-        "--fit-reward-rank",
-        type=_int_at_least(1),
-        default=None,
-        help="rank of R-hat(s) (default: the model's k1)",
-    )
-    g.add_argument(
-        "--fit-transition-rank",
-        type=_int_at_least(1),
-        default=None,
-        help="components of P-hat(s), intercept included (default: the model's)",
-    )
+    _add_fit_ranks(g)
     g.add_argument(
         "--q-rank",
         type=_int_at_least(1),
@@ -655,20 +649,7 @@ def _table(rows: Sequence[dict[str, Any]]) -> str:
         )
         for r in rows
     ]
-    widths = [max(len(h), *(len(b[i]) for b in body)) for i, h in enumerate(head)]
-    line = "  ".join(
-        h.ljust(w) if i == 0 else h.rjust(w)
-        for i, (h, w) in enumerate(zip(head, widths, strict=True))
-    )
-    out = [line, "-" * len(line)]
-    for b in body:
-        out.append(
-            "  ".join(
-                c.ljust(w) if i == 0 else c.rjust(w)
-                for i, (c, w) in enumerate(zip(b, widths, strict=True))
-            )
-        )
-    return "\n".join(out)
+    return _grid(head, body)
 
 
 def _model_for(args: argparse.Namespace, rng: np.random.Generator) -> MMDP:
