@@ -37,7 +37,7 @@ from .planning import (
     improve_policy,
     policy_iteration,
 )
-from .policies import deterministic_policy, uniform_policy
+from .policies import deterministic_policy, mix_policies, uniform_policy
 from .sampling import REWARD_NOISES, Dataset, sample_transitions
 
 __all__ = ["BEHAVIOURS", "EpisodeRecord", "TesseractResult", "run_tesseract"]
@@ -115,8 +115,7 @@ BEHAVIOURS: tuple[str, ...] = ("epsilon-greedy", "softmax")
 def _behaviour(base: NDArray[np.float64], delta: float) -> NDArray[np.float64]:
     """(1 - delta |U|) base + delta |U| uniform: every action has probability >= delta."""
     ns, n, nu = base.shape
-    mix = delta * nu
-    return (1.0 - mix) * base + mix * uniform_policy(ns, n, nu)
+    return mix_policies(base, uniform_policy(ns, n, nu), min(1.0, delta * nu))
 
 
 def run_tesseract(

@@ -44,7 +44,7 @@ from .cp import (
     norm,
 )
 from .estimators.als import ConvergenceWarning
-from .policies import check_policy, deterministic_policy, uniform_policy
+from .policies import check_policy, deterministic_policy, mix_policies, uniform_policy
 
 __all__ = [
     "IMPROVEMENTS",
@@ -285,10 +285,15 @@ def q_distance(
     """
     if len(a) != len(b):
         raise ValueError(f"Q tensors over different state counts: {len(a)} and {len(b)}.")
-    rho = np.ones(len(a)) if weights is None else np.asarray(weights, dtype=float)
-    if rho.shape != (len(a),) or not np.all(np.isfinite(rho)) or rho.min() < 0:
-        raise ValueError(f"The {name!r} parameter must be {len(a)} non-negative numbers.")
+    rho = _state_weights(weights, len(a), name)
     return math.sqrt(sum(float(w) * distance(x, y) ** 2 for w, x, y in zip(rho, a, b, strict=True)))
+
+
+def _state_weights(weights: ArrayLike | None, n_states: int, name: str) -> NDArray[np.float64]:
+    rho = np.ones(n_states) if weights is None else np.asarray(weights, dtype=float)
+    if rho.shape != (n_states,) or not np.all(np.isfinite(rho)) or rho.min() < 0:
+        raise ValueError(f"The {name!r} parameter must be {n_states} non-negative numbers.")
+    return rho
 
 
 # ---------------------------------------------------------------------- Pi_k
@@ -554,8 +559,7 @@ def bellman_iteration(
         tol = check_float(tol, "tol", low=0.0, func=f)
     gen = as_generator(rng)
     q = list(_check_q(q0, pm, "q0")) if q0 is not None else _zero_q(pm)
-    if state_weights is not None:
-        q_distance(q, q, state_weights, name="state_weights")  # validate once, here
+    state_weights = _state_weights(state_weights, pm.n_states, "state_weights")
     q_pi = evaluate_policy(pm, pi).q if track_errors else None
     errors = [q_distance(q, q_pi, state_weights)] if q_pi is not None else []
     changes: list[float] = []
@@ -708,7 +712,7 @@ def improve_policy(
         return greedy
     if kind == "epsilon-greedy":
         ns, n = acts.shape
-        return (1.0 - epsilon) * greedy + epsilon * uniform_policy(ns, n, n_actions)
+        return mix_policies(greedy, uniform_policy(ns, n, n_actions), epsilon)
     out = np.empty_like(greedy)
     for s, x in enumerate(q):
         cp = as_cp(x, name="q")
