@@ -172,6 +172,20 @@ def _identifiable_rank(rank: int, distinct: int, n: int, u: int) -> int:
     return k
 
 
+def _fitted_ranks(
+    obs: StateObservations, reward_rank: int, transition_rank: int
+) -> tuple[int, int]:
+    """The ranks a state's data can identify: R-hat's, and P-hat's free components.
+
+    The intercept q_0 is one component of P-hat; the other ``transition_rank - 1`` carry
+    the action dependence. Below the requested values the state is fitted by a fallback.
+    """
+    n, u = len(obs.shape), obs.shape[0]
+    k1 = _identifiable_rank(reward_rank, obs.n_distinct, n, u)
+    k2 = _identifiable_rank(transition_rank - 1, obs.n_distinct, n, u)
+    return k1, k2
+
+
 @dataclass
 class _StateFit:
     reward: CPTensor
@@ -217,9 +231,7 @@ def _fit_state(
         )
     mean_r = float(obs.reward_sum.sum() / obs.n_samples)
     marginal = obs.next_counts.sum(axis=0) / obs.n_samples
-    k1 = _identifiable_rank(reward_rank, obs.n_distinct, n, u)
-    # The intercept q_0 is one component of P-hat; the others carry the action dependence.
-    k2 = _identifiable_rank(transition_rank - 1, obs.n_distinct, n, u)
+    k1, k2 = _fitted_ranks(obs, reward_rank, transition_rank)
     fallback = k1 < reward_rank or k2 < transition_rank - 1
     if fallback and warn:
         warnings.warn(
@@ -475,11 +487,8 @@ def estimate_model(
         for s in range(ns):
             streams = state_streams[s].spawn(n_folds + 1)
             o = obs[s]
-            n, u = len(o.shape), o.shape[0]
-            too_few = o.n_samples == 0 or (
-                _identifiable_rank(reward_rank, o.n_distinct, n, u) < reward_rank
-                or _identifiable_rank(transition_rank - 1, o.n_distinct, n, u) < transition_rank - 1
-            )
+            k1, k2 = _fitted_ranks(o, reward_rank, transition_rank)
+            too_few = o.n_samples == 0 or k1 < reward_rank or k2 < transition_rank - 1
             if too_few:  # too little data to split further: the fallback fit on all of it
                 fits.append(
                     _fit_state(
