@@ -50,6 +50,7 @@ from .sparse import SparseTensor, frobenius_distance, frobenius_norm, tensor_sli
 __all__ = [
     "Coherence",
     "EvaluationError",
+    "NonPositiveRowSumError",
     "RankCertificate",
     "Theorem2Terms",
     "TransitionTV",
@@ -498,13 +499,21 @@ def dense_q_values(
     return _dense_values(r, p, _joint_policy(pi), gamma)[0]
 
 
+class NonPositiveRowSumError(ValueError):
+    """A row of P-hat sums to zero or less, so Lemma 1's f = 1 / sum is undefined.
+
+    Lemma 1 puts every row sum within eps |S| of one, so this can only happen when
+    eps |S| >= 1, where the lemma says nothing.
+    """
+
+
 def _row_f(p: NDArray[np.float64]) -> NDArray[np.float64]:
     """Lemma 1's f = 1 / sum_{s'} P-hat(s' | s, u) at every (s, u); refuses non-positive sums."""
     sums = p.sum(axis=-1)
     bad = np.argwhere(~(sums > 0))
     if bad.size:
         s, *u = (int(x) for x in bad[0])
-        raise ValueError(
+        raise NonPositiveRowSumError(
             f"P-hat({s})(u={tuple(u)}, .) sums to {sums[tuple(bad[0])]:.3g}: Lemma 1's "
             "f = 1 / sum needs a positive row sum."
         )

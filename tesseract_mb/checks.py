@@ -1,0 +1,616 @@
+"""Runners that try each of the paper's results on many seeded random instances.
+
+One runner per result (``theorem1``, ``corollary1``, ``lemma1``, ``theorem3``, ``theorem2``),
+all through :func:`run_check`. A runner sweeps a grid of configurations (agents, actions,
+states, transition structure and, where estimates are involved, the estimator); every
+instance is rebuilt from its integer seed and its configuration alone, so the seed a violation
+reports reproduces it (``--seed S --instances 1`` with the same sizes). The result is a
+:class:`CheckReport`: per configuration, the instances, the violations, and the tightness
+measured / bound (median and max; at most 1 when the result holds).
+
+The bound each runner tests is a parameter (``bound``), so a deliberately wrong bound can be
+fed in to show that the runner catches it (tests/test_checks.py does).
+
+``tesseract-mb check`` and the scripts in ``theory_checks/`` run this code.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ._validation import check_choice, check_int
+from .cp import CPTensor, to_dense
+from .estimators.model import degrees_of_freedom, estimate_model
+from .estimators.tabular import fit_tabular
+from .mmdp import MMDP, STRUCTURES, generate_mmdp
+from .planning import bellman_iteration
+from .policies import deterministic_policy, random_policy
+from .sampling import sample_transitions
+from .scaling import SCALING_METHODS, ScalingSweep, scaling_sweep
+from .theory import (
+    EvaluationError,
+    NonPositiveRowSumError,
+    TransitionTV,
+    dense_q_values,
+    evaluation_error,
+    model_eps,
+    rank_certificate,
+    theorem1_bound,
+    transition_tv,
+)
+
+__all__ = [
+    "CHECK_NAMES",
+    "ESTIMATORS",
+    "CheckReport",
+    "CheckRow",
+    "run_check",
+]
+
+CHECK_NAMES: tuple[str, ...] = ("theorem1", "corollary1", "lemma1", "theorem3", "theorem2")
+#: Estimators whose outputs Lemma 1 and Theorem 3 are checked on.
+ESTIMATORS: tuple[str, ...] = ("als", "rtpm", "tabular")
+
+#: Relative slack for rounding when comparing a measurement with its bound.
+REL_TOL = 1e-9
+ABS_TOL = 1e-12
+
+CLAIMS = {
+    "theorem1": "rank(Q^pi(s)) <= k1 + k2 |S| (lower bound: largest unfolding rank)",
+    "corollary1": "||Q_t - Q^pi||_inf <= gamma^t ||Q_0 - Q^pi||_inf at rank k1 + k2 |S|",
+    "lemma1": "TV(f P-hat(.|s,u), P(.|s,u)) <= (|1-f| + f |S| eps) / 2 at every (s, u)",
+    "theorem3": (
+        "sup |Q^pi_{P,R} - Q^pi_{P-hat,R-hat}| <= (|1-f| + f|S|eps) g / (2 (1-g)^2) + eps / (1-g)"
+    ),
+    "theorem2": "samples to reach eps grow at most like |U|^(n/2) (fitted exponents)",
+}
+
+
+# ---------------------------------------------------------------------- reports
+@dataclass(frozen=True)
+class CheckRow:
+    """One configuration of a check.
+
+    Attributes
+    ----------
+    config : dict
+        The configuration (sizes, structure, estimator).
+    seeds : tuple of int
+        The instance seeds tried.
+    tightness : tuple of float
+        measured / bound for every instance (at most 1 when the result holds).
+    violating_seeds : tuple of int
+        Seeds of the instances where the measurement exceeded the bound.
+    extra : dict
+        Check-specific figures (for example the sharper bound's tightness).
+    """
+
+    config: dict[str, Any]
+    seeds: tuple[int, ...]
+    tightness: tuple[float, ...]
+    violating_seeds: tuple[int, ...]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def instances(self) -> int:
+        return len(self.seeds)
+
+    @property
+    def violations(self) -> int:
+        return len(self.violating_seeds)
+
+    def tightness_stats(self) -> tuple[float, float]:
+        t = np.asarray(self.tightness, dtype=float)
+        t = t[np.isfinite(t)]
+        if t.size == 0:
+            return math.nan, math.nan
+        return float(np.median(t)), float(t.max())
+
+    def summary(self) -> dict[str, Any]:
+        med, mx = self.tightness_stats()
+        return {
+            **self.config,
+            "instances": self.instances,
+            "violations": self.violations,
+            "tightness_median": med,
+            "tightness_max": mx,
+            "violating_seeds": list(self.violating_seeds),
+            **self.extra,
+        }
+
+
+@dataclass(frozen=True)
+class CheckReport:
+    """The result of one check: its claim, one row per configuration, and extra tables."""
+
+    name: str
+    claim: str
+    rows: tuple[CheckRow, ...]
+    seed: int
+    sweeps: tuple[ScalingSweep, ...] = ()
+    notes: tuple[str, ...] = ()
+
+    @property
+    def instances(self) -> int:
+        return sum(r.instances for r in self.rows)
+
+    @property
+    def violations(self) -> int:
+        return sum(r.violations for r in self.rows)
+
+    @property
+    def passed(self) -> bool:
+        return self.violations == 0
+
+    def first_violation(self) -> tuple[dict[str, Any], int] | None:
+        for r in self.rows:
+            if r.violating_seeds:
+                return r.config, r.violating_seeds[0]
+        return None
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "check": self.name,
+            "claim": self.claim,
+            "seed": self.seed,
+            "instances": self.instances,
+            "violations": self.violations,
+            "passed": self.passed,
+            "rows": [r.summary() for r in self.rows],
+            "sweeps": [_sweep_summary(s) for s in self.sweeps],
+            "notes": list(self.notes),
+        }
+
+
+def _sweep_summary(sw: ScalingSweep) -> dict[str, Any]:
+    return {
+        "axis": sw.axis,
+        "fixed": sw.fixed,
+        "values": list(sw.values),
+        "needed": {m: [p.needed for p in pts] for m, pts in sw.points.items()},
+        "degrees_of_freedom": [p.degrees_of_freedom for p in next(iter(sw.points.values()))],
+        "exponents": {m: (None if e is None else e.exponent) for m, e in sw.exponents.items()},
+        "reference": dict(sw.reference),
+    }
+
+
+# ---------------------------------------------------------------------- instances
+@dataclass(frozen=True)
+class _Outcome:
+    measured: float
+    bound: float
+    extra: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def violated(self) -> bool:
+        return self.measured > self.bound * (1.0 + REL_TOL) + ABS_TOL
+
+    @property
+    def tightness(self) -> float:
+        if self.bound > 0:
+            return self.measured / self.bound
+        return 0.0 if self.measured <= ABS_TOL else math.inf
+
+
+def _instance_rng(seed: int, config: dict[str, Any]) -> np.random.Generator:
+    """A generator fixed by the instance seed and the configuration's values alone."""
+    key = [seed] + [
+        v if isinstance(v, int) else sum(ord(c) * 31**i for i, c in enumerate(str(v))) % 2**31
+        for v in config.values()
+    ]
+    return np.random.default_rng(np.random.SeedSequence(key))
+
+
+def _random_mmdp(config: dict[str, Any], rng: np.random.Generator, *, k_max: int = 3) -> MMDP:
+    return generate_mmdp(
+        config["agents"],
+        config["actions"],
+        config["states"],
+        reward_rank=int(rng.integers(1, k_max + 1)),
+        transition_rank=int(rng.integers(2, k_max + 1)),
+        gamma=float(rng.uniform(0.0, 0.99)),
+        structure=config["structure"],
+        rng=rng,
+    )
+
+
+def _random_target_policy(m: MMDP, rng: np.random.Generator) -> np.ndarray:
+    """A random factorised policy, deterministic one time in three."""
+    if rng.random() < 1 / 3:
+        acts = rng.integers(0, m.n_actions, size=(m.n_states, m.n_agents))
+        return deterministic_policy(acts, m.n_actions)
+    return random_policy(m.n_states, m.n_agents, m.n_actions, rng=rng)
+
+
+def _theorem1(config: dict[str, Any], seed: int, bound: Callable[[MMDP], float]) -> _Outcome:
+    rng = _instance_rng(seed, config)
+    m = _random_mmdp(config, rng)
+    cert = rank_certificate(m, _random_target_policy(m, rng))
+    lower = float(cert.lower_bounds.max())
+    extra = {
+        "certificate_error": cert.certificate_error,
+        "sharp_tightness": float(np.max(cert.lower_bounds / cert.sharp)),
+        "certificate_over_bound": float(np.max(cert.components) / cert.bound),
+    }
+    out = _Outcome(lower, float(bound(m)), extra)
+    # The certificate must equal Q^pi and stay within the sharper bound: a failure of either is
+    # a violation too (reported through an infinite measurement).
+    if cert.certificate_error > 1e-10 or np.any(cert.components > cert.sharp):
+        return _Outcome(math.inf, out.bound, extra)
+    return out
+
+
+def _random_q0(m: MMDP, rank: int, rng: np.random.Generator) -> list[CPTensor]:
+    scale = 1.0 / (1.0 - m.gamma)
+    return [
+        CPTensor(
+            (
+                scale * rng.uniform(-1, 1, rank),
+                [rng.uniform(0, 1, (m.n_actions, rank)) for _ in range(m.n_agents)],
+            )
+        )
+        for _ in range(m.n_states)
+    ]
+
+
+def _corollary1(
+    config: dict[str, Any], seed: int, bound: Callable[[MMDP], float], n_iter: int
+) -> _Outcome:
+    rng = _instance_rng(seed, config)
+    m = _random_mmdp(config, rng)
+    m = generate_mmdp(  # gamma away from 0 so that the decay is visible over n_iter steps
+        m.n_agents,
+        m.n_actions,
+        m.n_states,
+        reward_rank=m.reward_rank,
+        transition_rank=m.transition_rank,
+        gamma=float(rng.uniform(0.5, 0.95)),
+        structure=m.structure,
+        rng=rng,
+    )
+    pi = _random_target_policy(m, rng)
+    rank = int(bound(m))
+    q_pi = dense_q_values(m, pi)
+    q = _random_q0(m, rank, rng)
+    errors = [_sup(q, q_pi)]
+    for _ in range(n_iter):
+        q = list(bellman_iteration(m, pi, rank, n_iter=1, q0=q, track_errors=False, rng=rng).q)
+        errors.append(_sup(q, q_pi))
+    err = np.array(errors)
+    allowed = err[0] * m.gamma ** np.arange(err.size)
+    # t = 0 holds trivially (ratio one); the claim is about t >= 1.
+    worst = 1 + int(np.argmax(err[1:] / np.maximum(allowed[1:], 1e-300)))
+    return _Outcome(
+        float(err[worst]),
+        float(allowed[worst]),
+        {"final_error": float(err[-1]), "initial_error": float(err[0])},
+    )
+
+
+def _sup(q: Sequence[CPTensor], dense: np.ndarray) -> float:
+    return float(max(np.abs(to_dense(x) - dense[s]).max() for s, x in enumerate(q)))
+
+
+def _estimate(config: dict[str, Any], rng: np.random.Generator) -> tuple[MMDP, Any]:
+    m = _random_mmdp(config, rng)
+    k_p = max(int(np.count_nonzero(m.transition(s).weights)) for s in range(m.n_states))
+    d = degrees_of_freedom(max(m.reward_rank, k_p), m.n_agents, m.n_actions) * m.n_states
+    n_samples = int(d * math.exp(rng.uniform(math.log(5), math.log(200))))
+    behaviour = random_policy(m.n_states, m.n_agents, m.n_actions, delta=0.1, rng=rng)
+    data = sample_transitions(m, behaviour, n_samples, burn_in=20, rng=rng)
+    method = config["estimator"]
+    if method == "tabular":
+        return m, fit_tabular(data, reward_fill="mean", transition_fill="marginal")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # scarce states fall back as documented; measured anyway
+        est = estimate_model(
+            data,
+            reward_rank=m.reward_rank,
+            transition_rank=k_p,
+            method=method,
+            slice_rank=m.transition_rank,
+            rng=rng,
+        )
+    return m, est
+
+
+def _vacuous(m: MMDP, est: Any, name: str) -> _Outcome:
+    """An estimate with a row summing to <= 0: outside Lemma 1 only if eps |S| >= 1."""
+    eps = model_eps(m, est)[1]
+    keys = (
+        ("eps", "f_min", "f_max", "policy_tightness")
+        if name == "lemma1"
+        else ("eps", "gamma", "entrywise_eps")
+    )
+    extra = dict.fromkeys(keys, math.nan)
+    extra["eps"] = eps
+    if eps * m.n_states >= 1:
+        # Premise eps |S| < 1 fails: the result says nothing (no tightness, no violation).
+        return _Outcome(math.nan, math.nan, {**extra, "vacuous": 1.0})
+    # Lemma 1's f interval is itself violated: the row sum is not within eps |S| of one.
+    return _Outcome(math.inf, 0.0, {**extra, "vacuous": 0.0})
+
+
+def _lemma1(
+    config: dict[str, Any], seed: int, bound: Callable[[TransitionTV], np.ndarray]
+) -> _Outcome:
+    rng = _instance_rng(seed, config)
+    m, est = _estimate(config, rng)
+    try:
+        tv = transition_tv(m, est, policy=_random_target_policy(m, rng))
+    except NonPositiveRowSumError:
+        return _vacuous(m, est, "lemma1")
+    b = np.asarray(bound(tv), dtype=float)
+    ratio = tv.tv / np.maximum(b, 1e-300)
+    j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+    lo, hi = tv.f_interval
+    f_ok = bool(np.all(tv.f >= lo * (1 - REL_TOL)) and np.all(tv.f <= hi * (1 + REL_TOL)))
+    pol = float(np.max(tv.policy_tv / np.maximum(tv.policy_bound, 1e-300)))
+    extra = {
+        "eps": tv.eps,
+        "f_min": float(tv.f.min()),
+        "f_max": float(tv.f.max()),
+        "policy_tightness": pol,
+    }
+    if not f_ok or pol > 1 + REL_TOL:
+        return _Outcome(math.inf, float(b[j]), extra)
+    return _Outcome(float(tv.tv[j]), float(b[j]), extra)
+
+
+def _theorem3(
+    config: dict[str, Any], seed: int, bound: Callable[[EvaluationError], float]
+) -> _Outcome:
+    rng = _instance_rng(seed, config)
+    m, est = _estimate(config, rng)
+    try:
+        ev = evaluation_error(m, est, _random_target_policy(m, rng))
+    except NonPositiveRowSumError:
+        return _vacuous(m, est, "theorem3")
+    entrywise = max(ev.reward_sup_error, ev.transition_sup_error)
+    return _Outcome(
+        ev.sup_error,
+        float(bound(ev)),
+        {"eps": ev.eps, "gamma": ev.gamma, "entrywise_eps": entrywise, "vacuous": 0.0},
+    )
+
+
+# ---------------------------------------------------------------------- grids
+_GRIDS: dict[str, dict[str, Any]] = {
+    # name: default sizes, quick sizes, default instances, quick instances
+    "theorem1": {
+        "agents": (2, 3, 4),
+        "actions": (2, 3),
+        "states": (2, 3, 4),
+        "quick": {"agents": (2, 4), "actions": (3,), "states": (3, 4)},
+        "instances": 20,
+        "quick_instances": 5,
+    },
+    "corollary1": {
+        "agents": (2, 3),
+        "actions": (2, 3),
+        "states": (2, 3),
+        "quick": {"agents": (2, 3), "actions": (3,), "states": (3,)},
+        "instances": 10,
+        "quick_instances": 3,
+    },
+    "lemma1": {
+        "agents": (2, 3),
+        "actions": (2, 3),
+        "states": (2, 3),
+        "quick": {"agents": (2, 3), "actions": (3,), "states": (3,)},
+        "instances": 5,
+        "quick_instances": 1,
+    },
+    "theorem3": {
+        "agents": (2, 3),
+        "actions": (2, 3),
+        "states": (2, 3),
+        "quick": {"agents": (2, 3), "actions": (3,), "states": (3,)},
+        "instances": 5,
+        "quick_instances": 1,
+    },
+}
+
+#: Theorem 2 sweeps: (axis, values, fixed) and seeds per point, full and quick.
+THEOREM2_SWEEPS = {
+    "full": ((("actions", (3, 4, 5, 6), 3), ("agents", (2, 3, 4), 4)), 3),
+    "quick": ((("actions", (3, 4, 5), 3), ("agents", (2, 3), 4)), 2),
+}
+
+
+def _configs(
+    name: str,
+    quick: bool,
+    agents: Sequence[int] | None,
+    actions: Sequence[int] | None,
+    states: Sequence[int] | None,
+    estimators: Sequence[str] | None,
+) -> list[dict[str, Any]]:
+    grid = _GRIDS[name]
+    base = grid["quick"] if quick else grid
+    sizes = {
+        "agents": tuple(agents) if agents else base["agents"],
+        "actions": tuple(actions) if actions else base["actions"],
+        "states": tuple(states) if states else base["states"],
+    }
+    for key, vals in sizes.items():
+        for v in vals:
+            check_int(v, key, low=1, func=f"check {name}")
+    out = []
+    for n in sizes["agents"]:
+        for u in sizes["actions"]:
+            for ns in sizes["states"]:
+                for st in STRUCTURES:
+                    cfg = {"agents": n, "actions": u, "states": ns, "structure": st}
+                    if name in ("lemma1", "theorem3"):
+                        for e in estimators or ESTIMATORS:
+                            out.append(
+                                {**cfg, "estimator": check_choice(e, "estimator", ESTIMATORS)}
+                            )
+                    else:
+                        out.append(cfg)
+    return out
+
+
+def _default_bound(name: str) -> Callable[[Any], Any]:
+    if name in ("theorem1", "corollary1"):
+        return lambda m: theorem1_bound(m.reward_rank, m.transition_rank, m.n_states)
+    if name == "lemma1":
+        return lambda tv: tv.bound
+    if name == "theorem3":
+        return lambda ev: ev.bound
+    # theorem2: the largest exponent the paper allows on each axis
+    return lambda sweep: sweep.reference["paper"]
+
+
+def run_check(
+    name: str,
+    *,
+    quick: bool = False,
+    instances: int | None = None,
+    seed: int = 0,
+    agents: Sequence[int] | None = None,
+    actions: Sequence[int] | None = None,
+    states: Sequence[int] | None = None,
+    estimators: Sequence[str] | None = None,
+    bound: Callable[[Any], Any] | None = None,
+    n_iter: int | None = None,
+    exponent_tol: float = 0.25,
+    progress: Callable[[int, int], None] | None = None,
+) -> CheckReport:
+    """Run one check over its grid of configurations and seeded instances.
+
+    Parameters
+    ----------
+    name : {"theorem1", "corollary1", "lemma1", "theorem3", "theorem2"}
+    quick : bool, default False
+        Smaller grids and fewer instances (the CI version).
+    instances : int >= 1, optional
+        Instances per configuration; instance j has seed ``seed + j``.
+    seed : int >= 0, default 0
+    agents, actions, states : sequences of int, optional
+        The sizes swept (default: the check's grid).
+    estimators : sequence of {"als", "rtpm", "tabular"}, optional
+        Estimators whose outputs Lemma 1 and Theorem 3 are checked on (default all).
+    bound : callable, optional
+        The bound to test, replacing the paper's (to show that a wrong bound is caught):
+        theorem1 ``f(mmdp) -> rank``; corollary1 ``f(mmdp) -> rank`` at which geometric
+        convergence is claimed; lemma1 ``f(TransitionTV) -> array (|S|, *U)``; theorem3
+        ``f(EvaluationError) -> float``; theorem2 ``f(ScalingSweep) -> largest allowed ALS
+        exponent`` (default the paper's).
+    n_iter : int >= 1, optional
+        Bellman iterations of corollary1 (default 20, quick 10).
+    exponent_tol : float, default 0.25
+        Theorem 2: slack on the fitted exponent before it counts as a violation.
+    progress : callable(done, total), optional
+
+    Returns
+    -------
+    CheckReport
+    """
+    name = check_choice(name, "name", CHECK_NAMES, func="run_check")
+    seed = check_int(seed, "seed", low=0, func="run_check")
+    the_bound = bound if bound is not None else _default_bound(name)
+    if name == "theorem2":
+        return _run_theorem2(quick, seed, the_bound, exponent_tol, instances, progress)
+    grid = _GRIDS[name]
+    count = check_int(
+        instances if instances is not None else grid["quick_instances" if quick else "instances"],
+        "instances",
+        low=1,
+        func="run_check",
+    )
+    configs = _configs(name, quick, agents, actions, states, estimators)
+    iters = check_int(n_iter if n_iter is not None else (10 if quick else 20), "n_iter", low=1)
+    run: Callable[[dict[str, Any], int], _Outcome]
+    if name == "theorem1":
+        run = lambda c, s: _theorem1(c, s, the_bound)  # noqa: E731
+    elif name == "corollary1":
+        run = lambda c, s: _corollary1(c, s, the_bound, iters)  # noqa: E731
+    elif name == "lemma1":
+        run = lambda c, s: _lemma1(c, s, the_bound)  # noqa: E731
+    else:
+        run = lambda c, s: _theorem3(c, s, the_bound)  # noqa: E731
+    rows = []
+    total, done = len(configs) * count, 0
+    for cfg in configs:
+        seeds = tuple(range(seed, seed + count))
+        outs = []
+        for s in seeds:
+            outs.append(run(cfg, s))
+            done += 1
+            if progress is not None:
+                progress(done, total)
+        extra = {}
+        for key in outs[0].extra:
+            vals = np.array([o.extra.get(key, math.nan) for o in outs], dtype=float)
+            if key == "vacuous":
+                extra["vacuous"] = int(np.nansum(vals))
+            else:
+                extra[f"{key}_max"] = (
+                    float(np.nanmax(vals)) if np.any(~np.isnan(vals)) else math.nan
+                )
+        rows.append(
+            CheckRow(
+                config=cfg,
+                seeds=seeds,
+                tightness=tuple(o.tightness for o in outs),
+                violating_seeds=tuple(s for s, o in zip(seeds, outs, strict=True) if o.violated),
+                extra=extra,
+            )
+        )
+    return CheckReport(name, CLAIMS[name], tuple(rows), seed)
+
+
+def _run_theorem2(
+    quick: bool,
+    seed: int,
+    bound: Callable[[ScalingSweep], float],
+    tol: float,
+    seeds: int | None,
+    progress: Callable[[int, int], None] | None,
+) -> CheckReport:
+    sweeps_spec, default_seeds = THEOREM2_SWEEPS["quick" if quick else "full"]
+    n_seeds = check_int(seeds if seeds is not None else default_seeds, "instances", low=1)
+    total = sum(len(v) for _, v, _ in sweeps_spec) * len(SCALING_METHODS)
+    done = [0]
+
+    def tick(_: object) -> None:
+        done[0] += 1
+        if progress is not None:
+            progress(done[0], total)
+
+    sweeps, rows = [], []
+    for axis, values, fixed in sweeps_spec:
+        sw = scaling_sweep(axis, values, fixed=fixed, seeds=n_seeds, rng=seed, progress=tick)
+        sweeps.append(sw)
+        als = sw.exponents.get("als")
+        allowed = float(bound(sw)) + tol
+        measured = math.inf if als is None else als.exponent
+        cfg = {"axis": axis, "fixed": fixed, "values": ",".join(map(str, values))}
+        extra = {
+            f"{m}_exponent": (math.nan if e is None else e.exponent)
+            for m, e in sw.exponents.items()
+        }
+        extra.update({f"ref_{k}": v for k, v in sw.reference.items()})
+        rows.append(
+            CheckRow(
+                config=cfg,
+                seeds=tuple(range(seed, seed + n_seeds)),
+                tightness=(measured / allowed if allowed > 0 else math.inf,),
+                violating_seeds=(seed,) if measured > allowed else (),
+                extra=extra,
+            )
+        )
+    notes = (
+        "tightness = fitted ALS exponent / (the paper's exponent + tolerance "
+        f"{tol:g}); a violation means ALS needed samples growing faster than |U|^(n/2).",
+    )
+    return CheckReport("theorem2", CLAIMS["theorem2"], tuple(rows), seed, tuple(sweeps), notes)
