@@ -7,8 +7,11 @@ and the transition tensor P(s) (order n+1, the next state as the last mode) as C
 in one vectorised step; :meth:`MMDP.reward` and :meth:`MMDP.transition` give the per-state
 ``CPTensor`` views.
 
-Generators (DESIGN.md, "Generator"): :func:`generate_mmdp` with the ``"mixture"`` or
-``"independent"`` transition structure, and :func:`tensor_game` (Appendix C.3).
+Generators (DESIGN.md, "Generator"): :func:`generate_mmdp` with the ``"mixture"``
+transition structure (P(s) itself has rank k2) or the ``"independent"`` one (cyclic edges:
+every slice P(s, s') has rank <= k2 but its own gates, so P(s) has 1 + floor(|S| (k2 - 1) / 2)
+components for |S| >= 2 and Q^pi(s) can exceed rank k1 + k2), and :func:`tensor_game`
+(Appendix C.3).
 """
 
 from __future__ import annotations
@@ -474,6 +477,69 @@ def _gate_factors(
     return a / a.max(axis=-2, keepdims=True)
 
 
+def _edge_gate_counts(n_states: int, k2: int) -> NDArray[np.intp]:
+    """Gates m_j per cyclic edge j, as many as 1 + m_t + m_{t-1} <= k2 allows for every t.
+
+    Even edges get ceil((k2 - 1) / 2), odd edges floor((k2 - 1) / 2); with an odd |S| the last
+    edge (even, and adjacent to edge 0) gets the floor too. This maximises sum_j m_j: the
+    cyclic constraint m_t + m_{t-1} <= k2 - 1 summed over t bounds it by |S| (k2 - 1) / 2,
+    and these counts reach floor(|S| (k2 - 1) / 2). |S| = 1 has no edges.
+    """
+    if n_states == 1:
+        return np.zeros(0, dtype=np.intp)
+    hi, lo = -(-(k2 - 1) // 2), (k2 - 1) // 2
+    counts = np.where(np.arange(n_states) % 2 == 0, hi, lo).astype(np.intp)
+    if n_states % 2 == 1:
+        counts[-1] = lo
+    return counts
+
+
+def _edge_slice_rank(counts: NDArray[np.intp]) -> int:
+    """Components touching the busiest slice t: the constant, edge t and edge t-1 (cyclic)."""
+    if counts.size == 0:
+        return 1
+    return int((1 + counts + np.roll(counts, 1)).max())
+
+
+def _cyclic_edge_transitions(
+    rng: np.random.Generator,
+    q0: NDArray[np.float64],
+    counts: NDArray[np.intp],
+    n_agents: int,
+    n_actions: int,
+    min_prob: float,
+) -> tuple[NDArray[np.float64], tuple[NDArray[np.float64], ...], NDArray[np.float64]]:
+    """Stacked CP arrays of P(s)(u, .) = q0(s) + sum_j sum_{r < m_j} c_{j,r} g_{j,r}(u) d_j.
+
+    d_j = e_j - e_{(j+1) mod |S|} sums to zero, so every row sums to one exactly. Slice j+1
+    loses at most sum_r c_{j,r} (gates lie in [0, 1]), which is a random fraction in [0.5, 1)
+    of q0(j+1) - min_prob: every probability stays at least min_prob, and the gates are of
+    the same order as that budget.
+    """
+    ns = q0.shape[0]
+    edge_of = np.repeat(np.arange(counts.size), counts)  # the edge of every gate
+    n_gates = edge_of.size
+    cols = np.arange(n_gates)
+    directions = np.zeros((ns, n_gates))
+    directions[edge_of, cols] = 1.0
+    directions[(edge_of + 1) % ns, cols] = -1.0
+    gates = _gate_factors(rng, (n_agents, ns, n_actions, n_gates), n_agents)
+    budget = q0[:, (np.arange(counts.size) + 1) % ns] - min_prob  # (S, edges)
+    budget *= 0.5 + 0.5 * rng.random(budget.shape)
+    c = np.empty((ns, n_gates))
+    for j, m_j in enumerate(counts):
+        if m_j:
+            c[:, edge_of == j] = budget[:, j, None] * rng.dirichlet(np.ones(m_j), size=ns)
+    weights = np.concatenate([np.ones((ns, 1)), c], axis=1)
+    factors = tuple(
+        np.concatenate([np.ones((ns, n_actions, 1)), gates[i]], axis=2) for i in range(n_agents)
+    )
+    next_state = np.concatenate(
+        [q0[:, :, None], np.broadcast_to(directions, (ns, ns, n_gates))], axis=2
+    )
+    return weights, factors, next_state
+
+
 def generate_mmdp(
     n_agents: int,
     n_actions: int,
@@ -496,16 +562,28 @@ def generate_mmdp(
         k1: R(s) = sum_{r <= k1} w_r (x)_i a_{r,i} with nonnegative factors of maximum 1 and
         weights summing to one, so every reward lies in [0, 1] without densifying.
     transition_rank : int >= 1, default 2
-        k2, the rank bound of every slice P(s, s') (Assumption 2).
+        k2, the rank bound of every slice P(s, s') (Assumption 2). The MMDP declares the
+        largest slice rank the construction produces, which is k2 except for the
+        ``"independent"`` structure with |S| = 1 (then 1).
     gamma : float in [0, 1), default 0.9
     structure : {"mixture", "independent"}, default "mixture"
         ``"mixture"``: P(s)(u, .) = q_0 + sum_{r=1}^{k2-1} g_r(u) (q_r - q_0) with rank-1 gates
         g_r(u) = w_r prod_i a_{r,i}(u_i) >= 0 and sum_r g_r(u) <= 1: an order-(n+1) CP
         tensor of rank k2 (k2 intrinsic factors of the joint action move the state).
-        ``"independent"``: P(s)(u, s') = sum_{r=1}^{k2} lambda_r B_r(u_{i_r}, s'), agent
-        i_r = r mod n voting with its own row-stochastic |U| x |S| matrix B_r. Every slice
-        has its own factors and rank at most k2, while P(s) as an order-(n+1) tensor has
-        k2 |S| components, so Q^pi(s) can reach Theorem 1's k1 + k2 |S|.
+        ``"independent"`` (cyclic edges): P(s)(u, .) = q_0 + sum_j sum_{r < m_j} c_{j,r}
+        g_{j,r}(u) d_j with a full-support q_0, zero-sum directions
+        d_j = e_j - e_{(j+1) mod |S|} for the |S| edges j of a cycle over the next states,
+        rank-1 gates g_{j,r}(u) = prod_i a_{j,r,i}(u_i) in [0, 1] and weights c_{j,r} >= 0
+        summing over r to a random fraction in [0.5, 1) of q_0(j+1) - min_prob. Slice t is
+        touched by the constant, edge t and edge t-1, so it has at most 1 + m_t + m_{t-1}
+        components; m_j alternates ceil((k2-1)/2), floor((k2-1)/2) around the cycle (floor
+        on the last edge when |S| is odd) so that every slice stays within k2. Every slice
+        has its own factors, and P(s) as an order-(n+1) tensor has 1 + sum_j m_j components
+        (1 + |S| for k2 = 3), so the rank of Q^pi(s) can reach k1 + 1 + sum_j m_j, above
+        k1 + k2 for |S| >= 3 and k2 >= 3, or |S| >= 4 and k2 = 2 (Theorem 1's |S| factor;
+        the gates are nearly parallel, so the extra singular values are small). The declared
+        transition_rank is the largest slice count produced: k2 for |S| >= 2, and 1 for
+        |S| = 1 (no edges: P(s) is the constant q_0).
     min_prob : float in [0, 1/|S|), default 1e-3
         Every next-state probability is at least this (Assumption 3: the chain is ergodic).
     rng : int, Generator or None
@@ -520,6 +598,9 @@ def generate_mmdp(
     >>> m = generate_mmdp(3, 4, 2, rng=0)
     >>> m.n_agents, m.n_actions, m.n_states, m.reward_rank, m.transition_rank
     (3, 4, 2, 2, 2)
+    >>> e = generate_mmdp(4, 3, 4, transition_rank=3, structure="independent", rng=0)
+    >>> e.transition_rank, e.transition_weights.shape[1]  # one gate per edge: 1 + |S|
+    (3, 5)
     """
     f = "generate_mmdp"
     n = check_int(n_agents, "n_agents", low=1, func=f)
@@ -553,19 +634,11 @@ def generate_mmdp(
         next_state = np.transpose(nxt, (0, 2, 1))  # (S, S', k2)
         t_factors = tuple(gates[i] for i in range(n))
     else:
-        lam = p_stream.dirichlet(np.ones(k2), size=ns)  # (S, k2)
-        b = distributions((ns, k2, u))  # (S, k2, U, S'), rows are distributions over S'
-        agent_of = np.arange(k2) % n
-        # Component (r, s'): weight lambda_r, mode i_r factor B_r(:, s'), other modes ones,
-        # next-state factor e_{s'}.
-        kk = k2 * ns
-        t_weights = np.repeat(lam, ns, axis=1)  # index r * ns + s'
-        t_factors_l = [np.ones((ns, u, kk)) for _ in range(n)]
-        for r in range(k2):
-            cols = slice(r * ns, (r + 1) * ns)
-            t_factors_l[agent_of[r]][:, :, cols] = b[:, r]  # (S, U, S')
-        next_state = np.tile(np.eye(ns)[None, :, :], (ns, 1, k2))
-        t_factors = tuple(t_factors_l)
+        counts = _edge_gate_counts(ns, k2)
+        t_weights, t_factors, next_state = _cyclic_edge_transitions(
+            p_stream, distributions((ns,)), counts, n, u, min_prob
+        )
+        k2 = _edge_slice_rank(counts)  # declared honestly: at most the requested k2
     return MMDP(
         reward_weights=reward_weights,
         reward_factors=reward_factors,

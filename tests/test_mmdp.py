@@ -37,9 +37,13 @@ from tesseract_mb.mmdp import (
     save_mmdp,
     tensor_game,
 )
+from tesseract_mb.planning import evaluate_policy
+from tesseract_mb.policies import random_policy
 
 PROB_TOL = 1e-12
 RANK_RTOL = 1e-9
+#: Numerical rank of Q^pi unfoldings: singular values above this times the largest one.
+Q_RANK_RTOL = 1e-9
 DEFAULT_MIN_PROB = 1e-3
 #: tensor_game normalises by the exhaustive maximum: the dense maximum is 1 to a few ulps.
 GAME_MAX_TOL = 4 * np.finfo(float).eps
@@ -202,8 +206,39 @@ def check_rank_bounds(
         )
 
 
+def reference_gate_counts(n_states: int, k2: int) -> list[int]:
+    """The "independent" structure's gates per cyclic edge, spelled out edge by edge.
+
+    Even edges ceil((k2 - 1) / 2), odd edges floor((k2 - 1) / 2), and the floor on the last
+    edge when |S| is odd (it is even and adjacent to edge 0). |S| = 1 has no edges.
+    """
+    if n_states == 1:
+        return []
+    hi, lo = math.ceil((k2 - 1) / 2), (k2 - 1) // 2
+    counts = [hi if j % 2 == 0 else lo for j in range(n_states)]
+    if n_states % 2 == 1:
+        counts[-1] = lo
+    return counts
+
+
+def reference_slice_counts(n_states: int, k2: int) -> np.ndarray:
+    """Components touching P(s, t): the constant, edge t (+) and edge t-1 (-), every s."""
+    m = reference_gate_counts(n_states, k2)
+    if not m:
+        return np.ones((1, 1), dtype=int)
+    per_slice = [1 + m[t] + m[(t - 1) % n_states] for t in range(n_states)]
+    return np.tile(per_slice, (n_states, 1))
+
+
 def expected_components(structure: str, k2: int, n_states: int) -> int:
-    return k2 if structure == "mixture" else k2 * n_states
+    return k2 if structure == "mixture" else 1 + sum(reference_gate_counts(n_states, k2))
+
+
+def expected_transition_rank(structure: str, k2: int, n_states: int) -> int:
+    """The declared k2: as requested, except the edge-free "independent" |S| = 1 (rank 1)."""
+    if structure == "mixture":
+        return k2
+    return int(reference_slice_counts(n_states, k2).max())
 
 
 # ---------------------------------------------------------------------------- small grid
@@ -234,7 +269,15 @@ def test_generate_mmdp_invariants_and_rank_bounds_on_small_grid(
             rng=seed,
         )
         assert (m.n_agents, m.n_actions, m.n_states) == (n_agents, n_actions, n_states), label
-        assert (m.reward_rank, m.transition_rank) == (k1, k2), label
+        declared = expected_transition_rank(structure, k2, n_states)
+        assert (m.reward_rank, m.transition_rank) == (k1, declared), label
+        assert declared == (1 if structure == "independent" and n_states == 1 else k2), label
+        if structure == "independent":  # declared exactly (mixture with |S| = 1 over-declares)
+            np.testing.assert_array_equal(
+                m.slice_component_counts(),
+                reference_slice_counts(n_states, k2),
+                err_msg=f"{label}: components touching each slice P(s, s')",
+            )
         assert m.structure == structure, label
         assert m.reward_weights.shape == (n_states, k1), label
         assert m.transition_weights.shape[1] == expected_components(structure, k2, n_states), (
@@ -376,7 +419,7 @@ def test_batched_unfoldings_match_tensorly_unfold() -> None:
 # ---------------------------------------------------------------------------- ranks: |S| factor
 @pytest.mark.parametrize(
     ("n_agents", "n_actions", "n_states", "k2", "seed"),
-    [(2, 4, 4, 1, 0), (3, 3, 3, 2, 1), (2, 5, 4, 2, 7), (1, 4, 3, 1, 3)],
+    [(2, 4, 4, 3, 0), (3, 3, 3, 3, 1), (2, 5, 4, 2, 7), (1, 4, 5, 3, 3), (2, 3, 5, 4, 4)],
 )
 def test_independent_structure_p_of_s_rank_exceeds_transition_rank(
     n_agents: int, n_actions: int, n_states: int, k2: int, seed: int
@@ -385,21 +428,50 @@ def test_independent_structure_p_of_s_rank_exceeds_transition_rank(
     m = generate_mmdp(
         n_agents, n_actions, n_states, transition_rank=k2, structure="independent", rng=seed
     )
-    exceeded = []
+    assert m.transition_rank == k2
+    n_components = expected_components("independent", k2, n_states)
+    assert m.transition_weights.shape[1] == n_components
     for s in range(n_states):
         p = to_dense(m.transition(s))
         ranks = {how: numerical_rank(mat) for how, mat in unfoldings(p).items()}
-        assert max(ranks.values()) <= k2 * n_states, f"P(s={s}) ranks {ranks} > k2 |S|"
-        exceeded.append(max(ranks.values()) > k2)
-        last = ranks[f"mode-{n_agents} unfolding"]
-        assert last > k2, (
-            f"independent, seed={seed}: next-state unfolding of P(s={s}) has rank {last} <= "
-            f"transition_rank={k2}; the |S| factor is not exercised"
+        assert max(ranks.values()) <= n_components, f"P(s={s}) ranks {ranks} > {n_components}"
+        assert max(ranks.values()) > k2, (
+            f"independent, seed={seed}: every unfolding of P(s={s}) has rank <= "
+            f"transition_rank={k2} ({ranks}); the |S| factor is not exercised"
         )
         for s_next in range(n_states):
             sl = to_dense(m.transition_slice(s, s_next))
             assert max(numerical_rank(x) for x in unfoldings(sl).values()) <= k2
-    assert all(exceeded)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
+def test_independent_structure_q_pi_rank_exceeds_k1_plus_k2(seed: int) -> None:
+    """Q^pi(s) = R(s) + gamma sum_s' V(s') P(s, s') really has rank above k1 + k2.
+
+    n = 4, |U| = 3, |S| = 4, k1 = 1, k2 = 3: one gate per edge, so P(s) has 1 + |S| = 5
+    components and Q^pi(s) (the reward, the constant and the four gates weighted by
+    V(j) - V(j+1)) can have k1 + 5 = 6 > k1 + k2 = 4; Theorem 1's bound k1 + k2 |S| is 13.
+    Rank tolerance: singular values of the 9 x 9 square unfolding above Q_RANK_RTOL = 1e-9
+    times the largest. The gates are close to parallel (factors in [1/2, 1]), so the sixth
+    singular value is small: measured over these seeds and states, the smallest one kept is
+    1.7e-8 of the largest and the largest one dropped 7e-17 (over 60 seeds, 3 of 240 states
+    fall to rank 5, none to 4).
+    """
+    n, u, ns, k1, k2 = 4, 3, 4, 1, 3
+    m = generate_mmdp(
+        n, u, ns, reward_rank=k1, transition_rank=k2, structure="independent", rng=seed
+    )
+    assert (m.reward_rank, m.transition_rank) == (k1, k2)
+    ev = evaluate_policy(m, random_policy(ns, n, u, rng=1000 + seed))
+    for s in range(ns):
+        q = to_dense(ev.q[s])
+        sv = np.linalg.svd(q.reshape(u**2, u**2), compute_uv=False)
+        rank = int(np.count_nonzero(sv > Q_RANK_RTOL * sv[0]))
+        assert rank == k1 + 1 + ns, (
+            f"seed={seed}: Q^pi(s={s}) square unfolding has rank {rank}, expected "
+            f"k1 + 1 + |S| = {k1 + 1 + ns} > k1 + k2 = {k1 + k2} (singular values / largest: "
+            f"{np.array2string(sv / sv[0], precision=2)}, tolerance {Q_RANK_RTOL})"
+        )
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -568,7 +640,10 @@ def test_views_agree_with_stacked_arrays_and_batched_evaluation(
     assert counts.shape == (ns, ns)
     assert counts.max() <= m.transition_rank
     if structure == "independent":
-        assert np.all(counts == 2), f"independent slices touch {counts} components, expected 2"
+        expected = reference_slice_counts(ns, 2)
+        np.testing.assert_array_equal(
+            counts, expected, err_msg="independent: components touching each slice P(s, s')"
+        )
 
 
 def test_batched_evaluation_rejects_bad_batches(small_mmdp: MMDP) -> None:
@@ -983,7 +1058,7 @@ def test_tensor_game_bad_input() -> None:
 FILE_CASES = [
     pytest.param(lambda: generate_mmdp(2, 3, 3, structure="mixture", rng=1), id="mixture"),
     pytest.param(
-        lambda: generate_mmdp(3, 2, 2, transition_rank=3, structure="independent", rng=2),
+        lambda: generate_mmdp(3, 2, 3, transition_rank=3, structure="independent", rng=2),
         id="independent",
     ),
     pytest.param(lambda: tensor_game(3, 3, 2, rng=3), id="game"),

@@ -221,22 +221,25 @@ def test_too_few_distinct_joint_actions_reduce_the_rank() -> None:
 
 # ---------------------------------------------------------------------- accuracy
 @pytest.mark.parametrize(
-    ("structure", "transition_rank"),
+    ("structure", "model_rank", "transition_rank"),
     [
-        ("mixture", 2),
-        # The generator's P(s) = sum_r lambda_r B_r(u_{i_r}, s') needs 1 + 2 (|S| - 1) = 5
-        # components as intercept + zero-sum terms; 3 is cheaper and measured no less accurate
-        # at N = 20000 (P-hat error 0.08 with 3, 0.14 with 5, 0.12 with 6).
-        ("independent", 3),
+        ("mixture", 2, 2),
+        # Cyclic edges with k2 = 3 on |S| = 3: one gate per edge, so P(s) has 1 + |S| = 4
+        # components (intercept + three gated zero-sum directions), fitted with exactly that
+        # many. Fewer are measured a little more accurate at N = 20000 (P-hat error 0.127 with
+        # 2, 0.122 with 3, 0.148 with 4, 0.150 with 5): the gates are weak next to the noise.
+        ("independent", 3, 4),
     ],
 )
-def test_als_is_well_below_tabular(structure: str, transition_rank: int) -> None:
-    m = generate_mmdp(4, 6, 3, structure=structure, rng=0)
+def test_als_is_well_below_tabular(structure: str, model_rank: int, transition_rank: int) -> None:
+    m = generate_mmdp(4, 6, 3, transition_rank=model_rank, structure=structure, rng=0)
+    assert m.transition_weights.shape[1] == (2 if structure == "mixture" else 4)
     data = sample_transitions(m, random_policy(3, 4, 6, delta=0.1, rng=1), 20000, rng=2)
     est = fit_model(data, reward_rank=m.reward_rank, transition_rank=transition_rank, rng=3)
     als = model_errors(m, est)
     tab = model_errors(m, fit_tabular(data))
-    # Measured: mixture R 0.063 / P 0.059, independent R 0.078 / P 0.079, tabular ~0.62-0.67.
+    # Measured: mixture R 0.063 / P 0.059 (tabular 0.635 / 0.619), independent R 0.063 /
+    # P 0.148 (tabular 0.613 / 0.704).
     assert als.reward_relative < 0.3 * tab.reward_relative, (
         f"{structure}: reward {als.reward_relative:.3f} vs tabular {tab.reward_relative:.3f}"
     )

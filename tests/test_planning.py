@@ -254,7 +254,9 @@ def test_state_values_is_the_policy_inner_product():
 PI_CASES = [
     # (n, |U|, |S|, structure, gamma, seed, hard): "hard" models have k1 = k2 = 3 and
     # min_prob = 0, and policy iteration needs at least two improvements on them (checked),
-    # so stopping after the first greedy step cannot pass.
+    # so stopping after the first greedy step cannot pass. On the "independent" (cyclic-edge)
+    # structure the first greedy step is usually already optimal: measured, 7 of 40 seeds of
+    # (2, 2, 4) and 10 of 40 of (2, 4, 3) need a second improvement; the seeds are such ones.
     (1, 3, 3, "mixture", 0.9, 0, False),
     (2, 2, 3, "independent", 0.9, 1, False),
     (2, 3, 2, "mixture", 0.5, 2, False),
@@ -263,11 +265,11 @@ PI_CASES = [
     (2, 3, 3, "mixture", 0.0, 5, False),
     (2, 4, 2, "independent", 0.7, 6, False),
     (3, 3, 2, "mixture", 0.9, 7, False),
-    (2, 2, 4, "independent", 0.95, 4, True),
+    (2, 2, 4, "independent", 0.95, 15, True),
     (2, 3, 3, "mixture", 0.95, 5, True),
     (3, 2, 4, "mixture", 0.95, 0, True),
     (1, 4, 4, "independent", 0.95, 1, True),
-    (2, 4, 3, "independent", 0.95, 1, True),
+    (2, 4, 3, "independent", 0.95, 18, True),
 ]
 PI_NAMES = ("n", "nu", "ns", "structure", "gamma", "seed", "hard")
 

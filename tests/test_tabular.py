@@ -311,7 +311,8 @@ def test_model_errors_of_tabular_estimates_equal_dense_ones(
 
 @pytest.fixture(scope="module")
 def cp_problem() -> MMDP:
-    return generate_mmdp(3, 3, 3, structure="independent", transition_rank=2, rng=4)
+    # Cyclic edges with k2 = 3: P(s) has 1 + |S| = 4 components, one gate per edge.
+    return generate_mmdp(3, 3, 3, structure="independent", transition_rank=3, rng=4)
 
 
 def test_model_errors_of_the_truth_are_zero(cp_problem: MMDP) -> None:
