@@ -6,7 +6,9 @@ For N on a geometric grid (factor sqrt(2)) and several seeds, the relative Frobe
 ridge-CV CP-ALS (``fit_cp_als_cv``) and of the tabular estimate (empirical mean per observed
 joint action, zero elsewhere) is measured; "samples needed" is the smallest N of the grid at
 which the median error over seeds is at most the target. Reported with N / D and
-N / |U|^n.
+N / |U|^n. The measurement is :func:`tesseract_mb.scaling.samples_to_accuracy` on the grid
+D * 2^(i/2) up to 20000 D (4000 D with --quick) for both methods; instances and samples derive
+from ``--seed`` through ``numpy.random.SeedSequence``.
 
     python benchmarks/bench_samples_to_accuracy.py           # full: 5 seeds
     python benchmarks/bench_samples_to_accuracy.py --quick   # 2 seeds, ALS only up to 4000 D
@@ -17,42 +19,8 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
-
-from tesseract_mb import fit_tabular, generate_mmdp, model_errors, sample_transitions
-from tesseract_mb.cp import relative_error
-from tesseract_mb.estimators.als import fit_cp_als_cv
 from tesseract_mb.estimators.model import degrees_of_freedom
-from tesseract_mb.estimators.observations import group_observations
-from tesseract_mb.policies import uniform_policy
-
-
-def errors_at(n_samples: int, seed: int, args: argparse.Namespace, methods: list[str]) -> dict:
-    mmdp = generate_mmdp(args.agents, args.actions, 1, reward_rank=args.rank, rng=seed)
-    data = sample_transitions(
-        mmdp, uniform_policy(1, args.agents, args.actions), n_samples, burn_in=0, rng=seed + 1000
-    )
-    out = {}
-    if "tabular" in methods:
-        out["tabular"] = model_errors(mmdp, fit_tabular(data)).reward_relative
-    if "als" in methods:
-        obs = group_observations(data)[0]
-        cv = fit_cp_als_cv(
-            obs.coords, obs.reward_mean, obs.shape, args.rank, counts=obs.counts, rng=seed + 2000
-        )
-        out["als"] = relative_error(cv.cp, mmdp.reward(0))
-    return out
-
-
-def samples_needed(method: str, grid: list[int], seeds: int, args: argparse.Namespace):
-    curve = []
-    for n_samples in grid:
-        errs = [errors_at(n_samples, s, args, [method])[method] for s in range(seeds)]
-        med = float(np.median(errs))
-        curve.append((n_samples, med))
-        if med <= args.target:
-            return n_samples, curve
-    return None, curve
+from tesseract_mb.scaling import SamplesNeeded, samples_to_accuracy
 
 
 def main() -> None:
@@ -64,16 +32,30 @@ def main() -> None:
     ap.add_argument("--rank", type=int, default=2)
     ap.add_argument("--target", type=float, default=0.1)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--seed", type=int, default=0, help="SeedSequence entropy (default 0)")
     args = ap.parse_args()
     seeds = 2 if args.quick else args.seeds
     d = degrees_of_freedom(args.rank, args.agents, args.actions)
     joint = args.actions**args.agents
     top = 4000 * d if args.quick else 20000 * d
-    grid = sorted({int(round(d * 2 ** (i / 2))) for i in range(0, 40) if d * 2 ** (i / 2) <= top})
-    results = {}
-    for method in ["als"] if args.quick else ["als", "tabular"]:
-        needed, curve = samples_needed(method, grid, seeds, args)
-        results[method] = {"needed": needed, "curve": curve}
+    runs: dict[str, SamplesNeeded] = {
+        method: samples_to_accuracy(
+            method,
+            args.agents,
+            args.actions,
+            rank=args.rank,
+            target=args.target,
+            seeds=seeds,
+            start=d,
+            max_samples=top,
+            growth=2**0.5,
+            rng=args.seed,
+        )
+        for method in (["als"] if args.quick else ["als", "tabular"])
+    }
+    results = {
+        m: {"needed": r.needed, "curve": [list(p) for p in r.curve]} for m, r in runs.items()
+    }
     summary = {
         "agents": args.agents,
         "actions": args.actions,
@@ -82,6 +64,7 @@ def main() -> None:
         "joint_actions": joint,
         "target": args.target,
         "seeds": seeds,
+        "seed": args.seed,
         "results": results,
     }
     if args.json:
