@@ -420,8 +420,10 @@ _GRIDS: dict[str, dict[str, Any]] = {
 
 #: Theorem 2 sweeps: (axis, values, fixed) and seeds per point, full and quick.
 THEOREM2_SWEEPS = {
-    "full": ((("actions", (3, 4, 5, 6), 3), ("agents", (2, 3, 4), 4)), 3),
-    "quick": ((("actions", (3, 4, 5), 3), ("agents", (2, 3), 4)), 2),
+    # With 3 seeds the ALS exponent over |U| = 3..6 is noise (D grows only 2.3x there); a wider
+    # |U| range and 5 seeds give a stable one (measured 1.19 over |U| = 4..12 at n = 3).
+    "full": ((("actions", (4, 6, 8, 12), 3), ("agents", (2, 3, 4, 5), 4)), 5),
+    "quick": ((("actions", (3, 4, 6), 3), ("agents", (2, 3, 4), 4)), 2),
 }
 
 

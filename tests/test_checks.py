@@ -84,7 +84,7 @@ def test_theorem3_with_the_first_term_and_the_horizon_dropped_is_caught() -> Non
 
 def test_theorem2_with_a_zero_exponent_is_caught(monkeypatch: pytest.MonkeyPatch) -> None:
     """Claiming that the samples needed do not grow with |U| at all must be a violation."""
-    monkeypatch.setitem(checks.THEOREM2_SWEEPS, "quick", ((("actions", (3, 4), 2),), 1))
+    monkeypatch.setitem(checks.THEOREM2_SWEEPS, "quick", ((("actions", (3, 6), 3),), 1))
     right = run_check("theorem2", quick=True)
     assert right.passed, right.summary()
     wrong = run_check("theorem2", quick=True, bound=lambda sweep: -1.0, exponent_tol=0.0)
@@ -133,7 +133,8 @@ def test_cli_check_json_lists_every_check(capsys: pytest.CaptureFixture[str]) ->
     doc = json.loads(capsys.readouterr().out)
     assert [c["check"] for c in doc["checks"]] == ["corollary1"]
     row = doc["checks"][0]["rows"][0]
-    assert row["instances"] == 1 and row["violations"] == 0
+    assert row["instances"] == 1
+    assert row["violations"] == 0
     assert 0 < row["tightness_max"] <= 1
 
 
