@@ -401,20 +401,20 @@ _GRIDS: dict[str, dict[str, Any]] = {
         "quick_instances": 3,
     },
     "lemma1": {
-        "agents": (2, 3),
+        "agents": (1, 2, 3),
         "actions": (2, 3),
-        "states": (2, 3),
-        "quick": {"agents": (2, 3), "actions": (3,), "states": (3,)},
+        "states": (2, 3, 4),
+        "quick": {"agents": (1, 2, 3), "actions": (3,), "states": (3,)},
         "instances": 5,
-        "quick_instances": 1,
+        "quick_instances": 2,
     },
     "theorem3": {
-        "agents": (2, 3),
+        "agents": (1, 2, 3),
         "actions": (2, 3),
-        "states": (2, 3),
-        "quick": {"agents": (2, 3), "actions": (3,), "states": (3,)},
+        "states": (2, 3, 4),
+        "quick": {"agents": (1, 2, 3), "actions": (3,), "states": (3,)},
         "instances": 5,
-        "quick_instances": 1,
+        "quick_instances": 2,
     },
 }
 
