@@ -10,7 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-COMMANDS = ("generate", "sample", "estimate", "plan", "run")
+COMMANDS = ("generate", "sample", "estimate", "plan", "run", "check")
 PAGE = Path(__file__).with_name("cli.md")
 
 

@@ -6,7 +6,9 @@ tools to check the paper's theorems. The pipeline, in the order data flows:
 :mod:`~tesseract_mb.cp` (CP algebra), :mod:`~tesseract_mb.mmdp` (model and generators),
 :mod:`~tesseract_mb.policies`, :mod:`~tesseract_mb.sampling`,
 :mod:`~tesseract_mb.estimators`, :mod:`~tesseract_mb.planning` (the CP Bellman planner),
-:mod:`~tesseract_mb.algorithm` (Algorithm 1), :mod:`~tesseract_mb.cli`.
+:mod:`~tesseract_mb.algorithm` (Algorithm 1), :mod:`~tesseract_mb.theory` (the bounds of
+Section 4 and what they limit), :mod:`~tesseract_mb.scaling` (Theorem 2's sample scaling),
+:mod:`~tesseract_mb.checks` (the theorems tried on many instances), :mod:`~tesseract_mb.cli`.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 from importlib.metadata import PackageNotFoundError, version
 
 from .algorithm import TesseractResult, run_tesseract
+from .checks import CheckReport, run_check
 from .cp import DenseSizeError
 from .estimators import (
     CPModel,
@@ -45,6 +48,16 @@ from .policies import (
     uniform_policy,
 )
 from .sampling import Dataset, load_dataset, sample_transitions, save_dataset
+from .scaling import samples_to_accuracy, scaling_sweep
+from .theory import (
+    evaluation_error,
+    lemma1_bound,
+    rank_certificate,
+    theorem1_bound,
+    theorem2_terms,
+    theorem3_bound,
+    transition_tv,
+)
 
 try:
     __version__ = version("tesseract-mb")
@@ -52,10 +65,11 @@ except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
 __all__ = [
-    "MMDP",
     "CPModel",
+    "CheckReport",
     "Dataset",
     "DenseSizeError",
+    "MMDP",
     "ModelErrors",
     "SparseTensor",
     "TabularModel",
@@ -67,24 +81,34 @@ __all__ = [
     "deterministic_policy",
     "estimate_model",
     "evaluate_policy",
+    "evaluation_error",
     "expected_rewards",
     "fit_tabular",
     "generate_mmdp",
     "greedy_actions",
     "improve_policy",
     "joint_probability",
+    "lemma1_bound",
     "load_dataset",
     "load_mmdp",
     "model_errors",
     "policy_iteration",
     "project_rank",
     "random_policy",
+    "rank_certificate",
+    "run_check",
     "run_tesseract",
     "sample_transitions",
+    "samples_to_accuracy",
     "save_dataset",
     "save_mmdp",
+    "scaling_sweep",
     "state_transition_matrix",
     "stationary_distribution",
     "tensor_game",
+    "theorem1_bound",
+    "theorem2_terms",
+    "theorem3_bound",
+    "transition_tv",
     "uniform_policy",
 ]
