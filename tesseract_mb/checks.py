@@ -29,9 +29,10 @@ from .estimators.model import degrees_of_freedom, estimate_model
 from .estimators.tabular import fit_tabular
 from .mmdp import MMDP, STRUCTURES, generate_mmdp
 from .planning import bellman_iteration
-from .policies import deterministic_policy, random_policy
+from .policies import deterministic_policy, random_policy, uniform_policy
 from .sampling import sample_transitions
-from .scaling import SCALING_METHODS, ScalingSweep, scaling_sweep
+from .scaling import SCALING_METHODS, ScalingSweep, scaling_instance, scaling_sweep
+from .sparse import frobenius_norm
 from .theory import (
     EvaluationError,
     NonPositiveRowSumError,
@@ -41,6 +42,8 @@ from .theory import (
     model_eps,
     rank_certificate,
     theorem1_bound,
+    theorem2_terms,
+    theorem3_bound,
     transition_tv,
 )
 
@@ -327,7 +330,7 @@ def _vacuous(m: MMDP, est: Any, name: str) -> _Outcome:
     keys = (
         ("eps", "f_min", "f_max", "policy_tightness")
         if name == "lemma1"
-        else ("eps", "gamma", "entrywise_eps")
+        else ("eps", "gamma", "entrywise_eps", "entrywise_tightness")
     )
     extra = dict.fromkeys(keys, math.nan)
     extra["eps"] = eps
@@ -374,11 +377,17 @@ def _theorem3(
     except NonPositiveRowSumError:
         return _vacuous(m, est, "theorem3")
     entrywise = max(ev.reward_sup_error, ev.transition_sup_error)
-    return _Outcome(
-        ev.sup_error,
-        float(bound(ev)),
-        {"eps": ev.eps, "gamma": ev.gamma, "entrywise_eps": entrywise, "vacuous": 0.0},
-    )
+    # The proof only uses entry-wise errors, so the bound also holds with eps_inf: a much
+    # sharper (still valid) bound whose tightness is reported beside the paper's.
+    sharp = max(theorem3_bound(f, entrywise, m.n_states, ev.gamma) for f in (ev.f_min, ev.f_max))
+    extra = {
+        "eps": ev.eps,
+        "gamma": ev.gamma,
+        "entrywise_eps": entrywise,
+        "entrywise_tightness": ev.sup_error / sharp if sharp > 0 else math.nan,
+        "vacuous": 0.0,
+    }
+    return _Outcome(ev.sup_error, float(bound(ev)), extra)
 
 
 # ---------------------------------------------------------------------- grids
@@ -571,6 +580,19 @@ def run_check(
     return CheckReport(name, CLAIMS[name], tuple(rows), seed)
 
 
+def _paper_n0(sw: ScalingSweep, value: int) -> float:
+    """Theorem 2's N0 with C1 = C2 = 1, delta = 0.1, eps = target * ||R||_F, on seed 0's MMDP.
+
+    N0 is what the proof's constants give (t_mix + max{2 M N1, 2 N2 / Delta, N3}); printed
+    beside the measured samples to show how far the proof's polynomial is from practice.
+    """
+    n, u = (sw.fixed, value) if sw.axis == "actions" else (value, sw.fixed)
+    m = scaling_instance(n, u, rank=sw.rank, seed=0, rng=sw.entropy)
+    eps = sw.target * frobenius_norm(m.reward(0))
+    pi = uniform_policy(1, n, u)
+    return theorem2_terms(m, pi, eps, 0.1).n0
+
+
 def _run_theorem2(
     quick: bool,
     seed: int,
@@ -602,6 +624,7 @@ def _run_theorem2(
             for m, e in sw.exponents.items()
         }
         extra.update({f"ref_{k}": v for k, v in sw.reference.items()})
+        extra["paper_n0"] = [_paper_n0(sw, v) for v in values]
         rows.append(
             CheckRow(
                 config=cfg,
@@ -612,6 +635,8 @@ def _run_theorem2(
             )
         )
     notes = (
+        "paper N0 = t_mix + max{2 M N1, 2 N2 / Delta, N3} of Theorem 2's proof with "
+        "C1 = C2 = 1, delta = 0.1, eps = target ||R||_F (the computable terms, seed 0's model).",
         "tightness = fitted ALS exponent / (the paper's exponent + tolerance "
         f"{tol:g}); a violation means ALS needed samples growing faster than |U|^(n/2).",
     )

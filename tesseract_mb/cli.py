@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 import warnings
@@ -887,7 +888,7 @@ _CHECK_EXTRA = {
     "theorem1": ("sharp_tightness_max", "sharp max"),
     "corollary1": ("final_error_max", "final err"),
     "lemma1": ("eps_max", "eps max"),
-    "theorem3": ("entrywise_eps_max", "entry eps"),
+    "theorem3": ("entrywise_tightness_max", "eps_inf tight"),
 }
 
 
@@ -900,11 +901,13 @@ def _check_text(rep: CheckReport) -> str:
             lines.append(
                 f"samples to reach relative error {_rep_target(sw)} against {label} ({fixed})"
             )
-            head = (label, "D", *(f"{m} N" for m in sw.points))
+            head = (label, "D", "|U|^n", *(f"{m} N" for m in sw.points), "paper N0")
             first = next(iter(sw.points.values()))
+            row = next(r for r in rep.rows if r.config["axis"] == sw.axis)
             rows = [
-                (str(v), str(first[j].degrees_of_freedom))
+                (str(v), str(first[j].degrees_of_freedom), str(first[j].joint_actions))
                 + tuple(_fmt(sw.points[m][j].needed) for m in sw.points)
+                + (_fmt(row.extra["paper_n0"][j]),)
                 for j, v in enumerate(sw.values)
             ]
             lines.append(_grid(head, rows))
@@ -1000,6 +1003,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args))
+    except BrokenPipeError:  # stdout closed early (e.g. piped into head): not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except (ValueError, TypeError, OSError) as exc:
         print(f"{PROG} {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

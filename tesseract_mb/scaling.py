@@ -52,6 +52,7 @@ from .policies import uniform_policy
 from .sampling import sample_transitions
 
 __all__ = [
+    "scaling_instance",
     "SCALING_AXES",
     "SCALING_METHODS",
     "ExponentFit",
@@ -273,6 +274,17 @@ def _entropy(rng: Any, func: str) -> int:
 # the points before it.
 _INSTANCE_KEY = 0
 _DRAW_KEY = 1
+
+
+def scaling_instance(
+    n_agents: int, n_actions: int, *, rank: int = 2, seed: int = 0, rng: int = 0
+) -> MMDP:
+    """The one-state MMDP that seed ``seed`` of a sweep with ``rng`` measures at (n, |U|, k)."""
+    f = "scaling_instance"
+    n = check_int(n_agents, "n_agents", low=2, func=f)
+    u = check_int(n_actions, "n_actions", low=2, func=f)
+    k = check_int(rank, "rank", low=1, func=f)
+    return _instance(_entropy(rng, f), n, u, k, check_int(seed, "seed", low=0, func=f))
 
 
 def _instance(entropy: int, n: int, u: int, k: int, seed: int) -> MMDP:
