@@ -96,8 +96,15 @@ def theorem1_bound(reward_rank: int, transition_rank: int, n_states: int) -> int
 
 
 def _components(cp: CPTensor) -> int:
-    """Components with a non-zero weight: an upper bound on the CP rank."""
-    return int(np.count_nonzero(as_cp(cp).weights))
+    """Non-zero components (weight times factor-column norms): an upper bound on the CP rank.
+
+    A component with a non-zero weight but a zero factor column (e.g. a next-state column
+    of P(s) that touches no slice P(s, s')) is the zero tensor and is not counted; counting
+    it could make :func:`sharp_rank_bound` exceed k1 + k2 |S|.
+    """
+    cp = as_cp(cp)
+    norms = np.prod([np.linalg.norm(f, axis=0) for f in cp.factors], axis=0)
+    return int(np.count_nonzero(cp.weights * norms))
 
 
 def sharp_rank_bound(model: Any) -> NDArray[np.int64]:
@@ -169,6 +176,11 @@ def theorem3_bound(
     The first term is the transition error propagated through the horizon (Lemma 1 at every
     step), the second the reward error. ``first_term=False`` drops the first term: a
     deliberately wrong bound, for showing that the checks catch violations.
+
+    The proof treats P' = f P-hat as a distribution, so the bound needs P-hat >= 0. The ALS
+    and RTPM estimates can have negative entries; then gamma P' can have a spectral radius
+    above one and the error is not bounded (tests/test_theory.py has a two-state example
+    with eps = 0.05 whose error is 750 times the bound).
     """
     eps = check_float(eps, "eps", low=0.0, func="theorem3_bound")
     gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func="theorem3_bound")
@@ -753,7 +765,8 @@ def evaluation_error(
     """Measure Theorem 3: the sup over (s, u) of the model-based policy-evaluation error.
 
     Q^pi_{P',R-hat} is evaluated on the estimate with every row normalised (Lemma 1's
-    P' = f P-hat, as the proof does), with ``gamma`` (default the truth's).
+    P' = f P-hat, as the proof does), with ``gamma`` (default the truth's). The bound
+    assumes P-hat >= 0 (see :func:`theorem3_bound`).
     """
     if not isinstance(truth, MMDP):
         raise TypeError(f"The 'truth' parameter must be an MMDP. Got {type(truth).__name__}.")
