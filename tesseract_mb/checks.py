@@ -386,6 +386,7 @@ def _theorem3(
         "entrywise_eps": entrywise,
         "entrywise_tightness": ev.sup_error / sharp if sharp > 0 else math.nan,
         "vacuous": 0.0,
+        "signed": float(ev.signed),
     }
     return _Outcome(ev.sup_error, float(bound(ev)), extra)
 
@@ -562,8 +563,8 @@ def run_check(
         extra = {}
         for key in outs[0].extra:
             vals = np.array([o.extra.get(key, math.nan) for o in outs], dtype=float)
-            if key == "vacuous":
-                extra["vacuous"] = int(np.nansum(vals))
+            if key in ("vacuous", "signed"):
+                extra[key] = int(np.nansum(vals))
             else:
                 extra[f"{key}_max"] = (
                     float(np.nanmax(vals)) if np.any(~np.isnan(vals)) else math.nan
@@ -577,7 +578,22 @@ def run_check(
                 extra=extra,
             )
         )
-    return CheckReport(name, CLAIMS[name], tuple(rows), seed)
+    notes: tuple[str, ...] = ()
+    if name == "theorem3":
+        signed = sum(r.extra.get("signed", 0) for r in rows)
+        notes = (
+            f"{signed} of {total} estimates had P-hat with negative entries: the proof of "
+            "Theorem 3 assumes P' = f P-hat is a distribution and does not cover them "
+            "(counted like the others; docs/theory.md).",
+        )
+    if name in ("lemma1", "theorem3"):
+        vacuous = sum(r.extra.get("vacuous", 0) for r in rows)
+        if vacuous:
+            notes += (
+                f"{vacuous} instances had a row of P-hat summing to <= 0 with eps |S| >= 1, "
+                "where the result says nothing (no tightness, not a violation).",
+            )
+    return CheckReport(name, CLAIMS[name], tuple(rows), seed, notes=notes)
 
 
 def _paper_n0(sw: ScalingSweep, value: int) -> float:

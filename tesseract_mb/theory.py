@@ -732,6 +732,9 @@ class EvaluationError:
     reward_sup_error, transition_sup_error : float
         Entry-wise errors max |R-hat - R| and max |P-hat - P| over (s, u, s'). The proof only
         uses entry-wise errors, so Theorem 3 also holds with eps replaced by their maximum.
+    min_probability : float
+        Smallest entry of P' = f P-hat. Below zero the estimate is signed, outside the proof's
+        premise that P' is a distribution (see :func:`theorem3_bound`).
     """
 
     sup_error: float
@@ -747,6 +750,12 @@ class EvaluationError:
     gamma: float
     reward_sup_error: float
     transition_sup_error: float
+    min_probability: float
+
+    @property
+    def signed(self) -> bool:
+        """Whether P' has a negative entry (Theorem 3's proof then does not apply)."""
+        return self.min_probability < 0
 
     @property
     def tightness(self) -> float:
@@ -781,7 +790,8 @@ def evaluation_error(
         policy, n_states=truth.n_states, n_agents=truth.n_agents, n_actions=truth.n_actions
     )
     f = _row_f(p_hat)
-    q_hat = _dense_values(r_hat, p_hat * f[..., None], _joint_policy(pi), gamma)[0]
+    p_norm = p_hat * f[..., None]
+    q_hat = _dense_values(r_hat, p_norm, _joint_policy(pi), gamma)[0]
     diff = np.abs(q_true - q_hat)
     where = tuple(int(x) for x in np.unravel_index(int(np.argmax(diff)), diff.shape))
     ns = truth.n_states
@@ -803,4 +813,5 @@ def evaluation_error(
         gamma=gamma,
         reward_sup_error=float(np.abs(r_hat - r_true).max()),
         transition_sup_error=float(np.abs(p_hat - p_true).max()),
+        min_probability=float(p_norm.min()),
     )
