@@ -70,7 +70,10 @@ CLAIMS = {
     "theorem3": (
         "sup |Q^pi_{P,R} - Q^pi_{P-hat,R-hat}| <= (|1-f| + f|S|eps) g / (2 (1-g)^2) + eps / (1-g)"
     ),
-    "theorem2": "samples to reach eps grow at most like |U|^(n/2) (fitted exponents)",
+    "theorem2": (
+        "samples to reach relative Frobenius error eps / ||R||_F grow at most like |U|^(n/2) "
+        "(fitted exponents)"
+    ),
 }
 
 
@@ -109,7 +112,7 @@ class CheckRow:
 
     def tightness_stats(self) -> tuple[float, float]:
         t = np.asarray(self.tightness, dtype=float)
-        t = t[np.isfinite(t)]
+        t = t[~np.isnan(t)]  # vacuous instances; an infinite tightness (a violation) stays
         if t.size == 0:
             return math.nan, math.nan
         return float(np.median(t)), float(t.max())
@@ -188,13 +191,19 @@ class _Outcome:
     measured: float
     bound: float
     extra: dict[str, float] = field(default_factory=dict)
+    vacuous: bool = False  # the result's premise fails: neither a pass nor a violation
 
     @property
     def violated(self) -> bool:
-        return self.measured > self.bound * (1.0 + REL_TOL) + ABS_TOL
+        # Written so that a NaN measurement or bound counts as a violation.
+        if self.vacuous:
+            return False
+        return not (self.measured <= self.bound * (1.0 + REL_TOL) + ABS_TOL)
 
     @property
     def tightness(self) -> float:
+        if self.vacuous:
+            return math.nan
         if self.bound > 0:
             return self.measured / self.bound
         return 0.0 if self.measured <= ABS_TOL else math.inf
@@ -202,8 +211,10 @@ class _Outcome:
 
 def _instance_rng(seed: int, config: dict[str, Any]) -> np.random.Generator:
     """A generator fixed by the instance seed and the configuration's values alone."""
-    key = [seed] + [
-        v if isinstance(v, int) else sum(ord(c) * 31**i for i, c in enumerate(str(v))) % 2**31
+    key = [int(seed)] + [
+        int(v)
+        if isinstance(v, int | np.integer)
+        else sum(ord(c) * 31**i for i, c in enumerate(str(v))) % 2**31
         for v in config.values()
     ]
     return np.random.default_rng(np.random.SeedSequence(key))
@@ -299,7 +310,15 @@ def _sup(q: Sequence[CPTensor], dense: np.ndarray) -> float:
     return float(max(np.abs(to_dense(x) - dense[s]).max() for s, x in enumerate(q)))
 
 
-def _estimate(config: dict[str, Any], rng: np.random.Generator) -> tuple[MMDP, Any]:
+def _estimate(config: dict[str, Any], seed: int) -> tuple[MMDP, Any, np.random.Generator]:
+    """The instance's MMDP, data and estimate, and a generator for its target policy.
+
+    The MMDP, the samples and the target policy depend on the configuration without the
+    estimator, so ALS, RTPM and tabular are compared on the same instances; only the fit's
+    randomness depends on the estimator.
+    """
+    rng = _instance_rng(seed, {k: v for k, v in config.items() if k != "estimator"})
+    fit_rng = _instance_rng(seed, config)
     m = _random_mmdp(config, rng)
     k_p = max(int(np.count_nonzero(m.transition(s).weights)) for s in range(m.n_states))
     d = degrees_of_freedom(max(m.reward_rank, k_p), m.n_agents, m.n_actions) * m.n_states
@@ -308,7 +327,7 @@ def _estimate(config: dict[str, Any], rng: np.random.Generator) -> tuple[MMDP, A
     data = sample_transitions(m, behaviour, n_samples, burn_in=20, rng=rng)
     method = config["estimator"]
     if method == "tabular":
-        return m, fit_tabular(data, reward_fill="mean", transition_fill="marginal")
+        return m, fit_tabular(data, reward_fill="mean", transition_fill="marginal"), rng
     import warnings
 
     with warnings.catch_warnings():
@@ -319,9 +338,9 @@ def _estimate(config: dict[str, Any], rng: np.random.Generator) -> tuple[MMDP, A
             transition_rank=k_p,
             method=method,
             slice_rank=m.transition_rank,
-            rng=rng,
+            rng=fit_rng,
         )
-    return m, est
+    return m, est, rng
 
 
 def _vacuous(m: MMDP, est: Any, name: str) -> _Outcome:
@@ -336,16 +355,15 @@ def _vacuous(m: MMDP, est: Any, name: str) -> _Outcome:
     extra["eps"] = eps
     if eps * m.n_states >= 1:
         # Premise eps |S| < 1 fails: the result says nothing (no tightness, no violation).
-        return _Outcome(math.nan, math.nan, {**extra, "vacuous": 1.0})
+        return _Outcome(math.nan, math.nan, extra, vacuous=True)
     # Lemma 1's f interval is itself violated: the row sum is not within eps |S| of one.
-    return _Outcome(math.inf, 0.0, {**extra, "vacuous": 0.0})
+    return _Outcome(math.inf, 0.0, extra)
 
 
 def _lemma1(
     config: dict[str, Any], seed: int, bound: Callable[[TransitionTV], np.ndarray]
 ) -> _Outcome:
-    rng = _instance_rng(seed, config)
-    m, est = _estimate(config, rng)
+    m, est, rng = _estimate(config, seed)
     try:
         tv = transition_tv(m, est, policy=_random_target_policy(m, rng))
     except NonPositiveRowSumError:
@@ -370,8 +388,7 @@ def _lemma1(
 def _theorem3(
     config: dict[str, Any], seed: int, bound: Callable[[EvaluationError], float]
 ) -> _Outcome:
-    rng = _instance_rng(seed, config)
-    m, est = _estimate(config, rng)
+    m, est, rng = _estimate(config, seed)
     try:
         ev = evaluation_error(m, est, _random_target_policy(m, rng))
     except NonPositiveRowSumError:
@@ -385,7 +402,6 @@ def _theorem3(
         "gamma": ev.gamma,
         "entrywise_eps": entrywise,
         "entrywise_tightness": ev.sup_error / sharp if sharp > 0 else math.nan,
-        "vacuous": 0.0,
         "signed": float(ev.signed),
     }
     return _Outcome(ev.sup_error, float(bound(ev)), extra)
@@ -452,9 +468,10 @@ def _configs(
         "actions": tuple(actions) if actions else base["actions"],
         "states": tuple(states) if states else base["states"],
     }
-    for key, vals in sizes.items():
-        for v in vals:
-            check_int(v, key, low=1, func=f"check {name}")
+    sizes = {
+        key: tuple(check_int(v, key, low=1, func=f"check {name}") for v in vals)
+        for key, vals in sizes.items()
+    }
     out = []
     for n in sizes["agents"]:
         for u in sizes["actions"]:
@@ -561,9 +578,12 @@ def run_check(
             if progress is not None:
                 progress(done, total)
         extra = {}
-        for key in outs[0].extra:
+        keys = list(dict.fromkeys(k for o in outs for k in o.extra))
+        if name in ("lemma1", "theorem3"):
+            extra["vacuous"] = sum(o.vacuous for o in outs)
+        for key in keys:
             vals = np.array([o.extra.get(key, math.nan) for o in outs], dtype=float)
-            if key in ("vacuous", "signed"):
+            if key == "signed":
                 extra[key] = int(np.nansum(vals))
             else:
                 extra[f"{key}_max"] = (
@@ -633,7 +653,10 @@ def _run_theorem2(
         sweeps.append(sw)
         als = sw.exponents.get("als")
         allowed = float(bound(sw)) + tol
-        measured = math.inf if als is None else als.exponent
+        # A size where ALS never reached the target within its budget is a violation too:
+        # leaving it out of the fit would bias the exponent down.
+        censored = any(p.needed is None for p in sw.points.get("als", ()))
+        measured = math.inf if als is None or censored else als.exponent
         cfg = {"axis": axis, "fixed": fixed, "values": ",".join(map(str, values))}
         extra = {
             f"{m}_exponent": (math.nan if e is None else e.exponent)
@@ -654,6 +677,7 @@ def _run_theorem2(
         "paper N0 = t_mix + max{2 M N1, 2 N2 / Delta, N3} of Theorem 2's proof with "
         "C1 = C2 = 1, delta = 0.1, eps = target ||R||_F (the computable terms, seed 0's model).",
         "tightness = fitted ALS exponent / (the paper's exponent + tolerance "
-        f"{tol:g}); a violation means ALS needed samples growing faster than |U|^(n/2).",
+        f"{tol:g}); a violation means ALS needed samples growing faster than |U|^(n/2), or "
+        "did not reach the target at some size within its budget (4000 D).",
     )
     return CheckReport("theorem2", CLAIMS["theorem2"], tuple(rows), seed, tuple(sweeps), notes)

@@ -77,7 +77,7 @@ __all__ = [
 DEFAULT_MAX_THEORY_ENTRIES = 10**6
 
 #: Relative singular-value tolerance of the unfolding ranks: sigma > rtol * sigma_max.
-DEFAULT_RANK_RTOL = 1e-9
+DEFAULT_RANK_RTOL = 1e-11
 
 
 # ====================================================================== bounds
@@ -149,8 +149,10 @@ def lemma1_f_interval(eps: float, n_states: int) -> tuple[float, float]:
 
 def _f_array(f: float | ArrayLike, name: str = "f") -> NDArray[np.float64]:
     arr = np.asarray(f, dtype=float)
-    if np.any(np.isnan(arr)) or np.any(arr <= 0):
-        raise ValueError(f"The {name!r} parameter must be positive (f = 1 / row sum of P-hat).")
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(
+            f"The {name!r} parameter must be positive and finite (f = 1 / row sum of P-hat)."
+        )
     return arr
 
 
@@ -268,7 +270,13 @@ def theorem2_policy_floor(
         c = coherence(r)
         if c.rank == 0:
             continue
-        log_term = math.log(3.0 * k * frobenius_norm(r) / eps)
+        ratio = 3.0 * k * frobenius_norm(r) / eps
+        if ratio <= 1.0:
+            raise ValueError(
+                f"The 'eps' parameter ({eps:g}) must be below 3 k ||R(s)||_F = {ratio * eps:.4g} "
+                "for Eq. (4): its log(3 k ||R(s)||_F / eps) is not positive otherwise."
+            )
+        log_term = math.log(ratio)
         val = (
             c1
             * c.mu**6
@@ -631,20 +639,40 @@ def rank_certificate(
 
 
 # ---------------------------------------------------------------------- Lemma 1, Theorem 3
-def model_eps(truth: MMDP, estimate: Any) -> tuple[float, float]:
-    """(max_s ||R-hat(s) - R(s)||_F, max_{s,s'} ||P-hat(s, s') - P(s, s')||_F).
-
-    The larger of the two is the eps of Theorem 3; the second alone is Lemma 1's. Computed
-    in CP / sparse form (Gram matrices), never densified.
-    """
+def _check_pair(truth: Any, estimate: Any) -> None:
     if not isinstance(truth, MMDP):
         raise TypeError(f"The 'truth' parameter must be an MMDP. Got {type(truth).__name__}.")
-    rewards, transitions = _model_tensors(estimate)
+    rewards, _ = _model_tensors(estimate)
     if len(rewards) != truth.n_states or _tensor_shape(rewards[0]) != truth.action_shape:
         raise ValueError(
             f"The estimate has {len(rewards)} states of shape {_tensor_shape(rewards[0])}; the "
             f"truth has {truth.n_states} of shape {truth.action_shape}."
         )
+
+
+def _dense_eps(
+    r_hat: NDArray[np.float64],
+    p_hat: NDArray[np.float64],
+    r: NDArray[np.float64],
+    p: NDArray[np.float64],
+) -> tuple[float, float]:
+    """:func:`model_eps` from dense arrays: exact to rounding, even for tiny errors."""
+    ns = r.shape[0]
+    eps_r = float(np.sqrt(((r_hat - r) ** 2).reshape(ns, -1).sum(axis=1)).max())
+    dp = np.moveaxis(p_hat - p, -1, 1).reshape(ns, ns, -1)  # (s, s', joint actions)
+    eps_p = float(np.sqrt((dp**2).sum(axis=2)).max())
+    return eps_r, eps_p
+
+
+def model_eps(truth: MMDP, estimate: Any) -> tuple[float, float]:
+    """(max_s ||R-hat(s) - R(s)||_F, max_{s,s'} ||P-hat(s, s') - P(s, s')||_F).
+
+    The larger of the two is the eps of Theorem 3; the second alone is Lemma 1's. Computed
+    in CP / sparse form (Gram matrices), never densified; the Gram-matrix distances are
+    accurate to about 1e-8 of the tensors' norms, so errors below that read as zero.
+    """
+    _check_pair(truth, estimate)
+    rewards, transitions = _model_tensors(estimate)
     eps_r = max(frobenius_distance(rewards[s], truth.reward(s)) for s in range(truth.n_states))
     eps_p = 0.0
     for s in range(truth.n_states):
@@ -690,10 +718,15 @@ def transition_tv(
     policy: ArrayLike | None = None,
     max_entries: int | None = DEFAULT_MAX_THEORY_ENTRIES,
 ) -> TransitionTV:
-    """Measure Lemma 1: TV between the normalised estimate and the truth at every (s, u)."""
-    _, eps = model_eps(truth, estimate)
-    _, p_hat = dense_model(estimate, max_entries=max_entries)
-    _, p = dense_model(truth, max_entries=max_entries)
+    """Measure Lemma 1: TV between the normalised estimate and the truth at every (s, u).
+
+    eps is computed from the dense arrays (exact to rounding; :func:`model_eps`'s Gram-matrix
+    distances lose absolute accuracy near zero).
+    """
+    _check_pair(truth, estimate)
+    r_hat, p_hat = dense_model(estimate, max_entries=max_entries)
+    r, p = dense_model(truth, max_entries=max_entries)
+    _, eps = _dense_eps(r_hat, p_hat, r, p)
     f = _row_f(p_hat)
     p_norm = p_hat * f[..., None]
     tv = 0.5 * np.abs(p_norm - p).sum(axis=-1)
@@ -781,17 +814,19 @@ def evaluation_error(
         raise TypeError(f"The 'truth' parameter must be an MMDP. Got {type(truth).__name__}.")
     gamma = truth.gamma if gamma is None else gamma
     gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func="evaluation_error")
-    eps_r, eps_p = model_eps(truth, estimate)
-    eps = max(eps_r, eps_p)
-    q_true = dense_q_values(truth, policy, gamma=gamma, max_entries=max_entries)
+    _check_pair(truth, estimate)
     r_true, p_true = dense_model(truth, max_entries=max_entries)
     r_hat, p_hat = dense_model(estimate, max_entries=max_entries)
+    eps_r, eps_p = _dense_eps(r_hat, p_hat, r_true, p_true)
+    eps = max(eps_r, eps_p)
     pi = check_policy(
         policy, n_states=truth.n_states, n_agents=truth.n_agents, n_actions=truth.n_actions
     )
+    joint = _joint_policy(pi)
+    q_true = _dense_values(r_true, p_true, joint, gamma)[0]
     f = _row_f(p_hat)
     p_norm = p_hat * f[..., None]
-    q_hat = _dense_values(r_hat, p_norm, _joint_policy(pi), gamma)[0]
+    q_hat = _dense_values(r_hat, p_norm, joint, gamma)[0]
     diff = np.abs(q_true - q_hat)
     where = tuple(int(x) for x in np.unravel_index(int(np.argmax(diff)), diff.shape))
     ns = truth.n_states

@@ -7,7 +7,9 @@ its "default" profile, 100 examples, and nothing here is loaded):
   ``OPENBLAS_NUM_THREADS=1 python -m pytest tests/test_theory.py --hypothesis-profile=slow``.
 
 Test modules whose property tests set ``max_examples`` explicitly keep their own count under
-every profile; ``tests/test_theory.py`` takes the profile's count with a floor of 200.
+every profile; ``tests/test_theory.py`` takes the profile's count with a floor of 200, on a
+fixed (derandomized) set of examples unless the profile asks for more than 200, when it
+searches at random.
 """
 
 from __future__ import annotations

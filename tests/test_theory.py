@@ -120,7 +120,12 @@ def gram_tol(m: MMDP) -> float:
     return GRAM_REL * math.sqrt(m.n_joint_actions)
 
 
-PROPERTY = settings(max_examples=max(200, settings().max_examples), deadline=None)
+# CI runs a fixed set of examples (derandomized, so a green run stays green); the "slow"
+# profile searches at random with ten times as many.
+_SEARCH = settings().max_examples > 200
+PROPERTY = settings(
+    max_examples=max(200, settings().max_examples), deadline=None, derandomize=not _SEARCH
+)
 
 
 # ====================================================================== dense references
@@ -430,7 +435,10 @@ def check_lemma1(m: MMDP, est: Any, pi: np.ndarray) -> tuple[np.ndarray, np.ndar
     r_hat, p_hat = dense_estimate(est)
     eps_r, eps_p = dense_eps(r, p, r_hat, p_hat)
     got_r, got_p = model_eps(m, est)
-    tol = gram_tol(m)
+    # Gram-matrix distances lose absolute accuracy in proportion to the squared norms, and
+    # RTPM estimates can have entries far above one.
+    scale = max(1.0, float(np.abs(p_hat).max()), float(np.abs(r_hat).max()))
+    tol = gram_tol(m) * scale**2
     assert abs(got_r - eps_r) <= tol, f"model_eps: eps_R {got_r!r} != dense {eps_r!r}"
     assert abs(got_p - eps_p) <= tol, f"model_eps: eps_P {got_p!r} != dense {eps_p!r}"
     ns = m.n_states
@@ -453,9 +461,10 @@ def check_lemma1(m: MMDP, est: Any, pi: np.ndarray) -> tuple[np.ndarray, np.ndar
     tv = transition_tv(m, est, policy=pi)
     np.testing.assert_allclose(tv.f, f, rtol=1e-9, err_msg="transition_tv.f")
     np.testing.assert_allclose(tv.tv, tv_ref, rtol=1e-9, atol=1e-12, err_msg="transition_tv.tv")
-    assert tv.eps == got_p
-    assert tv.f_interval == lemma1_f_interval(got_p, ns)
-    np.testing.assert_array_equal(tv.bound, lemma1_bound(tv.f, got_p, ns))
+    # transition_tv takes eps from the dense arrays (exact), not from model_eps's Gram matrices.
+    assert math.isclose(tv.eps, eps_p, rel_tol=1e-12, abs_tol=1e-15)
+    assert tv.f_interval == lemma1_f_interval(tv.eps, ns)
+    np.testing.assert_array_equal(tv.bound, lemma1_bound(tv.f, tv.eps, ns))
     # Lemma 1 with the dense eps: only round-off slack.
     assert_le(tv_ref, lemma1_bound(f, eps_p, ns), "Lemma 1: TV <= (|1 - f| + f |S| eps) / 2")
     lo, hi = lemma1_f_interval(eps_p, ns)
