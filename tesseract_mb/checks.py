@@ -610,7 +610,7 @@ def run_check(
         vacuous = sum(r.extra.get("vacuous", 0) for r in rows)
         if vacuous:
             notes += (
-                f"{vacuous} instances had a row of P-hat summing to <= 0 with eps |S| >= 1, "
+                f"{vacuous} instance(s) had a row of P-hat summing to <= 0 with eps |S| >= 1, "
                 "where the result says nothing (no tightness, not a violation).",
             )
     return CheckReport(name, CLAIMS[name], tuple(rows), seed, notes=notes)

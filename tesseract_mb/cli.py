@@ -452,7 +452,7 @@ def _build_parser() -> _Parser:
     p.add_argument(
         "--exponent-tol",
         type=_float_in(0.0, math.inf),
-        default=0.25,
+        default=None,
         help="theorem2: slack on the fitted ALS exponent before it is a violation (0.25)",
     )
     _add_common(p)
@@ -919,16 +919,17 @@ def _check_text(rep: CheckReport) -> str:
             lines.append(f"fitted exponent {what}: {fitted}; reference: {refs}")
     else:
         key, label = _CHECK_EXTRA[rep.name]
-        head = ("configuration", "instances", "violations", "tight med", "tight max", label, "seed")
+        vac = rep.name in ("lemma1", "theorem3")  # results with a premise that can fail
+        head = ("configuration", "instances", "violations", *("vacuous",) * vac)
+        head += ("tight med", "tight max", label, "seed")
         rows = []
         for r in rep.rows:
             med, mx = r.tightness_stats()
             cfg = " ".join(f"{k}={v}" for k, v in r.config.items())
             seed = str(r.violating_seeds[0]) if r.violating_seeds else "-"
-            extra = _fmt(r.extra.get(key))
-            rows.append(
-                (cfg, str(r.instances), str(r.violations), _fmt(med), _fmt(mx), extra, seed)
-            )
+            cells = (cfg, str(r.instances), str(r.violations))
+            cells += (str(r.extra.get("vacuous", 0)),) * vac
+            rows.append((*cells, _fmt(med), _fmt(mx), _fmt(r.extra.get(key)), seed))
         lines.append(_grid(head, rows))
     lines.extend(rep.notes)
     lines.append(f"{rep.name}: {rep.instances} instances, {rep.violations} violations")
@@ -946,6 +947,20 @@ def _rep_target(sw: Any) -> str:
 
 def _cmd_check(args: argparse.Namespace) -> int:
     names = CHECK_NAMES if args.name == "all" else (args.name,)
+    unused = [
+        flag
+        for flag, value, uses in (
+            ("--agents", args.agents, set(CHECK_NAMES) - {"theorem2"}),
+            ("--actions", args.actions, set(CHECK_NAMES) - {"theorem2"}),
+            ("--states", args.states, set(CHECK_NAMES) - {"theorem2"}),
+            ("--estimators", args.estimators, {"lemma1", "theorem3"}),
+            ("--iterations", args.iterations, {"corollary1"}),
+            ("--exponent-tol", args.exponent_tol, {"theorem2"}),
+        )
+        if value is not None and not uses & set(names)
+    ]
+    if unused:
+        raise ValueError(f"{', '.join(unused)}: not used by 'check {args.name}'.")
     reports = []
     for name in names:
         bar = tqdm(desc=name, unit="instance", disable=not _progress(args), leave=False)
@@ -967,7 +982,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
                     states=args.states,
                     estimators=args.estimators,
                     n_iter=args.iterations,
-                    exponent_tol=args.exponent_tol,
+                    exponent_tol=0.25 if args.exponent_tol is None else args.exponent_tol,
                     progress=tick,
                 )
             )

@@ -169,3 +169,50 @@ def test_every_check_has_a_script() -> None:
         text = (root / f"{name}.py").read_text()
         assert f'"check", "{name}"' in text
     assert np.all([name in checks.CLAIMS for name in CHECK_NAMES])
+
+
+def test_vacuous_instances_are_flagged_not_passed() -> None:
+    """RTPM rows summing to <= 0 with eps |S| >= 1: Lemma 1 says nothing there."""
+    rep = run_check(
+        "lemma1",
+        instances=2,
+        agents=(2,),
+        actions=(3,),
+        states=(3,),
+        estimators=("rtpm",),
+    )
+    (row,) = [r for r in rep.rows if r.config["structure"] == "independent"]
+    assert row.extra["vacuous"] == 1, row.summary()
+    assert row.violations == 0
+    assert sum(np.isnan(row.tightness)) == 1
+    assert any("instance(s) had a row of P-hat" in note for note in rep.notes)
+
+
+def test_theorem2_counts_a_size_never_reached_as_a_violation(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Leaving a censored size out of the fit would bias the exponent down."""
+    import dataclasses
+
+    real = checks.scaling_sweep
+
+    def censored(*args: object, **kwargs: object) -> object:
+        sw = real(*args, **kwargs)
+        pts = list(sw.points["als"])
+        pts[-1] = dataclasses.replace(pts[-1], needed=None)
+        return dataclasses.replace(sw, points={**sw.points, "als": tuple(pts)})
+
+    monkeypatch.setitem(checks.THEOREM2_SWEEPS, "quick", ((("actions", (3, 4, 6), 3),), 1))
+    assert run_check("theorem2", quick=True).passed
+    monkeypatch.setattr(checks, "scaling_sweep", censored)
+    rep = run_check("theorem2", quick=True)
+    assert rep.violations == 1, rep.summary()
+
+
+def test_cli_check_refuses_flags_the_check_does_not_use(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["check", "theorem1", "--estimators", "als"]) == 2
+    assert "--estimators" in capsys.readouterr().err
+    assert main(["check", "theorem2", "--agents", "3"]) == 2
+    assert main(["check", "lemma1", "--iterations", "3"]) == 2
