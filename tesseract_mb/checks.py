@@ -411,7 +411,8 @@ def _theorem3(
 _GRIDS: dict[str, dict[str, Any]] = {
     # name: default sizes, quick sizes, default instances, quick instances
     "theorem1": {
-        "agents": (2, 3, 4),
+        # n = 6, |U| = 3 has a 27 x 27 square unfolding, large enough to show the full rank.
+        "agents": (2, 3, 4, 6),
         "actions": (2, 3),
         "states": (2, 3, 4),
         "quick": {"agents": (2, 4), "actions": (3,), "states": (3, 4)},

@@ -577,8 +577,9 @@ def generate_mmdp(
         summing over r to a random fraction in [0.5, 1) of q_0(j+1) - min_prob. Slice t is
         touched by the constant, edge t and edge t-1, so it has at most 1 + m_t + m_{t-1}
         components; m_j alternates ceil((k2-1)/2), floor((k2-1)/2) around the cycle (floor
-        on the last edge when |S| is odd) so that every slice stays within k2. Every slice
-        has its own factors, and P(s) as an order-(n+1) tensor has 1 + sum_j m_j components
+        on the last edge when |S| is odd) so that every slice stays within k2. Neighbouring
+        slices share one edge's gates, but no gate touches more than two slices, and P(s) as
+        an order-(n+1) tensor has 1 + sum_j m_j components
         (1 + |S| for k2 = 3), so the rank of Q^pi(s) can reach k1 + 1 + sum_j m_j, above
         k1 + k2 for |S| >= 3 and k2 >= 3, or |S| >= 4 and k2 = 2 (Theorem 1's |S| factor;
         the gates are nearly parallel, so the extra singular values are small). The declared
