@@ -113,4 +113,6 @@ nav:
       - tesseract_mb.theory: api/theory.md
       - tesseract_mb.scaling: api/scaling.md
       - tesseract_mb.checks: api/checks.md
+      - tesseract_mb.sweep: api/sweep.md
+      - tesseract_mb.experiments: api/experiments.md
       - tesseract_mb.cli: api/cli.md

@@ -10,7 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-COMMANDS = ("generate", "sample", "estimate", "plan", "run", "check")
+COMMANDS = ("generate", "sample", "estimate", "plan", "run", "check", "experiment")
 PAGE = Path(__file__).with_name("cli.md")
 
 

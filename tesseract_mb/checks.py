@@ -52,6 +52,7 @@ __all__ = [
     "ESTIMATORS",
     "CheckReport",
     "CheckRow",
+    "measure_instance",
     "run_check",
 ]
 
@@ -487,6 +488,32 @@ def _configs(
                     else:
                         out.append(cfg)
     return out
+
+
+def measure_instance(name: str, config: dict[str, Any], seed: int) -> dict[str, Any]:
+    """One instance of a check with the paper's bound: measured, bound, tightness and extras.
+
+    ``config`` holds agents, actions, states, structure (and estimator for lemma1 / theorem3);
+    the instance is the one :func:`run_check` builds for that configuration and seed.
+    """
+    name = check_choice(name, "name", tuple(_GRIDS), func="measure_instance")
+    bound = _default_bound(name)
+    if name == "theorem1":
+        out = _theorem1(config, seed, bound)
+    elif name == "corollary1":
+        out = _corollary1(config, seed, bound, 20)
+    elif name == "lemma1":
+        out = _lemma1(config, seed, bound)
+    else:
+        out = _theorem3(config, seed, bound)
+    return {
+        "measured": out.measured,
+        "bound": out.bound,
+        "tightness": out.tightness,
+        "violated": out.violated,
+        "vacuous": out.vacuous,
+        **out.extra,
+    }
 
 
 def _default_bound(name: str) -> Callable[[Any], Any]:

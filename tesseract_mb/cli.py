@@ -1,4 +1,4 @@
-"""The ``tesseract-mb`` command line: generate, sample, estimate, plan, run (Algorithm 1), check.
+"""The ``tesseract-mb`` command line: generate, sample, estimate, plan, run, check, experiment.
 
 stdout carries only the result (a table, or JSON with ``--json`` recording the seed, the full
 config and the package version); progress bars go to stderr and stay quiet when stderr is not
@@ -30,6 +30,7 @@ from .estimators import fit_tabular, model_errors
 from .estimators.als import ConvergenceWarning
 from .estimators.convex import estimate_square_deal, unfolding_shape
 from .estimators.model import InsufficientDataWarning, estimate_model
+from .experiments import EXPERIMENTS, run_experiment
 from .mmdp import MMDP, STRUCTURES, generate_mmdp, load_mmdp, save_mmdp, tensor_game
 from .planning import bellman_iteration, evaluate_policy, policy_iteration
 from .policies import random_policy, uniform_policy
@@ -457,6 +458,41 @@ def _build_parser() -> _Parser:
     )
     _add_common(p)
     p.set_defaults(func=_cmd_check)
+
+    p = sub.add_parser(
+        "experiment",
+        help="run an experiment sweep and draw its figure (CSV + PNG + SVG)",
+        description="Run one experiment: a grid of configurations x seeds on Dask (a local "
+        "cluster by default), rows appended to NAME.csv as runs finish (an interrupted sweep "
+        "resumes without redoing finished runs), then the figure as NAME.png and NAME.svg. "
+        "The same --seed gives the same files, bit for bit.",
+    )
+    p.add_argument("name", choices=EXPERIMENTS, help="which experiment")
+    p.add_argument(
+        "--quick", action="store_true", help="small grid, few seeds (CI); files NAME-quick.*"
+    )
+    p.add_argument(
+        "--output-dir",
+        "-o",
+        type=Path,
+        default=Path("experiments/results"),
+        help="where NAME.csv, NAME.png and NAME.svg go (experiments/results)",
+    )
+    p.add_argument(
+        "--seeds", type=_int_at_least(1), default=None, help="instances per configuration"
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="address of an existing Dask scheduler (default: start a local cluster)",
+    )
+    p.add_argument(
+        "--workers", type=_int_at_least(1), default=2, help="workers of the local cluster (2)"
+    )
+    p.add_argument("--in-process", action="store_true", help="run in this process, without Dask")
+    _add_common(p)
+    p.set_defaults(func=_cmd_experiment)
     return parser
 
 
@@ -997,6 +1033,45 @@ def _cmd_check(args: argparse.Namespace) -> int:
     }
     _emit(args, payload, "\n\n".join(_check_text(r) for r in reports))
     return 0 if payload["passed"] else 1
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    if args.scheduler is not None and args.in_process:
+        raise ValueError("--scheduler and --in-process exclude each other.")
+    t0 = time.perf_counter()
+    res = run_experiment(
+        args.name,
+        output_dir=args.output_dir,
+        quick=args.quick,
+        seeds=args.seeds,
+        root_seed=args.seed,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        in_process=args.in_process,
+        progress=_progress(args),
+    )
+    seconds = time.perf_counter() - t0
+    payload = {
+        "command": "experiment",
+        "seed": args.seed,
+        "config": {"name": args.name, "quick": args.quick, "seeds": args.seeds},
+        "csv": str(res.csv),
+        "figures": [str(p) for p in res.figures],
+        "rows": len(res.sweep.rows),
+        "ran": res.sweep.ran,
+        "skipped": res.sweep.skipped,
+        "seconds": seconds,
+    }
+    text = "\n".join(
+        [
+            f"{args.name}: {len(res.sweep.rows)} rows ({res.sweep.ran} run, "
+            f"{res.sweep.skipped} already done) in {seconds:.1f} s",
+            f"  data:   {res.csv}",
+            *(f"  figure: {p}" for p in res.figures),
+        ]
+    )
+    _emit(args, payload, text)
+    return 0
 
 
 def _grid(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
