@@ -10,6 +10,9 @@ figures, bit for bit.
   samples for tabular, RTPM, ALS and ALS + median-of-means, with the parametric floor.
 - ``scaling``: samples to reach relative error 0.1 against |U| (fixed n) and n (fixed |U|)
   for ALS, RTPM and tabular, with fitted exponents and the curves |U|^(n/2), |U|^n and D.
+- ``tensor-games``: Appendix C.3 (Figure 11): the reward of the greedy joint action against
+  environment steps for Algorithm 1 at several approximation ranks and a tabular model-based
+  baseline, on games of several ranks and agent counts.
 - ``theorem3``: the measured sup policy-evaluation error against Theorem 3's bound.
 - ``planner``: ||Q_t - Q^pi|| against t for several ranks k, below and above k1 + k2 |S|.
 """
@@ -26,13 +29,14 @@ from typing import Any
 import numpy as np
 
 from ._validation import check_choice, check_int
+from .algorithm import run_tesseract
 from .checks import measure_instance
 from .cp import CPTensor, inner_rank1
 from .estimators.als import ConvergenceWarning
 from .estimators.errors import model_errors
 from .estimators.model import InsufficientDataWarning, degrees_of_freedom, estimate_model
 from .estimators.tabular import fit_tabular
-from .mmdp import MMDP, generate_mmdp
+from .mmdp import MMDP, generate_mmdp, tensor_game
 from .planning import bellman_iteration
 from .policies import random_policy, uniform_policy
 from .sampling import sample_transitions
@@ -43,7 +47,7 @@ from .theory import theorem1_bound
 
 __all__ = ["EXPERIMENTS", "ExperimentResult", "run_experiment"]
 
-EXPERIMENTS: tuple[str, ...] = ("sample-vs-error", "scaling", "theorem3", "planner")
+EXPERIMENTS: tuple[str, ...] = ("sample-vs-error", "scaling", "tensor-games", "theorem3", "planner")
 SAMPLE_METHODS: tuple[str, ...] = ("tabular", "rtpm", "als", "als-mom")
 
 
@@ -277,6 +281,142 @@ def _plot_scaling(rows: list[dict[str, str]], ax_pair: Any) -> None:
         ax.legend(fontsize=8)
 
 
+# ---------------------------------------------------------------------- tensor games
+def tensor_games_run(config: dict[str, Any], seed: int) -> dict[str, Any]:
+    """One learning curve on one tensor game: Algorithm 1 at a rank, or the tabular baseline.
+
+    Every iteration rolls out ``chains`` one-step episodes (deterministic rewards, the
+    game's own scale), so the x axis is environment steps; the curve is the true reward of
+    the greedy joint action after each iteration (1 is the optimum).
+    """
+    game = tensor_game(
+        int(config["agents"]),
+        int(config["actions"]),
+        int(config["game_rank"]),
+        rng=int(config["model_seed"]),
+    )
+    iterations, chains = int(config["iterations"]), int(config["chains"])
+    if config["method"] == "tabular":
+        curve = _tabular_game_curve(game, iterations, chains, np.random.default_rng(seed))
+    else:
+        res = run_tesseract(
+            game,
+            n_episodes=iterations,
+            episode_length=1,
+            n_chains=chains,
+            reward_rank=int(config["approx_rank"]),
+            reward_noise="none",
+            rng=seed,
+        )
+        curve = [h.greedy_reward for h in res.history]
+    steps = [chains * (i + 1) for i in range(iterations)]
+    return {"steps": ";".join(map(str, steps)), "reward": ";".join(repr(float(x)) for x in curve)}
+
+
+def _tabular_game_curve(
+    game: MMDP, iterations: int, chains: int, rng: np.random.Generator
+) -> list[float]:
+    """The model-based baseline that ignores tensor structure, on a stateless game.
+
+    Its model is the table of empirical mean rewards of the joint actions seen so far; its
+    greedy joint action is the best of them, and it explores like Algorithm 1's default
+    behaviour: each agent plays the greedy action mixed with the uniform one, so every
+    action keeps probability >= 1 / (2 |U|).
+    """
+    n, u = game.n_agents, game.n_actions
+    shape = (u,) * n
+    seen_keys = np.zeros(0, dtype=np.int64)
+    seen_vals = np.zeros(0)
+    greedy = rng.integers(0, u, size=n)
+    curve = []
+    state = np.zeros(1, dtype=np.int64)
+    for _ in range(iterations):
+        explore = rng.random((chains, n)) < 0.5
+        acts = np.where(explore, rng.integers(0, u, size=(chains, n)), greedy[None, :])
+        rewards = game.reward_at(np.zeros(chains, dtype=np.int64), acts)
+        # Deterministic rewards: any observation of a joint action is its table entry.
+        all_keys = np.concatenate([seen_keys, np.ravel_multi_index(tuple(acts.T), shape)])
+        all_vals = np.concatenate([seen_vals, rewards])
+        seen_keys, first = np.unique(all_keys, return_index=True)
+        seen_vals = all_vals[first]
+        best = int(seen_keys[int(np.argmax(seen_vals))])
+        greedy = np.array(np.unravel_index(best, shape))
+        curve.append(float(game.reward_at(state, greedy[None, :])[0]))
+    return curve
+
+
+def _tensor_games_configs(quick: bool, seeds: int, root: int) -> list[dict[str, Any]]:
+    if quick:
+        games = [(3, 6, 4, (2, 4))]
+        iterations, chains = 6, 50
+    else:
+        # Figure 11: n = 5 and 6, |U| = 10, game rank 8 at approximation ranks 2 / 8 / 32;
+        # game ranks 8 / 32 / 128 at approximation rank 2.
+        games = [(5, 10, 8, (2, 8, 32)), (5, 10, 32, (2,)), (5, 10, 128, (2,)), (6, 10, 8, (2, 8))]
+        iterations, chains = 20, 500
+    out = []
+    for n, u, game_rank, ranks in games:
+        for inst in range(seeds):
+            model_seed = run_seed(
+                root, {"experiment": "tensor-games", "n": n, "r": game_rank}, inst
+            )
+            for method, approx in [("tesseract", r) for r in ranks] + [("tabular", 0)]:
+                out.append(
+                    {
+                        "method": method,
+                        "approx_rank": approx,
+                        "agents": n,
+                        "actions": u,
+                        "game_rank": game_rank,
+                        "iterations": iterations,
+                        "chains": chains,
+                        "instance": inst,
+                        "model_seed": model_seed,
+                    }
+                )
+    return out
+
+
+def _plot_tensor_games(rows: list[dict[str, str]], ax_pair: Any) -> None:
+    games = sorted({(int(r["agents"]), int(r["game_rank"])) for r in rows})
+    first = games[0]
+    others = [g for g in games if g != first]
+    if not others:
+        ax_pair[1].axis("off")
+        ax_pair[1].text(0.5, 0.5, "one game only (--quick)", ha="center", va="center")
+    for ax, keep in ((ax_pair[0], [first]), (ax_pair[1], others)):
+        if not keep:
+            continue
+        for n, game_rank in keep:
+            sel = [r for r in rows if (int(r["agents"]), int(r["game_rank"])) == (n, game_rank)]
+            for label_key in sorted({(r["method"], int(r["approx_rank"])) for r in sel}):
+                runs = [r for r in sel if (r["method"], int(r["approx_rank"])) == label_key]
+                steps = np.array([int(x) for x in runs[0]["steps"].split(";")])
+                curves = np.array([[float(x) for x in r["reward"].split(";")] for r in runs])
+                method, approx = label_key
+                label = f"n={n}, game rank {game_rank}: " + (
+                    "tabular" if method == "tabular" else f"Tesseract rank {approx}"
+                )
+                (line,) = ax.plot(
+                    steps,
+                    curves.mean(axis=0),
+                    label=label,
+                    linestyle="--" if method == "tabular" else "-",
+                )
+                ax.fill_between(
+                    steps,
+                    curves.min(axis=0),
+                    curves.max(axis=0),
+                    color=line.get_color(),
+                    alpha=0.15,
+                )
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("reward of the greedy joint action (optimum 1)")
+        ax.set_ylim(0, 1.05)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+
+
 # ---------------------------------------------------------------------- theorem3
 def theorem3_run(config: dict[str, Any], seed: int) -> dict[str, Any]:
     """Theorem 3 on one instance of the theorem3 check (measured sup error and bound)."""
@@ -435,6 +575,7 @@ _SPECS: dict[str, _Spec] = {
         _sample_vs_error_configs, sample_vs_error_run, _plot_sample_vs_error, 5, 2
     ),
     "scaling": _Spec(_scaling_configs, scaling_run, _plot_scaling, 5, 2),
+    "tensor-games": _Spec(_tensor_games_configs, tensor_games_run, _plot_tensor_games, 5, 2),
     "theorem3": _Spec(_theorem3_configs, theorem3_run, _plot_theorem3, 5, 1),
     "planner": _Spec(_planner_configs, planner_run, _plot_planner, 5, 2),
 }

@@ -124,3 +124,22 @@ def test_cli_experiment_json_and_bad_input(
         run_experiment("nope", output_dir=tmp_path)
     with pytest.raises(ValueError, match="'seeds'"):
         run_experiment("planner", output_dir=tmp_path, seeds=0)
+
+
+def test_tensor_games_tesseract_finds_the_optimum_and_tabular_is_monotone() -> None:
+    """n = 4, |U| = 8, game rank 4, 600 steps: Algorithm 1 at rank 4 ends at the optimum on
+    three seeds (measured: first at 300-400 steps); the tabular baseline's greedy joint action
+    is the best one seen, so its true reward never decreases."""
+    from tesseract_mb.experiments import tensor_games_run
+
+    base = {"agents": 4, "actions": 8, "game_rank": 4, "iterations": 6, "chains": 100}
+    for seed in range(3):
+        cfg = {**base, "method": "tesseract", "approx_rank": 4, "instance": 0, "model_seed": seed}
+        curve = [float(x) for x in tensor_games_run(cfg, 7)["reward"].split(";")]
+        assert curve[-1] == pytest.approx(1.0, abs=1e-12), (seed, curve)
+        tab = {**cfg, "method": "tabular", "approx_rank": 0}
+        out = tensor_games_run(tab, 7)
+        assert out["steps"] == "100;200;300;400;500;600"
+        values = [float(x) for x in out["reward"].split(";")]
+        assert all(0 <= v <= 1 + 1e-12 for v in values)
+        assert all(b >= a for a, b in zip(values, values[1:], strict=False)), values
