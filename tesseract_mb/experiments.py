@@ -184,21 +184,26 @@ def _bands(
 
 # ---------------------------------------------------------------------- scaling
 def scaling_run(config: dict[str, Any], seed: int) -> dict[str, Any]:
-    """Samples one method needs on one instance (``samples_to_accuracy`` with one seed)."""
+    """Samples one method needs at one size: the median error over ``seeds`` instances.
+
+    Exactly the measurement of ``tesseract-mb check theorem2`` (the same instances for the
+    same ``root``), so the figure and the check report the same numbers.
+    """
     res = samples_to_accuracy(
         str(config["method"]),
         int(config["agents"]),
         int(config["actions"]),
         rank=int(config["rank"]),
         target=float(config["target"]),
-        seeds=1,
-        rng=int(config["model_seed"]),
+        seeds=int(config["seeds"]),
+        rng=int(config["root"]),
     )
-    del seed  # the measurement is fixed by model_seed (shared by every method)
+    del seed  # fixed by root and the size (every method sees the same instances)
     return {
         "needed": -1 if res.needed is None else res.needed,
         "degrees_of_freedom": res.degrees_of_freedom,
         "joint_actions": res.joint_actions,
+        "curve": ";".join(f"{n}:{e!r}" for n, e in res.curve),
     }
 
 
@@ -212,21 +217,19 @@ def _scaling_configs(quick: bool, seeds: int, root: int) -> list[dict[str, Any]]
     for axis, values, fixed in sweeps:
         for v in values:
             n, u = (fixed, v) if axis == "actions" else (v, fixed)
-            for inst in range(seeds):
-                model_seed = run_seed(root, {"experiment": "scaling"}, inst)
-                for method in ("als", "rtpm", "tabular"):
-                    out.append(
-                        {
-                            "axis": axis,
-                            "method": method,
-                            "agents": n,
-                            "actions": u,
-                            "rank": 2,
-                            "target": 0.1,
-                            "instance": inst,
-                            "model_seed": model_seed,
-                        }
-                    )
+            for method in ("als", "rtpm", "tabular"):
+                out.append(
+                    {
+                        "axis": axis,
+                        "method": method,
+                        "agents": n,
+                        "actions": u,
+                        "rank": 2,
+                        "target": 0.1,
+                        "seeds": seeds,
+                        "root": root,
+                    }
+                )
     return out
 
 
@@ -236,35 +239,29 @@ def _plot_scaling(rows: list[dict[str, str]], ax_pair: Any) -> None:
         if not sel:
             continue
         xkey = "actions" if axis == "actions" else "agents"
-        fixed = sel[0]["agents" if axis == "actions" else "actions"]
+        fixed = int(sel[0]["agents" if axis == "actions" else "actions"])
         for method in ("als", "rtpm", "tabular"):
-            ms = [r for r in sel if r["method"] == method and int(r["needed"]) > 0]
+            ms = sorted(
+                (r for r in sel if r["method"] == method and int(r["needed"]) > 0),
+                key=lambda r: int(r[xkey]),
+            )
             if not ms:
                 continue
-            xs, med, lo, hi = _bands(ms, xkey, "needed")
+            xs = [float(r[xkey]) for r in ms]
+            ys = [float(r["needed"]) for r in ms]
             label = method
             if len(xs) >= 2:
                 if axis == "actions":
-                    fit = fit_exponent(xs, med)
-                    label += f" (a = {fit.exponent:.2f})"
+                    label += f" (a = {fit_exponent(xs, ys).exponent:.2f})"
                 else:
-                    fit = fit_exponent([x * math.log(int(fixed)) for x in xs], med, log_x=False)
-                    label += f" (c = {fit.exponent:.2f})"
-            (line,) = ax.plot(xs, med, marker="o", label=label)
-            ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2)
+                    t = [x * math.log(fixed) for x in xs]
+                    label += f" (c = {fit_exponent(t, ys, log_x=False).exponent:.2f})"
+            ax.plot(xs, ys, marker="o", label=label)
         xs = sorted({float(r[xkey]) for r in sel})
         d = [float(next(r["degrees_of_freedom"] for r in sel if float(r[xkey]) == x)) for x in xs]
         joint = [float(next(r["joint_actions"] for r in sel if float(r[xkey]) == x)) for x in xs]
-        anchor = float(
-            np.median(
-                [
-                    float(r["needed"])
-                    for r in sel
-                    if r["method"] == "als" and float(r[xkey]) == xs[0] and int(r["needed"]) > 0
-                ]
-                or [1.0]
-            )
-        )
+        first = [r for r in sel if r["method"] == "als" and float(r[xkey]) == xs[0]]
+        anchor = float(first[0]["needed"]) if first and int(first[0]["needed"]) > 0 else 1.0
         ax.plot(xs, [anchor * v / d[0] for v in d], "k:", label="D (scaled)")
         ax.plot(
             xs, [anchor * math.sqrt(v / joint[0]) for v in joint], "k--", label="|U|^(n/2) (scaled)"
@@ -276,7 +273,7 @@ def _plot_scaling(rows: list[dict[str, str]], ax_pair: Any) -> None:
             ax.set_xlabel(f"|U| (n = {fixed})")
         else:
             ax.set_xlabel(f"n (|U| = {fixed})")
-        ax.set_ylabel("samples to reach relative error 0.1 on R(s)")
+        ax.set_ylabel("samples until the median error over instances is <= 0.1")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
 
