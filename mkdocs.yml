@@ -83,6 +83,7 @@ nav:
   - Estimators: estimators.md
   - Planning: planning.md
   - Theory checks: theory.md
+  - Figures: figures.md
   - Paper results:
       - results/index.md
       - Theorem 1: results/theorem1.md
