@@ -3,12 +3,12 @@
 Model-based Tesseract (Mahajan et al., ICML 2021): finite MMDPs whose reward and transition
 tensors have low CP rank, a vectorised sampler, estimators of R and P from samples, and the
 tools to check the paper's theorems. The pipeline, in the order data flows:
-:mod:`~tesseract_mb.cp` (CP algebra), :mod:`~tesseract_mb.mmdp` (model and generators),
-:mod:`~tesseract_mb.policies`, :mod:`~tesseract_mb.sampling`,
-:mod:`~tesseract_mb.estimators`, :mod:`~tesseract_mb.planning` (the CP Bellman planner),
-:mod:`~tesseract_mb.algorithm` (Algorithm 1), :mod:`~tesseract_mb.theory` (the bounds of
-Section 4 and what they limit), :mod:`~tesseract_mb.scaling` (Theorem 2's sample scaling),
-:mod:`~tesseract_mb.checks` (the theorems tried on many instances), :mod:`~tesseract_mb.cli`.
+`cp` (CP algebra), `mmdp` (model and generators),
+`policies`, `sampling`,
+`estimators`, `planning` (the CP Bellman planner),
+`algorithm` (Algorithm 1), `theory` (the bounds of
+Section 4 and what they limit), `scaling` (Theorem 2's sample scaling),
+`checks` (the theorems tried on many instances), `cli`.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 For each episodic iteration: roll out the behaviour policy (``n_chains`` parallel episodes of
 ``episode_length`` steps), add the transitions to the dataset D, re-estimate R-hat and P-hat
-in CP form from all of D (:func:`~tesseract_mb.estimators.estimate_model`), run the internal
+in CP form from all of D (`estimate_model`), run the internal
 Bellman iterations Q <- Pi_k T^pi Q under the estimated model (or evaluate pi exactly), and
 improve pi greedily. The behaviour policy mixes the greedy policy with the uniform one so that
 every agent's every action keeps probability at least ``delta``; every joint action then has
@@ -76,7 +76,7 @@ class EpisodeRecord:
 
 @dataclass(frozen=True, eq=False)
 class TesseractResult:
-    """Result of :func:`run_tesseract`.
+    """Result of `run_tesseract`.
 
     Attributes
     ----------
@@ -170,7 +170,7 @@ def run_tesseract(
     behaviour : {"epsilon-greedy", "softmax"}, default "epsilon-greedy"
         The behaviour policy of the next rollouts, before the ``delta`` floor is mixed in:
         the greedy policy (so epsilon = delta |U|), or the factorised softmax of
-        :func:`~tesseract_mb.planning.improve_policy` at ``temperature``.
+        `improve_policy` at ``temperature``.
     temperature : float > 0, default 0.1
         Of the softmax behaviour, in units of Q.
     reward_noise : {"bernoulli", "gaussian", "none"}, default "bernoulli"

@@ -1,11 +1,11 @@
 """Runners that try each of the paper's results on many seeded random instances.
 
 One runner per result (``theorem1``, ``corollary1``, ``lemma1``, ``theorem3``, ``theorem2``),
-all through :func:`run_check`. A runner sweeps a grid of configurations (agents, actions,
+all through `run_check`. A runner sweeps a grid of configurations (agents, actions,
 states, transition structure and, where estimates are involved, the estimator); every
 instance is rebuilt from its integer seed and its configuration alone, so the seed a violation
 reports reproduces it (``--seed S --instances 1`` with the same sizes). The result is a
-:class:`CheckReport`: per configuration, the instances, the violations, and the tightness
+`CheckReport`: per configuration, the instances, the violations, and the tightness
 measured / bound (median and max; at most 1 when the result holds).
 
 The bound each runner tests is a parameter (``bound``), so a deliberately wrong bound can be
@@ -494,7 +494,7 @@ def measure_instance(name: str, config: dict[str, Any], seed: int) -> dict[str, 
     """One instance of a check with the paper's bound: measured, bound, tightness and extras.
 
     ``config`` holds agents, actions, states, structure (and estimator for lemma1 / theorem3);
-    the instance is the one :func:`run_check` builds for that configuration and seed.
+    the instance is the one `run_check` builds for that configuration and seed.
     """
     name = check_choice(name, "name", tuple(_GRIDS), func="measure_instance")
     bound = _default_bound(name)

@@ -1,13 +1,13 @@
-"""CP algebra on tensorly's :class:`~tensorly.cp_tensor.CPTensor`, without densifying.
+"""CP algebra on tensorly's `CPTensor`, without densifying.
 
 A CP tensor of order n and rank k is ``T = sum_r w_r a_{r,1} (x) ... (x) a_{r,n}`` (the paper's
 Eq. 2); ``factors[i]`` has shape ``(I_i, k)``. Everything here costs a polynomial in the mode
 sizes, the rank and the number of queried entries, never the number of entries ``prod_i I_i``
-(DESIGN.md, "Never densify"). The only dense operations, :func:`to_dense` and
-:func:`max_entry`, sit behind :func:`check_dense_size`, a single guard that raises
-:class:`DenseSizeError` naming the size.
+(DESIGN.md, "Never densify"). The only dense operations, `to_dense` and
+`max_entry`, sit behind `check_dense_size`, a single guard that raises
+`DenseSizeError` naming the size.
 
-tensorly provides the container, ``cp_to_tensor`` (used by :func:`to_dense`), ``cp_norm``
+tensorly provides the container, ``cp_to_tensor`` (used by `to_dense`), ``cp_norm``
 and ``cp_mode_dot``; this module fills its gaps: the inner product of two different CP tensors,
 distances, inner products with rank-1 tensors, evaluation at a list of entries and fibres, and
 validation with messages that name the parameter.
@@ -61,7 +61,7 @@ class DenseSizeError(ValueError):
 def check_dense_size(
     shape: Sequence[int], max_entries: int | None = None, *, what: str = "tensor"
 ) -> int:
-    """Return ``prod(shape)`` or raise :class:`DenseSizeError` if it exceeds ``max_entries``.
+    """Return ``prod(shape)`` or raise `DenseSizeError` if it exceeds ``max_entries``.
 
     Every dense code path in the package goes through this one function, so a test can prove
     that a pipeline never densifies by patching it.

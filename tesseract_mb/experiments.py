@@ -1,6 +1,6 @@
 """Experiments: seeded sweeps whose rows go to a CSV file and whose figures go beside it.
 
-Each experiment is a grid of configurations x seeds run by :func:`tesseract_mb.sweep.run_sweep`
+Each experiment is a grid of configurations x seeds run by `tesseract_mb.sweep.run_sweep`
 (in parallel on Dask, resumable), a top-level run function (so Dask workers can import it),
 and a plot of the CSV rows saved as PNG and SVG. ``tesseract-mb experiment NAME`` and the
 scripts in ``experiments/`` run this code; the same seed gives the same CSV and the same

@@ -1,16 +1,16 @@
 """Finite multi-agent MDPs with low-CP-rank rewards and transitions, generators and files.
 
-An :class:`MMDP` holds, for every state s, the reward tensor R(s) (order n, over joint actions)
+An `MMDP` holds, for every state s, the reward tensor R(s) (order n, over joint actions)
 and the transition tensor P(s) (order n+1, the next state as the last mode) as CP tensors
 (Assumptions 1-2 of the paper). The factors of all states are stacked into arrays
 ``(|S|, |U|, K)`` so that the sampler evaluates R(s_t, u_t) and P(s_t)(u_t, .) for many chains
-in one vectorised step; :meth:`MMDP.reward` and :meth:`MMDP.transition` give the per-state
+in one vectorised step; `MMDP.reward` and `MMDP.transition` give the per-state
 ``CPTensor`` views.
 
-Generators (DESIGN.md, "Generator"): :func:`generate_mmdp` with the ``"mixture"``
+Generators (DESIGN.md, "Generator"): `generate_mmdp` with the ``"mixture"``
 transition structure (P(s) itself has rank k2) or the ``"independent"`` one (cyclic edges:
 every slice P(s, s') has rank <= k2 but its own gates, so P(s) has 1 + floor(|S| (k2 - 1) / 2)
-components for |S| >= 2 and Q^pi(s) can exceed rank k1 + k2), and :func:`tensor_game`
+components for |S| >= 2 and Q^pi(s) can exceed rank k1 + k2), and `tensor_game`
 (Appendix C.3).
 """
 
@@ -84,12 +84,12 @@ class MMDP:
     ----------
     reward_weights : array, shape (|S|, K1)
     reward_factors : tuple of n arrays, shape (|S|, |U|, K1)
-        R(s) = sum_r reward_weights[s, r] (x)_i reward_factors[i][s, :, r].
+        `R(s) = sum_r reward_weights[s, r] (x)_i reward_factors[i][s, :, r]`.
     transition_weights : array, shape (|S|, K2)
     transition_factors : tuple of n arrays, shape (|S|, |U|, K2)
     next_state_factors : array, shape (|S|, |S|, K2)
-        P(s) = sum_r transition_weights[s, r] (x)_i transition_factors[i][s, :, r]
-        (x) next_state_factors[s, :, r]; its slice at s' is the paper's P(s, s').
+        `P(s) = sum_r transition_weights[s, r] (x)_i transition_factors[i][s, :, r]
+        (x) next_state_factors[s, :, r]`; its slice at s' is the paper's P(s, s').
     gamma : float in [0, 1)
     reward_rank : int >= 1
         Declared k1 (Assumption 1): a bound on the CP rank of every R(s).
@@ -98,6 +98,8 @@ class MMDP:
     structure : str
         How it was built: "mixture", "independent", "game" or "custom".
 
+    Notes
+    -----
     The constructor checks shapes, finiteness, gamma, the ranks, that every P(s)(u, .) is a
     distribution and that rewards lie in [0, 1] (exhaustively for small joint spaces, on
     random joint actions plus a Gram-matrix test of the normalisation otherwise).
@@ -718,7 +720,7 @@ def save_mmdp(mmdp: MMDP, path: str | Path) -> Path:
 
 
 def load_mmdp(path: str | Path) -> MMDP:
-    """Load and fully validate an MMDP saved by :func:`save_mmdp` (no pickles are read)."""
+    """Load and fully validate an MMDP saved by `save_mmdp` (no pickles are read)."""
     data = open_npz(path, MMDP_FORMAT, MMDP_FORMAT_VERSION, "MMDP")
     needed = (
         *_MMDP_ARRAYS,

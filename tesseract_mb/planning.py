@@ -4,21 +4,21 @@ Every quantity over joint actions stays a CP tensor (DESIGN.md, "Planner"):
 
 - ``T^pi Q(s) = R(s) + gamma sum_{s'} V(s') P(s, s')`` with ``V(s') = <Q(s'), (x)_i pi_i(.|s')>``
   is the concatenation of R(s) with P(s) contracted over s' by V, so its rank is at most
-  k1 + rank(P(s)) <= k1 + k2 |S| whatever Q was (Theorem 1): :func:`bellman_operator`.
+  k1 + rank(P(s)) <= k1 + k2 |S| whatever Q was (Theorem 1): `bellman_operator`.
 - Exact policy evaluation solves the |S| x |S| system ``(I - gamma P^pi) V = R^pi`` and
-  returns Q^pi(s) in that CP form: :func:`evaluate_policy`, O(|S|^2 n k |U| + |S|^3).
+  returns Q^pi(s) in that CP form: `evaluate_policy`, O(|S|^2 n k |U| + |S|^3).
 - ``Pi_k``: the rank-k approximation of a CP tensor by ALS on the CP input, the MTTKRP
   computed through Gram matrices ``A_i^T B_i`` (O(n |U| k K) per mode, never |U|^n):
-  :func:`project_rank`. tensorly's ``parafac`` needs the dense tensor: that is the gap.
+  `project_rank`. tensorly's ``parafac`` needs the dense tensor: that is the gap.
 - ``Q_{t+1} = Pi_k T^pi Q_t`` with a fixed count or a tolerance on the change, returning the
-  trajectory of changes and of errors to Q^pi: :func:`bellman_iteration` (Figure 3).
+  trajectory of changes and of errors to Q^pi: `bellman_iteration` (Figure 3).
 - The greedy joint action of a CP tensor, exactly (small joint spaces) or by alternating
-  per-agent best responses with restarts: :func:`greedy_actions`; deterministic, epsilon-greedy
-  and softmax policies from it: :func:`improve_policy`; and :func:`policy_iteration`.
+  per-agent best responses with restarts: `greedy_actions`; deterministic, epsilon-greedy
+  and softmax policies from it: `improve_policy`; and `policy_iteration`.
 
 Models are anything with per-state ``rewards`` (order-n CP tensors) and ``transitions``
-(order-(n+1) CP tensors, next state last): an :class:`~tesseract_mb.mmdp.MMDP` (its gamma is
-used unless one is given) or an estimated :class:`~tesseract_mb.estimators.CPModel`.
+(order-(n+1) CP tensors, next state last): an `MMDP` (its gamma is
+used unless one is given) or an estimated `CPModel`.
 """
 
 from __future__ import annotations
@@ -299,7 +299,7 @@ def _state_weights(weights: ArrayLike | None, n_states: int, name: str) -> NDArr
 # ---------------------------------------------------------------------- Pi_k
 @dataclass(frozen=True, eq=False)
 class ProjectionResult:
-    """Result of :func:`project_rank`.
+    """Result of `project_rank`.
 
     Attributes
     ----------
@@ -483,7 +483,7 @@ def project_rank(
 # ---------------------------------------------------------------------- iteration
 @dataclass(frozen=True, eq=False)
 class IterationResult:
-    """Result of :func:`bellman_iteration`.
+    """Result of `bellman_iteration`.
 
     Attributes
     ----------
@@ -492,7 +492,7 @@ class IterationResult:
     changes : float array (T,)
         ||Q_{t+1} - Q_t|| (state-weighted Frobenius norm) after every iteration.
     errors : float array (T + 1,)
-        ||Q_t - Q^pi|| for t = 0..T, Q^pi from :func:`evaluate_policy` (empty with
+        ||Q_t - Q^pi|| for t = 0..T, Q^pi from `evaluate_policy` (empty with
         ``track_errors=False``).
     projection_errors : float array (T,)
         Largest relative error of Pi_k over the states at every iteration (0 when the
@@ -536,7 +536,7 @@ def bellman_iteration(
     projection is warm-started from the previous iterate. With ``rank`` >= k1 + rank(P(s))
     for every s (Theorem 1: k1 + k2 |S| always suffices) no projection is needed and the
     iteration is exact: T^pi is a gamma-contraction in the sup norm over (s, u), and for the
-    uniform pi in :func:`q_distance` with rho the stationary distribution of P^pi, so
+    uniform pi in `q_distance` with rho the stationary distribution of P^pi, so
     ``errors[t] <= C gamma^t errors[0]`` in any norm, with C = 1 in those two (Corollary 1.1;
     in the plain Frobenius norm C can exceed 1, by about 1 % in the tests). With a smaller
     rank the iteration can stall at a residual error, which ``errors`` reports.
@@ -544,11 +544,11 @@ def bellman_iteration(
     Parameters
     ----------
     state_weights : array (|S|,), optional
-        State weights rho of :func:`q_distance` (the root-mean-square variant of the paper's
+        State weights rho of `q_distance` (the root-mean-square variant of the paper's
         ||.||_{pi,F}) for ``changes``, ``errors`` and ``tol`` (default ones). Pi_k acts
         state by state, so the weights change the norm, not the iterates.
     track_errors : bool, default True
-        Compute Q^pi exactly (:func:`evaluate_policy`) and record ||Q_t - Q^pi||; switch it
+        Compute Q^pi exactly (`evaluate_policy`) and record ||Q_t - Q^pi||; switch it
         off inside Algorithm 1, where the exact evaluation is what the iteration replaces.
     """
     f = "bellman_iteration"
@@ -621,7 +621,7 @@ def greedy_actions(
 ) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
     """argmax_u Q(s)(u) for every state: the joint actions (|S|, n) and their values (|S|,).
 
-    Exact (an exhaustive search in chunks, :func:`~tesseract_mb.cp.max_entry`) when the
+    Exact (an exhaustive search in chunks, `max_entry`) when the
     joint space has at most ``exact_max_entries`` entries; otherwise alternating per-agent
     best responses from the heaviest component's per-agent argmax and ``n_restarts - 1``
     random joint actions, the best local maximum kept (not guaranteed global).
@@ -676,7 +676,7 @@ def improve_policy(
     """A factorised policy (|S|, n, |U|) from Q: greedy, epsilon-greedy or softmax.
 
     ``actions`` (|S|, n), if given, are the greedy joint actions to build on (e.g. from a
-    :func:`greedy_actions` call already made); otherwise they are searched for.
+    `greedy_actions` call already made); otherwise they are searched for.
 
     - ``"greedy"``: every agent plays its part of the greedy joint action (deterministic).
     - ``"epsilon-greedy"``: each agent plays it with probability 1 - epsilon and a uniform
@@ -727,7 +727,7 @@ def improve_policy(
 
 @dataclass(frozen=True, eq=False)
 class PolicyIterationResult:
-    """Result of :func:`policy_iteration`.
+    """Result of `policy_iteration`.
 
     Attributes
     ----------

@@ -1,6 +1,6 @@
 """Sampling transitions from an MMDP with many parallel chains, and datasets on disk.
 
-:func:`sample_transitions` runs ``n_chains`` Markov chains side by side under a factorised
+`sample_transitions` runs ``n_chains`` Markov chains side by side under a factorised
 behaviour policy: each step draws every chain's joint action, reward and next state in a few
 vectorised operations (O(C n (|U| + k) + C k |S|) for C chains), so the Python loop is over
 time steps only, never over samples or joint actions. The recorded columns (DESIGN.md,
@@ -374,7 +374,7 @@ def save_dataset(dataset: Dataset, path: str | Path) -> Path:
 
 
 def load_dataset(path: str | Path) -> Dataset:
-    """Load and validate a dataset saved by :func:`save_dataset` (no pickles are read)."""
+    """Load and validate a dataset saved by `save_dataset` (no pickles are read)."""
     data = open_npz(path, DATASET_FORMAT, DATASET_FORMAT_VERSION, "dataset")
     missing = [
         k for k in (*_DATASET_FIELDS, "n_states", "n_actions", "reward_noise") if k not in data

@@ -4,27 +4,27 @@ Theorem 2 (Mahajan et al. 2021, Sec. 4 and App. A.1) says that the samples neede
 the reward tensor R(s) (order n over the |U|^n joint actions, CP rank k) to Frobenius accuracy
 eps grow as O(|U|^(n/2)); an estimate that ignores the tensor structure (tabular) needs
 O(|U|^n); no estimator can do with fewer than the D = k (n |U| - n + 1) degrees of freedom of a
-rank-k CP tensor (:func:`~tesseract_mb.estimators.model.degrees_of_freedom`).
+rank-k CP tensor (`degrees_of_freedom`).
 
-:func:`samples_to_accuracy` measures, for one size (n, |U|, k) and one estimator, the smallest N
+`samples_to_accuracy` measures, for one size (n, |U|, k) and one estimator, the smallest N
 of a geometric grid at which the median relative error ||R-hat(0) - R(0)||_F / ||R(0)||_F over
-several random instances is at most a target. :func:`scaling_sweep` repeats this over |U| at
-fixed n or over n at fixed |U| and :func:`fit_exponent` fits the growth exponent by least
+several random instances is at most a target. `scaling_sweep` repeats this over |U| at
+fixed n or over n at fixed |U| and `fit_exponent` fits the growth exponent by least
 squares in log-log coordinates, to be compared with the paper's, the tabular one and the
 floor's (DESIGN.md, "Theory checks").
 
-The instance is a one-state MMDP from :func:`~tesseract_mb.generate_mmdp` observed through
+The instance is a one-state MMDP from `generate_mmdp` observed through
 Bernoulli rewards at joint actions drawn from the uniform behaviour policy. The estimators:
 
 - ``"als"``: ridge-CV CP-ALS on the observed mean rewards
-  (:func:`~tesseract_mb.estimators.als.fit_cp_als_cv`), which never forms |U|^n;
-- ``"rtpm"``: whitened RTPM (:func:`~tesseract_mb.estimators.rtpm.whitened_rtpm`) on the
-  importance-weighted reward moment (:func:`~tesseract_mb.estimators.rtpm.moment_entries`),
+  (`fit_cp_als_cv`), which never forms |U|^n;
+- ``"rtpm"``: whitened RTPM (`whitened_rtpm`) on the
+  importance-weighted reward moment (`moment_entries`),
   as ``estimate_model(method="rtpm")`` fits R-hat(s); when the pairwise moments do not have
   rank k (too few samples) the estimate is the constant tensor at the mean observed reward,
-  the same fallback as :func:`~tesseract_mb.estimate_model`;
+  the same fallback as `estimate_model`;
 - ``"tabular"``: the empirical mean per observed joint action, zero elsewhere
-  (:func:`~tesseract_mb.fit_tabular`).
+  (`fit_tabular`).
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ class SamplesNeeded:
     Attributes
     ----------
     method : str
-        One of :data:`SCALING_METHODS`.
+        One of `SCALING_METHODS`.
     n_agents, n_actions, rank : int
         n, |U| and the CP rank k of the true R(0) (also the rank fitted).
     target : float
@@ -128,7 +128,7 @@ class ExponentFit:
     """Least-squares line ``log(needed) = exponent * t + intercept`` (natural logarithms).
 
     ``t = log(x)`` (``log_x=True``: N ~ e^intercept x^exponent) or ``t = x``
-    (``log_x=False``); see :func:`fit_exponent`.
+    (``log_x=False``); see `fit_exponent`.
 
     Attributes
     ----------
@@ -150,7 +150,7 @@ class ExponentFit:
 
 @dataclass(frozen=True)
 class ScalingSweep:
-    """:func:`samples_to_accuracy` over |U| (fixed n) or over n (fixed |U|), with exponents.
+    """`samples_to_accuracy` over |U| (fixed n) or over n (fixed |U|), with exponents.
 
     Exponents follow one convention per axis, so that every number in ``exponents`` and
     ``reference`` of one sweep is comparable:
@@ -370,7 +370,7 @@ def samples_to_accuracy(
     """Samples ``method`` needs to estimate R(0) to relative Frobenius error ``target``.
 
     For N = ``start``, ``start * growth``, ... (rounded, strictly increasing, at most
-    ``max_samples``; :func:`samples_grid`) and for each of ``seeds`` random instances, draw N
+    ``max_samples``; `samples_grid`) and for each of ``seeds`` random instances, draw N
     samples (uniform behaviour policy, Bernoulli rewards, no burn-in) from a one-state MMDP
     with a rank-``rank`` reward tensor, fit R-hat(0) and record ||R-hat(0) - R(0)||_F /
     ||R(0)||_F. Stop at the first N whose median over the seeds is at most ``target``.
@@ -391,10 +391,10 @@ def samples_to_accuracy(
         Random instances (MMDP and samples) per N; the median error over them is compared
         with ``target``. Seed j is the same MMDP instance at every N and for every method.
     start : int >= 1, optional
-        First N of the grid; default :func:`default_start` (D, or max(1, |U|^n // 4) for
+        First N of the grid; default `default_start` (D, or max(1, |U|^n // 4) for
         ``"tabular"``).
     max_samples : int >= start, optional
-        Largest N tried; default :func:`default_max_samples` (4000 D, or 1000 |U|^n for
+        Largest N tried; default `default_max_samples` (4000 D, or 1000 |U|^n for
         ``"tabular"``).
     growth : float in (1, inf), default sqrt(2)
         Ratio of successive grid points.
@@ -547,7 +547,7 @@ def fit_exponent(
 
 
 def _axis_x(axis: str, values: Sequence[int], fixed: int) -> tuple[list[float], bool]:
-    """The x and ``log_x`` of :func:`fit_exponent` that give the axis's convention."""
+    """The x and ``log_x`` of `fit_exponent` that give the axis's convention."""
     if axis == "actions":
         return [float(v) for v in values], True
     return [v * math.log(fixed) for v in values], False
@@ -584,9 +584,9 @@ def scaling_sweep(
 ) -> ScalingSweep:
     """Samples needed by each method over |U| (fixed n) or n (fixed |U|), and the exponents.
 
-    Runs :func:`samples_to_accuracy` with its default grid for every method and value, then
-    fits each method's exponent with :func:`fit_exponent` in the axis's convention
-    (:class:`ScalingSweep`): a in N ~ |U|^a for ``axis="actions"``, c in N ~ |U|^(c n) for
+    Runs `samples_to_accuracy` with its default grid for every method and value, then
+    fits each method's exponent with `fit_exponent` in the axis's convention
+    (`ScalingSweep`): a in N ~ |U|^a for ``axis="actions"``, c in N ~ |U|^(c n) for
     ``axis="agents"``.
 
     Parameters
@@ -598,13 +598,13 @@ def scaling_sweep(
     fixed : int >= 2
         The fixed n or |U|.
     methods : sequence of str, default SCALING_METHODS
-        A non-empty subset of :data:`SCALING_METHODS`.
-    rank, target, seeds, growth : see :func:`samples_to_accuracy`.
+        A non-empty subset of `SCALING_METHODS`.
+    rank, target, seeds, growth : see `samples_to_accuracy`.
     rng : int >= 0, Generator or None, default 0
         One entropy for every run (each run's streams name its size, so the sizes get
         independent instances while the methods share them).
     progress : callable(str), optional
-        Called with one line per finished :class:`SamplesNeeded` (for example ``print`` to
+        Called with one line per finished `SamplesNeeded` (for example ``print`` to
         stderr); None prints nothing.
 
     Returns

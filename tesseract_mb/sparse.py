@@ -1,7 +1,7 @@
 """Sparse-plus-constant tensors over joint actions, and distances to CP tensors.
 
 Estimates built from samples (the tabular baseline, moment tensors) are known at the joint
-actions that were observed and take a constant ``fill`` elsewhere. :class:`SparseTensor`
+actions that were observed and take a constant ``fill`` elsewhere. `SparseTensor`
 stores exactly that: ``m`` distinct joint actions with their values, optionally with a dense
 trailing mode (the next state of P(s)). Norms, inner products with CP tensors and Frobenius
 distances cost O(m n k), never the |U|^n entries (DESIGN.md, "Never densify"): for a CP
@@ -276,7 +276,7 @@ def tensor_slice(t: Tensor, index: int) -> Tensor:
     """Slice of the last mode at ``index`` (P(s, s') from P(s)), for CP or sparse tensors.
 
     Any other estimate type that has a ``slice(index)`` method (the dense-unfolding reference
-    estimates of :mod:`tesseract_mb.estimators.convex`) is sliced by it.
+    estimates of `tesseract_mb.estimators.convex`) is sliced by it.
     """
     if isinstance(t, SparseTensor) or (not isinstance(t, CPTensor) and hasattr(t, "slice")):
         return t.slice(index)
@@ -298,7 +298,7 @@ def frobenius_norm(t: Tensor) -> float:
 
 
 def frobenius_distance(a: Tensor, b: Tensor) -> float:
-    """``||A - B||_F`` where each of A, B is a CP tensor or a :class:`SparseTensor`.
+    """``||A - B||_F`` where each of A, B is a CP tensor or a `SparseTensor`.
 
     At least one of them must be a CP tensor (the truth, in every use in this package).
     """

@@ -1,9 +1,9 @@
 """Parameter sweeps: a grid of configurations x seeds, run in parallel, saved as CSV rows.
 
-:func:`run_sweep` runs ``fn(config, seed)`` for every configuration of a grid and every
+`run_sweep` runs ``fn(config, seed)`` for every configuration of a grid and every
 replicate ``0 .. seeds - 1``, and writes one CSV row per run: the configuration's fields, then
 ``replicate`` and ``seed``, then the fields the run returned. Each run's seed comes from
-:func:`run_seed`, a :class:`numpy.random.SeedSequence` keyed by the root seed, a hash of the
+`run_seed`, a `numpy.random.SeedSequence` keyed by the root seed, a hash of the
 configuration and the replicate, so a run's seed does not depend on the grid it belongs to, on
 its position in it, or on where it runs.
 
@@ -58,7 +58,7 @@ RunFn = Callable[[dict[str, Any], int], dict[str, Any]]
 """A run: ``fn(config, seed) -> {field: value}``, a top-level (picklable) function."""
 
 RESERVED_COLUMNS = ("replicate", "seed")
-"""The columns :func:`run_sweep` adds between a configuration's fields and a run's results."""
+"""The columns `run_sweep` adds between a configuration's fields and a run's results."""
 
 # Dask runs one task per single-threaded worker process; a multi-threaded BLAS in each of them
 # would oversubscribe the cores.
@@ -67,7 +67,7 @@ _WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THR
 
 @dataclass(frozen=True)
 class SweepResult:
-    """What :func:`run_sweep` did and the rows of its output file.
+    """What `run_sweep` did and the rows of its output file.
 
     Attributes
     ----------
@@ -229,7 +229,7 @@ def run_seed(root_seed: int, config: Mapping[str, Any], replicate: int) -> int:
 
 
 def example_run(config: dict[str, Any], seed: int) -> dict[str, Any]:
-    """A small deterministic run, for examples and tests of :func:`run_sweep`.
+    """A small deterministic run, for examples and tests of `run_sweep`.
 
     Draws ``config["n"]`` (default 10) normal samples of scale ``config["scale"]`` (default
     1.0) from ``numpy.random.default_rng(seed)``.

@@ -2,28 +2,28 @@
 
 Bounds (the equation each implements is cited in its docstring):
 
-- :func:`theorem1_bound` and :func:`sharp_rank_bound`: rank(Q^pi(s)) <= k1 + k2 |S|, and the
+- `theorem1_bound` and `sharp_rank_bound`: rank(Q^pi(s)) <= k1 + k2 |S|, and the
   sharper k1 + rank(P(s)) that the CP form of T^pi gives (DESIGN.md, "Planner").
-- :func:`corollary1_bound`: ||Q_t - Q^pi|| <= gamma^t ||Q_0 - Q^pi|| at sufficient rank.
-- :func:`lemma1_f_interval`, :func:`lemma1_bound`: the total variation bound of Lemma 1.
-- :func:`theorem3_bound`: the policy-evaluation error bound of Theorem 3.
-- :func:`theorem2_policy_floor` (Eq. 4's Delta) and :func:`theorem2_terms` (the N0 of
+- `corollary1_bound`: ||Q_t - Q^pi|| <= gamma^t ||Q_0 - Q^pi|| at sufficient rank.
+- `lemma1_f_interval`, `lemma1_bound`: the total variation bound of Lemma 1.
+- `theorem3_bound`: the policy-evaluation error bound of Theorem 3.
+- `theorem2_policy_floor` (Eq. 4's Delta) and `theorem2_terms` (the N0 of
   Appendix A.1: t_mix + max{2 M N1, 2 N2 / Delta, N3}), with the unknown problem-dependent
   constants as explicit arguments.
 
 Measurements:
 
-- :func:`rank_certificate`: Q^pi(s) in its explicit CP form (an upper bound on its rank),
+- `rank_certificate`: Q^pi(s) in its explicit CP form (an upper bound on its rank),
   checked against a dense Q^pi, and lower bounds on its rank from the matrix ranks of its
-  unfoldings (:func:`unfolding_ranks`).
-- :func:`model_eps`: the largest Frobenius error over R-hat(s) and P-hat(s, s'), the eps of
+  unfoldings (`unfolding_ranks`).
+- `model_eps`: the largest Frobenius error over R-hat(s) and P-hat(s, s'), the eps of
   Lemma 1 and Theorem 3, in CP / sparse form without densifying.
-- :func:`transition_tv`: Lemma 1's f and total variation distance at every (s, u).
-- :func:`evaluation_error`: sup over (s, u) of |Q^pi_{P,R} - Q^pi_{P-hat,R-hat}|.
+- `transition_tv`: Lemma 1's f and total variation distance at every (s, u).
+- `evaluation_error`: sup over (s, u) of |Q^pi_{P,R} - Q^pi_{P-hat,R-hat}|.
 
 Sup-norm quantities (a maximum over every joint action) cannot avoid visiting every joint
-action, so :func:`transition_tv`, :func:`evaluation_error` and the dense side of
-:func:`rank_certificate` are references for small problems behind the package's dense size
+action, so `transition_tv`, `evaluation_error` and the dense side of
+`rank_certificate` are references for small problems behind the package's dense size
 guard (``max_entries``), as DESIGN.md ("Never densify") prescribes for dense code.
 """
 
@@ -100,7 +100,7 @@ def _components(cp: CPTensor) -> int:
 
     A component with a non-zero weight but a zero factor column (e.g. a next-state column
     of P(s) that touches no slice P(s, s')) is the zero tensor and is not counted; counting
-    it could make :func:`sharp_rank_bound` exceed k1 + k2 |S|.
+    it could make `sharp_rank_bound` exceed k1 + k2 |S|.
     """
     cp = as_cp(cp)
     norms = np.prod([np.linalg.norm(f, axis=0) for f in cp.factors], axis=0)
@@ -314,7 +314,7 @@ class Theorem2Terms:
     Attributes
     ----------
     policy_floor : float
-        Delta of Eq. (4) (see :func:`theorem2_policy_floor`).
+        Delta of Eq. (4) (see `theorem2_policy_floor`).
     rho : float array (|S|,)
         Stationary distribution of the behaviour policy.
     t_mix : int
@@ -586,7 +586,7 @@ class RankCertificate:
     bound : int
         k1 + k2 |S| with the model's declared ranks.
     sharp : int array (|S|,)
-        k1(s) + rank(P(s)) (:func:`sharp_rank_bound`).
+        k1(s) + rank(P(s)) (`sharp_rank_bound`).
     """
 
     q: tuple[CPTensor, ...]
@@ -607,7 +607,7 @@ def rank_certificate(
 ) -> RankCertificate:
     """Certify rank(Q^pi(s)) from above (explicit CP form) and below (unfolding ranks).
 
-    The upper side never densifies (:func:`~tesseract_mb.planning.evaluate_policy`); checking
+    The upper side never densifies (`evaluate_policy`); checking
     it against the dense Q^pi and the lower bounds need the dense Q^pi, refused above
     ``max_entries`` entries.
     """
@@ -656,7 +656,7 @@ def _dense_eps(
     r: NDArray[np.float64],
     p: NDArray[np.float64],
 ) -> tuple[float, float]:
-    """:func:`model_eps` from dense arrays: exact to rounding, even for tiny errors."""
+    """`model_eps` from dense arrays: exact to rounding, even for tiny errors."""
     ns = r.shape[0]
     eps_r = float(np.sqrt(((r_hat - r) ** 2).reshape(ns, -1).sum(axis=1)).max())
     dp = np.moveaxis(p_hat - p, -1, 1).reshape(ns, ns, -1)  # (s, s', joint actions)
@@ -720,7 +720,7 @@ def transition_tv(
 ) -> TransitionTV:
     """Measure Lemma 1: TV between the normalised estimate and the truth at every (s, u).
 
-    eps is computed from the dense arrays (exact to rounding; :func:`model_eps`'s Gram-matrix
+    eps is computed from the dense arrays (exact to rounding; `model_eps`'s Gram-matrix
     distances lose absolute accuracy near zero).
     """
     _check_pair(truth, estimate)
@@ -754,7 +754,7 @@ class EvaluationError:
     argmax : tuple of int
         (s, u_1, ..., u_n) where it is attained.
     eps, eps_reward, eps_transition : float
-        eps = max(eps_reward, eps_transition) (:func:`model_eps`).
+        eps = max(eps_reward, eps_transition) (`model_eps`).
     f_min, f_max : float
         Range of f over (s, u).
     bound : float
@@ -767,7 +767,7 @@ class EvaluationError:
         uses entry-wise errors, so Theorem 3 also holds with eps replaced by their maximum.
     min_probability : float
         Smallest entry of P' = f P-hat. Below zero the estimate is signed, outside the proof's
-        premise that P' is a distribution (see :func:`theorem3_bound`).
+        premise that P' is a distribution (see `theorem3_bound`).
     """
 
     sup_error: float
@@ -808,7 +808,7 @@ def evaluation_error(
 
     Q^pi_{P',R-hat} is evaluated on the estimate with every row normalised (Lemma 1's
     P' = f P-hat, as the proof does), with ``gamma`` (default the truth's). The bound
-    assumes P-hat >= 0 (see :func:`theorem3_bound`).
+    assumes P-hat >= 0 (see `theorem3_bound`).
     """
     if not isinstance(truth, MMDP):
         raise TypeError(f"The 'truth' parameter must be an MMDP. Got {type(truth).__name__}.")

@@ -1,13 +1,13 @@
 """Estimators of R(s) and P(s) from samples, one module per algorithm.
 
-- :mod:`.observations`: samples grouped per state and joint action (the input of all).
-- :mod:`.tabular`: the baseline that ignores tensor structure.
-- :mod:`.als`: CP-ALS on observed entries, with a validated ridge.
-- :mod:`.rtpm`: whitening + robust tensor power method on the moment tensors.
-- :mod:`.mom`: median-of-means selection rules.
-- :mod:`.convex`: Square Deal, the convex reference (nuclear norm of the square unfolding).
-- :mod:`.model`: :func:`estimate_model`, R-hat and P-hat for every state.
-- :mod:`.errors`: Frobenius errors against the truth, computed in CP / sparse form.
+- `.observations`: samples grouped per state and joint action (the input of all).
+- `.tabular`: the baseline that ignores tensor structure.
+- `.als`: CP-ALS on observed entries, with a validated ridge.
+- `.rtpm`: whitening + robust tensor power method on the moment tensors.
+- `.mom`: median-of-means selection rules.
+- `.convex`: Square Deal, the convex reference (nuclear norm of the square unfolding).
+- `.model`: `estimate_model`, R-hat and P-hat for every state.
+- `.errors`: Frobenius errors against the truth, computed in CP / sparse form.
 """
 
 from __future__ import annotations

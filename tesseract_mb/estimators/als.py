@@ -60,7 +60,7 @@ class ConvergenceWarning(UserWarning):
 
 @dataclass(frozen=True)
 class CPFit:
-    """Result of :func:`fit_cp_als`.
+    """Result of `fit_cp_als`.
 
     Attributes
     ----------
@@ -482,7 +482,7 @@ def fit_cp_als(
     ridge : float >= 0, default 1e-9
         Penalty on the squared Frobenius norms of the factors (absolute, in units of the
         count-weighted squared error). Noisy data needs a larger, data-chosen value: see
-        :func:`fit_cp_als_cv`.
+        `fit_cp_als_cv`.
     simplex_rows : bool, default False
         Constrain every fibre over the trailing mode to sum to one (needs (m, d) values).
     init : {"svd", "random"} or CPTensor, default "svd"
@@ -621,7 +621,7 @@ def _fit(
 
 @dataclass(frozen=True)
 class CVFit:
-    """Result of :func:`fit_cp_als_cv`: the refit on all data and the validation curve.
+    """Result of `fit_cp_als_cv`: the refit on all data and the validation curve.
 
     Attributes
     ----------
@@ -694,15 +694,16 @@ def fit_cp_als_cv(
     is fitted on the rest and scored by the count-weighted squared error on the held-out
     entries; the best is refitted on everything, warm-started from its training fit.
 
+    Parameters not listed below are those of `fit_cp_als`.
+
     Parameters
     ----------
     ridges : array, optional
-        Absolute ridge values to try; default :data:`RIDGE_GRID` times :func:`ridge_unit`.
+        Absolute ridge values to try; default `RIDGE_GRID` times `ridge_unit`.
     holdout : float in (0, 0.5], default 0.2
     path_tol : float > 0, default 1e-4
         Looser tolerance (and at most ``PATH_MAX_ITER`` sweeps) for the fits along the
         ridge path: they only rank the ridges; the final refit uses ``tol`` and ``max_iter``.
-    Other parameters are those of :func:`fit_cp_als`.
 
     Returns
     -------

@@ -15,12 +15,12 @@ rank, and O(k |U|^ceil(n/2)) measurements suffice instead of the |U|^n of a tabu
   visit counts and y_j the mean observation at joint action u_j.
 
 ``solver="cvxpy"`` hands the program to cvxpy (``cp.normNuc``, an SDP) and is allowed for
-unfoldings of at most :data:`CVXPY_MAX_ENTRIES` entries; ``solver="soft-impute"`` runs
+unfoldings of at most `CVXPY_MAX_ENTRIES` entries; ``solver="soft-impute"`` runs
 Soft-Impute (Mazumder, Hastie & Tibshirani 2010), singular value thresholding along a
-warm-started path of lam values. :func:`fit_square_deal_cv` picks lam on held-out entries.
+warm-started path of lam values. `fit_square_deal_cv` picks lam on held-out entries.
 
 This is a REFERENCE method: the unfolding is a dense (rows x cols) matrix with |U|^n entries,
-so every fit goes through :func:`tesseract_mb.cp.check_dense_size` (DESIGN.md, "Never
+so every fit goes through `tesseract_mb.cp.check_dense_size` (DESIGN.md, "Never
 densify"). The C-order reshape makes the flat index of an entry in the tensor and in its
 unfolding the same, ``row * cols + col = ravel_multi_index(u, shape)``.
 
@@ -87,7 +87,7 @@ DEFAULT_MAX_ENTRIES = 10**6
 #: eps = 1e-9 have tails below about 1e-9 sigma_max when the program is well posed.
 RANK_RTOL = 1e-6
 
-#: Default lam grid of :func:`fit_square_deal_cv`, in units of :func:`lam_max` (where the
+#: Default lam grid of `fit_square_deal_cv`, in units of `lam_max` (where the
 #: solution becomes zero), descending: 10^0 down to 10^-3 in eighth decades.
 LAM_GRID: tuple[float, ...] = tuple(float(x) for x in np.logspace(0.0, -3.0, 25))
 
@@ -228,7 +228,7 @@ def unfolding_index(
 def unfolding_coords(
     rows: ArrayLike, cols: ArrayLike, shape: Sequence[int], split: int | None = None
 ) -> NDArray[np.int64]:
-    """Inverse of :func:`unfolding_index`: the joint actions (m, n) at unfolding (row, col)."""
+    """Inverse of `unfolding_index`: the joint actions (m, n) at unfolding (row, col)."""
     f = "unfolding_coords"
     shape = _check_shape(shape, f)
     j = _check_split(split, shape, f)
@@ -268,7 +268,7 @@ def cp_unfolding(
 
     ``KR`` is tensorly's Khatri-Rao product, whose row order (first factor slowest) matches
     ``np.ravel_multi_index`` and hence the C-order reshape. Costs O(rows cols k); guarded by
-    :func:`~tesseract_mb.cp.check_dense_size` with ``max_entries``.
+    `check_dense_size` with ``max_entries``.
     """
     cp = as_cp(cp)
     f = "cp_unfolding"
@@ -283,7 +283,7 @@ def cp_unfolding(
 # ---------------------------------------------------------------------- results
 @dataclass(frozen=True, eq=False)
 class ConvexFit:
-    """Result of :func:`fit_square_deal`: the completed square unfolding.
+    """Result of `fit_square_deal`: the completed square unfolding.
 
     Attributes
     ----------
@@ -348,7 +348,7 @@ class ConvexFit:
     def distance_cp(self, cp: CPTensor) -> float:
         """``||X - T||_F`` for a CP tensor T of the same shape.
 
-        T's unfolding comes from :func:`cp_unfolding` (Khatri-Rao products of the factors), so
+        T's unfolding comes from `cp_unfolding` (Khatri-Rao products of the factors), so
         nothing larger than the unfolding is formed, and the difference is taken entry by
         entry (no cancellation: exact to rounding, also for tiny errors).
         """
@@ -376,7 +376,7 @@ class ConvexFit:
 
 @dataclass(frozen=True, eq=False)
 class ConvexCVFit:
-    """Result of :func:`fit_square_deal_cv`: the refit on all data and the validation curve.
+    """Result of `fit_square_deal_cv`: the refit on all data and the validation curve.
 
     Attributes
     ----------
@@ -395,11 +395,11 @@ class ConvexCVFit:
     lam: float
 
     def evaluate(self, coords: ArrayLike) -> NDArray[np.float64]:
-        """Entries of the refitted estimate (see :meth:`ConvexFit.evaluate`)."""
+        """Entries of the refitted estimate (see `ConvexFit.evaluate`)."""
         return self.fit.evaluate(coords)
 
     def distance_cp(self, cp: CPTensor) -> float:
-        """``||X - T||_F`` (see :meth:`ConvexFit.distance_cp`)."""
+        """``||X - T||_F`` (see `ConvexFit.distance_cp`)."""
         return self.fit.distance_cp(cp)
 
     def relative_error(self, cp: CPTensor) -> float:
@@ -835,15 +835,15 @@ def fit_square_deal(
         except for merging duplicates.
     lam : float > 0 or None, default None
         None: ``min ||X_[j]||_*`` subject to ``X[u_j] = y_j``. A float: minimise
-        ``1/2 sum_j c_j (X[u_j] - y_j)^2 + lam ||X_[j]||_*`` (see :func:`fit_square_deal_cv`
-        to choose it, and :func:`lam_max` for the value above which the solution is zero).
+        ``1/2 sum_j c_j (X[u_j] - y_j)^2 + lam ||X_[j]||_*`` (see `fit_square_deal_cv`
+        to choose it, and `lam_max` for the value above which the solution is zero).
     solver : {"auto", "cvxpy", "soft-impute"}, default "auto"
         "cvxpy": SCS with eps_abs = eps_rel = 1e-9 and at most 10^5 iterations, allowed up to
-        :data:`CVXPY_MAX_ENTRIES` entries. "soft-impute":
+        `CVXPY_MAX_ENTRIES` entries. "soft-impute":
         singular value thresholding along ``path_length`` geometric lam values from
-        :func:`lam_max` down to ``lam`` (``lam=None``: down to 1e-4 lam_max, which
+        `lam_max` down to ``lam`` (``lam=None``: down to 1e-4 lam_max, which
         approximates the constrained program). "auto": cvxpy up to
-        :data:`AUTO_CVXPY_MAX_ENTRIES` entries, Soft-Impute above.
+        `AUTO_CVXPY_MAX_ENTRIES` entries, Soft-Impute above.
     max_entries : int >= 1 or None, default 10**6
         Size guard on the dense (rows x cols) unfolding (None: the package default 10**7).
     path_length : int >= 1, default 10
@@ -864,7 +864,7 @@ def fit_square_deal(
     TypeError, ValueError
         On bad input, naming the parameter.
     tesseract_mb.cp.DenseSizeError
-        If the unfolding exceeds ``max_entries``, or :data:`CVXPY_MAX_ENTRIES` with
+        If the unfolding exceeds ``max_entries``, or `CVXPY_MAX_ENTRIES` with
         ``solver="cvxpy"``.
     RuntimeError
         If cvxpy returns no solution.
@@ -928,20 +928,21 @@ def fit_square_deal_cv(
     ``sum_j c_j (X[u_j] - y_j)^2`` on the held-out entries; the best lam is refitted on
     every entry (Soft-Impute: warm-started from its training solution).
 
+    Parameters not listed below are those of `fit_square_deal`.
+
     Parameters
     ----------
     lams : array of float > 0, optional
-        Absolute lam values; default :data:`LAM_GRID` times :func:`lam_max` of the
+        Absolute lam values; default `LAM_GRID` times `lam_max` of the
         training entries (1 down to 1e-3 in eighth decades).
     holdout : float in (0, 0.5], default 0.2
     patience : int >= 1 or None, default 3
         Stop the path once the held-out error has risen this many lams in a row past its
         minimum (their scores are NaN); None fits the whole grid.
     tol : float > 0, default 1e-6
-        Soft-Impute's stopping rule at every lam (see :func:`fit_square_deal`).
+        Soft-Impute's stopping rule at every lam (see `fit_square_deal`).
     rng : int, Generator or None
         Seeds the split (and the truncated SVDs).
-    Other parameters are those of :func:`fit_square_deal`.
 
     Returns
     -------
@@ -1097,7 +1098,7 @@ def estimate_square_deal(
     """Square Deal (lam by held-out entries) for R(s) and every P(s, s') of every state.
 
     A reference for small problems: each fit holds a dense square unfolding, refused above
-    ``max_entries`` entries (:class:`~tesseract_mb.cp.DenseSizeError`). Every state needs
+    ``max_entries`` entries (`DenseSizeError`). Every state needs
     at least two distinct observed joint actions.
     """
     if not isinstance(dataset, Dataset):

@@ -1,10 +1,10 @@
 """Estimating a whole model: R-hat(s) and P-hat(s) for every state, in CP form.
 
-:func:`estimate_model` groups a dataset by state (:func:`group_observations`) and fits, for
+`estimate_model` groups a dataset by state (`group_observations`) and fits, for
 each state s:
 
 - R-hat(s), an order-n CP tensor of rank ``reward_rank``, by ridge-CV CP-ALS on the observed
-  mean rewards (:func:`~tesseract_mb.estimators.als.fit_cp_als_cv`);
+  mean rewards (`fit_cp_als_cv`);
 - P-hat(s), an order-(n+1) CP tensor with ``transition_rank`` components, one of them the
   intercept q_0, fitted to the observed next-state frequencies with every fibre constrained
   to sum to one over s' (``simplex_rows``), so sum_{s'} P-hat(s)(u, s') = 1 for EVERY joint
@@ -12,9 +12,9 @@ each state s:
 
 ``method="als-mom"`` adds median-of-means boosting (Theorem 2's proof): the samples of each
 state are split into ``n_folds`` folds, each fold is fitted, and one fit is selected by the
-ball or cluster rule (:func:`~tesseract_mb.estimators.mom.select_median_of_means`).
+ball or cluster rule (`select_median_of_means`).
 
-Fallbacks (each announced by an :class:`InsufficientDataWarning` naming the state): a state
+Fallbacks (each announced by an `InsufficientDataWarning` naming the state): a state
 never visited gets the mean reward of the whole dataset and its overall next-state
 frequencies; a state whose distinct observed joint actions are fewer than the degrees of
 freedom D(k) = k (n |U| - n + 1) of the requested rank is fitted at the largest rank the data

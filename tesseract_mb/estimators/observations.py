@@ -1,6 +1,6 @@
 """Observations per state: the distinct joint actions seen, with sums over their samples.
 
-Every estimator starts here. One sort of the (s, u) keys of a :class:`~tesseract_mb.Dataset`
+Every estimator starts here. One sort of the (s, u) keys of a `Dataset`
 groups its N samples into, for each state s, the m_s distinct joint actions that were observed
 together with their visit counts, reward sums, next-state counts and the importance-weighted
 sums that the moment tensors need. Everything is a scatter-sum (``np.bincount``) over the
@@ -79,7 +79,7 @@ class StateObservations:
 
 @dataclass(frozen=True, eq=False)
 class Observations:
-    """:class:`StateObservations` for every state of a dataset."""
+    """`StateObservations` for every state of a dataset."""
 
     states: tuple[StateObservations, ...]
     n_states: int

@@ -1,22 +1,22 @@
 """Robust tensor power method (RTPM) with whitening, on sparse observations.
 
-:func:`symmetric_rtpm` is Algorithm 1 of Anandkumar, Ge, Hsu, Kakade and Telgarsky (JMLR 2014,
+`symmetric_rtpm` is Algorithm 1 of Anandkumar, Ge, Hsu, Kakade and Telgarsky (JMLR 2014,
 Sec. 5.2; ALGORITHMS.md section 1) for a small symmetric k x k x k tensor: random restarts on
 the unit sphere, power iterations ``theta <- T(I, theta, theta) / ||.||``, keep the restart with
 the largest ``T(theta, theta, theta)``, refine it, deflate, repeat.
 
-:func:`whitened_rtpm` decomposes an asymmetric order-n CP tensor with non-orthogonal factors,
-given only as sparse entries (the importance-weighted moment of :func:`moment_entries`, or
+`whitened_rtpm` decomposes an asymmetric order-n CP tensor with non-orthogonal factors,
+given only as sparse entries (the importance-weighted moment of `moment_entries`, or
 observed entries), by the recipe of ALGORITHMS.md section 7: contract modes 4..n with fixed
 positive vectors, symmetrise the three remaining views with pairwise moments, whiten, run
-:func:`symmetric_rtpm`, un-whiten, recover the other modes from pairwise moments and fit the
+`symmetric_rtpm`, un-whiten, recover the other modes from pairwise moments and fit the
 weights by linear least squares. Every moment is a scatter-sum over the m entries
 (``np.bincount``): the largest arrays are |U| x |U| pairwise moments and a |U| x |U| x k
 partial contraction, never the |U|^3 third moment and never |U|^n (DESIGN.md, "Never
 densify"). Time O(m (n + k) + n |U|^2 k + |U|^2 k^2 + |U|^3) (the last term: SVDs of the
 pairwise moments), plus O(L N k^3) for the power method.
 
-The estimate is a good initialisation for :func:`~tesseract_mb.estimators.als.fit_cp_als`
+The estimate is a good initialisation for `fit_cp_als`
 (``init=fit.cp``); on its own it is consistent but noisy from few samples (ALGORITHMS.md
 section 8).
 """
@@ -49,14 +49,14 @@ __all__ = [
     "whitened_rtpm",
 ]
 
-#: What the ``values`` passed to :func:`whitened_rtpm` are (see its docstring).
+#: What the ``values`` passed to `whitened_rtpm` are (see its docstring).
 VALUES_KINDS: tuple[str, ...] = ("moment", "entries")
 
 
 # ---------------------------------------------------------------------- symmetric RTPM
 @dataclass(frozen=True)
 class RTPMResult:
-    """Result of :func:`symmetric_rtpm`: ``T ~ sum_i eigenvalues[i] v_i (x) v_i (x) v_i``.
+    """Result of `symmetric_rtpm`: ``T ~ sum_i eigenvalues[i] v_i (x) v_i (x) v_i``.
 
     Attributes
     ----------
@@ -208,7 +208,7 @@ def _rtpm(
 # ---------------------------------------------------------------------- sparse moments
 @dataclass(frozen=True)
 class RTPMFit:
-    """Result of :func:`whitened_rtpm`.
+    """Result of `whitened_rtpm`.
 
     Attributes
     ----------
@@ -428,7 +428,7 @@ def whitened_rtpm(
        ``S2 = M32 M12^+ M13 = sum_r w''_r a_3 a_3^T`` and ``S3 = T3(V1, V2, I)``, symmetric in
        view 3.
     3. Whiten with the top-k eigenpairs ``S2 ~ U D U^T``, ``W = U D^(-1/2)``; run
-       :func:`symmetric_rtpm` on ``S3(W, W, W)`` (symmetrised against noise); un-whiten,
+       `symmetric_rtpm` on ``S3(W, W, W)`` (symmetrised against noise); un-whiten,
        ``A_3 = U D^(1/2) V diag(lambda)``.
     4. Every other mode j: ``A_j diag(.) = M_j3 (A_3^T)^+``; normalise the columns and fit the
        k weights by linear least squares (see ``values_kind``).
@@ -450,13 +450,13 @@ def whitened_rtpm(
     values_kind : {"moment", "entries"}, default "moment"
         ``"moment"``: ``values`` are the entries of a zero-filled, unbiased estimate of T
         that is zero off ``coords`` (the importance-weighted moment of
-        :func:`moment_entries`); the weights minimise the Frobenius distance to that whole
+        `moment_entries`); the weights minimise the Frobenius distance to that whole
         tensor. ``"entries"``: ``values`` are (noisy) entries of T at ``coords``, unknown
         elsewhere; the moments are taken of the zero-filled tensor, which is proportional to
         T in expectation when ``coords`` are all entries or a uniform sample, and the
         weights minimise the squared error at ``coords`` only. Both agree when every entry
         is given.
-    n_restarts, n_iter, tol : see :func:`symmetric_rtpm`.
+    n_restarts, n_iter, tol : see `symmetric_rtpm`.
     rng : int, Generator or None
 
     Returns
@@ -560,12 +560,12 @@ def moment_entries(
     ``M_s(u) = (1/N_s) sum_{t: s_t = s, u_t = u} y_t / pi(u_t | s)`` at each observed joint
     action u (zero elsewhere): with ``u_t ~ pi(. | s)`` it is an unbiased estimate of R(s)
     for ``y = r`` (``target="reward"``) and of P(s, s') for ``y = 1[s_{t+1} = s']``
-    (``target=s'``). Pass the result to :func:`whitened_rtpm` with ``values_kind="moment"``.
+    (``target=s'``). Pass the result to `whitened_rtpm` with ``values_kind="moment"``.
 
     Parameters
     ----------
     state_obs : StateObservations
-        From :func:`~tesseract_mb.estimators.observations.group_observations`.
+        From `group_observations`.
     target : "reward" or int in [0, |S| - 1], default "reward"
 
     Returns

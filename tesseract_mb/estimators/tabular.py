@@ -2,7 +2,7 @@
 
 This is what a method that does not use the CP structure can do (DESIGN.md, "Estimators"): it
 needs samples at every one of the |U|^n joint actions, which is the O(|U|^n) sample cost that
-Theorem 2 improves on. The estimate is kept sparse (a :class:`~tesseract_mb.sparse.SparseTensor`
+Theorem 2 improves on. The estimate is kept sparse (a `SparseTensor`
 per state) so that it exists and can be compared with the truth at any size; only the
 observed joint actions are stored.
 """
