@@ -35,6 +35,7 @@ from .mmdp import MMDP, STRUCTURES, generate_mmdp, load_mmdp, save_mmdp, tensor_
 from .planning import bellman_iteration, evaluate_policy, policy_iteration
 from .policies import random_policy, uniform_policy
 from .sampling import REWARD_NOISES, Dataset, load_dataset, sample_transitions, save_dataset
+from .sweep import SweepRunError
 
 __all__ = ["main"]
 
@@ -1096,6 +1097,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # stdout closed early (e.g. piped into head): not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except SweepRunError as exc:  # a run of a sweep failed: say which, without a traceback
+        print(f"{PROG} {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
     except (ValueError, TypeError, OSError) as exc:
         print(f"{PROG} {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

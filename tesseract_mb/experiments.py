@@ -152,7 +152,7 @@ def _plot_sample_vs_error(rows: list[dict[str, str]], ax_pair: Any) -> None:
             (line,) = ax.plot(xs, med, marker="o", label=method)
             ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2)
     xs, med, _, _ = _bands(rows, "samples", "reward_floor")
-    ax_r.plot(xs, med, "k--", label="floor sqrt(sigma^2 D / N)")
+    ax_r.plot(xs, med, "k--", label="floor sqrt(sum_s sigma_s^2 D |U|^n / N_s) / ||R||_F")
     first = rows[0]
     title = (
         f"n = {first['agents']}, |U| = {first['actions']}, |S| = {first['states']}, "
@@ -327,8 +327,9 @@ def _tabular_game_curve(
     greedy = rng.integers(0, u, size=n)
     curve = []
     state = np.zeros(1, dtype=np.int64)
-    for _ in range(iterations):
-        explore = rng.random((chains, n)) < 0.5
+    for it in range(iterations):
+        # The first rollouts are uniform, as Algorithm 1's (no model yet).
+        explore = rng.random((chains, n)) < (1.0 if it == 0 else 0.5)
         acts = np.where(explore, rng.integers(0, u, size=(chains, n)), greedy[None, :])
         rewards = game.reward_at(np.zeros(chains, dtype=np.int64), acts)
         # Deterministic rewards: any observation of a joint action is its table entry.
@@ -349,7 +350,12 @@ def _tensor_games_configs(quick: bool, seeds: int, root: int) -> list[dict[str, 
     else:
         # Figure 11: n = 5 and 6, |U| = 10, game rank 8 at approximation ranks 2 / 8 / 32;
         # game ranks 8 / 32 / 128 at approximation rank 2.
-        games = [(5, 10, 8, (2, 8, 32)), (5, 10, 32, (2,)), (5, 10, 128, (2,)), (6, 10, 8, (2, 8))]
+        games = [
+            (5, 10, 8, (2, 8, 32)),
+            (5, 10, 32, (2,)),
+            (5, 10, 128, (2,)),
+            (6, 10, 8, (2, 8, 32)),
+        ]
         iterations, chains = 20, 500
     out = []
     for n, u, game_rank, ranks in games:
@@ -463,7 +469,8 @@ def _plot_theorem3(rows: list[dict[str, str]], ax_pair: Any) -> None:
         b = [float(r["bound"]) for r in sel]
         y = [float(r["measured"]) for r in sel]
         ax.scatter(b, y, s=12, alpha=0.7, label=est)
-        ax_t.hist([float(r["tightness"]) for r in sel], bins=30, alpha=0.5, label=est, range=(0, 1))
+        # An automatic range: a violation (tightness > 1) must show, not fall off the axis.
+        ax_t.hist([float(r["tightness"]) for r in sel], bins=30, alpha=0.5, label=est)
         if b:
             lo, hi = min(lo, *b, *y), max(hi, *b, *y)
     if hi > 0:
@@ -630,6 +637,7 @@ def run_experiment(
         workers=workers,
         in_process=in_process,
         progress=progress,
+        foreign="error",  # the figure is drawn from exactly this sweep's rows
     )
     figures = _draw(spec, result.rows, out / stem)
     return ExperimentResult(name, result.path, figures, result)

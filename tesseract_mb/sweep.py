@@ -31,6 +31,7 @@ import logging
 import numbers
 import os
 import sys
+import threading
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +41,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ._io import atomic_write
-from ._validation import check_int
+from ._validation import check_choice, check_int
 
 if TYPE_CHECKING:
     from dask.distributed import Client
@@ -413,18 +414,48 @@ def _environ(values: Mapping[str, str]) -> Iterator[None]:
                 os.environ[key] = old
 
 
+#: Seconds allowed to connect to an existing scheduler.
+_CONNECT_TIMEOUT = 20
+
+
+def _connect(client_type: Any, scheduler: str) -> Any:
+    """``Client(scheduler)`` with a bounded handshake.
+
+    An address that accepts connections but is not a Dask scheduler must fail with a clear
+    error, not hang (``Client``'s own timeout covers the TCP connection, not the handshake)
+    or crash while deserialising a foreign reply. The attempt runs in a daemon thread so a
+    stuck handshake cannot keep the process alive.
+    """
+    box: dict[str, Any] = {}
+
+    def attempt() -> None:
+        try:
+            box["client"] = client_type(scheduler, timeout=_CONNECT_TIMEOUT)
+        except BaseException as exc:  # noqa: BLE001 - reported below, whatever it is
+            box["error"] = exc
+
+    thread = threading.Thread(target=attempt, daemon=True, name="dask-connect")
+    thread.start()
+    thread.join(_CONNECT_TIMEOUT + 5)
+    if "client" in box:
+        return box["client"]
+    why = box.get("error")
+    detail = (
+        f"{type(why).__name__}: {why}" if why is not None else f"no answer in {_CONNECT_TIMEOUT} s"
+    )
+    raise OSError(
+        f"Could not connect to the Dask scheduler at {scheduler!r} (is it a Dask scheduler?): "
+        f"{detail}"
+    )
+
+
 @contextlib.contextmanager
 def _dask_client(scheduler: str | None, workers: int) -> Iterator[Client]:
     # Imported here: dask.distributed takes a while to import and in-process sweeps skip it.
     from dask.distributed import Client, LocalCluster
 
     if scheduler is not None:
-        try:
-            client = Client(scheduler)  # type: ignore[no-untyped-call]
-        except OSError as exc:
-            raise OSError(
-                f"Could not connect to the Dask scheduler at {scheduler!r}: {exc}"
-            ) from exc
+        client = _connect(Client, scheduler)
         try:
             yield client
         finally:
@@ -517,6 +548,7 @@ def run_sweep(
     workers: int = 2,
     in_process: bool = False,
     progress: bool = True,
+    foreign: str = "keep",
 ) -> SweepResult:
     """Run ``fn`` on every configuration x replicate and save one CSV row per run; resumable.
 
@@ -566,6 +598,10 @@ def run_sweep(
         Run in the calling process, one run after another, without Dask.
     progress : bool, default True
         Show a progress bar on stderr (only when stderr is a terminal).
+    foreign : {"keep", "error"}, default "keep"
+        What to do with rows of ``output`` that are not runs of this grid: keep them after
+        the grid's rows, or refuse the file (for outputs that must hold exactly this sweep,
+        such as an experiment's figure data).
 
     Returns
     -------
@@ -631,6 +667,7 @@ def run_sweep(
             "The 'scheduler' parameter of run_sweep must be None with in_process=True. "
             f"Got {scheduler!r} instead."
         )
+    foreign = check_choice(foreign, "foreign", ("keep", "error"), func="run_sweep")
     path = _check_output(output)
 
     tasks = [
@@ -639,6 +676,12 @@ def run_sweep(
         for r in range(n_seeds)
     ]
     state = _load(path, keys, tasks, root)
+    if state.others and foreign == "error":
+        raise ValueError(
+            f"The output file {str(path)!r} holds {len(state.others)} rows that are not runs "
+            "of this sweep (another grid, seed or number of seeds); use another output file, "
+            "or remove this one."
+        )
     pending = [t for t in tasks if (t.index, t.replicate) not in state.done]
     skipped = len(tasks) - len(pending)
     if pending:

@@ -143,3 +143,44 @@ def test_tensor_games_tesseract_finds_the_optimum_and_tabular_is_monotone() -> N
         values = [float(x) for x in out["reward"].split(";")]
         assert all(0 <= v <= 1 + 1e-12 for v in values)
         assert all(b >= a for a, b in zip(values, values[1:], strict=False)), values
+
+
+def test_experiment_refuses_a_csv_of_another_seed(tmp_path: Path) -> None:
+    """The figure is drawn from the CSV, so rows of another sweep must not be mixed in."""
+    run_experiment("theorem3", output_dir=tmp_path, quick=True, in_process=True, progress=False)
+    before = (tmp_path / "theorem3-quick.csv").read_bytes()
+    with pytest.raises(ValueError, match="not runs of this sweep"):
+        run_experiment(
+            "theorem3",
+            output_dir=tmp_path,
+            quick=True,
+            in_process=True,
+            progress=False,
+            root_seed=1,
+        )
+    assert (tmp_path / "theorem3-quick.csv").read_bytes() == before
+
+
+def test_a_scheduler_address_that_is_not_dask_fails_fast(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A port that accepts connections but never speaks Dask: a clear OSError, no hang."""
+    import socket
+    import time
+
+    from tesseract_mb import sweep
+
+    monkeypatch.setattr(sweep, "_CONNECT_TIMEOUT", 2)
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(OSError, match="Could not connect to the Dask scheduler"):
+            run_experiment(
+                "planner", output_dir=tmp_path, quick=True, scheduler=address, progress=False
+            )
+    finally:
+        server.close()
+    assert time.perf_counter() - t0 < 30
