@@ -37,6 +37,7 @@ from .theory import (
     EvaluationError,
     NonPositiveRowSumError,
     TransitionTV,
+    component_count,
     dense_q_values,
     evaluation_error,
     model_eps,
@@ -321,7 +322,7 @@ def _estimate(config: dict[str, Any], seed: int) -> tuple[MMDP, Any, np.random.G
     rng = _instance_rng(seed, {k: v for k, v in config.items() if k != "estimator"})
     fit_rng = _instance_rng(seed, config)
     m = _random_mmdp(config, rng)
-    k_p = max(int(np.count_nonzero(m.transition(s).weights)) for s in range(m.n_states))
+    k_p = max(component_count(m.transition(s)) for s in range(m.n_states))
     d = degrees_of_freedom(max(m.reward_rank, k_p), m.n_agents, m.n_actions) * m.n_states
     n_samples = int(d * math.exp(rng.uniform(math.log(5), math.log(200))))
     behaviour = random_policy(m.n_states, m.n_agents, m.n_actions, delta=0.1, rng=rng)

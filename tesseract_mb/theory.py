@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import check_float, check_int
-from .cp import CPTensor, as_cp, check_dense_size, cp_shape
+from .cp import CPTensor, as_cp, check_dense_size, cp_shape, to_dense
 from .estimators.model import CPModel
 from .estimators.tabular import TabularModel
 from .mmdp import MMDP
@@ -55,6 +55,7 @@ __all__ = [
     "Theorem2Terms",
     "TransitionTV",
     "coherence",
+    "component_count",
     "corollary1_bound",
     "dense_model",
     "dense_q_values",
@@ -95,7 +96,7 @@ def theorem1_bound(reward_rank: int, transition_rank: int, n_states: int) -> int
     return k1 + k2 * ns
 
 
-def _components(cp: CPTensor) -> int:
+def component_count(cp: CPTensor) -> int:
     """Non-zero components (weight times factor-column norms): an upper bound on the CP rank.
 
     A component with a non-zero weight but a zero factor column (e.g. a next-state column
@@ -118,7 +119,10 @@ def sharp_rank_bound(model: Any) -> NDArray[np.int64]:
     """
     pm = as_planning_model(model, gamma=0.0)
     return np.array(
-        [_components(r) + _components(p) for r, p in zip(pm.rewards, pm.transitions, strict=True)],
+        [
+            component_count(r) + component_count(p)
+            for r, p in zip(pm.rewards, pm.transitions, strict=True)
+        ],
         dtype=np.int64,
     )
 
@@ -264,7 +268,11 @@ def theorem2_policy_floor(
         )
     shape = cp_shape(rs[0])
     n, u = len(shape), max(shape)
-    k = max(_components(r) for r in rs) if rank is None else check_int(rank, "rank", low=1, func=f)
+    k = (
+        max(component_count(r) for r in rs)
+        if rank is None
+        else check_int(rank, "rank", low=1, func=f)
+    )
     best = 0.0
     for r in rs:
         c = coherence(r)
@@ -461,11 +469,10 @@ def _tensor_shape(t: Any) -> tuple[int, ...]:
 
 
 def _to_dense(t: Any) -> NDArray[np.float64]:
+    """Dense array of a sparse or CP tensor; the caller has already applied the size guard."""
     if isinstance(t, SparseTensor):
         return t.to_dense(max_entries=None)
-    import tensorly as tl
-
-    return np.asarray(tl.cp_to_tensor(t), dtype=float)
+    return to_dense(t, max_entries=math.prod(cp_shape(t)))
 
 
 def _joint_policy(pi: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -629,7 +636,7 @@ def rank_certificate(
             squares.append(rank1)
     return RankCertificate(
         q=ev.q,
-        components=np.array([_components(q) for q in ev.q], dtype=np.int64),
+        components=np.array([component_count(q) for q in ev.q], dtype=np.int64),
         certificate_error=float(np.abs(cert - dense).max()),
         lower_bounds=np.array(lows, dtype=np.int64),
         square_ranks=np.array(squares, dtype=np.int64),

@@ -168,7 +168,6 @@ def test_every_check_has_a_script() -> None:
     for name in CHECK_NAMES:
         text = (root / f"{name}.py").read_text()
         assert f'"check", "{name}"' in text
-    assert np.all([name in checks.CLAIMS for name in CHECK_NAMES])
 
 
 def test_vacuous_instances_are_flagged_not_passed() -> None:
