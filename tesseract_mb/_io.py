@@ -40,8 +40,11 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None]) -> 
     return target
 
 
-def open_npz(path: str | Path, fmt: str, version: int, what: str) -> dict[str, NDArray[Any]]:
-    """Read every array of a ``.npz`` file and check its format tag and version."""
+def open_npz(
+    path: str | Path, fmt: str, version: int | tuple[int, ...], what: str
+) -> dict[str, NDArray[Any]]:
+    """Read every array of a ``.npz`` file and check its format tag and version (or versions)."""
+    versions = (version,) if isinstance(version, int) else tuple(version)
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"The {what} file {str(p)!r} does not exist.")
@@ -63,9 +66,10 @@ def open_npz(path: str | Path, fmt: str, version: int, what: str) -> dict[str, N
             f"{str(p)!r} is not a tesseract-mb {what} file (format tag {got!r}, expected {fmt!r})."
         )
     ver = data.get("format_version")
-    if ver is None or ver.shape != () or ver.dtype.kind not in "iu" or int(ver) != version:
+    if ver is None or ver.shape != () or ver.dtype.kind not in "iu" or int(ver) not in versions:
+        reads = " or ".join(str(v) for v in versions)
         raise ValueError(
             f"{str(p)!r} has {what} format version {None if ver is None else ver.tolist()!r}; "
-            f"this version of tesseract-mb reads version {version}."
+            f"this version of tesseract-mb reads version {reads}."
         )
     return data

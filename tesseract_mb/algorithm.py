@@ -26,9 +26,9 @@ from numpy.typing import NDArray
 
 from ._validation import as_generator, check_choice, check_float, check_int
 from .cp import CPTensor, evaluate
-from .estimators import CPModel, InsufficientDataWarning, estimate_model, model_errors
+from .estimators import InsufficientDataWarning, model_errors
 from .estimators.als import ConvergenceWarning
-from .estimators.model import CP_METHODS
+from .estimators.registry import estimator_names, fit_model
 from .mmdp import MMDP
 from .planning import (
     bellman_iteration,
@@ -38,6 +38,7 @@ from .planning import (
     policy_iteration,
 )
 from .policies import deterministic_policy, mix_policies, uniform_policy
+from .protocols import Model
 from .sampling import REWARD_NOISES, Dataset, sample_transitions
 
 __all__ = ["BEHAVIOURS", "EpisodeRecord", "TesseractResult", "run_tesseract"]
@@ -86,8 +87,8 @@ class TesseractResult:
         Its joint action per state.
     q : tuple of CPTensor
         The final Q estimate under the estimated model.
-    model : CPModel
-        The last R-hat, P-hat.
+    model : Model
+        The last R-hat, P-hat (the chosen estimator's model).
     dataset : Dataset
         Everything sampled.
     history : tuple of EpisodeRecord
@@ -98,7 +99,7 @@ class TesseractResult:
     policy: NDArray[np.float64]
     actions: NDArray[np.intp]
     q: tuple[CPTensor, ...]
-    model: CPModel
+    model: Model
     dataset: Dataset
     history: tuple[EpisodeRecord, ...]
     optimal_value: NDArray[np.float64] | None
@@ -112,10 +113,15 @@ class TesseractResult:
 BEHAVIOURS: tuple[str, ...] = ("epsilon-greedy", "softmax")
 
 
-def _behaviour(base: NDArray[np.float64], delta: float) -> NDArray[np.float64]:
-    """(1 - delta |U|) base + delta |U| uniform: every action has probability >= delta."""
+def _behaviour(
+    base: NDArray[np.float64], delta: float, shape: tuple[int, ...]
+) -> NDArray[np.float64]:
+    """(1 - delta |U|) base + delta |U| uniform: every action has probability >= delta.
+
+    |U| is the largest action count; an agent with fewer actions gets more than delta.
+    """
     ns, n, nu = base.shape
-    return mix_policies(base, uniform_policy(ns, n, nu), min(1.0, delta * nu))
+    return mix_policies(base, uniform_policy(ns, n, shape), min(1.0, delta * nu))
 
 
 def run_tesseract(
@@ -165,8 +171,9 @@ def run_tesseract(
     delta : float in (0, 1/|U|], default 1/(2|U|)
         Per-agent probability floor of every action in the behaviour policy (the joint
         floor of Theorem 2 is ``delta ** n``).
-    method : {"als", "als-mom", "rtpm"}, default "als"
-        Estimator of R-hat and P-hat.
+    method : str, default "als"
+        Estimator of R-hat and P-hat: a name of the estimator registry
+        (`tesseract_mb.estimators.registry`; "als", "als-mom", "rtpm", "tabular", ...).
     behaviour : {"epsilon-greedy", "softmax"}, default "epsilon-greedy"
         The behaviour policy of the next rollouts, before the ``delta`` floor is mixed in:
         the greedy policy (so epsilon = delta |U|), or the factorised softmax of
@@ -216,7 +223,7 @@ def run_tesseract(
     nu, ns, n = mmdp.n_actions, mmdp.n_states, mmdp.n_agents
     delta = 0.5 / nu if delta is None else delta
     delta = check_float(delta, "delta", low=0.0, high=1.0 / nu, low_open=True, func=f)
-    check_choice(method, "method", CP_METHODS, func=f)
+    check_choice(method, "method", estimator_names(), func=f)
     check_choice(behaviour, "behaviour", BEHAVIOURS, func=f)
     temperature = check_float(temperature, "temperature", low=0.0, low_open=True, func=f)
     check_choice(reward_noise, "reward_noise", REWARD_NOISES, func=f)
@@ -230,12 +237,13 @@ def run_tesseract(
             mmdp, exact_max_entries=exact_max_entries, rng=opt_rng
         ).evaluation.v
 
-    greedy = uniform_policy(ns, n, nu)  # no estimate yet: the first rollouts are uniform
+    shape = mmdp.action_shape
+    greedy = uniform_policy(ns, n, shape)  # no estimate yet: the first rollouts are uniform
     rollout = greedy
     states = gen.integers(0, ns, size=n_chains)
     data: Dataset | None = None
     q: tuple[CPTensor, ...] | None = None
-    model: CPModel | None = None
+    model: Model | None = None
     acts = np.zeros((ns, n), dtype=np.intp)
     history = []
     for ep in range(n_episodes):
@@ -257,17 +265,17 @@ def run_tesseract(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", InsufficientDataWarning)
             warnings.simplefilter("ignore", ConvergenceWarning)
-            model = estimate_model(
-                data, reward_rank=k1, transition_rank=k2, method=method, rng=fit_rng
+            model = fit_model(
+                method, data, reward_rank=k1, transition_rank=k2, rng=fit_rng
             )
         q = _plan(model, mmdp.gamma, greedy, q, q_rank, internal_iterations, plan_rng)
         acts, _ = greedy_actions(q, exact_max_entries=exact_max_entries, rng=plan_rng)
-        greedy = deterministic_policy(acts, nu)
+        greedy = deterministic_policy(acts, shape)
         if behaviour == "softmax":
             base = improve_policy(q, kind="softmax", temperature=temperature, actions=acts)
         else:
             base = greedy
-        rollout = _behaviour(base, delta)
+        rollout = _behaviour(base, delta, shape)
         record = _record(mmdp, model, greedy, acts, optimal, ep, data.n_samples, start)
         history.append(record)
         if callback is not None:
@@ -279,7 +287,7 @@ def run_tesseract(
 
 
 def _plan(
-    model: CPModel,
+    model: Model,
     gamma: float,
     policy: NDArray[np.float64],
     q: tuple[CPTensor, ...] | None,
@@ -298,7 +306,7 @@ def _plan(
 
 def _record(
     mmdp: MMDP,
-    model: CPModel,
+    model: Model,
     greedy: NDArray[np.float64],
     acts: NDArray[np.intp],
     optimal: NDArray[np.float64] | None,

@@ -25,8 +25,8 @@ import numpy as np
 
 from ._validation import check_choice, check_int
 from .cp import CPTensor, to_dense
-from .estimators.model import degrees_of_freedom, estimate_model
-from .estimators.tabular import fit_tabular
+from .estimators.model import degrees_of_freedom
+from .estimators.registry import estimator_names, fit_model
 from .mmdp import MMDP, STRUCTURES, generate_mmdp
 from .planning import bellman_iteration
 from .policies import deterministic_policy, random_policy, uniform_policy
@@ -58,7 +58,8 @@ __all__ = [
 ]
 
 CHECK_NAMES: tuple[str, ...] = ("theorem1", "corollary1", "lemma1", "theorem3", "theorem2")
-#: Estimators whose outputs Lemma 1 and Theorem 3 are checked on.
+#: Estimators whose outputs Lemma 1 and Theorem 3 are checked on by default (any registered
+#: estimator can be asked for, `tesseract_mb.estimators.registry`).
 ESTIMATORS: tuple[str, ...] = ("als", "rtpm", "tabular")
 
 #: Relative slack for rounding when comparing a measurement with its bound.
@@ -328,19 +329,21 @@ def _estimate(config: dict[str, Any], seed: int) -> tuple[MMDP, Any, np.random.G
     behaviour = random_policy(m.n_states, m.n_agents, m.n_actions, delta=0.1, rng=rng)
     data = sample_transitions(m, behaviour, n_samples, burn_in=20, rng=rng)
     method = config["estimator"]
-    if method == "tabular":
-        return m, fit_tabular(data, reward_fill="mean", transition_fill="marginal"), rng
+    options = {
+        "tabular": {"reward_fill": "mean", "transition_fill": "marginal"},
+        "rtpm": {"slice_rank": m.transition_rank},
+    }.get(method, {})
     import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # scarce states fall back as documented; measured anyway
-        est = estimate_model(
+        est = fit_model(
+            method,
             data,
             reward_rank=m.reward_rank,
             transition_rank=k_p,
-            method=method,
-            slice_rank=m.transition_rank,
             rng=fit_rng,
+            **options,
         )
     return m, est, rng
 
@@ -483,9 +486,8 @@ def _configs(
                     cfg = {"agents": n, "actions": u, "states": ns, "structure": st}
                     if name in ("lemma1", "theorem3"):
                         for e in estimators or ESTIMATORS:
-                            out.append(
-                                {**cfg, "estimator": check_choice(e, "estimator", ESTIMATORS)}
-                            )
+                            method = check_choice(e, "estimator", estimator_names())
+                            out.append({**cfg, "estimator": method})
                     else:
                         out.append(cfg)
     return out

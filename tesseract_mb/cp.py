@@ -39,6 +39,7 @@ __all__ = [
     "distance",
     "evaluate",
     "evaluate_fibers",
+    "from_dense",
     "inner",
     "inner_rank1",
     "make_cp",
@@ -340,11 +341,17 @@ def max_entry(
     """Largest entry and its index, by exhaustive search in chunks of ``chunk`` entries.
 
     Memory stays O(chunk k) but time is O(prod_i I_i n k): a reference for small joint spaces
-    (the tensor games of Appendix C.3), guarded by ``max_entries`` entries.
+    (the tensor games of Appendix C.3), guarded by ``max_entries`` entries. Components that
+    are single entries (one non-zero in every factor, as in the exact CP form of a tabular
+    estimate) are scatter-added instead, so they cost O(1) each, not O(prod_i I_i).
     """
     cp = as_cp(cp)
     shape = cp_shape(cp)
-    total = check_dense_size(shape, max_entries, what="CP tensor (exhaustive max)")
+    check_dense_size(shape, max_entries, what="CP tensor (exhaustive max)")
+    point = np.ones(cp.weights.shape[0], dtype=bool)
+    for f in cp.factors:
+        point &= np.count_nonzero(f, axis=0) == 1
+    dense = CPTensor((cp.weights[~point], [f[:, ~point] for f in cp.factors]))
     # Split the modes into a head enumerated densely (at most `chunk` entries) and a tail
     # enumerated by a loop over its joint indices.
     head = 0
@@ -355,19 +362,81 @@ def max_entry(
     head = max(head, 1)
     head_shape = shape[:head]
     tail_shape = shape[head:]
-    head_kr = tl.tenalg.khatri_rao(list(cp.factors[:head])) if head > 1 else cp.factors[0]
+    factors = dense.factors
+    if dense.weights.shape[0] == 0:  # only single entries: tensorly's khatri_rao needs columns
+        head_kr = np.zeros((math.prod(head_shape), 0))
+    elif head > 1:
+        head_kr = tl.tenalg.khatri_rao(list(factors[:head]))
+    else:
+        head_kr = factors[0]
+    head_lin, tail_lin, point_val = _point_entries(cp, point, head_shape, tail_shape)
     best, best_idx = -math.inf, (0,) * len(shape)
-    for tail in np.ndindex(*tail_shape) if tail_shape else [()]:
-        coef = cp.weights.copy()
+    for t_lin, tail in enumerate(np.ndindex(*tail_shape) if tail_shape else [()]):
+        coef = dense.weights.copy()
         for m, t in zip(range(head, len(shape)), tail, strict=True):
-            coef *= cp.factors[m][t]
+            coef *= factors[m][t]
         vals = head_kr @ coef
+        lo, hi = np.searchsorted(tail_lin, [t_lin, t_lin + 1])
+        if hi > lo:
+            vals = vals.copy()
+            vals[head_lin[lo:hi]] += point_val[lo:hi]
         j = int(np.argmax(vals))
         if vals[j] > best:
             best = float(vals[j])
             best_idx = tuple(int(x) for x in np.unravel_index(j, head_shape)) + tuple(tail)
-    del total
     return best, best_idx
+
+
+def _point_entries(
+    cp: CPTensor,
+    point: NDArray[np.bool_],
+    head_shape: tuple[int, ...],
+    tail_shape: tuple[int, ...],
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
+    """Single-entry components summed per entry: head and tail linear indices (sorted by
+    tail, then head) and values."""
+    if not point.any():
+        empty = np.zeros(0, dtype=np.intp)
+        return empty, empty, np.zeros(0)
+    idx = np.stack([np.argmax(f[:, point] != 0, axis=0) for f in cp.factors], axis=1)
+    val = cp.weights[point] * np.prod(
+        [f[idx[:, i], np.flatnonzero(point)] for i, f in enumerate(cp.factors)], axis=0
+    )
+    n_head = len(head_shape)
+    h = np.ravel_multi_index(tuple(idx[:, :n_head].T), head_shape)
+    t = np.ravel_multi_index(tuple(idx[:, n_head:].T), tail_shape) if tail_shape else 0 * h
+    key = t * math.prod(head_shape) + h
+    uniq, inverse = np.unique(key, return_inverse=True)
+    summed = np.bincount(inverse.ravel(), weights=val, minlength=uniq.shape[0])
+    size = math.prod(head_shape)
+    return (uniq % size).astype(np.intp), (uniq // size).astype(np.intp), summed
+
+
+def from_dense(
+    tensor: ArrayLike,
+    *,
+    rtol: float = 1e-12,
+    max_entries: int | None = DEFAULT_MAX_DENSE,
+    name: str = "tensor",
+) -> Any:
+    """The exact CP form of a dense array, with as few components as can be certified.
+
+    Returns a ``DenseCP`` (``cp``, ``rank``, ``lower_bound``, ``method``, ``max_error``)
+    whose CP tensor matches ``tensor`` to ``rtol`` times its largest entry; see
+    `tesseract_mb._dense_cp.cp_from_dense` for the algorithm (unfolding-rank lower bound,
+    simultaneous diagonalisation at increasing ranks, a Tucker expansion as the exact
+    fallback). Refused above ``max_entries`` entries.
+
+    Examples
+    --------
+    >>> t = to_dense(random_cp((4, 5, 3), 2, rng=np.random.default_rng(0)))
+    >>> conv = from_dense(t)
+    >>> conv.rank, conv.certified_minimal, bool(conv.max_error < 1e-12 * abs(t).max())
+    (2, True, True)
+    """
+    from ._dense_cp import cp_from_dense  # it builds on this module's CP algebra
+
+    return cp_from_dense(tensor, rtol=rtol, max_entries=max_entries, name=name)
 
 
 def random_cp(

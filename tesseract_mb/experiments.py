@@ -34,8 +34,8 @@ from .checks import measure_instance
 from .cp import CPTensor, inner_rank1
 from .estimators.als import ConvergenceWarning
 from .estimators.errors import model_errors
-from .estimators.model import InsufficientDataWarning, degrees_of_freedom, estimate_model
-from .estimators.tabular import fit_tabular
+from .estimators.model import InsufficientDataWarning, degrees_of_freedom
+from .estimators.registry import fit_model
 from .mmdp import MMDP, generate_mmdp, tensor_game
 from .planning import bellman_iteration
 from .policies import random_policy, uniform_policy
@@ -48,6 +48,8 @@ from .theory import theorem1_bound
 __all__ = ["EXPERIMENTS", "ExperimentResult", "run_experiment"]
 
 EXPERIMENTS: tuple[str, ...] = ("sample-vs-error", "scaling", "tensor-games", "theorem3", "planner")
+#: The registered estimators (`tesseract_mb.estimators.registry`) the sample-vs-error sweep
+#: compares: the dense convex reference is left out (it cannot reach the sweep's sizes).
 SAMPLE_METHODS: tuple[str, ...] = ("tabular", "rtpm", "als", "als-mom")
 
 
@@ -66,12 +68,10 @@ def _model(config: dict[str, Any]) -> MMDP:
 
 
 def _quiet_fit(method: str, data: Any, rank: int, rng: np.random.Generator) -> Any:
-    if method == "tabular":
-        return fit_tabular(data)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", InsufficientDataWarning)
         warnings.simplefilter("ignore", ConvergenceWarning)
-        return estimate_model(data, reward_rank=rank, transition_rank=rank, method=method, rng=rng)
+        return fit_model(method, data, reward_rank=rank, transition_rank=rank, rng=rng)
 
 
 def _bernoulli_variance(r: CPTensor) -> float:

@@ -33,6 +33,7 @@ from ._validation import (
     check_int,
 )
 from .cp import CPTensor, as_cp, cp_shape, max_entry
+from .protocols import check_batch
 
 __all__ = [
     "MMDP",
@@ -49,6 +50,8 @@ STRUCTURES: tuple[str, ...] = ("mixture", "independent")
 #: Format tag and version written into every MMDP file.
 MMDP_FORMAT = "tesseract-mb/mmdp"
 MMDP_FORMAT_VERSION = 1
+#: The version written when agents have different action counts (factors stored per agent).
+MMDP_RAGGED_FORMAT_VERSION = 2
 
 #: Tolerance of the probability and range checks.
 PROB_TOL = 1e-12
@@ -182,14 +185,13 @@ class MMDP:
                 f"reward_factors has {n} agents but transition_factors has "
                 f"{len(self.transition_factors)}; both need one factor per agent."
             )
-        n_actions = self.reward_factors[0].shape[1]
-        if n_actions < 1:
-            raise ValueError("Every agent needs at least one action.")
         for i, f in enumerate(self.reward_factors):
-            if f.shape != (n_states, n_actions, k1):
+            if f.shape[1] < 1:
+                raise ValueError(f"Every agent needs at least one action; agent {i} has none.")
+            if f.shape != (n_states, f.shape[1], k1):
                 raise ValueError(
-                    f"reward_factors[{i}] must have shape {(n_states, n_actions, k1)} "
-                    f"(|S|, |U|, K1). Got {f.shape}."
+                    f"reward_factors[{i}] must have shape {(n_states, f.shape[1], k1)} "
+                    f"(|S|, |U_{i}|, K1). Got {f.shape}."
                 )
         ns2, k2 = self.transition_weights.shape
         if ns2 != n_states or k2 < 1:
@@ -197,10 +199,11 @@ class MMDP:
                 f"transition_weights must have shape ({n_states}, K2 >= 1). Got {(ns2, k2)}."
             )
         for i, f in enumerate(self.transition_factors):
-            if f.shape != (n_states, n_actions, k2):
+            u_i = self.reward_factors[i].shape[1]
+            if f.shape != (n_states, u_i, k2):
                 raise ValueError(
-                    f"transition_factors[{i}] must have shape {(n_states, n_actions, k2)} "
-                    f"(|S|, |U|, K2). Got {f.shape}."
+                    f"transition_factors[{i}] must have shape {(n_states, u_i, k2)} "
+                    f"(|S|, |U_{i}|, K2), like reward_factors[{i}]. Got {f.shape}."
                 )
         if self.next_state_factors.shape != (n_states, n_states, k2):
             raise ValueError(
@@ -233,18 +236,22 @@ class MMDP:
 
     @property
     def n_actions(self) -> int:
-        """|U| (every agent has the same number of actions)."""
-        return int(self.reward_factors[0].shape[1])
+        """|U|: every agent's action count, or the largest if they differ.
+
+        It is the length of the action axis of policy arrays (|S|, n, |U|); an agent with
+        fewer actions has zero probability on the padding.
+        """
+        return max(self.action_shape)
 
     @property
     def action_shape(self) -> tuple[int, ...]:
-        """Shape of the joint action space, (|U|,) * n."""
-        return (self.n_actions,) * self.n_agents
+        """Shape of the joint action space, (|U_1|, ..., |U_n|) ((|U|,) * n for most MMDPs)."""
+        return tuple(int(f.shape[1]) for f in self.reward_factors)
 
     @property
     def n_joint_actions(self) -> int:
-        """|U|^n, as a Python int (never allocated)."""
-        return self.n_actions**self.n_agents
+        """prod_i |U_i| (|U|^n), as a Python int (never allocated)."""
+        return math.prod(self.action_shape)
 
     def slice_component_counts(self) -> NDArray[np.intp]:
         """For every (s, s'), how many components of P(s) touch the slice P(s, s'): (|S|, |S|).
@@ -292,22 +299,7 @@ class MMDP:
     def _check_batch(
         self, states: ArrayLike, actions: ArrayLike
     ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-        st = np.asarray(states)
-        ac = np.asarray(actions)
-        if st.ndim != 1 or ac.ndim != 2 or ac.shape != (st.shape[0], self.n_agents):
-            raise ValueError(
-                f"'states' must have shape (N,) and 'actions' shape (N, {self.n_agents}). "
-                f"Got {st.shape} and {ac.shape}."
-            )
-        if st.size and (
-            not np.issubdtype(st.dtype, np.integer) or st.min() < 0 or st.max() >= self.n_states
-        ):
-            raise ValueError(f"'states' must hold integers in [0, {self.n_states - 1}].")
-        if ac.size and (
-            not np.issubdtype(ac.dtype, np.integer) or ac.min() < 0 or ac.max() >= self.n_actions
-        ):
-            raise ValueError(f"'actions' must hold integers in [0, {self.n_actions - 1}].")
-        return st.astype(np.intp, copy=False), ac.astype(np.intp, copy=False)
+        return check_batch(states, actions, self.n_states, self.action_shape)
 
     def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
         """Mean rewards R(s_j)(u_j) for a batch: shape (N,), O(N n K1)."""
@@ -329,14 +321,14 @@ class MMDP:
     # ------------------------------------------------------------------ validation
     def _check_values(self) -> None:
         rng = np.random.default_rng(0)  # fixed: validation must be deterministic
-        n, u, ns = self.n_agents, self.n_actions, self.n_states
+        n, ns = self.n_agents, self.n_states
         exhaustive = self.n_joint_actions <= EXHAUSTIVE_CHECK_LIMIT
         if exhaustive:
             joint = np.stack(
                 np.unravel_index(np.arange(self.n_joint_actions), self.action_shape), axis=1
             )
         else:
-            joint = rng.integers(0, u, size=(RANDOM_CHECK_ENTRIES, n))
+            joint = rng.integers(0, np.array(self.action_shape), size=(RANDOM_CHECK_ENTRIES, n))
         for s in range(ns):
             st = np.full(joint.shape[0], s, dtype=np.intp)
             r = self._reward_at(st, joint)
@@ -367,7 +359,7 @@ class MMDP:
         """Test that sum_{s'} P(s)(u, s') = 1 for every u at once, through Gram matrices."""
         w = self.transition_weights[s] * self.next_state_factors[s].sum(axis=0)
         facs = [f[s] for f in self.transition_factors]
-        ones = [np.ones(self.n_actions) for _ in facs]
+        ones = [np.ones(f.shape[0]) for f in facs]
         g = np.outer(w, w)
         for f in facs:
             g *= f.T @ f
@@ -409,10 +401,10 @@ class MMDP:
         ps = [as_cp(p, name=f"transitions[{s}]") for s, p in enumerate(transitions)]
         shape = cp_shape(rs[0])
         for s, r in enumerate(rs):
-            if cp_shape(r) != shape or len(set(shape)) != 1:
+            if cp_shape(r) != shape:
                 raise ValueError(
-                    f"rewards[{s}] has shape {cp_shape(r)}; every R(s) must have shape "
-                    f"(|U|,) * n = {shape} with the same |U| for every agent."
+                    f"rewards[{s}] has shape {cp_shape(r)}; every R(s) must have the shape "
+                    f"(|U_1|, ..., |U_n|) = {shape} of rewards[0]."
                 )
         for s, p in enumerate(ps):
             if cp_shape(p) != (*shape, n_states):
@@ -456,6 +448,7 @@ class MMDP:
         return {
             "n_agents": self.n_agents,
             "n_actions": self.n_actions,
+            "action_counts": list(self.action_shape),
             "n_states": self.n_states,
             "reward_rank": self.reward_rank,
             "transition_rank": self.transition_rank,
@@ -711,9 +704,15 @@ def save_mmdp(mmdp: MMDP, path: str | Path) -> Path:
         "reward_rank": np.array(mmdp.reward_rank),
         "transition_rank": np.array(mmdp.transition_rank),
         "structure": np.array(mmdp.structure),
-        "reward_factors": np.stack(mmdp.reward_factors),
-        "transition_factors": np.stack(mmdp.transition_factors),
     }
+    if len(set(mmdp.action_shape)) == 1:
+        arrays["reward_factors"] = np.stack(mmdp.reward_factors)
+        arrays["transition_factors"] = np.stack(mmdp.transition_factors)
+    else:  # agents with different action counts: one array per agent (format version 2)
+        arrays["format_version"] = np.array(MMDP_RAGGED_FORMAT_VERSION)
+        for i in range(mmdp.n_agents):
+            arrays[f"reward_factors_{i}"] = mmdp.reward_factors[i]
+            arrays[f"transition_factors_{i}"] = mmdp.transition_factors[i]
     for name in _MMDP_ARRAYS:
         arrays[name] = getattr(mmdp, name)
     return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
@@ -721,19 +720,24 @@ def save_mmdp(mmdp: MMDP, path: str | Path) -> Path:
 
 def load_mmdp(path: str | Path) -> MMDP:
     """Load and fully validate an MMDP saved by `save_mmdp` (no pickles are read)."""
-    data = open_npz(path, MMDP_FORMAT, MMDP_FORMAT_VERSION, "MMDP")
-    needed = (
-        *_MMDP_ARRAYS,
-        "reward_factors",
-        "transition_factors",
-        "gamma",
-        "reward_rank",
-        "transition_rank",
-        "structure",
-    )
+    data = open_npz(path, MMDP_FORMAT, (MMDP_FORMAT_VERSION, MMDP_RAGGED_FORMAT_VERSION), "MMDP")
+    needed = [*_MMDP_ARRAYS, "gamma", "reward_rank", "transition_rank", "structure"]
+    stacked = int(data["format_version"]) == MMDP_FORMAT_VERSION
+    agents = sum(1 for k in data if k.startswith("reward_factors_"))
+    if stacked:
+        needed += ["reward_factors", "transition_factors"]
+    else:
+        kinds = ("reward", "transition")
+        needed += [f"{kind}_factors_{i}" for kind in kinds for i in range(max(agents, 1))]
     missing = [k for k in needed if k not in data]
     if missing:
         raise ValueError(f"MMDP file {str(path)!r} is missing the fields {missing}.")
+    if stacked:
+        reward_factors = tuple(data["reward_factors"])
+        transition_factors = tuple(data["transition_factors"])
+    else:
+        reward_factors = tuple(data[f"reward_factors_{i}"] for i in range(agents))
+        transition_factors = tuple(data[f"transition_factors_{i}"] for i in range(agents))
     for key in ("gamma", "reward_rank", "transition_rank", "structure"):
         if data[key].shape != ():
             raise ValueError(
@@ -745,9 +749,9 @@ def load_mmdp(path: str | Path) -> MMDP:
         # 2.5 or a string gamma is rejected instead of being truncated or coerced by int()).
         return MMDP(
             reward_weights=data["reward_weights"],
-            reward_factors=tuple(data["reward_factors"]),
+            reward_factors=reward_factors,
             transition_weights=data["transition_weights"],
-            transition_factors=tuple(data["transition_factors"]),
+            transition_factors=transition_factors,
             next_state_factors=data["next_state_factors"],
             gamma=data["gamma"].item(),
             reward_rank=data["reward_rank"].item(),

@@ -16,9 +16,11 @@ Every quantity over joint actions stays a CP tensor (DESIGN.md, "Planner"):
   per-agent best responses with restarts: `greedy_actions`; deterministic, epsilon-greedy
   and softmax policies from it: `improve_policy`; and `policy_iteration`.
 
-Models are anything with per-state ``rewards`` (order-n CP tensors) and ``transitions``
-(order-(n+1) CP tensors, next state last): an `MMDP` (its gamma is
-used unless one is given) or an estimated `CPModel`.
+Models satisfy the `tesseract_mb.protocols.Model` protocol: per-state ``rewards``
+(order-n CP tensors) and ``transitions`` (order-(n+1) CP tensors, next state last) and a
+discount: an `MMDP` or any estimator's model (its gamma is used unless one is given).
+Agents may have different action counts; policies are then padded arrays (|S|, n, max |U_i|)
+(`tesseract_mb.policies.check_policy`).
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -45,6 +46,7 @@ from .cp import (
 )
 from .estimators.als import ConvergenceWarning
 from .policies import check_policy, deterministic_policy, mix_policies, uniform_policy
+from .protocols import Model, check_batch, cp_next_state_probs, cp_reward_at
 
 __all__ = [
     "IMPROVEMENTS",
@@ -67,12 +69,14 @@ __all__ = [
 ]
 
 IMPROVEMENTS: tuple[str, ...] = ("greedy", "epsilon-greedy", "softmax")
+#: Largest number of input components `project_rank` accepts (its Gram matrices are K x K).
+PROJECT_MAX_COMPONENTS = 4096
 
 
 # ---------------------------------------------------------------------- the model
 @dataclass(frozen=True, eq=False)
 class PlanningModel:
-    """R(s), P(s) for every state as CP tensors, and the discount (a validated view)."""
+    """R(s), P(s) for every state as CP tensors, and the discount (a validated `Model`)."""
 
     rewards: tuple[CPTensor, ...]
     transitions: tuple[CPTensor, ...]
@@ -90,16 +94,27 @@ class PlanningModel:
     def n_agents(self) -> int:
         return len(self.action_shape)
 
+    def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """R(s_j)(u_j) for a batch: (N,)."""
+        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
+        return cp_reward_at(self.rewards, st, ac)
 
-def as_planning_model(model: Any, gamma: float | None = None) -> PlanningModel:
-    """Validate ``model`` (an MMDP, a CPModel or a PlanningModel) and fix the discount.
+    def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """P(s_j)(u_j, .) for a batch: (N, |S|)."""
+        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
+        return cp_next_state_probs(self.transitions, st, ac)
+
+
+def as_planning_model(model: Model, gamma: float | None = None) -> PlanningModel:
+    """Validate ``model`` (any `Model`: an MMDP, an estimate) and fix the discount.
 
     Raises
     ------
     TypeError
         If ``model`` has no per-state ``rewards`` and ``transitions``.
     ValueError
-        On shapes that do not match, or gamma outside [0, 1) (or missing for a CPModel).
+        On shapes that do not match, or gamma outside [0, 1) (or missing: a model fitted
+        without a discount needs ``gamma``).
     """
     if isinstance(model, PlanningModel) and gamma is None:
         return model
@@ -109,13 +124,14 @@ def as_planning_model(model: Any, gamma: float | None = None) -> PlanningModel:
     except AttributeError as exc:
         raise TypeError(
             "The 'model' parameter must have per-state 'rewards' and 'transitions' CP tensors "
-            f"(an MMDP or a CPModel). Got {type(model).__name__}."
+            f"(an MMDP or an estimator's model). Got {type(model).__name__}."
         ) from exc
     if gamma is None:
         gamma = getattr(model, "gamma", None)
         if gamma is None:
             raise ValueError(
-                "The 'gamma' parameter is needed: the model does not carry a discount."
+                "The 'gamma' parameter is needed: the model does not carry a discount "
+                "(fit it with a gamma, or pass gamma=... / --gamma)."
             )
     gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True)
     ns = len(rewards)
@@ -137,13 +153,10 @@ def as_planning_model(model: Any, gamma: float | None = None) -> PlanningModel:
 
 
 def _check_model_policy(
-    model: Any, policy: ArrayLike, gamma: float | None
+    model: Model, policy: ArrayLike, gamma: float | None
 ) -> tuple[PlanningModel, NDArray[np.float64]]:
     pm = as_planning_model(model, gamma)
-    shape = pm.action_shape
-    if len(set(shape)) != 1:
-        raise ValueError(f"Factorised policies need equal action counts; got {shape}.")
-    pi = check_policy(policy, n_states=pm.n_states, n_agents=len(shape), n_actions=shape[0])
+    pi = check_policy(policy, n_states=pm.n_states, action_counts=pm.action_shape)
     return pm, pi
 
 
@@ -164,7 +177,7 @@ def _rank1_coefficients(cp: CPTensor, vectors: NDArray[np.float64]) -> NDArray[n
     """w_r prod_i <a_{r,i}, v_i> over the first len(vectors) modes: (K,)."""
     coef = cp.weights.copy()
     for f, v in zip(cp.factors, vectors, strict=False):
-        coef = coef * (v @ f)
+        coef = coef * (v[: f.shape[0]] @ f)  # a padded policy row: an agent with fewer actions
     return coef
 
 
@@ -175,10 +188,7 @@ def state_values(q: Sequence[CPTensor], policy: ArrayLike) -> NDArray[np.float64
         if cp_shape(as_cp(x, name="q")) != shape:
             raise ValueError(f"q[{s}] has shape {cp_shape(as_cp(x))}; q[0] has {shape}.")
     pi = check_policy(
-        policy,
-        n_states=len(q),
-        n_agents=len(shape) or None,
-        n_actions=shape[0] if shape and len(set(shape)) == 1 else None,
+        policy, n_states=len(q), n_agents=len(shape) or None, action_counts=shape or None
     )
     return np.array(
         [float(_rank1_coefficients(as_cp(x, name="q"), pi[s]).sum()) for s, x in enumerate(q)]
@@ -186,7 +196,7 @@ def state_values(q: Sequence[CPTensor], policy: ArrayLike) -> NDArray[np.float64
 
 
 def policy_matrices(
-    model: Any, policy: ArrayLike, *, gamma: float | None = None
+    model: Model, policy: ArrayLike, *, gamma: float | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """R^pi(s) = <R(s), (x)_i pi_i(.|s)> (|S|,) and P^pi(s, s') (|S|, |S|), in CP form."""
     pm, pi = _check_model_policy(model, policy, gamma)
@@ -207,7 +217,7 @@ def _backup(pm: PlanningModel, v: NDArray[np.float64]) -> list[CPTensor]:
 
 
 def bellman_operator(
-    model: Any, q: Sequence[CPTensor], policy: ArrayLike, *, gamma: float | None = None
+    model: Model, q: Sequence[CPTensor], policy: ArrayLike, *, gamma: float | None = None
 ) -> list[CPTensor]:
     """T^pi Q(s) = R(s) + gamma sum_{s'} V(s') P(s, s') for every state, in CP form.
 
@@ -248,7 +258,7 @@ class PolicyEvaluation:
 
 
 def evaluate_policy(
-    model: Any, policy: ArrayLike, *, gamma: float | None = None
+    model: Model, policy: ArrayLike, *, gamma: float | None = None
 ) -> PolicyEvaluation:
     """Exact policy evaluation in CP form through the |S| x |S| linear system (LAPACK).
 
@@ -449,6 +459,13 @@ def project_rank(
     tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
     if cp_rank(t) <= rank:
         return ProjectionResult(t, 0.0, 0.0, 0, True)
+    if cp_rank(t) > PROJECT_MAX_COMPONENTS:
+        raise ValueError(
+            f"The 'cp' parameter of {f} has {cp_rank(t)} components; Pi_k compares every pair "
+            f"of them (K x K Gram matrices), which is refused above {PROJECT_MAX_COMPONENTS}. "
+            "The exact CP form of a tabular model has one component per observed joint "
+            "action: evaluate its policies exactly (no rank), or plan on a CP model."
+        )
     original = t
     t_norm = norm(original)
     merged = _merge_parallel(t)
@@ -517,7 +534,7 @@ def _zero_q(pm: PlanningModel) -> list[CPTensor]:
 
 
 def bellman_iteration(
-    model: Any,
+    model: Model,
     policy: ArrayLike,
     rank: int,
     *,
@@ -706,14 +723,13 @@ def improve_policy(
                 f"The 'actions' parameter of {f} must be {len(q)} joint actions of shape "
                 f"{shape} (int array ({len(q)}, {len(shape)}))."
             )
-    n_actions = shape[0]
-    greedy = deterministic_policy(acts, n_actions)
+    greedy = deterministic_policy(acts, shape)
     if kind == "greedy":
         return greedy
     if kind == "epsilon-greedy":
         ns, n = acts.shape
-        return mix_policies(greedy, uniform_policy(ns, n, n_actions), epsilon)
-    out = np.empty_like(greedy)
+        return mix_policies(greedy, uniform_policy(ns, n, shape), epsilon)
+    out = np.zeros_like(greedy)
     for s, x in enumerate(q):
         cp = as_cp(x, name="q")
         rows = np.array([cp.factors[i][acts[s, i]] for i in range(len(shape))])
@@ -721,7 +737,7 @@ def improve_policy(
             scores = cp.factors[i] @ (cp.weights * np.prod(np.delete(rows, i, axis=0), axis=0))
             z = (scores - scores.max()) / temperature
             e = np.exp(z)
-            out[s, i] = e / e.sum()
+            out[s, i, : e.shape[0]] = e / e.sum()
     return out
 
 
@@ -755,7 +771,7 @@ class PolicyIterationResult:
 
 
 def policy_iteration(
-    model: Any,
+    model: Model,
     *,
     gamma: float | None = None,
     policy: ArrayLike | None = None,
@@ -779,13 +795,13 @@ def policy_iteration(
     f = "policy_iteration"
     pm = as_planning_model(model, gamma)
     shape = pm.action_shape
-    ns, n, nu = pm.n_states, len(shape), shape[0]
+    ns, n = pm.n_states, len(shape)
     max_iter = check_int(max_iter, "max_iter", low=1, func=f)
     gen = as_generator(rng)
     pi = (
-        uniform_policy(ns, n, nu)
+        uniform_policy(ns, n, shape)
         if policy is None
-        else check_policy(policy, n_states=ns, n_agents=n, n_actions=nu)
+        else check_policy(policy, n_states=ns, action_counts=shape)
     )
     ev = evaluate_policy(pm, pi)
     values = [ev.v]
@@ -794,7 +810,7 @@ def policy_iteration(
         new_acts, _ = greedy_actions(
             ev.q, exact_max_entries=exact_max_entries, n_restarts=n_restarts, rng=gen
         )
-        new_pi = deterministic_policy(new_acts, nu)
+        new_pi = deterministic_policy(new_acts, shape)
         new_ev = evaluate_policy(pm, new_pi)
         stable = np.array_equal(new_acts, acts)
         no_gain = np.all(new_ev.v <= ev.v + 1e-12 * max(1.0, float(np.abs(ev.v).max())))

@@ -8,6 +8,9 @@ never |U|^n.
 
 from __future__ import annotations
 
+import numbers
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -16,6 +19,7 @@ from .cp import inner_rank1
 from .mmdp import MMDP
 
 __all__ = [
+    "action_counts_of",
     "check_policy",
     "deterministic_policy",
     "expected_rewards",
@@ -36,13 +40,19 @@ def check_policy(
     n_states: int | None = None,
     n_agents: int | None = None,
     n_actions: int | None = None,
+    action_counts: Sequence[int] | None = None,
     name: str = "policy",
 ) -> NDArray[np.float64]:
     """Validate a factorised policy array of shape (|S|, n, |U|) and return it as floats.
 
     Every ``policy[s, i]`` must be a distribution over agent i's actions: finite,
-    non-negative and summing to one (to 1e-9).
+    non-negative and summing to one (to 1e-9). With ``action_counts`` (|U_1|, ..., |U_n|),
+    agents may have fewer actions than |U| = max_i |U_i|: the padding
+    ``policy[s, i, |U_i|:]`` must be zero.
     """
+    if action_counts is not None:
+        counts = tuple(int(c) for c in action_counts)
+        n_agents, n_actions = len(counts), max(counts)
     try:
         pi = np.asarray(policy, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -61,6 +71,16 @@ def check_policy(
             f"The {name!r} parameter must hold probabilities: {name}[{s}, {i}, {a}] = "
             f"{pi[s, i, a]:.6g} is negative."
         )
+    if action_counts is not None and pi.size:
+        pad = np.arange(pi.shape[2])[None, :] >= np.array(counts)[:, None]  # (n, |U|)
+        if np.any(pi[:, pad] != 0):
+            s, j = np.argwhere(pi[:, pad] != 0)[0]
+            i, a = np.argwhere(pad)[j]
+            raise ValueError(
+                f"The {name!r} parameter gives agent {i} ({counts[i]} actions) probability "
+                f"{pi[s, i, a]:.6g} of action {a} in state {s}; actions past an agent's own "
+                "count must have probability zero."
+            )
     dev = np.abs(pi.sum(axis=2) - 1.0)
     if dev.size and dev.max() > POLICY_TOL:
         s, i = np.unravel_index(np.argmax(dev), dev.shape)
@@ -71,30 +91,62 @@ def check_policy(
     return pi
 
 
-def _sizes(n_states: int, n_agents: int, n_actions: int, func: str) -> tuple[int, int, int]:
-    return (
-        check_int(n_states, "n_states", low=1, func=func),
-        check_int(n_agents, "n_agents", low=1, func=func),
-        check_int(n_actions, "n_actions", low=1, func=func),
-    )
+def action_counts_of(
+    n_agents: int, n_actions: int | Sequence[int], func: str
+) -> tuple[int, ...]:
+    """(|U_1|, ..., |U_n|) from one count for every agent or a count per agent."""
+    n = check_int(n_agents, "n_agents", low=1, func=func)
+    if isinstance(n_actions, numbers.Integral) and not isinstance(n_actions, bool):
+        return (check_int(n_actions, "n_actions", low=1, func=func),) * n
+    if isinstance(n_actions, str | bytes) or not isinstance(n_actions, Sequence | np.ndarray):
+        raise TypeError(
+            f"The 'n_actions' parameter of {func} must be an int or a sequence of {n} ints. "
+            f"Got {n_actions!r} instead."
+        )
+    counts = tuple(check_int(c, "n_actions", low=1, func=func) for c in n_actions)
+    if len(counts) != n:
+        raise ValueError(
+            f"The 'n_actions' parameter of {func} must hold one count per agent ({n}). "
+            f"Got {len(counts)}."
+        )
+    return counts
 
 
-def uniform_policy(n_states: int, n_agents: int, n_actions: int) -> NDArray[np.float64]:
-    """Every agent picks each action with probability 1/|U| in every state.
+def _padding(counts: tuple[int, ...]) -> NDArray[np.bool_]:
+    """(n, |U|) mask of the real actions of every agent."""
+    return np.arange(max(counts))[None, :] < np.array(counts)[:, None]
+
+
+def uniform_policy(
+    n_states: int, n_agents: int, n_actions: int | Sequence[int]
+) -> NDArray[np.float64]:
+    """Every agent picks each of its actions with probability 1/|U_i| in every state.
+
+    ``n_actions`` is |U| for every agent, or one count per agent (the policy is then padded
+    with zeros to the largest).
 
     Examples
     --------
     >>> uniform_policy(2, 3, 4).shape
     (2, 3, 4)
+    >>> uniform_policy(1, 2, (2, 4))[0]
+    array([[0.5 , 0.5 , 0.  , 0.  ],
+           [0.25, 0.25, 0.25, 0.25]])
     """
-    ns, n, u = _sizes(n_states, n_agents, n_actions, "uniform_policy")
-    return np.full((ns, n, u), 1.0 / u)
+    f = "uniform_policy"
+    ns = check_int(n_states, "n_states", low=1, func=f)
+    counts = action_counts_of(n_agents, n_actions, f)
+    n, u = len(counts), max(counts)
+    if len(set(counts)) == 1:
+        return np.full((ns, n, u), 1.0 / u)
+    row = np.where(_padding(counts), 1.0 / np.array(counts)[:, None], 0.0)
+    return np.broadcast_to(row, (ns, n, u)).copy()
 
 
 def random_policy(
     n_states: int,
     n_agents: int,
-    n_actions: int,
+    n_actions: int | Sequence[int],
     *,
     delta: float = 0.0,
     concentration: float = 1.0,
@@ -102,32 +154,61 @@ def random_policy(
 ) -> NDArray[np.float64]:
     """A random factorised policy with every action's probability at least ``delta``.
 
-    ``pi_i(.|s) = delta + (1 - |U| delta) Dirichlet(concentration)``; ``delta`` lies in
-    [0, 1/|U|] (``delta = 1/|U|`` is the uniform policy). Theorem 2 asks the behaviour
-    policy for such a floor.
+    ``pi_i(.|s) = delta + (1 - |U_i| delta) Dirichlet(concentration)``; ``delta`` lies in
+    [0, 1/|U|] with |U| the largest action count (``delta = 1/|U|`` is the uniform policy
+    when every agent has |U| actions). Theorem 2 asks the behaviour policy for such a floor.
+    ``n_actions`` is |U| for every agent or one count per agent.
     """
     f = "random_policy"
-    ns, n, u = _sizes(n_states, n_agents, n_actions, f)
+    ns = check_int(n_states, "n_states", low=1, func=f)
+    counts = action_counts_of(n_agents, n_actions, f)
+    n, u = len(counts), max(counts)
     delta = check_float(delta, "delta", low=0.0, high=1.0 / u, func=f)
     concentration = check_float(concentration, "concentration", low=0.0, low_open=True, func=f)
     gen = as_generator(rng)
-    d = gen.dirichlet(np.full(u, concentration), size=(ns, n))
-    pi = delta + (1.0 - u * delta) * d
-    return pi / pi.sum(axis=2, keepdims=True)
+    if len(set(counts)) == 1:
+        d = gen.dirichlet(np.full(u, concentration), size=(ns, n))
+        pi = delta + (1.0 - u * delta) * d
+        return pi / pi.sum(axis=2, keepdims=True)
+    pi = np.zeros((ns, n, u))
+    for i, c in enumerate(counts):
+        d = gen.dirichlet(np.full(c, concentration), size=ns)
+        p = delta + (1.0 - c * delta) * d
+        pi[:, i, :c] = p / p.sum(axis=1, keepdims=True)
+    return pi
 
 
-def deterministic_policy(actions: ArrayLike, n_actions: int) -> NDArray[np.float64]:
-    """One action per agent per state: ``actions`` has shape (|S|, n), result (|S|, n, |U|)."""
-    u = check_int(n_actions, "n_actions", low=1, func="deterministic_policy")
+def deterministic_policy(
+    actions: ArrayLike, n_actions: int | Sequence[int]
+) -> NDArray[np.float64]:
+    """One action per agent per state: ``actions`` has shape (|S|, n), result (|S|, n, |U|).
+
+    ``n_actions`` is |U| for every agent or one count per agent (|U| is then the largest).
+    """
+    f = "deterministic_policy"
     a = np.asarray(actions)
     if a.ndim != 2 or not np.issubdtype(a.dtype, np.integer):
         raise ValueError(
             "The 'actions' parameter of deterministic_policy must be an integer array of shape "
             f"(|S|, n). Got {a.dtype} array of shape {a.shape}."
         )
-    if a.size and (a.min() < 0 or a.max() >= u):
-        raise ValueError(f"The 'actions' parameter must hold actions in [0, {u - 1}].")
-    return np.eye(u)[a]
+    if isinstance(n_actions, numbers.Integral) and not isinstance(n_actions, bool):
+        u = check_int(n_actions, "n_actions", low=1, func=f)
+        if a.size and (a.min() < 0 or a.max() >= u):
+            raise ValueError(f"The 'actions' parameter must hold actions in [0, {u - 1}].")
+        return np.eye(u)[a]
+    counts = action_counts_of(max(a.shape[1], 1), n_actions, f)
+    if a.shape[1] != len(counts):
+        raise ValueError(
+            f"The 'actions' parameter of {f} has {a.shape[1]} agents; 'n_actions' has "
+            f"{len(counts)} counts."
+        )
+    if a.size and (a.min() < 0 or np.any(a >= np.array(counts))):
+        raise ValueError(
+            f"The 'actions' parameter of {f} must hold, for agent i, actions in "
+            f"[0, n_actions[i] - 1] with n_actions = {counts}."
+        )
+    return np.eye(max(counts))[a]
 
 
 def mix_policies(policy: ArrayLike, other: ArrayLike, weight: float) -> NDArray[np.float64]:
@@ -164,9 +245,7 @@ def joint_probability(
 def _check_for(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64]:
     if not isinstance(mmdp, MMDP):
         raise TypeError(f"The 'mmdp' parameter must be an MMDP. Got {type(mmdp).__name__}.")
-    return check_policy(
-        policy, n_states=mmdp.n_states, n_agents=mmdp.n_agents, n_actions=mmdp.n_actions
-    )
+    return check_policy(policy, n_states=mmdp.n_states, action_counts=mmdp.action_shape)
 
 
 def state_transition_matrix(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64]:
@@ -176,7 +255,7 @@ def state_transition_matrix(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64
     for s in range(mmdp.n_states):
         coef = mmdp.transition_weights[s].copy()
         for i, f in enumerate(mmdp.transition_factors):
-            coef *= pi[s, i] @ f[s]
+            coef *= pi[s, i, : f.shape[1]] @ f[s]
         out[s] = mmdp.next_state_factors[s] @ coef
     return out
 
@@ -184,7 +263,13 @@ def state_transition_matrix(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64
 def expected_rewards(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64]:
     """R^pi(s) = <R(s), (x)_i pi_i(.|s)>: shape (|S|,)."""
     pi = _check_for(mmdp, policy)
-    return np.array([inner_rank1(mmdp.reward(s), list(pi[s])) for s in range(mmdp.n_states)])
+    counts = mmdp.action_shape
+    return np.array(
+        [
+            inner_rank1(mmdp.reward(s), [pi[s, i, :c] for i, c in enumerate(counts)])
+            for s in range(mmdp.n_states)
+        ]
+    )
 
 
 def stationary_distribution(transition_matrix: ArrayLike) -> NDArray[np.float64]:

@@ -11,6 +11,8 @@ pi(u_t | s_t) that importance weighting needs.
 from __future__ import annotations
 
 import math
+import numbers
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +27,7 @@ from .mmdp import MMDP
 from .policies import check_policy
 
 __all__ = [
+    "DATASET_NOISES",
     "REWARD_NOISES",
     "Dataset",
     "load_dataset",
@@ -33,6 +36,8 @@ __all__ = [
 ]
 
 REWARD_NOISES: tuple[str, ...] = ("bernoulli", "gaussian", "none")
+#: How a dataset's rewards were observed: a sampler noise, or "unknown" for logged data.
+DATASET_NOISES: tuple[str, ...] = (*REWARD_NOISES, "unknown")
 
 DATASET_FORMAT = "tesseract-mb/dataset"
 DATASET_FORMAT_VERSION = 1
@@ -49,7 +54,13 @@ def _ro(a: ArrayLike, dtype: Any) -> NDArray[Any]:
 
 @dataclass(frozen=True, eq=False)
 class Dataset:
-    """Columnar transitions ``(s_t, u_t, r_t, s_{t+1})`` with their behaviour policies.
+    """Columnar transitions ``(s_t, u_t, r_t, s_{t+1})``, with their behaviour policies if known.
+
+    A dataset comes from the sampler (`sample_transitions`, every field known) or from
+    logged data (`Dataset.from_arrays` and the readers of `tesseract_mb.logs`), where the
+    behaviour policy is usually unknown: ``policy_index`` is then -1 and ``behaviour_prob``
+    NaN (or the logged per-sample probabilities). Only the importance-weighted moment
+    estimators need behaviour probabilities; `require_behaviour_prob` is their check.
 
     Attributes
     ----------
@@ -58,13 +69,21 @@ class Dataset:
     rewards : float array (N,)
         Observed (noisy) rewards.
     behaviour_prob : float array (N,)
-        pi(u_t | s_t) = prod_i pi_i(u_{t,i} | s_t) under the policy that drew the sample.
+        pi(u_t | s_t) = prod_i pi_i(u_{t,i} | s_t) under the policy that drew the sample, in
+        (0, 1]; NaN where it is not known.
     policies : float array (m, |S|, n, |U|)
-        The behaviour policies used; ``policy_index[t]`` says which one drew sample t
-        (Algorithm 1 changes its behaviour policy between episodes).
+        The behaviour policies used (m >= 0); ``policy_index[t]`` says which one drew sample t
+        (Algorithm 1 changes its behaviour policy between episodes), -1 if none is known.
+        Agents with fewer than |U| actions have zero probability on the padding.
     policy_index, chain : int arrays (N,)
-    n_states, n_actions : int
+        ``chain`` numbers the trajectory (sampler chain, logged episode) of every sample.
+    n_states : int
+    n_actions : int
+        |U|, the largest per-agent action count.
     reward_noise : str
+        How the rewards were observed: "bernoulli", "gaussian", "none" or "unknown".
+    action_counts : tuple of int, optional
+        |U_i| of every agent (default: ``n_actions`` for all).
     """
 
     states: NDArray[np.int64]
@@ -78,6 +97,7 @@ class Dataset:
     n_states: int
     n_actions: int
     reward_noise: str = "bernoulli"
+    action_counts: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -97,7 +117,24 @@ class Dataset:
                 raise TypeError(f"The {name!r} field of Dataset must be an array of {dt}.") from exc
         set_(self, "n_states", check_int(self.n_states, "n_states", low=1, func="Dataset"))
         set_(self, "n_actions", check_int(self.n_actions, "n_actions", low=1, func="Dataset"))
-        check_choice(self.reward_noise, "reward_noise", REWARD_NOISES, func="Dataset")
+        check_choice(self.reward_noise, "reward_noise", DATASET_NOISES, func="Dataset")
+        n_agents = self.actions.shape[1] if self.actions.ndim == 2 else 0
+        if self.action_counts is None:
+            counts: tuple[int, ...] = (self.n_actions,) * n_agents
+        else:
+            if isinstance(self.action_counts, str | bytes) or not hasattr(
+                self.action_counts, "__len__"
+            ):
+                raise TypeError("The 'action_counts' field of Dataset must be a tuple of ints.")
+            counts = tuple(
+                check_int(c, "action_counts", low=1, func="Dataset") for c in self.action_counts
+            )
+            if len(counts) != n_agents or max(counts, default=self.n_actions) != self.n_actions:
+                raise ValueError(
+                    f"The 'action_counts' field of Dataset must hold one count per agent "
+                    f"({n_agents}) with maximum n_actions={self.n_actions}. Got {counts}."
+                )
+        set_(self, "action_counts", counts)
         self._validate()
 
     def _validate(self) -> None:
@@ -123,10 +160,30 @@ class Dataset:
         for name, arr, hi in (
             ("states", self.states, self.n_states),
             ("next_states", self.next_states, self.n_states),
-            ("actions", self.actions, self.n_actions),
         ):
             if arr.size and (arr.min() < 0 or arr.max() >= hi):
                 raise ValueError(f"Dataset {name!r} must hold integers in [0, {hi - 1}].")
+        if n_samples:
+            top = np.asarray(self.action_counts)
+            bad = (self.actions < 0) | (self.actions >= top)
+            if bad.any():
+                row, agent = np.argwhere(bad)[0]
+                raise ValueError(
+                    f"Dataset 'actions' of agent {agent} must hold integers in "
+                    f"[0, {top[agent] - 1}]. Got {self.actions[row, agent]} at row {row}."
+                )
+        if n_samples and self.chain.min() < 0:
+            raise ValueError("Dataset 'chain' must hold non-negative integers.")
+        prob = self.behaviour_prob
+        known_p = np.isfinite(prob)
+        if np.any(np.isinf(prob)) or np.any((prob[known_p] <= 0) | (prob[known_p] > 1 + 1e-12)):
+            raise ValueError(
+                "Dataset 'behaviour_prob' must hold probabilities in (0, 1], or NaN where the "
+                "behaviour probability is not known."
+            )
+        self._validate_policies()
+
+    def _validate_policies(self) -> None:
         pols = self.policies
         if pols.ndim != 4 or pols.shape[1:] != (self.n_states, self.n_agents, self.n_actions):
             raise ValueError(
@@ -134,18 +191,153 @@ class Dataset:
                 f"(m, {self.n_states}, {self.n_agents}, {self.n_actions}). Got {pols.shape}."
             )
         for j in range(pols.shape[0]):
-            check_policy(pols[j], name=f"policies[{j}]")
-        if n_samples and (self.policy_index.min() < 0 or self.policy_index.max() >= pols.shape[0]):
+            check_policy(pols[j], action_counts=self.action_counts, name=f"policies[{j}]")
+        if self.n_samples and (
+            self.policy_index.min() < -1 or self.policy_index.max() >= pols.shape[0]
+        ):
             raise ValueError(
-                f"Dataset 'policy_index' must hold integers in [0, {pols.shape[0] - 1}]."
+                f"Dataset 'policy_index' must hold integers in [-1, {pols.shape[0] - 1}] "
+                "(-1: the behaviour policy is not known)."
             )
-        if n_samples:
-            expect = self.per_agent_probs().prod(axis=1)
-            if not np.allclose(expect, self.behaviour_prob, rtol=1e-9, atol=0.0):
+        known = self.policy_index >= 0
+        if known.any():
+            expect = self.per_agent_probs()[known].prod(axis=1)
+            if not np.allclose(expect, self.behaviour_prob[known], rtol=1e-9, atol=0.0):
                 raise ValueError(
                     "Dataset 'behaviour_prob' disagrees with its policies: it must equal "
                     "prod_i pi_i(u_i | s) under policies[policy_index]."
                 )
+
+    @classmethod
+    def from_arrays(
+        cls,
+        states: ArrayLike,
+        actions: ArrayLike,
+        rewards: ArrayLike,
+        next_states: ArrayLike,
+        *,
+        n_states: int | None = None,
+        n_actions: int | Sequence[int] | None = None,
+        episode: ArrayLike | None = None,
+        behaviour_prob: ArrayLike | None = None,
+        reward_noise: str = "unknown",
+    ) -> Dataset:
+        """A dataset from logged transitions: the door for a researcher's own data.
+
+        Parameters
+        ----------
+        states, next_states : int arrays (N,), N >= 1
+            States numbered 0..|S|-1.
+        actions : int array (N, n), or (N,) for one agent
+            Every agent's action, numbered 0..|U_i|-1.
+        rewards : float array (N,)
+            Finite observed rewards.
+        n_states : int, optional
+            |S| (default: the largest state seen, plus one).
+        n_actions : int or sequence of n ints, optional
+            |U| of every agent, or each agent's own |U_i| (default: per agent, the largest
+            action seen plus one). Agents may have different action counts.
+        episode : int array (N,), optional
+            Trajectory (episode) of every transition; stored as ``chain``, renumbered
+            0..E-1 in increasing order of the given ids (default: one trajectory).
+        behaviour_prob : float array (N,), optional
+            pi(u_t | s_t) of the logging policy, in (0, 1]; only the importance-weighted
+            moment estimators (``rtpm``) need it, and they say so when it is missing.
+        reward_noise : {"unknown", "bernoulli", "gaussian", "none"}, default "unknown"
+
+        Returns
+        -------
+        Dataset
+            With ``policy_index`` -1 (no behaviour policy is known) and an empty
+            ``policies`` array.
+
+        Raises
+        ------
+        TypeError, ValueError
+            Naming the parameter, the first offending row and what is allowed.
+
+        Examples
+        --------
+        >>> d = Dataset.from_arrays([0, 1, 1], [[0, 2], [1, 0], [1, 1]], [0.5, 1.0, 0.0],
+        ...                         [1, 1, 0])
+        >>> d.n_samples, d.n_states, d.action_counts, d.has_behaviour_prob
+        (3, 2, (2, 3), False)
+        """
+        f = "Dataset.from_arrays"
+        st = _int_column(states, "states", f)
+        n_rows = st.shape[0]
+        if n_rows == 0:
+            raise ValueError(f"The 'states' parameter of {f} holds no transitions; need N >= 1.")
+        ac_raw = np.asarray(actions)
+        if ac_raw.ndim == 1:
+            ac_raw = ac_raw[:, None]
+        ac = _int_column(ac_raw, "actions", f, ndim=2, rows=n_rows)
+        if ac.shape[1] < 1:
+            raise ValueError(f"The 'actions' parameter of {f} needs at least one agent (column).")
+        nx = _int_column(next_states, "next_states", f, rows=n_rows)
+        rw = _float_column(rewards, "rewards", f, rows=n_rows)
+        n_agents = ac.shape[1]
+        for name, arr in (("states", st), ("next_states", nx)):
+            _check_non_negative(arr, name, f)
+        seen_states = int(max(st.max(), nx.max())) + 1
+        if n_states is None:
+            ns = seen_states
+        else:
+            ns = check_int(n_states, "n_states", low=1, func=f)
+            for name, arr in (("states", st), ("next_states", nx)):
+                _check_below(arr, ns, name, f, what="n_states")
+        for i in range(n_agents):
+            _check_non_negative(ac[:, i], "actions", f, agent=i)
+        if n_actions is None:
+            counts = tuple(int(c) + 1 for c in ac.max(axis=0))
+        elif isinstance(n_actions, numbers.Integral) and not isinstance(n_actions, bool):
+            counts = (check_int(n_actions, "n_actions", low=1, func=f),) * n_agents
+        else:
+            if isinstance(n_actions, str | bytes) or not hasattr(n_actions, "__len__"):
+                raise TypeError(
+                    f"The 'n_actions' parameter of {f} must be an int or a sequence of "
+                    f"{n_agents} ints. Got {n_actions!r} instead."
+                )
+            counts = tuple(check_int(c, "n_actions", low=1, func=f) for c in n_actions)
+            if len(counts) != n_agents:
+                raise ValueError(
+                    f"The 'n_actions' parameter of {f} must give one count per agent "
+                    f"({n_agents}). Got {len(counts)} counts."
+                )
+        if n_actions is not None:
+            for i in range(n_agents):
+                _check_below(ac[:, i], counts[i], "actions", f, what="n_actions", agent=i)
+        if episode is None:
+            chain = np.zeros(n_rows, dtype=np.int64)
+        else:
+            ep = _int_column(episode, "episode", f, rows=n_rows)
+            chain = np.unique(ep, return_inverse=True)[1].ravel().astype(np.int64)
+        if behaviour_prob is None:
+            prob = np.full(n_rows, np.nan)
+        else:
+            prob = _float_column(behaviour_prob, "behaviour_prob", f, rows=n_rows)
+            bad = np.flatnonzero((prob <= 0) | (prob > 1))
+            if bad.size:
+                raise ValueError(
+                    f"The 'behaviour_prob' parameter of {f} must hold probabilities in (0, 1]. "
+                    f"Got {prob[bad[0]]!r} at row {bad[0]}."
+                )
+        check_choice(reward_noise, "reward_noise", DATASET_NOISES, func=f)
+        u_max = max(counts)
+        return cls(
+            states=st,
+            actions=ac,
+            rewards=rw,
+            next_states=nx,
+            behaviour_prob=prob,
+            policies=np.zeros((0, ns, n_agents, u_max)),
+            policy_index=np.full(n_rows, -1, dtype=np.int64),
+            chain=chain,
+            n_states=ns,
+            n_actions=u_max,
+            reward_noise=reward_noise,
+            action_counts=counts,
+        )
 
     @property
     def n_samples(self) -> int:
@@ -157,12 +349,41 @@ class Dataset:
         """n."""
         return int(self.actions.shape[1])
 
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        """(|U_1|, ..., |U_n|), the shape of the joint action space."""
+        assert self.action_counts is not None  # set by __post_init__
+        return tuple(self.action_counts)
+
+    @property
+    def has_behaviour_prob(self) -> bool:
+        """Whether every sample's behaviour probability is known."""
+        return bool(np.all(np.isfinite(self.behaviour_prob)))
+
+    def require_behaviour_prob(self, what: str) -> None:
+        """Raise a clear error if ``what`` (a method needing pi(u_t | s_t)) cannot run."""
+        if not self.has_behaviour_prob:
+            missing = int(np.count_nonzero(~np.isfinite(self.behaviour_prob)))
+            raise ValueError(
+                f"{what} needs the behaviour probabilities pi(u_t | s_t) of the samples "
+                f"(importance weights); {missing} of {self.n_samples} samples have none. Log "
+                "them (a 'behaviour_prob' column) or use a method that does not need them "
+                "(als, als-mom, tabular)."
+            )
+
     def per_agent_probs(self) -> NDArray[np.float64]:
-        """pi_i(u_{t,i} | s_t) for every sample and agent: shape (N, n)."""
+        """pi_i(u_{t,i} | s_t) for every sample and agent: shape (N, n), NaN if unknown."""
         n = self.n_agents
-        return self.policies[
-            self.policy_index[:, None], self.states[:, None], np.arange(n)[None, :], self.actions
-        ]
+        out = np.full((self.n_samples, n), np.nan)
+        known = self.policy_index >= 0
+        if known.any():
+            out[known] = self.policies[
+                self.policy_index[known, None],
+                self.states[known, None],
+                np.arange(n)[None, :],
+                self.actions[known],
+            ]
+        return out
 
     def state_counts(self) -> NDArray[np.int64]:
         """Number of samples recorded in each state: shape (|S|,)."""
@@ -183,19 +404,21 @@ class Dataset:
             n_states=self.n_states,
             n_actions=self.n_actions,
             reward_noise=self.reward_noise,
+            action_counts=self.action_counts,
         )
 
     def concatenate(self, other: Dataset) -> Dataset:
         """This dataset followed by ``other`` (e.g. a new episode); policies are appended."""
         if not isinstance(other, Dataset):
             raise TypeError(f"Can only concatenate a Dataset. Got {type(other).__name__}.")
-        if (other.n_states, other.n_agents, other.n_actions) != (
-            self.n_states,
-            self.n_agents,
-            self.n_actions,
-        ):
-            raise ValueError("Datasets with different |S|, n or |U| cannot be concatenated.")
-        noise = self.reward_noise if self.reward_noise == other.reward_noise else "none"
+        if (other.n_states, other.action_shape) != (self.n_states, self.action_shape):
+            raise ValueError(
+                "Datasets with different |S|, n or |U| cannot be concatenated: "
+                f"{self.n_states} states x {self.action_shape} against {other.n_states} x "
+                f"{other.action_shape}."
+            )
+        noise = self.reward_noise if self.reward_noise == other.reward_noise else "unknown"
+        offset = self.policies.shape[0]
         return Dataset(
             states=np.concatenate([self.states, other.states]),
             actions=np.concatenate([self.actions, other.actions]),
@@ -204,12 +427,104 @@ class Dataset:
             behaviour_prob=np.concatenate([self.behaviour_prob, other.behaviour_prob]),
             policies=np.concatenate([self.policies, other.policies]),
             policy_index=np.concatenate(
-                [self.policy_index, other.policy_index + self.policies.shape[0]]
+                [
+                    self.policy_index,
+                    np.where(other.policy_index >= 0, other.policy_index + offset, -1),
+                ]
             ),
             chain=np.concatenate([self.chain, other.chain + (self.chain.max(initial=-1) + 1)]),
             n_states=self.n_states,
             n_actions=self.n_actions,
             reward_noise=noise,
+            action_counts=self.action_counts,
+        )
+
+
+def _int_column(
+    value: ArrayLike,
+    name: str,
+    func: str,
+    *,
+    ndim: int = 1,
+    rows: int | None = None,
+) -> NDArray[np.int64]:
+    """An integer array of ``ndim`` dimensions (and ``rows`` rows); integral floats accepted.
+
+    Ranges are checked by the caller (episode ids may be negative, states may not).
+    """
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"The {name!r} parameter of {func} must be an integer array.") from exc
+    if arr.ndim != ndim or (rows is not None and arr.shape[0] != rows):
+        want = f"({rows if rows is not None else 'N'},{' n' if ndim == 2 else ''})"
+        raise ValueError(
+            f"The {name!r} parameter of {func} must have shape {want}. Got {arr.shape} instead."
+        )
+    if arr.dtype.kind in "iu":
+        return arr.astype(np.int64)
+    if arr.dtype.kind == "b" or arr.dtype.kind not in "f":
+        if arr.size == 0:
+            return arr.astype(np.int64)
+        raise TypeError(
+            f"The {name!r} parameter of {func} must hold integers. Got dtype {arr.dtype}."
+        )
+    flat = arr.reshape(arr.shape[0], -1)
+    bad = ~np.isfinite(flat) | (flat != np.round(flat))
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        where = f" (agent {col})" if ndim == 2 else ""
+        raise ValueError(
+            f"The {name!r} parameter of {func} must hold integers. Got {flat[row, col]!r} at "
+            f"row {row}{where}."
+        )
+    return arr.astype(np.int64)
+
+
+def _float_column(value: ArrayLike, name: str, func: str, *, rows: int) -> NDArray[np.float64]:
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf" or arr.ndim != 1 or arr.shape[0] != rows:
+        raise TypeError(
+            f"The {name!r} parameter of {func} must be a 1-d array of {rows} numbers. "
+            f"Got a {arr.dtype} array of shape {arr.shape} instead."
+        )
+    out = arr.astype(float)
+    bad = np.flatnonzero(~np.isfinite(out))
+    if bad.size:
+        raise ValueError(
+            f"The {name!r} parameter of {func} must be finite. Got {out[bad[0]]!r} at row "
+            f"{bad[0]}."
+        )
+    return out
+
+
+def _check_non_negative(
+    arr: NDArray[np.int64], name: str, func: str, *, agent: int | None = None
+) -> None:
+    bad = np.flatnonzero(arr < 0)
+    if bad.size:
+        who = f" (agent {agent})" if agent is not None else ""
+        raise ValueError(
+            f"The {name!r} parameter of {func} must hold non-negative integers. Got "
+            f"{arr[bad[0]]} at row {bad[0]}{who}."
+        )
+
+
+def _check_below(
+    arr: NDArray[np.int64],
+    limit: int,
+    name: str,
+    func: str,
+    *,
+    what: str,
+    agent: int | None = None,
+) -> None:
+    bad = np.flatnonzero(arr >= limit)
+    if bad.size:
+        who = f" of agent {agent}" if agent is not None else ""
+        raise ValueError(
+            f"The {name!r} parameter{who} of {func} must hold integers in [0, {limit - 1}] "
+            f"({what}={limit}). Got {arr[bad[0]]} at row {bad[0]}."
         )
 
 
@@ -270,7 +585,7 @@ def sample_transitions(
     if not isinstance(mmdp, MMDP):
         raise TypeError(f"The 'mmdp' parameter of {f} must be an MMDP. Got {type(mmdp).__name__}.")
     ns, n, nu = mmdp.n_states, mmdp.n_agents, mmdp.n_actions
-    pi = check_policy(policy, n_states=ns, n_agents=n, n_actions=nu)
+    pi = check_policy(policy, n_states=ns, action_counts=mmdp.action_shape)
     n_samples = check_int(n_samples, "n_samples", low=1, func=f)
     chains = (
         min(n_samples, 1000) if n_chains is None else check_int(n_chains, "n_chains", low=1, func=f)
@@ -294,6 +609,9 @@ def sample_transitions(
         state = state.astype(np.int64)
 
     cum_pi = np.cumsum(pi, axis=2)
+    # Every agent's last action closes its distribution exactly, so rounding can never draw
+    # an action past it (the padding of an agent with fewer than |U| actions).
+    cum_pi[:, np.arange(nu)[None, :] >= np.array(mmdp.action_shape)[:, None] - 1] = 1.0
     agents = np.arange(n)[None, :]
 
     def step(s: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -343,6 +661,7 @@ def sample_transitions(
         n_states=ns,
         n_actions=nu,
         reward_noise=reward_noise,
+        action_counts=mmdp.action_shape,
     )
 
 
@@ -368,6 +687,7 @@ def save_dataset(dataset: Dataset, path: str | Path) -> Path:
         format_version=np.array(DATASET_FORMAT_VERSION),
         n_states=np.array(dataset.n_states),
         n_actions=np.array(dataset.n_actions),
+        action_counts=np.array(dataset.action_shape, dtype=np.int64),
         reward_noise=np.array(dataset.reward_noise),
     )
     return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
@@ -387,6 +707,12 @@ def load_dataset(path: str | Path) -> Dataset:
                 f"Dataset file {str(path)!r} is invalid: the field {key!r} must be a scalar. "
                 f"Got shape {data[key].shape}."
             )
+    counts = data.get("action_counts")  # absent from files written before it existed
+    if counts is not None and (counts.ndim != 1 or counts.dtype.kind not in "iu"):
+        raise ValueError(
+            f"Dataset file {str(path)!r} is invalid: the field 'action_counts' must be a 1-d "
+            f"integer array. Got a {counts.dtype} array of shape {counts.shape}."
+        )
     try:
         # .item() hands Dataset the stored Python scalar, so its type checks apply (a size of
         # 3.5, "3" or True is rejected instead of being truncated or coerced by int()).
@@ -395,6 +721,7 @@ def load_dataset(path: str | Path) -> Dataset:
             n_states=data["n_states"].item(),
             n_actions=data["n_actions"].item(),
             reward_noise=data["reward_noise"].item(),
+            action_counts=None if counts is None else tuple(counts.tolist()),
         )
     except (TypeError, ValueError) as exc:
         raise ValueError(f"Dataset file {str(path)!r} is invalid: {exc}") from exc

@@ -40,13 +40,12 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._validation import check_choice, check_float, check_int
-from .cp import CPTensor, relative_error
-from .estimators.als import ConvergenceWarning, fit_cp_als_cv
+from .cp import relative_error
+from .estimators.als import ConvergenceWarning
 from .estimators.errors import model_errors
 from .estimators.model import degrees_of_freedom
-from .estimators.observations import StateObservations, group_observations
-from .estimators.rtpm import moment_entries, whitened_rtpm
-from .estimators.tabular import fit_tabular
+from .estimators.observations import group_observations
+from .estimators.registry import estimator_names, fit_model, get_estimator
 from .mmdp import MMDP, generate_mmdp
 from .policies import uniform_policy
 from .sampling import sample_transitions
@@ -66,7 +65,8 @@ __all__ = [
     "scaling_sweep",
 ]
 
-#: Estimators whose sample scaling can be measured.
+#: Estimators whose sample scaling is measured by default; any registered estimator that
+#: does not need a dense unfolding can be (`tesseract_mb.estimators.registry`).
 SCALING_METHODS: tuple[str, ...] = ("als", "rtpm", "tabular")
 #: What a sweep varies: |U| at fixed n, or n at fixed |U|.
 SCALING_AXES: tuple[str, ...] = ("actions", "agents")
@@ -199,9 +199,9 @@ def default_start(method: str, n_agents: int, n_actions: int, rank: int) -> int:
     (20, 16)
     """
     f = "default_start"
-    check_choice(method, "method", SCALING_METHODS, func=f)
+    check_choice(method, "method", _measurable(), func=f)
     n, u, k = _check_size(n_agents, n_actions, rank, f)
-    if method == "tabular":
+    if get_estimator(method).sample_scale == "joint":
         return max(1, int(u**n) // 4)
     return degrees_of_freedom(k, n, u)
 
@@ -220,9 +220,9 @@ def default_max_samples(method: str, n_agents: int, n_actions: int, rank: int) -
     (80000, 64000)
     """
     f = "default_max_samples"
-    check_choice(method, "method", SCALING_METHODS, func=f)
+    check_choice(method, "method", _measurable(), func=f)
     n, u, k = _check_size(n_agents, n_actions, rank, f)
-    if method == "tabular":
+    if get_estimator(method).sample_scale == "joint":
         return _CAP_PER_JOINT * int(u**n)
     return _CAP_PER_D * degrees_of_freedom(k, n, u)
 
@@ -301,16 +301,9 @@ def _draw_streams(
 
 
 # ---------------------------------------------------------------------- one measurement
-def _constant(mean: float, shape: tuple[int, ...]) -> CPTensor:
-    return CPTensor((np.array([mean]), [np.ones((s, 1)) for s in shape]))
-
-
-def _fit_rtpm(obs: StateObservations, rank: int, rng: np.random.Generator) -> CPTensor:
-    coords, values = moment_entries(obs, "reward")
-    try:
-        return whitened_rtpm(coords, values, obs.shape, rank, rng=rng).cp
-    except ValueError:  # pairwise moments below rank k: estimate_model's fallback
-        return _constant(float(obs.reward_sum.sum() / obs.n_samples), obs.shape)
+def _measurable() -> tuple[str, ...]:
+    """Registered estimators whose scaling can be measured (no dense unfolding)."""
+    return estimator_names(dense=False)
 
 
 def _relative_error(
@@ -320,23 +313,24 @@ def _relative_error(
     n_samples: int,
     streams: tuple[np.random.Generator, np.random.Generator],
 ) -> float:
-    """Relative Frobenius error of one estimate of R(0) from ``n_samples`` fresh samples."""
+    """Relative Frobenius error of one estimate of R(0) from ``n_samples`` fresh samples.
+
+    Estimators with a reward-tensor fit (``Estimator.fit_reward``) fit R(0) alone; the
+    others fit the whole model and are judged on its R-hat.
+    """
     sample_rng, fit_rng = streams
     pi = uniform_policy(1, mmdp.n_agents, mmdp.n_actions)
     data = sample_transitions(mmdp, pi, n_samples, burn_in=0, rng=sample_rng)
-    if method == "tabular":
-        return float(model_errors(mmdp, fit_tabular(data)).reward_relative)
-    obs = group_observations(data)[0]
-    if method == "rtpm":
-        return relative_error(_fit_rtpm(obs, rank, fit_rng), mmdp.reward(0))
+    est = get_estimator(method)
     with warnings.catch_warnings():
         # What is measured is the accuracy of the fit returned; an ALS refit that stops at
         # max_iter is still that estimator's answer at this N.
         warnings.simplefilter("ignore", ConvergenceWarning)
-        cv = fit_cp_als_cv(
-            obs.coords, obs.reward_mean, obs.shape, rank, counts=obs.counts, rng=fit_rng
-        )
-    return relative_error(cv.cp, mmdp.reward(0))
+        if est.fit_reward is None:
+            model = fit_model(method, data, reward_rank=rank, transition_rank=1, rng=fit_rng)
+            return float(model_errors(mmdp, model).reward_relative)
+        cp = est.fit_reward(group_observations(data)[0], rank, fit_rng)
+    return relative_error(cp, mmdp.reward(0))
 
 
 def _check_size(n_agents: Any, n_actions: Any, rank: Any, func: str) -> tuple[int, int, int]:
@@ -427,7 +421,7 @@ def samples_to_accuracy(
     (9, 10, True)
     """
     f = "samples_to_accuracy"
-    method = check_choice(method, "method", SCALING_METHODS, func=f)
+    method = check_choice(method, "method", _measurable(), func=f)
     n, u, k = _check_size(n_agents, n_actions, rank, f)
     _check_method_size(method, n, u, k, f)
     target = check_float(target, "target", low=0.0, low_open=True, func=f)
@@ -632,10 +626,10 @@ def scaling_sweep(
     if isinstance(methods, str) or not isinstance(methods, Sequence) or not methods:
         raise ValueError(
             f"The 'methods' parameter of {f} must be a non-empty sequence of "
-            f"{SCALING_METHODS}. Got {methods!r} instead."
+            f"{_measurable()}. Got {methods!r} instead."
         )
     meths = tuple(
-        dict.fromkeys(check_choice(m, "methods", SCALING_METHODS, func=f) for m in methods)
+        dict.fromkeys(check_choice(m, "methods", _measurable(), func=f) for m in methods)
     )
     fixed = check_int(fixed, "fixed", low=2, func=f)
     if isinstance(values, str) or not isinstance(values, Sequence):

@@ -259,6 +259,27 @@ class SparseTensor:
         out[hit] = self.values[order[pos_c[hit]]]
         return out if self.trailing else out[:, 0]
 
+    def to_cp(self) -> CPTensor:
+        """The same tensor in CP form, exactly: the fill plus one component per stored entry.
+
+        ``X = fill-tensor + sum_j e_{u_j} (x) (x_j - fill)``: component 0 is the constant
+        (all-ones action factors, the fill as the trailing factor or weight), component
+        j + 1 has one-hot action factors at ``coords[j]``. Rank 1 + m, O(m sum_i |U_i|)
+        memory; `tesseract_mb.cp.max_entry` handles the one-hot components in O(1) each.
+        """
+        m = self.nnz
+        factors = []
+        for i, size in enumerate(self.shape):
+            f = np.zeros((size, m + 1))
+            f[:, 0] = 1.0
+            f[self.coords[:, i], np.arange(1, m + 1)] = 1.0
+            factors.append(f)
+        diff = self.values - self.fill[None, :]
+        if self.trailing:
+            factors.append(np.concatenate([self.fill[:, None], diff.T], axis=1))
+            return CPTensor((np.ones(m + 1), factors))
+        return CPTensor((np.concatenate([self.fill, diff[:, 0]]), factors))
+
     def to_dense(self, *, max_entries: int | None = None) -> NDArray[np.float64]:
         """Dense array, refused above ``max_entries`` entries (a reference for tests)."""
         check_dense_size(self.full_shape, max_entries, what="sparse tensor")

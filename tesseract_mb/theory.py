@@ -40,11 +40,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._validation import check_float, check_int
 from .cp import CPTensor, as_cp, check_dense_size, cp_shape, to_dense
-from .estimators.model import CPModel
-from .estimators.tabular import TabularModel
+from .estimators.errors import native_tensors
 from .mmdp import MMDP
-from .planning import PlanningModel, as_planning_model, evaluate_policy
+from .planning import as_planning_model, evaluate_policy
 from .policies import check_policy, state_transition_matrix, stationary_distribution
+from .protocols import Model
 from .sparse import SparseTensor, frobenius_distance, frobenius_norm, tensor_slice
 
 __all__ = [
@@ -108,7 +108,7 @@ def component_count(cp: CPTensor) -> int:
     return int(np.count_nonzero(cp.weights * norms))
 
 
-def sharp_rank_bound(model: Any) -> NDArray[np.int64]:
+def sharp_rank_bound(model: Model) -> NDArray[np.int64]:
     """k1(s) + rank(P(s)) for every state: the sharper form of Theorem 1 (DESIGN.md).
 
     T^pi Q(s) concatenates R(s) with P(s) contracted over s' by V, so its CP rank is at most
@@ -436,12 +436,12 @@ def theorem2_terms(
 
 # ====================================================================== measurements
 def dense_model(
-    model: Any, *, max_entries: int | None = DEFAULT_MAX_THEORY_ENTRIES
+    model: Model, *, max_entries: int | None = DEFAULT_MAX_THEORY_ENTRIES
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """R (|S|, *U) and P (|S|, *U, |S|) as dense arrays: a reference for small problems.
 
-    ``model`` is an MMDP, a CPModel, a PlanningModel or a TabularModel (sparse estimates with
-    their fill values). Refused above ``max_entries`` entries of P.
+    ``model`` is any `Model` (an MMDP, an estimate; a tabular estimate's sparse tables are
+    densified directly, with their fill values). Refused above ``max_entries`` entries of P.
     """
     rewards, transitions = _model_tensors(model)
     shape = _tensor_shape(rewards[0])
@@ -452,16 +452,18 @@ def dense_model(
     return r, p
 
 
-def _model_tensors(model: Any) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
-    if isinstance(model, TabularModel):
-        return tuple(model.rewards), tuple(model.transitions)
-    if isinstance(model, (MMDP, CPModel, PlanningModel)):
-        pm = as_planning_model(model, gamma=0.0)
-        return pm.rewards, pm.transitions
-    raise TypeError(
-        "The 'model' parameter must be an MMDP, CPModel, PlanningModel or TabularModel. "
-        f"Got {type(model).__name__}."
-    )
+def _model_tensors(model: Model) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
+    """The model's tensors: sparse tables where it has them (exact), else its CP tensors."""
+    if not isinstance(model, Model):
+        raise TypeError(
+            "The 'model' parameter must be a Model (an MMDP or an estimator's model, with "
+            f"per-state CP 'rewards' and 'transitions'). Got {type(model).__name__}."
+        )
+    rewards, transitions = native_tensors(model)
+    if all(isinstance(t, SparseTensor) for t in (*rewards, *transitions)):
+        return tuple(rewards), tuple(transitions)
+    pm = as_planning_model(model, gamma=0.0)
+    return pm.rewards, pm.transitions
 
 
 def _tensor_shape(t: Any) -> tuple[int, ...]:
@@ -475,12 +477,18 @@ def _to_dense(t: Any) -> NDArray[np.float64]:
     return to_dense(t, max_entries=math.prod(cp_shape(t)))
 
 
-def _joint_policy(pi: NDArray[np.float64]) -> NDArray[np.float64]:
-    """pi(u | s) = prod_i pi_i(u_i | s) as a dense (|S|, *U) array (small problems only)."""
-    ns, n, _ = pi.shape
-    out = pi[:, 0]
+def _joint_policy(
+    pi: NDArray[np.float64], shape: tuple[int, ...] | None = None
+) -> NDArray[np.float64]:
+    """pi(u | s) = prod_i pi_i(u_i | s) as a dense (|S|, *U) array (small problems only).
+
+    ``shape`` (|U_1|, ..., |U_n|) drops the padding of agents with fewer actions.
+    """
+    ns, n, u = pi.shape
+    shape = shape or (u,) * n
+    out = pi[:, 0, : shape[0]]
     for i in range(1, n):
-        out = out[..., None] * pi[:, i].reshape((ns,) + (1,) * i + (-1,))
+        out = out[..., None] * pi[:, i, : shape[i]].reshape((ns,) + (1,) * i + (-1,))
     return out
 
 
@@ -498,7 +506,7 @@ def _dense_values(
 
 
 def dense_q_values(
-    model: Any,
+    model: Model,
     policy: ArrayLike,
     *,
     gamma: float | None = None,
@@ -520,10 +528,10 @@ def dense_q_values(
             )
     gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func="dense_q_values")
     ns, shape = r.shape[0], r.shape[1:]
-    pi = check_policy(policy, n_states=ns, n_agents=len(shape), n_actions=shape[0])
+    pi = check_policy(policy, n_states=ns, action_counts=shape)
     if normalise:
         p = p * _row_f(p)[..., None]
-    return _dense_values(r, p, _joint_policy(pi), gamma)[0]
+    return _dense_values(r, p, _joint_policy(pi, shape), gamma)[0]
 
 
 class NonPositiveRowSumError(ValueError):
@@ -646,7 +654,7 @@ def rank_certificate(
 
 
 # ---------------------------------------------------------------------- Lemma 1, Theorem 3
-def _check_pair(truth: Any, estimate: Any) -> None:
+def _check_pair(truth: Any, estimate: Model) -> None:
     if not isinstance(truth, MMDP):
         raise TypeError(f"The 'truth' parameter must be an MMDP. Got {type(truth).__name__}.")
     rewards, _ = _model_tensors(estimate)
@@ -671,7 +679,7 @@ def _dense_eps(
     return eps_r, eps_p
 
 
-def model_eps(truth: MMDP, estimate: Any) -> tuple[float, float]:
+def model_eps(truth: MMDP, estimate: Model) -> tuple[float, float]:
     """(max_s ||R-hat(s) - R(s)||_F, max_{s,s'} ||P-hat(s, s') - P(s, s')||_F).
 
     The larger of the two is the eps of Theorem 3; the second alone is Lemma 1's. Computed
@@ -720,7 +728,7 @@ class TransitionTV:
 
 def transition_tv(
     truth: MMDP,
-    estimate: Any,
+    estimate: Model,
     *,
     policy: ArrayLike | None = None,
     max_entries: int | None = DEFAULT_MAX_THEORY_ENTRIES,
@@ -741,8 +749,8 @@ def transition_tv(
     bound = np.asarray(lemma1_bound(f, eps, ns))
     policy_tv = policy_bound = None
     if policy is not None:
-        pi = check_policy(policy, n_states=ns, n_agents=truth.n_agents, n_actions=truth.n_actions)
-        jf = _joint_policy(pi).reshape(ns, -1)
+        pi = check_policy(policy, n_states=ns, action_counts=truth.action_shape)
+        jf = _joint_policy(pi, truth.action_shape).reshape(ns, -1)
         flat = (ns, jf.shape[1], ns)
         mixed = np.einsum("su,sut->st", jf, (p_norm - p).reshape(flat))
         policy_tv = 0.5 * np.abs(mixed).sum(axis=-1)
@@ -805,7 +813,7 @@ class EvaluationError:
 
 def evaluation_error(
     truth: MMDP,
-    estimate: Any,
+    estimate: Model,
     policy: ArrayLike,
     *,
     gamma: float | None = None,
@@ -826,10 +834,8 @@ def evaluation_error(
     r_hat, p_hat = dense_model(estimate, max_entries=max_entries)
     eps_r, eps_p = _dense_eps(r_hat, p_hat, r_true, p_true)
     eps = max(eps_r, eps_p)
-    pi = check_policy(
-        policy, n_states=truth.n_states, n_agents=truth.n_agents, n_actions=truth.n_actions
-    )
-    joint = _joint_policy(pi)
+    pi = check_policy(policy, n_states=truth.n_states, action_counts=truth.action_shape)
+    joint = _joint_policy(pi, truth.action_shape)
     q_true = _dense_values(r_true, p_true, joint, gamma)[0]
     f = _row_f(p_hat)
     p_norm = p_hat * f[..., None]

@@ -31,6 +31,7 @@ from tesseract_mb.mmdp import (
     MMDP,
     MMDP_FORMAT,
     MMDP_FORMAT_VERSION,
+    MMDP_RAGGED_FORMAT_VERSION,
     STRUCTURES,
     generate_mmdp,
     load_mmdp,
@@ -657,7 +658,7 @@ def test_batched_evaluation_rejects_bad_batches(small_mmdp: MMDP) -> None:
         (np.array([0, 2]), good_a, r"'states' must hold integers in \[0, 1\]"),
         (np.array([-1, 0]), good_a, r"'states' must hold integers"),
         (np.array([0.0, 1.0]), good_a, r"'states' must hold integers"),
-        (good_s, np.array([[0, 3], [0, 0]]), r"'actions' must hold integers in \[0, 2\]"),
+        (good_s, np.array([[0, 3], [0, 0]]), r"'actions' must hold integers in .*\(3, 3\)"),
         (good_s, np.array([[0, -1], [0, 0]]), r"'actions' must hold integers"),
         (good_s, good_a.astype(float), r"'actions' must hold integers"),
     ]
@@ -773,7 +774,9 @@ def test_from_cp_rejects_bad_structure_of_inputs() -> None:
     with pytest.raises(ValueError, match="'rewards' and 'transitions'"):
         MMDP.from_cp(rewards, transitions[:1], 0.9)
     uneven = CPTensor((np.ones(1), [np.ones((3, 1)), np.ones((4, 1))]))
-    with pytest.raises(ValueError, match=r"rewards\[0\]"):
+    with pytest.raises(ValueError, match=r"rewards\[1\] has shape \(3, 4\)"):
+        MMDP.from_cp([rewards[0], uneven], transitions, 0.9)
+    with pytest.raises(ValueError, match=r"transitions\[0\]"):  # agents' counts differ
         MMDP.from_cp([uneven, uneven], transitions, 0.9)
     wrong_s = CPTensor((np.ones(1), [np.ones((3, 1)), np.ones((3, 1)), np.ones((3, 1)) / 3]))
     with pytest.raises(ValueError, match=r"transitions\[1\]"):
@@ -903,7 +906,7 @@ BAD_MMDP = [
         "reward_factor-wrong-U",
         _replace_factor("reward_factors", 1, lambda f: f[:, :2]),
         ValueError,
-        r"reward_factors\[1\] must have shape",
+        r"transition_factors\[1\] must have shape .* like reward_factors\[1\]",
     ),
     (
         "reward_factor-wrong-K",
@@ -1164,7 +1167,7 @@ def test_load_rejects_missing_and_foreign_files(tmp_path: Path, saved: Path) -> 
         load_mmdp(other_format)
 
 
-@pytest.mark.parametrize("version", [0, MMDP_FORMAT_VERSION + 1, 99])
+@pytest.mark.parametrize("version", [0, MMDP_RAGGED_FORMAT_VERSION + 1, 99])
 def test_load_rejects_wrong_format_version(tmp_path: Path, saved: Path, version: int) -> None:
     bad = _rewrite(saved, tmp_path / "v.npz", format_version=np.array(version))
     with pytest.raises(ValueError, match=f"format version {version}"):

@@ -348,7 +348,7 @@ def test_guard_patch_is_effective(forbid_densifying: list[int]) -> None:
         to_dense(m.reward(0), max_entries=10**9)
     d = sample_transitions(m, uniform_policy(2, 8, 10), 100, rng=0)
     with pytest.raises(AssertionError, match="densified"):
-        fit_tabular(d).rewards[0].to_dense(max_entries=10**9)
+        fit_tabular(d).reward_tables[0].to_dense(max_entries=10**9)
     assert [s for s in forbid_densifying if s > DENSE_LIMIT] == [10**8, 10**8]
 
 
@@ -381,9 +381,9 @@ def test_million_samples_ten_agents_never_densify(forbid_densifying: list[int]) 
     assert 0.99 < errors.reward_relative < 1.01
     for s in range(ns):
         # Cross-check against the sparse module's own distance (a different formula).
-        ref = model.transitions[s].distance_cp(m.transition(s))
+        ref = model.transition_tables[s].distance_cp(m.transition(s))
         assert errors.transition_errors[s] == pytest.approx(ref, rel=1e-9)
-        ref_r = model.rewards[s].distance_cp(m.reward(s))
+        ref_r = model.reward_tables[s].distance_cp(m.reward(s))
         assert errors.reward_errors[s] == pytest.approx(ref_r, rel=1e-9)
     assert np.all(np.isfinite(errors.slice_errors))
     assert errors.epsilon == pytest.approx(

@@ -151,9 +151,9 @@ def test_fit_tabular_equals_brute_force(
     model = fit_tabular(d, reward_fill=reward_fill, transition_fill=transition_fill)
     r_ref, p_ref, counts = brute_force(d, reward_fill, transition_fill)
     assert isinstance(model, TabularModel)
-    assert len(model.rewards) == len(model.transitions) == d.n_states
+    assert len(model.reward_tables) == len(model.transition_tables) == d.n_states
     for s in range(d.n_states):
-        r_hat, p_hat = model.rewards[s], model.transitions[s]
+        r_hat, p_hat = model.reward_tables[s], model.transition_tables[s]
         assert isinstance(r_hat, SparseTensor)
         assert r_hat.full_shape == r_ref[s].shape
         assert p_hat.full_shape == p_ref[s].shape
@@ -181,10 +181,10 @@ def test_transition_rows_are_distributions_unless_zero_filled(
 ) -> None:
     model = fit_tabular(problem.data, transition_fill=transition_fill)
     for s in range(problem.data.n_states):
-        sums = model.transitions[s].to_dense().sum(axis=-1)
+        sums = model.transition_tables[s].to_dense().sum(axis=-1)
         if transition_fill == "zero":
             observed = np.zeros(sums.shape, bool)
-            observed[tuple(model.transitions[s].coords.T)] = True
+            observed[tuple(model.transition_tables[s].coords.T)] = True
             np.testing.assert_allclose(sums[observed], 1.0, rtol=0, atol=1e-12)
             np.testing.assert_array_equal(sums[~observed], 0.0)
         else:
@@ -205,7 +205,7 @@ def test_fit_tabular_without_dense_keys() -> None:
     assert max(len(v) for v in groups.values()) > 50
     assert int(model.n_observed.sum()) == len(groups)
     for s in range(2):
-        r_hat, p_hat = model.rewards[s], model.transitions[s]
+        r_hat, p_hat = model.reward_tables[s], model.transition_tables[s]
         keys = [(s, *u) for u in r_hat.coords.tolist()]
         assert sorted(keys) == sorted(k for k in groups if k[0] == s)
         np.testing.assert_array_equal(model.counts[s], [len(groups[k]) for k in keys])
@@ -224,9 +224,15 @@ def test_fit_tabular_is_deterministic_and_read_only(problem: Problem) -> None:
     a = fit_tabular(problem.data)
     b = fit_tabular(problem.data)
     for s in range(problem.data.n_states):
-        np.testing.assert_array_equal(a.rewards[s].values, b.rewards[s].values)
-        np.testing.assert_array_equal(a.transitions[s].values, b.transitions[s].values)
-        for arr in (a.rewards[s].values, a.transitions[s].coords, a.transitions[s].fill):
+        np.testing.assert_array_equal(a.reward_tables[s].values, b.reward_tables[s].values)
+        np.testing.assert_array_equal(
+            a.transition_tables[s].values, b.transition_tables[s].values
+        )
+        for arr in (
+            a.reward_tables[s].values,
+            a.transition_tables[s].coords,
+            a.transition_tables[s].fill,
+        ):
             assert not arr.flags.writeable
 
 
@@ -303,8 +309,8 @@ def test_model_errors_of_tabular_estimates_equal_dense_ones(
     errors = model_errors(m, model)
     ref = dense_errors(
         m,
-        [t.to_dense() for t in model.rewards],
-        [t.to_dense() for t in model.transitions],
+        [t.to_dense() for t in model.reward_tables],
+        [t.to_dense() for t in model.transition_tables],
     )
     assert_errors_match(errors, ref)
 
@@ -353,8 +359,9 @@ def test_model_errors_of_mixed_cp_and_sparse_estimates(cp_problem: MMDP) -> None
     model = fit_tabular(d, transition_fill="marginal")
     rng = np.random.default_rng(13)
     r_hat = [perturbed(r, rng, 0.1) for r in m.rewards]
-    errors = model_errors(m, Estimate(r_hat, list(model.transitions)))
-    ref = dense_errors(m, [to_dense(r) for r in r_hat], [t.to_dense() for t in model.transitions])
+    errors = model_errors(m, Estimate(r_hat, list(model.transition_tables)))
+    p_dense = [t.to_dense() for t in model.transition_tables]
+    ref = dense_errors(m, [to_dense(r) for r in r_hat], p_dense)
     assert_errors_match(errors, ref)
 
 
@@ -410,9 +417,9 @@ def test_tabular_is_consistent_on_a_small_joint_space() -> None:
     # normalisation of the counts) lands far above.
     x2 = 0.0
     for s in range(2):
-        coords = model.transitions[s].coords
+        coords = model.transition_tables[s].coords
         rows = p.mmdp.next_state_probs(np.full(coords.shape[0], s), coords)[:, 0]
-        z = (model.transitions[s].values[:, 0] - rows) / np.sqrt(
+        z = (model.transition_tables[s].values[:, 0] - rows) / np.sqrt(
             rows * (1 - rows) / model.counts[s]
         )
         x2 += float(z @ z)

@@ -168,8 +168,8 @@ def dense_estimate(est: Any) -> tuple[np.ndarray, np.ndarray]:
     """R-hat and P-hat of a CPModel, PlanningModel or TabularModel, densified by hand."""
     if isinstance(est, TabularModel):
         return (
-            np.stack([dense_sparse(t) for t in est.rewards]),
-            np.stack([dense_sparse(t) for t in est.transitions]),
+            np.stack([dense_sparse(t) for t in est.reward_tables]),
+            np.stack([dense_sparse(t) for t in est.transition_tables]),
         )
     return (
         np.stack([dense_cp(t.weights, list(t.factors)) for t in est.rewards]),

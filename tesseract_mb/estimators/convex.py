@@ -36,6 +36,7 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -44,7 +45,16 @@ import tensorly as tl
 from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_generator, check_choice, check_float, check_int
-from ..cp import CPTensor, DenseSizeError, as_cp, check_dense_size, cp_shape
+from ..cp import (
+    CPTensor,
+    DenseSizeError,
+    as_cp,
+    check_dense_size,
+    concatenate,
+    cp_shape,
+    from_dense,
+)
+from ..protocols import check_batch
 from ..sampling import Dataset
 from ..sparse import tensor_slice
 from .als import ConvergenceWarning
@@ -344,6 +354,10 @@ class ConvexFit:
     def to_tensor(self) -> NDArray[np.float64]:
         """The estimate as an order-n array (a read-only view of ``matrix``)."""
         return self.matrix.reshape(self.shape)
+
+    def to_cp(self) -> CPTensor:
+        """The estimate in CP form, exact to 1e-12 of its largest entry (`from_dense`)."""
+        return from_dense(self.to_tensor(), max_entries=None, name="ConvexFit").cp
 
     def distance_cp(self, cp: CPTensor) -> float:
         """``||X - T||_F`` for a CP tensor T of the same shape.
@@ -1064,13 +1078,82 @@ class SlicedEstimate:
         return float(np.sqrt(sq))
 
 
-@dataclass(frozen=True)
-class SquareDealModel:
-    """Square Deal estimates of R-hat(s) and of every slice P-hat(s, s'), for every state."""
+    def to_cp(self) -> CPTensor:
+        """The order-(n+1) estimate in CP form: every slice's exact CP with e_{s'} appended."""
+        parts = []
+        d = len(self.slices)
+        for sn, fit in enumerate(self.slices):
+            cp = fit.to_cp()
+            e = np.zeros((d, cp.weights.shape[0]))
+            e[sn] = 1.0
+            parts.append(CPTensor((cp.weights, [*cp.factors, e])))
+        return concatenate(*parts)
 
-    rewards: tuple[ConvexFit, ...]
-    transitions: tuple[SlicedEstimate, ...]
+
+@dataclass(frozen=True, eq=False)
+class SquareDealModel:
+    """Square Deal estimates of R-hat(s) and of every slice P-hat(s, s'), for every state.
+
+    A `tesseract_mb.protocols.Model`: ``rewards`` and ``transitions`` convert the dense
+    estimates to CP form exactly (`tesseract_mb.cp.from_dense`, verified to 1e-12 of the
+    largest entry); ``native_rewards`` / ``native_transitions`` are the fits themselves.
+    """
+
+    reward_fits: tuple[ConvexFit, ...]
+    transition_fits: tuple[SlicedEstimate, ...]
     method: str = "square-deal"
+    gamma: float | None = None
+
+    @property
+    def n_states(self) -> int:
+        """|S|."""
+        return len(self.reward_fits)
+
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        """(|U_1|, ..., |U_n|)."""
+        return tuple(self.reward_fits[0].shape)
+
+    @property
+    def native_rewards(self) -> tuple[ConvexFit, ...]:
+        """The dense fits (exact distances use them)."""
+        return self.reward_fits
+
+    @property
+    def native_transitions(self) -> tuple[SlicedEstimate, ...]:
+        """The dense fits of every slice (exact distances use them)."""
+        return self.transition_fits
+
+    @cached_property
+    def rewards(self) -> tuple[CPTensor, ...]:
+        """R-hat(s) in exact CP form."""
+        return tuple(fit.to_cp() for fit in self.reward_fits)
+
+    @cached_property
+    def transitions(self) -> tuple[CPTensor, ...]:
+        """P-hat(s) in exact CP form (next state last)."""
+        return tuple(fit.to_cp() for fit in self.transition_fits)
+
+    def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """R-hat(s_j)(u_j) for a batch, read off the dense fits: (N,)."""
+        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
+        out = np.empty(st.shape[0])
+        for s in range(self.n_states):
+            idx = np.flatnonzero(st == s)
+            if idx.size:
+                out[idx] = self.reward_fits[s].evaluate(ac[idx])
+        return out
+
+    def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """P-hat(s_j)(u_j, .) for a batch, read off the dense slice fits: (N, |S|)."""
+        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
+        out = np.empty((st.shape[0], self.n_states))
+        for s in range(self.n_states):
+            idx = np.flatnonzero(st == s)
+            if idx.size:
+                for sn, fit in enumerate(self.transition_fits[s].slices):
+                    out[idx, sn] = fit.evaluate(ac[idx])
+        return out
 
 
 def _fit_state(
@@ -1093,6 +1176,7 @@ def estimate_square_deal(
     dataset: Dataset,
     *,
     max_entries: int | None = DEFAULT_MAX_ENTRIES,
+    gamma: float | None = None,
     rng: int | np.random.Generator | None = None,
 ) -> SquareDealModel:
     """Square Deal (lam by held-out entries) for R(s) and every P(s, s') of every state.
@@ -1104,6 +1188,10 @@ def estimate_square_deal(
     if not isinstance(dataset, Dataset):
         raise TypeError(
             f"The 'dataset' parameter must be a Dataset. Got {type(dataset).__name__} instead."
+        )
+    if gamma is not None:
+        gamma = check_float(
+            gamma, "gamma", low=0.0, high=1.0, high_open=True, func="estimate_square_deal"
         )
     obs = group_observations(dataset)
     check_dense_size(unfolding_shape(obs.shape), max_entries, what="square unfolding")
@@ -1128,4 +1216,4 @@ def estimate_square_deal(
                 )
             )
         )
-    return SquareDealModel(tuple(rewards), tuple(transitions))
+    return SquareDealModel(tuple(rewards), tuple(transitions), gamma=gamma)

@@ -5,26 +5,30 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ..cp import CPTensor, as_cp, cp_shape, evaluate, evaluate_fibers
 from ..mmdp import MMDP
+from ..protocols import Model
 from ..sparse import SparseTensor, Tensor, frobenius_distance, frobenius_norm, tensor_slice
 
-__all__ = ["ModelErrors", "ModelEstimate", "model_errors"]
+__all__ = ["ModelErrors", "ModelEstimate", "model_errors", "native_tensors"]
+
+#: Kept as a name for what `model_errors` compares: any `Model`.
+ModelEstimate = Model
 
 
-class ModelEstimate(Protocol):
-    """Anything with per-state ``rewards`` (order n) and ``transitions`` (order n + 1)."""
-
-    @property
-    def rewards(self) -> Sequence[Tensor]: ...
-
-    @property
-    def transitions(self) -> Sequence[Tensor]: ...
+def native_tensors(model: Model) -> tuple[Sequence[Any], Sequence[Any]]:
+    """A model's per-state tensors in their own exact form (sparse tables, dense fits) if it
+    has one (``native_rewards`` / ``native_transitions``), else its CP tensors."""
+    rewards = getattr(model, "native_rewards", None)
+    transitions = getattr(model, "native_transitions", None)
+    if rewards is None or transitions is None:
+        return model.rewards, model.transitions
+    return rewards, transitions
 
 
 @dataclass(frozen=True)
@@ -137,11 +141,12 @@ def _errors_one_state(
     return r_err, p_err, slices
 
 
-def model_errors(mmdp: MMDP, estimate: ModelEstimate) -> ModelErrors:
-    """Compare an estimate (CP or sparse tensors per state) with the true MMDP.
+def model_errors(mmdp: MMDP, estimate: Model) -> ModelErrors:
+    """Compare an estimate (any estimator's `Model`) with the true MMDP.
 
-    Every distance is computed in CP / sparse form (O(m n k) or O(n k^2 |U|) per state).
-    For a sparse estimate the m observed joint actions are compared entry by entry, so an
+    Every distance is computed in CP / sparse form (O(m n k) or O(n k^2 |U|) per state), on
+    the estimate's native tensors where it has them (`native_tensors`). For a sparse
+    (tabular) estimate the m observed joint actions are compared entry by entry, so an
     estimate that is exact wherever it has data has error exactly 0 once every joint action
     is observed.
     """
@@ -153,10 +158,11 @@ def model_errors(mmdp: MMDP, estimate: ModelEstimate) -> ModelErrors:
             "The 'estimate' parameter must have per-state 'rewards' and 'transitions' "
             f"sequences (e.g. a TabularModel). Got {type(estimate).__name__}."
         )
-    if len(estimate.rewards) != ns or len(estimate.transitions) != ns:
+    rewards, transitions = native_tensors(estimate)
+    if len(rewards) != ns or len(transitions) != ns:
         raise ValueError(
             f"The estimate must hold one reward and one transition tensor per state ({ns}). "
-            f"Got {len(estimate.rewards)} and {len(estimate.transitions)}."
+            f"Got {len(rewards)} and {len(transitions)}."
         )
     r_err = np.empty(ns)
     p_err = np.empty(ns)
@@ -166,7 +172,7 @@ def model_errors(mmdp: MMDP, estimate: ModelEstimate) -> ModelErrors:
     for s in range(ns):
         r_true, p_true = mmdp.reward(s), mmdp.transition(s)
         r_err[s], p_err[s], slices[s] = _errors_one_state(
-            estimate.rewards[s], estimate.transitions[s], r_true, p_true, ns
+            rewards[s], transitions[s], r_true, p_true, ns
         )
         r_norm[s] = frobenius_norm(r_true)
         p_norm[s] = frobenius_norm(p_true)

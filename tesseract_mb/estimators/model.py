@@ -24,14 +24,16 @@ can identify (the constant tensor if even rank 1 is too much).
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_generator, check_choice, check_float, check_int
-from ..cp import CPTensor, concatenate, evaluate_fibers
+from ..cp import CPTensor, concatenate, cp_shape, evaluate_fibers
+from ..protocols import check_batch, cp_next_state_probs, cp_reward_at
 from ..sampling import Dataset
 from .als import fit_cp_als_cv
 from .mom import MOM_RULES, select_median_of_means
@@ -57,8 +59,13 @@ class InsufficientDataWarning(UserWarning):
     """A state has too few samples for the requested fit; a documented fallback was used."""
 
 
-def degrees_of_freedom(rank: int, n_agents: int, n_actions: int) -> int:
-    """D = k (n |U| - n + 1): parameters of a rank-k order-n CP tensor up to scalings."""
+def degrees_of_freedom(rank: int, n_agents: int, n_actions: int | Sequence[int]) -> int:
+    """D = k (n |U| - n + 1): parameters of a rank-k order-n CP tensor up to scalings.
+
+    With per-agent action counts ``n_actions = (|U_1|, ..., |U_n|)``, D = k (sum_i |U_i| - n + 1).
+    """
+    if isinstance(n_actions, Sequence):
+        return rank * (sum(int(u) for u in n_actions) - n_agents + 1)
     return rank * (n_agents * n_actions - n_agents + 1)
 
 
@@ -112,7 +119,11 @@ class ModelDiagnostics:
 
 @dataclass(frozen=True, eq=False)
 class CPModel:
-    """Estimated R-hat(s) (order n) and P-hat(s) (order n + 1) for every state, as CP tensors."""
+    """Estimated R-hat(s) (order n) and P-hat(s) (order n + 1) for every state, as CP tensors.
+
+    A `tesseract_mb.protocols.Model`; ``gamma`` is None unless one was given at fit time
+    (planning then needs one).
+    """
 
     rewards: tuple[CPTensor, ...]
     transitions: tuple[CPTensor, ...]
@@ -120,6 +131,27 @@ class CPModel:
     reward_rank: int
     transition_rank: int
     diagnostics: ModelDiagnostics = field(repr=False)
+    gamma: float | None = None
+
+    @property
+    def n_states(self) -> int:
+        """|S|."""
+        return len(self.rewards)
+
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        """(|U_1|, ..., |U_n|)."""
+        return cp_shape(self.rewards[0])
+
+    def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """R-hat(s_j)(u_j) for a batch: (N,), O(N n k)."""
+        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
+        return cp_reward_at(self.rewards, st, ac)
+
+    def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """P-hat(s_j)(u_j, .) for a batch, as fitted (rows sum to one for ALS): (N, |S|)."""
+        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
+        return cp_next_state_probs(self.transitions, st, ac)
 
 
 def row_sum_deviation(p: CPTensor) -> float:
@@ -165,9 +197,9 @@ def _constant_transition(dist: NDArray[np.float64], shape: tuple[int, ...]) -> C
     return CPTensor((np.ones(1), [*[np.ones((s, 1)) for s in shape], dist[:, None]]))
 
 
-def _identifiable_rank(rank: int, distinct: int, n: int, u: int) -> int:
+def _identifiable_rank(rank: int, distinct: int, shape: tuple[int, ...]) -> int:
     k = rank
-    while k >= 1 and degrees_of_freedom(k, n, u) > distinct:
+    while k >= 1 and degrees_of_freedom(k, len(shape), shape) > distinct:
         k -= 1
     return k
 
@@ -180,9 +212,8 @@ def _fitted_ranks(
     The intercept q_0 is one component of P-hat; the other ``transition_rank - 1`` carry
     the action dependence. Below the requested values the state is fitted by a fallback.
     """
-    n, u = len(obs.shape), obs.shape[0]
-    k1 = _identifiable_rank(reward_rank, obs.n_distinct, n, u)
-    k2 = _identifiable_rank(transition_rank - 1, obs.n_distinct, n, u)
+    k1 = _identifiable_rank(reward_rank, obs.n_distinct, obs.shape)
+    k2 = _identifiable_rank(transition_rank - 1, obs.n_distinct, obs.shape)
     return k1, k2
 
 
@@ -210,7 +241,6 @@ def _fit_state(
 ) -> _StateFit:
     """Fit one state: ridge-validated ALS for R-hat(s) and P-hat(s), or a fallback."""
     shape = obs.shape
-    n, u = len(shape), shape[0]
     s = obs.state
     if obs.n_samples == 0:
         if warn:
@@ -237,7 +267,8 @@ def _fit_state(
         warnings.warn(
             f"State {s} has {obs.n_distinct} distinct joint actions ({obs.n_samples} samples), "
             f"fewer than the degrees of freedom of the requested ranks (D = "
-            f"{degrees_of_freedom(reward_rank, n, u)} for reward rank {reward_rank}): fitting "
+            f"{degrees_of_freedom(reward_rank, len(shape), shape)} for reward rank "
+            f"{reward_rank}): fitting "
             f"R-hat({s}) at rank {max(k1, 0)} and P-hat({s}) with {max(k2, 0) + 1} components "
             "(rank 0 means the constant tensor).",
             InsufficientDataWarning,
@@ -358,6 +389,101 @@ def _split_folds(
     return [dataset.subset(fold == i) for i in range(n_folds)]
 
 
+@dataclass(frozen=True, eq=False)
+class _Context:
+    """What every variant of `estimate_model` fits from: the grouped data, ranks, fallbacks."""
+
+    obs: Any
+    n_states: int
+    reward_rank: int
+    transition_rank: int
+    holdout: float
+    global_reward: float
+    global_next: NDArray[np.float64]
+    state_streams: tuple[np.random.Generator, ...]
+
+    def fit_state(
+        self, obs: StateObservations, rng: np.random.Generator, *, warn: bool = True
+    ) -> _StateFit:
+        return _fit_state(
+            obs,
+            self.reward_rank,
+            self.transition_rank,
+            self.n_states,
+            self.holdout,
+            rng,
+            self.global_reward,
+            self.global_next,
+            warn=warn,
+        )
+
+
+def _fit_rtpm_states(ctx: _Context, slice_rank: int) -> list[_StateFit]:
+    """``method="rtpm"``: whitened RTPM on every state's importance-weighted moments."""
+    return [
+        _fit_state_rtpm(
+            ctx.obs[s],
+            ctx.reward_rank,
+            slice_rank,
+            ctx.n_states,
+            ctx.state_streams[s],
+            ctx.global_reward,
+            ctx.global_next,
+        )
+        for s in range(ctx.n_states)
+    ]
+
+
+def _fit_als_states(ctx: _Context) -> list[_StateFit]:
+    """``method="als"``: ridge-validated ALS of every state on all its data."""
+    return [ctx.fit_state(ctx.obs[s], ctx.state_streams[s]) for s in range(ctx.n_states)]
+
+
+def _fit_als_mom_states(
+    ctx: _Context,
+    dataset: Dataset,
+    n_folds: int,
+    fold_mode: str,
+    rule: str,
+    eps: float | None,
+    gen: np.random.Generator,
+) -> list[_StateFit]:
+    """``method="als-mom"``: ALS on M folds of every state, one fit kept by the MoM rule."""
+    (fold_rng,) = gen.spawn(1)
+    folds = [group_observations(d) for d in _split_folds(dataset, n_folds, fold_mode, fold_rng)]
+    fits = []
+    for s in range(ctx.n_states):
+        streams = ctx.state_streams[s].spawn(n_folds + 1)
+        o = ctx.obs[s]
+        k1, k2 = _fitted_ranks(o, ctx.reward_rank, ctx.transition_rank)
+        too_few = o.n_samples == 0 or k1 < ctx.reward_rank or k2 < ctx.transition_rank - 1
+        if too_few:  # too little data to split further: the fallback fit on all of it
+            fits.append(ctx.fit_state(o, streams[-1]))
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", InsufficientDataWarning)
+            # Every fold validates its own ridges: a ridge chosen on all the data would
+            # carry the corruption of the bad folds into the good ones.
+            per_fold = [
+                ctx.fit_state(folds[i][s], streams[i], warn=False) for i in range(n_folds)
+            ]
+        r_sel = select_median_of_means([p.reward for p in per_fold], rule=rule, eps=eps)
+        p_sel = select_median_of_means([p.transition for p in per_fold], rule=rule, eps=eps)
+        chosen_r, chosen_p = per_fold[r_sel.index], per_fold[p_sel.index]
+        fits.append(
+            _StateFit(
+                chosen_r.reward,
+                chosen_p.transition,
+                chosen_r.reward_ridge,
+                chosen_p.transition_ridge,
+                chosen_r.reward_rank,
+                chosen_p.transition_rank,
+                False,
+            )
+        )
+    return fits
+
+
 def estimate_model(
     dataset: Dataset,
     *,
@@ -370,6 +496,7 @@ def estimate_model(
     eps: float | None = None,
     holdout: float = 0.2,
     slice_rank: int | None = None,
+    gamma: float | None = None,
     rng: int | np.random.Generator | None = None,
 ) -> CPModel:
     """Estimate R-hat(s) and P-hat(s) for every state of ``dataset`` in CP form.
@@ -401,6 +528,8 @@ def estimate_model(
         Fraction of distinct observed joint actions held out to choose each ridge.
     slice_rank : int >= 1, optional
         Rank of every slice P-hat(s, s') for ``"rtpm"`` (default ``transition_rank``).
+    gamma : float in [0, 1), optional
+        A discount to store with the model (for planning on it later).
     rng : int, Generator or None
 
     Returns
@@ -443,100 +572,31 @@ def estimate_model(
             raise ValueError("The 'cluster' rule of estimate_model needs 'eps'.")
         eps = check_float(eps, "eps", low=0.0, low_open=True, func=f)
     holdout = check_float(holdout, "holdout", low=0.0, high=0.5, low_open=True, func=f)
+    if gamma is not None:
+        gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
     gen = as_generator(rng)
     ns = dataset.n_states
     if dataset.n_samples == 0:
         raise ValueError("The 'dataset' parameter of estimate_model holds no samples.")
-    global_reward = float(dataset.rewards.mean())
-    global_next = np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples
-    obs = group_observations(dataset)
-
-    state_streams = gen.spawn(ns)
     if method == "rtpm":
-        fits = [
-            _fit_state_rtpm(
-                obs[s],
-                reward_rank,
-                slice_rank or transition_rank,
-                ns,
-                state_streams[s],
-                global_reward,
-                global_next,
-            )
-            for s in range(ns)
-        ]
+        dataset.require_behaviour_prob("estimate_model(method='rtpm')")
+    ctx = _Context(
+        obs=group_observations(dataset),
+        n_states=ns,
+        reward_rank=reward_rank,
+        transition_rank=transition_rank,
+        holdout=holdout,
+        global_reward=float(dataset.rewards.mean()),
+        global_next=np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples,
+        state_streams=tuple(gen.spawn(ns)),
+    )
+    if method == "rtpm":
+        fits = _fit_rtpm_states(ctx, slice_rank or transition_rank)
     elif method == "als":
-        fits = [
-            _fit_state(
-                obs[s],
-                reward_rank,
-                transition_rank,
-                ns,
-                holdout,
-                state_streams[s],
-                global_reward,
-                global_next,
-                warn=True,
-            )
-            for s in range(ns)
-        ]
+        fits = _fit_als_states(ctx)
     else:
-        (fold_rng,) = gen.spawn(1)
-        folds = [group_observations(d) for d in _split_folds(dataset, n_folds, fold_mode, fold_rng)]
-        fits = []
-        for s in range(ns):
-            streams = state_streams[s].spawn(n_folds + 1)
-            o = obs[s]
-            k1, k2 = _fitted_ranks(o, reward_rank, transition_rank)
-            too_few = o.n_samples == 0 or k1 < reward_rank or k2 < transition_rank - 1
-            if too_few:  # too little data to split further: the fallback fit on all of it
-                fits.append(
-                    _fit_state(
-                        o,
-                        reward_rank,
-                        transition_rank,
-                        ns,
-                        holdout,
-                        streams[-1],
-                        global_reward,
-                        global_next,
-                        warn=True,
-                    )
-                )
-                continue
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", InsufficientDataWarning)
-                # Every fold validates its own ridges: a ridge chosen on all the data would
-                # carry the corruption of the bad folds into the good ones.
-                per_fold = [
-                    _fit_state(
-                        folds[i][s],
-                        reward_rank,
-                        transition_rank,
-                        ns,
-                        holdout,
-                        streams[i],
-                        global_reward,
-                        global_next,
-                        warn=False,
-                    )
-                    for i in range(n_folds)
-                ]
-            r_sel = select_median_of_means([p.reward for p in per_fold], rule=rule, eps=eps)
-            p_sel = select_median_of_means([p.transition for p in per_fold], rule=rule, eps=eps)
-            chosen_r, chosen_p = per_fold[r_sel.index], per_fold[p_sel.index]
-            fits.append(
-                _StateFit(
-                    chosen_r.reward,
-                    chosen_p.transition,
-                    chosen_r.reward_ridge,
-                    chosen_p.transition_ridge,
-                    chosen_r.reward_rank,
-                    chosen_p.transition_rank,
-                    False,
-                )
-            )
-
+        fits = _fit_als_mom_states(ctx, dataset, n_folds, fold_mode, rule, eps, gen)
+    obs = ctx.obs
     diag = _diagnostics(obs, fits, gen)
     return CPModel(
         rewards=tuple(fit.reward for fit in fits),
@@ -545,13 +605,14 @@ def estimate_model(
         reward_rank=reward_rank,
         transition_rank=transition_rank,
         diagnostics=diag,
+        gamma=gamma,
     )
 
 
 def _diagnostics(obs: Any, fits: list[_StateFit], rng: np.random.Generator) -> ModelDiagnostics:
     ns = len(fits)
     shape = obs.shape
-    probe = rng.integers(0, shape[0], size=(1024, len(shape)))
+    probe = rng.integers(0, np.array(shape), size=(1024, len(shape)))
     row_rms = np.empty(ns)
     min_p = np.empty(ns)
     f_rng = np.empty((ns, 2))

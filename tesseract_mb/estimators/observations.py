@@ -28,7 +28,7 @@ class StateObservations:
     ----------
     state : int
     shape : tuple of int
-        (|U|,) * n.
+        (|U_1|, ..., |U_n|).
     coords : int array (m, n)
         Distinct joint actions observed in s, sorted lexicographically.
     counts : int array (m,)
@@ -38,7 +38,9 @@ class StateObservations:
     next_counts : int array (m, |S|)
         How often each next state followed.
     inv_prob_sum : float array (m,)
-        sum_t 1 / pi(u_t | s) over the samples of each joint action.
+        sum_t 1 / pi(u_t | s) over the samples of each joint action (NaN where a sample's
+        behaviour probability is not known, as in logged data without it; so are the other
+        importance-weighted sums).
     reward_ipw_sum : float array (m,)
         sum_t r_t / pi(u_t | s).
     next_ipw_sum : float array (m, |S|)
@@ -85,11 +87,12 @@ class Observations:
     n_states: int
     n_agents: int
     n_actions: int
+    action_shape: tuple[int, ...] | None = None
 
     @property
     def shape(self) -> tuple[int, ...]:
-        """(|U|,) * n."""
-        return (self.n_actions,) * self.n_agents
+        """(|U_1|, ..., |U_n|) ((|U|,) * n unless the agents' action counts differ)."""
+        return self.action_shape or (self.n_actions,) * self.n_agents
 
     @property
     def state_counts(self) -> NDArray[np.int64]:
@@ -110,7 +113,7 @@ def group_observations(dataset: Dataset) -> Observations:
             f"The 'dataset' parameter must be a Dataset. Got {type(dataset).__name__} instead."
         )
     ns, n, nu = dataset.n_states, dataset.n_agents, dataset.n_actions
-    shape = (nu,) * n
+    shape = dataset.action_shape
     rows = np.concatenate([dataset.states[:, None], dataset.actions], axis=1)
     keys = row_keys(rows, (ns, *shape))
     _, first, inverse, counts = np.unique(
@@ -146,4 +149,4 @@ def group_observations(dataset: Dataset) -> Observations:
                 **{k: v[sl] for k, v in sums.items()},
             )
         )
-    return Observations(tuple(per_state), ns, n, nu)
+    return Observations(tuple(per_state), ns, n, nu, shape)

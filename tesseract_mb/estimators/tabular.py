@@ -10,11 +10,14 @@ observed joint actions are stored.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .._validation import check_choice, check_float
+from ..cp import CPTensor
+from ..protocols import check_batch
 from ..sampling import Dataset
 from ..sparse import SparseTensor
 from .observations import group_observations
@@ -29,23 +32,81 @@ TRANSITION_FILLS: tuple[str, ...] = ("uniform", "marginal", "zero")
 class TabularModel:
     """Per-state sparse estimates R-hat(s) and P-hat(s) and their sample counts.
 
+    A `tesseract_mb.protocols.Model`: ``rewards`` and ``transitions`` give each table in
+    CP form, exactly (`SparseTensor.to_cp`: the fill plus one one-hot component per observed
+    joint action, rank 1 + m_s), so a tabular estimate can be planned with like any other.
+
     Attributes
     ----------
-    rewards : tuple of SparseTensor (order n), one per state
-    transitions : tuple of SparseTensor (order n + 1, next state last), one per state
+    reward_tables : tuple of SparseTensor (order n), one per state
+    transition_tables : tuple of SparseTensor (order n + 1, next state last), one per state
     counts : tuple of int arrays, visits of each stored joint action, one per state
     state_counts : int array (|S|,)
+    gamma : float or None
+        The discount, if one was given at fit time.
     """
 
-    rewards: tuple[SparseTensor, ...]
-    transitions: tuple[SparseTensor, ...]
+    reward_tables: tuple[SparseTensor, ...]
+    transition_tables: tuple[SparseTensor, ...]
     counts: tuple[NDArray[np.int64], ...]
     state_counts: NDArray[np.int64]
+    gamma: float | None = None
+    method: str = "tabular"
 
     @property
     def n_observed(self) -> NDArray[np.int64]:
         """Distinct joint actions observed in each state."""
         return np.array([c.shape[0] for c in self.counts], dtype=np.int64)
+
+    @property
+    def n_states(self) -> int:
+        """|S|."""
+        return len(self.reward_tables)
+
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        """(|U_1|, ..., |U_n|)."""
+        return tuple(self.reward_tables[0].shape)
+
+    @property
+    def native_rewards(self) -> tuple[SparseTensor, ...]:
+        """The sparse tables themselves (exact distances use them)."""
+        return self.reward_tables
+
+    @property
+    def native_transitions(self) -> tuple[SparseTensor, ...]:
+        """The sparse tables themselves (exact distances use them)."""
+        return self.transition_tables
+
+    @cached_property
+    def rewards(self) -> tuple[CPTensor, ...]:
+        """R-hat(s) in exact CP form (rank 1 + observed joint actions)."""
+        return tuple(t.to_cp() for t in self.reward_tables)
+
+    @cached_property
+    def transitions(self) -> tuple[CPTensor, ...]:
+        """P-hat(s) in exact CP form (rank 1 + observed joint actions)."""
+        return tuple(t.to_cp() for t in self.transition_tables)
+
+    def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """R-hat(s_j)(u_j) for a batch, looked up in the tables: (N,)."""
+        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
+        out = np.empty(st.shape[0])
+        for s in range(self.n_states):
+            idx = np.flatnonzero(st == s)
+            if idx.size:
+                out[idx] = self.reward_tables[s].evaluate(ac[idx])
+        return out
+
+    def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """P-hat(s_j)(u_j, .) for a batch, looked up in the tables: (N, |S|)."""
+        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
+        out = np.empty((st.shape[0], self.n_states))
+        for s in range(self.n_states):
+            idx = np.flatnonzero(st == s)
+            if idx.size:
+                out[idx] = self.transition_tables[s].evaluate(ac[idx])
+        return out
 
 
 def fit_tabular(
@@ -53,6 +114,7 @@ def fit_tabular(
     *,
     reward_fill: str | float = "zero",
     transition_fill: str = "uniform",
+    gamma: float | None = None,
 ) -> TabularModel:
     """Empirical mean reward and next-state frequencies per observed (s, u).
 
@@ -65,6 +127,8 @@ def fit_tabular(
     transition_fill : {"uniform", "marginal", "zero"}, default "uniform"
         Row P-hat(s)(u, .) at unobserved u: the uniform distribution, the empirical
         next-state distribution of s, or zeros. The first two keep every row a distribution.
+    gamma : float in [0, 1), optional
+        A discount to store with the model (for planning on it later).
 
     Returns
     -------
@@ -85,6 +149,8 @@ def fit_tabular(
     else:
         reward_fill = check_float(reward_fill, "reward_fill", func=f)
     check_choice(transition_fill, "transition_fill", TRANSITION_FILLS, func=f)
+    if gamma is not None:
+        gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
     obs = group_observations(dataset)
     ns, shape = obs.n_states, obs.shape
     state_counts = obs.state_counts
@@ -109,5 +175,9 @@ def fit_tabular(
         transitions.append(SparseTensor._trusted(shape, o.coords, o.next_freq, tf, True))
         visit_counts.append(o.counts.astype(np.int64))
     return TabularModel(
-        tuple(rewards), tuple(transitions), tuple(visit_counts), state_counts.astype(np.int64)
+        tuple(rewards),
+        tuple(transitions),
+        tuple(visit_counts),
+        state_counts.astype(np.int64),
+        gamma=gamma,
     )

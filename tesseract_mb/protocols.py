@@ -1,0 +1,134 @@
+"""Where the pipeline's stages meet: the `Model` protocol, and batched evaluation in CP form.
+
+A **model** is what the estimators return and what the planner and the theory consume
+(DESIGN.md, "Interfaces"): for every state s, the reward tensor R(s) over joint actions (an
+order-n tensorly ``CPTensor``) and the transition tensor P(s) (order n + 1, the next state as
+the last mode), a discount, and batched evaluation at sampled (state, joint action) pairs.
+The true `tesseract_mb.mmdp.MMDP`, the fitted
+`tesseract_mb.estimators.model.CPModel`, the tabular
+`tesseract_mb.estimators.tabular.TabularModel` and the convex
+`tesseract_mb.estimators.convex.SquareDealModel` all satisfy it; the last two convert
+their own sparse / dense estimates to CP form exactly, and also expose that native form as
+``native_rewards`` / ``native_transitions``, which distance computations use because they
+are exact there.
+
+The helpers `cp_reward_at` and `cp_next_state_probs` evaluate per-state CP tensors at a
+batch of samples in O(N n k) (one stable sort by state, then `tesseract_mb.cp.evaluate`
+per state), never forming the |U|^n joint actions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .cp import CPTensor, evaluate, evaluate_fibers
+
+__all__ = ["Model", "check_batch", "cp_next_state_probs", "cp_reward_at"]
+
+
+@runtime_checkable
+class Model(Protocol):
+    """Per-state R(s) and P(s) as CP tensors, a discount and batched evaluation.
+
+    Attributes
+    ----------
+    rewards : sequence of CPTensor
+        R(s) for every state, order n, shape ``action_shape``.
+    transitions : sequence of CPTensor
+        P(s) for every state, order n + 1, shape ``(*action_shape, n_states)``.
+    gamma : float or None
+        The discount; None for a model fitted from logs without one (planners then need
+        ``gamma=``).
+    n_states : int
+    action_shape : tuple of int
+        (|U_1|, ..., |U_n|).
+
+    Methods
+    -------
+    reward_at(states, actions)
+        R(s_j)(u_j) for a batch: (N,).
+    next_state_probs(states, actions)
+        P(s_j)(u_j, .) for a batch: (N, |S|). For an estimate these are its rows as fitted
+        (they sum to one for the CP estimators, but entries may be slightly negative).
+    """
+
+    @property
+    def rewards(self) -> Sequence[CPTensor]: ...
+
+    @property
+    def transitions(self) -> Sequence[CPTensor]: ...
+
+    @property
+    def gamma(self) -> float | None: ...
+
+    @property
+    def n_states(self) -> int: ...
+
+    @property
+    def action_shape(self) -> tuple[int, ...]: ...
+
+    def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]: ...
+
+    def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]: ...
+
+
+def check_batch(
+    states: ArrayLike, actions: ArrayLike, n_states: int, action_shape: tuple[int, ...]
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Validate a batch of states (N,) and joint actions (N, n) against a model's sizes."""
+    st = np.asarray(states)
+    ac = np.asarray(actions)
+    n = len(action_shape)
+    if st.ndim != 1 or ac.ndim != 2 or ac.shape != (st.shape[0], n):
+        raise ValueError(
+            f"'states' must have shape (N,) and 'actions' shape (N, {n}). "
+            f"Got {st.shape} and {ac.shape}."
+        )
+    if st.size and (
+        not np.issubdtype(st.dtype, np.integer) or st.min() < 0 or st.max() >= n_states
+    ):
+        raise ValueError(f"'states' must hold integers in [0, {n_states - 1}].")
+    if ac.size and (
+        not np.issubdtype(ac.dtype, np.integer)
+        or ac.min() < 0
+        or np.any(ac >= np.array(action_shape))
+    ):
+        raise ValueError(
+            "'actions' must hold integers in [0, |U_i| - 1] for agent i, with |U_i| = "
+            f"{action_shape}."
+        )
+    return st.astype(np.intp, copy=False), ac.astype(np.intp, copy=False)
+
+
+def _by_state(states: NDArray[np.intp], n_states: int) -> list[NDArray[np.intp]]:
+    """The sample indices of every state (one stable sort)."""
+    order = np.argsort(states, kind="stable")
+    bounds = np.searchsorted(states[order], np.arange(n_states + 1))
+    return [order[bounds[s] : bounds[s + 1]] for s in range(n_states)]
+
+
+def cp_reward_at(
+    rewards: Sequence[CPTensor], states: NDArray[np.intp], actions: NDArray[np.intp]
+) -> NDArray[np.float64]:
+    """R(s_j)(u_j) from per-state CP tensors, for validated integer batches: (N,)."""
+    out = np.empty(states.shape[0])
+    for s, idx in enumerate(_by_state(states, len(rewards))):
+        if idx.size:
+            out[idx] = evaluate(rewards[s], actions[idx])
+    return out
+
+
+def cp_next_state_probs(
+    transitions: Sequence[CPTensor], states: NDArray[np.intp], actions: NDArray[np.intp]
+) -> NDArray[np.float64]:
+    """P(s_j)(u_j, .) from per-state order-(n+1) CP tensors: (N, |S|)."""
+    ns = len(transitions)
+    out = np.empty((states.shape[0], ns))
+    for s, idx in enumerate(_by_state(states, ns)):
+        if idx.size:
+            out[idx] = evaluate_fibers(transitions[s], actions[idx], mode=-1)
+    return out
