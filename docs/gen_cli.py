@@ -10,7 +10,17 @@ import subprocess
 import sys
 from pathlib import Path
 
-COMMANDS = ("generate", "sample", "estimate", "plan", "run", "check", "experiment")
+COMMANDS = (
+    "generate",
+    "sample",
+    "estimate",
+    "fit",
+    "plan",
+    "import",
+    "run",
+    "check",
+    "experiment",
+)
 PAGE = Path(__file__).with_name("cli.md")
 
 

@@ -443,6 +443,43 @@ class MMDP:
             structure=structure,
         )
 
+    @classmethod
+    def from_dense(
+        cls,
+        rewards: ArrayLike,
+        transitions: ArrayLike,
+        gamma: float,
+        *,
+        action_counts: Sequence[int] | None = None,
+        layout: str = "auto",
+        rescale_rewards: bool = False,
+        max_entries: int | None = 10**7,
+    ) -> MMDP:
+        """An MMDP from dense R[s, u_1..u_n] and P[s, u_1..u_n, s'], converted to CP exactly.
+
+        Also reads the mdptoolbox layout (P[a, s, s'], R[s, a], a flat joint action with
+        the agents' ``action_counts``). See `tesseract_mb.dense.import_dense`, which also
+        reports the ranks found and their certified lower bounds.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> m = MMDP.from_dense(np.full((1, 2, 2), 0.5), np.ones((1, 2, 2, 1)), 0.0)
+        >>> m.action_shape, m.structure
+        ((2, 2), 'imported')
+        """
+        from .dense import import_dense  # it builds on this class
+
+        return import_dense(
+            rewards,
+            transitions,
+            gamma,
+            action_counts=action_counts,
+            layout=layout,
+            rescale_rewards=rescale_rewards,
+            max_entries=max_entries,
+        ).mmdp
+
     def config(self) -> dict[str, Any]:
         """Sizes and declared ranks, for reports and JSON output."""
         return {

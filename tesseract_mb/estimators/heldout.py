@@ -1,0 +1,292 @@
+"""Judging a fit without the truth: metrics on held-out transitions, next to the tabular baseline.
+
+A researcher's own data come without a true model, so a fit is judged the way any
+predictive model is: on transitions it did not see. `split_holdout` sets aside a random
+fraction of the transitions; `heldout_metrics` scores a fitted model on them:
+
+- **reward RMSE**: sqrt(mean_t (r_t - R-hat(s_t)(u_t))^2), in the rewards' own units. With
+  noisy rewards even the true model has the noise's RMSE, so compare methods, not zero.
+- **next-state log-likelihood**: mean_t log P-hat(s_{t+1} | s_t, u_t), higher is better.
+  CP estimates can have slightly negative entries and a tabular estimate has zeros, so every
+  row is first clipped at `PROB_FLOOR` and renormalised (how often that changed a row is
+  reported as ``clipped_fraction``).
+- **next-state TV error**: for every distinct held-out (s, u), the total-variation distance
+  between P-hat(.|s, u) (clipped and renormalised) and the empirical next-state distribution
+  of the held-out transitions at (s, u), averaged with the transitions' counts as weights.
+  With one transition per (s, u) it is 1 - P-hat(s'|s, u); sampling noise keeps it above
+  zero for any model, so again compare methods.
+
+`heldout_report` fits the requested methods and the tabular baseline (empirical means, with
+the state's mean reward and next-state frequencies at unseen joint actions: the best a
+method that ignores tensor structure can do there) on the same training split and scores
+each on the same held-out split. Everything is vectorised over transitions: the model is
+evaluated at the held-out (s, u) only (`Model.reward_at`, `Model.next_state_probs`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._validation import as_generator, check_float
+from ..protocols import Model
+from ..sampling import Dataset
+from ..sparse import row_keys
+from .als import ConvergenceWarning
+from .model import InsufficientDataWarning
+from .registry import fit_model, get_estimator
+
+__all__ = [
+    "BASELINE",
+    "BASELINE_OPTIONS",
+    "PROB_FLOOR",
+    "HeldoutMetrics",
+    "HeldoutReport",
+    "heldout_metrics",
+    "heldout_report",
+    "split_holdout",
+]
+
+#: Probabilities below this are raised to it (and the row renormalised) before scoring.
+PROB_FLOOR = 1e-6
+#: The baseline every report includes, and its options (state means at unseen joint actions).
+BASELINE = "tabular"
+BASELINE_OPTIONS: Mapping[str, str] = {"reward_fill": "mean", "transition_fill": "marginal"}
+
+
+@dataclass(frozen=True)
+class HeldoutMetrics:
+    """One fitted model scored on held-out transitions.
+
+    Attributes
+    ----------
+    method : str
+    reward_rmse : float
+        sqrt(mean (r_t - R-hat(s_t, u_t))^2); lower is better.
+    next_state_loglik : float
+        mean log P-hat(s_{t+1} | s_t, u_t) after clipping at `PROB_FLOOR`; higher is better.
+    next_state_tv : float
+        Count-weighted mean TV between P-hat(.|s, u) and the held-out next-state frequencies
+        at every distinct held-out (s, u); lower is better.
+    clipped_fraction : float
+        Fraction of held-out transitions whose row P-hat(.|s, u) had an entry below
+        `PROB_FLOOR` or did not sum to one (so was not a distribution as fitted).
+    fit_seconds : float
+        Time of the fit on the training split.
+    """
+
+    method: str
+    reward_rmse: float
+    next_state_loglik: float
+    next_state_tv: float
+    clipped_fraction: float
+    fit_seconds: float = math.nan
+
+
+@dataclass(frozen=True)
+class HeldoutReport:
+    """Held-out metrics of every method fitted, the tabular baseline last.
+
+    Attributes
+    ----------
+    metrics : tuple of HeldoutMetrics
+    n_train, n_test : int
+        Transitions in the training and held-out splits.
+    holdout : float
+        The fraction held out.
+    """
+
+    metrics: tuple[HeldoutMetrics, ...]
+    n_train: int
+    n_test: int
+    holdout: float
+
+    def get(self, method: str) -> HeldoutMetrics:
+        """The metrics of ``method``."""
+        for m in self.metrics:
+            if m.method == method:
+                return m
+        raise KeyError(
+            f"No held-out metrics for {method!r}; the report has "
+            f"{[m.method for m in self.metrics]}."
+        )
+
+    @property
+    def baseline(self) -> HeldoutMetrics:
+        """The tabular baseline's metrics."""
+        return self.metrics[-1]
+
+    def comparison(self, method: str) -> str:
+        """One sentence: how ``method``'s held-out reward RMSE compares with the baseline's."""
+        m, b = self.get(method), self.baseline
+        if not (math.isfinite(m.reward_rmse) and math.isfinite(b.reward_rmse)):
+            return f"{method}: held-out reward RMSE not comparable with {b.method}'s."
+        if b.reward_rmse == 0:
+            rel = 0.0 if m.reward_rmse == 0 else math.inf
+        else:
+            rel = (m.reward_rmse - b.reward_rmse) / b.reward_rmse
+        if m.reward_rmse < b.reward_rmse:
+            verdict = f"{abs(rel):.1%} lower: {method} predicts held-out rewards better"
+        elif m.reward_rmse > b.reward_rmse:
+            verdict = f"{rel:.1%} higher: {method} predicts held-out rewards worse"
+        else:
+            verdict = "equal"
+        return (
+            f"{method}: held-out reward RMSE {m.reward_rmse:.4g} vs {b.method} "
+            f"{b.reward_rmse:.4g} ({verdict}); next-state log-likelihood "
+            f"{m.next_state_loglik:.4g} vs {b.next_state_loglik:.4g}."
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready dict: the split sizes and every method's metrics."""
+        return {
+            "n_train": self.n_train,
+            "n_test": self.n_test,
+            "holdout": self.holdout,
+            "baseline": self.baseline.method,
+            "metrics": [asdict(m) for m in self.metrics],
+        }
+
+
+def split_holdout(
+    dataset: Dataset, fraction: float, *, rng: int | np.random.Generator | None = None
+) -> tuple[Dataset, Dataset]:
+    """(train, test): a random ``fraction`` of the transitions held out, in recording order.
+
+    Raises
+    ------
+    ValueError
+        If either split would be empty.
+    """
+    f = "split_holdout"
+    fraction = check_float(
+        fraction, "holdout", low=0.0, high=1.0, low_open=True, high_open=True, func=f
+    )
+    n = dataset.n_samples
+    n_test = int(round(fraction * n))
+    if n_test < 1 or n_test >= n:
+        raise ValueError(
+            f"The 'holdout' parameter of {f} ({fraction}) leaves {n_test} of {n} transitions "
+            "for testing; both splits need at least one."
+        )
+    test = np.zeros(n, dtype=bool)
+    test[as_generator(rng).permutation(n)[:n_test]] = True
+    return dataset.subset(~test), dataset.subset(test)
+
+
+def _clipped_rows(p: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Rows clipped at PROB_FLOOR and renormalised, and which rows that changed."""
+    bad = (p < PROB_FLOOR).any(axis=1) | (np.abs(p.sum(axis=1) - 1.0) > 1e-9)
+    q = np.maximum(p, PROB_FLOOR)
+    return q / q.sum(axis=1, keepdims=True), bad
+
+
+def heldout_metrics(model: Model, test: Dataset, *, method: str = "") -> HeldoutMetrics:
+    """Score ``model`` on the transitions of ``test`` (see the module docstring)."""
+    if test.n_samples == 0:
+        raise ValueError("The 'test' parameter of heldout_metrics holds no transitions.")
+    if (model.n_states, tuple(model.action_shape)) != (test.n_states, test.action_shape):
+        raise ValueError(
+            f"The model has {model.n_states} states and joint actions {model.action_shape}; "
+            f"the test data have {test.n_states} and {test.action_shape}."
+        )
+    r_hat = model.reward_at(test.states, test.actions)
+    rmse = float(np.sqrt(np.mean((test.rewards - r_hat) ** 2)))
+    p, clipped = _clipped_rows(model.next_state_probs(test.states, test.actions))
+    loglik = float(np.mean(np.log(p[np.arange(test.n_samples), test.next_states])))
+    # Empirical next-state frequencies per distinct held-out (s, u), one sort of the keys.
+    keys = row_keys(
+        np.concatenate([test.states[:, None], test.actions], axis=1),
+        (test.n_states, *test.action_shape),
+    )
+    _, first, inverse, counts = np.unique(
+        keys, return_index=True, return_inverse=True, return_counts=True
+    )
+    inverse = inverse.ravel()
+    ns = test.n_states
+    freq = np.bincount(inverse * ns + test.next_states, minlength=counts.size * ns)
+    freq = freq.reshape(counts.size, ns) / counts[:, None]
+    tv = 0.5 * np.abs(p[first] - freq).sum(axis=1)
+    return HeldoutMetrics(
+        method=method or getattr(model, "method", type(model).__name__),
+        reward_rmse=rmse,
+        next_state_loglik=loglik,
+        next_state_tv=float(np.sum(tv * counts) / counts.sum()),
+        clipped_fraction=float(np.mean(clipped)),
+    )
+
+
+def heldout_report(
+    dataset: Dataset,
+    methods: Sequence[str],
+    *,
+    holdout: float = 0.1,
+    reward_rank: int | None = None,
+    transition_rank: int | None = None,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+    rng: int | np.random.Generator | None = None,
+) -> HeldoutReport:
+    """Fit ``methods`` and the tabular baseline on one split, score them on the other.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    methods : sequence of str
+        Registered estimator names (`tesseract_mb.estimators.registry`).
+    holdout : float in (0, 1), default 0.1
+        Fraction of the transitions held out (at random).
+    reward_rank, transition_rank : int >= 1, optional
+        For the methods that use ranks.
+    options : mapping of method name to its options, optional
+    rng : int, Generator or None
+        Drives the split and the fits (one stream each).
+
+    Returns
+    -------
+    HeldoutReport
+        One `HeldoutMetrics` per method, then the baseline's.
+
+    Examples
+    --------
+    >>> from tesseract_mb import generate_mmdp, sample_transitions, uniform_policy
+    >>> m = generate_mmdp(3, 4, 2, rng=0)
+    >>> data = sample_transitions(m, uniform_policy(2, 3, 4), 3000, rng=1)
+    >>> rep = heldout_report(data, ["als"], reward_rank=2, transition_rank=2, rng=0)
+    >>> [x.method for x in rep.metrics], rep.n_test
+    (['als', 'tabular'], 300)
+    """
+    for name in methods:
+        get_estimator(name, func="heldout_report")
+    # The baseline is fitted once and reported last (asking for "tabular" asks for it).
+    names = [m for m in dict.fromkeys(methods) if m != BASELINE] + [BASELINE]
+    gen = as_generator(rng)
+    split_rng, *fit_rngs = gen.spawn(1 + len(names))
+    train, test = split_holdout(dataset, holdout, rng=split_rng)
+    options = options or {}
+    scored = []
+    for name, fit_rng in zip(names, fit_rngs, strict=True):
+        opts = dict(BASELINE_OPTIONS) if name == BASELINE else {}
+        opts.update(options.get(name, {}))
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            # Fallback states and unconverged refits are this method's answer on this split.
+            warnings.simplefilter("ignore", InsufficientDataWarning)
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            model = fit_model(
+                name,
+                train,
+                reward_rank=reward_rank,
+                transition_rank=transition_rank,
+                rng=fit_rng,
+                **opts,
+            )
+        seconds = time.perf_counter() - start
+        scored.append(replace(heldout_metrics(model, test, method=name), fit_seconds=seconds))
+    return HeldoutReport(tuple(scored), train.n_samples, test.n_samples, holdout)
