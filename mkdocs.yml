@@ -8,6 +8,7 @@ strict: true
 # Build inputs that are not pages (the generator of cli.md, the doc requirements).
 exclude_docs: |
   gen_cli.py
+  update_command_pages.py
   requirements.txt
 
 theme:
@@ -79,6 +80,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Tutorial: tutorial.md
+  - Your own data: own-data.md
   - Command line: cli.md
   - Estimators: estimators.md
   - Planning: planning.md
@@ -96,9 +98,12 @@ nav:
       - api/index.md
       - tesseract_mb.cp: api/cp.md
       - tesseract_mb.sparse: api/sparse.md
+      - tesseract_mb.protocols: api/protocols.md
       - tesseract_mb.mmdp: api/mmdp.md
+      - tesseract_mb.dense: api/dense.md
       - tesseract_mb.policies: api/policies.md
       - tesseract_mb.sampling: api/sampling.md
+      - tesseract_mb.logs: api/logs.md
       - tesseract_mb.estimators:
           - api/estimators.md
           - observations: api/estimators-observations.md
@@ -109,6 +114,9 @@ nav:
           - convex: api/estimators-convex.md
           - model: api/estimators-model.md
           - errors: api/estimators-errors.md
+          - registry: api/estimators-registry.md
+          - heldout: api/estimators-heldout.md
+          - files: api/estimators-files.md
       - tesseract_mb.planning: api/planning.md
       - tesseract_mb.algorithm: api/algorithm.md
       - tesseract_mb.theory: api/theory.md

@@ -3,9 +3,11 @@
 Model-based Tesseract (Mahajan et al., ICML 2021): finite MMDPs whose reward and transition
 tensors have low CP rank, a vectorised sampler, estimators of R and P from samples, and the
 tools to check the paper's theorems. The pipeline, in the order data flows:
-`cp` (CP algebra), `mmdp` (model and generators),
-`policies`, `sampling`,
-`estimators`, `planning` (the CP Bellman planner),
+`cp` (CP algebra), `protocols` (the `Model` every stage exchanges), `mmdp` (model and
+generators), `dense` (dense models from other toolkits), `policies`, `sampling`, `logs`
+(logged transitions from CSV / Parquet),
+`estimators` (with their registry, held-out report and model files), `planning` (the CP
+Bellman planner),
 `algorithm` (Algorithm 1), `theory` (the bounds of
 Section 4 and what they limit), `scaling` (Theorem 2's sample scaling),
 `checks` (the theorems tried on many instances), `cli`.
@@ -18,6 +20,7 @@ from importlib.metadata import PackageNotFoundError, version
 from .algorithm import TesseractResult, run_tesseract
 from .checks import CheckReport, run_check
 from .cp import DenseSizeError
+from .dense import import_dense
 from .estimators import (
     CPModel,
     ModelErrors,
@@ -27,6 +30,10 @@ from .estimators import (
     fit_tabular,
     model_errors,
 )
+from .estimators.files import load_model, save_model
+from .estimators.heldout import heldout_report
+from .estimators.registry import ESTIMATORS, fit_model
+from .logs import read_transitions, write_transitions
 from .mmdp import MMDP, generate_mmdp, load_mmdp, save_mmdp, tensor_game
 from .planning import (
     bellman_iteration,
@@ -47,6 +54,7 @@ from .policies import (
     stationary_distribution,
     uniform_policy,
 )
+from .protocols import Model
 from .sampling import Dataset, load_dataset, sample_transitions, save_dataset
 from .scaling import samples_to_accuracy, scaling_sweep
 from .theory import (
@@ -69,7 +77,9 @@ __all__ = [
     "CheckReport",
     "Dataset",
     "DenseSizeError",
+    "ESTIMATORS",
     "MMDP",
+    "Model",
     "ModelErrors",
     "SparseTensor",
     "TabularModel",
@@ -83,25 +93,31 @@ __all__ = [
     "evaluate_policy",
     "evaluation_error",
     "expected_rewards",
+    "fit_model",
     "fit_tabular",
     "generate_mmdp",
     "greedy_actions",
+    "heldout_report",
+    "import_dense",
     "improve_policy",
     "joint_probability",
     "lemma1_bound",
     "load_dataset",
     "load_mmdp",
+    "load_model",
     "model_errors",
     "policy_iteration",
     "project_rank",
     "random_policy",
     "rank_certificate",
+    "read_transitions",
     "run_check",
     "run_tesseract",
     "sample_transitions",
     "samples_to_accuracy",
     "save_dataset",
     "save_mmdp",
+    "save_model",
     "scaling_sweep",
     "state_transition_matrix",
     "stationary_distribution",
@@ -111,4 +127,5 @@ __all__ = [
     "theorem3_bound",
     "transition_tv",
     "uniform_policy",
+    "write_transitions",
 ]

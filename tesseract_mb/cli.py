@@ -1,4 +1,5 @@
-"""The ``tesseract-mb`` command line: generate, sample, estimate, plan, run, check, experiment.
+"""The ``tesseract-mb`` command line: generate, sample, estimate, fit, plan, import, run, check,
+experiment.
 
 stdout carries only the result (a table, or JSON with ``--json`` recording the seed, the full
 config and the package version); progress bars go to stderr and stay quiet when stderr is not
@@ -24,25 +25,34 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import __version__
+from ._io import atomic_write
 from .algorithm import EpisodeRecord, run_tesseract
-from .checks import CHECK_NAMES, ESTIMATORS, CheckReport, run_check
-from .estimators import fit_tabular, model_errors
+from .checks import CHECK_NAMES, CheckReport, run_check
+from .dense import LAYOUTS, import_dense
+from .estimators import model_errors
 from .estimators.als import ConvergenceWarning
-from .estimators.convex import estimate_square_deal, unfolding_shape
-from .estimators.model import InsufficientDataWarning, estimate_model
+from .estimators.files import load_model, save_model
+from .estimators.heldout import HeldoutReport, heldout_report
+from .estimators.model import InsufficientDataWarning
+from .estimators.registry import ESTIMATORS, Option, estimator_names, fit_model, get_estimator
 from .experiments import EXPERIMENTS, run_experiment
+from .logs import read_transitions, transition_format, write_transitions
 from .mmdp import MMDP, STRUCTURES, generate_mmdp, load_mmdp, save_mmdp, tensor_game
 from .planning import bellman_iteration, evaluate_policy, policy_iteration
 from .policies import random_policy, uniform_policy
-from .sampling import REWARD_NOISES, Dataset, load_dataset, sample_transitions, save_dataset
+from .protocols import Model
+from .sampling import REWARD_NOISES, Dataset, sample_transitions
 from .sweep import SweepRunError
 
 __all__ = ["main"]
 
 PROG = "tesseract-mb"
-METHODS: tuple[str, ...] = ("tabular", "rtpm", "als", "als-mom", "square-deal")
-#: Largest square unfolding for which ``estimate`` runs the convex reference by default.
-SQUARE_DEAL_MAX_ENTRIES = 20_000
+#: Format tag of the greedy-policy files that ``plan --policy-output`` writes.
+POLICY_FORMAT = "tesseract-mb/policy"
+#: Every registered estimator (`tesseract_mb.estimators.registry`), in registry order.
+METHODS: tuple[str, ...] = estimator_names()
+#: What ``fit`` and ``estimate --data`` without a model fit when no ranks are given.
+DEFAULT_FIT_RANK = 2
 
 
 class _Parser(argparse.ArgumentParser):
@@ -83,6 +93,75 @@ def _float_in(low: float, high: float, *, high_open: bool = False) -> Callable[[
         return value
 
     return parse
+
+
+def _action_counts(text: str) -> tuple[int, ...]:
+    """``10`` or ``10,10,5``: one action count for every agent, or one per agent."""
+    parts = [t.strip() for t in text.split(",")]
+    try:
+        counts = tuple(int(t) for t in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be an int >= 1 or comma-separated ints >= 1 (one per agent), got {text!r}"
+        ) from None
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(
+            f"must be an int >= 1 or comma-separated ints >= 1 (one per agent), got {text!r}"
+        )
+    return counts
+
+
+def _option_type(opt: Option) -> Callable[[str], Any]:
+    if opt.kind == "int":
+        return _int_at_least(int(opt.low if opt.low is not None else 0))
+    if opt.kind == "float":
+        low = -math.inf if opt.low is None else opt.low
+        high = math.inf if opt.high is None else opt.high
+        return _float_in(low, high, high_open=opt.high_open)
+    return str
+
+
+def _add_estimator_options(g: Any) -> None:
+    """Every registered estimator's own options, each flag once (shared options included)."""
+    seen: set[str] = set()
+    for est in ESTIMATORS.values():
+        for opt in est.options:
+            if opt.flag in seen:
+                continue
+            seen.add(opt.flag)
+            users = [e.name for e in ESTIMATORS.values() if opt in e.options]
+            g.add_argument(
+                opt.flag,
+                dest=f"opt_{opt.name}",
+                type=_option_type(opt),
+                choices=opt.choices or None,
+                default=None,
+                help=f"[{', '.join(users)}] {opt.help}",
+            )
+
+
+def _method_options(
+    args: argparse.Namespace, methods: Sequence[str]
+) -> dict[str, dict[str, Any]]:
+    """The estimator options given on the command line, per method; a flag that none of
+    ``methods`` takes is an error."""
+    given = {
+        opt.name: (opt.flag, getattr(args, f"opt_{opt.name}"))
+        for est in ESTIMATORS.values()
+        for opt in est.options
+        if getattr(args, f"opt_{opt.name}", None) is not None
+    }
+    out: dict[str, dict[str, Any]] = {m: {} for m in methods}
+    used: set[str] = set()
+    for m in methods:
+        for opt in get_estimator(m).options:
+            if opt.name in given:
+                out[m][opt.name] = given[opt.name][1]
+                used.add(opt.name)
+    unused = sorted(flag for name, (flag, _) in given.items() if name not in used)
+    if unused:
+        raise ValueError(f"{', '.join(unused)}: not used by the methods {', '.join(methods)}.")
+    return out
 
 
 def _methods(text: str) -> list[str]:
@@ -151,6 +230,32 @@ def _add_fit_ranks(g: Any) -> None:
         type=_int_at_least(1),
         default=None,
         help="CP components of P-hat(s), intercept included (default: those of the model)",
+    )
+
+
+def _add_data_options(p: argparse.ArgumentParser) -> None:
+    """How a CSV / Parquet log is read (``fit`` and ``estimate --data``)."""
+    g = p.add_argument_group("logged data (CSV / Parquet)")
+    g.add_argument(
+        "--columns",
+        default=None,
+        metavar="MAP",
+        help="column names of your file, as canonical=yours pairs, e.g. "
+        "'state=obs,next_state=obs2,reward=r,action_0=a,action_1=b' (default: state, "
+        "action_0..action_{n-1}, reward, next_state, optional episode, behaviour_prob)",
+    )
+    g.add_argument(
+        "--n-states",
+        type=_int_at_least(1),
+        default=None,
+        help="|S| of the logged data (default: the largest state seen, plus one)",
+    )
+    g.add_argument(
+        "--n-actions",
+        type=_action_counts,
+        default=None,
+        metavar="U[,U...]",
+        help="actions of every agent, or one count per agent (default: from the data)",
     )
 
 
@@ -227,7 +332,8 @@ def _build_parser() -> _Parser:
         "sample",
         help="sample transitions from a saved MMDP",
         description="Sample transitions from a saved MMDP under a factorised "
-        "behaviour policy and save them to an .npz dataset.",
+        "behaviour policy and save them: an .npz dataset, or a CSV / Parquet log (by the "
+        "suffix of --output) with the columns 'fit' reads.",
     )
     p.add_argument("--model", "-m", type=Path, required=True, help="MMDP file from 'generate'")
     _add_sample_options(p, default_samples=10_000)
@@ -236,7 +342,7 @@ def _build_parser() -> _Parser:
         "-o",
         type=Path,
         default=Path("dataset.npz"),
-        help="where to write the dataset (dataset.npz)",
+        help="where to write the dataset: .npz, .csv or .parquet (dataset.npz)",
     )
     _add_common(p)
     p.set_defaults(func=_cmd_sample)
@@ -246,7 +352,9 @@ def _build_parser() -> _Parser:
         help="estimate R and P from samples and report errors",
         description="Estimate R-hat and P-hat with every method and print their "
         "Frobenius errors against the true model. With no --model, an MMDP is "
-        "generated from the model options; with no --data, samples are drawn.",
+        "generated from the model options; with no --data, samples are drawn. With --data "
+        "and no --model there is no truth to compare with: every method is judged on "
+        "held-out transitions instead, next to the tabular baseline (as 'fit' does).",
     )
     p.add_argument("--model", "-m", type=Path, default=None, help="MMDP file (else generated)")
     p.add_argument(
@@ -254,39 +362,20 @@ def _build_parser() -> _Parser:
         "-d",
         type=Path,
         default=None,
-        help="dataset file from 'sample' (else sampled; needs --model)",
+        help="transitions: a dataset from 'sample' (.npz) or a CSV / Parquet log (else sampled)",
     )
+    _add_data_options(p)
     _add_model_options(p)
     _add_sample_options(p, default_samples=20_000)
     g = p.add_argument_group("estimation")
     _add_fit_ranks(g)
     g.add_argument(
-        "--fit-slice-rank",
-        type=_int_at_least(1),
-        default=None,
-        help="rank of every slice P-hat(s, s') for rtpm (default: the model's declared k2)",
+        "--holdout",
+        type=_float_in(0.0, 0.5),
+        default=0.1,
+        help="with --data and no --model: fraction of transitions held out (0.1)",
     )
-    g.add_argument(
-        "--fold-mode",
-        choices=("contiguous", "chains", "random"),
-        default="contiguous",
-        help="how als-mom splits the samples into folds: blocks of the recording order "
-        "(robust to a burst of bad data), groups of whole chains (robust to bad chains), or "
-        "at random (contiguous)",
-    )
-    g.add_argument(
-        "--square-deal-max-entries",
-        type=_int_at_least(1),
-        default=SQUARE_DEAL_MAX_ENTRIES,
-        help="run the convex reference only if its dense square unfolding has at most this "
-        f"many entries ({SQUARE_DEAL_MAX_ENTRIES})",
-    )
-    g.add_argument(
-        "--folds",
-        type=_int_at_least(3),
-        default=5,
-        help="median-of-means folds M of als-mom (5)",
-    )
+    _add_estimator_options(p.add_argument_group("estimator options"))
     p.add_argument(
         "--method",
         type=_methods,
@@ -297,13 +386,72 @@ def _build_parser() -> _Parser:
     p.set_defaults(func=_cmd_estimate)
 
     p = sub.add_parser(
-        "plan",
-        help="evaluate a policy and find the optimal one on a saved or generated MMDP",
-        description="Plan in CP form on the true MMDP: exact evaluation of a factorised "
-        "policy, optionally the rank-k iteration Q <- Pi_k T^pi Q with its error to Q^pi at "
-        "every step, and policy iteration to the optimal greedy joint actions.",
+        "fit",
+        help="fit R-hat and P-hat to logged transitions, report held-out metrics, save the model",
+        description="Fit a model to transitions logged from your own system (CSV, Parquet or "
+        "a dataset .npz), with no ground truth: a random --holdout fraction is set aside, the "
+        "method and the tabular baseline are fitted on the rest and scored on it (reward "
+        "RMSE, next-state log-likelihood, next-state TV error), then the method is refitted "
+        "on all transitions and saved to --output for 'plan'.",
     )
-    p.add_argument("--model", "-m", type=Path, default=None, help="MMDP file (else generated)")
+    p.add_argument(
+        "--data", "-d", type=Path, required=True, help="transitions: .csv, .parquet or .npz"
+    )
+    p.add_argument(
+        "--output", "-o", type=Path, required=True, help="where to write the fitted model (.npz)"
+    )
+    _add_data_options(p)
+    g = p.add_argument_group("fit")
+    g.add_argument(
+        "--method",
+        choices=METHODS,
+        default="als",
+        help="estimator (als); see 'tesseract-mb estimate --help' for all",
+    )
+    g.add_argument(
+        "--reward-rank",
+        type=_int_at_least(1),
+        default=DEFAULT_FIT_RANK,
+        help=f"CP rank of R-hat(s) ({DEFAULT_FIT_RANK})",
+    )
+    g.add_argument(
+        "--transition-rank",
+        type=_int_at_least(1),
+        default=DEFAULT_FIT_RANK,
+        help=f"CP components of P-hat(s), intercept included ({DEFAULT_FIT_RANK})",
+    )
+    g.add_argument(
+        "--holdout",
+        type=_float_in(0.0, 0.5),
+        default=0.1,
+        help="fraction of transitions held out for the report (0.1)",
+    )
+    g.add_argument(
+        "--gamma",
+        type=_float_in(0.0, 1.0, high_open=True),
+        default=None,
+        help="discount to store with the model, for 'plan' (default: none; plan asks for it)",
+    )
+    _add_estimator_options(p.add_argument_group("estimator options"))
+    _add_common(p)
+    p.set_defaults(func=_cmd_fit)
+
+    p = sub.add_parser(
+        "plan",
+        help="evaluate a policy and find the optimal one on a saved, fitted or generated model",
+        description="Plan in CP form on a model: an MMDP file (from 'generate' or 'import'), "
+        "a fitted model file (from 'fit'), or a generated MMDP. Exact evaluation of a "
+        "factorised policy, optionally the rank-k iteration Q <- Pi_k T^pi Q with its error "
+        "to Q^pi at every step, and policy iteration to the greedy joint actions, which "
+        "--policy-output writes to a file.",
+    )
+    p.add_argument(
+        "--model",
+        "-m",
+        type=Path,
+        default=None,
+        help="MMDP file or fitted model file (else generated from the model options)",
+    )
     _add_model_options(p)
     g = p.add_argument_group("planning")
     g.add_argument(
@@ -329,8 +477,57 @@ def _build_parser() -> _Parser:
         action="store_true",
         help="skip policy iteration (the optimal policy)",
     )
+    g.add_argument(
+        "--policy-output",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write the greedy policy of policy iteration: .npz (policy array, joint "
+        "actions, values) or .csv (state, action_0.., value)",
+    )
     _add_common(p)
     p.set_defaults(func=_cmd_plan)
+
+    p = sub.add_parser(
+        "import",
+        help="import a dense model from another toolkit as an MMDP file",
+        description="Read dense reward and transition arrays (.npy) - R[s, u_1..u_n] with "
+        "P[s, u_1..u_n, s'], or mdptoolbox's P[a, s, s'] with R[s, a] and a flat joint "
+        "action - convert every R(s) and P(s) to CP form exactly (the smallest rank it can "
+        "certify, checked to 1e-12), and save the MMDP for 'plan', 'sample' and 'run'.",
+    )
+    p.add_argument("--rewards", type=Path, required=True, help="reward array (.npy)")
+    p.add_argument("--transitions", type=Path, required=True, help="transition array (.npy)")
+    p.add_argument(
+        "--actions",
+        type=_action_counts,
+        default=None,
+        metavar="U[,U...]",
+        help="the agents' action counts, e.g. 10,10,10 (needed for the mdptoolbox layout)",
+    )
+    p.add_argument(
+        "--layout",
+        choices=LAYOUTS,
+        default="auto",
+        help="array layout: tensor (R[s,u..], P[s,u..,s']) or mdptoolbox (P[a,s,s'], R[s,a]) "
+        "(auto: from the shapes)",
+    )
+    p.add_argument(
+        "--gamma",
+        type=_float_in(0.0, 1.0, high_open=True),
+        default=0.9,
+        help="discount in [0, 1) (0.9)",
+    )
+    p.add_argument(
+        "--rescale-rewards",
+        action="store_true",
+        help="map rewards outside [0, 1] affinely onto [0, 1] (keeps the optimal policy)",
+    )
+    p.add_argument(
+        "--output", "-o", type=Path, default=Path("mmdp.npz"), help="MMDP file (mmdp.npz)"
+    )
+    _add_common(p)
+    p.set_defaults(func=_cmd_import)
 
     p = sub.add_parser(
         "run",
@@ -380,7 +577,7 @@ def _build_parser() -> _Parser:
     )
     g.add_argument(
         "--method",
-        choices=("als", "als-mom", "rtpm"),
+        choices=METHODS,
         default="als",
         help="estimator of R-hat and P-hat (als)",
     )
@@ -440,7 +637,7 @@ def _build_parser() -> _Parser:
         )
     p.add_argument(
         "--estimators",
-        choices=ESTIMATORS,
+        choices=METHODS,
         nargs="+",
         default=None,
         help="estimators whose outputs lemma1 and theorem3 are checked on (all)",
@@ -534,9 +731,9 @@ def _make_model(args: argparse.Namespace, rng: np.random.Generator) -> MMDP:
 def _behaviour(args: argparse.Namespace, mmdp: MMDP, rng: np.random.Generator) -> np.ndarray:
     ns, n, u = mmdp.n_states, mmdp.n_agents, mmdp.n_actions
     if args.policy == "uniform":
-        return uniform_policy(ns, n, u)
+        return uniform_policy(ns, n, mmdp.action_shape)
     delta = 0.5 / u if args.delta is None else args.delta
-    return random_policy(ns, n, u, delta=delta, rng=rng)
+    return random_policy(ns, n, mmdp.action_shape, delta=delta, rng=rng)
 
 
 def _sample(args: argparse.Namespace, mmdp: MMDP, rng: np.random.Generator) -> Dataset:
@@ -605,10 +802,12 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 
 def _cmd_sample(args: argparse.Namespace) -> int:
+    transition_format(args.output)  # a known suffix, before any work
+    _check_output(args.output)
     mmdp = load_mmdp(args.model)
     (rng,) = _streams(args.seed, 1)
     data = _sample(args, mmdp, rng)
-    path = save_dataset(data, args.output)
+    path = write_transitions(data, args.output)
     payload = {
         "command": "sample",
         "seed": args.seed,
@@ -622,31 +821,97 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     return 0
 
 
-def _describe(mmdp: MMDP) -> str:
-    c = mmdp.config()
-    return (
-        f"{c['n_agents']} agents x {c['n_actions']} actions ({mmdp.n_joint_actions:.3g} joint "
-        f"actions), {c['n_states']} states, k1={c['reward_rank']}, k2={c['transition_rank']}, "
-        f"structure={c['structure']}, gamma={c['gamma']}"
+def _describe(model: Model) -> str:
+    """One line about a model: its sizes, ranks and discount."""
+    shape = tuple(model.action_shape)
+    equal = len(set(shape)) == 1
+    acts = f"{shape[0]} actions" if equal else f"{list(shape)} actions"
+    joint = f"{math.prod(shape):.3g} joint actions"
+    head = f"{len(shape)} agents x {acts} ({joint}), {model.n_states} states"
+    if isinstance(model, MMDP):
+        c = model.config()
+        return (
+            f"{head}, k1={c['reward_rank']}, k2={c['transition_rank']}, "
+            f"structure={c['structure']}, gamma={c['gamma']}"
+        )
+    k1, k2 = getattr(model, "reward_rank", None), getattr(model, "transition_rank", None)
+    ranks = f", ranks {k1}/{k2}" if k1 is not None else ""
+    method = getattr(model, "method", type(model).__name__)
+    return f"fitted {method} model: {head}{ranks}, gamma={model.gamma}"
+
+
+def _fit_stream(seed: int, method: str) -> np.random.Generator:
+    """The stream of ``method``'s fit: the same for ``estimate`` and ``fit``, whichever other
+    methods run beside it (one child per registered estimator)."""
+    fit_seq = np.random.SeedSequence(seed).spawn(3)[2]
+    return np.random.default_rng(fit_seq.spawn(len(METHODS))[METHODS.index(method)])
+
+
+def _report_stream(seed: int) -> np.random.Generator:
+    """The stream of held-out reports (the split and the fits on the training part)."""
+    return np.random.default_rng(np.random.SeedSequence(seed).spawn(4)[3])
+
+
+def _read_data(args: argparse.Namespace, model: Model | None = None) -> Dataset:
+    """--data through the readers, sized by --n-states / --n-actions, else by the model."""
+    n_states, n_actions = args.n_states, args.n_actions
+    if model is not None and transition_format(args.data) != "npz":
+        n_states = model.n_states if n_states is None else n_states
+        n_actions = tuple(model.action_shape) if n_actions is None else n_actions
+    if n_actions is not None and len(n_actions) == 1:
+        n_actions = n_actions[0]
+    return read_transitions(
+        args.data, columns=args.columns, n_states=n_states, n_actions=n_actions
     )
 
 
+def _check_output(path: Path) -> None:
+    """Fail before the work if the output's directory is missing (nothing is created)."""
+    directory = path.parent if str(path.parent) else Path(".")
+    if not directory.is_dir():
+        raise ValueError(f"The directory {str(directory)!r} of the output file does not exist.")
+    if path.is_dir():
+        raise ValueError(f"The output {str(path)!r} is a directory; name a file.")
+
+
+def _quiet(func: Callable[[], Any]) -> Any:
+    """Run a fit with its per-state fallback and convergence warnings silenced: fallback
+    states are listed in the JSON diagnostics; the table is not the place."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InsufficientDataWarning)
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        return func()
+
+
+def _runnable(
+    methods: Sequence[str], data: Dataset, options: dict[str, dict[str, Any]]
+) -> tuple[list[str], list[str]]:
+    """The methods that can run on ``data``, and a line for each one skipped."""
+    keep, skipped = [], []
+    for m in methods:
+        est = get_estimator(m)
+        reason = est.skip_reason(data.action_shape, options.get(m))
+        if reason is None and est.needs_behaviour_prob and not data.has_behaviour_prob:
+            reason = f"{m} skipped: the data have no behaviour probabilities (importance weights)"
+        if reason is None:
+            keep.append(m)
+        else:
+            skipped.append(reason)
+    return keep, skipped
+
+
 def _cmd_estimate(args: argparse.Namespace) -> int:
+    options = _method_options(args, args.method)
     if args.data is not None and args.model is None:
-        raise ValueError("--data needs --model: errors are measured against the true MMDP.")
+        return _estimate_heldout(args, _read_data(args), options)
     model_rng, sample_rng = _streams(args.seed, 2)
     mmdp = load_mmdp(args.model) if args.model is not None else _make_model(args, model_rng)
     if args.data is not None:
-        data = load_dataset(args.data)
-        if (data.n_states, data.n_agents, data.n_actions) != (
-            mmdp.n_states,
-            mmdp.n_agents,
-            mmdp.n_actions,
-        ):
+        data = _read_data(args, mmdp)
+        if (data.n_states, data.action_shape) != (mmdp.n_states, mmdp.action_shape):
             raise ValueError(
-                f"--data {args.data} has |S|, n, |U| = {data.n_states}, {data.n_agents}, "
-                f"{data.n_actions} but --model has {mmdp.n_states}, {mmdp.n_agents}, "
-                f"{mmdp.n_actions}."
+                f"--data {args.data} has |S| = {data.n_states} and joint actions "
+                f"{data.action_shape} but --model has {mmdp.n_states} and {mmdp.action_shape}."
             )
     else:
         data = _sample(args, mmdp, sample_rng)
@@ -654,23 +919,23 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     rows = []
     k1 = args.fit_reward_rank or mmdp.reward_rank
     k2 = args.fit_transition_rank or int(mmdp.transition_weights.shape[1])
-    fit_rng = np.random.default_rng(np.random.SeedSequence(args.seed).spawn(3)[2])
-    bar = tqdm(
-        args.method, desc="estimating", unit="method", disable=not _progress(args), leave=False
-    )
-    skipped = []
+    if "rtpm" in options:  # rtpm's slices default to the model's declared k2
+        options["rtpm"].setdefault("slice_rank", mmdp.transition_rank)
+    methods, skipped = _runnable(args.method, data, options)
+    bar = tqdm(methods, desc="estimating", unit="method", disable=not _progress(args), leave=False)
     for method in bar:
         bar.set_postfix_str(method)
-        if method == "square-deal":
-            rows_, cols_ = unfolding_shape(mmdp.action_shape)
-            if rows_ * cols_ > args.square_deal_max_entries:
-                skipped.append(
-                    f"square-deal skipped: its square unfolding is {rows_} x {cols_} "
-                    f"(> --square-deal-max-entries {args.square_deal_max_entries})"
-                )
-                continue
         start = time.perf_counter()
-        estimate = _fit(method, data, mmdp, k1, k2, args, fit_rng)
+        estimate = _quiet(
+            lambda method=method: fit_model(
+                method,
+                data,
+                reward_rank=k1,
+                transition_rank=k2,
+                rng=_fit_stream(args.seed, method),
+                **options[method],
+            )
+        )
         errors = model_errors(mmdp, estimate)
         diag = estimate.diagnostics.summary() if hasattr(estimate, "diagnostics") else None
         rows.append(
@@ -689,6 +954,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
             "model": _model_config(args) if args.model is None else str(args.model),
             "data": _sample_config(args) if args.data is None else str(args.data),
             "methods": args.method,
+            "options": options,
         },
         "model": mmdp.config(),
         "state_counts": data.state_counts().tolist(),
@@ -699,33 +965,153 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fit(
-    method: str,
+def _describe_data(data: Dataset, path: Path) -> str:
+    shape = data.action_shape
+    acts = f"{shape[0]} actions" if len(set(shape)) == 1 else f"{list(shape)} actions"
+    episodes = int(data.chain.max()) + 1
+    return (
+        f"{path}: {data.n_samples} transitions, {data.n_states} states, {data.n_agents} agents "
+        f"x {acts}, {episodes} episode{'s' * (episodes != 1)}"
+    )
+
+
+def _heldout_table(rep: HeldoutReport) -> str:
+    head = ("method", "reward RMSE", "next-state loglik", "next-state TV", "clipped", "seconds")
+    rows = [
+        (
+            m.method,
+            f"{m.reward_rmse:.4g}",
+            f"{m.next_state_loglik:.4g}",
+            f"{m.next_state_tv:.4g}",
+            f"{m.clipped_fraction:.3g}",
+            f"{m.fit_seconds:.2f}",
+        )
+        for m in rep.metrics
+    ]
+    return _grid(head, rows)
+
+
+def _heldout(
+    args: argparse.Namespace,
     data: Dataset,
-    mmdp: MMDP,
+    methods: Sequence[str],
+    options: dict[str, dict[str, Any]],
     k1: int,
     k2: int,
-    args: argparse.Namespace,
-    rng: np.random.Generator,
-) -> Any:
-    if method == "tabular":
-        return fit_tabular(data)
-    if method == "square-deal":
-        return estimate_square_deal(data, max_entries=args.square_deal_max_entries, rng=rng)
-    with warnings.catch_warnings():
-        # Fallback states are listed in the JSON diagnostics; the table is not the place.
-        warnings.simplefilter("ignore", InsufficientDataWarning)
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        return estimate_model(
+) -> tuple[HeldoutReport, list[str]]:
+    """The held-out report of ``methods`` (those that can run) and the skipped lines."""
+    runnable, skipped = _runnable(methods, data, options)
+    rep = heldout_report(
+        data,
+        runnable,
+        holdout=args.holdout,
+        reward_rank=k1,
+        transition_rank=k2,
+        options=options,
+        rng=_report_stream(args.seed),
+    )
+    return rep, skipped
+
+
+def _estimate_heldout(
+    args: argparse.Namespace, data: Dataset, options: dict[str, dict[str, Any]]
+) -> int:
+    """``estimate --data`` without a model: every method judged on held-out transitions."""
+    k1 = args.fit_reward_rank or DEFAULT_FIT_RANK
+    k2 = args.fit_transition_rank or DEFAULT_FIT_RANK
+    rep, skipped = _heldout(args, data, args.method, options, k1, k2)
+    lines = [
+        _describe_data(data, args.data),
+        f"no --model, so no true errors: each method is fitted on {rep.n_train} transitions "
+        f"and judged on the other {rep.n_test} (--holdout {args.holdout:g}); ranks {k1}/{k2}",
+        _heldout_table(rep),
+        *(rep.comparison(m.method) for m in rep.metrics[:-1]),
+        *skipped,
+    ]
+    payload = {
+        "command": "estimate",
+        "seed": args.seed,
+        "config": {
+            "data": str(args.data),
+            "methods": args.method,
+            "holdout": args.holdout,
+            "reward_rank": k1,
+            "transition_rank": k2,
+            "options": options,
+        },
+        "heldout": rep.summary(),
+        "skipped": skipped,
+    }
+    _emit(args, payload, "\n".join(lines))
+    return 0
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    _check_output(args.output)
+    method = args.method
+    options = _method_options(args, [method])
+    data = _read_data(args)
+    est = get_estimator(method)
+    _, skipped = _runnable([method], data, options)
+    if skipped:
+        raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
+    k1, k2 = args.reward_rank, args.transition_rank
+    rep, _ = _heldout(args, data, [method], options, k1, k2)
+    start = time.perf_counter()
+    model = _quiet(
+        lambda: fit_model(
+            method,
             data,
             reward_rank=k1,
             transition_rank=k2,
-            method=method,
-            n_folds=args.folds,
-            fold_mode=args.fold_mode,
-            slice_rank=args.fit_slice_rank or mmdp.transition_rank,
-            rng=rng,
+            gamma=args.gamma,
+            rng=_fit_stream(args.seed, method),
+            **options[method],
         )
+    )
+    seconds = time.perf_counter() - start
+    meta = {
+        "command": "fit",
+        "data": str(args.data),
+        "options": options[method],
+        "heldout": rep.summary(),
+    }
+    path = save_model(model, args.output, n_samples=data.n_samples, seed=args.seed, metadata=meta)
+    ranks = f"ranks {k1}/{k2}" if est.uses_ranks else "no ranks"
+    plan = f"{PROG} plan --model {path}" + ("" if args.gamma is not None else " --gamma 0.9")
+    lines = [
+        _describe_data(data, args.data),
+        f"held out {rep.n_test} transitions (--holdout {args.holdout:g}), fitted on "
+        f"{rep.n_train}:",
+        _heldout_table(rep),
+        rep.comparison(method) if method != "tabular" else "",
+        f"wrote {path}: {method} ({ranks}) refitted on all {data.n_samples} transitions in "
+        f"{seconds:.2f} s; plan on it with: {plan}",
+    ]
+    payload = {
+        "command": "fit",
+        "seed": args.seed,
+        "config": {
+            "data": str(args.data),
+            "method": method,
+            "reward_rank": k1,
+            "transition_rank": k2,
+            "holdout": args.holdout,
+            "gamma": args.gamma,
+            "options": options[method],
+        },
+        "data": {
+            "n_samples": data.n_samples,
+            "n_states": data.n_states,
+            "action_counts": list(data.action_shape),
+            "has_behaviour_prob": data.has_behaviour_prob,
+        },
+        "heldout": rep.summary(),
+        "output": str(path),
+        "seconds": seconds,
+    }
+    _emit(args, payload, "\n".join(line for line in lines if line))
+    return 0
 
 
 def _table(rows: Sequence[dict[str, Any]]) -> str:
@@ -746,7 +1132,7 @@ def _table(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def _model_for(args: argparse.Namespace, rng: np.random.Generator) -> MMDP:
-    """The MMDP of plan / run: from --model (its discount overridden by an explicit --gamma)
+    """The MMDP of run: from --model (its discount overridden by an explicit --gamma)
     or generated from the model options (--game tensor: the tensor game)."""
     if getattr(args, "game", None) == "tensor":
         if args.model is not None:
@@ -756,22 +1142,78 @@ def _model_for(args: argparse.Namespace, rng: np.random.Generator) -> MMDP:
         args.structure = "game"
     if args.model is None:
         return _make_model(args, rng)
-    mmdp = load_mmdp(args.model)
-    if args.gamma is not None and args.gamma != mmdp.gamma:
-        mmdp = dataclasses.replace(mmdp, gamma=args.gamma)
-    return mmdp
+    model = load_model(args.model)
+    if not isinstance(model, MMDP):
+        raise ValueError(
+            f"--model {args.model} is a fitted {getattr(model, 'method', '')} model; "
+            f"'{args.command}' needs an MMDP to act in (from 'generate' or 'import')."
+        )
+    if args.gamma is not None and args.gamma != model.gamma:
+        model = dataclasses.replace(model, gamma=args.gamma)
+    return model
+
+
+def _plan_model(args: argparse.Namespace, rng: np.random.Generator) -> tuple[Model, float]:
+    """The model of plan and its discount: an MMDP or fitted model file, or generated."""
+    if args.model is None:
+        model: Model = _make_model(args, rng)
+    else:
+        model = load_model(args.model)
+    gamma = args.gamma if args.gamma is not None else model.gamma
+    if gamma is None:
+        raise ValueError(
+            f"--model {args.model} was fitted without a discount: give --gamma (or fit with "
+            "--gamma to store one)."
+        )
+    if gamma != model.gamma:  # every model class is a frozen dataclass with a gamma field
+        model = dataclasses.replace(model, gamma=float(gamma))  # type: ignore[type-var]
+    return model, float(gamma)
+
+
+def _write_policy(
+    path: Path,
+    policy: np.ndarray,
+    actions: np.ndarray,
+    values: np.ndarray,
+    shape: tuple[int, ...],
+) -> Path:
+    """The greedy policy as .npz (versioned, no pickle) or .csv (one row per state)."""
+    if path.suffix == ".csv":
+        header = ",".join(["state", *(f"action_{i}" for i in range(actions.shape[1])), "value"])
+        body = "\n".join(
+            ",".join([str(s), *(str(int(a)) for a in actions[s]), repr(float(values[s]))])
+            for s in range(actions.shape[0])
+        )
+        text = f"{header}\n{body}\n".encode()
+        return atomic_write(path, lambda fh: fh.write(text))
+    if path.suffix != ".npz":
+        raise ValueError(f"--policy-output must end in .npz or .csv. Got {str(path)!r}.")
+    arrays = {
+        "format": np.array(POLICY_FORMAT),
+        "format_version": np.array(1),
+        "policy": policy,
+        "actions": actions.astype(np.int64),
+        "values": values,
+        "action_counts": np.asarray(shape, dtype=np.int64),
+    }
+    return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
     model_rng, policy_rng, plan_rng = _streams(args.seed, 3)
-    mmdp = _model_for(args, model_rng)
-    ns, n, nu = mmdp.n_states, mmdp.n_agents, mmdp.n_actions
+    if args.policy_output is not None:
+        _check_output(args.policy_output)
+        if args.no_improve:
+            raise ValueError("--policy-output writes the greedy policy; drop --no-improve.")
+    model, gamma = _plan_model(args, model_rng)
+    ns, shape = model.n_states, tuple(model.action_shape)
+    n, nu = len(shape), max(shape)
     if args.policy == "uniform":
-        pi = uniform_policy(ns, n, nu)
+        pi = uniform_policy(ns, n, shape)
     else:
-        pi = random_policy(ns, n, nu, delta=0.5 / nu, rng=policy_rng)
+        pi = random_policy(ns, n, shape, delta=0.5 / nu, rng=policy_rng)
     start = time.perf_counter()
-    ev = evaluate_policy(mmdp, pi)
+    ev = evaluate_policy(model, pi, gamma=gamma)
     payload: dict[str, Any] = {
         "command": "plan",
         "seed": args.seed,
@@ -780,8 +1222,9 @@ def _cmd_plan(args: argparse.Namespace) -> int:
             "policy": args.policy,
             "rank": args.rank,
             "iterations": args.iterations,
+            "gamma": gamma,
         },
-        "model": mmdp.config(),
+        "model": model.config() if isinstance(model, MMDP) else _fitted_config(model),
         "evaluation": {
             "values": ev.v.tolist(),
             "q_components": [int(q.weights.shape[0]) for q in ev.q],
@@ -789,12 +1232,14 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         },
     }
     lines = [
-        _describe(mmdp),
+        _describe(model),
         f"V^pi ({args.policy} policy, exact, Q^pi(s) of rank <= "
         f"{max(int(q.weights.shape[0]) for q in ev.q)}): " + _vec(ev.v),
     ]
     if args.rank is not None:
-        it = bellman_iteration(mmdp, pi, args.rank, n_iter=args.iterations, rng=plan_rng)
+        it = bellman_iteration(
+            model, pi, args.rank, gamma=gamma, n_iter=args.iterations, rng=plan_rng
+        )
         payload["iteration"] = {
             "rank": args.rank,
             "errors": it.errors.tolist(),
@@ -810,8 +1255,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         start = time.perf_counter()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            pi_res = policy_iteration(mmdp, rng=plan_rng)
-        exact = mmdp.n_joint_actions <= 10**6
+            pi_res = policy_iteration(model, gamma=gamma, rng=plan_rng)
+        exact = math.prod(shape) <= 10**6
         payload["policy_iteration"] = {
             "values": pi_res.evaluation.v.tolist(),
             "actions": pi_res.actions.tolist(),
@@ -826,6 +1271,88 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         )
         for s in range(ns):
             lines.append(f"  state {s}: joint action {pi_res.actions[s].tolist()}")
+        if args.policy_output is not None:
+            out = _write_policy(
+                args.policy_output, pi_res.policy, pi_res.actions, pi_res.evaluation.v, shape
+            )
+            payload["policy_output"] = str(out)
+            lines.append(f"wrote the greedy policy to {out}")
+    _emit(args, payload, "\n".join(lines))
+    return 0
+
+
+def _fitted_config(model: Model) -> dict[str, Any]:
+    return {
+        "method": getattr(model, "method", type(model).__name__),
+        "n_agents": len(model.action_shape),
+        "action_counts": list(model.action_shape),
+        "n_states": model.n_states,
+        "reward_rank": getattr(model, "reward_rank", None),
+        "transition_rank": getattr(model, "transition_rank", None),
+        "gamma": model.gamma,
+    }
+
+
+def _load_array(path: Path, what: str) -> np.ndarray:
+    if path.suffix != ".npy":
+        raise ValueError(f"--{what} must be a .npy file (numpy.save). Got {str(path)!r}.")
+    if not path.is_file():
+        raise ValueError(f"The --{what} file {str(path)!r} does not exist.")
+    try:
+        return np.asarray(np.load(path, allow_pickle=False))
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"--{what} {str(path)!r} is not a readable .npy array: {exc}") from exc
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    _check_output(args.output)
+    rewards = _load_array(args.rewards, "rewards")
+    transitions = _load_array(args.transitions, "transitions")
+    start = time.perf_counter()
+    imp = import_dense(
+        rewards,
+        transitions,
+        args.gamma,
+        action_counts=args.actions,
+        layout=args.layout,
+        rescale_rewards=args.rescale_rewards,
+    )
+    seconds = time.perf_counter() - start
+    path = save_mmdp(imp.mmdp, args.output)
+    k1, k2 = imp.reward_ranks, imp.transition_ranks
+    if imp.certified_minimal:
+        cert = "each certified minimal"
+    else:
+        cert = (
+            f"lower bounds {imp.reward_lower_bounds.tolist()} / "
+            f"{imp.transition_lower_bounds.tolist()}"
+        )
+    lines = [
+        f"read {args.layout if args.layout != 'auto' else imp.layout} layout: rewards "
+        f"{rewards.shape}, transitions {transitions.shape}",
+        f"exact CP form in {seconds:.2f} s: R(s) ranks {k1.tolist()}, P(s) ranks {k2.tolist()} "
+        f"({cert}); largest entry error {imp.max_error:.2g}",
+    ]
+    if imp.reward_scale != (0.0, 1.0):
+        low, high = imp.reward_scale
+        lines.append(f"rewards rescaled: r' = (r - {low:.6g}) / ({high:.6g} - {low:.6g})")
+    lines.append(f"wrote {path}: {_describe(imp.mmdp)}")
+    payload = {
+        "command": "import",
+        "seed": args.seed,
+        "config": {
+            "rewards": str(args.rewards),
+            "transitions": str(args.transitions),
+            "actions": None if args.actions is None else list(args.actions),
+            "layout": args.layout,
+            "gamma": args.gamma,
+            "rescale_rewards": args.rescale_rewards,
+        },
+        "import": imp.summary(),
+        "model": imp.mmdp.config(),
+        "output": str(path),
+        "seconds": seconds,
+    }
     _emit(args, payload, "\n".join(lines))
     return 0
 

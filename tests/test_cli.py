@@ -291,7 +291,7 @@ def test_bad_files_give_one_line_errors(capsys: pytest.CaptureFixture[str], tmp_
         (["sample", "-m", str(foreign)], "format tag"),
         (["sample", "-m", str(tmp_path / "missing.npz")], "does not exist"),
         (["estimate", "-m", str(data)], "format tag"),
-        (["estimate", "-d", str(data)], "--data needs --model"),
+        (["estimate", "-d", str(tmp_path / "logs.csv")], "does not exist"),
         (["estimate", "-m", str(other), "-d", str(data)], "--data"),
         (["generate", "-o", str(tmp_path / "no" / "such" / "dir.npz")], "does not exist"),
     ]

@@ -46,3 +46,111 @@ def test_page_examples_run(name: str) -> None:
                 exec(compiled, namespace)
             except Exception as exc:  # pragma: no cover - reported with the block
                 pytest.fail(f"docs/{name}, python block {i} raised {exc!r}:\n{code}")
+
+
+# ---------------------------------------------------------------------- command pages
+#: Pages whose ```bash blocks are commands to run in order in an empty directory, each
+#: optionally followed by a ```text block of what they print (lines shown in order, timings
+#: aside); their ```python blocks run in the same directory, in page order.
+COMMAND_PAGES = ("own-data.md",)
+FENCE = re.compile(r"^```(\w+)[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
+SECONDS = re.compile(r"\d+\.\d+ s\b")
+
+
+def fenced_blocks(page: Path) -> list[tuple[str, str]]:
+    """(language, body) of every fenced block of a page, in order."""
+    return FENCE.findall(page.read_text(encoding="utf-8"))
+
+
+def normalise(text: str) -> list[str]:
+    """Lines without timings, dashes or runs of spaces: what a re-run must reproduce."""
+    out: list[str] = []
+    timed = False
+    for raw in text.splitlines():
+        line = SECONDS.sub("<t> s", raw).strip()
+        if not line or set(line) == {"-"}:
+            continue
+        words = line.split()
+        if words[-1] == "seconds":
+            timed = True
+        elif timed and len(words) > 1 and re.fullmatch(r"\d+\.\d+", words[-1]):
+            words = words[:-1]  # the seconds column of a table
+        else:
+            timed = False
+        out.append(" ".join(words))
+    return out
+
+
+def test_normalise_masks_timings() -> None:
+    got = normalise("m  a  seconds\n------\nals  0.5  1.23\nfit in 4.56 s; done\n")
+    assert got == ["m a seconds", "als 0.5", "fit in <t> s; done"]
+
+
+def run_command_page(page: Path, workdir: Path) -> list[tuple[str, list[str], list[str]]]:
+    """Run a page's blocks in ``workdir``; (command block, expected lines, printed lines)."""
+    import os
+    import shlex
+
+    from tesseract_mb.cli import main
+
+    namespace: dict[str, object] = {"__name__": f"docs_{page.stem.replace('-', '_')}"}
+    checks: list[tuple[str, list[str], list[str]]] = []
+    blocks = fenced_blocks(page)
+    here = Path.cwd()
+    os.chdir(workdir)
+    try:
+        for i, (lang, body) in enumerate(blocks):
+            if lang == "python":
+                with contextlib.redirect_stdout(io.StringIO()):
+                    exec(compile(body, f"{page.name} [block {i}]", "exec"), namespace)
+            elif lang == "bash":
+                printed = io.StringIO()
+                for line in body.strip().splitlines():
+                    argv = shlex.split(line, comments=True)
+                    assert argv[0] == "tesseract-mb", f"{page.name}: {line!r}"
+                    with contextlib.redirect_stdout(printed):
+                        code = main(argv[1:])
+                    assert code == 0, f"{page.name}: {line!r} exited {code}"
+                follows = i + 1 < len(blocks) and blocks[i + 1][0] == "text"
+                expected = normalise(blocks[i + 1][1]) if follows else []
+                checks.append((body.strip(), expected, normalise(printed.getvalue())))
+    finally:
+        os.chdir(here)
+    return checks
+
+
+@pytest.mark.parametrize("name", COMMAND_PAGES)
+@pytest.mark.filterwarnings(
+    "ignore::tesseract_mb.estimators.als.ConvergenceWarning",
+    "ignore::tesseract_mb.estimators.model.InsufficientDataWarning",
+)
+def test_command_page_runs_and_prints_what_it_shows(name: str, tmp_path: Path) -> None:
+    for commands, expected, printed in run_command_page(DOCS / name, tmp_path):
+        it = iter(printed)
+        missing = [line for line in expected if not any(line == got for got in it)]
+        assert not missing, (
+            f"docs/{name}: after\n{commands}\nthese lines were not printed (in order):\n"
+            + "\n".join(missing)
+            + "\nprinted:\n"
+            + "\n".join(printed)
+        )
+
+
+@pytest.mark.filterwarnings(
+    "ignore::tesseract_mb.estimators.als.ConvergenceWarning",
+    "ignore::tesseract_mb.estimators.model.InsufficientDataWarning",
+)
+def test_readme_own_data_commands_run_as_written(tmp_path: Path) -> None:
+    """The README's "Bring your own data" commands, in an empty directory."""
+    readme = (DOCS.parent / "README.md").read_text(encoding="utf-8")
+    section = readme.split("### Bring your own data", 1)[1]
+    lang, body = FENCE.findall(section)[0]
+    assert lang == "bash"
+    page = tmp_path / "readme-block.md"
+    page.write_text(f"```bash\n{body}```\n", encoding="utf-8")
+    work = tmp_path / "work"
+    work.mkdir()
+    (checked,) = run_command_page(page, work)
+    assert "fit --data logs.csv" in checked[0]
+    assert (work / "model.npz").is_file()
+    assert (work / "policy.csv").is_file()

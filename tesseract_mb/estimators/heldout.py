@@ -41,7 +41,7 @@ from ..sampling import Dataset
 from ..sparse import row_keys
 from .als import ConvergenceWarning
 from .model import InsufficientDataWarning
-from .registry import fit_model, get_estimator
+from .registry import ESTIMATORS, fit_model, get_estimator
 
 __all__ = [
     "BASELINE",
@@ -246,7 +246,8 @@ def heldout_report(
         For the methods that use ranks.
     options : mapping of method name to its options, optional
     rng : int, Generator or None
-        Drives the split and the fits (one stream each).
+        Drives the split and the fits (one stream each, a method's the same whichever other
+        methods are asked for).
 
     Returns
     -------
@@ -267,11 +268,13 @@ def heldout_report(
     # The baseline is fitted once and reported last (asking for "tabular" asks for it).
     names = [m for m in dict.fromkeys(methods) if m != BASELINE] + [BASELINE]
     gen = as_generator(rng)
-    split_rng, *fit_rngs = gen.spawn(1 + len(names))
+    # One stream per registered method, so a method's fit does not depend on the others asked.
+    split_rng, *streams = gen.spawn(1 + len(ESTIMATORS))
     train, test = split_holdout(dataset, holdout, rng=split_rng)
     options = options or {}
     scored = []
-    for name, fit_rng in zip(names, fit_rngs, strict=True):
+    for name in names:
+        fit_rng = streams[list(ESTIMATORS).index(name)]
         opts = dict(BASELINE_OPTIONS) if name == BASELINE else {}
         opts.update(options.get(name, {}))
         start = time.perf_counter()
