@@ -6,10 +6,12 @@ that method takes (with their defaults, ranges and command-line flags), and what
 The command line, the experiments, the theory checks, the scaling sweeps and Algorithm 1
 all look methods up here, so adding an estimator means adding one entry below.
 
+Examples
+--------
 >>> sorted(ESTIMATORS)
 ['als', 'als-mom', 'rtpm', 'square-deal', 'tabular']
->>> [o.name for o in ESTIMATORS["als-mom"].options]
-['holdout', 'n_folds', 'fold_mode', 'rule', 'eps']
+>>> ESTIMATORS["als-mom"].option_names
+('holdout', 'n_folds', 'fold_mode', 'rule', 'eps')
 """
 
 from __future__ import annotations
