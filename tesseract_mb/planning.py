@@ -46,7 +46,7 @@ from .cp import (
 )
 from .estimators.als import ConvergenceWarning
 from .policies import check_policy, deterministic_policy, mix_policies, uniform_policy
-from .protocols import Model, check_batch, cp_next_state_probs, cp_reward_at
+from .protocols import CPModelMixin, Model
 
 __all__ = [
     "IMPROVEMENTS",
@@ -75,7 +75,7 @@ PROJECT_MAX_COMPONENTS = 4096
 
 # ---------------------------------------------------------------------- the model
 @dataclass(frozen=True, eq=False)
-class PlanningModel:
+class PlanningModel(CPModelMixin):
     """R(s), P(s) for every state as CP tensors, and the discount (a validated `Model`)."""
 
     rewards: tuple[CPTensor, ...]
@@ -83,26 +83,8 @@ class PlanningModel:
     gamma: float
 
     @property
-    def n_states(self) -> int:
-        return len(self.rewards)
-
-    @property
-    def action_shape(self) -> tuple[int, ...]:
-        return cp_shape(self.rewards[0])
-
-    @property
     def n_agents(self) -> int:
         return len(self.action_shape)
-
-    def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
-        """R(s_j)(u_j) for a batch: (N,)."""
-        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
-        return cp_reward_at(self.rewards, st, ac)
-
-    def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
-        """P(s_j)(u_j, .) for a batch: (N, |S|)."""
-        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
-        return cp_next_state_probs(self.transitions, st, ac)
 
 
 def as_planning_model(model: Model, gamma: float | None = None) -> PlanningModel:

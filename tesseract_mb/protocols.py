@@ -19,15 +19,22 @@ per state), never forming the |U|^n joint actions.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .cp import CPTensor, evaluate, evaluate_fibers
+from .cp import CPTensor, cp_shape, evaluate, evaluate_fibers
 
-__all__ = ["Model", "check_batch", "cp_next_state_probs", "cp_reward_at"]
+__all__ = [
+    "CPModelMixin",
+    "Model",
+    "by_state",
+    "check_batch",
+    "cp_next_state_probs",
+    "cp_reward_at",
+]
 
 
 @runtime_checkable
@@ -111,15 +118,29 @@ def _by_state(states: NDArray[np.intp], n_states: int) -> list[NDArray[np.intp]]
     return [order[bounds[s] : bounds[s + 1]] for s in range(n_states)]
 
 
+def by_state(
+    states: NDArray[np.intp],
+    actions: NDArray[np.intp],
+    n_states: int,
+    per_state: Callable[[int, NDArray[np.intp]], NDArray[np.float64]],
+    width: int | None = None,
+) -> NDArray[np.float64]:
+    """Evaluate ``per_state(s, actions of the samples in s)`` for every state of a batch.
+
+    One stable sort groups the samples; the result has shape (N,) or (N, ``width``).
+    """
+    out = np.empty(states.shape[0] if width is None else (states.shape[0], width))
+    for s, idx in enumerate(_by_state(states, n_states)):
+        if idx.size:
+            out[idx] = per_state(s, actions[idx])
+    return out
+
+
 def cp_reward_at(
     rewards: Sequence[CPTensor], states: NDArray[np.intp], actions: NDArray[np.intp]
 ) -> NDArray[np.float64]:
     """R(s_j)(u_j) from per-state CP tensors, for validated integer batches: (N,)."""
-    out = np.empty(states.shape[0])
-    for s, idx in enumerate(_by_state(states, len(rewards))):
-        if idx.size:
-            out[idx] = evaluate(rewards[s], actions[idx])
-    return out
+    return by_state(states, actions, len(rewards), lambda s, a: evaluate(rewards[s], a))
 
 
 def cp_next_state_probs(
@@ -127,8 +148,34 @@ def cp_next_state_probs(
 ) -> NDArray[np.float64]:
     """P(s_j)(u_j, .) from per-state order-(n+1) CP tensors: (N, |S|)."""
     ns = len(transitions)
-    out = np.empty((states.shape[0], ns))
-    for s, idx in enumerate(_by_state(states, ns)):
-        if idx.size:
-            out[idx] = evaluate_fibers(transitions[s], actions[idx], mode=-1)
-    return out
+    return by_state(
+        states, actions, ns, lambda s, a: evaluate_fibers(transitions[s], a, mode=-1), ns
+    )
+
+
+class CPModelMixin:
+    """`Model`'s sizes and batched evaluation for a class with per-state ``rewards`` and
+    ``transitions`` CP tensors (the planner's and the estimators' models share it)."""
+
+    rewards: Sequence[CPTensor]
+    transitions: Sequence[CPTensor]
+
+    @property
+    def n_states(self) -> int:
+        """|S|."""
+        return len(self.rewards)
+
+    @property
+    def action_shape(self) -> tuple[int, ...]:
+        """(|U_1|, ..., |U_n|)."""
+        return cp_shape(self.rewards[0])
+
+    def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """R(s_j)(u_j) for a batch: (N,), O(N n k)."""
+        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
+        return cp_reward_at(self.rewards, st, ac)
+
+    def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        """P(s_j)(u_j, .) for a batch, as the tensors give them: (N, |S|)."""
+        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
+        return cp_next_state_probs(self.transitions, st, ac)

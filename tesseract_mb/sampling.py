@@ -11,7 +11,6 @@ pi(u_t | s_t) that importance weighting needs.
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +23,7 @@ from tqdm.auto import tqdm
 from ._io import atomic_write, open_npz
 from ._validation import as_generator, check_choice, check_float, check_int
 from .mmdp import MMDP
-from .policies import check_policy
+from .policies import action_counts_of, check_policy
 
 __all__ = [
     "DATASET_NOISES",
@@ -290,20 +289,8 @@ class Dataset:
             _check_non_negative(ac[:, i], "actions", f, agent=i)
         if n_actions is None:
             counts = tuple(int(c) + 1 for c in ac.max(axis=0))
-        elif isinstance(n_actions, numbers.Integral) and not isinstance(n_actions, bool):
-            counts = (check_int(n_actions, "n_actions", low=1, func=f),) * n_agents
         else:
-            if isinstance(n_actions, str | bytes) or not hasattr(n_actions, "__len__"):
-                raise TypeError(
-                    f"The 'n_actions' parameter of {f} must be an int or a sequence of "
-                    f"{n_agents} ints. Got {n_actions!r} instead."
-                )
-            counts = tuple(check_int(c, "n_actions", low=1, func=f) for c in n_actions)
-            if len(counts) != n_agents:
-                raise ValueError(
-                    f"The 'n_actions' parameter of {f} must give one count per agent "
-                    f"({n_agents}). Got {len(counts)} counts."
-                )
+            counts = action_counts_of(n_agents, n_actions, f)
         if n_actions is not None:
             for i in range(n_agents):
                 _check_below(ac[:, i], counts[i], "actions", f, what="n_actions", agent=i)

@@ -54,7 +54,7 @@ from ..cp import (
     cp_shape,
     from_dense,
 )
-from ..protocols import check_batch
+from ..protocols import by_state, check_batch
 from ..sampling import Dataset
 from ..sparse import tensor_slice
 from .als import ConvergenceWarning
@@ -1137,23 +1137,16 @@ class SquareDealModel:
     def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
         """R-hat(s_j)(u_j) for a batch, read off the dense fits: (N,)."""
         st, ac = check_batch(states, actions, self.n_states, self.action_shape)
-        out = np.empty(st.shape[0])
-        for s in range(self.n_states):
-            idx = np.flatnonzero(st == s)
-            if idx.size:
-                out[idx] = self.reward_fits[s].evaluate(ac[idx])
-        return out
+        return by_state(st, ac, self.n_states, lambda s, a: self.reward_fits[s].evaluate(a))
 
     def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
         """P-hat(s_j)(u_j, .) for a batch, read off the dense slice fits: (N, |S|)."""
         st, ac = check_batch(states, actions, self.n_states, self.action_shape)
-        out = np.empty((st.shape[0], self.n_states))
-        for s in range(self.n_states):
-            idx = np.flatnonzero(st == s)
-            if idx.size:
-                for sn, fit in enumerate(self.transition_fits[s].slices):
-                    out[idx, sn] = fit.evaluate(ac[idx])
-        return out
+
+        def rows(s: int, a: NDArray[np.intp]) -> NDArray[np.float64]:
+            return np.stack([fit.evaluate(a) for fit in self.transition_fits[s].slices], axis=1)
+
+        return by_state(st, ac, self.n_states, rows, self.n_states)
 
 
 def _fit_state(

@@ -29,11 +29,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from .._validation import as_generator, check_choice, check_float, check_int
-from ..cp import CPTensor, concatenate, cp_shape, evaluate_fibers
-from ..protocols import check_batch, cp_next_state_probs, cp_reward_at
+from ..cp import CPTensor, concatenate, evaluate_fibers
+from ..protocols import CPModelMixin
 from ..sampling import Dataset
 from .als import fit_cp_als_cv
 from .mom import MOM_RULES, select_median_of_means
@@ -118,7 +118,7 @@ class ModelDiagnostics:
 
 
 @dataclass(frozen=True, eq=False)
-class CPModel:
+class CPModel(CPModelMixin):
     """Estimated R-hat(s) (order n) and P-hat(s) (order n + 1) for every state, as CP tensors.
 
     A `tesseract_mb.protocols.Model`; ``gamma`` is None unless one was given at fit time
@@ -132,26 +132,6 @@ class CPModel:
     transition_rank: int
     diagnostics: ModelDiagnostics = field(repr=False)
     gamma: float | None = None
-
-    @property
-    def n_states(self) -> int:
-        """|S|."""
-        return len(self.rewards)
-
-    @property
-    def action_shape(self) -> tuple[int, ...]:
-        """(|U_1|, ..., |U_n|)."""
-        return cp_shape(self.rewards[0])
-
-    def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
-        """R-hat(s_j)(u_j) for a batch: (N,), O(N n k)."""
-        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
-        return cp_reward_at(self.rewards, st, ac)
-
-    def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
-        """P-hat(s_j)(u_j, .) for a batch, as fitted (rows sum to one for ALS): (N, |S|)."""
-        st, ac = check_batch(states, actions, self.n_states, self.action_shape)
-        return cp_next_state_probs(self.transitions, st, ac)
 
 
 def row_sum_deviation(p: CPTensor) -> float:

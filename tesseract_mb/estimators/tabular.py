@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._validation import check_choice, check_float
 from ..cp import CPTensor
-from ..protocols import check_batch
+from ..protocols import by_state, check_batch
 from ..sampling import Dataset
 from ..sparse import SparseTensor
 from .observations import group_observations
@@ -91,22 +91,13 @@ class TabularModel:
     def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
         """R-hat(s_j)(u_j) for a batch, looked up in the tables: (N,)."""
         st, ac = check_batch(states, actions, self.n_states, self.action_shape)
-        out = np.empty(st.shape[0])
-        for s in range(self.n_states):
-            idx = np.flatnonzero(st == s)
-            if idx.size:
-                out[idx] = self.reward_tables[s].evaluate(ac[idx])
-        return out
+        return by_state(st, ac, self.n_states, lambda s, a: self.reward_tables[s].evaluate(a))
 
     def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
         """P-hat(s_j)(u_j, .) for a batch, looked up in the tables: (N, |S|)."""
         st, ac = check_batch(states, actions, self.n_states, self.action_shape)
-        out = np.empty((st.shape[0], self.n_states))
-        for s in range(self.n_states):
-            idx = np.flatnonzero(st == s)
-            if idx.size:
-                out[idx] = self.transition_tables[s].evaluate(ac[idx])
-        return out
+        tables = self.transition_tables
+        return by_state(st, ac, self.n_states, lambda s, a: tables[s].evaluate(a), self.n_states)
 
 
 def fit_tabular(
