@@ -329,10 +329,11 @@ def _estimate(config: dict[str, Any], seed: int) -> tuple[MMDP, Any, np.random.G
     behaviour = random_policy(m.n_states, m.n_agents, m.n_actions, delta=0.1, rng=rng)
     data = sample_transitions(m, behaviour, n_samples, burn_in=20, rng=rng)
     method = config["estimator"]
-    options = {
+    per_method: dict[str, dict[str, Any]] = {
         "tabular": {"reward_fill": "mean", "transition_fill": "marginal"},
         "rtpm": {"slice_rank": m.transition_rank},
-    }.get(method, {})
+    }
+    options = per_method.get(method, {})
     import warnings
 
     with warnings.catch_warnings():
@@ -378,6 +379,8 @@ def _lemma1(
     j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
     lo, hi = tv.f_interval
     f_ok = bool(np.all(tv.f >= lo * (1 - REL_TOL)) and np.all(tv.f <= hi * (1 + REL_TOL)))
+    assert tv.policy_tv is not None  # a policy was given
+    assert tv.policy_bound is not None
     pol = float(np.max(tv.policy_tv / np.maximum(tv.policy_bound, 1e-300)))
     extra = {
         "eps": tv.eps,
@@ -608,7 +611,7 @@ def run_check(
             done += 1
             if progress is not None:
                 progress(done, total)
-        extra = {}
+        extra: dict[str, Any] = {}
         keys = list(dict.fromkeys(k for o in outs for k in o.extra))
         if name in ("lemma1", "theorem3"):
             extra["vacuous"] = sum(o.vacuous for o in outs)
@@ -689,19 +692,19 @@ def _run_theorem2(
         censored = any(p.needed is None for p in sw.points.get("als", ()))
         measured = math.inf if als is None or censored else als.exponent
         cfg = {"axis": axis, "fixed": fixed, "values": ",".join(map(str, values))}
-        extra = {
+        sweep_extra: dict[str, Any] = {
             f"{m}_exponent": (math.nan if e is None else e.exponent)
             for m, e in sw.exponents.items()
         }
-        extra.update({f"ref_{k}": v for k, v in sw.reference.items()})
-        extra["paper_n0"] = [_paper_n0(sw, v) for v in values]
+        sweep_extra.update({f"ref_{k}": v for k, v in sw.reference.items()})
+        sweep_extra["paper_n0"] = [_paper_n0(sw, v) for v in values]
         rows.append(
             CheckRow(
                 config=cfg,
                 seeds=tuple(range(seed, seed + n_seeds)),
                 tightness=(measured / allowed if allowed > 0 else math.inf,),
                 violating_seeds=(seed,) if measured > allowed else (),
-                extra=extra,
+                extra=sweep_extra,
             )
         )
     notes = (

@@ -10,6 +10,7 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -17,7 +18,7 @@ import os
 import sys
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -874,13 +875,14 @@ def _check_output(path: Path) -> None:
         raise ValueError(f"The output {str(path)!r} is a directory; name a file.")
 
 
-def _quiet(func: Callable[[], Any]) -> Any:
-    """Run a fit with its per-state fallback and convergence warnings silenced: fallback
+@contextlib.contextmanager
+def _quiet_fits() -> Iterator[None]:
+    """Fits with their per-state fallback and convergence warnings silenced: fallback
     states are listed in the JSON diagnostics; the table is not the place."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", InsufficientDataWarning)
         warnings.simplefilter("ignore", ConvergenceWarning)
-        return func()
+        yield
 
 
 def _runnable(
@@ -926,8 +928,8 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     for method in bar:
         bar.set_postfix_str(method)
         start = time.perf_counter()
-        estimate = _quiet(
-            lambda method=method: fit_model(
+        with _quiet_fits():
+            estimate = fit_model(
                 method,
                 data,
                 reward_rank=k1,
@@ -935,7 +937,6 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
                 rng=_fit_stream(args.seed, method),
                 **options[method],
             )
-        )
         errors = model_errors(mmdp, estimate)
         diag = estimate.diagnostics.summary() if hasattr(estimate, "diagnostics") else None
         rows.append(
@@ -1058,8 +1059,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     k1, k2 = args.reward_rank, args.transition_rank
     rep, _ = _heldout(args, data, [method], options, k1, k2)
     start = time.perf_counter()
-    model = _quiet(
-        lambda: fit_model(
+    with _quiet_fits():
+        model = fit_model(
             method,
             data,
             reward_rank=k1,
@@ -1068,7 +1069,6 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             rng=_fit_stream(args.seed, method),
             **options[method],
         )
-    )
     seconds = time.perf_counter() - start
     meta = {
         "command": "fit",
@@ -1188,7 +1188,7 @@ def _write_policy(
         return atomic_write(path, lambda fh: fh.write(text))
     if path.suffix != ".npz":
         raise ValueError(f"--policy-output must end in .npz or .csv. Got {str(path)!r}.")
-    arrays = {
+    arrays: dict[str, Any] = {
         "format": np.array(POLICY_FORMAT),
         "format_version": np.array(1),
         "policy": policy,
@@ -1491,16 +1491,16 @@ def _check_text(rep: CheckReport) -> str:
             med, mx = r.tightness_stats()
             cfg = " ".join(f"{k}={v}" for k, v in r.config.items())
             seed = str(r.violating_seeds[0]) if r.violating_seeds else "-"
-            cells = (cfg, str(r.instances), str(r.violations))
+            cells: tuple[str, ...] = (cfg, str(r.instances), str(r.violations))
             cells += (str(r.extra.get("vacuous", 0)),) * vac
             rows.append((*cells, _fmt(med), _fmt(mx), _fmt(r.extra.get(key)), seed))
         lines.append(_grid(head, rows))
     lines.extend(rep.notes)
     lines.append(f"{rep.name}: {rep.instances} instances, {rep.violations} violations")
-    first = rep.first_violation()
-    if first is not None:
-        cfg, seed = first
-        lines.append(f"VIOLATION at seed {seed}, configuration {cfg}")
+    violation = rep.first_violation()
+    if violation is not None:
+        bad_cfg, bad_seed = violation
+        lines.append(f"VIOLATION at seed {bad_seed}, configuration {bad_cfg}")
     return "\n".join(lines)
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import tensorly as tl
@@ -25,6 +25,9 @@ from numpy.typing import ArrayLike, NDArray
 from tensorly.cp_tensor import CPTensor
 
 from ._validation import check_int
+
+if TYPE_CHECKING:
+    from ._dense_cp import DenseCP
 
 __all__ = [
     "DEFAULT_MAX_DENSE",
@@ -407,7 +410,7 @@ def _point_entries(
     t = np.ravel_multi_index(tuple(idx[:, n_head:].T), tail_shape) if tail_shape else 0 * h
     key = t * math.prod(head_shape) + h
     uniq, inverse = np.unique(key, return_inverse=True)
-    summed = np.bincount(inverse.ravel(), weights=val, minlength=uniq.shape[0])
+    summed = np.bincount(inverse.ravel(), weights=val, minlength=uniq.shape[0]).astype(float)
     size = math.prod(head_shape)
     return (uniq % size).astype(np.intp), (uniq // size).astype(np.intp), summed
 
@@ -418,7 +421,7 @@ def from_dense(
     rtol: float = 1e-12,
     max_entries: int | None = DEFAULT_MAX_DENSE,
     name: str = "tensor",
-) -> Any:
+) -> DenseCP:
     """The exact CP form of a dense array, with as few components as can be certified.
 
     Returns a ``DenseCP`` (``cp``, ``rank``, ``lower_bound``, ``method``, ``max_error``)

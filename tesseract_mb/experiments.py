@@ -39,6 +39,7 @@ from .estimators.registry import fit_model
 from .mmdp import MMDP, generate_mmdp, tensor_game
 from .planning import bellman_iteration
 from .policies import random_policy, uniform_policy
+from .protocols import Model
 from .sampling import sample_transitions
 from .scaling import fit_exponent, samples_to_accuracy
 from .sparse import frobenius_norm
@@ -67,7 +68,7 @@ def _model(config: dict[str, Any]) -> MMDP:
     )
 
 
-def _quiet_fit(method: str, data: Any, rank: int, rng: np.random.Generator) -> Any:
+def _quiet_fit(method: str, data: Any, rank: int, rng: np.random.Generator) -> Model:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", InsufficientDataWarning)
         warnings.simplefilter("ignore", ConvergenceWarning)
@@ -344,6 +345,7 @@ def _tabular_game_curve(
 
 
 def _tensor_games_configs(quick: bool, seeds: int, root: int) -> list[dict[str, Any]]:
+    games: list[tuple[int, int, int, tuple[int, ...]]]
     if quick:
         games = [(3, 6, 4, (2, 4))]
         iterations, chains = 6, 50

@@ -459,7 +459,7 @@ def _dask_client(scheduler: str | None, workers: int) -> Iterator[Client]:
         try:
             yield client
         finally:
-            client.close()  # type: ignore[no-untyped-call]
+            client.close()
         return
     # The worker processes are spawned while the variables are set (so they hold before the
     # workers import numpy) and get them again from the nanny's env on a restart.

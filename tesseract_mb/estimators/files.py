@@ -234,11 +234,11 @@ class _Reader:
         if got != shape:
             raise self.fail(f"{prefix} has shape {got}; the model's joint actions are {shape}.")
         matrix = self.array(f"{prefix}_matrix", ndim=2).astype(float)
-        scalars = {name: self.data.get(f"{prefix}_{name}") for name in _CONVEX_SCALARS}
-        # lam is NaN for the noise-free program
-        missing = [k for k, v in scalars.items() if v is None or v.shape != ()]
+        found = {name: self.data.get(f"{prefix}_{name}") for name in _CONVEX_SCALARS}
+        missing = [k for k, v in found.items() if v is None or v.shape != ()]
         if missing:
             raise self.fail(f"{prefix} is missing the scalars {missing}.")
+        scalars = {k: v for k, v in found.items() if v is not None}  # lam NaN: noise-free
         split = int(scalars["split"].item())
         if not 0 < split < len(shape) or matrix.shape != unfolding_shape(shape, split):
             raise self.fail(f"{prefix} has an unfolding of shape {matrix.shape} at split {split}.")
@@ -361,7 +361,7 @@ def _load_cp(
         diagnostics = ModelDiagnostics(**diag)
     except (TypeError, ValueError) as exc:
         raise rd.fail(f"diagnostics: {exc}") from exc
-    ranks = [meta.get("reward_rank"), meta.get("transition_rank")]
-    if not all(isinstance(k, int) and k >= 1 for k in ranks):
-        raise rd.fail(f"a CP model needs integer ranks in its metadata; got {ranks}.")
-    return CPModel(rewards, transitions, method, ranks[0], ranks[1], diagnostics, gamma=gamma)
+    k1, k2 = meta.get("reward_rank"), meta.get("transition_rank")
+    if not (isinstance(k1, int) and isinstance(k2, int) and k1 >= 1 and k2 >= 1):
+        raise rd.fail(f"a CP model needs integer ranks in its metadata; got {[k1, k2]}.")
+    return CPModel(rewards, transitions, method, k1, k2, diagnostics, gamma=gamma)

@@ -211,8 +211,8 @@ def heldout_metrics(model: Model, test: Dataset, *, method: str = "") -> Heldout
     )
     inverse = inverse.ravel()
     ns = test.n_states
-    freq = np.bincount(inverse * ns + test.next_states, minlength=counts.size * ns)
-    freq = freq.reshape(counts.size, ns) / counts[:, None]
+    hits = np.bincount(inverse * ns + test.next_states, minlength=counts.size * ns)
+    freq = hits.reshape(counts.size, ns) / counts[:, None]
     tv = 0.5 * np.abs(p[first] - freq).sum(axis=1)
     return HeldoutMetrics(
         method=method or getattr(model, "method", type(model).__name__),
@@ -275,7 +275,7 @@ def heldout_report(
     scored = []
     for name in names:
         fit_rng = streams[list(ESTIMATORS).index(name)]
-        opts = dict(BASELINE_OPTIONS) if name == BASELINE else {}
+        opts: dict[str, Any] = dict(BASELINE_OPTIONS) if name == BASELINE else {}
         opts.update(options.get(name, {}))
         start = time.perf_counter()
         with warnings.catch_warnings():
