@@ -2,8 +2,8 @@
 
 ``OPENBLAS_NUM_THREADS=1 python docs/update_command_pages.py`` runs every ```bash block of
 each page of ``tests/test_docs.py``'s COMMAND_PAGES in an empty directory (its ```python
-blocks too, in page order) and replaces the ```text block that follows each ```bash block
-with the commands' output. ``tests/test_docs.py`` checks the committed pages against a run,
+blocks too, in page order) and replaces the ```text block that follows each ```bash or ```python
+block with what it prints. ``tests/test_docs.py`` checks the committed pages against a run,
 timings aside.
 """
 
@@ -36,18 +36,18 @@ def update(page: Path) -> None:
         try:
             for i, block in enumerate(blocks):
                 lang, body = block.group(1), block.group(2)
-                if lang == "python":
-                    with contextlib.redirect_stdout(io.StringIO()):
-                        exec(compile(body, f"{page.name} [block {i}]", "exec"), namespace)
-                    continue
-                if lang != "bash":
-                    continue
                 printed = io.StringIO()
-                for line in body.strip().splitlines():
+                if lang == "python":
                     with contextlib.redirect_stdout(printed):
-                        code = main(shlex.split(line, comments=True)[1:])
-                    if code != 0:
-                        raise SystemExit(f"{page.name}: {line!r} exited {code}")
+                        exec(compile(body, f"{page.name} [block {i}]", "exec"), namespace)
+                elif lang == "bash":
+                    for line in body.strip().splitlines():
+                        with contextlib.redirect_stdout(printed):
+                            code = main(shlex.split(line, comments=True)[1:])
+                        if code != 0:
+                            raise SystemExit(f"{page.name}: {line!r} exited {code}")
+                else:
+                    continue
                 if i + 1 < len(blocks) and blocks[i + 1].group(1) == "text":
                     nxt = blocks[i + 1]
                     new = "```text\n" + printed.getvalue().rstrip() + "\n```"

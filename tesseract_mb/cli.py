@@ -804,7 +804,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 def _cmd_sample(args: argparse.Namespace) -> int:
     transition_format(args.output)  # a known suffix, before any work
-    _check_output(args.output)
+    _check_output(args.output, inputs=[args.model])
     mmdp = load_mmdp(args.model)
     (rng,) = _streams(args.seed, 1)
     data = _sample(args, mmdp, rng)
@@ -866,13 +866,24 @@ def _read_data(args: argparse.Namespace, model: Model | None = None) -> Dataset:
     )
 
 
-def _check_output(path: Path) -> None:
-    """Fail before the work if the output's directory is missing (nothing is created)."""
+def _check_output(
+    path: Path, *, inputs: Sequence[Path | None] = (), suffixes: Sequence[str] = ()
+) -> None:
+    """Fail before the work if the output cannot be written as asked (nothing is created):
+    a missing directory, a directory, one of the command's inputs, or a wrong suffix."""
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
         raise ValueError(f"The directory {str(directory)!r} of the output file does not exist.")
     if path.is_dir():
         raise ValueError(f"The output {str(path)!r} is a directory; name a file.")
+    for src in inputs:
+        if src is not None and path.resolve() == Path(src).resolve():
+            raise ValueError(f"The output {str(path)!r} is also an input; name another file.")
+    if suffixes and not str(path).lower().endswith(tuple(suffixes)):
+        raise ValueError(
+            f"The output {str(path)!r} must end in {' or '.join(suffixes)}; it is written in "
+            "that format."
+        )
 
 
 @contextlib.contextmanager
@@ -921,8 +932,10 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     rows = []
     k1 = args.fit_reward_rank or mmdp.reward_rank
     k2 = args.fit_transition_rank or int(mmdp.transition_weights.shape[1])
-    if "rtpm" in options:  # rtpm's slices default to the model's declared k2
-        options["rtpm"].setdefault("slice_rank", mmdp.transition_rank)
+    for method, opts in options.items():  # options whose default comes from the true model
+        for opt in get_estimator(method).options:
+            if opt.default_from is not None:
+                opts.setdefault(opt.name, getattr(mmdp, opt.default_from))
     methods, skipped = _runnable(args.method, data, options)
     bar = tqdm(methods, desc="estimating", unit="method", disable=not _progress(args), leave=False)
     for method in bar:
@@ -1048,7 +1061,7 @@ def _estimate_heldout(
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
-    _check_output(args.output)
+    _check_output(args.output, inputs=[args.data], suffixes=[".npz"])
     method = args.method
     options = _method_options(args, [method])
     data = _read_data(args)
@@ -1084,7 +1097,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         f"held out {rep.n_test} transitions (--holdout {args.holdout:g}), fitted on "
         f"{rep.n_train}:",
         _heldout_table(rep),
-        rep.comparison(method) if method != "tabular" else "",
+        rep.comparison(method),
         f"wrote {path}: {method} ({ranks}) refitted on all {data.n_samples} transitions in "
         f"{seconds:.2f} s; plan on it with: {plan}",
     ]
@@ -1202,7 +1215,7 @@ def _write_policy(
 def _cmd_plan(args: argparse.Namespace) -> int:
     model_rng, policy_rng, plan_rng = _streams(args.seed, 3)
     if args.policy_output is not None:
-        _check_output(args.policy_output)
+        _check_output(args.policy_output, inputs=[args.model], suffixes=[".npz", ".csv"])
         if args.no_improve:
             raise ValueError("--policy-output writes the greedy policy; drop --no-improve.")
     model, gamma = _plan_model(args, model_rng)
@@ -1299,13 +1312,14 @@ def _load_array(path: Path, what: str) -> np.ndarray:
     if not path.is_file():
         raise ValueError(f"The --{what} file {str(path)!r} does not exist.")
     try:
-        return np.asarray(np.load(path, allow_pickle=False))
+        # Memory-mapped: the size guard of import_dense reads the shape before any copy.
+        return np.load(path, allow_pickle=False, mmap_mode="r")
     except (OSError, ValueError, EOFError) as exc:
         raise ValueError(f"--{what} {str(path)!r} is not a readable .npy array: {exc}") from exc
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
-    _check_output(args.output)
+    _check_output(args.output, inputs=[args.rewards, args.transitions], suffixes=[".npz"])
     rewards = _load_array(args.rewards, "rewards")
     transitions = _load_array(args.transitions, "transitions")
     start = time.perf_counter()
@@ -1630,6 +1644,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, TypeError, OSError) as exc:
         print(f"{PROG} {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    except MemoryError as exc:  # a size no guard caught: one line, not a traceback
+        print(
+            f"{PROG} {args.command}: error: out of memory ({' '.join(str(exc).split())}); "
+            "the input asks for arrays larger than this machine holds.",
+            file=sys.stderr,
+        )
+        return 1
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130

@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import check_choice, check_float, check_int
-from .cp import DEFAULT_MAX_DENSE, check_dense_size, from_dense
+from .cp import DEFAULT_MAX_DENSE, DenseSizeError, from_dense
 from .mmdp import MMDP, PROB_TOL
 
 __all__ = ["LAYOUTS", "DenseImport", "import_dense"]
@@ -162,12 +162,12 @@ def _from_mdptoolbox(
     r: NDArray[np.float64], p: NDArray[np.float64], counts: tuple[int, ...], func: str
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Tensor-layout (R, P) from mdptoolbox's P[a, s, s'] and R[s, a] / R[a, s, s'] / R[s]."""
-    n_joint, ns = p.shape[0], p.shape[1]
-    if p.ndim != 3 or p.shape[2] != ns or n_joint != math.prod(counts):
+    if p.ndim != 3 or p.shape[1] != p.shape[2] or p.shape[0] != math.prod(counts):
         raise ValueError(
             f"The 'transitions' parameter of {func} (mdptoolbox layout) must have shape "
             f"(A, S, S) with A = prod(action_counts) = {math.prod(counts)}. Got {p.shape}."
         )
+    n_joint, ns = p.shape[0], p.shape[1]
     if r.shape == (ns, n_joint):
         r_sa = r
     elif r.shape == (n_joint, ns, ns):
@@ -184,6 +184,21 @@ def _from_mdptoolbox(
     return rewards, transitions
 
 
+def _check_input_size(transitions: Any, max_entries: int | None, func: str) -> None:
+    """Refuse a transition array above ``max_entries`` from its shape, before any copy."""
+    if isinstance(transitions, list | tuple) and transitions:
+        shape: tuple[int, ...] = (len(transitions), *np.shape(transitions[0]))
+    else:
+        shape = tuple(np.shape(transitions))
+    limit = DEFAULT_MAX_DENSE if max_entries is None else max_entries
+    if math.prod(shape) > limit:
+        raise DenseSizeError(
+            f"The 'transitions' parameter of {func} has shape {shape} "
+            f"({math.prod(shape):.3g} entries), above max_entries={limit:.3g}: a dense import "
+            "holds the whole model in memory; raise max_entries if this one fits."
+        )
+
+
 def _check_transitions(p: NDArray[np.float64], func: str) -> None:
     if p.size and p.min() < -PROB_TOL:
         idx = tuple(int(i) for i in np.unravel_index(np.argmin(p), p.shape))
@@ -196,7 +211,7 @@ def _check_transitions(p: NDArray[np.float64], func: str) -> None:
         idx = tuple(int(i) for i in np.unravel_index(np.argmax(dev), dev.shape))
         raise ValueError(
             f"The 'transitions' parameter of {func} must have rows that sum to one over the "
-            f"next state; the row at (s, u) = {idx} sums to {p[idx].sum():.15g}."
+            f"next state (its last axis); the row P{list(idx)} sums to {p[idx].sum():.15g}."
         )
 
 
@@ -245,9 +260,15 @@ def import_dense(
     counts = _counts(action_counts, f)
     if max_entries is not None:
         max_entries = check_int(max_entries, "max_entries", low=1, func=f)
+    _check_input_size(transitions, max_entries, f)
     p = _as_real(transitions, "transitions", f)
-    check_dense_size(p.shape, max_entries, what="dense transition array")
     r = _as_real(rewards, "rewards", f)
+    if p.ndim < 2:
+        raise ValueError(
+            f"The 'transitions' parameter of {f} must have the next state as its "
+            f"last axis: P[s, u_1..u_n, s'] or P[a, s, s']. Got shape {p.shape}."
+        )
+    _check_transitions(p, f)  # in the layout given, so the indices are the user's
     if layout == "auto":
         layout = _detect(r, p, counts, f)
     if layout == "mdptoolbox":
@@ -268,7 +289,6 @@ def import_dense(
             f"The 'action_counts' parameter of {f} is {counts} but the arrays have joint "
             f"actions of shape {tuple(r.shape[1:])}."
         )
-    _check_transitions(p, f)
     low, high = float(r.min()), float(r.max())
     scale = (0.0, 1.0)
     if low < 0.0 or high > 1.0:

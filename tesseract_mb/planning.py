@@ -557,6 +557,18 @@ def bellman_iteration(
     if tol is not None:
         tol = check_float(tol, "tol", low=0.0, func=f)
     gen = as_generator(rng)
+    backup_size = max(
+        cp_rank(r) + cp_rank(p) for r, p in zip(pm.rewards, pm.transitions, strict=True)
+    )
+    if backup_size > max(rank, PROJECT_MAX_COMPONENTS):
+        # Pi_k (and the errors' Gram matrices) would be K x K: refuse before any of it.
+        raise ValueError(
+            f"The 'model' parameter of {f} has backups T^pi Q(s) of up to {backup_size} "
+            f"components; Pi_k compares every pair of them, which is refused above "
+            f"{PROJECT_MAX_COMPONENTS}. The exact CP form of a tabular model has one component "
+            "per observed joint action: evaluate its policies exactly (no rank), or plan on a "
+            "CP model."
+        )
     q = list(_check_q(q0, pm, "q0")) if q0 is not None else _zero_q(pm)
     state_weights = _state_weights(state_weights, pm.n_states, "state_weights")
     q_pi = evaluate_policy(pm, pi).q if track_errors else None

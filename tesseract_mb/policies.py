@@ -196,7 +196,7 @@ def deterministic_policy(
         u = check_int(n_actions, "n_actions", low=1, func=f)
         if a.size and (a.min() < 0 or a.max() >= u):
             raise ValueError(f"The 'actions' parameter must hold actions in [0, {u - 1}].")
-        return np.eye(u)[a]
+        return _one_hot(a, u)
     counts = action_counts_of(max(a.shape[1], 1), n_actions, f)
     if a.shape[1] != len(counts):
         raise ValueError(
@@ -208,7 +208,14 @@ def deterministic_policy(
             f"The 'actions' parameter of {f} must hold, for agent i, actions in "
             f"[0, n_actions[i] - 1] with n_actions = {counts}."
         )
-    return np.eye(max(counts))[a]
+    return _one_hot(a, max(counts))
+
+
+def _one_hot(a: NDArray[np.integer], u: int) -> NDArray[np.float64]:
+    """(|S|, n, u) with a one at ``a[s, i]``: O(|S| n u), never a u x u identity."""
+    out = np.zeros((*a.shape, u))
+    np.put_along_axis(out, a[..., None].astype(np.intp), 1.0, axis=-1)
+    return out
 
 
 def mix_policies(policy: ArrayLike, other: ArrayLike, weight: float) -> NDArray[np.float64]:

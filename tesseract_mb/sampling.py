@@ -35,6 +35,14 @@ __all__ = [
 ]
 
 REWARD_NOISES: tuple[str, ...] = ("bernoulli", "gaussian", "none")
+#: Largest |S| and per-agent |U_i| a dataset may declare: models hold arrays of these sizes
+#: (next-state factors are |S| long per component, factors |U_i| long), never their product.
+MAX_STATES = 100_000
+MAX_ACTIONS = 1_000_000
+#: An inferred size (largest label + 1) above this many times the distinct labels seen, and
+#: above `INFER_MIN`, is refused: a stray label would otherwise size every model array.
+INFER_SLACK = 64
+INFER_MIN = 1024
 #: How a dataset's rewards were observed: a sampler noise, or "unknown" for logged data.
 DATASET_NOISES: tuple[str, ...] = (*REWARD_NOISES, "unknown")
 
@@ -114,8 +122,16 @@ class Dataset:
                 set_(self, name, _ro(getattr(self, name), dt))
             except (TypeError, ValueError) as exc:
                 raise TypeError(f"The {name!r} field of Dataset must be an array of {dt}.") from exc
-        set_(self, "n_states", check_int(self.n_states, "n_states", low=1, func="Dataset"))
-        set_(self, "n_actions", check_int(self.n_actions, "n_actions", low=1, func="Dataset"))
+        set_(
+            self,
+            "n_states",
+            check_int(self.n_states, "n_states", low=1, high=MAX_STATES, func="Dataset"),
+        )
+        set_(
+            self,
+            "n_actions",
+            check_int(self.n_actions, "n_actions", low=1, high=MAX_ACTIONS, func="Dataset"),
+        )
         check_choice(self.reward_noise, "reward_noise", DATASET_NOISES, func="Dataset")
         n_agents = self.actions.shape[1] if self.actions.ndim == 2 else 0
         if self.action_counts is None:
@@ -169,7 +185,7 @@ class Dataset:
                 row, agent = np.argwhere(bad)[0]
                 raise ValueError(
                     f"Dataset 'actions' of agent {agent} must hold integers in "
-                    f"[0, {top[agent] - 1}]. Got {self.actions[row, agent]} at row {row}."
+                    f"[0, {top[agent] - 1}]. Got {self.actions[row, agent]} at index {row}."
                 )
         if n_samples and self.chain.min() < 0:
             raise ValueError("Dataset 'chain' must hold non-negative integers.")
@@ -280,6 +296,7 @@ class Dataset:
             _check_non_negative(arr, name, f)
         seen_states = int(max(st.max(), nx.max())) + 1
         if n_states is None:
+            _check_inferred(np.concatenate([st, nx]), "'states' / 'next_states'", "n_states", f)
             ns = seen_states
         else:
             ns = check_int(n_states, "n_states", low=1, func=f)
@@ -288,6 +305,8 @@ class Dataset:
         for i in range(n_agents):
             _check_non_negative(ac[:, i], "actions", f, agent=i)
         if n_actions is None:
+            for i in range(n_agents):
+                _check_inferred(ac[:, i], "'actions'", "n_actions", f, agent=i)
             counts = tuple(int(c) + 1 for c in ac.max(axis=0))
         else:
             counts = action_counts_of(n_agents, n_actions, f)
@@ -307,7 +326,7 @@ class Dataset:
             if bad.size:
                 raise ValueError(
                     f"The 'behaviour_prob' parameter of {f} must hold probabilities in (0, 1]. "
-                    f"Got {prob[bad[0]]!r} at row {bad[0]}."
+                    f"Got {prob[bad[0]]!r} at index {bad[0]}."
                 )
         check_choice(reward_noise, "reward_noise", DATASET_NOISES, func=f)
         u_max = max(counts)
@@ -463,7 +482,7 @@ def _int_column(
         where = f" (agent {col})" if ndim == 2 else ""
         raise ValueError(
             f"The {name!r} parameter of {func} must hold integers. Got {flat[row, col]!r} at "
-            f"row {row}{where}."
+            f"index {row}{where}."
         )
     return arr.astype(np.int64)
 
@@ -479,10 +498,25 @@ def _float_column(value: ArrayLike, name: str, func: str, *, rows: int) -> NDArr
     bad = np.flatnonzero(~np.isfinite(out))
     if bad.size:
         raise ValueError(
-            f"The {name!r} parameter of {func} must be finite. Got {out[bad[0]]!r} at row "
+            f"The {name!r} parameter of {func} must be finite. Got {out[bad[0]]!r} at index "
             f"{bad[0]}."
         )
     return out
+
+
+def _check_inferred(
+    values: NDArray[np.int64], name: str, size: str, func: str, *, agent: int | None = None
+) -> None:
+    """Refuse a size inferred from a stray label: far more than the distinct labels seen."""
+    top = int(values.max()) + 1
+    distinct = int(np.unique(values).size)
+    if top > max(INFER_MIN, INFER_SLACK * distinct):
+        who = f" of agent {agent}" if agent is not None else ""
+        raise ValueError(
+            f"The {name} data{who} of {func} hold {top - 1} but only {distinct} "
+            f"distinct values: the inferred {size}={top} would size every model array. Number "
+            f"them 0..k-1, or give {size} explicitly."
+        )
 
 
 def _check_non_negative(
@@ -493,7 +527,7 @@ def _check_non_negative(
         who = f" (agent {agent})" if agent is not None else ""
         raise ValueError(
             f"The {name!r} parameter of {func} must hold non-negative integers. Got "
-            f"{arr[bad[0]]} at row {bad[0]}{who}."
+            f"{arr[bad[0]]} at index {bad[0]}{who}."
         )
 
 
@@ -511,7 +545,7 @@ def _check_below(
         who = f" of agent {agent}" if agent is not None else ""
         raise ValueError(
             f"The {name!r} parameter{who} of {func} must hold integers in [0, {limit - 1}] "
-            f"({what}={limit}). Got {arr[bad[0]]} at row {bad[0]}."
+            f"({what}={limit}). Got {arr[bad[0]]} at index {bad[0]}."
         )
 
 

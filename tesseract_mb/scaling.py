@@ -341,10 +341,12 @@ def _check_size(n_agents: Any, n_actions: Any, rank: Any, func: str) -> tuple[in
 
 
 def _check_method_size(method: str, n: int, u: int, k: int, func: str) -> None:
-    if method == "rtpm" and k > u:
+    limit = get_estimator(method).max_rank
+    top = None if limit is None else limit((u,) * n)
+    if top is not None and k > top:
         raise ValueError(
-            f"The 'rank' parameter of {func} must be an int in [1, {u}] for method='rtpm' "
-            f"(whitening needs rank <= n_actions={u}). Got {k!r} instead."
+            f"The 'rank' parameter of {func} must be an int in [1, {top}] for "
+            f"method={method!r} at n_actions={u}. Got {k!r} instead."
         )
 
 

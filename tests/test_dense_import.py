@@ -90,7 +90,7 @@ def test_from_dense_rejects_bad_arrays() -> None:
     r, p = np.full((2, 3, 3), 0.5), np.full((2, 3, 3, 2), 0.5)
     bad_p = p.copy()
     bad_p[1, 2, 0, 0] = 0.7
-    with pytest.raises(ValueError, match=r"sum to one.*\(1, 2, 0\) sums to 1.2"):
+    with pytest.raises(ValueError, match=r"sum to one.*P\[1, 2, 0\] sums to 1.2"):
         MMDP.from_dense(r, bad_p, 0.9)
     neg = p.copy()
     neg[0, 0, 0] = [-0.5, 1.5]

@@ -49,9 +49,9 @@ def test_page_examples_run(name: str) -> None:
 
 
 # ---------------------------------------------------------------------- command pages
-#: Pages whose ```bash blocks are commands to run in order in an empty directory, each
-#: optionally followed by a ```text block of what they print (lines shown in order, timings
-#: aside); their ```python blocks run in the same directory, in page order.
+#: Pages whose ```bash blocks are commands to run in order in an empty directory and whose
+#: ```python blocks run in the same directory, in page order; a block followed by a ```text
+#: block must print its lines (in order, timings aside).
 COMMAND_PAGES = ("own-data.md",)
 FENCE = re.compile(r"^```(\w+)[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
 SECONDS = re.compile(r"\d+\.\d+ s\b")
@@ -100,20 +100,22 @@ def run_command_page(page: Path, workdir: Path) -> list[tuple[str, list[str], li
     os.chdir(workdir)
     try:
         for i, (lang, body) in enumerate(blocks):
+            printed = io.StringIO()
             if lang == "python":
-                with contextlib.redirect_stdout(io.StringIO()):
+                with contextlib.redirect_stdout(printed):
                     exec(compile(body, f"{page.name} [block {i}]", "exec"), namespace)
             elif lang == "bash":
-                printed = io.StringIO()
                 for line in body.strip().splitlines():
                     argv = shlex.split(line, comments=True)
                     assert argv[0] == "tesseract-mb", f"{page.name}: {line!r}"
                     with contextlib.redirect_stdout(printed):
                         code = main(argv[1:])
                     assert code == 0, f"{page.name}: {line!r} exited {code}"
-                follows = i + 1 < len(blocks) and blocks[i + 1][0] == "text"
-                expected = normalise(blocks[i + 1][1]) if follows else []
-                checks.append((body.strip(), expected, normalise(printed.getvalue())))
+            else:
+                continue
+            follows = i + 1 < len(blocks) and blocks[i + 1][0] == "text"
+            expected = normalise(blocks[i + 1][1]) if follows else []
+            checks.append((body.strip(), expected, normalise(printed.getvalue())))
     finally:
         os.chdir(here)
     return checks
@@ -150,7 +152,14 @@ def test_readme_own_data_commands_run_as_written(tmp_path: Path) -> None:
     page.write_text(f"```bash\n{body}```\n", encoding="utf-8")
     work = tmp_path / "work"
     work.mkdir()
-    (checked,) = run_command_page(page, work)
-    assert "fit --data logs.csv" in checked[0]
+    ((commands, _, printed),) = run_command_page(page, work)
+    assert "fit --data logs.csv" in commands
     assert (work / "model.npz").is_file()
     assert (work / "policy.csv").is_file()
+    # The numbers the README quotes next to these commands are the ones they print.
+    quoted = re.search(r"held-out reward RMSE is ([\d.]+) against the tabular\s+baseline's "
+                       r"([\d.]+)", readme)
+    assert quoted is not None, "the README no longer quotes the held-out RMSEs"
+    als, base = quoted.groups()
+    assert any(line.startswith(f"als {als} ") for line in printed), printed
+    assert any(line.startswith(f"baseline {base} ") for line in printed), printed

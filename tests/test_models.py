@@ -323,7 +323,7 @@ def test_als_beats_tabular_on_heldout_rewards_of_a_low_rank_model() -> None:
     data = sample_transitions(m, uniform_policy(3, 5, 10), 20_000, rng=1)
     rep = heldout_report(data, ["als"], reward_rank=2, transition_rank=2, rng=0)
     als, tab = rep.get("als"), rep.baseline
-    assert tab.method == "tabular"
+    assert tab.method == "baseline"
     assert als.reward_rmse < tab.reward_rmse, (als, tab)
     assert als.next_state_loglik > tab.next_state_loglik
     assert "als predicts held-out rewards better" in rep.comparison("als")

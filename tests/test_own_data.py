@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import tesseract_mb as tm
 from tesseract_mb.cli import main
@@ -117,7 +119,8 @@ def test_plan_on_the_saved_model_equals_planning_in_memory(
     from tesseract_mb.cli import _fit_stream
 
     in_memory = fit_model("als", data, reward_rank=2, transition_rank=2, rng=_fit_stream(0, "als"))
-    res = tm.policy_iteration(in_memory, gamma=0.9)
+    plan_rng = np.random.default_rng(np.random.SeedSequence(0).spawn(3)[2])  # plan's stream
+    res = tm.policy_iteration(in_memory, gamma=0.9, rng=plan_rng)
     assert doc["policy_iteration"]["actions"] == res.actions.tolist()
     np.testing.assert_allclose(doc["policy_iteration"]["values"], res.evaluation.v, rtol=1e-12)
     with policy_file.open() as fh:
@@ -155,12 +158,12 @@ def test_estimate_data_without_model_reports_heldout(
 ) -> None:
     doc = run_json(capsys, "estimate", "--data", logs["parquet"], "--method", "als,tabular")
     methods = [m["method"] for m in doc["heldout"]["metrics"]]
-    assert methods == ["als", "tabular"]
+    assert methods == ["als", "tabular", "baseline"]
     code, out, err = run(capsys, "estimate", "--data", logs["csv"], "--method", "als,rtpm")
     assert code == 0, err
     assert "no --model, so no true errors" in out
     assert "als: held-out reward RMSE" in out
-    assert "vs tabular" in out
+    assert "vs the baseline" in out
 
 
 def test_fit_reads_other_column_names_and_per_agent_counts(
@@ -302,3 +305,189 @@ def test_import_dense_model(capsys: pytest.CaptureFixture[str], tmp_path: Path) 
     a = tm.policy_iteration(tm.load_mmdp(tmp_path / "t.npz")).actions
     b = tm.policy_iteration(back).actions
     np.testing.assert_array_equal(a, b)
+
+
+def test_fit_reports_the_options_it_saves(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, logs: dict[str, Path]
+) -> None:
+    # The held-out row of the method is the method with the options it is saved with; the
+    # baseline stays the baseline whatever options the method takes.
+    out = tmp_path / "tab.npz"
+    doc = run_json(
+        capsys, "fit", "-d", logs["csv"], "-o", out, "--method", "tabular", "--reward-fill", "mean"
+    )
+    rows = {m["method"]: m for m in doc["heldout"]["metrics"]}
+    assert set(rows) == {"tabular", "baseline"}
+    from tesseract_mb.cli import _report_stream
+
+    data = read_transitions(logs["csv"])
+    ref = tm.heldout_report(
+        data, ["tabular"], options={"tabular": {"reward_fill": "mean"}}, rng=_report_stream(0)
+    )
+    assert rows["tabular"]["reward_rmse"] == ref.get("tabular").reward_rmse
+    assert rows["tabular"]["next_state_loglik"] == ref.get("tabular").next_state_loglik
+    assert read_model_metadata(out)["options"] == {"reward_fill": "mean"}
+    saved = load_model(out)
+    s0 = data.states == 0
+    assert saved.reward_tables[0].fill[0] == pytest.approx(data.rewards[s0].mean(), rel=1e-12)
+    zero = run_json(
+        capsys, "fit", "-d", logs["csv"], "-o", tmp_path / "z.npz", "--method", "tabular"
+    )
+    zrows = {m["method"]: m for m in zero["heldout"]["metrics"]}
+    def scores(row: dict) -> dict:
+        return {k: v for k, v in row.items() if k != "fit_seconds"}
+
+    assert scores(zrows["baseline"]) == scores(rows["baseline"])
+    assert read_model_metadata(tmp_path / "z.npz")["options"] == {}
+
+
+def test_fit_and_plan_at_ten_agents_never_densify(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    # 10^10 joint actions: ALS and tabular fits from a CSV, planned on, in CP / sparse form.
+    m = tmp_path / "m.npz"
+    d = tmp_path / "d.csv"
+    assert (
+        main(
+            [
+                "generate",
+                "--agents",
+                "10",
+                "--actions",
+                "10",
+                "--states",
+                "2",
+                "-o",
+                str(m),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert main(["sample", "-m", str(m), "--samples", "4000", "-o", str(d), "--quiet"]) == 0
+    capsys.readouterr()
+    for method in ("als", "tabular"):
+        out = tmp_path / f"{method}.npz"
+        run_json(capsys, "fit", "-d", d, "-o", out, "--method", method, "--gamma", "0.9")
+        doc = run_json(capsys, "plan", "-m", out)
+        assert not doc["policy_iteration"]["exact_greedy"]
+        assert len(doc["policy_iteration"]["actions"][0]) == 10
+    code, _, err = run(capsys, "plan", "-m", tmp_path / "tabular.npz", "--rank", "2")
+    assert code == 2
+    assert "refused above 4096" in err
+
+
+def test_single_agent_logs_and_flat_arrays(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    rng = np.random.default_rng(1)
+    n = 600
+    path = tmp_path / "one.csv"
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["state", "action_0", "reward", "next_state"])
+        w.writerows(
+            zip(
+                rng.integers(0, 3, n),
+                rng.integers(0, 4, n),
+                rng.random(n),
+                rng.integers(0, 3, n),
+                strict=True,
+            )
+        )
+    code, out, err = run(capsys, "estimate", "-d", path)
+    assert code == 0, err
+    assert "square-deal skipped: a square unfolding needs at least two agents" in out
+    code, _, err = run(
+        capsys, "fit", "-d", path, "-o", tmp_path / "sd.npz", "--method", "square-deal"
+    )
+    assert code == 2
+    assert "square-deal cannot run" in err
+    np.save(tmp_path / "p1.npy", np.ones(4) / 4)
+    np.save(tmp_path / "r1.npy", np.zeros(4))
+    code, _, err = run(
+        capsys,
+        "import",
+        "--rewards",
+        tmp_path / "r1.npy",
+        "--transitions",
+        tmp_path / "p1.npy",
+        "--actions",
+        "2,2",
+        "--layout",
+        "mdptoolbox",
+        "-o",
+        tmp_path / "x.npz",
+    )
+    assert code == 2
+    assert "next state as its last axis" in err or "(A, S, S)" in err
+    code, _, err = run(capsys, "fit", "-d", path, "-o", path)  # the log itself
+    assert code == 2
+    assert "is also an input" in err
+    assert path.read_text().startswith("state,action_0")
+
+
+def test_stray_label_is_refused_before_any_allocation(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, logs: dict[str, Path]
+) -> None:
+    text = logs["csv"].read_text().splitlines()
+    text.append("0,1000000000,0,0,0,1,1,0.01")  # state, action_0.., reward, next, episode, prob
+    bad = tmp_path / "stray.csv"
+    bad.write_text("\n".join(text) + "\n")
+    code, _, err = run(capsys, "fit", "-d", bad, "-o", tmp_path / "x.npz")
+    assert code == 2
+    assert "would size every model array" in err
+    assert not (tmp_path / "x.npz").exists()
+
+
+CORRUPTIONS = ("nan-reward", "negative-action", "fraction-state", "ragged", "text", "no-column")
+
+
+@settings(max_examples=24, deadline=None, derandomize=True)
+@given(kind=st.sampled_from(CORRUPTIONS), row=st.integers(0, 19), seed=st.integers(0, 10**6))
+def test_corrupt_logs_through_the_cli_are_one_line_and_write_nothing(
+    kind: str, row: int, seed: int
+) -> None:
+    import contextlib
+    import io
+    import tempfile
+
+    rng = np.random.default_rng(seed)
+    header = ["state", "action_0", "action_1", "reward", "next_state"]
+    rows = [
+        [
+            str(rng.integers(0, 3)),
+            str(rng.integers(0, 4)),
+            str(rng.integers(0, 2)),
+            repr(float(rng.random())),
+            str(rng.integers(0, 3)),
+        ]
+        for _ in range(20)
+    ]
+    col = {"nan-reward": 3, "negative-action": 1, "fraction-state": 0, "text": 4}.get(kind)
+    value = {
+        "nan-reward": "nan",
+        "negative-action": "-2",
+        "fraction-state": "1.5",
+        "text": "abc",
+    }.get(kind)
+    if col is not None:
+        rows[row][col] = str(value)
+    elif kind == "ragged":
+        rows[row] = rows[row][:-1]
+    else:
+        header[3] = "r"
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "log.csv"
+        path.write_text("\n".join(",".join(r) for r in [header, *rows]) + "\n")
+        out = Path(tmp) / "model.npz"
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            code = main(["fit", "-d", str(path), "-o", str(out)])
+        assert code == 2, kind
+        lines = err.getvalue().strip().splitlines()
+        assert len(lines) == 1, lines
+        assert "log.csv" in lines[0]
+        if kind != "no-column":
+            assert f"row {row + 1}" in lines[0], (kind, lines[0])
+        assert sorted(p.name for p in Path(tmp).iterdir()) == ["log.csv"]

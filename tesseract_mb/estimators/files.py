@@ -321,7 +321,11 @@ def load_model(path: str | Path) -> Model:
         for s in range(ns):
             if transitions[s].fill.shape[0] != ns or counts[s].shape[0] != rewards[s].nnz:
                 raise rd.fail(f"the tables of state {s} do not match {ns} states.")
+            if counts[s].size and counts[s].min() < 1:
+                raise rd.fail(f"the visit counts of state {s} must be positive.")
         state_counts = rd.array("state_counts", "i", ndim=1)
+        if state_counts.shape != (ns,) or (state_counts < 0).any():
+            raise rd.fail(f"'state_counts' must be {ns} non-negative counts.")
         return TabularModel(
             rewards, transitions, counts, state_counts.astype(np.int64), gamma=gamma
         )

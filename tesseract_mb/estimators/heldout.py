@@ -16,10 +16,11 @@ fraction of the transitions; `heldout_metrics` scores a fitted model on them:
   With one transition per (s, u) it is 1 - P-hat(s'|s, u); sampling noise keeps it above
   zero for any model, so again compare methods.
 
-`heldout_report` fits the requested methods and the tabular baseline (empirical means, with
-the state's mean reward and next-state frequencies at unseen joint actions: the best a
-method that ignores tensor structure can do there) on the same training split and scores
-each on the same held-out split. Everything is vectorised over transitions: the model is
+`heldout_report` fits the requested methods (each with its own options, as it would be
+saved) and the baseline, labelled ``"baseline"``: the tabular estimate with the state's mean
+reward and next-state frequencies at unseen joint actions, the best a method that ignores
+tensor structure can do there. All are fitted on the same training split and scored on the
+same held-out split. Everything is vectorised over transitions: the model is
 evaluated at the held-out (s, u) only (`Model.reward_at`, `Model.next_state_probs`).
 """
 
@@ -45,6 +46,7 @@ from .registry import ESTIMATORS, fit_model, get_estimator
 
 __all__ = [
     "BASELINE",
+    "BASELINE_METHOD",
     "BASELINE_OPTIONS",
     "PROB_FLOOR",
     "HeldoutMetrics",
@@ -56,8 +58,10 @@ __all__ = [
 
 #: Probabilities below this are raised to it (and the row renormalised) before scoring.
 PROB_FLOOR = 1e-6
-#: The baseline every report includes, and its options (state means at unseen joint actions).
-BASELINE = "tabular"
+#: The label of the baseline every report includes, its method and its options (the state's
+#: means at unseen joint actions); it is fitted whatever the methods asked for.
+BASELINE = "baseline"
+BASELINE_METHOD = "tabular"
 BASELINE_OPTIONS: Mapping[str, str] = {"reward_fill": "mean", "transition_fill": "marginal"}
 
 
@@ -128,18 +132,18 @@ class HeldoutReport:
         m, b = self.get(method), self.baseline
         if not (math.isfinite(m.reward_rmse) and math.isfinite(b.reward_rmse)):
             return f"{method}: held-out reward RMSE not comparable with {b.method}'s."
-        if b.reward_rmse == 0:
-            rel = 0.0 if m.reward_rmse == 0 else math.inf
-        else:
-            rel = (m.reward_rmse - b.reward_rmse) / b.reward_rmse
-        if m.reward_rmse < b.reward_rmse:
+        diff = m.reward_rmse - b.reward_rmse
+        rel = diff / b.reward_rmse if b.reward_rmse > 0 else (0.0 if diff == 0 else math.inf)
+        if abs(rel) < 5e-4:
+            verdict = "about equal"
+        elif rel < 0:
             verdict = f"{abs(rel):.1%} lower: {method} predicts held-out rewards better"
-        elif m.reward_rmse > b.reward_rmse:
-            verdict = f"{rel:.1%} higher: {method} predicts held-out rewards worse"
+        elif math.isinf(rel):
+            verdict = f"higher: {method} predicts held-out rewards worse (the baseline's is 0)"
         else:
-            verdict = "equal"
+            verdict = f"{rel:.1%} higher: {method} predicts held-out rewards worse"
         return (
-            f"{method}: held-out reward RMSE {m.reward_rmse:.4g} vs {b.method} "
+            f"{method}: held-out reward RMSE {m.reward_rmse:.4g} vs the {b.method} "
             f"{b.reward_rmse:.4g} ({verdict}); next-state log-likelihood "
             f"{m.next_state_loglik:.4g} vs {b.next_state_loglik:.4g}."
         )
@@ -239,7 +243,8 @@ def heldout_report(
     ----------
     dataset : Dataset
     methods : sequence of str
-        Registered estimator names (`tesseract_mb.estimators.registry`).
+        Registered estimator names (`tesseract_mb.estimators.registry`); each is fitted with
+        its own ``options`` (its registry defaults otherwise).
     holdout : float in (0, 1), default 0.1
         Fraction of the transitions held out (at random).
     reward_rank, transition_rank : int >= 1, optional
@@ -252,7 +257,7 @@ def heldout_report(
     Returns
     -------
     HeldoutReport
-        One `HeldoutMetrics` per method, then the baseline's.
+        One `HeldoutMetrics` per method, then the baseline's (labelled ``"baseline"``).
 
     Examples
     --------
@@ -261,22 +266,23 @@ def heldout_report(
     >>> data = sample_transitions(m, uniform_policy(2, 3, 4), 3000, rng=1)
     >>> rep = heldout_report(data, ["als"], reward_rank=2, transition_rank=2, rng=0)
     >>> [x.method for x in rep.metrics], rep.n_test
-    (['als', 'tabular'], 300)
+    (['als', 'baseline'], 300)
     """
     for name in methods:
         get_estimator(name, func="heldout_report")
-    # The baseline is fitted once and reported last (asking for "tabular" asks for it).
-    names = [m for m in dict.fromkeys(methods) if m != BASELINE] + [BASELINE]
     gen = as_generator(rng)
-    # One stream per registered method, so a method's fit does not depend on the others asked.
-    split_rng, *streams = gen.spawn(1 + len(ESTIMATORS))
+    # One stream per registered method (and the baseline), so a method's fit does not depend
+    # on which others are asked for.
+    split_rng, *streams = gen.spawn(2 + len(ESTIMATORS))
     train, test = split_holdout(dataset, holdout, rng=split_rng)
     options = options or {}
     scored = []
-    for name in names:
-        fit_rng = streams[list(ESTIMATORS).index(name)]
-        opts: dict[str, Any] = dict(BASELINE_OPTIONS) if name == BASELINE else {}
-        opts.update(options.get(name, {}))
+    for label in [*dict.fromkeys(methods), BASELINE]:
+        if label == BASELINE:
+            name, fit_rng, opts = BASELINE_METHOD, streams[-1], dict(BASELINE_OPTIONS)
+        else:
+            name, fit_rng = label, streams[list(ESTIMATORS).index(label)]
+            opts = dict(options.get(name, {}))
         start = time.perf_counter()
         with warnings.catch_warnings():
             # Fallback states and unconverged refits are this method's answer on this split.
@@ -291,5 +297,5 @@ def heldout_report(
                 **opts,
             )
         seconds = time.perf_counter() - start
-        scored.append(replace(heldout_metrics(model, test, method=name), fit_seconds=seconds))
+        scored.append(replace(heldout_metrics(model, test, method=label), fit_seconds=seconds))
     return HeldoutReport(tuple(scored), train.n_samples, test.n_samples, holdout)

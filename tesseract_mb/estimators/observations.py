@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from ..cp import check_dense_size
 from ..sampling import Dataset
 from ..sparse import row_keys
 
@@ -120,6 +121,8 @@ def group_observations(dataset: Dataset) -> Observations:
         keys, return_index=True, return_inverse=True, return_counts=True
     )
     m = counts.shape[0]
+    # The next-state counts are dense over |S|: m x |S| entries, guarded like any dense array.
+    check_dense_size((m, ns), 10**8, what="next-state count table (distinct (s, u) x |S|)")
     inverse = inverse.ravel()
     r = dataset.rewards
     inv_p = 1.0 / dataset.behaviour_prob

@@ -52,7 +52,9 @@ class Option:
 
     ``kind`` is "int", "float" or "choice"; ``low`` / ``high`` bound numbers (inclusive
     unless ``high_open``); ``choices`` lists the allowed strings. The value itself is
-    validated by the estimator's function, which names the parameter.
+    validated by the estimator's function, which names the parameter. ``default_from`` names
+    an `MMDP` attribute whose value is the default when a true model is at hand (``estimate
+    --model``), e.g. rtpm's slice rank from the model's declared k2.
     """
 
     name: str
@@ -64,6 +66,7 @@ class Option:
     high: float | None = None
     high_open: bool = False
     choices: tuple[str, ...] = ()
+    default_from: str | None = None
 
 
 @dataclass(frozen=True)
@@ -91,6 +94,8 @@ class Estimator:
     dense : bool
         Whether it holds a dense |U|^n unfolding (a reference for small problems; see
         `skip_reason`).
+    max_rank : callable or None
+        ``max_rank(action_shape) -> int``: the largest rank it can fit (None: no limit).
     """
 
     name: str
@@ -102,6 +107,7 @@ class Estimator:
     sample_scale: Literal["dof", "joint"] = "dof"
     fit_reward: Callable[[StateObservations, int, np.random.Generator], Tensor] | None = None
     dense: bool = False
+    max_rank: Callable[[tuple[int, ...]], int] | None = None
 
     @property
     def option_names(self) -> tuple[str, ...]:
@@ -118,6 +124,8 @@ class Estimator:
         """Why a dense method would refuse a joint space this size (None: it runs)."""
         if not self.dense:
             return None
+        if len(action_shape) < 2:
+            return f"{self.name} skipped: a square unfolding needs at least two agents"
         limit = {**self.defaults(), **(options or {})}.get("max_entries")
         rows, cols = unfolding_shape(tuple(action_shape))
         if limit is not None and rows * cols > limit:
@@ -249,10 +257,12 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
                     "else the transition rank)",
                     "int",
                     low=1,
+                    default_from="transition_rank",
                 ),
             ),
             needs_behaviour_prob=True,
             fit_reward=_rtpm_reward,
+            max_rank=lambda shape: min(shape),  # whitening projects each mode onto k vectors
         ),
         "als": Estimator(
             "als",
