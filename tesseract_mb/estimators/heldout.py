@@ -278,6 +278,7 @@ def heldout_report(
     options = options or {}
     scored = []
     for label in [*dict.fromkeys(methods), BASELINE]:
+        opts: dict[str, Any]
         if label == BASELINE:
             name, fit_rng, opts = BASELINE_METHOD, streams[-1], dict(BASELINE_OPTIONS)
         else:
