@@ -81,6 +81,7 @@ nav:
   - Getting started: getting-started.md
   - Tutorial: tutorial.md
   - Your own data: own-data.md
+  - Your own environment: own-env.md
   - Command line: cli.md
   - Estimators: estimators.md
   - Planning: planning.md
@@ -103,6 +104,8 @@ nav:
       - tesseract_mb.dense: api/dense.md
       - tesseract_mb.policies: api/policies.md
       - tesseract_mb.sampling: api/sampling.md
+      - tesseract_mb.environment: api/environment.md
+      - tesseract_mb.envs: api/envs.md
       - tesseract_mb.logs: api/logs.md
       - tesseract_mb.estimators:
           - api/estimators.md

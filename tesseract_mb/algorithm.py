@@ -1,16 +1,26 @@
-"""Algorithm 1 of the paper (model-based Tesseract), end to end.
+"""Algorithm 1 of the paper (model-based Tesseract), end to end, on any discrete environment.
 
-For each episodic iteration: roll out the behaviour policy (``n_chains`` parallel episodes of
-``episode_length`` steps), add the transitions to the dataset D, re-estimate R-hat and P-hat
-in CP form from all of D (`estimate_model`), run the internal
+For each episodic iteration: roll out the behaviour policy in the environment (``n_chains``
+parallel episodes of ``episode_length`` steps, `collect_transitions`), add the transitions
+to the dataset D, re-estimate R-hat and P-hat in CP form from all of D with a registered
+estimator (`fit_model`, optionally warm-started from the previous iteration's fit), run the
+internal
 Bellman iterations Q <- Pi_k T^pi Q under the estimated model (or evaluate pi exactly), and
 improve pi greedily. The behaviour policy mixes the greedy policy with the uniform one so that
 every agent's every action keeps probability at least ``delta``; every joint action then has
 probability at least ``delta ** n``, which is Theorem 2's floor Delta on pi(u|s).
 
-The true MMDP is the environment and the judge: every iteration records the samples so far,
-the Frobenius errors of the model, the value of the greedy policy under the true model and,
+The environment, the model and the truth are kept apart (DESIGN.md, "Interfaces"). Without
+a judge every iteration records what an experimenter can see: the samples so far, the
+previous model's errors on the transitions it had not seen (this iteration's rollouts: the
+held-out metrics of ``fit``), the value the fitted model predicts for the greedy policy and
+the observed mean episode return. With ``judge=mmdp`` (the default when the environment is
+an MMDP) it adds the Frobenius errors of the model, the true value of the greedy policy and,
 where the optimum can be computed (exact greedy steps), the regret against it.
+
+Episodes the environment ends (``done``) restart by themselves; the states they end in are
+never left in the data, so the planner treats them as absorbing with zero reward (V = 0),
+which is what termination means.
 """
 
 from __future__ import annotations
@@ -18,19 +28,23 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ._validation import as_generator, check_choice, check_float, check_int
 from .cp import CPTensor, evaluate
+from .environment import as_environment, collect_transitions
 from .estimators import InsufficientDataWarning, model_errors
 from .estimators.als import ConvergenceWarning
+from .estimators.heldout import heldout_metrics
 from .estimators.registry import estimator_names, fit_model
 from .mmdp import MMDP
 from .planning import (
+    PlanningModel,
     bellman_iteration,
     evaluate_policy,
     greedy_actions,
@@ -38,10 +52,13 @@ from .planning import (
     policy_iteration,
 )
 from .policies import deterministic_policy, mix_policies, uniform_policy
-from .protocols import Model
-from .sampling import REWARD_NOISES, Dataset, sample_transitions
+from .protocols import Environment, Model
+from .sampling import REWARD_NOISES, Dataset
 
-__all__ = ["BEHAVIOURS", "EpisodeRecord", "TesseractResult", "run_tesseract"]
+__all__ = ["BEHAVIOURS", "DEFAULT_RANK", "EpisodeRecord", "TesseractResult", "run_tesseract"]
+
+#: Ranks of R-hat and P-hat when neither they nor a judge (whose declared ranks serve) are given.
+DEFAULT_RANK = 2
 
 
 @dataclass(frozen=True)
@@ -54,15 +71,25 @@ class EpisodeRecord:
     samples : int
         Environment steps recorded so far (|D|).
     reward_error, transition_error : float
-        Relative Frobenius errors of R-hat and P-hat over all states (model_errors).
+        Relative Frobenius errors of R-hat and P-hat over all states (`model_errors`
+        against the judge; nan without one).
     value : float
-        Mean over states of V^pi under the TRUE model, pi the greedy policy after the step.
+        V^pi of the greedy policy after the step under the judge, averaged over the
+        environment's start states (uniform for an MMDP); nan without a judge.
     regret : float
-        Mean over states of V* - V^pi (nan if the optimum is not computable).
+        The same average of V* - V^pi (nan if the optimum is not computable).
     greedy_reward : float
-        Mean over states of the true R(s, u*(s)) at the greedy joint actions (for a tensor
-        game, the reward the greedy joint action earns).
+        Mean over states of the judge's R(s, u*(s)) at the greedy joint actions (for a
+        tensor game, the reward the greedy joint action earns); nan without a judge.
     seconds : float
+    heldout_reward_rmse, heldout_next_state_loglik, heldout_next_state_tv : float
+        The previous iteration's model scored on this iteration's rollouts, which it did not
+        see (`tesseract_mb.estimators.heldout.heldout_metrics`); nan in the first iteration.
+    predicted_value : float
+        V^pi of the greedy policy under the fitted model, averaged over the start states.
+    episode_return : float
+        Mean over this iteration's rollouts of the rewards summed up to the first terminal
+        step (all ``episode_length`` steps if none).
     """
 
     episode: int
@@ -73,6 +100,11 @@ class EpisodeRecord:
     regret: float
     greedy_reward: float
     seconds: float
+    heldout_reward_rmse: float = math.nan
+    heldout_next_state_loglik: float = math.nan
+    heldout_next_state_tv: float = math.nan
+    predicted_value: float = math.nan
+    episode_return: float = math.nan
 
 
 @dataclass(frozen=True, eq=False)
@@ -93,7 +125,7 @@ class TesseractResult:
         Everything sampled.
     history : tuple of EpisodeRecord
     optimal_value : float array (|S|,) or None
-        V* of the true model, when computable.
+        V* of the judge, when there is one and it is computable.
     """
 
     policy: NDArray[np.float64]
@@ -124,9 +156,76 @@ def _behaviour(
     return mix_policies(base, uniform_policy(ns, n, shape), min(1.0, delta * nu))
 
 
+@dataclass(frozen=True)
+class _Setup:
+    """The validated settings of one run."""
+
+    env: Environment
+    judge: MMDP | None
+    gamma: float
+    k1: int
+    k2: int
+    delta: float
+    options: dict[str, Any]
+
+
+def _setup(
+    env: Any,
+    gamma: float | None,
+    judge: MMDP | None,
+    reward_rank: int | None,
+    transition_rank: int | None,
+    delta: float | None,
+    method: str,
+    method_options: Mapping[str, Any] | None,
+    reward_noise: str,
+) -> _Setup:
+    f = "run_tesseract"
+    check_choice(reward_noise, "reward_noise", REWARD_NOISES, func=f)
+    if isinstance(env, MMDP):
+        judge = env if judge is None else judge
+        gamma = env.gamma if gamma is None else gamma
+    environment = as_environment(env, reward_noise=reward_noise)
+    if judge is not None:
+        if not isinstance(judge, MMDP):
+            raise TypeError(
+                f"The 'judge' parameter of {f} must be an MMDP. Got {type(judge).__name__}."
+            )
+        if (judge.n_states, judge.action_shape) != (
+            environment.n_states,
+            tuple(environment.action_shape),
+        ):
+            raise ValueError(
+                f"The 'judge' of {f} has {judge.n_states} states and joint actions "
+                f"{judge.action_shape}; the environment has {environment.n_states} and "
+                f"{tuple(environment.action_shape)}."
+            )
+    if gamma is None:
+        raise ValueError(
+            f"The 'gamma' parameter of {f} is needed: the environment has no discount."
+        )
+    gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
+    k1_default = judge.reward_rank if judge is not None else DEFAULT_RANK
+    k2_default = int(judge.transition_weights.shape[1]) if judge is not None else DEFAULT_RANK
+    k1 = check_int(k1_default if reward_rank is None else reward_rank, "reward_rank", low=1, func=f)
+    k2 = check_int(
+        k2_default if transition_rank is None else transition_rank,
+        "transition_rank",
+        low=1,
+        func=f,
+    )
+    nu = max(environment.action_shape)
+    delta = 0.5 / nu if delta is None else delta
+    delta = check_float(delta, "delta", low=0.0, high=1.0 / nu, low_open=True, func=f)
+    check_choice(method, "method", estimator_names(), func=f)
+    return _Setup(environment, judge, gamma, k1, k2, delta, dict(method_options or {}))
+
+
 def run_tesseract(
-    mmdp: MMDP,
+    env: Environment | MMDP,
     *,
+    gamma: float | None = None,
+    judge: MMDP | None = None,
     n_episodes: int = 10,
     episode_length: int = 10,
     n_chains: int = 100,
@@ -137,6 +236,8 @@ def run_tesseract(
     internal_iterations: int = 20,
     delta: float | None = None,
     method: str = "als",
+    method_options: Mapping[str, Any] | None = None,
+    warm_start: bool = False,
     behaviour: str = "epsilon-greedy",
     temperature: float = 0.1,
     reward_noise: str = "bernoulli",
@@ -148,8 +249,15 @@ def run_tesseract(
 
     Parameters
     ----------
-    mmdp : MMDP
-        The environment (and the true model used only to report errors and values).
+    env : Environment or MMDP
+        Where the rollouts happen: any `tesseract_mb.protocols.Environment`
+        (`tesseract_mb.envs` wraps PettingZoo and Gymnasium ones), or an MMDP, which is
+        then also the judge by default and gives the discount.
+    gamma : float in [0, 1), optional
+        The discount (default: the MMDP's; needed for any other environment).
+    judge : MMDP, optional
+        The true model, for reporting only: true errors, values and regret. Nothing on the
+        estimation or planning path reads it.
     n_episodes : int >= 1, default 10
         Episodic iterations.
     episode_length : int >= 1, default 10
@@ -157,12 +265,13 @@ def run_tesseract(
         it adds ``n_chains * episode_length`` transitions to D.
     n_chains : int >= 1, default 100
     reset : bool, default False
-        Start every iteration's episodes from uniformly drawn states (the paper's episodic
-        rollouts); by default each chain continues from where its last episode stopped (one
-        long run per chain, which keeps the state distribution near stationarity).
+        Restart every iteration's episodes (the paper's episodic rollouts); by default each
+        episode continues from where the last iteration stopped (one long run per chain,
+        which keeps the state distribution near stationarity). Episodes the environment
+        ends restart by themselves either way.
     reward_rank, transition_rank : int >= 1, optional
-        Ranks of R-hat and P-hat (default: the MMDP's declared k1 and its number of P(s)
-        components).
+        Ranks of R-hat and P-hat (default: the judge's declared k1 and number of P(s)
+        components, else 2).
     q_rank : int >= 1, optional
         k of Pi_k in the internal iterations Q <- Pi_k T^pi Q; default None evaluates pi
         exactly under the estimated model (rank k1 + rank(P-hat(s)), Theorem 1).
@@ -174,6 +283,14 @@ def run_tesseract(
     method : str, default "als"
         Estimator of R-hat and P-hat: a name of the estimator registry
         (`tesseract_mb.estimators.registry`; "als", "als-mom", "rtpm", "tabular", ...).
+    method_options : mapping, optional
+        The estimator's own options.
+    warm_start : bool, default False
+        Start every iteration's fit from the previous one (for the estimators that can,
+        `fit_model`'s ``init``). Off by default: on the n = 5, |U| = 10, rank-8 tensor game
+        at fit rank 8 (seeds 0-4, 500 steps per iteration) it did not steady the fits but
+        made two of five seeds jump further (relative reward errors of 130-180 at one
+        iteration, against at most 0.34 from scratch).
     behaviour : {"epsilon-greedy", "softmax"}, default "epsilon-greedy"
         The behaviour policy of the next rollouts, before the ``delta`` floor is mixed in:
         the greedy policy (so epsilon = delta |U|), or the factorised softmax of
@@ -181,10 +298,10 @@ def run_tesseract(
     temperature : float > 0, default 0.1
         Of the softmax behaviour, in units of Q.
     reward_noise : {"bernoulli", "gaussian", "none"}, default "bernoulli"
-        How the environment reports rewards.
+        How an MMDP environment reports rewards (other environments report their own).
     exact_max_entries : int, default 10^6
-        Joint spaces up to this size use the exact greedy step (and the optimum is computed
-        by exact policy iteration); larger ones use per-agent best responses.
+        Joint spaces up to this size use the exact greedy step (and the judge's optimum is
+        computed by exact policy iteration); larger ones use per-agent best responses.
     rng : int, Generator or None
     callback : callable, optional
         Called with every EpisodeRecord (e.g. a progress bar).
@@ -203,44 +320,34 @@ def run_tesseract(
     (3, 300)
     """
     f = "run_tesseract"
-    if not isinstance(mmdp, MMDP):
-        raise TypeError(f"The 'mmdp' parameter of {f} must be an MMDP. Got {type(mmdp).__name__}.")
     n_episodes = check_int(n_episodes, "n_episodes", low=1, func=f)
     episode_length = check_int(episode_length, "episode_length", low=1, func=f)
     n_chains = check_int(n_chains, "n_chains", low=1, func=f)
-    k1 = check_int(
-        mmdp.reward_rank if reward_rank is None else reward_rank, "reward_rank", low=1, func=f
-    )
-    k2 = check_int(
-        int(mmdp.transition_weights.shape[1]) if transition_rank is None else transition_rank,
-        "transition_rank",
-        low=1,
-        func=f,
-    )
     if q_rank is not None:
         q_rank = check_int(q_rank, "q_rank", low=1, func=f)
     internal_iterations = check_int(internal_iterations, "internal_iterations", low=1, func=f)
-    nu, ns, n = mmdp.n_actions, mmdp.n_states, mmdp.n_agents
-    delta = 0.5 / nu if delta is None else delta
-    delta = check_float(delta, "delta", low=0.0, high=1.0 / nu, low_open=True, func=f)
-    check_choice(method, "method", estimator_names(), func=f)
     check_choice(behaviour, "behaviour", BEHAVIOURS, func=f)
     temperature = check_float(temperature, "temperature", low=0.0, low_open=True, func=f)
-    check_choice(reward_noise, "reward_noise", REWARD_NOISES, func=f)
     exact_max_entries = check_int(exact_max_entries, "exact_max_entries", low=1, func=f)
+    if callback is not None and not callable(callback):
+        raise TypeError(f"The 'callback' parameter of {f} must be callable or None.")
+    cfg = _setup(
+        env, gamma, judge, reward_rank, transition_rank, delta, method, method_options, reward_noise
+    )
+    environment, shape = cfg.env, tuple(int(u) for u in cfg.env.action_shape)
+    ns, n = int(environment.n_states), len(shape)
     gen = as_generator(rng)
     opt_rng, *streams = gen.spawn(1 + 3 * n_episodes)
 
     optimal: NDArray[np.float64] | None = None
-    if mmdp.n_joint_actions <= exact_max_entries:
+    if cfg.judge is not None and cfg.judge.n_joint_actions <= exact_max_entries:
         optimal = policy_iteration(
-            mmdp, exact_max_entries=exact_max_entries, rng=opt_rng
+            cfg.judge, gamma=cfg.gamma, exact_max_entries=exact_max_entries, rng=opt_rng
         ).evaluation.v
 
-    shape = mmdp.action_shape
     greedy = uniform_policy(ns, n, shape)  # no estimate yet: the first rollouts are uniform
     rollout = greedy
-    states = gen.integers(0, ns, size=n_chains)
+    starts = _start_weights(environment, environment.reset(n=n_chains, rng=gen))
     data: Dataset | None = None
     q: tuple[CPTensor, ...] | None = None
     model: Model | None = None
@@ -249,34 +356,47 @@ def run_tesseract(
     for ep in range(n_episodes):
         start = time.perf_counter()
         roll_rng, fit_rng, plan_rng = streams[3 * ep : 3 * ep + 3]
-        new = sample_transitions(
-            mmdp,
-            rollout,
-            n_chains * episode_length,
-            n_chains=n_chains,
-            burn_in=0,
-            reward_noise=reward_noise,
-            initial_states=states,
-            rng=roll_rng,
-        )
-        # By default episodes continue where the last ones stopped (a long run per chain).
-        states = gen.integers(0, ns, size=n_chains) if reset else new.next_states[-n_chains:]
+        new = collect_transitions(environment, rollout, episode_length, rng=roll_rng)
+        if reset:
+            environment.reset(n=n_chains, rng=gen)
+        seen = _unseen_scores(model, new)
         data = new if data is None else data.concatenate(new)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", InsufficientDataWarning)
             warnings.simplefilter("ignore", ConvergenceWarning)
             model = fit_model(
-                method, data, reward_rank=k1, transition_rank=k2, rng=fit_rng
+                method,
+                data,
+                reward_rank=cfg.k1,
+                transition_rank=cfg.k2,
+                init=model if warm_start else None,
+                rng=fit_rng,
+                **cfg.options,
             )
-        q = _plan(model, mmdp.gamma, greedy, q, q_rank, internal_iterations, plan_rng)
+        planned = _absorbing(model, data.terminal_states(), cfg.gamma)
+        q = _plan(planned, cfg.gamma, greedy, q, q_rank, internal_iterations, plan_rng)
         acts, _ = greedy_actions(q, exact_max_entries=exact_max_entries, rng=plan_rng)
         greedy = deterministic_policy(acts, shape)
         if behaviour == "softmax":
             base = improve_policy(q, kind="softmax", temperature=temperature, actions=acts)
         else:
             base = greedy
-        rollout = _behaviour(base, delta, shape)
-        record = _record(mmdp, model, greedy, acts, optimal, ep, data.n_samples, start)
+        rollout = _behaviour(base, cfg.delta, shape)
+        record = _record(
+            cfg,
+            planned,
+            model,
+            greedy,
+            acts,
+            optimal,
+            starts,
+            seen,
+            new,
+            ep,
+            data.n_samples,
+            episode_length,
+            start,
+        )
         history.append(record)
         if callback is not None:
             callback(record)
@@ -284,6 +404,40 @@ def run_tesseract(
     assert q is not None
     assert data is not None
     return TesseractResult(greedy, acts, q, model, data, tuple(history), optimal)
+
+
+def _start_weights(env: Environment, first: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Where episodes start: the environment's distribution if it says, else the empirical
+    one of its first reset."""
+    known = getattr(env, "initial_distribution", None)
+    if known is not None:
+        w = np.asarray(known, dtype=float)
+        return w / w.sum()
+    counts = np.bincount(np.asarray(first, dtype=np.int64), minlength=int(env.n_states))
+    return counts / counts.sum()
+
+
+def _unseen_scores(model: Model | None, new: Dataset) -> tuple[float, float, float]:
+    """The previous model on the new rollouts: reward RMSE, log-likelihood and TV."""
+    if model is None:
+        return math.nan, math.nan, math.nan
+    m = heldout_metrics(model, new)
+    return m.reward_rmse, m.next_state_loglik, m.next_state_tv
+
+
+def _absorbing(model: Model, terminal: NDArray[np.int64], gamma: float) -> Model:
+    """The model with the terminal states made absorbing with zero reward, for planning."""
+    if terminal.size == 0:
+        return model
+    rewards = list(model.rewards)
+    transitions = list(model.transitions)
+    shape, ns = tuple(model.action_shape), model.n_states
+    for s in terminal:
+        e = np.zeros((ns, 1))
+        e[int(s)] = 1.0
+        rewards[int(s)] = CPTensor((np.zeros(1), [np.ones((u, 1)) for u in shape]))
+        transitions[int(s)] = CPTensor((np.ones(1), [*[np.ones((u, 1)) for u in shape], e]))
+    return PlanningModel(tuple(rewards), tuple(transitions), gamma)
 
 
 def _plan(
@@ -304,26 +458,52 @@ def _plan(
     ).q
 
 
+def _episode_return(new: Dataset, n_steps: int) -> float:
+    """Mean over the rollouts of their rewards summed up to the first terminal step."""
+    r = new.rewards.reshape(n_steps, -1)
+    term = new.terminal_flags.reshape(n_steps, -1)
+    before: NDArray[np.bool_] = (np.cumsum(term, axis=0) - term) == 0  # through the first end
+    return float(np.mean(np.sum(r * before, axis=0)))
+
+
 def _record(
-    mmdp: MMDP,
+    cfg: _Setup,
+    planned: Model,
     model: Model,
     greedy: NDArray[np.float64],
     acts: NDArray[np.intp],
     optimal: NDArray[np.float64] | None,
+    starts: NDArray[np.float64],
+    seen: tuple[float, float, float],
+    new: Dataset,
     episode: int,
     samples: int,
+    n_steps: int,
     start: float,
 ) -> EpisodeRecord:
-    errors = model_errors(mmdp, model)
-    v = evaluate_policy(mmdp, greedy).v
-    r_star = np.array([float(evaluate(mmdp.reward(s), acts[s][None, :])[0]) for s in range(len(v))])
+    predicted = float(evaluate_policy(planned, greedy, gamma=cfg.gamma).v @ starts)
+    r_err = p_err = value = regret = greedy_r = math.nan
+    judge = cfg.judge
+    if judge is not None:
+        errors = model_errors(judge, model)
+        r_err, p_err = float(errors.reward_relative), float(errors.transition_relative)
+        v = evaluate_policy(judge, greedy, gamma=cfg.gamma).v
+        value = float(v @ starts)
+        regret = float((optimal - v) @ starts) if optimal is not None else math.nan
+        r_star = [float(evaluate(judge.reward(s), acts[s][None, :])[0]) for s in range(len(v))]
+        greedy_r = float(np.mean(r_star))
     return EpisodeRecord(
         episode=episode,
         samples=samples,
-        reward_error=float(errors.reward_relative),
-        transition_error=float(errors.transition_relative),
-        value=float(v.mean()),
-        regret=float((optimal - v).mean()) if optimal is not None else math.nan,
-        greedy_reward=float(r_star.mean()),
+        reward_error=r_err,
+        transition_error=p_err,
+        value=value,
+        regret=regret,
+        greedy_reward=greedy_r,
         seconds=time.perf_counter() - start,
+        heldout_reward_rmse=seen[0],
+        heldout_next_state_loglik=seen[1],
+        heldout_next_state_tv=seen[2],
+        predicted_value=predicted,
+        episode_return=_episode_return(new, n_steps),
     )

@@ -12,6 +12,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
+import importlib
 import json
 import math
 import os
@@ -141,9 +143,7 @@ def _add_estimator_options(g: Any) -> None:
             )
 
 
-def _method_options(
-    args: argparse.Namespace, methods: Sequence[str]
-) -> dict[str, dict[str, Any]]:
+def _method_options(args: argparse.Namespace, methods: Sequence[str]) -> dict[str, dict[str, Any]]:
     """The estimator options given on the command line, per method; a flag that none of
     ``methods`` takes is an error."""
     given = {
@@ -532,12 +532,55 @@ def _build_parser() -> _Parser:
 
     p = sub.add_parser(
         "run",
-        help="run Algorithm 1 (model-based Tesseract) on an MMDP or a tensor game",
+        help="run Algorithm 1 (model-based Tesseract) on an MMDP, a tensor game or your env",
         description="Algorithm 1: rollouts with the behaviour policy, CP estimation of "
         "R-hat and P-hat from all samples, internal Bellman iterations, greedy improvement; "
-        "prints one row per episodic iteration, judged on the true model.",
+        "prints one row per episodic iteration. On an MMDP or tensor game the rows are judged "
+        "on the true model; on your own environment (--env, PettingZoo or Gymnasium) they "
+        "show what can be seen: the previous model's errors on the new rollouts, the value "
+        "the fitted model predicts and the observed mean episode return.",
     )
     p.add_argument("--model", "-m", type=Path, default=None, help="MMDP file (else generated)")
+    p.add_argument(
+        "--env",
+        default=None,
+        metavar="MODULE:FACTORY",
+        help="your environment: a function returning a PettingZoo (Parallel or AEC) or "
+        "Gymnasium env with discrete spaces, e.g. pettingzoo.classic.rps_v2:parallel_env",
+    )
+    p.add_argument(
+        "--env-kwargs", default=None, metavar="JSON", help="keyword arguments of --env, as JSON"
+    )
+    p.add_argument(
+        "--state-fn",
+        default=None,
+        metavar="MODULE:FUNCTION",
+        help="state_fn(observations, env) -> int numbering the states (needs --n-states); "
+        "default: the env's Discrete state, or its Discrete observations",
+    )
+    p.add_argument(
+        "--n-states", type=_int_at_least(1), default=None, help="|S| of --state-fn's states"
+    )
+    p.add_argument(
+        "--team-reward",
+        choices=("sum", "mean", "shared"),
+        default="sum",
+        help="PettingZoo: the team reward from the agents' rewards (sum)",
+    )
+    p.add_argument(
+        "--save-model",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write the final fitted model (.npz)",
+    )
+    p.add_argument(
+        "--save-policy",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write the final greedy policy (.npz or .csv)",
+    )
     p.add_argument(
         "--game",
         choices=("tensor",),
@@ -581,6 +624,16 @@ def _build_parser() -> _Parser:
         choices=METHODS,
         default="als",
         help="estimator of R-hat and P-hat (als)",
+    )
+    g.add_argument(
+        "--reset",
+        action="store_true",
+        help="restart every iteration's episodes (default: continue where they stopped)",
+    )
+    g.add_argument(
+        "--warm-start",
+        action="store_true",
+        help="start every iteration's fit from the previous one (default: from scratch)",
     )
     g.add_argument(
         "--behaviour",
@@ -861,9 +914,7 @@ def _read_data(args: argparse.Namespace, model: Model | None = None) -> Dataset:
         n_actions = tuple(model.action_shape) if n_actions is None else n_actions
     if n_actions is not None and len(n_actions) == 1:
         n_actions = n_actions[0]
-    return read_transitions(
-        args.data, columns=args.columns, n_states=n_states, n_actions=n_actions
-    )
+    return read_transitions(args.data, columns=args.columns, n_states=n_states, n_actions=n_actions)
 
 
 def _check_output(
@@ -1094,8 +1145,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     plan = f"{PROG} plan --model {path}" + ("" if args.gamma is not None else " --gamma 0.9")
     lines = [
         _describe_data(data, args.data),
-        f"held out {rep.n_test} transitions (--holdout {args.holdout:g}), fitted on "
-        f"{rep.n_train}:",
+        f"held out {rep.n_test} transitions (--holdout {args.holdout:g}), fitted on {rep.n_train}:",
         _heldout_table(rep),
         rep.comparison(method),
         f"wrote {path}: {method} ({ranks}) refitted on all {data.n_samples} transitions in "
@@ -1375,10 +1425,134 @@ def _vec(v: np.ndarray) -> str:
     return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
 
 
+def _load_callable(spec: str, what: str) -> Callable[..., Any]:
+    """``module:name`` -> the callable it names (the user's own code, imported)."""
+    module, sep, name = spec.partition(":")
+    if not sep or not module or not name:
+        raise ValueError(f"--{what} must be MODULE:NAME (e.g. mypkg.envs:make_env). Got {spec!r}.")
+    sys.path.insert(0, os.getcwd())  # a module next to the user, as `python -m` would find it
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as exc:
+        raise ValueError(f"--{what} {spec!r}: cannot import {module!r}: {exc}") from exc
+    finally:
+        sys.path.pop(0)
+    obj: Any = mod
+    for part in name.split("."):
+        if not hasattr(obj, part):
+            raise ValueError(f"--{what} {spec!r}: {module!r} has no {name!r}.")
+        obj = getattr(obj, part)
+    if not callable(obj):
+        raise ValueError(f"--{what} {spec!r} is not callable.")
+    return obj
+
+
+def _user_environment(args: argparse.Namespace) -> Any:
+    """--env MODULE:FACTORY (with --env-kwargs) as a batched Environment, kind detected."""
+    from . import envs  # PettingZoo and Gymnasium are imported only for --env
+
+    factory = _load_callable(args.env, "env")
+    try:
+        kwargs = json.loads(args.env_kwargs) if args.env_kwargs else {}
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--env-kwargs is not JSON: {exc}") from exc
+    if not isinstance(kwargs, dict):
+        raise ValueError(f"--env-kwargs must be a JSON object. Got {args.env_kwargs!r}.")
+    state_fn = None if args.state_fn is None else _load_callable(args.state_fn, "state-fn")
+    make = functools.partial(factory, **kwargs)
+    probe = make()
+    kind = envs.environment_kind(probe)
+    if kind == "pettingzoo":
+        return envs.from_pettingzoo(
+            make, state_fn=state_fn, n_states=args.n_states, reward=args.team_reward
+        )
+    if kind == "gymnasium":
+        return envs.from_gymnasium(make, state_fn=state_fn, n_states=args.n_states)
+    raise ValueError(
+        f"--env {args.env} made a {type(probe).__name__}: neither a PettingZoo env (ParallelEnv "
+        "or AECEnv) nor a Gymnasium env."
+    )
+
+
+def _run_rows(res: Any, judged: bool) -> tuple[tuple[str, ...], list[tuple[str, ...]]]:
+    """The history table: the judge's columns, or what can be seen without one."""
+    head: tuple[str, ...]
+    rows: list[tuple[str, ...]]
+    if judged:
+        head = ("episode", "samples", "R rel", "P rel", "value", "regret", "greedy R", "seconds")
+        rows = [
+            (
+                str(h.episode),
+                str(h.samples),
+                f"{h.reward_error:.4g}",
+                f"{h.transition_error:.4g}",
+                f"{h.value:.6g}",
+                "n/a" if math.isnan(h.regret) else f"{h.regret:.4g}",
+                f"{h.greedy_reward:.6g}",
+                f"{h.seconds:.2f}",
+            )
+            for h in res.history
+        ]
+        return head, rows
+    head = (
+        "episode",
+        "samples",
+        "unseen RMSE",
+        "unseen loglik",
+        "predicted V",
+        "return",
+        "seconds",
+    )
+    rows = [
+        (
+            str(h.episode),
+            str(h.samples),
+            _fmt(h.heldout_reward_rmse),
+            _fmt(h.heldout_next_state_loglik),
+            f"{h.predicted_value:.6g}",
+            f"{h.episode_return:.4g}",
+            f"{h.seconds:.2f}",
+        )
+        for h in res.history
+    ]
+    return head, rows
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     model_rng, run_rng = _streams(args.seed, 2)
-    mmdp = _model_for(args, model_rng)
-    noise = args.reward_noise or ("none" if mmdp.structure == "game" else "bernoulli")
+    for path, suffixes in ((args.save_model, [".npz"]), (args.save_policy, [".npz", ".csv"])):
+        if path is not None:
+            _check_output(path, inputs=[args.model], suffixes=suffixes)
+    env_only = [
+        f
+        for f, v in (
+            ("--env-kwargs", args.env_kwargs),
+            ("--state-fn", args.state_fn),
+            ("--n-states", args.n_states),
+        )
+        if v is not None
+    ]
+    if args.env is None and env_only:
+        raise ValueError(f"{', '.join(env_only)}: only with --env.")
+    if args.env is not None:
+        if args.model is not None or args.game is not None:
+            raise ValueError("--env runs your environment; it excludes --model and --game.")
+        target: Any = _user_environment(args)
+        gamma = 0.9 if args.gamma is None else args.gamma
+        noise = "bernoulli"
+        described = (
+            f"{type(target).__name__}: {target.n_agents} agents x {list(target.action_shape)} "
+            f"actions, {target.n_states} states, gamma={gamma}"
+        )
+        model_cfg: Any = {"env": args.env, "env_kwargs": args.env_kwargs}
+        judged = False
+    else:
+        target = _model_for(args, model_rng)
+        gamma = target.gamma
+        noise = args.reward_noise or ("none" if target.structure == "game" else "bernoulli")
+        described = _describe(target)
+        model_cfg = _model_config(args) if args.model is None else str(args.model)
+        judged = True
     bar = tqdm(
         total=args.episodes,
         desc="algorithm 1",
@@ -1389,20 +1563,24 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     def tick(rec: EpisodeRecord) -> None:
         bar.update(1)
-        bar.set_postfix_str(f"samples={rec.samples} value={rec.value:.4g}")
+        shown = rec.value if judged else rec.predicted_value
+        bar.set_postfix_str(f"samples={rec.samples} value={shown:.4g}")
 
     try:
         res = run_tesseract(
-            mmdp,
+            target,
+            gamma=gamma,
             n_episodes=args.episodes,
             episode_length=args.episode_length,
             n_chains=args.chains,
+            reset=args.reset,
             reward_rank=args.fit_reward_rank,
             transition_rank=args.fit_transition_rank,
             q_rank=args.q_rank,
             internal_iterations=args.internal_iterations,
             delta=args.delta,
             method=args.method,
+            warm_start=args.warm_start,
             behaviour=args.behaviour,
             temperature=args.temperature,
             reward_noise=noise,
@@ -1411,45 +1589,52 @@ def _cmd_run(args: argparse.Namespace) -> int:
         )
     finally:
         bar.close()
-    payload = {
+    payload: dict[str, Any] = {
         "command": "run",
         "seed": args.seed,
         "config": {
-            "model": _model_config(args) if args.model is None else str(args.model),
+            "model": model_cfg,
             "episodes": args.episodes,
             "episode_length": args.episode_length,
             "chains": args.chains,
+            "reset": args.reset,
             "fit_reward_rank": args.fit_reward_rank,
             "fit_transition_rank": args.fit_transition_rank,
             "q_rank": args.q_rank,
             "internal_iterations": args.internal_iterations,
             "delta": args.delta,
             "method": args.method,
+            "warm_start": args.warm_start,
             "behaviour": args.behaviour,
             "temperature": args.temperature,
             "reward_noise": noise,
+            "gamma": gamma,
         },
-        "model": mmdp.config(),
+        "model": target.config() if isinstance(target, MMDP) else None,
         "history": res.history_columns(),
         "final_actions": res.actions.tolist(),
         "optimal_values": None if res.optimal_value is None else res.optimal_value.tolist(),
     }
-    head = ("episode", "samples", "R rel", "P rel", "value", "regret", "greedy R", "seconds")
-    rows = [
-        (
-            str(h.episode),
-            str(h.samples),
-            f"{h.reward_error:.4g}",
-            f"{h.transition_error:.4g}",
-            f"{h.value:.6g}",
-            "n/a" if math.isnan(h.regret) else f"{h.regret:.4g}",
-            f"{h.greedy_reward:.6g}",
-            f"{h.seconds:.2f}",
+    head, rows = _run_rows(res, judged)
+    lines = [described, _grid(head, rows)]
+    if args.save_model is not None:
+        out = save_model(
+            res.model,
+            args.save_model,
+            n_samples=res.dataset.n_samples,
+            seed=args.seed,
+            metadata={"command": "run", "config": payload["config"]},
         )
-        for h in res.history
-    ]
-    text = "\n".join([_describe(mmdp), _grid(head, rows)])
-    _emit(args, payload, text)
+        payload["saved_model"] = str(out)
+        lines.append(f"wrote the final fitted model to {out}")
+    if args.save_policy is not None:
+        predicted = evaluate_policy(res.model, res.policy, gamma=gamma).v
+        out = _write_policy(
+            args.save_policy, res.policy, res.actions, predicted, tuple(res.model.action_shape)
+        )
+        payload["saved_policy"] = str(out)
+        lines.append(f"wrote the greedy policy to {out} (values: the fitted model's)")
+    _emit(args, payload, "\n".join(lines))
     return 0
 
 

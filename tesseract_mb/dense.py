@@ -304,9 +304,7 @@ def import_dense(
     ns = r.shape[0]
     r_conv = [from_dense(r[s], max_entries=None, name=f"rewards[{s}]") for s in range(ns)]
     p_conv = [from_dense(p[s], max_entries=None, name=f"transitions[{s}]") for s in range(ns)]
-    mmdp = MMDP.from_cp(
-        [c.cp for c in r_conv], [c.cp for c in p_conv], gamma, structure="imported"
-    )
+    mmdp = MMDP.from_cp([c.cp for c in r_conv], [c.cp for c in p_conv], gamma, structure="imported")
     return DenseImport(
         mmdp=mmdp,
         layout=layout,

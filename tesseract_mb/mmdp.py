@@ -60,6 +60,12 @@ EXHAUSTIVE_CHECK_LIMIT = 2**17
 RANDOM_CHECK_ENTRIES = 4096
 
 
+def draw_categorical(cum: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Inverse-CDF draws from cumulative probabilities ``cum`` (last axis) and uniforms ``u``."""
+    idx = (u[..., None] >= cum).sum(axis=-1)
+    return np.minimum(idx, cum.shape[-1] - 1).astype(np.int64)
+
+
 def _frozen(a: NDArray[Any]) -> NDArray[Any]:
     a = np.array(a, dtype=float, copy=True)
     a.setflags(write=False)
@@ -313,6 +319,68 @@ class MMDP:
         """Next-state distributions P(s_j)(u_j, .): shape (N, |S|), O(N K2 (n + |S|))."""
         st, ac = self._check_batch(states, actions)
         return self._next_state_probs(st, ac)
+
+    # ------------------------------------------------------------------ acting in it
+    def sample_next_states(
+        self, states: ArrayLike, actions: ArrayLike, rng: np.random.Generator
+    ) -> NDArray[np.int64]:
+        """Draw s'_j ~ P(s_j)(u_j, .) for a batch, one uniform of ``rng`` per sample."""
+        st, ac = self._check_batch(states, actions)
+        probs = self._next_state_probs(st, ac)
+        return draw_categorical(np.cumsum(probs, axis=1), rng.random((st.shape[0],)))
+
+    def observe_rewards(
+        self,
+        states: ArrayLike,
+        actions: ArrayLike,
+        rng: np.random.Generator,
+        *,
+        noise: str = "bernoulli",
+        scale: float = 0.1,
+    ) -> NDArray[np.float64]:
+        """Observed rewards of a batch: Bernoulli(R(s, u)), R + scale N(0, 1), or R ("none").
+
+        Draws one uniform (Bernoulli) or one normal (Gaussian) of ``rng`` per sample, none
+        for ``"none"``.
+        """
+        mean = self.reward_at(states, actions)
+        if noise == "bernoulli":
+            return (rng.random(mean.shape[0]) < mean).astype(float)
+        if noise == "gaussian":
+            return mean + scale * rng.standard_normal(mean.shape[0])
+        if noise == "none":
+            return mean
+        raise ValueError(
+            "The 'noise' parameter of MMDP.observe_rewards must be one of 'bernoulli', "
+            f"'gaussian', 'none'. Got {noise!r} instead."
+        )
+
+    def step(
+        self,
+        states: ArrayLike,
+        actions: ArrayLike,
+        *,
+        rng: np.random.Generator,
+        reward_noise: str = "bernoulli",
+        noise_scale: float = 0.1,
+    ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """One batched step: (observed rewards (N,), next states (N,)).
+
+        The next states are drawn first, then the reward noise (`sample_next_states`,
+        `observe_rewards`); an MMDP never terminates. `tesseract_mb.environment`
+        wraps this into the `Environment` protocol.
+
+        Examples
+        --------
+        >>> m = generate_mmdp(2, 3, 2, rng=0)
+        >>> r, s = m.step([0, 1], [[0, 1], [2, 2]], rng=np.random.default_rng(0))
+        >>> r.shape, s.shape
+        ((2,), (2,))
+        """
+        nxt = self.sample_next_states(states, actions, rng)
+        return self.observe_rewards(
+            states, actions, rng, noise=reward_noise, scale=noise_scale
+        ), nxt
 
     def _next_state_probs(self, st: NDArray[np.intp], ac: NDArray[np.intp]) -> NDArray[np.float64]:
         rows = _stacked_rows(self.transition_weights, self.transition_factors, st, ac)

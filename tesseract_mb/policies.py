@@ -91,9 +91,7 @@ def check_policy(
     return pi
 
 
-def action_counts_of(
-    n_agents: int, n_actions: int | Sequence[int], func: str
-) -> tuple[int, ...]:
+def action_counts_of(n_agents: int, n_actions: int | Sequence[int], func: str) -> tuple[int, ...]:
     """(|U_1|, ..., |U_n|) from one count for every agent or a count per agent."""
     n = check_int(n_agents, "n_agents", low=1, func=func)
     if isinstance(n_actions, numbers.Integral) and not isinstance(n_actions, bool):
@@ -178,9 +176,7 @@ def random_policy(
     return pi
 
 
-def deterministic_policy(
-    actions: ArrayLike, n_actions: int | Sequence[int]
-) -> NDArray[np.float64]:
+def deterministic_policy(actions: ArrayLike, n_actions: int | Sequence[int]) -> NDArray[np.float64]:
     """One action per agent per state: ``actions`` has shape (|S|, n), result (|S|, n, |U|).
 
     ``n_actions`` is |U| for every agent or one count per agent (|U| is then the largest).

@@ -1,4 +1,5 @@
-"""Where the pipeline's stages meet: the `Model` protocol, and batched evaluation in CP form.
+"""Where the pipeline's stages meet: the `Model` and `Environment` protocols, and batched
+evaluation in CP form.
 
 A **model** is what the estimators return and what the planner and the theory consume
 (DESIGN.md, "Interfaces"): for every state s, the reward tensor R(s) over joint actions (an
@@ -29,6 +30,7 @@ from .cp import CPTensor, cp_shape, evaluate, evaluate_fibers
 
 __all__ = [
     "CPModelMixin",
+    "Environment",
     "Model",
     "by_state",
     "check_batch",
@@ -81,6 +83,54 @@ class Model(Protocol):
     def reward_at(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]: ...
 
     def next_state_probs(self, states: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]: ...
+
+
+@runtime_checkable
+class Environment(Protocol):
+    """A batch of n parallel episodes of a discrete multi-agent environment.
+
+    The multi-agent, batched analogue of Gymnasium's ``Env`` and PettingZoo's
+    ``ParallelEnv`` (DESIGN.md, "Interfaces"): what Algorithm 1 and the sampler act on.
+    States are integers 0..|S|-1, joint actions rows of per-agent integers.
+
+    Attributes
+    ----------
+    n_states, n_agents : int
+    action_shape : tuple of int
+        (|U_1|, ..., |U_n|).
+    states : int array (n,)
+        The current state of every episode (after any automatic restart).
+
+    Methods
+    -------
+    reset(*, n, rng)
+        Start n episodes; returns their states (n,). ``rng`` drives every later step.
+    step(actions)
+        Apply one joint action (n, agents) per episode; returns the team rewards (n,), the
+        next states (n,) and ``done`` (n,): True where the environment ended the episode
+        (the next state is terminal; the episode then restarts by itself, so ``states``
+        already holds its new start). Time limits are the caller's (Algorithm 1's episode
+        length), not ``done``. An environment that can also end episodes by its own time
+        limit says which in an attribute ``truncated`` (n,) after the step.
+    """
+
+    @property
+    def n_states(self) -> int: ...
+
+    @property
+    def n_agents(self) -> int: ...
+
+    @property
+    def action_shape(self) -> tuple[int, ...]: ...
+
+    @property
+    def states(self) -> NDArray[np.int64]: ...
+
+    def reset(self, *, n: int, rng: np.random.Generator) -> NDArray[np.int64]: ...
+
+    def step(
+        self, actions: NDArray[np.int64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]: ...
 
 
 def check_batch(

@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 
 from ._io import atomic_write, open_npz
 from ._validation import as_generator, check_choice, check_float, check_int
-from .mmdp import MMDP
+from .mmdp import MMDP, draw_categorical
 from .policies import action_counts_of, check_policy
 
 __all__ = [
@@ -91,6 +91,9 @@ class Dataset:
         How the rewards were observed: "bernoulli", "gaussian", "none" or "unknown".
     action_counts : tuple of int, optional
         |U_i| of every agent (default: ``n_actions`` for all).
+    terminal : bool array (N,), optional
+        Whether the environment ended the episode with this transition (its next state is
+        terminal: nothing follows it; default all False). Time limits are not terminal.
     """
 
     states: NDArray[np.int64]
@@ -105,6 +108,7 @@ class Dataset:
     n_actions: int
     reward_noise: str = "bernoulli"
     action_counts: tuple[int, ...] | None = None
+    terminal: NDArray[np.bool_] | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -150,6 +154,16 @@ class Dataset:
                     f"({n_agents}) with maximum n_actions={self.n_actions}. Got {counts}."
                 )
         set_(self, "action_counts", counts)
+        term = (
+            np.zeros(self.states.shape[0], dtype=bool) if self.terminal is None else self.terminal
+        )
+        term_arr = np.asarray(term)
+        if term_arr.dtype != bool or term_arr.shape != self.states.shape[:1]:
+            raise TypeError(
+                f"The 'terminal' field of Dataset must be a bool array of shape "
+                f"({self.states.shape[0]},). Got {term_arr.dtype} of shape {term_arr.shape}."
+            )
+        set_(self, "terminal", _ro(term_arr, bool))
         self._validate()
 
     def _validate(self) -> None:
@@ -411,7 +425,23 @@ class Dataset:
             n_actions=self.n_actions,
             reward_noise=self.reward_noise,
             action_counts=self.action_counts,
+            terminal=self.terminal_flags[idx],
         )
+
+    @property
+    def terminal_flags(self) -> NDArray[np.bool_]:
+        """``terminal`` as a bool array (N,)."""
+        assert self.terminal is not None  # set by __post_init__
+        return self.terminal
+
+    def terminal_states(self) -> NDArray[np.int64]:
+        """States reached by a terminal transition and never left in the data: (k,) sorted.
+
+        A planner treats them as absorbing with zero reward (V = 0): nothing was observed
+        after them, because the environment ended the episode there.
+        """
+        reached = np.unique(self.next_states[self.terminal_flags])
+        return reached[np.bincount(self.states, minlength=self.n_states)[reached] == 0]
 
     def concatenate(self, other: Dataset) -> Dataset:
         """This dataset followed by ``other`` (e.g. a new episode); policies are appended."""
@@ -443,6 +473,7 @@ class Dataset:
             n_actions=self.n_actions,
             reward_noise=noise,
             action_counts=self.action_counts,
+            terminal=np.concatenate([self.terminal_flags, other.terminal_flags]),
         )
 
 
@@ -549,12 +580,6 @@ def _check_below(
         )
 
 
-def _draw_categorical(cum: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.int64]:
-    """Inverse-CDF draws from cumulative probabilities ``cum`` (last axis) and uniforms ``u``."""
-    idx = (u[..., None] >= cum).sum(axis=-1)
-    return np.minimum(idx, cum.shape[-1] - 1).astype(np.int64)
-
-
 def sample_transitions(
     mmdp: MMDP,
     policy: ArrayLike,
@@ -636,10 +661,8 @@ def sample_transitions(
     agents = np.arange(n)[None, :]
 
     def step(s: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        acts = _draw_categorical(cum_pi[s], gen.random((s.shape[0], n)))
-        probs = mmdp._next_state_probs(s, acts)
-        nxt = _draw_categorical(np.cumsum(probs, axis=1), gen.random((s.shape[0],)))
-        return acts, nxt
+        acts = draw_categorical(cum_pi[s], gen.random((s.shape[0], n)))
+        return acts, mmdp.sample_next_states(s, acts, gen)
 
     n_steps = math.ceil(n_samples / chains)
     bar = tqdm(
@@ -662,13 +685,8 @@ def sample_transitions(
     bar.close()
     states, actions, nexts = states[:n_samples], actions[:n_samples], nexts[:n_samples]
 
-    mean = mmdp._reward_at(states, actions)
-    if reward_noise == "bernoulli":
-        rewards = (gen.random(n_samples) < mean).astype(float)
-    elif reward_noise == "gaussian":
-        rewards = mean + noise_scale * gen.standard_normal(n_samples)
-    else:
-        rewards = mean
+    # All the reward noise at once, after the trajectories (the streams of earlier versions).
+    rewards = mmdp.observe_rewards(states, actions, gen, noise=reward_noise, scale=noise_scale)
     behaviour = pi[states[:, None], agents, actions].prod(axis=1)
     return Dataset(
         states=states,
@@ -710,6 +728,7 @@ def save_dataset(dataset: Dataset, path: str | Path) -> Path:
         n_actions=np.array(dataset.n_actions),
         action_counts=np.array(dataset.action_shape, dtype=np.int64),
         reward_noise=np.array(dataset.reward_noise),
+        terminal=dataset.terminal_flags,
     )
     return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
 
@@ -728,6 +747,12 @@ def load_dataset(path: str | Path) -> Dataset:
                 f"Dataset file {str(path)!r} is invalid: the field {key!r} must be a scalar. "
                 f"Got shape {data[key].shape}."
             )
+    terminal = data.get("terminal")  # absent from files written before it existed
+    if terminal is not None and terminal.dtype != bool:
+        raise ValueError(
+            f"Dataset file {str(path)!r} is invalid: the field 'terminal' must be a bool "
+            f"array. Got {terminal.dtype}."
+        )
     counts = data.get("action_counts")  # absent from files written before it existed
     if counts is not None and (counts.ndim != 1 or counts.dtype.kind not in "iu"):
         raise ValueError(
@@ -743,6 +768,7 @@ def load_dataset(path: str | Path) -> Dataset:
             n_actions=data["n_actions"].item(),
             reward_noise=data["reward_noise"].item(),
             action_counts=None if counts is None else tuple(counts.tolist()),
+            terminal=terminal,
         )
     except (TypeError, ValueError) as exc:
         raise ValueError(f"Dataset file {str(path)!r} is invalid: {exc}") from exc

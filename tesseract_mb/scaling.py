@@ -630,9 +630,7 @@ def scaling_sweep(
             f"The 'methods' parameter of {f} must be a non-empty sequence of "
             f"{_measurable()}. Got {methods!r} instead."
         )
-    meths = tuple(
-        dict.fromkeys(check_choice(m, "methods", _measurable(), func=f) for m in methods)
-    )
+    meths = tuple(dict.fromkeys(check_choice(m, "methods", _measurable(), func=f) for m in methods))
     fixed = check_int(fixed, "fixed", low=2, func=f)
     if isinstance(values, str) or not isinstance(values, Sequence):
         raise TypeError(

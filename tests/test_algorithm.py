@@ -176,6 +176,6 @@ def test_bad_input(kwargs: dict, match: str) -> None:
         run_tesseract(m, **kwargs)
 
 
-def test_needs_an_mmdp() -> None:
-    with pytest.raises(TypeError, match="'mmdp'"):
+def test_needs_an_environment() -> None:
+    with pytest.raises(TypeError, match="'env' parameter must be an Environment"):
         run_tesseract("game.npz")  # type: ignore[arg-type]

@@ -52,7 +52,7 @@ def test_page_examples_run(name: str) -> None:
 #: Pages whose ```bash blocks are commands to run in order in an empty directory and whose
 #: ```python blocks run in the same directory, in page order; a block followed by a ```text
 #: block must print its lines (in order, timings aside).
-COMMAND_PAGES = ("own-data.md",)
+COMMAND_PAGES = ("own-data.md", "own-env.md")
 FENCE = re.compile(r"^```(\w+)[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
 SECONDS = re.compile(r"\d+\.\d+ s\b")
 
@@ -125,6 +125,8 @@ def run_command_page(page: Path, workdir: Path) -> list[tuple[str, list[str], li
 @pytest.mark.filterwarnings(
     "ignore::tesseract_mb.estimators.als.ConvergenceWarning",
     "ignore::tesseract_mb.estimators.model.InsufficientDataWarning",
+    # PettingZoo 1.28 warns on importing its classic environments by module
+    "ignore:The old environment creation API:DeprecationWarning",
 )
 def test_command_page_runs_and_prints_what_it_shows(name: str, tmp_path: Path) -> None:
     for commands, expected, printed in run_command_page(DOCS / name, tmp_path):

@@ -749,11 +749,18 @@ def fit_cp_als_cv(
     scores = [_score(const, idx[val], y[val], c[val], trailing)]
     candidates: list[CPTensor | CPFit] = [const]
     warm: str | CPTensor = init
-    for lam in grid:
+    for i, lam in enumerate(grid):
         # A live warm start continues the path (its vanished components re-seeded, see
         # _revive); otherwise (first ridge, or after a total collapse) try the
-        # deterministic and a random initialisation.
-        starts = [warm] if not isinstance(warm, str) else [warm, "random"]
+        # deterministic and a random initialisation. A given init (an earlier fit, e.g.
+        # Algorithm 1's previous iteration) competes with the deterministic start at the
+        # first ridge, so an earlier bad minimum is not inherited.
+        if isinstance(warm, str):
+            starts: list[str | CPTensor] = [warm, "random"]
+        elif i == 0 and not isinstance(init, str):
+            starts = [warm, "svd"]
+        else:
+            starts = [warm]
         tries = [
             _fit(
                 train_pb,
@@ -768,7 +775,13 @@ def fit_cp_als_cv(
             )
             for start in starts
         ]
-        fit = min(tries, key=lambda t: t.loss)
+        if len(tries) == 2 and not isinstance(starts[0], str):
+            # The earlier fit against a fresh start: kept on the held-out entries, not the
+            # training loss (a fit that interpolates the training entries can be wrong
+            # elsewhere, ALGORITHMS.md sec. 9).
+            fit = min(tries, key=lambda t: _score(t.cp, idx[val], y[val], c[val], trailing))
+        else:
+            fit = min(tries, key=lambda t: t.loss)
         scores.append(_score(fit.cp, idx[val], y[val], c[val], trailing))
         candidates.append(fit)
         alive = _fit_power(fit.cp, idx[train], c[train], trailing) > 1e-6 * data_norm

@@ -1077,7 +1077,6 @@ class SlicedEstimate:
         sq = sum(fit.distance_cp(tensor_slice(cp, i)) ** 2 for i, fit in enumerate(self.slices))
         return float(np.sqrt(sq))
 
-
     def to_cp(self) -> CPTensor:
         """The order-(n+1) estimate in CP form: every slice's exact CP with e_{s'} appended."""
         parts = []

@@ -218,8 +218,13 @@ def _fit_state(
     global_reward: float,
     global_next: NDArray[np.float64],
     warn: bool,
+    init: tuple[CPTensor, CPTensor] | None = None,
 ) -> _StateFit:
-    """Fit one state: ridge-validated ALS for R-hat(s) and P-hat(s), or a fallback."""
+    """Fit one state: ridge-validated ALS for R-hat(s) and P-hat(s), or a fallback.
+
+    ``init`` = (R-hat(s), P-hat(s)) of an earlier fit warm-starts each fit whose number of
+    components matches (k1, and the intercept plus k2 - 1 for P-hat).
+    """
     shape = obs.shape
     s = obs.state
     if obs.n_samples == 0:
@@ -256,11 +261,13 @@ def _fit_state(
         )
     r_stream, p_stream = rng.spawn(2)
     if k1 >= 1:
-        reward, r_ridge = _fit_cp(obs, obs.reward_mean, k1, False, holdout, r_stream)
+        warm_r = init[0] if init is not None and init[0].weights.shape[0] == k1 else "svd"
+        reward, r_ridge = _fit_cp(obs, obs.reward_mean, k1, False, holdout, r_stream, warm_r)
     else:
         reward, r_ridge = _constant_reward(mean_r, shape), np.inf
     if k2 >= 1 and n_states > 1:
-        transition, p_ridge = _fit_cp(obs, obs.next_freq, k2, True, holdout, p_stream)
+        warm_p = init[1] if init is not None and init[1].weights.shape[0] == k2 + 1 else "svd"
+        transition, p_ridge = _fit_cp(obs, obs.next_freq, k2, True, holdout, p_stream, warm_p)
     else:
         transition, p_ridge = _constant_transition(marginal, shape), np.inf
     return _StateFit(reward, transition, r_ridge, p_ridge, max(k1, 0), max(k2, 0) + 1, fallback)
@@ -273,6 +280,7 @@ def _fit_cp(
     simplex_rows: bool,
     holdout: float,
     rng: np.random.Generator,
+    init: str | CPTensor = "svd",
 ) -> tuple[CPTensor, float]:
     """Ridge-CV ALS over the default grid: the fitted tensor and the chosen ridge."""
     cv = fit_cp_als_cv(
@@ -283,6 +291,7 @@ def _fit_cp(
         counts=obs.counts,
         simplex_rows=simplex_rows,
         holdout=holdout,
+        init=init,
         rng=rng,
     )
     return cv.cp, cv.ridge
@@ -381,10 +390,13 @@ class _Context:
     global_reward: float
     global_next: NDArray[np.float64]
     state_streams: tuple[np.random.Generator, ...]
+    init: CPModel | None = None
 
     def fit_state(
         self, obs: StateObservations, rng: np.random.Generator, *, warn: bool = True
     ) -> _StateFit:
+        s = obs.state
+        init = None if self.init is None else (self.init.rewards[s], self.init.transitions[s])
         return _fit_state(
             obs,
             self.reward_rank,
@@ -395,6 +407,7 @@ class _Context:
             self.global_reward,
             self.global_next,
             warn=warn,
+            init=init,
         )
 
 
@@ -444,9 +457,7 @@ def _fit_als_mom_states(
             warnings.simplefilter("ignore", InsufficientDataWarning)
             # Every fold validates its own ridges: a ridge chosen on all the data would
             # carry the corruption of the bad folds into the good ones.
-            per_fold = [
-                ctx.fit_state(folds[i][s], streams[i], warn=False) for i in range(n_folds)
-            ]
+            per_fold = [ctx.fit_state(folds[i][s], streams[i], warn=False) for i in range(n_folds)]
         r_sel = select_median_of_means([p.reward for p in per_fold], rule=rule, eps=eps)
         p_sel = select_median_of_means([p.transition for p in per_fold], rule=rule, eps=eps)
         chosen_r, chosen_p = per_fold[r_sel.index], per_fold[p_sel.index]
@@ -477,6 +488,7 @@ def estimate_model(
     holdout: float = 0.2,
     slice_rank: int | None = None,
     gamma: float | None = None,
+    init: CPModel | None = None,
     rng: int | np.random.Generator | None = None,
 ) -> CPModel:
     """Estimate R-hat(s) and P-hat(s) for every state of ``dataset`` in CP form.
@@ -510,6 +522,10 @@ def estimate_model(
         Rank of every slice P-hat(s, s') for ``"rtpm"`` (default ``transition_rank``).
     gamma : float in [0, 1), optional
         A discount to store with the model (for planning on it later).
+    init : CPModel, optional
+        An earlier fit on the same states and joint actions (Algorithm 1's previous
+        iteration) that warm-starts every ALS fit whose ranks it matches (``"als"`` and
+        ``"als-mom"``; ``"rtpm"`` has nothing to warm-start).
     rng : int, Generator or None
 
     Returns
@@ -560,6 +576,15 @@ def estimate_model(
         raise ValueError("The 'dataset' parameter of estimate_model holds no samples.")
     if method == "rtpm":
         dataset.require_behaviour_prob("estimate_model(method='rtpm')")
+    if init is not None and (
+        not isinstance(init, CPModel)
+        or init.n_states != ns
+        or tuple(init.action_shape) != dataset.action_shape
+    ):
+        raise ValueError(
+            f"The 'init' parameter of {f} must be a CPModel of the dataset's {ns} states and "
+            f"joint actions {dataset.action_shape}."
+        )
     ctx = _Context(
         obs=group_observations(dataset),
         n_states=ns,
@@ -569,6 +594,7 @@ def estimate_model(
         global_reward=float(dataset.rewards.mean()),
         global_next=np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples,
         state_streams=tuple(gen.spawn(ns)),
+        init=init,
     )
     if method == "rtpm":
         fits = _fit_rtpm_states(ctx, slice_rank or transition_rank)

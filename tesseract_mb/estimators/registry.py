@@ -96,6 +96,8 @@ class Estimator:
         `skip_reason`).
     max_rank : callable or None
         ``max_rank(action_shape) -> int``: the largest rank it can fit (None: no limit).
+    warm_start : bool
+        Whether ``fit`` takes ``init=`` (an earlier model of its own kind to start from).
     """
 
     name: str
@@ -108,6 +110,7 @@ class Estimator:
     fit_reward: Callable[[StateObservations, int, np.random.Generator], Tensor] | None = None
     dense: bool = False
     max_rank: Callable[[tuple[int, ...]], int] | None = None
+    warm_start: bool = False
 
     @property
     def option_names(self) -> tuple[str, ...]:
@@ -270,6 +273,7 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
             _cp_fit("als"),
             (_HOLDOUT,),
             fit_reward=_als_reward,
+            warm_start=True,
         ),
         "als-mom": Estimator(
             "als-mom",
@@ -307,6 +311,7 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
                     low=0.0,
                 ),
             ),
+            warm_start=True,
         ),
         "square-deal": Estimator(
             "square-deal",
@@ -356,6 +361,7 @@ def fit_model(
     reward_rank: int | None = None,
     transition_rank: int | None = None,
     gamma: float | None = None,
+    init: Model | None = None,
     rng: int | np.random.Generator | None = None,
     **options: Any,
 ) -> Model:
@@ -371,6 +377,9 @@ def fit_model(
         others.
     gamma : float in [0, 1), optional
         Stored with the model for planning.
+    init : Model, optional
+        An earlier fit to warm-start from, for the methods that can
+        (``Estimator.warm_start``); ignored by the others.
     rng : int, Generator or None
     **options
         The method's own options (``ESTIMATORS[method].options``); an option the method
@@ -408,6 +417,8 @@ def fit_model(
         )
     if est.needs_behaviour_prob:
         dataset.require_behaviour_prob(f"The estimator {method!r}")
+    if init is not None and est.warm_start:
+        options = {**options, "init": init}
     return est.fit(
         dataset,
         reward_rank=reward_rank,

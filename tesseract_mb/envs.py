@@ -1,0 +1,679 @@
+"""PettingZoo and Gymnasium, in and out: the MARL ecosystems' environments for Algorithm 1.
+
+Out (our models as their environments, checked by their own API tests):
+
+- `to_pettingzoo`: an `MMDP` or tensor game as a PettingZoo ``ParallelEnv``: the state as
+  every agent's `Discrete` observation, one `Discrete` action space per agent, the shared team
+  reward to every agent, truncation at ``episode_length``, seeded through ``reset(seed=...)``.
+- `to_gymnasium`: an `MMDP` as a Gymnasium ``Env`` with a `Discrete` observation and a
+  `MultiDiscrete` joint action.
+
+In (their environments as our batched `tesseract_mb.protocols.Environment`, n copies
+stepped side by side, every finished episode restarted by itself):
+
+- `from_pettingzoo`: a ``ParallelEnv`` (or an AEC env, converted) with `Discrete` action
+  spaces; the state is ``state_fn(observations)``, the env's own `Discrete` ``state()``, or
+  the joint index of the agents' `Discrete` observations; the team reward is the sum or the
+  mean of the agents' rewards, or the reward they all share.
+- `from_gymnasium`: a Gymnasium env with a `Discrete` observation (or ``state_fn``) and a
+  `Discrete` (one agent) or `MultiDiscrete` (one agent per entry) action space.
+- `gymnasium_mmdp`: the dense model of a toy-text env (FrozenLake, Taxi, CliffWalking: the
+  ``P[s][a] = [(prob, s', reward, done), ...]`` table) as an exact CP `MMDP`, a judge for
+  Algorithm 1 runs on the env itself.
+
+pettingzoo and gymnasium are imported only here, and only when these functions are called.
+External environments are Python objects stepped one copy at a time: that loop over copies is
+the one cost here that grows with the batch, and it is theirs.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import importlib
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ._validation import as_generator, check_choice, check_int
+from .mmdp import MMDP
+from .sampling import MAX_STATES
+
+__all__ = [
+    "REWARD_AGGREGATIONS",
+    "GymnasiumEnvironment",
+    "environment_kind",
+    "PettingZooEnvironment",
+    "from_gymnasium",
+    "from_pettingzoo",
+    "gymnasium_mmdp",
+    "to_gymnasium",
+    "to_pettingzoo",
+]
+
+REWARD_AGGREGATIONS: tuple[str, ...] = ("sum", "mean", "shared")
+
+
+def _import(name: str) -> Any:
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:  # pragma: no cover - both are dependencies
+        raise ImportError(
+            f"tesseract_mb.envs needs {name.split('.')[0]} (a dependency of tesseract-mb): "
+            f"pip install {name.split('.')[0]}."
+        ) from exc
+
+
+def _check_model(model: Any, func: str) -> MMDP:
+    if not isinstance(model, MMDP):
+        raise TypeError(
+            f"The 'model' parameter of {func} must be an MMDP (or a tensor game). "
+            f"Got {type(model).__name__}."
+        )
+    return model
+
+
+# ====================================================================== out: PettingZoo
+def to_pettingzoo(
+    model: MMDP,
+    *,
+    episode_length: int,
+    reward_noise: str = "none",
+    noise_scale: float = 0.1,
+    render_mode: str | None = None,
+) -> Any:
+    """An MMDP (or tensor game) as a PettingZoo ``ParallelEnv``.
+
+    Agents ``agent_0`` .. ``agent_{n-1}`` observe the state (``Discrete(|S|)``), choose from
+    ``Discrete(|U_i|)``, and all receive the team reward (observed with ``reward_noise``);
+    every episode starts in a uniformly drawn state and is truncated after
+    ``episode_length`` steps (an MMDP never terminates). ``reset(seed=...)`` seeds it.
+    The env also exposes ``state()`` and ``state_space``.
+
+    Examples
+    --------
+    >>> from tesseract_mb import tensor_game
+    >>> env = to_pettingzoo(tensor_game(3, 4, 2, rng=0), episode_length=1)
+    >>> obs, infos = env.reset(seed=0)
+    >>> env.possible_agents, int(obs["agent_0"])
+    (['agent_0', 'agent_1', 'agent_2'], 0)
+    """
+    f = "to_pettingzoo"
+    mmdp = _check_model(model, f)
+    length = check_int(episode_length, "episode_length", low=1, func=f)
+    check_choice(reward_noise, "reward_noise", ("bernoulli", "gaussian", "none"), func=f)
+    if render_mode is not None:
+        raise ValueError(f"The 'render_mode' parameter of {f} must be None (nothing renders).")
+    parallel = _import("pettingzoo.utils.env").ParallelEnv
+    spaces = _import("gymnasium.spaces")
+
+    class MMDPParallelEnv(parallel):  # type: ignore[misc, valid-type]
+        """A tesseract-mb MMDP as a PettingZoo ParallelEnv (`to_pettingzoo`)."""
+
+        metadata: dict[str, Any] = {
+            "name": "tesseract_mb_mmdp_v0",
+            "render_modes": [],
+            "is_parallelizable": True,
+        }
+
+        def __init__(self) -> None:
+            self.mmdp = mmdp
+            self.episode_length = length
+            self.render_mode = None
+            self.possible_agents = [f"agent_{i}" for i in range(mmdp.n_agents)]
+            self.agents: list[str] = []
+            self.state_space = spaces.Discrete(mmdp.n_states)
+            self._obs = {a: spaces.Discrete(mmdp.n_states) for a in self.possible_agents}
+            self._act = {
+                a: spaces.Discrete(u)
+                for a, u in zip(self.possible_agents, mmdp.action_shape, strict=True)
+            }
+            self._rng = np.random.default_rng()
+            self._state = 0
+            self._t = 0
+
+        def observation_space(self, agent: str) -> Any:
+            return self._obs[agent]
+
+        def action_space(self, agent: str) -> Any:
+            return self._act[agent]
+
+        def state(self) -> NDArray[np.int64]:
+            return np.int64(self._state)  # type: ignore[return-value]
+
+        def _observe(self) -> dict[str, Any]:
+            return {a: np.int64(self._state) for a in self.agents}
+
+        def reset(
+            self, seed: int | None = None, options: dict[str, Any] | None = None
+        ) -> tuple[dict[str, Any], dict[str, Any]]:
+            if seed is not None:
+                self._rng = np.random.default_rng(seed)
+            self.agents = list(self.possible_agents)
+            self._t = 0
+            self._state = int(self._rng.integers(0, self.mmdp.n_states))
+            return self._observe(), {a: {} for a in self.agents}
+
+        def step(self, actions: Mapping[str, Any]) -> tuple[dict[str, Any], ...]:
+            if not self.agents:
+                raise ValueError("step() after the episode ended: call reset().")
+            missing = [a for a in self.agents if a not in actions]
+            if missing:
+                raise ValueError(f"step() needs an action for every agent; missing {missing}.")
+            joint = np.array([[int(actions[a]) for a in self.possible_agents]])
+            rewards, nxt = self.mmdp.step(
+                np.array([self._state]),
+                joint,
+                rng=self._rng,
+                reward_noise=reward_noise,
+                noise_scale=noise_scale,
+            )
+            self._state = int(nxt[0])
+            self._t += 1
+            done = self._t >= self.episode_length
+            agents = list(self.agents)
+            obs = {a: np.int64(self._state) for a in agents}
+            rew = {a: float(rewards[0]) for a in agents}
+            term = {a: False for a in agents}
+            trunc = {a: done for a in agents}
+            infos: dict[str, Any] = {a: {} for a in agents}
+            if done:
+                self.agents = []
+            return obs, rew, term, trunc, infos
+
+        def render(self) -> None:
+            return None
+
+        def close(self) -> None:
+            return None
+
+    return MMDPParallelEnv()
+
+
+# ====================================================================== out: Gymnasium
+def to_gymnasium(
+    model: MMDP,
+    *,
+    episode_length: int,
+    reward_noise: str = "none",
+    noise_scale: float = 0.1,
+) -> Any:
+    """An MMDP as a Gymnasium ``Env``: ``Discrete(|S|)`` observations, a ``MultiDiscrete``
+    joint action, the team reward, truncation after ``episode_length`` steps.
+
+    Examples
+    --------
+    >>> from tesseract_mb import generate_mmdp
+    >>> env = to_gymnasium(generate_mmdp(2, 3, 4, rng=0), episode_length=5)
+    >>> env.observation_space, env.action_space
+    (Discrete(4), MultiDiscrete([3 3]))
+    """
+    f = "to_gymnasium"
+    mmdp = _check_model(model, f)
+    length = check_int(episode_length, "episode_length", low=1, func=f)
+    check_choice(reward_noise, "reward_noise", ("bernoulli", "gaussian", "none"), func=f)
+    gym = _import("gymnasium")
+
+    class MMDPGymEnv(gym.Env):  # type: ignore[misc, name-defined]
+        """A tesseract-mb MMDP as a Gymnasium Env (`to_gymnasium`)."""
+
+        metadata: dict[str, Any] = {"render_modes": []}
+
+        def __init__(self) -> None:
+            self.mmdp = mmdp
+            self.episode_length = length
+            self.observation_space = gym.spaces.Discrete(mmdp.n_states)
+            self.action_space = gym.spaces.MultiDiscrete(np.array(mmdp.action_shape))
+            self._state = 0
+            self._t = 0
+
+        def reset(
+            self, *, seed: int | None = None, options: dict[str, Any] | None = None
+        ) -> tuple[Any, dict[str, Any]]:
+            super().reset(seed=seed)
+            self._t = 0
+            self._state = int(self.np_random.integers(0, self.mmdp.n_states))
+            return np.int64(self._state), {}
+
+        def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+            joint = np.asarray(action, dtype=np.int64).reshape(1, -1)
+            rewards, nxt = self.mmdp.step(
+                np.array([self._state]),
+                joint,
+                rng=self.np_random,
+                reward_noise=reward_noise,
+                noise_scale=noise_scale,
+            )
+            self._state = int(nxt[0])
+            self._t += 1
+            return np.int64(self._state), float(rewards[0]), False, self._t >= length, {}
+
+    return MMDPGymEnv()
+
+
+# ====================================================================== in: shared machinery
+class _Batch:
+    """n copies of an external environment, reset and stepped side by side."""
+
+    def __init__(
+        self,
+        make: Callable[[], Any],
+        first: Any,
+        n_states: int,
+        action_shape: tuple[int, ...],
+        name: str,
+    ) -> None:
+        self._make = make
+        self._pool = [first]
+        self.n_states = n_states
+        self.action_shape = action_shape
+        self.n_agents = len(action_shape)
+        self.name = name
+        self._states = np.zeros(0, dtype=np.int64)
+        self.truncated = np.zeros(0, dtype=bool)
+        self._rng: np.random.Generator | None = None
+
+    @property
+    def states(self) -> NDArray[np.int64]:
+        return self._states.copy()
+
+    def _copies(self, n: int) -> list[Any]:
+        while len(self._pool) < n:
+            self._pool.append(self._make())
+        return self._pool[:n]
+
+    def _seed(self) -> int:
+        assert self._rng is not None
+        return int(self._rng.integers(0, 2**31 - 1))
+
+    def _check_state(self, s: Any, i: int) -> int:
+        if not isinstance(s, int | np.integer) or not 0 <= int(s) < self.n_states:
+            raise ValueError(
+                f"{self.name}: the state of episode {i} is {s!r}; states must be integers in "
+                f"[0, {self.n_states - 1}] (give a state_fn that numbers them)."
+            )
+        return int(s)
+
+
+def _discrete(space: Any, what: str, func: str) -> tuple[int, int]:
+    """(n, start) of a gymnasium Discrete space, or a clear error naming what it is."""
+    spaces = _import("gymnasium.spaces")
+    if not isinstance(space, spaces.Discrete):
+        raise TypeError(
+            f"{func} supports Discrete {what} only; got {space!r}. Continuous or structured "
+            "spaces need discretising first"
+            + (" (or a state_fn for observations)." if "observation" in what else ".")
+        )
+    return int(space.n), int(space.start)
+
+
+def _state_count(n: int | None, func: str) -> int:
+    if n is None:
+        raise ValueError(f"{func} with a state_fn needs n_states (the number of states).")
+    return check_int(n, "n_states", low=1, high=MAX_STATES, func=func)
+
+
+# ====================================================================== in: PettingZoo
+class PettingZooEnvironment(_Batch):
+    """A PettingZoo ``ParallelEnv`` as a batched `Environment` (see `from_pettingzoo`)."""
+
+    def __init__(
+        self,
+        make: Callable[[], Any],
+        first: Any,
+        state_fn: Callable[[Mapping[str, Any], Any], int] | None,
+        n_states: int | None,
+        reward: str,
+    ) -> None:
+        f = "from_pettingzoo"
+        agents = list(first.possible_agents)
+        if not agents:
+            raise ValueError(f"The environment given to {f} has no possible_agents.")
+        acts = [_discrete(first.action_space(a), f"action spaces (agent {a!r})", f) for a in agents]
+        self.agent_ids = agents
+        self.starts = np.array([start for _, start in acts], dtype=np.int64)
+        self.reward = check_choice(reward, "reward", REWARD_AGGREGATIONS, func=f)
+        self.state_fn = state_fn
+        self._obs_shape: tuple[int, ...] | None = None
+        if state_fn is not None:
+            ns = _state_count(n_states, f)
+        elif _has_discrete_state(first):
+            ns, _ = _discrete(first.state_space, "state spaces", f)
+        else:
+            obs = [
+                _discrete(first.observation_space(a), f"observations (agent {a!r})", f)
+                for a in agents
+            ]
+            self._obs_shape = tuple(n for n, _ in obs)
+            self._obs_starts = np.array([start for _, start in obs], dtype=np.int64)
+            ns = int(np.prod(self._obs_shape, dtype=np.int64))
+            if ns > MAX_STATES:
+                raise ValueError(
+                    f"{f}: the joint observation space of {len(agents)} agents has {ns} states "
+                    f"(> {MAX_STATES}); give a state_fn that numbers the states."
+                )
+        super().__init__(make, first, ns, tuple(n for n, _ in acts), type(first).__name__)
+
+    def _state_of(self, env: Any, obs: Mapping[str, Any], i: int) -> int:
+        if self.state_fn is not None:
+            return self._check_state(self.state_fn(obs, env), i)
+        if self._obs_shape is None:
+            return self._check_state(np.asarray(env.state()).item(), i)
+        missing = [a for a in self.agent_ids if a not in obs]
+        if missing:
+            raise ValueError(f"{self.name}: no observation for agents {missing} (episode {i}).")
+        idx = [
+            int(np.asarray(obs[a]).item()) - s
+            for a, s in zip(self.agent_ids, self._obs_starts, strict=True)
+        ]
+        return int(np.ravel_multi_index(idx, self._obs_shape))
+
+    def _restart(self, env: Any, i: int) -> int:
+        obs, _ = env.reset(seed=self._seed())
+        return self._state_of(env, obs, i)
+
+    def reset(self, *, n: int, rng: np.random.Generator) -> NDArray[np.int64]:
+        n = check_int(n, "n", low=1, func="PettingZooEnvironment.reset")
+        self._rng = as_generator(rng)
+        self._states = np.array(
+            [self._restart(env, i) for i, env in enumerate(self._copies(n))], dtype=np.int64
+        )
+        self.truncated = np.zeros(n, dtype=bool)
+        return self.states
+
+    def step(
+        self, actions: NDArray[np.int64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]:
+        n = self._states.shape[0]
+        acts = np.asarray(actions, dtype=np.int64)
+        if acts.shape != (n, self.n_agents):
+            raise ValueError(f"Expected actions of shape ({n}, {self.n_agents}). Got {acts.shape}.")
+        rewards = np.empty(n)
+        nxt = np.empty(n, dtype=np.int64)
+        done = np.zeros(n, dtype=bool)
+        trunc = np.zeros(n, dtype=bool)
+        for i, env in enumerate(self._pool[:n]):
+            live = list(env.agents)
+            step = {
+                a: int(acts[i, j] + self.starts[j])
+                for j, a in enumerate(self.agent_ids)
+                if a in live
+            }
+            obs, rew, terminations, truncations, _ = env.step(step)
+            missing = [a for a in live if a not in rew]
+            if missing:
+                raise ValueError(
+                    f"{self.name}: the reward dict misses the agents {missing} (episode {i})."
+                )
+            values = np.array([float(rew[a]) for a in live])
+            if not np.all(np.isfinite(values)):
+                raise ValueError(f"{self.name}: a reward is not finite: {dict(rew)} (episode {i}).")
+            if self.reward == "sum":
+                rewards[i] = float(values.sum())
+            elif self.reward == "mean":
+                rewards[i] = float(values.mean())
+            else:
+                if not np.all(values == values[0]):
+                    raise ValueError(
+                        f"{self.name}: reward='shared' needs one reward for all agents; got "
+                        f"{dict(rew)}. Use reward='sum' or 'mean'."
+                    )
+                rewards[i] = float(values[0])
+            term = any(bool(terminations.get(a, False)) for a in live)
+            cut = any(bool(truncations.get(a, False)) for a in live)
+            over = term or cut or not env.agents
+            # The last observation gives the state the episode ended in; an env that drops
+            # every agent's observation at the end leaves the state where it was.
+            nxt[i] = self._state_of(env, obs, i) if obs else self._states[i]
+            done[i], trunc[i] = over, over and not term
+            self._states[i] = self._restart(env, i) if over else nxt[i]
+        self.truncated = trunc
+        return rewards, nxt, done
+
+
+def _has_discrete_state(env: Any) -> bool:
+    try:
+        space = env.state_space
+    except (AttributeError, NotImplementedError):
+        return False
+    spaces = _import("gymnasium.spaces")
+    return isinstance(space, spaces.Discrete) and callable(getattr(env, "state", None))
+
+
+def _factory(env: Any, func: str, kind: str) -> tuple[Callable[[], Any], Any]:
+    """(make another copy, the first copy) from an environment or a no-argument factory."""
+    if isinstance(env, type) or (callable(env) and not hasattr(env, "step")):
+        first = env()
+        return env, first
+    if not hasattr(env, "step") or not hasattr(env, "reset"):
+        raise TypeError(
+            f"The 'env' parameter of {func} must be a {kind} environment or a function that "
+            f"makes one. Got {type(env).__name__}."
+        )
+    return functools.partial(copy.deepcopy, env), env
+
+
+def environment_kind(env: Any) -> str | None:
+    """ "pettingzoo" (ParallelEnv or AECEnv), "gymnasium" (gymnasium.Env) or None."""
+    pz = _import("pettingzoo.utils.env")
+    if isinstance(env, pz.ParallelEnv | pz.AECEnv):
+        return "pettingzoo"
+    if isinstance(env, _import("gymnasium").Env):
+        return "gymnasium"
+    return None
+
+
+def from_pettingzoo(
+    env: Any,
+    *,
+    state_fn: Callable[[Mapping[str, Any], Any], int] | None = None,
+    n_states: int | None = None,
+    reward: str = "sum",
+) -> PettingZooEnvironment:
+    """A PettingZoo environment as a batched `Environment` for Algorithm 1.
+
+    Parameters
+    ----------
+    env : ParallelEnv, AECEnv, or a function making one
+        Every agent needs a ``Discrete`` action space. The batch's copies come from the
+        function, or from deep copies of the env given. AEC envs are converted with
+        PettingZoo's ``aec_to_parallel``.
+    state_fn : callable, optional
+        ``state_fn(observations, env) -> int`` numbering the states 0..n_states-1; without
+        it the env's ``Discrete`` ``state()`` is used if it has one, else the joint index
+        of the agents' ``Discrete`` observations.
+    n_states : int, optional
+        Needed with ``state_fn``.
+    reward : {"sum", "mean", "shared"}, default "sum"
+        The team reward from the agents' rewards: their sum, their mean, or the one reward
+        they all receive (checked).
+
+    Returns
+    -------
+    PettingZooEnvironment
+        Reset it (``reset(n=..., rng=...)``) to start n episodes; finished ones restart by
+        themselves, each copy seeded from ``rng``.
+
+    Raises
+    ------
+    TypeError
+        For non-Discrete action spaces, or observations without a state_fn.
+    """
+    f = "from_pettingzoo"
+    make, first = _factory(env, f, "PettingZoo")
+    aec = _import("pettingzoo.utils.env").AECEnv
+    if isinstance(first, aec):
+        to_parallel = _import("pettingzoo.utils.conversions").aec_to_parallel
+        make_aec = make
+        first = to_parallel(first)
+
+        def make() -> Any:
+            return to_parallel(make_aec())
+
+    first.reset(seed=0)  # spaces and agents are defined after a reset for some envs
+    return PettingZooEnvironment(make, first, state_fn, n_states, reward)
+
+
+# ====================================================================== in: Gymnasium
+class GymnasiumEnvironment(_Batch):
+    """A Gymnasium env as a batched `Environment` (see `from_gymnasium`)."""
+
+    def __init__(
+        self,
+        make: Callable[[], Any],
+        first: Any,
+        state_fn: Callable[[Any, Any], int] | None,
+        n_states: int | None,
+    ) -> None:
+        f = "from_gymnasium"
+        spaces = _import("gymnasium.spaces")
+        act = first.action_space
+        shape: tuple[int, ...]
+        if isinstance(act, spaces.Discrete):
+            shape, self._starts, self._multi = (int(act.n),), np.array([int(act.start)]), False
+        elif isinstance(act, spaces.MultiDiscrete) and np.ndim(act.nvec) == 1:
+            shape = tuple(int(u) for u in act.nvec)
+            self._starts = np.asarray(getattr(act, "start", np.zeros(len(shape))), dtype=np.int64)
+            self._multi = True
+        else:
+            raise TypeError(
+                f"{f} supports Discrete (one agent) or 1-d MultiDiscrete (one agent per entry) "
+                f"action spaces; got {act!r}. Continuous actions need discretising first."
+            )
+        self.state_fn = state_fn
+        if state_fn is not None:
+            ns, self._obs_start = _state_count(n_states, f), 0
+        else:
+            ns, self._obs_start = _discrete(first.observation_space, "observations", f)
+            if ns > MAX_STATES:
+                raise ValueError(f"{f}: {ns} states (> {MAX_STATES}); give a state_fn.")
+        super().__init__(make, first, ns, shape, type(first.unwrapped).__name__)
+        self.initial_distribution = _toy_text_start(first, ns)
+
+    def _state_of(self, env: Any, obs: Any, i: int) -> int:
+        if self.state_fn is not None:
+            return self._check_state(self.state_fn(obs, env), i)
+        return self._check_state(int(np.asarray(obs).item()) - self._obs_start, i)
+
+    def reset(self, *, n: int, rng: np.random.Generator) -> NDArray[np.int64]:
+        n = check_int(n, "n", low=1, func="GymnasiumEnvironment.reset")
+        self._rng = as_generator(rng)
+        self._states = np.array(
+            [
+                self._state_of(env, env.reset(seed=self._seed())[0], i)
+                for i, env in enumerate(self._copies(n))
+            ],
+            dtype=np.int64,
+        )
+        self.truncated = np.zeros(n, dtype=bool)
+        return self.states
+
+    def step(
+        self, actions: NDArray[np.int64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]:
+        n = self._states.shape[0]
+        acts = np.asarray(actions, dtype=np.int64)
+        if acts.shape != (n, self.n_agents):
+            raise ValueError(f"Expected actions of shape ({n}, {self.n_agents}). Got {acts.shape}.")
+        rewards = np.empty(n)
+        nxt = np.empty(n, dtype=np.int64)
+        done = np.zeros(n, dtype=bool)
+        trunc = np.zeros(n, dtype=bool)
+        for i, env in enumerate(self._pool[:n]):
+            a = acts[i] + self._starts
+            obs, r, term, cut, _ = env.step(a if self._multi else int(a[0]))
+            if not np.isfinite(float(r)):
+                raise ValueError(f"{self.name}: step returned the reward {r!r} (episode {i}).")
+            rewards[i] = float(r)
+            nxt[i] = self._state_of(env, obs, i)
+            over = bool(term) or bool(cut)
+            done[i], trunc[i] = over, over and not bool(term)
+            if over:
+                self._states[i] = self._state_of(env, env.reset(seed=self._seed())[0], i)
+            else:
+                self._states[i] = nxt[i]
+        self.truncated = trunc
+        return rewards, nxt, done
+
+
+def _toy_text_start(env: Any, ns: int) -> NDArray[np.float64] | None:
+    """The start distribution of a toy-text env (``initial_state_distrib``), if it has one."""
+    dist = getattr(env.unwrapped, "initial_state_distrib", None)
+    if dist is None:
+        return None
+    d = np.asarray(dist, dtype=float)
+    return d / d.sum() if d.shape == (ns,) and d.sum() > 0 else None
+
+
+def from_gymnasium(
+    env: Any,
+    *,
+    state_fn: Callable[[Any, Any], int] | None = None,
+    n_states: int | None = None,
+) -> GymnasiumEnvironment:
+    """A Gymnasium environment as a batched `Environment` for Algorithm 1.
+
+    Parameters
+    ----------
+    env : gymnasium.Env, or a function making one
+        With a ``Discrete`` observation space (or a ``state_fn``) and a ``Discrete`` (one
+        agent) or ``MultiDiscrete`` (one agent per entry) action space; e.g.
+        ``gymnasium.make("FrozenLake-v1")``. The batch's copies come from the function, or
+        from deep copies of the env given.
+    state_fn : callable, optional
+        ``state_fn(observation, env) -> int`` numbering the states 0..n_states-1.
+    n_states : int, optional
+        Needed with ``state_fn``.
+
+    Returns
+    -------
+    GymnasiumEnvironment
+        Terminated and truncated episodes restart by themselves; a toy-text env's start
+        distribution is reported as ``initial_distribution``.
+    """
+    make, first = _factory(env, "from_gymnasium", "Gymnasium")
+    return GymnasiumEnvironment(make, first, state_fn, n_states)
+
+
+def gymnasium_mmdp(
+    env: Any, gamma: float, *, rescale_rewards: bool = False, max_entries: int | None = 10**7
+) -> MMDP:
+    """The dense model of a Gymnasium toy-text env as an exact CP `MMDP` (a judge).
+
+    Reads ``env.unwrapped.P[s][a] = [(prob, s', reward, done), ...]`` (FrozenLake, Taxi,
+    CliffWalking): R[s, a] = sum prob * reward and P[s, a, s'] = sum prob. A transition that
+    ends the episode leads to its s', which such envs make absorbing with zero reward (as
+    Algorithm 1 treats the states where episodes end). One agent, or the agents of a
+    ``MultiDiscrete`` action space with a flat ``a``.
+    """
+    from .dense import import_dense
+
+    table = getattr(getattr(env, "unwrapped", env), "P", None)
+    if not isinstance(table, Mapping) or not table:
+        raise TypeError(
+            "gymnasium_mmdp needs a toy-text env with a transition table env.unwrapped.P "
+            f"(FrozenLake, Taxi, CliffWalking). {type(env).__name__} has none."
+        )
+    ns = len(table)
+    na = len(table[0])
+    r = np.zeros((ns, na))
+    p = np.zeros((ns, na, ns))
+    for s, row in table.items():
+        for a, outcomes in row.items():
+            for prob, s2, rew, _done in outcomes:
+                p[s, a, s2] += prob
+                r[s, a] += prob * rew
+    space = env.action_space
+    counts = tuple(int(u) for u in getattr(space, "nvec", [na]))
+    flat_p = np.transpose(p, (1, 0, 2))
+    return import_dense(
+        r,
+        flat_p,
+        gamma,
+        action_counts=counts,
+        layout="mdptoolbox",
+        rescale_rewards=rescale_rewards,
+        max_entries=max_entries,
+    ).mmdp

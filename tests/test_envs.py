@@ -1,0 +1,340 @@
+"""Environments: the protocol, the MMDP as one, rollouts, and PettingZoo / Gymnasium in and out.
+
+PettingZoo's own `parallel_api_test` / `parallel_seed_test` and Gymnasium's `check_env` judge
+the exported environments; Algorithm 1 runs on environments that ship with both libraries.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import tesseract_mb as tm
+from tesseract_mb.cli import main
+from tesseract_mb.environment import MMDPEnvironment, collect_transitions
+from tesseract_mb.protocols import Environment
+
+gymnasium = pytest.importorskip("gymnasium")
+pettingzoo = pytest.importorskip("pettingzoo")
+envs = pytest.importorskip("tesseract_mb.envs")
+
+pytestmark = [
+    pytest.mark.filterwarnings("ignore::DeprecationWarning"),  # pettingzoo's own imports
+    pytest.mark.filterwarnings("ignore::tesseract_mb.estimators.als.ConvergenceWarning"),
+    pytest.mark.filterwarnings("ignore::tesseract_mb.estimators.model.InsufficientDataWarning"),
+]
+
+
+def _pz_tests() -> tuple[Any, Any]:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from pettingzoo.test import parallel_api_test, parallel_seed_test
+    return parallel_api_test, parallel_seed_test
+
+
+@pytest.fixture(scope="module")
+def mixture() -> tm.MMDP:
+    return tm.generate_mmdp(3, 4, 5, rng=0)
+
+
+@pytest.fixture(scope="module")
+def game() -> tm.MMDP:
+    return tm.tensor_game(5, 10, 8, rng=0)
+
+
+# ---------------------------------------------------------------------- the MMDP steps
+def test_mmdp_step_draws_from_its_model(mixture: tm.MMDP) -> None:
+    rng = np.random.default_rng(0)
+    n = 40_000
+    states = np.zeros(n, dtype=int)
+    actions = np.tile([[1, 2, 3]], (n, 1))
+    r, nxt = mixture.step(states, actions, rng=rng)
+    p = mixture.next_state_probs(states[:1], actions[:1])[0]
+    np.testing.assert_allclose(np.bincount(nxt, minlength=5) / n, p, atol=0.01)
+    assert abs(r.mean() - mixture.reward_at(states[:1], actions[:1])[0]) < 0.01
+    assert set(np.unique(r)) <= {0.0, 1.0}
+    mean = mixture.observe_rewards(states[:3], actions[:3], rng, noise="none")
+    np.testing.assert_array_equal(mean, mixture.reward_at(states[:3], actions[:3]))
+    with pytest.raises(ValueError, match="'noise' parameter"):
+        mixture.observe_rewards(states[:3], actions[:3], rng, noise="poisson")
+    with pytest.raises(ValueError, match="'actions' must hold integers"):
+        mixture.step(states[:2], np.array([[0, 0, 4], [0, 0, 0]]), rng=rng)
+
+
+def test_mmdp_environment_follows_the_protocol(mixture: tm.MMDP) -> None:
+    env = MMDPEnvironment(mixture, reward_noise="none")
+    assert isinstance(env, Environment)
+    start = env.reset(n=7, rng=np.random.default_rng(1))
+    np.testing.assert_array_equal(start, env.states)
+    r, nxt, done = env.step(np.zeros((7, 3), dtype=int))
+    np.testing.assert_array_equal(nxt, env.states)
+    np.testing.assert_allclose(r, mixture.reward_at(start, np.zeros((7, 3), dtype=int)))
+    assert not done.any()
+    with pytest.raises(TypeError, match="must be an MMDP"):
+        MMDPEnvironment("model")  # type: ignore[arg-type]
+
+
+class Corridor:
+    """A tiny environment with termination: walk right (action 1) to the goal at the end."""
+
+    n_states, n_agents, action_shape = 4, 1, (2,)
+
+    def __init__(self, bad: str = "") -> None:
+        self.bad = bad
+        self._s = np.zeros(0, dtype=np.int64)
+
+    @property
+    def states(self) -> np.ndarray:
+        return self._s.copy()
+
+    def reset(self, *, n: int, rng: np.random.Generator) -> np.ndarray:
+        self._s = np.zeros(n, dtype=np.int64)
+        return self.states
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        nxt = np.clip(self._s + np.where(actions[:, 0] == 1, 1, -1), 0, 3)
+        done = nxt == 3
+        rewards = done.astype(float)
+        if self.bad == "nan":
+            rewards[0] = np.nan
+        if self.bad == "state":
+            nxt = nxt + 10
+        self._s = np.where(done, 0, nxt)
+        return rewards, nxt, done
+
+
+def test_rollouts_mark_terminal_transitions_and_restart() -> None:
+    env = Corridor()
+    env.reset(n=5, rng=np.random.default_rng(0))
+    always_right = np.zeros((4, 1, 2))
+    always_right[:, 0, 1] = 1.0
+    data = collect_transitions(env, always_right, 8, rng=0)
+    assert data.n_samples == 40
+    # 0 -> 1 -> 2 -> 3 (terminal), restart at 0: steps 2 and 5 of every episode end it
+    np.testing.assert_array_equal(
+        data.terminal_flags.reshape(8, 5).all(axis=1),
+        [False, False, True, False, False, True, False, False],
+    )
+    np.testing.assert_array_equal(data.states.reshape(8, 5)[3], 0)
+    np.testing.assert_array_equal(data.terminal_states(), [3])
+    np.testing.assert_allclose(data.behaviour_prob, 1.0)
+    for bad, match in (("nan", "reward of nan"), ("state", "next states outside")):
+        env = Corridor(bad)
+        env.reset(n=2, rng=np.random.default_rng(0))
+        with pytest.raises(ValueError, match=match):
+            collect_transitions(env, always_right, 1, rng=0)
+
+
+def test_algorithm_1_learns_a_terminating_environment() -> None:
+    # Absorbing terminal states: the corridor's value is gamma^2 from state 0 (reward on
+    # entering the goal, three steps away), and the greedy policy walks right.
+    res = tm.run_tesseract(
+        Corridor(), gamma=0.9, n_episodes=4, episode_length=8, n_chains=20, method="tabular", rng=0
+    )
+    np.testing.assert_array_equal(res.actions[:3, 0], [1, 1, 1])
+    # episodes start in state 0; the reward comes on the third step: V = gamma^2
+    assert res.history[-1].predicted_value == pytest.approx(0.81, abs=1e-9)
+    assert res.history[-1].episode_return > 0.5
+    assert np.isnan(res.history[-1].value)  # no judge
+    assert not np.isnan(res.history[-1].heldout_reward_rmse)
+    with pytest.raises(ValueError, match="'gamma' parameter of run_tesseract is needed"):
+        tm.run_tesseract(Corridor(), n_episodes=1)
+
+
+# ---------------------------------------------------------------------- out
+def test_exported_pettingzoo_envs_pass_pettingzoo_tests(mixture: tm.MMDP, game: tm.MMDP) -> None:
+    api, seed = _pz_tests()
+    api(envs.to_pettingzoo(mixture, episode_length=20, reward_noise="bernoulli"), 200)
+    seed(lambda: envs.to_pettingzoo(mixture, episode_length=20, reward_noise="bernoulli"), 100)
+    api(envs.to_pettingzoo(game, episode_length=1), 10)
+    seed(lambda: envs.to_pettingzoo(game, episode_length=1), 10)
+    env = envs.to_pettingzoo(mixture, episode_length=3)
+    obs, _ = env.reset(seed=4)
+    assert env.observation_space("agent_0").n == 5
+    assert [env.action_space(a).n for a in env.possible_agents] == [4, 4, 4]
+    assert int(env.state()) == int(obs["agent_0"])
+    with pytest.raises(ValueError, match="'render_mode'"):
+        envs.to_pettingzoo(mixture, episode_length=3, render_mode="human")
+
+
+def test_exported_gymnasium_envs_pass_check_env(mixture: tm.MMDP, game: tm.MMDP) -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(
+        envs.to_gymnasium(mixture, episode_length=10, reward_noise="bernoulli"),
+        skip_render_check=True,
+    )
+    # check_env refuses an env that truncates after one step: the game repeated twice
+    check_env(envs.to_gymnasium(game, episode_length=2), skip_render_check=True)
+    env = envs.to_gymnasium(mixture, episode_length=10)
+    assert env.action_space.nvec.tolist() == [4, 4, 4]
+
+
+# ---------------------------------------------------------------------- in
+def test_round_trip_through_pettingzoo_equals_the_game(game: tm.MMDP) -> None:
+    # Algorithm 1 on the game, and on the game exported to PettingZoo and wrapped back: the
+    # same seed draws the same actions, so the runs agree; both find the optimum.
+    kw: dict[str, Any] = dict(n_episodes=10, episode_length=1, n_chains=500, rng=1)
+    direct = tm.run_tesseract(game, reward_noise="none", **kw)
+    env = envs.from_pettingzoo(lambda: envs.to_pettingzoo(game, episode_length=1), reward="shared")
+    wrapped = tm.run_tesseract(env, gamma=0.0, judge=game, **kw)
+    a = [h.greedy_reward for h in direct.history]
+    b = [h.greedy_reward for h in wrapped.history]
+    assert a == b
+    assert max(b) == pytest.approx(1.0)  # the optimum, within 5 x 10^3 steps
+    np.testing.assert_array_equal(direct.actions, wrapped.actions)
+
+
+@pytest.mark.parametrize("kind", ["parallel", "aec"])
+def test_algorithm_1_on_pettingzoo_rock_paper_scissors(kind: str) -> None:
+    rps = pytest.importorskip("pettingzoo.classic.rps_v2")
+    make = rps.parallel_env if kind == "parallel" else rps.env
+    env = envs.from_pettingzoo(make, reward="mean")
+    assert env.action_shape == (3, 3)
+    assert env.n_states == 16  # each player observes the other's last move (4 values)
+    res = tm.run_tesseract(
+        env, gamma=0.5, n_episodes=2, episode_length=5, n_chains=4, method="tabular", rng=0
+    )
+    assert res.history[-1].samples == 40
+    assert res.dataset.actions.max() <= 2
+    # zero-sum: the mean of the two players' rewards is always 0
+    np.testing.assert_array_equal(res.dataset.rewards, 0.0)
+
+
+def test_multidiscrete_gymnasium_env_as_n_agents(mixture: tm.MMDP) -> None:
+    env = envs.from_gymnasium(lambda: envs.to_gymnasium(mixture, episode_length=50))
+    assert (env.n_states, env.n_agents, env.action_shape) == (5, 3, (4, 4, 4))
+    res = tm.run_tesseract(
+        env, gamma=0.9, judge=mixture, n_episodes=3, episode_length=10, n_chains=20, rng=0
+    )
+    assert res.history[-1].samples == 600
+    assert np.isfinite(res.history[-1].value)
+
+
+def test_algorithm_1_on_frozen_lake_reaches_90_percent_of_optimal() -> None:
+    # FrozenLake-v1 4x4, slippery: the judge is the env's own dense model (env.unwrapped.P),
+    # imported exactly; Algorithm 1 sees only the env.
+    def make() -> Any:
+        return gymnasium.make("FrozenLake-v1", map_name="4x4", is_slippery=True)
+
+    gamma = 0.95
+    judge = envs.gymnasium_mmdp(make(), gamma)
+    env = envs.from_gymnasium(make)
+    assert env.initial_distribution[0] == 1.0
+    best = tm.policy_iteration(judge).evaluation.v[0]
+    res = tm.run_tesseract(
+        env,
+        gamma=gamma,
+        judge=judge,
+        n_episodes=10,
+        episode_length=20,
+        n_chains=100,
+        method="tabular",
+        rng=0,
+    )
+    assert res.history[-1].samples == 20_000
+    got = tm.evaluate_policy(judge, res.policy).v[0]
+    assert got >= 0.9 * best, (got, best)
+
+
+def test_unsupported_environments_say_what_is_unsupported() -> None:
+    spaces = gymnasium.spaces
+
+    class Continuous(gymnasium.Env):  # type: ignore[misc]
+        observation_space = spaces.Discrete(3)
+        action_space = spaces.Box(-1.0, 1.0, (2,))
+
+        def reset(self, *, seed: Any = None, options: Any = None) -> Any:
+            return 0, {}
+
+        def step(self, a: Any) -> Any:
+            return 0, 0.0, False, False, {}
+
+    with pytest.raises(TypeError, match="Discrete .*action spaces; got Box"):
+        envs.from_gymnasium(Continuous)
+    with pytest.raises(TypeError, match="Discrete observations only; got Box.*state_fn"):
+        envs.from_gymnasium(lambda: gymnasium.make("CartPole-v1"))
+    cart = envs.from_gymnasium(
+        lambda: gymnasium.make("CartPole-v1"), state_fn=lambda obs, env: int(obs[0] > 0), n_states=2
+    )
+    assert cart.n_states == 2
+    with pytest.raises(ValueError, match="needs n_states"):
+        envs.from_gymnasium(lambda: gymnasium.make("CartPole-v1"), state_fn=lambda o, e: 0)
+
+    game = tm.tensor_game(2, 3, 1, rng=0)
+
+    class Dropper(envs.to_pettingzoo(game, episode_length=5).__class__):  # type: ignore[misc]
+        def step(self, actions: Any) -> Any:
+            obs, rew, term, trunc, info = super().step(actions)
+            rew.pop("agent_1")
+            return obs, rew, term, trunc, info
+
+    env = envs.from_pettingzoo(Dropper)
+    env.reset(n=2, rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match=r"reward dict misses the agents \['agent_1'\]"):
+        env.step(np.zeros((2, 2), dtype=int))
+
+    class NaNReward(envs.to_pettingzoo(game, episode_length=5).__class__):  # type: ignore[misc]
+        def step(self, actions: Any) -> Any:
+            obs, rew, term, trunc, info = super().step(actions)
+            return obs, {a: float("nan") for a in rew}, term, trunc, info
+
+    env = envs.from_pettingzoo(NaNReward)
+    env.reset(n=1, rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="not finite"):
+        env.step(np.zeros((1, 2), dtype=int))
+    with pytest.raises(TypeError, match="'env' parameter of from_pettingzoo"):
+        envs.from_pettingzoo(42)
+    with pytest.raises(TypeError, match="'env' parameter must be an Environment"):
+        tm.run_tesseract(object(), gamma=0.5)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------- CLI
+def test_cli_runs_a_pettingzoo_env_and_saves(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("pettingzoo.classic.rps_v2")
+    model, policy = tmp_path / "m.npz", tmp_path / "p.csv"
+    code = main(
+        [
+            "run",
+            "--env",
+            "pettingzoo.classic.rps_v2:parallel_env",
+            "--episodes",
+            "2",
+            "--episode-length",
+            "3",
+            "--chains",
+            "4",
+            "--method",
+            "tabular",
+            "--team-reward",
+            "mean",
+            "--save-model",
+            str(model),
+            "--save-policy",
+            str(policy),
+            "--json",
+        ]
+    )
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["history"]["samples"] == [12, 24]
+    assert all(v is None for v in doc["history"]["value"])  # no judge
+    assert len(doc["final_actions"]) == 16
+    assert tm.load_model(model).n_states == 16
+    assert policy.read_text().startswith("state,action_0,action_1,value")
+    code = main(["run", "--env", "no.such.module:make"])
+    _, err = capsys.readouterr()
+    assert code == 2
+    assert "cannot import 'no.such.module'" in err
+    code = main(["run", "--env-kwargs", "{}"])
+    _, err = capsys.readouterr()
+    assert code == 2
+    assert "--env-kwargs: only with --env" in err
