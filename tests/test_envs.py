@@ -338,3 +338,16 @@ def test_cli_runs_a_pettingzoo_env_and_saves(
     _, err = capsys.readouterr()
     assert code == 2
     assert "--env-kwargs: only with --env" in err
+
+
+def test_the_main_path_does_not_import_pettingzoo_or_gymnasium() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, tesseract_mb, tesseract_mb.cli, tesseract_mb.algorithm;"
+        "print(sorted(m for m in ('gymnasium', 'pettingzoo') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"
