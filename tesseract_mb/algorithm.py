@@ -18,13 +18,18 @@ the observed mean episode return. With ``judge=mmdp`` (the default when the envi
 an MMDP) it adds the Frobenius errors of the model, the true value of the greedy policy and,
 where the optimum can be computed (exact greedy steps), the regret against it.
 
-Episodes the environment ends (``done``) restart by themselves; the states they end in are
-never left in the data, so the planner treats them as absorbing with zero reward (V = 0),
-which is what termination means.
+Episodes the environment ends (``done``, not a truncation) restart by themselves. Where
+they end in states that are never left in the data, those states are made absorbing with
+zero reward (V = 0), which is what termination means. Where an episode ends in a state that
+is visited mid-episode too (the end is then a property of the transition, as in Blackjack),
+the model gets one more state |S| that every terminal transition leads to
+(`Dataset.with_end_state`), absorbing with zero reward; the judge compares the model on the
+environment's states.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
@@ -41,7 +46,9 @@ from .environment import as_environment, collect_transitions
 from .estimators import InsufficientDataWarning, model_errors
 from .estimators.als import ConvergenceWarning
 from .estimators.heldout import heldout_metrics
+from .estimators.model import CPModel
 from .estimators.registry import estimator_names, fit_model
+from .estimators.tabular import TabularModel
 from .mmdp import MMDP
 from .planning import (
     PlanningModel,
@@ -54,6 +61,7 @@ from .planning import (
 from .policies import deterministic_policy, mix_policies, uniform_policy
 from .protocols import Environment, Model
 from .sampling import REWARD_NOISES, Dataset
+from .sparse import SparseTensor
 
 __all__ = ["BEHAVIOURS", "DEFAULT_RANK", "EpisodeRecord", "TesseractResult", "run_tesseract"]
 
@@ -120,7 +128,10 @@ class TesseractResult:
     q : tuple of CPTensor
         The final Q estimate under the estimated model.
     model : Model
-        The last R-hat, P-hat (the chosen estimator's model).
+        The last R-hat, P-hat (the chosen estimator's model), with the states where episodes
+        ended made absorbing with zero reward, as planned on. If an episode ended in a state
+        that is also visited mid-episode, it has one more state, |S|, standing for the end
+        of an episode (every terminal transition leads there).
     dataset : Dataset
         Everything sampled.
     history : tuple of EpisodeRecord
@@ -352,6 +363,7 @@ def run_tesseract(
     q: tuple[CPTensor, ...] | None = None
     model: Model | None = None
     acts = np.zeros((ns, n), dtype=np.intp)
+    end_state = False  # once an episode ends in a visited state: fit with an end state |S|
     history = []
     for ep in range(n_episodes):
         start = time.perf_counter()
@@ -361,32 +373,39 @@ def run_tesseract(
             environment.reset(n=n_chains, rng=gen)
         seen = _unseen_scores(model, new)
         data = new if data is None else data.concatenate(new)
+        end_state = end_state or data.ends_in_visited_states
+        fit_data = data.with_end_state() if end_state else data
+        init = model if warm_start and model is not None else None
+        if init is not None and init.n_states != fit_data.n_states:
+            init = None  # the end state has just appeared
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", InsufficientDataWarning)
             warnings.simplefilter("ignore", ConvergenceWarning)
-            model = fit_model(
+            fitted = fit_model(
                 method,
-                data,
+                fit_data,
                 reward_rank=cfg.k1,
                 transition_rank=cfg.k2,
-                init=model if warm_start else None,
+                init=init,
                 rng=fit_rng,
                 **cfg.options,
             )
-        planned = _absorbing(model, data.terminal_states(), cfg.gamma)
-        q = _plan(planned, cfg.gamma, greedy, q, q_rank, internal_iterations, plan_rng)
-        acts, _ = greedy_actions(q, exact_max_entries=exact_max_entries, rng=plan_rng)
+        model = _absorbing(fitted, fit_data.terminal_states(), cfg.gamma)
+        policy = _rows(greedy, model.n_states, shape)
+        q = _plan(model, cfg.gamma, policy, q, q_rank, internal_iterations, plan_rng)
+        all_acts, _ = greedy_actions(q, exact_max_entries=exact_max_entries, rng=plan_rng)
+        acts = all_acts[:ns]
         greedy = deterministic_policy(acts, shape)
         if behaviour == "softmax":
-            base = improve_policy(q, kind="softmax", temperature=temperature, actions=acts)
+            soft = improve_policy(q, kind="softmax", temperature=temperature, actions=all_acts)
+            base = soft[:ns]
         else:
             base = greedy
         rollout = _behaviour(base, cfg.delta, shape)
         record = _record(
             cfg,
-            planned,
             model,
-            greedy,
+            deterministic_policy(all_acts, shape),
             acts,
             optimal,
             starts,
@@ -394,7 +413,6 @@ def run_tesseract(
             new,
             ep,
             data.n_samples,
-            episode_length,
             start,
         )
         history.append(record)
@@ -421,23 +439,73 @@ def _unseen_scores(model: Model | None, new: Dataset) -> tuple[float, float, flo
     """The previous model on the new rollouts: reward RMSE, log-likelihood and TV."""
     if model is None:
         return math.nan, math.nan, math.nan
+    if model.n_states == new.n_states + 1:  # a model with the end state
+        new = new.with_end_state()
     m = heldout_metrics(model, new)
     return m.reward_rmse, m.next_state_loglik, m.next_state_tv
 
 
+def _rows(
+    policy: NDArray[np.float64], n_states: int, shape: tuple[int, ...]
+) -> NDArray[np.float64]:
+    """``policy`` with uniform rows appended up to ``n_states`` (the end state's)."""
+    extra = n_states - policy.shape[0]
+    if extra <= 0:
+        return policy
+    return np.concatenate([policy, uniform_policy(extra, len(shape), shape)])
+
+
 def _absorbing(model: Model, terminal: NDArray[np.int64], gamma: float) -> Model:
-    """The model with the terminal states made absorbing with zero reward, for planning."""
+    """The model with the states where episodes end made absorbing with zero reward.
+
+    A CP or tabular model keeps its class (so it can be saved and planned on later);
+    others become a `PlanningModel`.
+    """
     if terminal.size == 0:
         return model
+    shape, ns = tuple(model.action_shape), model.n_states
+    if isinstance(model, TabularModel):
+        rewards_t = list(model.reward_tables)
+        transitions_t = list(model.transition_tables)
+        counts = list(model.counts)
+        for s in terminal:
+            e = np.zeros(ns)
+            e[int(s)] = 1.0
+            none = np.zeros((0, len(shape)), dtype=np.int64)
+            rewards_t[int(s)] = SparseTensor(shape, none, np.zeros(0), np.zeros(1))
+            transitions_t[int(s)] = SparseTensor(shape, none, np.zeros((0, ns)), e, trailing=True)
+            counts[int(s)] = np.zeros(0, dtype=np.int64)
+        return dataclasses.replace(
+            model,
+            reward_tables=tuple(rewards_t),
+            transition_tables=tuple(transitions_t),
+            counts=tuple(counts),
+            gamma=gamma,
+        )
     rewards = list(model.rewards)
     transitions = list(model.transitions)
-    shape, ns = tuple(model.action_shape), model.n_states
     for s in terminal:
         e = np.zeros((ns, 1))
         e[int(s)] = 1.0
         rewards[int(s)] = CPTensor((np.zeros(1), [np.ones((u, 1)) for u in shape]))
         transitions[int(s)] = CPTensor((np.ones(1), [*[np.ones((u, 1)) for u in shape], e]))
+    if isinstance(model, CPModel):
+        return dataclasses.replace(
+            model, rewards=tuple(rewards), transitions=tuple(transitions), gamma=gamma
+        )
     return PlanningModel(tuple(rewards), tuple(transitions), gamma)
+
+
+def _restricted(model: Model, n_states: int) -> Model:
+    """The model on its first ``n_states`` states (the end state and its mass dropped)."""
+    if model.n_states == n_states:
+        return model
+    rewards = tuple(model.rewards[:n_states])
+    transitions = tuple(
+        CPTensor((p.weights, [*p.factors[:-1], p.factors[-1][:n_states]]))
+        for p in model.transitions[:n_states]
+    )
+    return PlanningModel(rewards, transitions, 0.0)
 
 
 def _plan(
@@ -458,19 +526,17 @@ def _plan(
     ).q
 
 
-def _episode_return(new: Dataset, n_steps: int) -> float:
-    """Mean over the rollouts of their rewards summed up to the first terminal step."""
-    r = new.rewards.reshape(n_steps, -1)
-    term = new.terminal_flags.reshape(n_steps, -1)
-    before: NDArray[np.bool_] = (np.cumsum(term, axis=0) - term) == 0  # through the first end
-    return float(np.mean(np.sum(r * before, axis=0)))
+def _episode_return(new: Dataset) -> float:
+    """Mean over the rollouts' episodes (a copy's steps between restarts within this
+    iteration) of their summed rewards."""
+    _, episode = np.unique(new.chain, return_inverse=True)
+    return float(np.mean(np.bincount(episode.ravel(), weights=new.rewards)))
 
 
 def _record(
     cfg: _Setup,
-    planned: Model,
     model: Model,
-    greedy: NDArray[np.float64],
+    greedy_all: NDArray[np.float64],
     acts: NDArray[np.intp],
     optimal: NDArray[np.float64] | None,
     starts: NDArray[np.float64],
@@ -478,16 +544,16 @@ def _record(
     new: Dataset,
     episode: int,
     samples: int,
-    n_steps: int,
     start: float,
 ) -> EpisodeRecord:
-    predicted = float(evaluate_policy(planned, greedy, gamma=cfg.gamma).v @ starts)
+    ns = starts.shape[0]
+    predicted = float(evaluate_policy(model, greedy_all, gamma=cfg.gamma).v[:ns] @ starts)
     r_err = p_err = value = regret = greedy_r = math.nan
     judge = cfg.judge
     if judge is not None:
-        errors = model_errors(judge, model)
+        errors = model_errors(judge, _restricted(model, ns))
         r_err, p_err = float(errors.reward_relative), float(errors.transition_relative)
-        v = evaluate_policy(judge, greedy, gamma=cfg.gamma).v
+        v = evaluate_policy(judge, greedy_all[:ns], gamma=cfg.gamma).v
         value = float(v @ starts)
         regret = float((optimal - v) @ starts) if optimal is not None else math.nan
         r_star = [float(evaluate(judge.reward(s), acts[s][None, :])[0]) for s in range(len(v))]
@@ -505,5 +571,5 @@ def _record(
         heldout_next_state_loglik=seen[1],
         heldout_next_state_tv=seen[2],
         predicted_value=predicted,
-        episode_return=_episode_return(new, n_steps),
+        episode_return=_episode_return(new),
     )

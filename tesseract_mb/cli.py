@@ -579,7 +579,8 @@ def _build_parser() -> _Parser:
         type=Path,
         default=None,
         metavar="FILE",
-        help="write the final greedy policy (.npz or .csv)",
+        help="write the final greedy policy (.npz or .csv; actions numbered 0..|U_i|-1 and "
+        "states 0..|S|-1 as Algorithm 1 sees them)",
     )
     p.add_argument(
         "--game",
@@ -633,7 +634,8 @@ def _build_parser() -> _Parser:
     g.add_argument(
         "--warm-start",
         action="store_true",
-        help="start every iteration's fit from the previous one (default: from scratch)",
+        help="start every iteration's fit from the previous one (default: from scratch; on "
+        "the rank-8 tensor game it made fits jump more, see docs/planning.md)",
     )
     g.add_argument(
         "--behaviour",
@@ -1460,7 +1462,10 @@ def _user_environment(args: argparse.Namespace) -> Any:
         raise ValueError(f"--env-kwargs must be a JSON object. Got {args.env_kwargs!r}.")
     state_fn = None if args.state_fn is None else _load_callable(args.state_fn, "state-fn")
     make = functools.partial(factory, **kwargs)
-    probe = make()
+    try:
+        probe = make()
+    except Exception as exc:  # the user's code: its failure, named, in one line
+        raise ValueError(f"--env {args.env} raised {type(exc).__name__}: {exc}") from exc
     kind = envs.environment_kind(probe)
     if kind == "pettingzoo":
         return envs.from_pettingzoo(
@@ -1534,12 +1539,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     ]
     if args.env is None and env_only:
         raise ValueError(f"{', '.join(env_only)}: only with --env.")
+    if (args.n_states is None) != (args.state_fn is None):
+        raise ValueError("--state-fn and --n-states go together (the states it numbers).")
     if args.env is not None:
         if args.model is not None or args.game is not None:
             raise ValueError("--env runs your environment; it excludes --model and --game.")
         target: Any = _user_environment(args)
         gamma = 0.9 if args.gamma is None else args.gamma
-        noise = "bernoulli"
+        noise = None  # the environment reports its own rewards
         described = (
             f"{type(target).__name__}: {target.n_agents} agents x {list(target.action_shape)} "
             f"actions, {target.n_states} states, gamma={gamma}"
@@ -1583,7 +1590,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             warm_start=args.warm_start,
             behaviour=args.behaviour,
             temperature=args.temperature,
-            reward_noise=noise,
+            reward_noise=noise or "bernoulli",
             rng=run_rng,
             callback=tick,
         )

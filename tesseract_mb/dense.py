@@ -297,7 +297,8 @@ def import_dense(
                 f"The 'rewards' parameter of {f} must lie in [0, 1] (the theory's bounded "
                 f"rewards); they range over [{low:.6g}, {high:.6g}]. Pass "
                 "rescale_rewards=True (--rescale-rewards) to map them affinely onto [0, 1], "
-                "which keeps the optimal policy."
+                "which keeps the optimal policy (a discounted model that never ends: every "
+                "step gets the same shift)."
             )
         scale = (low, high) if high > low else (low, low + 1.0)
         r = (r - scale[0]) / (scale[1] - scale[0])

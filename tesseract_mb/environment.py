@@ -203,8 +203,9 @@ def collect_transitions(
 
     The environment must have been reset; episodes continue from its current states (and
     restart by themselves where the environment ends them). Transitions are recorded
-    step-major (step t of every episode, then t + 1), each with its behaviour probability,
-    its episode as ``chain`` and whether it was terminal (``done`` and not a truncation).
+    step-major (step t of every copy, then t + 1), each with its behaviour probability,
+    its episode as ``chain`` (a copy's episode gets a new number when it restarts) and
+    whether it was terminal (``done`` and not a truncation).
 
     Parameters
     ----------
@@ -240,6 +241,8 @@ def collect_transitions(
     rewards = np.empty(size)
     nexts = np.empty(size, dtype=np.int64)
     terminal = np.empty(size, dtype=bool)
+    chain = np.empty(size, dtype=np.int64)
+    episode = np.arange(n)  # every copy's current episode; a restart opens a new one
     for t in range(n_steps):
         rows = slice(t * n, (t + 1) * n)
         acts = draw_categorical(cum_pi[state], gen.random((n, n_agents)))
@@ -247,6 +250,9 @@ def collect_transitions(
         truncated = np.asarray(getattr(env, "truncated", np.zeros(n, dtype=bool)), dtype=bool)
         states[rows], actions[rows], rewards[rows], nexts[rows] = state, acts, r, nxt
         terminal[rows] = done & ~truncated
+        chain[rows] = episode
+        ended = np.flatnonzero(done)
+        episode[ended] = episode.max() + 1 + np.arange(ended.size)
         state = np.asarray(env.states, dtype=np.int64)
     behaviour = pi[states[:, None], np.arange(n_agents)[None, :], actions].prod(axis=1)
     return Dataset(
@@ -257,7 +263,7 @@ def collect_transitions(
         behaviour_prob=behaviour,
         policies=pi[None],
         policy_index=np.zeros(size, np.int64),
-        chain=np.tile(np.arange(n), n_steps),
+        chain=chain,
         n_states=int(env.n_states),
         n_actions=nu,
         reward_noise="unknown",

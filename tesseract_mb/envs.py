@@ -297,6 +297,16 @@ class _Batch:
         return int(s)
 
 
+def _call_state_fn(fn: Callable[..., Any], obs: Any, env: Any) -> Any:
+    """The user's ``state_fn``, its failure reported as a ValueError naming it."""
+    try:
+        return fn(obs, env)
+    except Exception as exc:
+        raise ValueError(
+            f"state_fn {getattr(fn, '__name__', fn)!r} raised {type(exc).__name__}: {exc}"
+        ) from exc
+
+
 def _discrete(space: Any, what: str, func: str) -> tuple[int, int]:
     """(n, start) of a gymnasium Discrete space, or a clear error naming what it is."""
     spaces = _import("gymnasium.spaces")
@@ -337,10 +347,11 @@ class PettingZooEnvironment(_Batch):
         self.reward = check_choice(reward, "reward", REWARD_AGGREGATIONS, func=f)
         self.state_fn = state_fn
         self._obs_shape: tuple[int, ...] | None = None
+        self._state_start = 0
         if state_fn is not None:
             ns = _state_count(n_states, f)
         elif _has_discrete_state(first):
-            ns, _ = _discrete(first.state_space, "state spaces", f)
+            ns, self._state_start = _discrete(first.state_space, "state spaces", f)
         else:
             obs = [
                 _discrete(first.observation_space(a), f"observations (agent {a!r})", f)
@@ -358,9 +369,9 @@ class PettingZooEnvironment(_Batch):
 
     def _state_of(self, env: Any, obs: Mapping[str, Any], i: int) -> int:
         if self.state_fn is not None:
-            return self._check_state(self.state_fn(obs, env), i)
+            return self._check_state(_call_state_fn(self.state_fn, obs, env), i)
         if self._obs_shape is None:
-            return self._check_state(np.asarray(env.state()).item(), i)
+            return self._check_state(np.asarray(env.state()).item() - self._state_start, i)
         missing = [a for a in self.agent_ids if a not in obs]
         if missing:
             raise ValueError(f"{self.name}: no observation for agents {missing} (episode {i}).")
@@ -421,8 +432,13 @@ class PettingZooEnvironment(_Batch):
                         f"{dict(rew)}. Use reward='sum' or 'mean'."
                     )
                 rewards[i] = float(values[0])
-            term = any(bool(terminations.get(a, False)) for a in live)
-            cut = any(bool(truncations.get(a, False)) for a in live)
+            # The episode ends for the team when any agent leaves (a joint action needs every
+            # agent); it is terminal only if every agent was terminated, a truncation (or a
+            # partial departure) otherwise, so its last state is not made absorbing.
+            term = all(bool(terminations.get(a, False)) for a in live)
+            cut = any(
+                bool(truncations.get(a, False)) or bool(terminations.get(a, False)) for a in live
+            )
             over = term or cut or not env.agents
             # The last observation gives the state the episode ended in; an env that drops
             # every agent's observation at the end leaves the state where it was.
@@ -445,7 +461,13 @@ def _has_discrete_state(env: Any) -> bool:
 def _factory(env: Any, func: str, kind: str) -> tuple[Callable[[], Any], Any]:
     """(make another copy, the first copy) from an environment or a no-argument factory."""
     if isinstance(env, type) or (callable(env) and not hasattr(env, "step")):
-        first = env()
+        try:
+            first = env()
+        except Exception as exc:
+            raise ValueError(
+                f"The environment factory {getattr(env, '__name__', env)!r} given to {func} "
+                f"raised {type(exc).__name__}: {exc}"
+            ) from exc
         return env, first
     if not hasattr(env, "step") or not hasattr(env, "reset"):
         raise TypeError(
@@ -505,6 +527,11 @@ def from_pettingzoo(
     make, first = _factory(env, f, "PettingZoo")
     aec = _import("pettingzoo.utils.env").AECEnv
     if isinstance(first, aec):
+        if not first.metadata.get("is_parallelizable", False):
+            raise ValueError(
+                f"{type(first).__name__} is a turn-based AEC environment (not "
+                "'is_parallelizable'): Algorithm 1 needs every agent to act at every step."
+            )
         to_parallel = _import("pettingzoo.utils.conversions").aec_to_parallel
         make_aec = make
         first = to_parallel(first)
@@ -554,7 +581,7 @@ class GymnasiumEnvironment(_Batch):
 
     def _state_of(self, env: Any, obs: Any, i: int) -> int:
         if self.state_fn is not None:
-            return self._check_state(self.state_fn(obs, env), i)
+            return self._check_state(_call_state_fn(self.state_fn, obs, env), i)
         return self._check_state(int(np.asarray(obs).item()) - self._obs_start, i)
 
     def reset(self, *, n: int, rng: np.random.Generator) -> NDArray[np.int64]:
@@ -596,6 +623,14 @@ class GymnasiumEnvironment(_Batch):
                 self._states[i] = nxt[i]
         self.truncated = trunc
         return rewards, nxt, done
+
+
+def _self_loops(table: Mapping[int, Any], ns: int) -> NDArray[np.bool_]:
+    """States whose every outcome is themselves, ended (already absorbing, as FrozenLake's)."""
+    out = np.zeros(ns, dtype=bool)
+    for s, row in table.items():
+        out[s] = all(s2 == s and done for outcomes in row.values() for _, s2, _, done in outcomes)
+    return out
 
 
 def _toy_text_start(env: Any, ns: int) -> NDArray[np.float64] | None:
@@ -643,10 +678,22 @@ def gymnasium_mmdp(
     """The dense model of a Gymnasium toy-text env as an exact CP `MMDP` (a judge).
 
     Reads ``env.unwrapped.P[s][a] = [(prob, s', reward, done), ...]`` (FrozenLake, Taxi,
-    CliffWalking): R[s, a] = sum prob * reward and P[s, a, s'] = sum prob. A transition that
-    ends the episode leads to its s', which such envs make absorbing with zero reward (as
-    Algorithm 1 treats the states where episodes end). One agent, or the agents of a
-    ``MultiDiscrete`` action space with a flat ``a``.
+    CliffWalking): R[s, a] = sum prob * reward and P[s, a, s'] = sum prob. Every state a
+    transition ends the episode in is made absorbing with zero reward (the episode is over
+    there: V = 0, as Algorithm 1 treats it; Taxi's and CliffWalking's tables let such
+    states go on), which needs those states to be reached only by ending transitions. One
+    agent, or the agents of a ``MultiDiscrete`` action space with a flat ``a``.
+
+    The toolkit's models have rewards in [0, 1]. An affine map onto [0, 1] keeps the optimal
+    policy only when episodes do not end (the shift accrues per step until the end), so
+    rewards outside [0, 1] are refused here when the table ends episodes; ``rescale_rewards``
+    applies to tables that never do.
+
+    Raises
+    ------
+    ValueError
+        If a state is reached both by ending and by continuing transitions, or rewards leave
+        [0, 1] in a table that ends episodes.
     """
     from .dense import import_dense
 
@@ -660,11 +707,33 @@ def gymnasium_mmdp(
     na = len(table[0])
     r = np.zeros((ns, na))
     p = np.zeros((ns, na, ns))
+    ends = np.zeros(ns, dtype=bool)
+    goes_on = np.zeros(ns, dtype=bool)
     for s, row in table.items():
         for a, outcomes in row.items():
-            for prob, s2, rew, _done in outcomes:
+            for prob, s2, rew, done in outcomes:
                 p[s, a, s2] += prob
                 r[s, a] += prob * rew
+                if prob > 0:
+                    (ends if done else goes_on)[s2] = True
+    terminal = np.flatnonzero(ends)
+    both = np.flatnonzero(ends & goes_on & ~_self_loops(table, ns))
+    if both.size:
+        raise ValueError(
+            f"gymnasium_mmdp: the table ends episodes in states it also continues into "
+            f"({both[:5].tolist()}...): the end depends on the transition, which a judge over "
+            "the same states cannot represent."
+        )
+    if terminal.size:
+        p[terminal] = 0.0
+        p[terminal, :, terminal] = 1.0
+        r[terminal] = 0.0
+        if r.min() < 0 or r.max() > 1:
+            raise ValueError(
+                f"gymnasium_mmdp: rewards range over [{r.min():.6g}, {r.max():.6g}] in a table "
+                "that ends episodes; the toolkit's models need [0, 1], and an affine map "
+                "would change which policy is optimal once episodes end."
+            )
     space = env.action_space
     counts = tuple(int(u) for u in getattr(space, "nvec", [na]))
     flat_p = np.transpose(p, (1, 0, 2))

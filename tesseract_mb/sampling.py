@@ -443,6 +443,43 @@ class Dataset:
         reached = np.unique(self.next_states[self.terminal_flags])
         return reached[np.bincount(self.states, minlength=self.n_states)[reached] == 0]
 
+    @property
+    def ends_in_visited_states(self) -> bool:
+        """Whether some terminal transition ends in a state the data also leaves (the end of
+        an episode is then a property of the transition, not of its next state)."""
+        reached = np.unique(self.next_states[self.terminal_flags])
+        return bool((np.bincount(self.states, minlength=self.n_states)[reached] > 0).any())
+
+    def with_end_state(self) -> Dataset:
+        """The same transitions with one more state, |S|, that every terminal one leads to.
+
+        A model fitted to it sends the probability of ending the episode to state |S|,
+        which a planner makes absorbing with zero reward: termination per transition, as
+        it happened, even where episodes end in states that are visited mid-episode too.
+        """
+        nxt = np.where(self.terminal_flags, self.n_states, self.next_states)
+        pols = self.policies
+        if pols.shape[0]:
+            pad = np.broadcast_to(pols[:, :1], (pols.shape[0], 1, *pols.shape[2:]))
+            pols = np.concatenate([pols, pad], axis=1)  # any policy in the end state
+        else:
+            pols = np.zeros((0, self.n_states + 1, *pols.shape[2:]))
+        return Dataset(
+            states=self.states,
+            actions=self.actions,
+            rewards=self.rewards,
+            next_states=nxt,
+            behaviour_prob=self.behaviour_prob,
+            policies=pols,
+            policy_index=self.policy_index,
+            chain=self.chain,
+            n_states=self.n_states + 1,
+            n_actions=self.n_actions,
+            reward_noise=self.reward_noise,
+            action_counts=self.action_counts,
+            terminal=self.terminal_flags,
+        )
+
     def concatenate(self, other: Dataset) -> Dataset:
         """This dataset followed by ``other`` (e.g. a new episode); policies are appended."""
         if not isinstance(other, Dataset):

@@ -348,6 +348,236 @@ def test_the_main_path_does_not_import_pettingzoo_or_gymnasium() -> None:
         "import sys, tesseract_mb, tesseract_mb.cli, tesseract_mb.algorithm;"
         "print(sorted(m for m in ('gymnasium', 'pettingzoo') if m in sys.modules))"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
     assert out.strip() == "[]"
+
+
+# ---------------------------------------------------------------------- review: edge cases
+class Stick:
+    """Blackjack-like: episodes end in states visited mid-episode. State s = 0..3; action 0
+    sticks (reward s / 3, the episode ends, the state stays s); action 1 hits (s + 1; from 3
+    it busts: reward 0, the episode ends)."""
+
+    n_states, n_agents, action_shape = 4, 1, (2,)
+
+    def __init__(self) -> None:
+        self._s = np.zeros(0, dtype=np.int64)
+
+    @property
+    def states(self) -> np.ndarray:
+        return self._s.copy()
+
+    def reset(self, *, n: int, rng: np.random.Generator) -> np.ndarray:
+        self._s = np.zeros(n, dtype=np.int64)
+        return self.states
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        stick = actions[:, 0] == 0
+        bust = ~stick & (self._s == 3)
+        rewards = np.where(stick, self._s / 3.0, 0.0)
+        nxt = np.where(stick | bust, self._s, self._s + 1)
+        done = stick | bust
+        self._s = np.where(done, 0, nxt)
+        return rewards, nxt, done
+
+
+def test_episodes_ending_in_visited_states_get_an_end_state() -> None:
+    gamma = 0.9
+    res = tm.run_tesseract(
+        Stick(), gamma=gamma, n_episodes=6, episode_length=8, n_chains=30, method="tabular", rng=0
+    )
+    assert res.model.n_states == 5  # the end state |S| = 4
+    np.testing.assert_array_equal(res.actions[:, 0], [1, 1, 1, 0])  # hit to 3, then stick
+    # from state 0: three hits, then a stick worth 1, so V = gamma^3 (never more than 1)
+    assert res.history[-1].predicted_value == pytest.approx(gamma**3, rel=1e-9)
+    ends = res.model.next_state_probs(np.array([3]), np.array([[0]]))[0]
+    assert ends[4] == pytest.approx(1.0)  # sticking in 3 ends the episode
+
+
+class Short:
+    """One state, one agent with two actions, reward 1 per step, truncated every 2 steps."""
+
+    n_states, n_agents, action_shape = 1, 1, (2,)
+
+    def __init__(self) -> None:
+        self._s = np.zeros(0, dtype=np.int64)
+        self._t = np.zeros(0, dtype=np.int64)
+        self.truncated = np.zeros(0, dtype=bool)
+
+    @property
+    def states(self) -> np.ndarray:
+        return self._s.copy()
+
+    def reset(self, *, n: int, rng: np.random.Generator) -> np.ndarray:
+        self._s, self._t = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+        return self.states
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self._t += 1
+        done = self._t >= 2
+        self.truncated = done.copy()
+        self._t[done] = 0
+        return np.ones(actions.shape[0]), self._s.copy(), done
+
+
+def test_truncations_restart_without_ending_and_returns_are_per_episode() -> None:
+    env = Short()
+    env.reset(n=3, rng=np.random.default_rng(0))
+    data = collect_transitions(env, np.full((1, 1, 2), 0.5), 10, rng=0)
+    assert not data.terminal_flags.any()
+    assert np.unique(data.chain).size == 15  # 3 copies x 5 episodes of 2 steps
+    res = tm.run_tesseract(
+        Short(), gamma=0.5, n_episodes=2, episode_length=10, n_chains=3, method="tabular", rng=0
+    )
+    assert res.history[-1].episode_return == pytest.approx(2.0)
+    assert res.model.n_states == 1
+
+
+def test_gymnasium_adapter_truncation_starts_and_determinism() -> None:
+    spaces = gymnasium.spaces
+
+    class Shifted(gymnasium.Env):  # type: ignore[misc]
+        """Discrete(3, start=1) observations and actions; the action becomes the state."""
+
+        observation_space = spaces.Discrete(3, start=1)
+        action_space = spaces.Discrete(3, start=1)
+
+        def reset(self, *, seed: Any = None, options: Any = None) -> Any:
+            super().reset(seed=seed)
+            return int(self.np_random.integers(1, 4)), {}
+
+        def step(self, a: Any) -> Any:
+            assert 1 <= int(a) <= 3
+            return int(a), float(int(a) == 3), False, False, {}
+
+    def make() -> Any:
+        return gymnasium.wrappers.TimeLimit(Shifted(), max_episode_steps=3)
+
+    env = envs.from_gymnasium(make)
+    assert (env.n_states, env.action_shape) == (3, (3,))
+    env.reset(n=4, rng=np.random.default_rng(5))
+    data = collect_transitions(env, np.full((3, 1, 3), 1 / 3), 9, rng=1)
+    np.testing.assert_array_equal(data.next_states, data.actions[:, 0])  # start subtracted
+    assert not data.terminal_flags.any()  # TimeLimit truncates, never terminates
+    assert np.unique(data.chain).size == 12
+    again = envs.from_gymnasium(make)
+    again.reset(n=4, rng=np.random.default_rng(5))
+    same = collect_transitions(again, np.full((3, 1, 3), 1 / 3), 9, rng=1)
+    np.testing.assert_array_equal(same.states, data.states)
+    np.testing.assert_array_equal(same.rewards, data.rewards)
+
+
+def test_pettingzoo_rewards_states_and_departures() -> None:
+    spaces = gymnasium.spaces
+    parallel = pettingzoo.utils.env.ParallelEnv
+
+    class Duo(parallel):  # type: ignore[misc]
+        """Two agents; rewards 1 and 3; a Discrete(5, start=2) state; agent b leaves at t=2."""
+
+        metadata: dict[str, Any] = {"name": "duo"}
+
+        def __init__(self, leave: bool = False) -> None:
+            self.possible_agents = ["a", "b"]
+            self.leave = leave
+            self.state_space = spaces.Discrete(5, start=2)
+            self._space = spaces.Discrete(2)
+
+        def observation_space(self, agent: str) -> Any:
+            return self._space
+
+        def action_space(self, agent: str) -> Any:
+            return self._space
+
+        def state(self) -> Any:
+            return 2 + self.t
+
+        def reset(self, seed: Any = None, options: Any = None) -> Any:
+            self.agents, self.t = list(self.possible_agents), 0
+            return {a: 0 for a in self.agents}, {a: {} for a in self.agents}
+
+        def step(self, actions: Any) -> Any:
+            self.t += 1
+            rew = {"a": 1.0, "b": 3.0}
+            gone = self.leave and self.t == 2
+            term = {a: gone and a == "b" for a in self.agents}
+            trunc = {a: self.t >= 4 for a in self.agents}
+            obs = {a: 0 for a in self.agents}
+            if gone:
+                self.agents = ["a"]
+            if self.t >= 4:
+                self.agents = []
+            return obs, rew, term, trunc, {a: {} for a in rew}
+
+    for how, want in (("sum", 4.0), ("mean", 2.0)):
+        env = envs.from_pettingzoo(Duo, reward=how)
+        env.reset(n=2, rng=np.random.default_rng(0))
+        r, nxt, done = env.step(np.zeros((2, 2), dtype=int))
+        np.testing.assert_array_equal(r, want)
+        np.testing.assert_array_equal(nxt, [1, 1])  # state() 3 minus the space's start 2
+    env = envs.from_pettingzoo(Duo, reward="shared")
+    env.reset(n=1, rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="reward='shared' needs one reward"):
+        env.step(np.zeros((1, 2), dtype=int))
+    env = envs.from_pettingzoo(lambda: Duo(leave=True))
+    env.reset(n=1, rng=np.random.default_rng(0))
+    env.step(np.zeros((1, 2), dtype=int))
+    _, _, done = env.step(np.zeros((1, 2), dtype=int))  # b leaves, a would go on
+    assert done[0]
+    assert env.truncated[0]  # a departure restarts the episode; it does not end it
+    np.testing.assert_array_equal(env.states, [0])
+
+
+def test_gymnasium_mmdp_refuses_what_it_cannot_judge() -> None:
+    judge = envs.gymnasium_mmdp(gymnasium.make("FrozenLake-v1", map_name="4x4"), 0.9)
+    for hole in (5, 7, 11, 12, 15):  # holes and goal: absorbing with zero reward
+        p = judge.next_state_probs(np.array([hole]), np.array([[1]]))[0]
+        assert p[hole] == pytest.approx(1.0)
+        assert judge.reward_at(np.array([hole]), np.array([[1]]))[0] == pytest.approx(0.0)
+    for name, match in (
+        ("CliffWalking-v1", "an affine map would change"),
+        ("Taxi-v4", "also continues into"),
+    ):
+        try:
+            env = gymnasium.make(name)
+        except gymnasium.error.Error:  # pragma: no cover - other Gymnasium versions
+            pytest.skip(f"{name} is not in this Gymnasium")
+        with pytest.raises(ValueError, match=match):
+            envs.gymnasium_mmdp(env, 0.9)
+    with pytest.raises(TypeError, match="toy-text env"):
+        envs.gymnasium_mmdp(gymnasium.make("CartPole-v1"), 0.9)
+
+
+def test_warm_starts_run_and_change_nothing_else(game: tm.MMDP) -> None:
+    kw: dict[str, Any] = dict(
+        n_episodes=3, episode_length=1, n_chains=200, reward_noise="none", rng=2
+    )
+    warm = tm.run_tesseract(game, warm_start=True, **kw)
+    cold = tm.run_tesseract(game, **kw)
+    np.testing.assert_array_equal(warm.dataset.actions[:200], cold.dataset.actions[:200])
+    assert [h.samples for h in warm.history] == [200, 400, 600]
+
+
+def test_user_code_failures_are_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (tmp_path / "userenvs.py").write_text(
+        "def broken():\n    raise RuntimeError('no licence')\n"
+        "def tictactoe():\n    from pettingzoo.classic import tictactoe_v3\n"
+        "    return tictactoe_v3.env()\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    for spec, match in (
+        ("userenvs:broken", "raised RuntimeError: no licence"),
+        ("userenvs:tictactoe", "turn-based AEC environment"),
+    ):
+        code = main(["run", "--env", spec, "--episodes", "1"])
+        _, err = capsys.readouterr()
+        assert code == 2, err
+        assert match in err
+        assert len(err.strip().splitlines()) == 1
+    code = main(["run", "--env", "pettingzoo.classic.rps_v2:parallel_env", "--n-states", "3"])
+    _, err = capsys.readouterr()
+    assert code == 2
+    assert "--state-fn and --n-states go together" in err
