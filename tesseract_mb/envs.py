@@ -279,6 +279,23 @@ class _Batch:
     def states(self) -> NDArray[np.int64]:
         return self._states.copy()
 
+    def _begin_step(
+        self, actions: NDArray[np.int64]
+    ) -> tuple[
+        NDArray[np.int64],
+        NDArray[np.float64],
+        NDArray[np.int64],
+        NDArray[np.bool_],
+        NDArray[np.bool_],
+    ]:
+        """The checked actions and empty outputs of a step over the current episodes."""
+        n = self._states.shape[0]
+        acts = np.asarray(actions, dtype=np.int64)
+        if acts.shape != (n, self.n_agents):
+            raise ValueError(f"Expected actions of shape ({n}, {self.n_agents}). Got {acts.shape}.")
+        empty = np.zeros(n, dtype=bool)
+        return acts, np.empty(n), np.empty(n, dtype=np.int64), empty, empty.copy()
+
     def _copies(self, n: int) -> list[Any]:
         while len(self._pool) < n:
             self._pool.append(self._make())
@@ -397,14 +414,8 @@ class PettingZooEnvironment(_Batch):
     def step(
         self, actions: NDArray[np.int64]
     ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]:
-        n = self._states.shape[0]
-        acts = np.asarray(actions, dtype=np.int64)
-        if acts.shape != (n, self.n_agents):
-            raise ValueError(f"Expected actions of shape ({n}, {self.n_agents}). Got {acts.shape}.")
-        rewards = np.empty(n)
-        nxt = np.empty(n, dtype=np.int64)
-        done = np.zeros(n, dtype=bool)
-        trunc = np.zeros(n, dtype=bool)
+        acts, rewards, nxt, done, trunc = self._begin_step(actions)
+        n = acts.shape[0]
         for i, env in enumerate(self._pool[:n]):
             live = list(env.agents)
             step = {
@@ -600,14 +611,8 @@ class GymnasiumEnvironment(_Batch):
     def step(
         self, actions: NDArray[np.int64]
     ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]:
-        n = self._states.shape[0]
-        acts = np.asarray(actions, dtype=np.int64)
-        if acts.shape != (n, self.n_agents):
-            raise ValueError(f"Expected actions of shape ({n}, {self.n_agents}). Got {acts.shape}.")
-        rewards = np.empty(n)
-        nxt = np.empty(n, dtype=np.int64)
-        done = np.zeros(n, dtype=bool)
-        trunc = np.zeros(n, dtype=bool)
+        acts, rewards, nxt, done, trunc = self._begin_step(actions)
+        n = acts.shape[0]
         for i, env in enumerate(self._pool[:n]):
             a = acts[i] + self._starts
             obs, r, term, cut, _ = env.step(a if self._multi else int(a[0]))
