@@ -15,12 +15,10 @@ Section 4 and what they limit), `scaling` (Theorem 2's sample scaling),
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
-
+from ._io import package_version
 from .algorithm import TesseractResult, run_tesseract
 from .checks import CheckReport, run_check
 from .cp import DenseSizeError
-from .dense import import_dense
 from .estimators import (
     CPModel,
     ModelErrors,
@@ -34,7 +32,7 @@ from .estimators.files import load_model, save_model
 from .estimators.heldout import heldout_report
 from .estimators.registry import ESTIMATORS, fit_model
 from .logs import read_transitions, write_transitions
-from .mmdp import MMDP, generate_mmdp, load_mmdp, save_mmdp, tensor_game
+from .mmdp import MMDP, generate_mmdp, import_dense, load_mmdp, save_mmdp, tensor_game
 from .planning import (
     bellman_iteration,
     bellman_operator,
@@ -67,10 +65,7 @@ from .theory import (
     transition_tv,
 )
 
-try:
-    __version__ = version("tesseract-mb")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0+unknown"
+__version__ = package_version()
 
 __all__ = [
     "CPModel",

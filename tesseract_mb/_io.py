@@ -6,13 +6,22 @@ import os
 import tempfile
 import zipfile
 from collections.abc import Callable
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["atomic_write", "open_npz"]
+__all__ = ["atomic_write", "open_npz", "package_version"]
+
+
+def package_version() -> str:
+    """The installed tesseract-mb version ("0.0.0+unknown" in an uninstalled source tree)."""
+    try:
+        return version("tesseract-mb")
+    except PackageNotFoundError:
+        return "0.0.0+unknown"
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None]) -> Path:

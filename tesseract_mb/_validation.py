@@ -13,12 +13,17 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
+    "PROB_TOL",
     "as_generator",
     "check_choice",
     "check_finite_array",
     "check_float",
     "check_int",
 ]
+
+
+#: Tolerance of every probability check (non-negative, rows summing to one) on model data.
+PROB_TOL = 1e-12
 
 
 def _where(func: str | None) -> str:

@@ -31,7 +31,7 @@ from . import __version__
 from ._io import atomic_write
 from .algorithm import EpisodeRecord, run_tesseract
 from .checks import CHECK_NAMES, CheckReport, run_check
-from .dense import LAYOUTS, import_dense
+from .dense import LAYOUTS
 from .estimators import model_errors
 from .estimators.als import ConvergenceWarning
 from .estimators.files import load_model, save_model
@@ -40,7 +40,15 @@ from .estimators.model import InsufficientDataWarning
 from .estimators.registry import ESTIMATORS, Option, estimator_names, fit_model, get_estimator
 from .experiments import EXPERIMENTS, run_experiment
 from .logs import read_transitions, transition_format, write_transitions
-from .mmdp import MMDP, STRUCTURES, generate_mmdp, load_mmdp, save_mmdp, tensor_game
+from .mmdp import (
+    MMDP,
+    STRUCTURES,
+    generate_mmdp,
+    import_dense,
+    load_mmdp,
+    save_mmdp,
+    tensor_game,
+)
 from .planning import bellman_iteration, evaluate_policy, policy_iteration
 from .policies import random_policy, uniform_policy
 from .protocols import Model
@@ -1384,23 +1392,24 @@ def _cmd_import(args: argparse.Namespace) -> int:
         rescale_rewards=args.rescale_rewards,
     )
     seconds = time.perf_counter() - start
+    conv = imp.conversion
     path = save_mmdp(imp.mmdp, args.output)
-    k1, k2 = imp.reward_ranks, imp.transition_ranks
-    if imp.certified_minimal:
+    k1, k2 = conv.reward_ranks, conv.transition_ranks
+    if conv.certified_minimal:
         cert = "each certified minimal"
     else:
         cert = (
-            f"lower bounds {imp.reward_lower_bounds.tolist()} / "
-            f"{imp.transition_lower_bounds.tolist()}"
+            f"lower bounds {conv.reward_lower_bounds.tolist()} / "
+            f"{conv.transition_lower_bounds.tolist()}"
         )
     lines = [
-        f"read {args.layout if args.layout != 'auto' else imp.layout} layout: rewards "
+        f"read {args.layout if args.layout != 'auto' else conv.layout} layout: rewards "
         f"{rewards.shape}, transitions {transitions.shape}",
         f"exact CP form in {seconds:.2f} s: R(s) ranks {k1.tolist()}, P(s) ranks {k2.tolist()} "
-        f"({cert}); largest entry error {imp.max_error:.2g}",
+        f"({cert}); largest entry error {conv.max_error:.2g}",
     ]
-    if imp.reward_scale != (0.0, 1.0):
-        low, high = imp.reward_scale
+    if conv.reward_scale != (0.0, 1.0):
+        low, high = conv.reward_scale
         lines.append(f"rewards rescaled: r' = (r - {low:.6g}) / ({high:.6g} - {low:.6g})")
     lines.append(f"wrote {path}: {_describe(imp.mmdp)}")
     payload = {
@@ -1414,7 +1423,7 @@ def _cmd_import(args: argparse.Namespace) -> int:
             "gamma": args.gamma,
             "rescale_rewards": args.rescale_rewards,
         },
-        "import": imp.summary(),
+        "import": conv.summary(),
         "model": imp.mmdp.config(),
         "output": str(path),
         "seconds": seconds,

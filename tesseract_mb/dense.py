@@ -1,4 +1,4 @@
-"""Dense models from other toolkits: R and P arrays in, an exact CP `MMDP` out.
+"""Dense models from other toolkits: R and P arrays in, exact per-state CP tensors out.
 
 Two layouts are read:
 
@@ -34,23 +34,26 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import check_choice, check_float, check_int
-from .cp import DEFAULT_MAX_DENSE, DenseSizeError, from_dense
-from .mmdp import MMDP, PROB_TOL
+from ._validation import PROB_TOL, check_choice, check_int
+from .cp import DEFAULT_MAX_DENSE, CPTensor, DenseSizeError, from_dense
 
-__all__ = ["LAYOUTS", "DenseImport", "import_dense"]
+__all__ = ["LAYOUTS", "DenseConversion", "convert_dense"]
 
 LAYOUTS: tuple[str, ...] = ("auto", "tensor", "mdptoolbox")
 
 
 @dataclass(frozen=True, eq=False)
-class DenseImport:
-    """Result of `import_dense`.
+class DenseConversion:
+    """Result of `convert_dense`: every R(s) and P(s) in CP form, and what was certified.
+
+    `tesseract_mb.mmdp.MMDP.from_dense` and `tesseract_mb.mmdp.import_dense` build the
+    MMDP from it (this module sits below the MMDP, which uses it).
 
     Attributes
     ----------
-    mmdp : MMDP
-        The imported model (structure "imported"), exact to 1e-12 of the largest entry.
+    rewards, transitions : tuple of CPTensor
+        R(s) (order n) and P(s) (order n + 1, next state last), exact to 1e-12 of the
+        largest entry.
     layout : str
         The layout read ("tensor" or "mdptoolbox").
     reward_ranks, transition_ranks : int arrays (|S|,)
@@ -64,7 +67,8 @@ class DenseImport:
         (low, high) of the affine map r' = (r - low) / (high - low); (0, 1) if none.
     """
 
-    mmdp: MMDP
+    rewards: tuple[CPTensor, ...]
+    transitions: tuple[CPTensor, ...]
     layout: str
     reward_ranks: NDArray[np.int64]
     transition_ranks: NDArray[np.int64]
@@ -215,24 +219,23 @@ def _check_transitions(p: NDArray[np.float64], func: str) -> None:
         )
 
 
-def import_dense(
+def convert_dense(
     rewards: ArrayLike,
     transitions: ArrayLike,
-    gamma: float,
     *,
     action_counts: Sequence[int] | None = None,
     layout: str = "auto",
     rescale_rewards: bool = False,
     max_entries: int | None = DEFAULT_MAX_DENSE,
-) -> DenseImport:
-    """Import a dense model as an exact CP `MMDP` (see the module docstring).
+    func: str = "convert_dense",
+) -> DenseConversion:
+    """Convert a dense model to exact per-state CP tensors (see the module docstring).
 
     Parameters
     ----------
     rewards, transitions : arrays
         Tensor layout R[s, u_1..u_n], P[s, u_1..u_n, s'], or mdptoolbox layout P[a, s, s']
         (array or list of matrices) with R[s, a], R[a, s, s'] or R[s].
-    gamma : float in [0, 1)
     action_counts : sequence of int, optional
         (|U_1|, ..., |U_n|): needed for the mdptoolbox layout, checked for the tensor one.
     layout : {"auto", "tensor", "mdptoolbox"}, default "auto"
@@ -240,22 +243,23 @@ def import_dense(
         Map rewards outside [0, 1] affinely onto [0, 1] instead of refusing them.
     max_entries : int or None, default 10^7
         Size guard on the transition array.
+    func : str
+        The caller named in error messages.
 
     Returns
     -------
-    DenseImport
+    DenseConversion
 
     Examples
     --------
     >>> import numpy as np
     >>> p = np.full((2, 3, 3, 2), 0.5)                      # |S| = 2, two agents, 3 actions
     >>> r = np.broadcast_to(np.linspace(0, 1, 3), (2, 3, 3))  # depends on agent 1 only
-    >>> imp = import_dense(r, p, 0.9)
-    >>> imp.mmdp.action_shape, imp.reward_ranks.tolist(), imp.transition_ranks.tolist()
-    ((3, 3), [1, 1], [1, 1])
+    >>> conv = convert_dense(r, p)
+    >>> conv.reward_ranks.tolist(), conv.transition_ranks.tolist(), conv.certified_minimal
+    ([1, 1], [1, 1], True)
     """
-    f = "import_dense"
-    gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
+    f = func
     layout = check_choice(layout, "layout", LAYOUTS, func=f)
     counts = _counts(action_counts, f)
     if max_entries is not None:
@@ -305,9 +309,9 @@ def import_dense(
     ns = r.shape[0]
     r_conv = [from_dense(r[s], max_entries=None, name=f"rewards[{s}]") for s in range(ns)]
     p_conv = [from_dense(p[s], max_entries=None, name=f"transitions[{s}]") for s in range(ns)]
-    mmdp = MMDP.from_cp([c.cp for c in r_conv], [c.cp for c in p_conv], gamma, structure="imported")
-    return DenseImport(
-        mmdp=mmdp,
+    return DenseConversion(
+        rewards=tuple(c.cp for c in r_conv),
+        transitions=tuple(c.cp for c in p_conv),
         layout=layout,
         reward_ranks=np.array([c.rank for c in r_conv], dtype=np.int64),
         transition_ranks=np.array([c.rank for c in p_conv], dtype=np.int64),

@@ -700,7 +700,6 @@ def gymnasium_mmdp(
         If a state is reached both by ending and by continuing transitions, or rewards leave
         [0, 1] in a table that ends episodes.
     """
-    from .dense import import_dense
 
     table = getattr(getattr(env, "unwrapped", env), "P", None)
     if not isinstance(table, Mapping) or not table:
@@ -742,7 +741,7 @@ def gymnasium_mmdp(
     space = env.action_space
     counts = tuple(int(u) for u in getattr(space, "nvec", [na]))
     flat_p = np.transpose(p, (1, 0, 2))
-    return import_dense(
+    return MMDP.from_dense(
         r,
         flat_p,
         gamma,
@@ -750,4 +749,4 @@ def gymnasium_mmdp(
         layout="mdptoolbox",
         rescale_rewards=rescale_rewards,
         max_entries=max_entries,
-    ).mmdp
+    )

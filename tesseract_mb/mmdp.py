@@ -27,18 +27,22 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._io import atomic_write, open_npz
 from ._validation import (
+    PROB_TOL,
     as_generator,
     check_choice,
     check_float,
     check_int,
 )
 from .cp import CPTensor, as_cp, cp_shape, max_entry
+from .dense import DenseConversion, convert_dense
 from .protocols import check_batch
 
 __all__ = [
     "MMDP",
+    "DenseImport",
     "STRUCTURES",
     "generate_mmdp",
+    "import_dense",
     "load_mmdp",
     "save_mmdp",
     "tensor_game",
@@ -53,8 +57,6 @@ MMDP_FORMAT_VERSION = 1
 #: The version written when agents have different action counts (factors stored per agent).
 MMDP_RAGGED_FORMAT_VERSION = 2
 
-#: Tolerance of the probability and range checks.
-PROB_TOL = 1e-12
 #: Joint-action spaces up to this size are checked exhaustively; larger ones on random entries.
 EXHAUSTIVE_CHECK_LIMIT = 2**17
 RANDOM_CHECK_ENTRIES = 4096
@@ -526,8 +528,8 @@ class MMDP:
         """An MMDP from dense R[s, u_1..u_n] and P[s, u_1..u_n, s'], converted to CP exactly.
 
         Also reads the mdptoolbox layout (P[a, s, s'], R[s, a], a flat joint action with
-        the agents' ``action_counts``). See `tesseract_mb.dense.import_dense`, which also
-        reports the ranks found and their certified lower bounds.
+        the agents' ``action_counts``). See `import_dense`, which also reports the ranks
+        found and their certified lower bounds.
 
         Examples
         --------
@@ -536,8 +538,6 @@ class MMDP:
         >>> m.action_shape, m.structure
         ((2, 2), 'imported')
         """
-        from .dense import import_dense  # it builds on this class
-
         return import_dense(
             rewards,
             transitions,
@@ -792,6 +792,62 @@ def tensor_game(
         transition_rank=1,
         structure="game",
     )
+
+
+# ---------------------------------------------------------------------- dense import
+@dataclass(frozen=True, eq=False)
+class DenseImport:
+    """Result of `import_dense`: the MMDP and the conversion it was built from.
+
+    Attributes
+    ----------
+    mmdp : MMDP
+        The imported model (structure "imported"), exact to 1e-12 of the largest entry.
+    conversion : DenseConversion
+        The layout read, the ranks found with their certified lower bounds, the largest
+        entry error and the reward map (`tesseract_mb.dense.convert_dense`).
+    """
+
+    mmdp: MMDP
+    conversion: DenseConversion
+
+
+def import_dense(
+    rewards: ArrayLike,
+    transitions: ArrayLike,
+    gamma: float,
+    *,
+    action_counts: Sequence[int] | None = None,
+    layout: str = "auto",
+    rescale_rewards: bool = False,
+    max_entries: int | None = 10**7,
+) -> DenseImport:
+    """Import a dense model as an exact CP `MMDP` (`tesseract_mb.dense.convert_dense`).
+
+    Parameters are those of `convert_dense`, and ``gamma`` in [0, 1).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> p = np.full((2, 3, 3, 2), 0.5)                      # |S| = 2, two agents, 3 actions
+    >>> r = np.broadcast_to(np.linspace(0, 1, 3), (2, 3, 3))  # depends on agent 1 only
+    >>> imp = import_dense(r, p, 0.9)
+    >>> imp.mmdp.action_shape, imp.conversion.reward_ranks.tolist()
+    ((3, 3), [1, 1])
+    """
+    f = "import_dense"
+    gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
+    conv = convert_dense(
+        rewards,
+        transitions,
+        action_counts=action_counts,
+        layout=layout,
+        rescale_rewards=rescale_rewards,
+        max_entries=max_entries,
+        func=f,
+    )
+    mmdp = MMDP.from_cp(conv.rewards, conv.transitions, gamma, structure="imported")
+    return DenseImport(mmdp, conv)
 
 
 # ---------------------------------------------------------------------- files

@@ -23,8 +23,8 @@ from tesseract_mb import (
     uniform_policy,
 )
 from tesseract_mb.cp import DenseSizeError, random_cp, to_dense
-from tesseract_mb.dense import import_dense
 from tesseract_mb.estimators.registry import fit_model
+from tesseract_mb.mmdp import import_dense
 from tesseract_mb.policies import check_policy, deterministic_policy, random_policy
 from tesseract_mb.theory import dense_model, dense_q_values
 
@@ -50,13 +50,13 @@ def test_from_dense_reproduces_generated_mmdps(n: int, structure: str) -> None:
     r2, p2 = dense_model(imp.mmdp)
     assert np.abs(r2 - r).max() <= 1e-12
     assert np.abs(p2 - p).max() <= 1e-12
-    assert imp.layout == "tensor"
+    assert imp.conversion.layout == "tensor"
     assert imp.mmdp.structure == "imported"
     # the ranks found never exceed the generator's components, and are certified
-    assert imp.reward_ranks.max() <= m.reward_weights.shape[1]
-    assert imp.transition_ranks.max() <= m.transition_weights.shape[1]
-    assert imp.certified_minimal
-    assert imp.max_error <= 1e-12
+    assert imp.conversion.reward_ranks.max() <= m.reward_weights.shape[1]
+    assert imp.conversion.transition_ranks.max() <= m.transition_weights.shape[1]
+    assert imp.conversion.certified_minimal
+    assert imp.conversion.max_error <= 1e-12
 
 
 def test_from_dense_is_exact_on_full_rank_random_models() -> None:
@@ -68,8 +68,8 @@ def test_from_dense_is_exact_on_full_rank_random_models() -> None:
     np.testing.assert_allclose(p2, p, atol=1e-12)
     assert imp.mmdp.action_shape == (3, 4)  # agents with different action counts
     # a 3 x 4 matrix has rank 3 and P(s) (3 x 4 x 3) rank at least 3: both certified
-    assert imp.reward_ranks.tolist() == [3, 3, 3]
-    assert (imp.transition_ranks >= imp.transition_lower_bounds).all()
+    assert imp.conversion.reward_ranks.tolist() == [3, 3, 3]
+    assert (imp.conversion.transition_ranks >= imp.conversion.transition_lower_bounds).all()
 
 
 def test_from_dense_finds_low_ranks_of_planted_tensors() -> None:
@@ -81,9 +81,9 @@ def test_from_dense_finds_low_ranks_of_planted_tensors() -> None:
         rewards.append(t / t.max())
     p = np.full((2, *shape, 2), 0.5)
     imp = import_dense(np.stack(rewards), p, 0.9)
-    assert imp.reward_ranks.tolist() == [3, 3]
-    assert imp.transition_ranks.tolist() == [1, 1]
-    assert imp.certified_minimal
+    assert imp.conversion.reward_ranks.tolist() == [3, 3]
+    assert imp.conversion.transition_ranks.tolist() == [1, 1]
+    assert imp.conversion.certified_minimal
 
 
 def test_from_dense_rejects_bad_arrays() -> None:
@@ -119,7 +119,7 @@ def test_rescaled_rewards_keep_the_optimal_policy() -> None:
     r, p = _random_dense(rng, 3, (3, 3))
     raw = 10.0 * r - 4.0
     imp = import_dense(raw, p, 0.8, rescale_rewards=True)
-    low, high = imp.reward_scale
+    low, high = imp.conversion.reward_scale
     assert (low, high) == (pytest.approx(raw.min()), pytest.approx(raw.max()))
     np.testing.assert_allclose(dense_model(imp.mmdp)[0], (raw - low) / (high - low), atol=1e-12)
     ref = import_dense(r, p, 0.8)

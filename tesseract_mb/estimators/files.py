@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._io import atomic_write, open_npz
+from .._io import atomic_write, open_npz, package_version
 from ..cp import CPTensor, as_cp, cp_shape
 from ..mmdp import MMDP_FORMAT, load_mmdp
 from ..protocols import Model
@@ -58,12 +58,6 @@ _CONVEX_SCALARS = (
     "status",
     "objective",
 )
-
-
-def _package_version() -> str:
-    from .. import __version__  # the package root imports this module's stage
-
-    return __version__
 
 
 # ---------------------------------------------------------------------- writing
@@ -158,7 +152,7 @@ def save_model(
         "transition_rank": getattr(model, "transition_rank", None),
         "n_samples": None if n_samples is None else int(n_samples),
         "seed": None if seed is None else int(seed),
-        "package_version": _package_version(),
+        "package_version": package_version(),
         **dict(metadata or {}),
     }
     try:
