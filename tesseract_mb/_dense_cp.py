@@ -48,6 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+import tensorly as tl
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import check_float, check_int
@@ -363,7 +364,7 @@ def _unfold(t: Array, rows: Sequence[int]) -> Array:
 
 def _mode_product(t: Array, m: Array, mode: int) -> Array:
     """``t x_mode m``: mode ``mode`` of size I becomes of size J, for ``m`` of shape (J, I)."""
-    return np.moveaxis(np.tensordot(m, t, axes=([1], [mode])), 0, mode)
+    return np.asarray(tl.tenalg.mode_dot(t, m, mode), dtype=float)
 
 
 def _balanced_split(modes: list[int], sizes: Sequence[int]) -> tuple[list[int], list[int]]:
@@ -749,10 +750,9 @@ def _leading_pair(x: Array) -> tuple[Array, Array]:
 # ------------------------------------------------------------------------- ALS polish
 def _khatri_rao(mats: Sequence[Array]) -> Array:
     """Column-wise Kronecker product, rows in C order of the modes (last fastest)."""
-    out = mats[0]
-    for m in mats[1:]:
-        out = (out[:, None, :] * m[None, :, :]).reshape(-1, m.shape[1])
-    return out
+    if len(mats) == 1:
+        return np.asarray(mats[0], dtype=float)
+    return np.asarray(tl.tenalg.khatri_rao(list(mats)), dtype=float)
 
 
 def _polish(
@@ -878,9 +878,8 @@ def _normal_equations(f: list[Array], res: Array) -> tuple[Array, Array]:
 
 
 def _reconstruct(factors: list[Array]) -> Array:
-    """The dense tensor of unit-weight factors (memory ``N k / I_0`` for the Khatri-Rao)."""
-    shape = tuple(f.shape[0] for f in factors)
-    return (factors[0] @ _khatri_rao(factors[1:]).T).reshape(shape)
+    """The dense tensor of unit-weight factors (tensorly's ``cp_to_tensor``)."""
+    return np.asarray(tl.cp_to_tensor((np.ones(factors[0].shape[1]), factors)), dtype=float)
 
 
 def _normalise(factors: list[Array]) -> tuple[Array, list[Array]]:
