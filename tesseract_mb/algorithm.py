@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._validation import as_generator, check_choice, check_float, check_int
-from .cp import CPTensor, evaluate
+from .cp import CPTensor, constant_cp, evaluate
 from .environment import as_environment, collect_transitions
 from .estimators import InsufficientDataWarning, model_errors
 from .estimators.als import ConvergenceWarning
@@ -487,8 +487,8 @@ def _absorbing(model: Model, terminal: NDArray[np.int64], gamma: float) -> Model
     for s in terminal:
         e = np.zeros((ns, 1))
         e[int(s)] = 1.0
-        rewards[int(s)] = CPTensor((np.zeros(1), [np.ones((u, 1)) for u in shape]))
-        transitions[int(s)] = CPTensor((np.ones(1), [*[np.ones((u, 1)) for u in shape], e]))
+        rewards[int(s)] = constant_cp(0.0, shape)
+        transitions[int(s)] = constant_cp(1.0, shape, last=e)
     if isinstance(model, CPModel):
         return dataclasses.replace(
             model, rewards=tuple(rewards), transitions=tuple(transitions), gamma=gamma

@@ -36,6 +36,7 @@ __all__ = [
     "as_cp",
     "check_dense_size",
     "concatenate",
+    "constant_cp",
     "contract",
     "cp_rank",
     "cp_shape",
@@ -413,6 +414,26 @@ def _point_entries(
     summed = np.bincount(inverse.ravel(), weights=val, minlength=uniq.shape[0]).astype(float)
     size = math.prod(head_shape)
     return (uniq % size).astype(np.intp), (uniq // size).astype(np.intp), summed
+
+
+def constant_cp(
+    value: float, shape: Sequence[int], *, last: ArrayLike | None = None
+) -> CPTensor:
+    """The rank-1 CP tensor equal to ``value`` everywhere on ``shape``; with ``last`` (a
+    vector), an extra final mode carrying ``value * last`` (e.g. one next-state row for
+    every joint action).
+
+    Examples
+    --------
+    >>> to_dense(constant_cp(0.5, (2, 3))).tolist()
+    [[0.5, 0.5, 0.5], [0.5, 0.5, 0.5]]
+    >>> to_dense(constant_cp(1.0, (2,), last=[0.25, 0.75])).tolist()
+    [[0.25, 0.75], [0.25, 0.75]]
+    """
+    factors = [np.ones((int(s), 1)) for s in shape]
+    if last is not None:
+        factors.append(np.asarray(last, dtype=float).reshape(-1, 1))
+    return CPTensor((np.array([float(value)]), factors))
 
 
 def from_dense(

@@ -38,6 +38,7 @@ from .cp import (
     CPTensor,
     as_cp,
     concatenate,
+    constant_cp,
     cp_rank,
     cp_shape,
     distance,
@@ -512,7 +513,7 @@ class IterationResult:
 
 
 def _zero_q(pm: PlanningModel) -> list[CPTensor]:
-    return [CPTensor((np.zeros(1), [np.ones((s, 1)) for s in pm.action_shape]))] * pm.n_states
+    return [constant_cp(0.0, pm.action_shape)] * pm.n_states
 
 
 def bellman_iteration(

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._validation import as_generator, check_choice, check_float, check_int
-from ..cp import CPTensor, concatenate, evaluate_fibers
+from ..cp import CPTensor, concatenate, constant_cp, evaluate_fibers
 from ..protocols import CPModelMixin
 from ..sampling import Dataset
 from .als import fit_cp_als_cv
@@ -170,11 +170,11 @@ def row_sum_deviation(p: CPTensor) -> float:
 
 
 def _constant_reward(mean: float, shape: tuple[int, ...]) -> CPTensor:
-    return CPTensor((np.array([mean]), [np.ones((s, 1)) for s in shape]))
+    return constant_cp(mean, shape)
 
 
 def _constant_transition(dist: NDArray[np.float64], shape: tuple[int, ...]) -> CPTensor:
-    return CPTensor((np.ones(1), [*[np.ones((s, 1)) for s in shape], dist[:, None]]))
+    return constant_cp(1.0, shape, last=dist)
 
 
 def _identifiable_rank(rank: int, distinct: int, shape: tuple[int, ...]) -> int:

@@ -24,7 +24,7 @@ from typing import Any, Literal
 import numpy as np
 
 from .._validation import check_choice
-from ..cp import CPTensor
+from ..cp import constant_cp
 from ..protocols import Model
 from ..sampling import Dataset
 from ..sparse import Tensor
@@ -205,7 +205,7 @@ def _rtpm_reward(obs: StateObservations, rank: int, rng: np.random.Generator) ->
         return whitened_rtpm(coords, values, obs.shape, rank, rng=rng).cp
     except ValueError:  # pairwise moments below rank k: estimate_model's fallback
         mean = float(obs.reward_sum.sum() / obs.n_samples)
-        return CPTensor((np.array([mean]), [np.ones((s, 1)) for s in obs.shape]))
+        return constant_cp(mean, obs.shape)
 
 
 # ---------------------------------------------------------------------- options
