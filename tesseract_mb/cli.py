@@ -963,10 +963,7 @@ def _runnable(
     """The methods that can run on ``data``, and a line for each one skipped."""
     keep, skipped = [], []
     for m in methods:
-        est = get_estimator(m)
-        reason = est.skip_reason(data.action_shape, options.get(m))
-        if reason is None and est.needs_behaviour_prob and not data.has_behaviour_prob:
-            reason = f"{m} skipped: the data have no behaviour probabilities (importance weights)"
+        reason = get_estimator(m).skip_reason(data, options.get(m))
         if reason is None:
             keep.append(m)
         else:

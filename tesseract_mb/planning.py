@@ -392,6 +392,17 @@ def _project_als(
     return factors, max_iter, False
 
 
+def _check_projectable(components: int, what: str, func: str) -> None:
+    """Pi_k compares every pair of its input's K components: refuse K above the limit."""
+    if components > PROJECT_MAX_COMPONENTS:
+        raise ValueError(
+            f"{what} of {func} has {components} components; Pi_k compares every pair of them "
+            f"(K x K Gram matrices), which is refused above {PROJECT_MAX_COMPONENTS}. The exact "
+            "CP form of a tabular model has one component per observed joint action: evaluate "
+            "its policies exactly (no rank), or plan on a CP model."
+        )
+
+
 def project_rank(
     cp: CPTensor,
     rank: int,
@@ -442,13 +453,7 @@ def project_rank(
     tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
     if cp_rank(t) <= rank:
         return ProjectionResult(t, 0.0, 0.0, 0, True)
-    if cp_rank(t) > PROJECT_MAX_COMPONENTS:
-        raise ValueError(
-            f"The 'cp' parameter of {f} has {cp_rank(t)} components; Pi_k compares every pair "
-            f"of them (K x K Gram matrices), which is refused above {PROJECT_MAX_COMPONENTS}. "
-            "The exact CP form of a tabular model has one component per observed joint "
-            "action: evaluate its policies exactly (no rank), or plan on a CP model."
-        )
+    _check_projectable(cp_rank(t), "The 'cp' parameter", f)
     original = t
     t_norm = norm(original)
     merged = _merge_parallel(t)
@@ -561,15 +566,8 @@ def bellman_iteration(
     backup_size = max(
         cp_rank(r) + cp_rank(p) for r, p in zip(pm.rewards, pm.transitions, strict=True)
     )
-    if backup_size > max(rank, PROJECT_MAX_COMPONENTS):
-        # Pi_k (and the errors' Gram matrices) would be K x K: refuse before any of it.
-        raise ValueError(
-            f"The 'model' parameter of {f} has backups T^pi Q(s) of up to {backup_size} "
-            f"components; Pi_k compares every pair of them, which is refused above "
-            f"{PROJECT_MAX_COMPONENTS}. The exact CP form of a tabular model has one component "
-            "per observed joint action: evaluate its policies exactly (no rank), or plan on a "
-            "CP model."
-        )
+    if backup_size > rank:  # Pi_k (and the errors' Gram matrices): refuse before any of it
+        _check_projectable(backup_size, "The backups T^pi Q(s) of the 'model' parameter", f)
     q = list(_check_q(q0, pm, "q0")) if q0 is not None else _zero_q(pm)
     state_weights = _state_weights(state_weights, pm.n_states, "state_weights")
     q_pi = evaluate_policy(pm, pi).q if track_errors else None

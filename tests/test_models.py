@@ -204,6 +204,12 @@ def test_methods_that_need_behaviour_probabilities_say_so(
     assert not logged.has_behaviour_prob
     with pytest.raises(ValueError, match="'rtpm' needs the behaviour probabilities"):
         fit_model("rtpm", logged, reward_rank=2, transition_rank=2)
+    assert "no behaviour probabilities" in (get_estimator("rtpm").skip_reason(logged) or "")
+    assert get_estimator("rtpm").skip_reason(data) is None
+    assert get_estimator("als").skip_reason(logged) is None
+    reason = get_estimator("square-deal").skip_reason(data, {"max_entries": 10})
+    assert reason is not None
+    assert "square unfolding" in reason
     # ALS needs none, and fits the same model from the same transitions
     a = fit_model("als", logged, reward_rank=2, transition_rank=2, rng=7)
     b = fit_model("als", data, reward_rank=2, transition_rank=2, rng=7)

@@ -16,7 +16,7 @@ Examples
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, Literal
@@ -122,11 +122,18 @@ class Estimator:
         return {o.name: o.default for o in self.options}
 
     def skip_reason(
-        self, action_shape: Sequence[int], options: Mapping[str, Any] | None = None
+        self, dataset: Dataset, options: Mapping[str, Any] | None = None
     ) -> str | None:
-        """Why a dense method would refuse a joint space this size (None: it runs)."""
+        """Why the method cannot run on ``dataset`` (None: it can): behaviour probabilities
+        it needs and the data lack, or a joint space too large for a dense method."""
+        if self.needs_behaviour_prob and not dataset.has_behaviour_prob:
+            return (
+                f"{self.name} skipped: the data have no behaviour probabilities (importance "
+                "weights)"
+            )
         if not self.dense:
             return None
+        action_shape = dataset.action_shape
         if len(action_shape) < 2:
             return f"{self.name} skipped: a square unfolding needs at least two agents"
         limit = {**self.defaults(), **(options or {})}.get("max_entries")
