@@ -8,9 +8,12 @@ built by ``mkdocs build --strict`` in .ci/run (it needs docs/requirements.txt).
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import io
 import re
+import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -52,14 +55,22 @@ def test_page_examples_run(name: str) -> None:
 #: Pages whose ```bash blocks are commands to run in order in an empty directory and whose
 #: ```python blocks run in the same directory, in page order; a block followed by a ```text
 #: block must print its lines (in order, timings aside).
-COMMAND_PAGES = ("own-data.md", "own-env.md")
-FENCE = re.compile(r"^```(\w+)[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
+def _load_runner() -> Any:
+    """docs/update_command_pages.py: the one runner of the command pages."""
+    path = DOCS / "update_command_pages.py"
+    spec = importlib.util.spec_from_file_location("update_command_pages", path)
+    assert spec is not None
+    assert spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+runner = _load_runner()
+COMMAND_PAGES = runner.COMMAND_PAGES
+FENCE = runner.FENCE
 SECONDS = re.compile(r"\d+\.\d+ s\b")
-
-
-def fenced_blocks(page: Path) -> list[tuple[str, str]]:
-    """(language, body) of every fenced block of a page, in order."""
-    return FENCE.findall(page.read_text(encoding="utf-8"))
 
 
 def normalise(text: str) -> list[str]:
@@ -88,37 +99,10 @@ def test_normalise_masks_timings() -> None:
 
 def run_command_page(page: Path, workdir: Path) -> list[tuple[str, list[str], list[str]]]:
     """Run a page's blocks in ``workdir``; (command block, expected lines, printed lines)."""
-    import os
-    import shlex
-
-    from tesseract_mb.cli import main
-
-    namespace: dict[str, object] = {"__name__": f"docs_{page.stem.replace('-', '_')}"}
-    checks: list[tuple[str, list[str], list[str]]] = []
-    blocks = fenced_blocks(page)
-    here = Path.cwd()
-    os.chdir(workdir)
-    try:
-        for i, (lang, body) in enumerate(blocks):
-            printed = io.StringIO()
-            if lang == "python":
-                with contextlib.redirect_stdout(printed):
-                    exec(compile(body, f"{page.name} [block {i}]", "exec"), namespace)
-            elif lang == "bash":
-                for line in body.strip().splitlines():
-                    argv = shlex.split(line, comments=True)
-                    assert argv[0] == "tesseract-mb", f"{page.name}: {line!r}"
-                    with contextlib.redirect_stdout(printed):
-                        code = main(argv[1:])
-                    assert code == 0, f"{page.name}: {line!r} exited {code}"
-            else:
-                continue
-            follows = i + 1 < len(blocks) and blocks[i + 1][0] == "text"
-            expected = normalise(blocks[i + 1][1]) if follows else []
-            checks.append((body.strip(), expected, normalise(printed.getvalue())))
-    finally:
-        os.chdir(here)
-    return checks
+    return [
+        (r.body, normalise(r.shown.group(2)) if r.shown else [], normalise(r.printed))
+        for r in runner.run_page(page, workdir)
+    ]
 
 
 @pytest.mark.parametrize("name", COMMAND_PAGES)
@@ -159,8 +143,11 @@ def test_readme_own_data_commands_run_as_written(tmp_path: Path) -> None:
     assert (work / "model.npz").is_file()
     assert (work / "policy.csv").is_file()
     # The numbers the README quotes next to these commands are the ones they print.
-    quoted = re.search(r"held-out reward RMSE is ([\d.]+) against the tabular\s+baseline's "
-                       r"([\d.]+)", readme)
+    quoted = re.search(
+        r"held-out reward RMSE is ([\d.]+) against the tabular\s+baseline's "
+        r"([\d.]+)",
+        readme,
+    )
     assert quoted is not None, "the README no longer quotes the held-out RMSEs"
     als, base = quoted.groups()
     assert any(line.startswith(f"als {als} ") for line in printed), printed

@@ -214,6 +214,17 @@ def test_multidiscrete_gymnasium_env_as_n_agents(mixture: tm.MMDP) -> None:
     )
     assert res.history[-1].samples == 600
     assert np.isfinite(res.history[-1].value)
+    # What crosses the round trip is the MMDP itself: noise-free rewards exactly, next states
+    # at P's frequencies (joint action decoded agent by agent from the MultiDiscrete vector).
+    env.reset(n=200, rng=1)
+    data = collect_transitions(env, tm.uniform_policy(5, 3, 4), 50, rng=2)
+    np.testing.assert_allclose(
+        data.rewards, mixture.reward_at(data.states, data.actions), atol=1e-12
+    )
+    probs = mixture.next_state_probs(data.states, data.actions)
+    expected = probs.sum(axis=0)
+    observed = np.bincount(data.next_states, minlength=5)
+    assert np.abs(observed - expected).max() < 5 * np.sqrt(expected.max())
 
 
 def test_algorithm_1_on_frozen_lake_reaches_90_percent_of_optimal() -> None:
@@ -549,12 +560,30 @@ def test_gymnasium_mmdp_refuses_what_it_cannot_judge() -> None:
         envs.gymnasium_mmdp(gymnasium.make("CartPole-v1"), 0.9)
 
 
-def test_warm_starts_run_and_change_nothing_else(game: tm.MMDP) -> None:
+def test_warm_starts_run_and_change_nothing_else(
+    game: tm.MMDP, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import tesseract_mb.algorithm as algorithm
+
+    inits: list[Any] = []
+    real_fit = algorithm.fit_model
+
+    def spy(*args: Any, init: Any = None, **kwargs: Any) -> Any:
+        inits.append(init)
+        return real_fit(*args, init=init, **kwargs)
+
+    monkeypatch.setattr(algorithm, "fit_model", spy)
     kw: dict[str, Any] = dict(
         n_episodes=3, episode_length=1, n_chains=200, reward_noise="none", rng=2
     )
     warm = tm.run_tesseract(game, warm_start=True, **kw)
+    # The first fit starts cold; every later one from the previous iteration's fitted model.
+    assert inits[0] is None
+    assert all(isinstance(m, tm.CPModel) for m in inits[1:])
+    assert len(inits) == 3
+    inits.clear()
     cold = tm.run_tesseract(game, **kw)
+    assert inits == [None, None, None]
     np.testing.assert_array_equal(warm.dataset.actions[:200], cold.dataset.actions[:200])
     assert [h.samples for h in warm.history] == [200, 400, 600]
 

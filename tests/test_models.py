@@ -89,9 +89,7 @@ def test_the_truth_and_planning_view_are_models(problem: tuple[MMDP, Dataset]) -
     st = np.array([0, 1, 1])
     ac = np.array([[0, 1, 2], [2, 2, 0], [1, 0, 1]])
     np.testing.assert_allclose(pm.reward_at(st, ac), m.reward_at(st, ac), rtol=1e-13)
-    np.testing.assert_allclose(
-        pm.next_state_probs(st, ac), m.next_state_probs(st, ac), rtol=1e-13
-    )
+    np.testing.assert_allclose(pm.next_state_probs(st, ac), m.next_state_probs(st, ac), rtol=1e-13)
 
 
 def test_batched_evaluation_equals_the_dense_tensors(
@@ -143,12 +141,17 @@ def test_every_model_plans_like_its_dense_reference(
     for s in range(2):
         np.testing.assert_allclose(to_dense(ev.q[s]), ref[s], rtol=1e-8, atol=1e-10)
     res = policy_iteration(model)
-    r, p = dense_model(model)
     # the greedy joint action of Q^pi of the final policy is the policy itself
     q = dense_q_values(model, res.policy, gamma=0.8)
     for s in range(2):
         assert np.isclose(q[s][tuple(res.actions[s])], q[s].max(), rtol=1e-9), (name, s)
-    del r, p
+    # and its value is the optimum of the dense model, by value iteration over joint actions
+    r, p = dense_model(model)
+    r, p = r.reshape(2, -1), p.reshape(2, -1, 2)
+    v = np.zeros(2)
+    for _ in range(400):
+        v = (r + 0.8 * p @ v).max(axis=1)
+    np.testing.assert_allclose(res.evaluation.v, v, rtol=1e-8, atol=1e-10)
 
 
 def test_model_errors_use_the_native_tables(
@@ -237,9 +240,7 @@ def test_every_model_survives_save_and_load(
         assert (meta["method"], meta["n_samples"], meta["seed"]) == (name, 3000, 3)
         assert meta["package_version"]
     cp = load_model(tmp_path / "als.npz")
-    np.testing.assert_array_equal(
-        cp.diagnostics.row_sum_rms, fitted["als"].diagnostics.row_sum_rms
-    )
+    np.testing.assert_array_equal(cp.diagnostics.row_sum_rms, fitted["als"].diagnostics.row_sum_rms)
 
 
 def test_load_model_reads_mmdp_files_too(tmp_path: Path, problem: tuple[MMDP, Dataset]) -> None:
