@@ -21,7 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_generator, check_choice, check_float, check_int
 from .mmdp import MMDP, draw_categorical
-from .policies import check_policy
+from .policies import check_policy, cumulative_policy
 from .protocols import Environment
 from .sampling import REWARD_NOISES, Dataset, sample_transitions
 
@@ -233,8 +233,7 @@ def collect_transitions(
     n, n_agents, nu = state.shape[0], len(shape), max(shape)
     if n == 0:
         raise ValueError(f"{f} needs a reset environment (it holds no episodes).")
-    cum_pi = np.cumsum(pi, axis=2)
-    cum_pi[:, np.arange(nu)[None, :] >= np.array(shape)[:, None] - 1] = 1.0
+    cum_pi = cumulative_policy(pi, shape)
     size = n * n_steps
     states = np.empty(size, dtype=np.int64)
     actions = np.empty((size, n_agents), dtype=np.int64)

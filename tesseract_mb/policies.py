@@ -224,6 +224,17 @@ def mix_policies(policy: ArrayLike, other: ArrayLike, weight: float) -> NDArray[
     return (1.0 - w) * pi + w * pj
 
 
+def cumulative_policy(pi: NDArray[np.float64], counts: tuple[int, ...]) -> NDArray[np.float64]:
+    """Per-agent cumulative action probabilities for inverse-CDF draws (``draw_categorical``).
+
+    Every agent's last real action closes its distribution at exactly 1, so rounding can never
+    draw an action past it (into the padding of an agent with fewer than |U| actions).
+    """
+    cum = np.cumsum(pi, axis=2)
+    cum[:, np.arange(pi.shape[2])[None, :] >= np.array(counts)[:, None] - 1] = 1.0
+    return cum
+
+
 def joint_probability(
     policy: ArrayLike, states: ArrayLike, actions: ArrayLike
 ) -> NDArray[np.float64]:

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from ._io import atomic_write, open_npz
 from ._validation import as_generator, check_choice, check_float, check_int
 from .mmdp import MMDP, draw_categorical
-from .policies import action_counts_of, check_policy
+from .policies import action_counts_of, check_policy, cumulative_policy
 
 __all__ = [
     "DATASET_NOISES",
@@ -691,10 +691,7 @@ def sample_transitions(
             )
         state = state.astype(np.int64)
 
-    cum_pi = np.cumsum(pi, axis=2)
-    # Every agent's last action closes its distribution exactly, so rounding can never draw
-    # an action past it (the padding of an agent with fewer than |U| actions).
-    cum_pi[:, np.arange(nu)[None, :] >= np.array(mmdp.action_shape)[:, None] - 1] = 1.0
+    cum_pi = cumulative_policy(pi, mmdp.action_shape)
     agents = np.arange(n)[None, :]
 
     def step(s: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
