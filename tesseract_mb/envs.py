@@ -162,20 +162,15 @@ def to_pettingzoo(
             missing = [a for a in self.agents if a not in actions]
             if missing:
                 raise ValueError(f"step() needs an action for every agent; missing {missing}.")
-            joint = np.array([[int(actions[a]) for a in self.possible_agents]])
-            rewards, nxt = self.mmdp.step(
-                np.array([self._state]),
-                joint,
-                rng=self._rng,
-                reward_noise=reward_noise,
-                noise_scale=noise_scale,
+            joint = [int(actions[a]) for a in self.possible_agents]
+            reward, self._state = _one_step(
+                self.mmdp, self._state, joint, self._rng, reward_noise, noise_scale
             )
-            self._state = int(nxt[0])
             self._t += 1
             done = self._t >= self.episode_length
             agents = list(self.agents)
             obs = {a: np.int64(self._state) for a in agents}
-            rew = {a: float(rewards[0]) for a in agents}
+            rew = {a: reward for a in agents}
             term = {a: False for a in agents}
             trunc = {a: done for a in agents}
             infos: dict[str, Any] = {a: {} for a in agents}
@@ -238,19 +233,27 @@ def to_gymnasium(
             return np.int64(self._state), {}
 
         def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-            joint = np.asarray(action, dtype=np.int64).reshape(1, -1)
-            rewards, nxt = self.mmdp.step(
-                np.array([self._state]),
-                joint,
-                rng=self.np_random,
-                reward_noise=reward_noise,
-                noise_scale=noise_scale,
+            reward, self._state = _one_step(
+                self.mmdp, self._state, action, self.np_random, reward_noise, noise_scale
             )
-            self._state = int(nxt[0])
             self._t += 1
-            return np.int64(self._state), float(rewards[0]), False, self._t >= length, {}
+            return np.int64(self._state), reward, False, self._t >= length, {}
 
     return MMDPGymEnv()
+
+
+def _one_step(
+    mmdp: MMDP, state: int, joint: Any, rng: np.random.Generator, noise: str, scale: float
+) -> tuple[float, int]:
+    """One transition of one episode of an exported MMDP: (team reward, next state)."""
+    rewards, nxt = mmdp.step(
+        np.array([state]),
+        np.asarray(joint, dtype=np.int64).reshape(1, -1),
+        rng=rng,
+        reward_noise=noise,
+        noise_scale=scale,
+    )
+    return float(rewards[0]), int(nxt[0])
 
 
 # ====================================================================== in: shared machinery
