@@ -1,0 +1,459 @@
+"""Levenberg-Marquardt CP completion: damped Gauss-Newton on the observed entries only.
+
+The objective is that of `fit_cp_als`,
+
+    F(A) = 1/2 sum_j c_j (y_j - sum_r prod_i A_i[u_{j,i}, r])^2 + ridge/2 sum_i ||A_i||_F^2,
+
+but all factors move at once: each step solves ``(J^T W J + ridge I + mu D) delta = g`` with
+the Jacobian J of the residuals with respect to every factor entry (Tomasi & Bro 2005,
+"PARAFAC and missing values"; Tensorlab's ``cpd_nls`` for full tensors, ALGORITHMS.md sec. 9).
+Residual j depends on the n rows ``A_i[u_{j,i}]`` only, with gradient blocks
+``prod_{l != i} A_l[u_{j,l}]``, so J has n k non-zeros per row: ``J^T W J`` (size
+``sum_i |U_i| k``) is assembled by one scatter-sum over the m observations in O(m (n k)^2),
+the gradient in O(m n k), and the step is one Cholesky solve of that size. The damping
+(Marquardt's ``D = diag(J^T W J)``, Nielsen's update of mu) also absorbs the scale
+indeterminacy of CP. Where ALS swamps or stalls (signed or collinear factors; measured in
+``benchmarks/bench_recovery.py``), second-order steps converge in tens of iterations.
+
+Restarts are compared on held-out observed entries, not on the training objective (a fit
+that interpolates the entries it saw can be wrong everywhere else, ALGORITHMS.md sec. 9); the
+winner is refined on all entries, and a fit whose held-out error is far above its training
+error says so in its result (``suspect``) and in a warning.
+
+The size of ``J^T W J`` grows with ``n |U| k``, not with ``|U|^n``; `lm_cost` gives the
+work per iteration, which ``fit_cp_als(solver="auto")`` uses to choose between this solver
+and ALS. tensorly has no CP completion from observed entries (its ``parafac`` with a mask is
+dense ALS/EM over all |U|^n entries): that is the gap this module fills.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike, NDArray
+
+from .._validation import as_generator, check_choice, check_float, check_int
+from ..cp import CPTensor, as_cp, cp_shape
+from .als import ConvergenceWarning, CPFit, unfolding_gram
+
+__all__ = ["LM_INITS", "LMFit", "SuspectFitWarning", "fit_cp_lm", "lm_cost"]
+
+LM_INITS: tuple[str, ...] = ("svd", "random")
+
+#: Observations per chunk of the J^T W J scatter-sum (bounds its temporary memory).
+_CHUNK = 1 << 14
+
+
+class SuspectFitWarning(UserWarning):
+    """A completion fit matches the entries it saw far better than held-out ones."""
+
+
+@dataclass(frozen=True)
+class LMFit(CPFit):
+    """Result of `fit_cp_lm`: a `CPFit` with the held-out diagnostics of the restarts.
+
+    Attributes
+    ----------
+    train_error, heldout_error : float
+        Relative root-mean-square errors ``sqrt(sum c (y - yhat)^2 / sum c y^2)`` of the
+        winning restart on the entries it was fitted on and on the held-out entries (NaN when
+        nothing was held out: a single restart, or too few entries).
+    restart_errors : float array
+        Held-out relative error of every restart (what chose the winner).
+    suspect : bool
+        The held-out error is far above the training error (more than 10x and above 1e-3):
+        the fit interpolates what it saw and is not to be trusted elsewhere.
+    """
+
+    train_error: float = math.nan
+    heldout_error: float = math.nan
+    restart_errors: NDArray[np.float64] | None = None
+    suspect: bool = False
+
+
+def lm_cost(n_observed: int, shape: tuple[int, ...], rank: int) -> float:
+    """Floating-point work of one LM iteration: assembly m (n k)^2 plus the solve P^3 / 3."""
+    n_params = sum(shape) * rank
+    return float(n_observed) * (len(shape) * rank) ** 2 + n_params**3 / 3.0
+
+
+class _Layout:
+    """Per-mode index columns and the Jacobian's column of every (observation, mode, r)."""
+
+    def __init__(self, idx: NDArray[np.int64], shape: tuple[int, ...], rank: int) -> None:
+        self.shape, self.rank = shape, rank
+        self.cols = [np.ascontiguousarray(idx[:, i]) for i in range(len(shape))]
+        self.offsets = np.concatenate([[0], np.cumsum(np.asarray(shape) * rank)])
+        self.n_params = int(self.offsets[-1])
+        r = np.arange(rank)
+        # (m, n k): column of d residual_j / d A_i[u_{j,i}, r]
+        self.jcol = np.concatenate(
+            [
+                (self.offsets[i] + col * rank)[:, None] + r[None, :]
+                for i, col in enumerate(self.cols)
+            ],
+            axis=1,
+        )
+
+    def subset(self, rows: NDArray[np.intp], idx: NDArray[np.int64]) -> _Layout:
+        return _Layout(idx[rows], self.shape, self.rank)
+
+
+def _partials(
+    a: list[NDArray[np.float64]], lay: _Layout
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Predictions (m,) and the Jacobian values (m, n k): prod_{l != i} A_l[u_{j,l}, r]."""
+    g = [f[col] for f, col in zip(a, lay.cols, strict=True)]  # (m, k) each
+    n = len(g)
+    m, k = g[0].shape
+    out = np.empty((m, n * k))
+    run = np.ones((m, k))
+    for i in range(n):  # prefix products
+        out[:, i * k : (i + 1) * k] = run
+        run = run * g[i]
+    pred = run.sum(axis=1)
+    run = np.ones((m, k))
+    for i in range(n - 1, -1, -1):  # times suffix products
+        out[:, i * k : (i + 1) * k] *= run
+        run = run * g[i]
+    return pred, out
+
+
+def _normal_equations(
+    jac: NDArray[np.float64], w: NDArray[np.float64], resid: NDArray[np.float64], lay: _Layout
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """J^T W J (P, P) and J^T W r (P,) by scatter-sums over the observations (chunked)."""
+    p = lay.n_params
+    h = np.zeros(p * p)
+    for start in range(0, jac.shape[0], _CHUNK):
+        rows = slice(start, start + _CHUNK)
+        z, col = jac[rows], lay.jcol[rows]
+        vals = (z * w[rows, None])[:, :, None] * z[:, None, :]
+        keys = col[:, :, None] * p + col[:, None, :]
+        h += np.bincount(keys.ravel(), weights=vals.ravel(), minlength=p * p)
+    grad = np.bincount(lay.jcol.ravel(), weights=(jac * (w * resid)[:, None]).ravel(), minlength=p)
+    return h.reshape(p, p), grad
+
+
+def _flat(a: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    return np.concatenate([f.ravel() for f in a])
+
+
+def _unflat(x: NDArray[np.float64], lay: _Layout) -> list[NDArray[np.float64]]:
+    return [
+        x[lay.offsets[i] : lay.offsets[i + 1]].reshape(s, lay.rank) for i, s in enumerate(lay.shape)
+    ]
+
+
+def _rebalance(a: list[NDArray[np.float64]]) -> None:
+    """Equal column norms across modes: the same tensor with the smallest ridge penalty."""
+    norms = np.array([np.linalg.norm(f, axis=0) for f in a])
+    alive = np.all(norms > 0, axis=0)
+    safe = np.where(alive, norms, 1.0)
+    target = np.prod(safe, axis=0) ** (1.0 / len(a))
+    for f, nm in zip(a, safe, strict=True):
+        f *= np.where(alive, target / nm, 1.0)
+
+
+@dataclass
+class _Run:
+    a: list[NDArray[np.float64]]
+    losses: list[float]
+    converged: bool
+
+
+def _lm(
+    a: list[NDArray[np.float64]],
+    lay: _Layout,
+    y: NDArray[np.float64],
+    w: NDArray[np.float64],
+    ridge: float,
+    max_iter: int,
+    tol: float,
+) -> _Run:
+    """Levenberg-Marquardt from ``a`` (modified in place); Nielsen's damping update."""
+    a = [f.copy() for f in a]
+    _rebalance(a)
+    x = _flat(a)
+    pred, jac = _partials(a, lay)
+    resid = y - pred
+    power = float(w @ (y * y)) or 1.0
+
+    def objective(res: NDArray[np.float64], params: NDArray[np.float64]) -> float:
+        return 0.5 * float(w @ (res * res)) + 0.5 * ridge * float(params @ params)
+
+    loss = objective(resid, x)
+    losses = [2.0 * loss]
+    mu, nu = 1e-3, 2.0
+    converged = False
+    h, grad = _normal_equations(jac, w, resid, lay)
+    for _ in range(max_iter):
+        if 2.0 * loss <= tol * tol * power:  # the entries are interpolated
+            converged = True
+            break
+        g = grad - ridge * x
+        diag = np.diag(h).copy()
+        floor = 1e-12 * max(float(diag.max()), 1e-300)
+        damp = np.maximum(diag, floor)
+        stepped = False
+        while mu < 1e16:
+            lhs = h + np.diag(ridge + mu * damp)
+            try:
+                delta = scipy.linalg.cho_solve(scipy.linalg.cho_factor(lhs), g)
+            except np.linalg.LinAlgError:
+                mu *= nu
+                nu *= 2.0
+                continue
+            predicted = 0.5 * float(delta @ (g + mu * damp * delta))
+            trial = _unflat(x + delta, lay)
+            t_pred, _ = _partials(trial, lay)
+            t_resid = y - t_pred
+            t_loss = objective(t_resid, x + delta)
+            rho = (loss - t_loss) / predicted if predicted > 0 else -1.0
+            if rho > 0 and t_loss < loss:
+                change = float(w @ ((t_pred - pred) ** 2))
+                size = float(w @ (t_pred * t_pred)) or 1.0
+                _rebalance(trial)
+                a, x, pred, resid, loss = trial, _flat(trial), t_pred, t_resid, t_loss
+                jac = _partials(a, lay)[1]  # rebalancing rescaled the Jacobian's blocks
+                mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                stepped = True
+                if change <= tol * tol * size:
+                    converged = True
+                break
+            mu *= nu
+            nu *= 2.0
+        losses.append(2.0 * loss)
+        if converged or not stepped:
+            converged = converged or not stepped  # no descent left: a stationary point
+            break
+        h, grad = _normal_equations(jac, w, resid, lay)
+    return _Run(a, losses, converged)
+
+
+def _initial(
+    init: str | CPTensor,
+    idx: NDArray[np.int64],
+    y: NDArray[np.float64],
+    c: NDArray[np.float64],
+    shape: tuple[int, ...],
+    rank: int,
+    rng: np.random.Generator,
+) -> list[NDArray[np.float64]]:
+    rms = float(np.sqrt(np.average(y * y, weights=c))) if c.sum() > 0 else 1.0
+    scale = ((rms or 1.0) / math.sqrt(rank)) ** (1.0 / len(shape))
+    if isinstance(init, str) and init == "random":
+        return [scale * rng.standard_normal((s, rank)) for s in shape]
+    if isinstance(init, str):  # "svd": leading eigenvectors of each zero-filled unfolding
+        a = []
+        for j, s in enumerate(shape):
+            lead = np.linalg.eigh(unfolding_gram(idx, y, shape, j))[1][:, ::-1][:, :rank]
+            if lead.shape[1] < rank:
+                lead = np.hstack([lead, rng.standard_normal((s, rank - lead.shape[1])) / s])
+            a.append(scale * math.sqrt(s) * (lead + 0.01 * rng.standard_normal(lead.shape)))
+        return a
+    cp = as_cp(init, name="init")
+    if cp_shape(cp) != shape:
+        raise ValueError(f"The 'init' CP tensor has shape {cp_shape(cp)}; expected {shape}.")
+    if cp.factors[0].shape[1] != rank:
+        raise ValueError(
+            f"The 'init' CP tensor has {cp.factors[0].shape[1]} components; expected {rank}."
+        )
+    factors = [np.array(f, dtype=float) for f in cp.factors]
+    factors[0] = factors[0] * cp.weights[None, :]
+    return factors
+
+
+def _relative(
+    a: list[NDArray[np.float64]], lay: _Layout, y: NDArray[np.float64], c: NDArray[np.float64]
+) -> float:
+    pred, _ = _partials(a, lay)
+    power = float(c @ (y * y))
+    err = float(c @ ((y - pred) ** 2))
+    return math.sqrt(err / power) if power > 0 else (0.0 if err == 0 else math.inf)
+
+
+def _to_cp(a: list[NDArray[np.float64]]) -> CPTensor:
+    norms = np.array([np.linalg.norm(f, axis=0) for f in a])
+    safe = np.where(norms > 0, norms, 1.0)
+    return CPTensor((np.prod(norms, axis=0), [f / s for f, s in zip(a, safe, strict=True)]))
+
+
+def fit_cp_lm(
+    coords: ArrayLike,
+    values: ArrayLike,
+    shape: tuple[int, ...],
+    rank: int,
+    *,
+    counts: ArrayLike | None = None,
+    ridge: float = 0.0,
+    init: str | CPTensor = "svd",
+    n_restarts: int = 3,
+    holdout: float = 0.1,
+    max_iter: int = 200,
+    tol: float = 1e-8,
+    rng: int | np.random.Generator | None = None,
+) -> LMFit:
+    """Fit a rank-``rank`` CP tensor to observed entries by Levenberg-Marquardt.
+
+    Parameters
+    ----------
+    coords : int array (m, n)
+        Observed joint actions (repeats allowed; their squared errors add up).
+    values : float array (m,)
+        Observation at each.
+    shape : tuple of int
+        Sizes of the n modes.
+    rank : int >= 1
+    counts : array (m,), optional
+        Weights (visit counts); default ones.
+    ridge : float >= 0, default 0
+        Penalty on the squared Frobenius norms of the factors, as in `fit_cp_als`.
+    init : {"svd", "random"} or CPTensor, default "svd"
+        Start of the first restart ("svd": leading eigenvectors of the zero-filled
+        unfoldings' Gram matrices; "random": Gaussian, signed factors; a CPTensor: warm
+        start). Restarts after the first are random.
+    n_restarts : int >= 1, default 3
+        With more than one, each restart is fitted on all but a ``holdout`` fraction of the
+        entries and the restart with the lowest held-out error wins; it is then refined on
+        every entry.
+    holdout : float in (0, 0.5], default 0.1
+    max_iter : int >= 1, default 200
+        LM iterations per restart (each one Cholesky solve of size ``sum(shape) * rank``).
+    tol : float > 0, default 1e-8
+        Stop when a step changes the fitted values by less than ``tol`` relative to their
+        norm, or when the relative residual is below ``tol``.
+    rng : int, Generator or None
+
+    Returns
+    -------
+    LMFit
+
+    Warns
+    -----
+    ConvergenceWarning
+        If the final refinement hit ``max_iter``.
+    SuspectFitWarning
+        If the winner's held-out error is more than 10x its training error (and above 1e-3).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from tesseract_mb.cp import random_cp, evaluate, relative_error
+    >>> rng = np.random.default_rng(0)
+    >>> truth = random_cp((6, 6, 6), 2, rng=rng)  # Gaussian (signed) factors
+    >>> coords = np.unique(rng.integers(0, 6, size=(120, 3)), axis=0)
+    >>> fit = fit_cp_lm(coords, evaluate(truth, coords), (6, 6, 6), 2, rng=1)
+    >>> bool(relative_error(fit.cp, truth) < 1e-6)
+    True
+    """
+    f = "fit_cp_lm"
+    shape = tuple(check_int(s, "shape", low=1, func=f) for s in shape)
+    rank = check_int(rank, "rank", low=1, func=f)
+    idx, y, c = _check(coords, values, shape, counts)
+    ridge = check_float(ridge, "ridge", low=0.0, func=f)
+    n_restarts = check_int(n_restarts, "n_restarts", low=1, func=f)
+    holdout = check_float(holdout, "holdout", low=0.0, high=0.5, low_open=True, func=f)
+    max_iter = check_int(max_iter, "max_iter", low=1, func=f)
+    tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
+    if isinstance(init, str):
+        check_choice(init, "init", LM_INITS, func=f)
+    gen = as_generator(rng)
+    split_rng, *streams = gen.spawn(n_restarts + 1)
+    full = _Layout(idx, shape, rank)
+    m = idx.shape[0]
+    n_val = int(round(holdout * m)) if n_restarts > 1 else 0
+    errors = np.full(n_restarts, np.nan)
+    if n_val >= 1 and m - n_val >= 1:
+        perm = split_rng.permutation(m)
+        val, train = perm[:n_val], perm[n_val:]
+        lay_t, lay_v = full.subset(train, idx), full.subset(val, idx)
+        runs = []
+        for r, stream in enumerate(streams):
+            start = _initial(
+                init if r == 0 else "random", idx[train], y[train], c[train], shape, rank, stream
+            )
+            run = _lm(start, lay_t, y[train], c[train], ridge, max_iter, tol)
+            errors[r] = _relative(run.a, lay_v, y[val], c[val])
+            runs.append(run)
+        best = int(np.nanargmin(np.where(np.isfinite(errors), errors, np.inf)))
+        train_err = _relative(runs[best].a, lay_t, y[train], c[train])
+        val_err = float(errors[best])
+        final = _lm(runs[best].a, full, y, c, ridge, max_iter, tol)
+        losses = runs[best].losses + final.losses[1:]
+    else:
+        best = 0
+        start = _initial(init, idx, y, c, shape, rank, streams[0])
+        final = _lm(start, full, y, c, ridge, max_iter, tol)
+        losses = final.losses
+        train_err, val_err = _relative(final.a, full, y, c), math.nan
+    suspect = bool(val_err > max(10.0 * train_err, 1e-3))
+    if not final.converged:
+        warnings.warn(
+            f"fit_cp_lm stopped at max_iter={max_iter} before a step changed the fitted "
+            f"values by less than tol={tol:g} (relative).",
+            ConvergenceWarning,
+            stacklevel=2,
+        )
+    if suspect:
+        warnings.warn(
+            f"fit_cp_lm: the held-out relative error {val_err:.3g} is far above the training "
+            f"error {train_err:.3g}; the fit interpolates the entries it saw (too few entries "
+            "for this rank?).",
+            SuspectFitWarning,
+            stacklevel=2,
+        )
+    return LMFit(
+        cp=_to_cp(final.a),
+        n_iter=len(losses) - 1,
+        losses=np.asarray(losses),
+        converged=final.converged,
+        ridge=ridge,
+        restart=best,
+        train_error=train_err,
+        heldout_error=val_err,
+        restart_errors=errors,
+        suspect=suspect,
+    )
+
+
+def _check(
+    coords: ArrayLike, values: ArrayLike, shape: tuple[int, ...], counts: ArrayLike | None
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    idx = np.asarray(coords)
+    n = len(shape)
+    if (
+        idx.ndim != 2
+        or idx.shape[1] != n
+        or (idx.size and not np.issubdtype(idx.dtype, np.integer))
+    ):
+        raise ValueError(
+            f"The 'coords' parameter of fit_cp_lm must be an integer array (m, {n}). "
+            f"Got {idx.dtype} array of shape {idx.shape}."
+        )
+    m = idx.shape[0]
+    if m == 0:
+        raise ValueError("fit_cp_lm needs at least one observed entry; 'coords' is empty.")
+    if idx.min() < 0 or np.any(idx.max(axis=0) >= np.asarray(shape)):
+        raise ValueError(f"The 'coords' parameter of fit_cp_lm must lie inside shape {shape}.")
+    y = np.asarray(values, dtype=float)
+    if y.shape != (m,):
+        raise ValueError(
+            f"The 'values' parameter of fit_cp_lm must have shape ({m},). Got {np.shape(values)}."
+        )
+    if not np.all(np.isfinite(y)):
+        raise ValueError("The 'values' parameter of fit_cp_lm contains NaN or infinity.")
+    if counts is None:
+        c = np.ones(m)
+    else:
+        c = np.asarray(counts, dtype=float)
+        if c.shape != (m,) or not np.all(np.isfinite(c)) or c.min() < 0:
+            raise ValueError(
+                f"The 'counts' parameter of fit_cp_lm must be {m} finite non-negative weights."
+            )
+    return idx.astype(np.int64, copy=False), y, c
