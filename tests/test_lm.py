@@ -139,3 +139,15 @@ def test_bad_input_names_the_parameter(kwargs: dict, match: str) -> None:
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         fit_cp_lm(**args)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_nonnegative_factors_recovered_from_few_entries(seed: int) -> None:
+    # 4 D entries of a (10,)^5 rank-3 tensor with uniform factors: 0.55 % of its entries
+    shape = (10,) * 5
+    rng = np.random.default_rng(seed)
+    truth = random_cp(shape, 3, rng=rng, nonnegative=True)
+    dof = 3 * (5 * 10 - 5 + 1)
+    coords = np.unique(rng.integers(0, 10, size=(4 * dof, 5)), axis=0)
+    fit = fit_cp_lm(coords, evaluate(truth, coords), shape, 3, rng=seed)
+    assert relative_error(fit.cp, truth) < 1e-4

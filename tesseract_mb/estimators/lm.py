@@ -247,7 +247,12 @@ def _initial(
 ) -> list[NDArray[np.float64]]:
     rms = float(np.sqrt(np.average(y * y, weights=c))) if c.sum() > 0 else 1.0
     scale = ((rms or 1.0) / math.sqrt(rank)) ** (1.0 / len(shape))
+    nonneg = bool(np.all(y >= 0))
     if isinstance(init, str) and init == "random":
+        # Nonnegative data: positive factors (ALS's start, the right orthant for them);
+        # otherwise signed, Gaussian ones.
+        if nonneg:
+            return [scale * rng.uniform(0.2, 1.0, size=(s, rank)) for s in shape]
         return [scale * rng.standard_normal((s, rank)) for s in shape]
     if isinstance(init, str):  # "svd": leading eigenvectors of each zero-filled unfolding
         a = []
@@ -255,6 +260,8 @@ def _initial(
             lead = np.linalg.eigh(unfolding_gram(idx, y, shape, j))[1][:, ::-1][:, :rank]
             if lead.shape[1] < rank:
                 lead = np.hstack([lead, rng.standard_normal((s, rank - lead.shape[1])) / s])
+            if nonneg:  # eigenvectors have no sign: point them into the positive orthant
+                lead = lead * np.where(lead.sum(axis=0) < 0, -1.0, 1.0)
             a.append(scale * math.sqrt(s) * (lead + 0.01 * rng.standard_normal(lead.shape)))
         return a
     cp = as_cp(init, name="init")

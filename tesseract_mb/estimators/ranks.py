@@ -1,0 +1,126 @@
+"""Ranks chosen from data: held-out error over candidate ranks with the one-standard-error rule.
+
+``select_rank`` sets a fraction of the observed entries aside, fits every candidate rank on
+the rest (rank 0 is the constant tensor: the mean, or the mean next-state distribution),
+and scores each on the held-out entries by its count-weighted mean squared error. The
+*one-standard-error rule* (Hastie, Tibshirani & Friedman, "Elements of Statistical
+Learning", sec. 7.10) then takes the smallest rank whose held-out error is within one
+standard error of the best: a larger rank must earn its extra parameters by more than the
+noise of the comparison itself. The standard error is that of the weighted mean of the
+per-entry errors of the best rank (ALGORITHMS.md sec. 9, "Ranks from data").
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..cp import CPTensor
+
+__all__ = ["RankChoice", "one_standard_error", "select_rank"]
+
+#: fit(coords, values, counts, rank, rng) -> CP tensor; predict(cp, coords) -> (m, d) values
+Fit = Callable[
+    [NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], int, np.random.Generator],
+    CPTensor,
+]
+Predict = Callable[[CPTensor, NDArray[np.int64]], NDArray[np.float64]]
+
+
+@dataclass(frozen=True)
+class RankChoice:
+    """The rank chosen and the validation curve behind it.
+
+    Attributes
+    ----------
+    rank : int
+        The chosen rank (0: the constant tensor).
+    ranks, errors, standard_errors : arrays
+        Every candidate, its held-out weighted mean squared error and that mean's standard
+        error (NaN where nothing was held out).
+    best : int
+        The candidate with the lowest held-out error (``rank <= best``).
+    """
+
+    rank: int
+    ranks: NDArray[np.int64]
+    errors: NDArray[np.float64]
+    standard_errors: NDArray[np.float64]
+    best: int
+
+    def summary(self) -> dict[str, object]:
+        """JSON-ready: the chosen rank and the curve."""
+        return {
+            "rank": self.rank,
+            "best": self.best,
+            "ranks": self.ranks.tolist(),
+            "heldout_mse": [None if math.isnan(e) else e for e in self.errors.tolist()],
+        }
+
+
+def one_standard_error(
+    ranks: Sequence[int], per_entry: Sequence[NDArray[np.float64]], weights: NDArray[np.float64]
+) -> RankChoice:
+    """Apply the one-standard-error rule to per-entry held-out errors of every candidate.
+
+    ``per_entry[i]`` holds candidate ``ranks[i]``'s squared errors on the held-out entries
+    (weighted by ``weights``). Candidates are taken in increasing rank order.
+    """
+    order = np.argsort(np.asarray(ranks))
+    rk = np.asarray(ranks, dtype=np.int64)[order]
+    w = np.asarray(weights, dtype=float)
+    total = float(w.sum())
+    means, ses = [], []
+    for i in order:
+        e = np.asarray(per_entry[i], dtype=float)
+        mean = float(w @ e) / total
+        # standard error of a weighted mean (effective sample size sum(w)^2 / sum(w^2))
+        var = float(w @ (e - mean) ** 2) / total
+        n_eff = total**2 / float(w @ w)
+        means.append(mean)
+        ses.append(math.sqrt(var / n_eff) if n_eff > 1 else math.inf)
+    err, se = np.array(means), np.array(ses)
+    best = int(np.argmin(err))
+    within = np.flatnonzero(err <= err[best] + se[best])
+    chosen = int(within.min())
+    return RankChoice(int(rk[chosen]), rk, err, se, int(rk[best]))
+
+
+def select_rank(
+    fit: Fit,
+    predict: Predict,
+    coords: NDArray[np.int64],
+    values: NDArray[np.float64],
+    counts: NDArray[np.float64],
+    ranks: Sequence[int],
+    *,
+    holdout: float,
+    rng: np.random.Generator,
+) -> RankChoice:
+    """Choose among ``ranks`` on a held-out ``holdout`` fraction of the distinct entries.
+
+    ``values`` is (m,) or (m, d); a candidate's per-entry error is the squared error summed
+    over the trailing mode. With fewer than two entries to hold out the largest candidate
+    is returned unscored.
+    """
+    y = values if values.ndim == 2 else values[:, None]
+    m = coords.shape[0]
+    n_val = int(round(holdout * m))
+    candidates = sorted(set(int(r) for r in ranks))
+    if n_val < 2 or m - n_val < 1 or len(candidates) == 1:
+        nan = np.full(len(candidates), np.nan)
+        top = candidates[-1]
+        return RankChoice(top, np.asarray(candidates, dtype=np.int64), nan, nan, top)
+    split_rng, *streams = rng.spawn(len(candidates) + 1)
+    perm = split_rng.permutation(m)
+    val, train = perm[:n_val], perm[n_val:]
+    per_entry = []
+    for rank, stream in zip(candidates, streams, strict=True):
+        cp = fit(coords[train], values[train], counts[train], rank, stream)
+        pred = predict(cp, coords[val])
+        per_entry.append(np.sum((y[val] - pred) ** 2, axis=1))
+    return one_standard_error(candidates, per_entry, counts[val])
