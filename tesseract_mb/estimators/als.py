@@ -8,11 +8,18 @@ This is Jain & Oh's (2014) alternating minimisation for tensor completion extend
 over the m distinct observed joint actions u_j with visit counts c_j and mean observations
 y_j (a scalar reward, or a whole next-state fibre for a transition tensor). A full factor
 matrix is updated at a time by |U| independent k x k ridge systems whose normal equations are
-per-action segment sums over the observations sorted by that mode (one small GEMM per
-action): with prefix and suffix row products a sweep costs O(m n k^2 + n |U| k^3),
-never |U|^n. After every update the components are rebalanced across modes (same tensor,
-smallest ridge penalty), and an extrapolated step is kept only when it lowers the
-objective, so the objective decreases monotonically.
+per-action segment sums over the observations sorted by that mode, solved as one stacked
+array: with prefix and suffix row products a sweep costs O(m n k^2 + n |U| k^3), never
+|U|^n. After every update the components are rebalanced across modes (same tensor, smallest
+ridge penalty), and an extrapolated step is kept only when it lowers the objective, so the
+objective decreases monotonically.
+
+Speed (ALGORITHMS.md sec. 9): the per-mode sort of the observations is built once per
+problem (a counting sort) and inherited by the training split of `fit_cp_als_cv`, so it is
+shared by every sweep, restart, fold and ridge; the (k, m) work arrays are allocated once per
+problem and rank; rebalancing touches only k x k numbers (its multipliers are folded into
+the next normal equations); everything per observation is vectorised (``np.take``, segment
+sums with ``np.add.reduceat``), with Python loops over modes and actions only.
 
 ``simplex_rows=True`` fits P(s) as ``q_0(s') + sum_r (x)_i a_{r,i}(u_i) c_r(s')`` with
 ``sum_{s'} q_0 = 1`` and every ``c_r`` summing to zero, so every fibre P-hat(s)(u, .) sums to
@@ -98,9 +105,82 @@ class _State:
     q0: NDArray[np.float64]
 
 
+@dataclass(frozen=True, eq=False)
+class _Groups:
+    """The observations of one mode listed action by action: the scatter-sum layout.
+
+    ``perm`` holds the rows sorted by that mode's action (a counting sort, once per problem);
+    ``actions`` are the observed actions and ``starts`` / ``stops`` their segments in ``perm``
+    order, so per-action sums are contiguous segment sums (``np.add.reduceat``). A subset of
+    the rows (a training split) inherits the order without sorting again.
+    """
+
+    perm: NDArray[np.intp]
+    actions: NDArray[np.intp]
+    starts: NDArray[np.intp]
+    stops: NDArray[np.intp]
+    size: int
+
+    @staticmethod
+    def build(col: NDArray[np.intp], size: int) -> _Groups:
+        # A 16-bit key makes numpy's stable argsort a radix sort: O(m), not O(m log m).
+        key = col.astype(np.uint16) if size <= 2**16 else col
+        return _Groups._segments(np.argsort(key, kind="stable"), col, size)
+
+    @staticmethod
+    def _segments(perm: NDArray[np.intp], col: NDArray[np.intp], size: int) -> _Groups:
+        counts = np.bincount(col, minlength=size)
+        stops = np.cumsum(counts)
+        actions = np.flatnonzero(counts)
+        return _Groups(
+            perm.astype(np.intp, copy=False),
+            actions,
+            (stops - counts)[actions],
+            stops[actions],
+            size,
+        )
+
+    def subset(self, new_row: NDArray[np.intp], col: NDArray[np.intp]) -> _Groups:
+        """The grouping of a subset of rows; ``new_row[r]`` is row r's index in it, or -1."""
+        p = new_row[self.perm]
+        return _Groups._segments(p[p >= 0], col, self.size)
+
+
+#: Largest rank whose per-action Gram matrices are summed from the k (k + 1) / 2 products
+#: of factor rows (one ``np.add.reduceat`` for all actions); above it one small GEMM per
+#: action is faster (measured at m = 6 10^4: 10 % faster pairwise at k = 2, 25 % slower at 4).
+_PAIRWISE_MAX_RANK = 3
+
+
+class _Work:
+    """The (k, m) buffers of one problem and rank, reused by every sweep, restart and ridge.
+
+    Allocating them per sweep costs more than the arithmetic at m ~ 10^5: every fresh large
+    array is page-faulted in again.
+    """
+
+    def __init__(self, n: int, k: int, m: int, trailing: bool) -> None:
+        self.pairs = [(p, q) for p in range(k) for q in range(p, k)]
+        self.iu = np.array([p for p, _ in self.pairs], dtype=np.intp)
+        self.ju = np.array([q for _, q in self.pairs], dtype=np.intp)
+        self.suffix = np.empty((max(n - 1, 1), k, m))
+        self.prefix = np.empty((k, m))
+        self.z = np.empty((k, m))
+        self.zs = np.empty((k, m))
+        self.gath = np.empty((k, m))
+        self.t = np.empty((k, m)) if trailing else self.gath[:0]
+        self.ts = np.empty((k, m)) if trailing else self.gath[:0]
+        rows = len(self.pairs) + k if k <= _PAIRWISE_MAX_RANK else k
+        self.prods = np.empty((rows, m))
+
+
 @dataclass
 class _Problem:
-    """Validated observations with the per-mode index columns and one-hot matrices built once."""
+    """Validated observations, with everything the sweeps reuse built once.
+
+    Every (m,) quantity is held weighted by w = sqrt(c): the objective is then the plain
+    squared distance ||w y - w T(u)||^2, and the count weights never need a pass of their own.
+    """
 
     idx: NDArray[np.int64]
     y: NDArray[np.float64]
@@ -108,22 +188,78 @@ class _Problem:
     shape: tuple[int, ...]
     trailing: bool
     simplex_rows: bool
-    cols: list[NDArray[np.int64]] = field(init=False)
-    yt: NDArray[np.float64] = field(init=False)
-    groups: list[_Groups] = field(init=False)
+    groups: list[_Groups] = field(default_factory=list)
+    cols: list[NDArray[np.intp]] = field(init=False)
+    w: NDArray[np.float64] = field(init=False)
+    yw: NDArray[np.float64] = field(init=False)
     _svd_dirs: dict[int, NDArray[np.float64]] = field(init=False, default_factory=dict)
+    _sorted_yw: dict[int, NDArray[np.float64]] = field(init=False, default_factory=dict)
+    _work: dict[int, _Work] = field(init=False, default_factory=dict)
+    _blocks: list[tuple[tuple[int, ...], NDArray[np.intp]]] | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
-        self.cols = [np.ascontiguousarray(self.idx[:, i]) for i in range(len(self.shape))]
-        self.yt = np.ascontiguousarray(self.y.T)
-        self.groups = [
-            _Groups.build(col, s, self.c) for col, s in zip(self.cols, self.shape, strict=True)
-        ]
+        self.cols = [np.ascontiguousarray(self.idx[:, i], dtype=np.intp) for i in range(self.n)]
+        self.w = np.sqrt(self.c)
+        self.yw = np.ascontiguousarray(self.y.T * self.w[None, :])  # (d, m)
+        if not self.groups:
+            self.groups = [
+                _Groups.build(col, s) for col, s in zip(self.cols, self.shape, strict=True)
+            ]
+
+    @property
+    def n(self) -> int:
+        return len(self.shape)
+
+    @property
+    def m(self) -> int:
+        return int(self.idx.shape[0])
 
     def subset(self, rows: NDArray[np.intp]) -> _Problem:
+        """The problem on ``rows`` (in that order), its groupings inherited, not re-sorted."""
+        new_row = np.full(self.m, -1, dtype=np.intp)
+        new_row[rows] = np.arange(rows.shape[0])
+        groups = [
+            g.subset(new_row, col[rows]) for g, col in zip(self.groups, self.cols, strict=True)
+        ]
         return _Problem(
-            self.idx[rows], self.y[rows], self.c[rows], self.shape, self.trailing, self.simplex_rows
+            self.idx[rows],
+            self.y[rows],
+            self.c[rows],
+            self.shape,
+            self.trailing,
+            self.simplex_rows,
+            groups,
         )
+
+    def work(self, rank: int) -> _Work:
+        if rank not in self._work:
+            self._work[rank] = _Work(self.n, rank, self.m, self.trailing)
+        return self._work[rank]
+
+    def blocks(self) -> list[tuple[tuple[int, ...], NDArray[np.intp]]]:
+        """Modes taken two at a time, each pair with its joint index u_i |U_j| + u_j.
+
+        A full row product from the |U_i| |U_j| x k table of a pair gathers half as often
+        as one mode at a time; a pair with more than 4096 joint actions stays split.
+        """
+        if self._blocks is None:
+            self._blocks = []
+            i = 0
+            while i < self.n:
+                if i + 1 < self.n and self.shape[i] * self.shape[i + 1] <= 4096:
+                    joint = self.cols[i] * self.shape[i + 1] + self.cols[i + 1]
+                    self._blocks.append(((i, i + 1), joint))
+                    i += 2
+                else:
+                    self._blocks.append(((i,), self.cols[i]))
+                    i += 1
+        return self._blocks
+
+    def sorted_yw(self, mode: int) -> NDArray[np.float64]:
+        """w y in mode ``mode``'s action order, (1, m): a scalar tensor's fixed right-hand side."""
+        if mode not in self._sorted_yw:
+            self._sorted_yw[mode] = self.yw[:, self.groups[mode].perm]
+        return self._sorted_yw[mode]
 
     def intercept(self) -> NDArray[np.float64]:
         """q_0 of the constant fit: the count-weighted mean row (renormalised)."""
@@ -187,160 +323,209 @@ def _check_simplex(y: NDArray[np.float64], simplex_rows: bool, trailing: bool) -
         raise ValueError("simplex_rows=True needs every observed row of 'values' to sum to one.")
 
 
-def _row_product(
-    a: list[NDArray[np.float64]], cols: list[NDArray[np.int64]], skip: int
+def _table(f: NDArray[np.float64]) -> NDArray[np.float64]:
+    """F.T as a C-contiguous (k, |U|) table: gathers from it give the (k, m) sweep layout."""
+    return np.ascontiguousarray(f.T)
+
+
+def _gather(f: NDArray[np.float64], col: NDArray[np.intp], out: NDArray[np.float64]) -> None:
+    """out[:] = F[col].T, (k, m); ``mode="clip"`` lets numpy write into ``out`` unbuffered."""
+    np.take(_table(f), col, axis=1, out=out, mode="clip")
+
+
+def _update_mode(
+    g: _Groups,
+    z: NDArray[np.float64],
+    t: NDArray[np.float64],
+    ws: _Work,
+    scale: NDArray[np.float64],
+    ctc: NDArray[np.float64] | None,
+    ridge: float,
 ) -> NDArray[np.float64]:
-    """prod_{i != skip} A_i[cols[i]], transposed: (k, m), O(m n k)."""
-    out = np.ones((a[0].shape[1], cols[0].shape[0]))
-    for i, f in enumerate(a):
-        if i != skip:
-            out *= _gather(f, cols[i])
+    """The mode's new factor: per action a, (sum_j z_j z_j^T * S + ridge I)^-1 sum_j z_j * t_j.
+
+    The sums run over the rows of action a; ``z`` is (k, m) in row order, ``t`` (k, m) or
+    (1, m) already in ``g.perm`` order, and the true row products are ``scale * z`` (the
+    rebalancing multipliers, applied to the k x k sums instead), S = C^T C with a trailing
+    mode (``ctc``) and ones without. One gather puts z in action order; the sums are then
+    segment sums, O(m k^2), and the |U| systems are solved as one stacked array.
+    """
+    k = z.shape[0]
+    zs, prods = ws.zs, ws.prods
+    np.take(z, g.perm, axis=1, out=zs, mode="clip")
+    weight = np.outer(scale, scale)
+    if ctc is not None:
+        weight *= ctc
+    gram = np.empty((g.actions.shape[0], k, k))
+    if k <= _PAIRWISE_MAX_RANK:
+        npair = len(ws.pairs)
+        for i, (p, q) in enumerate(ws.pairs):
+            np.multiply(zs[p], zs[q], out=prods[i])
+        np.multiply(zs, t, out=prods[npair:])
+        sums = np.add.reduceat(prods, g.starts, axis=1)  # (P, observed actions)
+        upper = (sums[:npair] * weight[ws.iu, ws.ju][:, None]).T
+        gram[:, ws.iu, ws.ju] = upper
+        gram[:, ws.ju, ws.iu] = upper
+        rhs = sums[npair:].T * scale[None, :]
+    else:
+        for i, (lo, hi) in enumerate(zip(g.starts.tolist(), g.stops.tolist(), strict=True)):
+            seg = zs[:, lo:hi]
+            np.matmul(seg, seg.T, out=gram[i])
+        gram *= weight[None, :, :]
+        np.multiply(zs, t, out=prods)
+        rhs = np.add.reduceat(prods, g.starts, axis=1).T * scale[None, :]
+    diag = np.arange(k)
+    gram[:, diag, diag] += ridge
+    out = np.zeros((g.size, k))  # an action never observed gets a zero row
+    if k == 1 and ridge > 0:
+        out[g.actions] = rhs / gram[:, 0, :]
+    else:
+        out[g.actions] = np.linalg.solve(gram, rhs[..., None])[..., 0]
     return out
 
 
-def _gather(f: NDArray[np.float64], col: NDArray[np.int64]) -> NDArray[np.float64]:
-    """F[col].T as a C-contiguous (k, m) array (the layout every sweep works in)."""
-    return np.take(np.ascontiguousarray(f.T), col, axis=1)
+def _col_norms(f: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.sqrt(np.einsum("ij,ij->j", f, f))
 
 
-@dataclass(frozen=True)
-class _Groups:
-    """The observations of one mode sorted by that mode's action: the scatter-sum layout.
+def _balance(norms: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Multipliers (modes, k) giving every component equal column norms across the modes.
 
-    Per-action sums over the m observations become contiguous segment sums (a k x k GEMM per
-    action and one ``np.add.reduceat``) instead of a sum of m rank-one k x k outer products;
-    at k = 2..8 that is 3-7x faster than a one-hot sparse product.
+    Their product over the modes is one (same tensor); equal norms minimise the ridge
+    penalty among the rescalings. Components with a zero column are left alone.
     """
+    alive = np.all(norms > 0, axis=0)
+    if alive.all():
+        return np.prod(norms, axis=0) ** (1.0 / norms.shape[0]) / norms
+    safe = np.where(alive[None, :], norms, 1.0)
+    target = np.prod(safe, axis=0) ** (1.0 / norms.shape[0])
+    return np.where(alive[None, :], target[None, :] / safe, 1.0)
 
-    perm: NDArray[np.intp]
-    starts: NDArray[np.intp]
-    c_sorted: NDArray[np.float64]
-    size: int
 
-    @staticmethod
-    def build(col: NDArray[np.int64], size: int, c: NDArray[np.float64]) -> _Groups:
-        perm = np.argsort(col, kind="stable")
-        starts = np.concatenate([[0], np.cumsum(np.bincount(col, minlength=size))])
-        return _Groups(perm, starts.astype(np.intp), c[perm], size)
-
-    def normal_equations(
-        self, z: NDArray[np.float64], t: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Per action a: sum c_j z_j z_j^T (size, k, k) and sum c_j z_j * t_j (size, k).
-
-        ``z`` and ``t`` are (k, m) in observation order.
-        """
-        k = z.shape[0]
-        zs = np.take(z, self.perm, axis=1)
-        wz = zs * self.c_sorted
-        gram = np.zeros((self.size, k, k))
-        st = self.starts
-        for a in range(self.size):  # a loop over one agent's actions, not over samples
-            if st[a + 1] > st[a]:
-                seg = slice(st[a], st[a + 1])
-                gram[a] = zs[:, seg] @ wz[:, seg].T
-        nonempty = st[:-1] < st[1:]
-        b = np.zeros((self.size, k))
-        if nonempty.any():
-            prod = wz * np.take(t, self.perm, axis=1)
-            b[nonempty] = np.add.reduceat(prod, st[:-1][nonempty], axis=1).T
-        return gram, b
+def _rebalance(st: _State, trailing: bool) -> None:
+    """Rebalance the factors in place (see `_balance`)."""
+    mats = st.a + ([st.c] if trailing else [])
+    scales = _balance(np.array([_col_norms(f) for f in mats]))
+    for f, sc in zip(mats, scales, strict=True):
+        f *= sc
 
 
 def _objective(
-    st: _State,
-    pb: _Problem,
-    ridge: float,
+    st: _State, pb: _Problem, ridge: float, ws: _Work
 ) -> tuple[float, NDArray[np.float64]]:
-    """The objective and the fitted values (d, m) at the observed entries."""
-    return _loss(st, _row_product(st.a, pb.cols, skip=-1), pb, ridge)
-
-
-def _rebalance(st: _State, trailing: bool) -> NDArray[np.float64]:
-    """Give every component equal column norms across the updated modes (same tensor).
-
-    Returns the (modes, k) multipliers applied to the columns (their product over the modes
-    is one for every component).
-    """
-    mats = st.a + ([st.c] if trailing else [])
-    norms = np.array([np.linalg.norm(f, axis=0) for f in mats])  # (modes, k)
-    alive = np.all(norms > 0, axis=0)
-    target = np.prod(np.where(alive, norms, 1.0), axis=0) ** (1.0 / len(mats))
-    scales = np.where(alive[None, :], target[None, :] / np.where(alive, norms, 1.0), 1.0)
-    for f, sc in zip(mats, scales, strict=True):
-        f *= sc
-    return scales
-
-
-def _sweep(
-    st: _State,
-    pb: _Problem,
-    ridge: float,
-) -> tuple[float, NDArray[np.float64]]:
-    """One ALS sweep over every mode; returns the objective and the fitted values after it.
-
-    The row products prod_{i != j} A_i[cols_i] come from a prefix (updated factors, modes < j)
-    and a suffix (factors at the start of the sweep, modes > j) product, so a sweep costs
-    O(m n k) in gathers instead of O(m n^2 k). Rebalancing rescales columns between updates;
-    ``acc`` carries those per-component multipliers for the factors already gathered. Every
-    (m, k) quantity is held transposed, (k, m), so the elementwise work runs on long rows.
-    """
-    cols, yt, c = pb.cols, pb.yt, pb.c
-    trailing, simplex_rows = pb.trailing, pb.simplex_rows
-    n = len(cols)
-    m, k = cols[0].shape[0], st.c.shape[1]
-    eye = np.eye(k)
-    suffix: list[NDArray[np.float64] | None] = [None] * n
-    run = np.ones((k, m))
-    for i in range(n - 1, -1, -1):
-        suffix[i] = run
-        if i:
-            run = run * _gather(st.a[i], cols[i])
-    acc = np.ones((n, k))
-    prefix = np.ones((k, m))
-    centred = yt - st.q0[:, None]  # (d, m)
-    ctc = st.c.T @ st.c
-    for j in range(n):
-        sfx = suffix[j]
-        assert sfx is not None
-        suffix[j] = None  # free as we go
-        z = prefix * sfx
-        z *= (np.prod(acc[:j], axis=0) * np.prod(acc[j + 1 :], axis=0))[:, None]
-        gram, b = pb.groups[j].normal_equations(z, st.c.T @ centred)
-        gram *= ctc[None, :, :]
-        st.a[j] = np.asarray(np.linalg.solve(gram + ridge * eye[None], b[..., None])[..., 0])
-        acc *= _rebalance(st, trailing)[:n]
-        prefix *= _gather(st.a[j], cols[j])
-        acc[j] = 1.0
-        ctc = st.c.T @ st.c
-    z = prefix * np.prod(acc, axis=0)[:, None]  # the full row product, current factors
-    if trailing:
-        wz = z * c[None, :]
-        gram = wz @ z.T
-        b = centred @ wz.T  # (d, k)
-        st.c = np.linalg.solve(gram + ridge * eye, b.T).T
-        if simplex_rows:
-            st.c -= st.c.mean(axis=0, keepdims=True)
-            resid = yt - st.c @ z
-            st.q0 = (resid @ c) / c.sum()
-            st.q0 += (1.0 - st.q0.sum()) / st.q0.shape[0]
-        z *= np.prod(_rebalance(st, trailing)[:n], axis=0)[:, None]
-    return _loss(st, z, pb, ridge)
-
-
-def _loss(
-    st: _State,
-    z: NDArray[np.float64],
-    pb: _Problem,
-    ridge: float,
-) -> tuple[float, NDArray[np.float64]]:
-    """The objective and the fitted values (d, m), given the full row product ``z`` (k, m)."""
-    pred = st.q0[:, None] + st.c @ z
-    resid = pb.yt - pred
+    """The objective and the weighted fitted values w T(u_j, .) (d, m), from scratch."""
+    x = ws.z
+    for b, (modes, col) in enumerate(pb.blocks()):
+        f = st.a[modes[0]]
+        if len(modes) == 2:
+            g = st.a[modes[1]]
+            f = (f[:, None, :] * g[None, :, :]).reshape(-1, f.shape[1])
+        if b == 0:
+            _gather(f, col, x)
+        else:
+            _gather(f, col, ws.gath)
+            x *= ws.gath
+    x *= pb.w
     pen = sum(float(np.sum(f * f)) for f in st.a)
     if pb.trailing:
         pen += float(np.sum(st.c * st.c))
-    return float(np.sum((resid * resid) @ pb.c)) + ridge * pen, pred
+    return _loss(pb, st.c @ x, st.q0, ridge * pen)
+
+
+def _loss(
+    pb: _Problem, fitted: NDArray[np.float64], q0: NDArray[np.float64], penalty: float
+) -> tuple[float, NDArray[np.float64]]:
+    """Objective and weighted fitted values, given C z weighted (d, m) and the intercept."""
+    if pb.simplex_rows:
+        fitted += q0[:, None] * pb.w[None, :]
+    resid = pb.yw - fitted
+    return float(np.vdot(resid, resid)) + penalty, fitted
+
+
+def _sweep(st: _State, pb: _Problem, ridge: float, ws: _Work) -> tuple[float, NDArray[np.float64]]:
+    """One ALS sweep over every mode; returns the objective and the weighted fitted values.
+
+    The row products prod_{i != j} A_i[cols_i] come from a prefix (updated factors, modes < j)
+    and a suffix (factors at the start of the sweep, modes > j) product, so a sweep gathers
+    O(m n k) values, not O(m n^2 k). After every update the components are rebalanced; the
+    multipliers are not applied to the (k, m) products but tracked per mode (``acc``: since
+    that mode was gathered, ``pend``: not yet applied to the factor) and folded into the
+    k x k normal equations, so rebalancing costs O(n k) per update.
+    """
+    cols, w, n = pb.cols, pb.w, pb.n
+    k, m = st.c.shape[1], pb.m
+    trailing = pb.trailing
+    norms = np.array([_col_norms(f) for f in st.a + ([st.c] if trailing else [])])
+    pend = np.ones_like(norms)
+    acc = np.ones((n + 1, k))  # row n: C's multiplier since t was formed
+    suffix = ws.suffix
+    run = w[None, :]
+    for i in range(n - 1, 0, -1):
+        _gather(st.a[i], cols[i], ws.gath)
+        np.multiply(run, ws.gath, out=suffix[i - 1])
+        run = suffix[i - 1]
+    ctc = None
+    if trailing:
+        ctc = st.c.T @ st.c
+        t = ws.t
+        np.matmul(st.c.T, pb.yw, out=t)  # C^T (w y - w q_0), (k, m)
+        if pb.simplex_rows:
+            t -= np.outer(st.q0 @ st.c, w)
+    ridge_eye = ridge * np.eye(k)
+    x = ws.z
+    for j in range(n):
+        sfx = w[None, :] if j == n - 1 else suffix[j]
+        # The (k, m) row product prod_{i != j} A_i[cols_i], weighted by w.
+        z = np.broadcast_to(sfx, (k, m)) if j == 0 else np.multiply(ws.prefix, sfx, out=ws.z)
+        if trailing:
+            np.take(t, pb.groups[j].perm, axis=1, out=ws.ts, mode="clip")
+            rhs = ws.ts
+        else:
+            rhs = pb.sorted_yw(j)
+        # z_j leaves mode j out: the multipliers of every other mode since its gather.
+        dj = np.prod(acc[:n], axis=0) / acc[j]
+        if trailing:
+            dj = dj * acc[n]
+        st.a[j] = _update_mode(pb.groups[j], z, rhs, ws, dj, ctc, ridge)
+        pend[j] = 1.0
+        norms[j] = _col_norms(st.a[j])
+        scales = _balance(norms)
+        pend *= scales
+        norms *= scales
+        acc[:n] *= scales[:n]
+        if trailing:
+            acc[n] *= scales[n]
+        acc[j] = 1.0
+        if j == 0:
+            _gather(st.a[0] * pend[0], cols[0], ws.prefix)
+            if n == 1:
+                np.multiply(ws.prefix, w, out=x)
+        elif j < n - 1:
+            _gather(st.a[j] * pend[j], cols[j], ws.gath)
+            ws.prefix *= ws.gath
+        else:
+            _gather(st.a[j] * pend[j], cols[j], ws.gath)
+            x *= ws.gath  # z (prefix * w) times the last mode: the full row product
+    d_all = np.prod(acc[:n], axis=0)  # x times d_all is the product of the current factors
+    if trailing:
+        gram = (x @ x.T) * np.outer(d_all, d_all)
+        xw = (x @ w) * d_all  # sum_j c_j z_j
+        rhs_c = (pb.yw @ x.T) * d_all[None, :] - np.outer(st.q0, xw)  # (d, k)
+        st.c = np.linalg.solve(gram + ridge_eye, rhs_c.T).T
+        if pb.simplex_rows:
+            st.c -= st.c.mean(axis=0, keepdims=True)
+            st.q0 = (pb.yw @ w - st.c @ xw) / float(np.sum(pb.c))
+            st.q0 += (1.0 - st.q0.sum()) / st.q0.shape[0]
+        pend[n] = 1.0
+        norms[n] = _col_norms(st.c)
+        scales = _balance(norms)
+        pend *= scales
+        norms *= scales
+        d_all = d_all * np.prod(scales[:n], axis=0)
+    for f, sc in zip(st.a + ([st.c] if trailing else []), pend, strict=True):
+        f *= sc
+    fitted = (st.c * d_all[None, :]) @ x
+    return _loss(pb, fitted, st.q0, ridge * float(np.sum(norms * norms)))
 
 
 def unfolding_gram(
@@ -349,9 +534,10 @@ def unfolding_gram(
     """Gram matrix X_(mode) X_(mode)^T of the mode-``mode`` unfolding of a sparse tensor.
 
     The zero-filled tensor has ``values`` (m,) or (m, d) at ``coords``; with a trailing
-    dimension it is order n+1 and ``mode = n`` unfolds the trailing mode. Built by grouping
-    entries on the other modes' keys (one sort), O(m log m + m |U|): an |U| x |U| matrix,
-    never the |U|^(n-1) columns.
+    dimension it is order n+1 and ``mode = n`` unfolds the trailing mode. Entries are grouped
+    on the other modes' keys (one sort), O(m log m + m |U|): an |U| x |U| matrix, never the
+    |U|^(n-1) columns. A column holding one entry only adds to the diagonal (a bincount);
+    the sparse product runs over the columns holding several, few when the data are sparse.
     """
     y = values if values.ndim == 2 else values[:, None]
     n = len(shape)
@@ -359,19 +545,46 @@ def unfolding_gram(
         return y.T @ y
     others = [i for i in range(n) if i != mode]
     size = shape[mode]
-    if others:
-        keys = row_keys(coords[:, others], tuple(shape[i] for i in others))
-        _, col = np.unique(keys, return_inverse=True)
-        col = col.ravel()
-    else:
-        col = np.zeros(coords.shape[0], dtype=np.int64)
-    n_cols = int(col.max()) + 1 if col.size else 0
+    act = coords[:, mode]
+    shared, col = _shared_columns(coords, shape, others)
     out = np.zeros((size, size))
-    for t in range(y.shape[1]):
-        # Sparse (|U| x columns) unfolding; duplicates are summed by the COO -> CSR conversion.
-        x = scipy.sparse.csr_matrix((y[:, t], (coords[:, mode], col)), shape=(size, n_cols))
+    single = ~shared
+    out[np.diag_indices(size)] = np.bincount(
+        act[single], weights=np.sum(y[single] ** 2, axis=1), minlength=size
+    )
+    if shared.any():
+        d = y.shape[1]
+        _, sub = np.unique(col, return_inverse=True)
+        n_cols = int(sub.max()) + 1
+        # Columns (other-mode key, t): duplicates are summed by the COO -> CSR conversion.
+        keys_t = (sub.ravel()[:, None] * d + np.arange(d)[None, :]).ravel()
+        rows_t = np.repeat(act[shared], d)
+        x = scipy.sparse.csr_matrix((y[shared].ravel(), (rows_t, keys_t)), shape=(size, n_cols * d))
         out += (x @ x.T).toarray()
     return out
+
+
+def _shared_columns(
+    coords: NDArray[np.int64], shape: tuple[int, ...], others: list[int]
+) -> tuple[NDArray[np.bool_], NDArray[Any]]:
+    """Rows whose other-mode key (their unfolding column) is shared, and those rows' keys."""
+    m = coords.shape[0]
+    if not others:
+        return np.ones(m, dtype=bool), np.zeros(m, dtype=np.int64)
+    sizes = [shape[i] for i in others]
+    if math.prod(sizes) >= 2**62:  # byte keys: group them all
+        keys = row_keys(coords[:, others], tuple(sizes))
+        _, inv, per = np.unique(keys, return_inverse=True, return_counts=True)
+        shared = per[inv.ravel()] > 1
+        return shared, inv.ravel()[shared]
+    keys = np.zeros(m, dtype=np.int64)
+    for i, s in zip(others, sizes, strict=True):
+        keys *= s
+        keys += coords[:, i]
+    srt = np.sort(keys)
+    repeated = srt[1:][srt[1:] == srt[:-1]]
+    shared = np.isin(keys, repeated) if repeated.size else np.zeros(m, dtype=bool)
+    return shared, keys[shared]
 
 
 def _init_state(init: Any, pb: _Problem, rank: int, rng: np.random.Generator) -> _State:
@@ -549,7 +762,7 @@ def fit_cp_als(
         as_generator(rng),
         warn=True,
         accelerate=bool(extrapolate),
-    )
+    )[0]
 
 
 def _fit(
@@ -564,24 +777,25 @@ def _fit(
     *,
     warn: bool,
     accelerate: bool = True,
-) -> CPFit:
-    c, trailing = pb.c, pb.trailing
-    best: tuple[_State, list[float], bool, int] | None = None
+) -> tuple[CPFit, float]:
+    """The fit, and the count-weighted power sum_j c_j ||T(u_j, .)||^2 of its fitted values."""
+    ws = pb.work(rank)
+    best: tuple[_State, list[float], bool, int, float] | None = None
     for r, stream in enumerate(rng.spawn(n_restarts)):
         st = _init_state(init if r == 0 else "random", pb, rank, stream)
-        loss, pred = _objective(st, pb, ridge)
+        loss, pred = _objective(st, pb, ridge, ws)
         losses = [loss]
         converged = False
         beta, beta_max = 0.5, 1.0
         for _ in range(max_iter):
             prev = _copy_state(st) if accelerate else None
-            loss, new = _sweep(st, pb, ridge)
+            loss, new = _sweep(st, pb, ridge, ws)
             if prev is not None:
                 # Extrapolation (Ang & Gillis' HER): try st + beta (st - prev); keep it only
                 # if it lowers the objective, so the loss still never increases. It shortens
                 # the swamps of ALS on nearly collinear factors.
                 trial = _extrapolate(st, prev, beta)
-                t_loss, t_pred = _objective(trial, pb, ridge)
+                t_loss, t_pred = _objective(trial, pb, ridge, ws)
                 if t_loss < loss:
                     st, loss, new = trial, t_loss, t_pred
                     beta = min(beta_max, 1.05 * beta)
@@ -591,17 +805,18 @@ def _fit(
                     beta = beta / 1.5
             losses.append(loss)
             # Stop on the relative change of the fitted values: with noisy data the loss is
-            # dominated by the noise and barely moves while the fit still does.
-            change = float(np.sum(((new - pred) ** 2) @ c))
-            size = float(np.sum((new * new) @ c))
+            # dominated by the noise and barely moves while the fit still does. (The fitted
+            # values are weighted by sqrt(c): these are the count-weighted sums.)
+            pred -= new
+            change = float(np.vdot(pred, pred))
             pred = new
-            if change <= tol * tol * size:
+            if change <= tol * tol * float(np.vdot(new, new)):
                 converged = True
                 break
         if best is None or losses[-1] < best[1][-1]:
-            best = (st, losses, converged, r)
+            best = (st, losses, converged, r, float(np.vdot(pred, pred)))
     assert best is not None  # n_restarts >= 1
-    st, losses, converged, r = best
+    st, losses, converged, r, power = best
     if not converged and warn:
         warnings.warn(
             f"fit_cp_als stopped at max_iter={max_iter} before the fitted values changed by "
@@ -609,14 +824,15 @@ def _fit(
             ConvergenceWarning,
             stacklevel=3,
         )
-    return CPFit(
-        cp=_to_cp(st, trailing, pb.simplex_rows),
+    fit = CPFit(
+        cp=_to_cp(st, pb.trailing, pb.simplex_rows),
         n_iter=len(losses) - 1,
         losses=np.asarray(losses),
         converged=converged,
         ridge=ridge,
         restart=r,
     )
+    return fit, power
 
 
 @dataclass(frozen=True)
@@ -629,7 +845,8 @@ class CVFit:
         Fit on every observation with the selected ridge.
     ridges, scores : float arrays
         The candidates' ridges and held-out count-weighted squared errors; candidate 0
-        (ridge ``inf``) is the constant tensor.
+        (ridge ``inf``) is the constant tensor. Ridges past the path's early stop (see
+        ``patience`` in `fit_cp_als_cv`) are not fitted: their scores are NaN.
     ridge : float
         The selected ridge (``inf`` if the constant tensor won).
     """
@@ -684,6 +901,7 @@ def fit_cp_als_cv(
     max_iter: int = 300,
     tol: float = 1e-7,
     path_tol: float = 1e-4,
+    patience: int | None = None,
     rng: int | np.random.Generator | None = None,
 ) -> CVFit:
     """CP-ALS with the ridge chosen on held-out observed entries, then refit on all of them.
@@ -704,6 +922,9 @@ def fit_cp_als_cv(
     path_tol : float > 0, default 1e-4
         Looser tolerance (and at most ``PATH_MAX_ITER`` sweeps) for the fits along the
         ridge path: they only rank the ridges; the final refit uses ``tol`` and ``max_iter``.
+    patience : int >= 1 or None, default None
+        Stop the path once the held-out error has risen this many ridges in a row past the
+        best live fit's (their scores are NaN); None fits the whole grid.
 
     Returns
     -------
@@ -728,6 +949,8 @@ def fit_cp_als_cv(
     max_iter = check_int(max_iter, "max_iter", low=1, func=f)
     tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
     path_tol = check_float(path_tol, "path_tol", low=0.0, low_open=True, func=f)
+    if patience is not None:
+        patience = check_int(patience, "patience", low=1, func=f)
     if isinstance(init, str):
         check_choice(init, "init", INITS, func=f)
     gen = as_generator(rng)
@@ -736,19 +959,60 @@ def fit_cp_als_cv(
     m = idx.shape[0]
     n_val = int(round(holdout * m))
     if n_val < 1 or m - n_val < 1:
-        fit = _fit(full_pb, rank, float(grid[-1]), init, 1, max_iter, tol, fit_rng, warn=True)
+        fit = _fit(full_pb, rank, float(grid[-1]), init, 1, max_iter, tol, fit_rng, warn=True)[0]
         return CVFit(fit, grid, np.full(grid.shape, np.nan), float(grid[-1]))
     perm = split_rng.permutation(m)
     val, train = perm[:n_val], perm[n_val:]
-    train_pb = full_pb.subset(train)
-    data_norm = float(np.sum(c[train, None] * y[train] ** 2))
+    scores, candidates = _ridge_path(
+        full_pb.subset(train),
+        (idx[val], y[val], c[val]),
+        grid,
+        rank,
+        init,
+        (min(max_iter, PATH_MAX_ITER), max(tol, path_tol)),
+        patience,
+        fit_rng,
+    )
+    best = int(np.nanargmin(scores))
+    all_ridges = np.concatenate([[np.inf], grid])
+    chosen = candidates[best]
+    if isinstance(chosen, CPFit):
+        fit = _fit(
+            full_pb, rank, float(all_ridges[best]), chosen.cp, 1, max_iter, tol, fit_rng, warn=True
+        )[0]
+    else:
+        full = _constant_cp(y, c, shape, trailing, simplex_rows)
+        fit = CPFit(
+            cp=full, n_iter=0, losses=np.array([np.nan]), converged=True, ridge=math.inf, restart=0
+        )
+    return CVFit(fit, all_ridges, scores, float(all_ridges[best]))
+
+
+def _ridge_path(
+    pb: _Problem,
+    val: tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]],
+    grid: NDArray[np.float64],
+    rank: int,
+    init: str | CPTensor,
+    stop: tuple[int, float],
+    patience: int | None,
+    rng: np.random.Generator,
+) -> tuple[NDArray[np.float64], list[CPTensor | CPFit | None]]:
+    """Held-out scores and fits of the constant and of each ridge, warm-started down the grid.
+
+    ``stop`` is the (max_iter, tol) of the path fits. Scores past an early stop are NaN.
+    """
+    trailing, simplex_rows = pb.trailing, pb.simplex_rows
+    data_norm = float(np.vdot(pb.yw, pb.yw))
     # Candidate 0 is the constant tensor (the mean, or q_0 for simplex rows): a rank-1
     # estimate that scarce data can always afford, and the fallback when every ALS fit
     # overfits or collapses towards zero (a fixed point of ridge ALS).
-    const = _constant_cp(y[train], c[train], shape, trailing, simplex_rows)
-    scores = [_score(const, idx[val], y[val], c[val], trailing)]
-    candidates: list[CPTensor | CPFit] = [const]
+    const = _constant_cp(pb.y, pb.c, pb.shape, trailing, simplex_rows)
+    scores = np.full(grid.size + 1, np.nan)
+    scores[0] = _score(const, *val, trailing)
+    candidates: list[CPTensor | CPFit | None] = [const] + [None] * grid.size
     warm: str | CPTensor = init
+    best, worse = math.inf, 0
     for i, lam in enumerate(grid):
         # A live warm start continues the path (its vanished components re-seeded, see
         # _revive); otherwise (first ridge, or after a total collapse) try the
@@ -761,45 +1025,29 @@ def fit_cp_als_cv(
             starts = [warm, "svd"]
         else:
             starts = [warm]
-        tries = [
-            _fit(
-                train_pb,
-                rank,
-                float(lam),
-                start,
-                1,
-                min(max_iter, PATH_MAX_ITER),
-                max(tol, path_tol),
-                fit_rng,
-                warn=False,
-            )
-            for start in starts
-        ]
+        tries = [_fit(pb, rank, float(lam), s, 1, *stop, rng, warn=False) for s in starts]
         if len(tries) == 2 and not isinstance(starts[0], str):
             # The earlier fit against a fresh start: kept on the held-out entries, not the
             # training loss (a fit that interpolates the training entries can be wrong
             # elsewhere, ALGORITHMS.md sec. 9).
-            fit = min(tries, key=lambda t: _score(t.cp, idx[val], y[val], c[val], trailing))
+            fit, power = min(tries, key=lambda t: _score(t[0].cp, *val, trailing))
         else:
-            fit = min(tries, key=lambda t: t.loss)
-        scores.append(_score(fit.cp, idx[val], y[val], c[val], trailing))
-        candidates.append(fit)
-        alive = _fit_power(fit.cp, idx[train], c[train], trailing) > 1e-6 * data_norm
-        revived = _revive(fit.cp, trailing, simplex_rows, fit_rng) if alive else None
+            fit, power = min(tries, key=lambda t: t[0].loss)
+        scores[i + 1] = _score(fit.cp, *val, trailing)
+        candidates[i + 1] = fit
+        alive = power > 1e-6 * data_norm
+        # Past the best live fit, smaller ridges only overfit more: once the held-out error
+        # has risen `patience` ridges in a row, the rest of the (slow, small-ridge) path is
+        # not fitted. Collapsed fits at the large-ridge end do not start the count.
+        if alive and scores[i + 1] <= best:
+            best, worse = float(scores[i + 1]), 0
+        elif scores[i + 1] > best:
+            worse += 1
+        if patience is not None and worse >= patience:
+            break
+        revived = _revive(fit.cp, trailing, simplex_rows, rng) if alive else None
         warm = init if revived is None else revived
-    best = int(np.argmin(scores))
-    all_ridges = np.concatenate([[np.inf], grid])
-    chosen = candidates[best]
-    if isinstance(chosen, CPFit):
-        fit = _fit(
-            full_pb, rank, float(all_ridges[best]), chosen.cp, 1, max_iter, tol, fit_rng, warn=True
-        )
-    else:
-        full = _constant_cp(y, c, shape, trailing, simplex_rows)
-        fit = CPFit(
-            cp=full, n_iter=0, losses=np.array([np.nan]), converged=True, ridge=math.inf, restart=0
-        )
-    return CVFit(fit, all_ridges, np.asarray(scores), float(all_ridges[best]))
+    return scores, candidates
 
 
 def _revive(
@@ -864,10 +1112,3 @@ def _predict(cp: CPTensor, coords: NDArray[np.int64], trailing: bool) -> NDArray
     if trailing:
         return evaluate_fibers(cp, coords, mode=-1)
     return evaluate(cp, coords)[:, None]
-
-
-def _fit_power(
-    cp: CPTensor, coords: NDArray[np.int64], c: NDArray[np.float64], trailing: bool
-) -> float:
-    pred = _predict(cp, coords, trailing)
-    return float(np.sum(c[:, None] * pred * pred))
