@@ -483,7 +483,7 @@ def _sweep(st: _State, pb: _Problem, ridge: float, ws: _Work) -> tuple[float, ND
         else:
             rhs = pb.sorted_yw(j)
         # z_j leaves mode j out: the multipliers of every other mode since its gather.
-        dj = np.prod(acc[:n], axis=0) / acc[j]
+        dj = np.prod(acc[:j], axis=0) * np.prod(acc[j + 1 : n], axis=0)
         if trailing:
             dj = dj * acc[n]
         st.a[j] = _update_mode(pb.groups[j], z, rhs, ws, dj, ctc, ridge)
@@ -846,7 +846,8 @@ class CVFit:
     ridges, scores : float arrays
         The candidates' ridges and held-out count-weighted squared errors; candidate 0
         (ridge ``inf``) is the constant tensor. Ridges past the path's early stop (see
-        ``patience`` in `fit_cp_als_cv`) are not fitted: their scores are NaN.
+        ``patience`` in `fit_cp_als_cv`) are not fitted: their scores are ``inf`` (never
+        selected; ``np.argmin(scores)`` stays the selected candidate).
     ridge : float
         The selected ridge (``inf`` if the constant tensor won).
     """
@@ -924,7 +925,7 @@ def fit_cp_als_cv(
         ridge path: they only rank the ridges; the final refit uses ``tol`` and ``max_iter``.
     patience : int >= 1 or None, default None
         Stop the path once the held-out error has risen this many ridges in a row past the
-        best live fit's (their scores are NaN); None fits the whole grid.
+        best live fit's (their scores are ``inf``); None fits the whole grid.
 
     Returns
     -------
@@ -973,7 +974,7 @@ def fit_cp_als_cv(
         patience,
         fit_rng,
     )
-    best = int(np.nanargmin(scores))
+    best = int(np.argmin(scores))
     all_ridges = np.concatenate([[np.inf], grid])
     chosen = candidates[best]
     if isinstance(chosen, CPFit):
@@ -1000,7 +1001,7 @@ def _ridge_path(
 ) -> tuple[NDArray[np.float64], list[CPTensor | CPFit | None]]:
     """Held-out scores and fits of the constant and of each ridge, warm-started down the grid.
 
-    ``stop`` is the (max_iter, tol) of the path fits. Scores past an early stop are NaN.
+    ``stop`` is the (max_iter, tol) of the path fits. Scores past an early stop are inf.
     """
     trailing, simplex_rows = pb.trailing, pb.simplex_rows
     data_norm = float(np.vdot(pb.yw, pb.yw))
@@ -1008,7 +1009,7 @@ def _ridge_path(
     # estimate that scarce data can always afford, and the fallback when every ALS fit
     # overfits or collapses towards zero (a fixed point of ridge ALS).
     const = _constant_cp(pb.y, pb.c, pb.shape, trailing, simplex_rows)
-    scores = np.full(grid.size + 1, np.nan)
+    scores = np.full(grid.size + 1, np.inf)
     scores[0] = _score(const, *val, trailing)
     candidates: list[CPTensor | CPFit | None] = [const] + [None] * grid.size
     warm: str | CPTensor = init
