@@ -10,8 +10,9 @@ in one vectorised step; `MMDP.reward` and `MMDP.transition` give the per-state
 Generators (DESIGN.md, "Generator"): `generate_mmdp` with the ``"mixture"``
 transition structure (P(s) itself has rank k2) or the ``"independent"`` one (cyclic edges:
 every slice P(s, s') has rank <= k2 but its own gates, so P(s) has 1 + floor(|S| (k2 - 1) / 2)
-components for |S| >= 2 and Q^pi(s) can exceed rank k1 + k2), and `tensor_game`
-(Appendix C.3).
+components for |S| >= 2 and Q^pi(s) can exceed rank k1 + k2), or the ``"shared"`` one
+(every state's P(s) is a slice of one rank-k2 CP tensor over (s, u_1..u_n, s'): the states
+share their action and next-state factors), and `tensor_game` (Appendix C.3).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from .protocols import check_batch
 __all__ = [
     "MMDP",
     "DenseImport",
+    "GENERATOR_STRUCTURES",
     "STRUCTURES",
     "generate_mmdp",
     "import_dense",
@@ -48,8 +50,12 @@ __all__ = [
     "tensor_game",
 ]
 
-Structure = Literal["mixture", "independent"]
+Structure = Literal["mixture", "independent", "shared"]
+#: The per-state transition structures (the theory checks iterate over these).
 STRUCTURES: tuple[str, ...] = ("mixture", "independent")
+#: Every structure `generate_mmdp` builds: the per-state ones and ``"shared"`` (one CP tensor
+#: over (s, u, s') whose slices are the P(s)).
+GENERATOR_STRUCTURES: tuple[str, ...] = (*STRUCTURES, "shared")
 
 #: Format tag and version written into every MMDP file.
 MMDP_FORMAT = "tesseract-mb/mmdp"
@@ -107,7 +113,7 @@ class MMDP:
     transition_rank : int >= 1
         Declared k2 (Assumption 2): a bound on the CP rank of every slice P(s, s').
     structure : str
-        How it was built: "mixture", "independent", "game" or "custom".
+        How it was built: "mixture", "independent", "shared", "game" or "custom".
 
     Notes
     -----
@@ -640,6 +646,40 @@ def _cyclic_edge_transitions(
     return weights, factors, next_state
 
 
+def _shared_transitions(
+    rng: np.random.Generator,
+    q: NDArray[np.float64],
+    n_agents: int,
+    n_states: int,
+    n_actions: int,
+) -> tuple[NDArray[np.float64], tuple[NDArray[np.float64], ...], NDArray[np.float64]]:
+    """Stacked CP arrays of P(s)(u, .) = q_0 + sum_{r >= 1} w_r b_r(s) g_r(u) (q_r - q_0).
+
+    ``q`` (k2, |S'|) holds the next-state distributions q_0..q_{k2-1}, shared by every state,
+    as are the gates g_r(u) = prod_i a_{r,i}(u_i) in [0, 1] (maximum 1, `_gate_factors`) and
+    the weights w_r (a Dirichlet draw: they sum to one); only the state factors b_r(s) in
+    [0, 1] (maximum 1 over the states) differ between states. The gates' total
+    sum_r w_r b_r(s) g_r(u) is at most one, so every fibre is a convex combination of the
+    q_r, and the action and state effects span their whole range. Stacked over s these are
+    the slices of one order-(n+2) CP tensor over (s, u_1..u_n, s') of rank k2: the state
+    mode's factor is (1, b_1(s), ..., b_{k2-1}(s)).
+    """
+    k2 = q.shape[0]
+    gates = _gate_factors(rng, (n_agents, n_actions, k2), n_agents)
+    gates[:, :, 0] = 1.0  # component 0 is the constant q_0
+    mix = np.concatenate([[1.0], rng.dirichlet(np.ones(k2 - 1))]) if k2 > 1 else np.ones(1)
+    state_factor = rng.random((n_states, k2))
+    state_factor /= state_factor.max(axis=0, keepdims=True)
+    state_factor[:, 0] = 1.0
+    weights = mix[None, :] * state_factor
+    nxt = (q - q[:1]).T  # (S', k2): zero-sum directions q_r - q_0 ...
+    nxt[:, 0] = q[0]  # ... and the intercept q_0
+    factors = tuple(
+        np.array(np.broadcast_to(gates[i], (n_states, n_actions, k2))) for i in range(n_agents)
+    )
+    return weights, factors, np.array(np.broadcast_to(nxt, (n_states, n_states, k2)))
+
+
 def generate_mmdp(
     n_agents: int,
     n_actions: int,
@@ -666,7 +706,7 @@ def generate_mmdp(
         largest slice rank the construction produces, which is k2 except for the
         ``"independent"`` structure with |S| = 1 (then 1).
     gamma : float in [0, 1), default 0.9
-    structure : {"mixture", "independent"}, default "mixture"
+    structure : {"mixture", "independent", "shared"}, default "mixture"
         ``"mixture"``: P(s)(u, .) = q_0 + sum_{r=1}^{k2-1} g_r(u) (q_r - q_0) with rank-1 gates
         g_r(u) = w_r prod_i a_{r,i}(u_i) >= 0 and sum_r g_r(u) <= 1: an order-(n+1) CP
         tensor of rank k2 (k2 intrinsic factors of the joint action move the state).
@@ -685,6 +725,16 @@ def generate_mmdp(
         the gates are nearly parallel, so the extra singular values are small). The declared
         transition_rank is the largest slice count produced: k2 for |S| >= 2, and 1 for
         |S| = 1 (no edges: P(s) is the constant q_0).
+        ``"shared"``: the states share their factors, P(s)(u, .) = q_0 + sum_{r=1}^{k2-1}
+        w_r b_r(s) g_r(u) (q_r - q_0) with the distributions q_r, gates
+        g_r(u) = prod_i a_{r,i}(u_i) in [0, 1] and weights w_r (summing to one) common to
+        all states, and state factors b_r(s) in [0, 1]. Stacked over s, the P(s)
+        are the slices of ONE order-(n+2) CP tensor over (s, u_1..u_n, s') of rank k2 (state
+        factor (1, b_1(s), ..., b_{k2-1}(s))), so the mode-s unfolding of the stacked
+        transitions has rank <= k2 while |S| per-state fits see |S| separate problems. Every
+        P(s) is stored as that slice, an exact CP tensor with k2 components, and every fibre
+        is a convex combination of the q_r: a distribution, with each P(s) of rank <= k2 and
+        each slice P(s, s') of rank <= k2 (Assumption 2 with the requested k2).
     min_prob : float in [0, 1/|S|), default 1e-3
         Every next-state probability is at least this (Assumption 3: the chain is ergodic).
     rng : int, Generator or None
@@ -702,6 +752,9 @@ def generate_mmdp(
     >>> e = generate_mmdp(4, 3, 4, transition_rank=3, structure="independent", rng=0)
     >>> e.transition_rank, e.transition_weights.shape[1]  # one gate per edge: 1 + |S|
     (3, 5)
+    >>> sh = generate_mmdp(3, 4, 5, transition_rank=3, structure="shared", rng=0)
+    >>> bool(np.all(sh.next_state_factors == sh.next_state_factors[0]))  # shared by all states
+    True
     """
     f = "generate_mmdp"
     n = check_int(n_agents, "n_agents", low=1, func=f)
@@ -710,7 +763,7 @@ def generate_mmdp(
     k1 = check_int(reward_rank, "reward_rank", low=1, func=f)
     k2 = check_int(transition_rank, "transition_rank", low=1, func=f)
     gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
-    structure = check_choice(structure, "structure", STRUCTURES, func=f)
+    structure = check_choice(structure, "structure", GENERATOR_STRUCTURES, func=f)
     min_prob = check_float(min_prob, "min_prob", low=0.0, high=1.0 / ns, high_open=True, func=f)
     gen = as_generator(rng)
     r_stream, p_stream = gen.spawn(2)
@@ -734,6 +787,10 @@ def generate_mmdp(
         nxt[:, 0, :] = q[:, 0, :]
         next_state = np.transpose(nxt, (0, 2, 1))  # (S, S', k2)
         t_factors = tuple(gates[i] for i in range(n))
+    elif structure == "shared":
+        t_weights, t_factors, next_state = _shared_transitions(
+            p_stream, distributions((k2,)), n, ns, u
+        )
     else:
         counts = _edge_gate_counts(ns, k2)
         t_weights, t_factors, next_state = _cyclic_edge_transitions(

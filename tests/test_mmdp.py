@@ -28,6 +28,7 @@ from tensorly.base import unfold
 
 from tesseract_mb.cp import CPTensor, DenseSizeError, distance, to_dense
 from tesseract_mb.mmdp import (
+    GENERATOR_STRUCTURES,
     MMDP,
     MMDP_FORMAT,
     MMDP_FORMAT_VERSION,
@@ -291,7 +292,7 @@ def test_generate_mmdp_invariants_and_rank_bounds_on_small_grid(
 
 @settings(max_examples=80, deadline=None)
 @given(
-    structure=st.sampled_from(STRUCTURES),
+    structure=st.sampled_from(GENERATOR_STRUCTURES),
     n_agents=st.integers(1, 4),
     n_actions=st.integers(2, 5),
     n_states=st.integers(1, 4),
@@ -334,7 +335,7 @@ def test_generate_mmdp_invariants_hypothesis(
     check_rank_bounds(m, label, dense)
 
 
-@pytest.mark.parametrize("structure", STRUCTURES)
+@pytest.mark.parametrize("structure", GENERATOR_STRUCTURES)
 @pytest.mark.parametrize("seed", [0, 2021])
 def test_large_instance_invariants_without_densifying(structure: str, seed: int) -> None:
     n, u, ns, k1, k2 = 10, 10, 4, 3, 3
@@ -495,8 +496,91 @@ def test_reward_rank_is_attained_generically() -> None:
             assert numerical_rank(mat) == k1, f"k1={k1}, s={s}"
 
 
+# ---------------------------------------------------------------------------- shared structure
+def joint_transition_cp(m: MMDP) -> CPTensor:
+    """The "shared" structure's one CP tensor over (s, u_1..u_n, s'), from the stored arrays:
+    the per-state weights are the state factor, the (shared) state-0 factors the rest."""
+    return CPTensor(
+        (
+            np.ones(m.transition_weights.shape[1]),
+            [
+                m.transition_weights,
+                *(f[0] for f in m.transition_factors),
+                m.next_state_factors[0],
+            ],
+        )
+    )
+
+
+SHARED_GRID = [
+    pytest.param(n, u, ns, k2, id=f"n{n}-U{u}-S{ns}-k{k2}")
+    for n, u, ns, k2 in [
+        (1, 3, 1, 1),
+        (1, 4, 5, 3),
+        (2, 2, 3, 2),
+        (2, 4, 6, 4),
+        (3, 3, 4, 3),
+        (3, 5, 7, 5),
+        (4, 2, 2, 4),
+    ]
+]
+
+
+@pytest.mark.parametrize(("n_agents", "n_actions", "n_states", "k2"), SHARED_GRID)
+@pytest.mark.parametrize("seed", [0, 7])
+def test_shared_structure_is_a_valid_mmdp_whose_states_share_factors(
+    n_agents: int, n_actions: int, n_states: int, k2: int, seed: int
+) -> None:
+    label = f"shared n={n_agents} U={n_actions} S={n_states} k2={k2} seed={seed}"
+    m = generate_mmdp(
+        n_agents, n_actions, n_states, transition_rank=k2, structure="shared", rng=seed
+    )
+    assert (m.structure, m.transition_rank) == ("shared", k2), label
+    assert m.transition_weights.shape == (n_states, k2), label
+    # The constructor's own checks (distributions, ranks, shapes) pass on a rebuilt copy.
+    assert_same_mmdp(MMDP(**mmdp_kwargs(m)), m, f"{label}: rebuilt through the constructor")
+    dense = dense_model(m)
+    check_dense_invariants(m, DEFAULT_MIN_PROB, label, dense)
+    check_rank_bounds(m, label, dense)
+    assert m.slice_component_counts().max() <= k2, f"{label}: a slice P(s, s') exceeds k2"
+    # Shared: every state has the same action and next-state factors ...
+    for s in range(n_states):
+        for i, f in enumerate(m.transition_factors):
+            np.testing.assert_array_equal(f[s], f[0], err_msg=f"{label}: agent {i}, state {s}")
+        np.testing.assert_array_equal(
+            m.next_state_factors[s], m.next_state_factors[0], err_msg=f"{label}: s'-factor {s}"
+        )
+    # ... so the stacked P(s) are the slices of one rank-k2 CP tensor over (s, u, s').
+    joint = joint_transition_cp(m)
+    np.testing.assert_allclose(
+        to_dense(joint), dense[1], rtol=0, atol=1e-14, err_msg=f"{label}: joint CP != P(s)"
+    )
+    for how, mat in unfoldings(dense[1]).items():
+        assert numerical_rank(mat) <= k2, f"{label}: {how} of the stacked P has rank > {k2}"
+    # Nonnegative gates with total weight <= 1 certify the distributions without densifying.
+    assert min(f.min() for f in m.transition_factors) >= 0.0, label
+    gates = m.transition_weights[:, 1:] * np.prod(
+        [f[:, :, 1:].max(axis=1) for f in m.transition_factors], axis=0
+    )
+    assert gates.min(initial=0.0) >= 0.0, label
+    assert gates.sum(axis=1).max() <= 1.0 + PROB_TOL, f"{label}: gates sum above one"
+
+
+def test_shared_structure_differs_from_mixture_in_the_state_mode() -> None:
+    """Contrast: per-state mixtures stacked over s have state-mode rank |S|, shared ones k2."""
+    n, u, ns, k2 = 2, 4, 8, 3
+    for structure, expected in (("shared", k2), ("mixture", ns)):
+        m = generate_mmdp(n, u, ns, transition_rank=k2, structure=structure, rng=3)
+        p = dense_model(m)[1]
+        rank = numerical_rank(unfold(p, 0))
+        assert rank == expected, f"{structure}: mode-s unfolding rank {rank}, expected {expected}"
+        # Every state still moves with the joint action (the states are not all alike).
+        spread = np.ptp(p.reshape(ns, -1, ns), axis=1).max(axis=1)
+        assert spread.min() > 1e-3, f"{structure}: some P(s) barely depends on u: {spread}"
+
+
 # ---------------------------------------------------------------------------- determinism
-@pytest.mark.parametrize("structure", STRUCTURES)
+@pytest.mark.parametrize("structure", GENERATOR_STRUCTURES)
 def test_same_seed_same_instance_and_int_equals_generator(structure: str) -> None:
     args = (3, 4, 3)
     kw: dict[str, Any] = {"reward_rank": 2, "transition_rank": 3, "structure": structure}
@@ -507,7 +591,7 @@ def test_same_seed_same_instance_and_int_equals_generator(structure: str) -> Non
     assert_same_mmdp(a, c, "int seed vs default_rng(seed)")
 
 
-@pytest.mark.parametrize("structure", STRUCTURES)
+@pytest.mark.parametrize("structure", GENERATOR_STRUCTURES)
 def test_different_seeds_give_different_instances(structure: str) -> None:
     kw: dict[str, Any] = {"reward_rank": 2, "transition_rank": 2, "structure": structure}
     instances = [generate_mmdp(2, 3, 3, **kw, rng=seed) for seed in range(5)]
@@ -1000,7 +1084,7 @@ BAD_GENERATE = [
     ({"gamma": -0.5}, ValueError, "'gamma'"),
     ({"gamma": float("nan")}, ValueError, "'gamma'"),
     ({"gamma": True}, TypeError, "'gamma'"),
-    ({"structure": "mix"}, ValueError, "'structure'.*'mixture', 'independent'"),
+    ({"structure": "mix"}, ValueError, "'structure'.*'mixture', 'independent', 'shared'"),
     ({"structure": "Mixture"}, ValueError, "'structure'"),
     ({"structure": None}, ValueError, "'structure'"),
     ({"min_prob": -0.1}, ValueError, "'min_prob'"),
@@ -1063,6 +1147,9 @@ FILE_CASES = [
     pytest.param(
         lambda: generate_mmdp(3, 2, 3, transition_rank=3, structure="independent", rng=2),
         id="independent",
+    ),
+    pytest.param(
+        lambda: generate_mmdp(3, 2, 4, transition_rank=3, structure="shared", rng=4), id="shared"
     ),
     pytest.param(lambda: tensor_game(3, 3, 2, rng=3), id="game"),
 ]
