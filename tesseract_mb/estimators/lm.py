@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_generator, check_choice, check_float, check_int
@@ -44,8 +45,14 @@ __all__ = ["LM_INITS", "LMFit", "SuspectFitWarning", "fit_cp_lm", "lm_cost"]
 
 LM_INITS: tuple[str, ...] = ("svd", "random")
 
-#: Observations per chunk of the J^T W J scatter-sum (bounds its temporary memory).
-_CHUNK = 1 << 14
+#: Iteration cap of each restart on the training entries: LM converges in tens of steps
+#: where it converges at all (measured: 12-17 at n = 6, k = 3); the winner is then refined
+#: on every entry up to ``max_iter``.
+RESTART_ITER = 60
+
+#: A restart whose held-out relative error is below this has found the tensor (noise-free
+#: data): the remaining restarts are skipped.
+EXACT = 1e-6
 
 
 class SuspectFitWarning(UserWarning):
@@ -89,6 +96,8 @@ class _Layout:
         self.cols = [np.ascontiguousarray(idx[:, i]) for i in range(len(shape))]
         self.offsets = np.concatenate([[0], np.cumsum(np.asarray(shape) * rank)])
         self.n_params = int(self.offsets[-1])
+        n_cols = len(shape) * rank
+        self.indptr = np.arange(0, idx.shape[0] * n_cols + 1, n_cols)
         r = np.arange(rank)
         # (m, n k): column of d residual_j / d A_i[u_{j,i}, r]
         self.jcol = np.concatenate(
@@ -126,17 +135,18 @@ def _partials(
 def _normal_equations(
     jac: NDArray[np.float64], w: NDArray[np.float64], resid: NDArray[np.float64], lay: _Layout
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """J^T W J (P, P) and J^T W r (P,) by scatter-sums over the observations (chunked)."""
-    p = lay.n_params
-    h = np.zeros(p * p)
-    for start in range(0, jac.shape[0], _CHUNK):
-        rows = slice(start, start + _CHUNK)
-        z, col = jac[rows], lay.jcol[rows]
-        vals = (z * w[rows, None])[:, :, None] * z[:, None, :]
-        keys = col[:, :, None] * p + col[:, None, :]
-        h += np.bincount(keys.ravel(), weights=vals.ravel(), minlength=p * p)
-    grad = np.bincount(lay.jcol.ravel(), weights=(jac * (w * resid)[:, None]).ravel(), minlength=p)
-    return h.reshape(p, p), grad
+    """J^T W J (P, P) and J^T W r (P,) through the sparse Jacobian (n k non-zeros per row).
+
+    scipy's sparse product does the scatter-sum of the m outer products in C, O(m (n k)^2):
+    2.5x faster than one ``np.bincount`` over the (m, n k, n k) pair keys (measured at n = 6,
+    |U| = 10, k = 3, m = 1320).
+    """
+    root = np.sqrt(w)
+    m, nk = jac.shape
+    j = scipy.sparse.csr_matrix(
+        ((jac * root[:, None]).ravel(), lay.jcol.ravel(), lay.indptr), shape=(m, lay.n_params)
+    )
+    return (j.T @ j).toarray(), j.T @ (root * resid)
 
 
 def _flat(a: list[NDArray[np.float64]]) -> NDArray[np.float64]:
@@ -327,8 +337,9 @@ def fit_cp_lm(
         start). Restarts after the first are random.
     n_restarts : int >= 1, default 3
         With more than one, each restart is fitted on all but a ``holdout`` fraction of the
-        entries and the restart with the lowest held-out error wins; it is then refined on
-        every entry.
+        entries (at most ``RESTART_ITER`` iterations each) and the restart with the lowest
+        held-out error wins; it is then refined on every entry. A restart that predicts the
+        held-out entries to ``EXACT`` (relative) ends the search.
     holdout : float in (0, 0.5], default 0.1
     max_iter : int >= 1, default 200
         LM iterations per restart (each one Cholesky solve of size ``sum(shape) * rank``).
@@ -385,9 +396,11 @@ def fit_cp_lm(
             start = _initial(
                 init if r == 0 else "random", idx[train], y[train], c[train], shape, rank, stream
             )
-            run = _lm(start, lay_t, y[train], c[train], ridge, max_iter, tol)
+            run = _lm(start, lay_t, y[train], c[train], ridge, min(max_iter, RESTART_ITER), tol)
             errors[r] = _relative(run.a, lay_v, y[val], c[val])
             runs.append(run)
+            if errors[r] <= EXACT:  # predicts unseen entries exactly: no restart can beat it
+                break
         best = int(np.nanargmin(np.where(np.isfinite(errors), errors, np.inf)))
         train_err = _relative(runs[best].a, lay_t, y[train], c[train])
         val_err = float(errors[best])
