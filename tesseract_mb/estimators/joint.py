@@ -1,0 +1,1045 @@
+"""Structure shared across states: one CP fit with the state as a mode, sliced per state.
+
+`estimate_model` fits |S| separate problems: R-hat(s) over (u_1..u_n) and P-hat(s) over
+(u_1..u_n, s') for every state s. When the states share their factors (the ``"shared"``
+generator structure: one CP tensor over (s, u_1..u_n, s')), that throws the sharing away,
+and each state's fit sees only its own samples. `fit_joint_model` fits
+
+- R-hat as ONE order-(n+1) CP tensor over (s, u_1..u_n) of rank ``reward_rank``, and
+- P-hat as ONE order-(n+2) CP tensor over (s, u_1..u_n, s') with ``transition_rank``
+  components, the intercept q_0 one of them, every fibre over s' summing to one
+  (`fit_cp_als_cv` with the state as an extra leading mode and ``simplex_rows=True``),
+
+then slices them per state: slicing the state mode multiplies the component weights by that
+state's factor row, which is exact and keeps every R-hat(s) and P-hat(s) at rank <= the joint
+rank (Assumptions 1-2). The cost is that of the sparse ALS on the distinct observed (s, u),
+O(m (n + 1) k^2) per sweep, never |U|^n.
+
+P-hat a distribution (issue 13 item 6)
+--------------------------------------
+The ALS factors are signed, so a fitted fibre can have negative entries even though it sums
+to one (the ``simplex_rows`` intercept-plus-zero-sum form). Every P-hat(s) = q_0 + D(u, s')
+is therefore *shrunk toward its intercept* where it is negative (`shrink_to_distribution`):
+for one agent j, P'(s) = q_0 + m(u_j) D with m(a) in [0, 1], i.e. the mixture of P-hat(s)
+with the data-chosen default q_0 (the fit's count-weighted mean next-state row, > 0) with
+weight 1 - m(u_j) depending on agent j's action. It scales agent j's factor rows of D, so
+P'(s) is an exact CP tensor with the same components, and its rows still sum to one.
+m(a) is the largest factor that a *certified* lower bound of D over the joint actions with
+u_j = a allows (`fibre_lower_bounds` with ``keep=j``), less a relative margin `MARGIN`; the
+agent with the largest mean m is used. Actions whose slices are nonnegative keep m = 1, so a
+defect at a few rarely tried actions costs only those slices, not the whole state.
+
+The bound never enumerates |U|^n: the joint actions of as many agents as fit in
+`BOUND_ENTRIES` / |S| head entries are enumerated, and each component's part over the
+remaining agents is bounded by its exact range (a product over agents of independent factor
+entries, whose extremes a running min / max finds in O(n |U| k)). With every agent
+enumerated (n = 3, |U| = 10, |S| = 20) the bound is the exact minimum; otherwise it is
+conservative and the shrink stronger than needed. Cost per state O(n H k |S| + n^2 |U| k)
+with H <= BOUND_ENTRIES / |S|: 10-20 ms for all 20 states of the benchmark.
+
+Measured (benchmarks/bench_joint.py's instances: |S| = 20, n = 3, |U| = 10, joint rank 5,
+epsilon-greedy with epsilon 0.3, 5 seeds; all-entry MSE of P-hat against the truth,
+medians). At 2 x 10^4 samples the raw joint fit has 0.08 % of its 4 x 10^5 entries below
+zero, the most negative -0.15 (worst seed -0.35); its MSE is 8.5e-5; clipping at zero and
+renormalising every row (not a CP tensor) gives 7.5e-5; the smallest mixture with a fixed
+distribution that is nonnegative (`lift_to_distribution`: add each column's certified
+deficit, renormalise; the fallback when there is no positive intercept) 1.9e-4, since one bad
+joint action sets the weight for the whole state; mixing each state with its add-one
+smoothed next-state frequencies at the smallest nonnegative weight 5.8e-5; the shrink
+4.9e-5. At 10^5 samples the fit is good and all but the lift are within 3 % (1.5-1.6e-5),
+except on one seed whose ridge choice blew up (raw 3.8e-4: clipped 2.1e-4, shrink 6.9e-5,
+smoothed-frequency mixing 3.9e-5).
+
+Choosing between per-state and joint
+------------------------------------
+`choose_structure` fits both on a training split of the transitions (`split_holdout`) and
+scores them on the held-out ones with `heldout_metrics`: the transitions by the next-state
+log-likelihood (rows floored at `PROB_FLOOR` and renormalised), the rewards by their squared
+error, each by the one-standard-error rule on the paired per-transition differences (the
+structure with fewer degrees of freedom, the joint one at equal ranks, wins unless the other
+is better by more than one standard error). The two parts are chosen separately (they are
+separate fits): a model whose transitions share structure across states while its rewards do
+not gets joint transitions and per-state rewards. The winners are refitted on all the data.
+The held-out transitions follow the behaviour policy, so the choice judges prediction where
+the data are; the benchmark also reports the error at never-observed joint actions.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .._validation import as_generator, check_float, check_int
+from ..cp import CPTensor, as_cp, constant_cp, evaluate_fibers
+from ..sampling import Dataset
+from .als import ConvergenceWarning, fit_cp_als_cv
+from .model import (
+    CPModel,
+    InsufficientDataWarning,
+    ModelDiagnostics,
+    degrees_of_freedom,
+    estimate_model,
+    row_sum_deviation,
+)
+from .observations import group_observations
+
+__all__ = [
+    "BOUND_ENTRIES",
+    "MARGIN",
+    "STRUCTURE_CHOICES",
+    "Comparison",
+    "FibreBounds",
+    "JointDiagnostics",
+    "Projection",
+    "StructureChoice",
+    "choose_structure",
+    "fibre_lower_bounds",
+    "fit_joint_model",
+    "lift_to_distribution",
+    "shrink_to_distribution",
+]
+
+#: The two structures `choose_structure` compares.
+STRUCTURE_CHOICES: tuple[str, ...] = ("per-state", "joint")
+#: Head entries (enumerated joint actions of the first agents) times next states that
+#: `fibre_lower_bounds` may evaluate per tensor: the bound is exact when every agent fits.
+BOUND_ENTRIES = 2**18
+#: Random joint actions (besides the observed ones) at which the diagnostics evaluate P-hat.
+PROBE_ACTIONS = 1024
+
+
+# ---------------------------------------------------------------------- certified bounds
+@dataclass(frozen=True)
+class FibreBounds:
+    """Result of `fibre_lower_bounds`.
+
+    Attributes
+    ----------
+    lower : float array (d,), or (|U_keep|, d) with ``keep``
+        lower[j] <= min over all joint actions u of T(u, j) (with ``keep``: over those with
+        u_keep = a, for every action a of that agent).
+    exact : bool
+        Whether every agent was enumerated (then the bounds are the minima themselves).
+    head_agents : tuple of int
+        The agents whose joint actions were enumerated.
+    """
+
+    lower: NDArray[np.float64]
+    exact: bool
+    head_agents: tuple[int, ...]
+
+
+def _product_range(
+    factors: Sequence[NDArray[np.float64]], k: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Exact min and max over u of prod_i F_i[u_i, r] for every column r: two (k,) arrays.
+
+    The agents' entries are chosen independently, and for a fixed entry x of the next agent
+    the extremes of (partial product) * x are at the extremes of the partial product, so a
+    running min / max is exact: O(n |U| k).
+    """
+    lo, hi = np.ones(k), np.ones(k)
+    for f in factors:
+        cand = np.concatenate([lo[None, :] * f, hi[None, :] * f])
+        lo, hi = cand.min(axis=0), cand.max(axis=0)
+    return lo, hi
+
+
+def _lower_bounds(
+    weights: NDArray[np.float64],
+    acts: Sequence[NDArray[np.float64]],
+    last: NDArray[np.float64],
+    keep: int | None,
+    max_entries: int,
+) -> FibreBounds:
+    """`fibre_lower_bounds` on validated factors; ``keep`` is enumerated and not minimised."""
+    d, k = last.shape
+    forced = [] if keep is None else [keep]
+    size = 1 if keep is None else acts[keep].shape[0]
+    head = list(forced)
+    for i in sorted(range(len(acts)), key=lambda i: acts[i].shape[0]):
+        if i == keep:
+            continue
+        if size * acts[i].shape[0] * d > max_entries:
+            break
+        head.append(i)
+        size *= acts[i].shape[0]
+    tail = [i for i in range(len(acts)) if i not in head]
+    lo, hi = _product_range([acts[i] for i in tail], k)
+    a = weights[None, :].copy()
+    for i in head:  # the head's joint actions, one row each, ``keep`` slowest: (H, k)
+        a = (a[:, None, :] * acts[i][None, :, :]).reshape(-1, k)
+    ap, an = np.maximum(a, 0.0), np.minimum(a, 0.0)
+    bp, bn = np.maximum(last, 0.0), np.minimum(last, 0.0)
+    # min(c lo, c hi) with c = a b: the sign of c picks lo (c >= 0) or hi (c < 0).
+    low = ap @ (bp * lo).T + an @ (bn * lo).T + ap @ (bn * hi).T + an @ (bp * hi).T
+    groups = 1 if keep is None else acts[keep].shape[0]
+    low = low.reshape(groups, -1, d).min(axis=1)
+    return FibreBounds(low[0] if keep is None else low, not tail, tuple(sorted(head)))
+
+
+def fibre_lower_bounds(
+    p: CPTensor, *, keep: int | None = None, max_entries: int = BOUND_ENTRIES
+) -> FibreBounds:
+    """Certified lower bounds of min_u T(u, j) for every index j of the last mode.
+
+    T is a CP tensor of order n + 1 (joint actions, then e.g. the next state). The joint
+    actions of the head agents (smallest first, as many as keep (head size) x d within
+    ``max_entries``) are enumerated; for each head action h and component r the coefficient
+    c = w_r prod_{head} A_i[h_i, r] C[j, r] multiplies a tail product whose exact range
+    [lo_r, hi_r] is known (`_product_range`), so sum_r min(c lo_r, c hi_r) bounds T(h, ., j)
+    from below. Four (H, k) x (k, d) products give all of them: O(H k d + n |U| k), never
+    prod_i |U_i| unless that fits in ``max_entries`` (then the bound is exact).
+
+    Parameters
+    ----------
+    p : CPTensor
+        Order n + 1 >= 2.
+    keep : int in [0, n - 1], optional
+        An agent whose action is not minimised over: the bounds are then per action of it
+        (that agent is always enumerated).
+    max_entries : int >= 1, default `BOUND_ENTRIES`
+
+    Returns
+    -------
+    FibreBounds
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from tesseract_mb.cp import random_cp, to_dense
+    >>> t = random_cp((3, 4, 5), 2, rng=np.random.default_rng(0))
+    >>> b = fibre_lower_bounds(t)
+    >>> b.exact, bool(np.allclose(b.lower, to_dense(t).min(axis=(0, 1))))
+    (True, True)
+    >>> bool(np.all(fibre_lower_bounds(t, max_entries=5).lower <= to_dense(t).min(axis=(0, 1))))
+    True
+    >>> fibre_lower_bounds(t, keep=1).lower.shape  # one row per action of agent 1
+    (4, 5)
+    """
+    f = "fibre_lower_bounds"
+    p = as_cp(p, name="p")
+    max_entries = check_int(max_entries, "max_entries", low=1, func=f)
+    *acts, last = p.factors
+    if not acts:
+        raise ValueError(f"The 'p' parameter of {f} must have order >= 2.")
+    if keep is not None:
+        keep = check_int(keep, "keep", low=0, high=len(acts) - 1, func=f)
+    return _lower_bounds(p.weights, acts, last, keep, max_entries)
+
+
+#: Relative margin of `shrink_to_distribution`: entries end >= MARGIN * q_0(s'), not at
+#: zero, so rounding in a later evaluation cannot make them negative.
+MARGIN = 1e-6
+
+
+@dataclass(frozen=True)
+class Projection:
+    """How `shrink_to_distribution` (or its fallback) made a P-hat(s) a distribution.
+
+    Attributes
+    ----------
+    method : {"none", "shrink", "lift"}
+        "none": certified nonnegative as fitted; "shrink": the action-dependent part was
+        shrunk toward the intercept at some actions of one agent; "lift": the fallback
+        `lift_to_distribution` (no positive intercept to shrink toward).
+    agent : int
+        The agent whose actions carry the shrink factors (-1 if none).
+    factors : float array
+        m(a) in [0, 1] for every action a of that agent (1: untouched); empty otherwise.
+    raw_lower : float
+        Certified lower bound of the entries before the projection.
+    certified_min : float
+        Certified lower bound of the entries after it (>= 0).
+    exact : bool
+        Whether the bounds were exact minima.
+    """
+
+    method: str
+    agent: int
+    factors: NDArray[np.float64]
+    raw_lower: float
+    certified_min: float
+    exact: bool
+
+
+def _intercept(p: CPTensor) -> int | None:
+    """A component whose action factors are all constant (the intercept q_0), or None."""
+    *acts, _ = p.factors
+    for r in range(p.weights.shape[0]):
+        if all(float(np.ptp(f[:, r])) == 0.0 for f in acts):
+            return r
+    return None
+
+
+def shrink_to_distribution(
+    p: CPTensor, *, max_entries: int = BOUND_ENTRIES
+) -> tuple[CPTensor, Projection]:
+    """Shrink P-hat toward its intercept where it is negative: a certified distribution.
+
+    ``p`` is an order-(n+1) CP tensor whose fibres sum to one, with an intercept q_0 > 0 (a
+    component constant in the actions, as every ``simplex_rows`` fit has):
+    P = q_0 + D(u, s'). For one agent j, P' = q_0 + m(u_j) D(u, s') with m(a) in [0, 1]: a
+    mixture of P with the default distribution q_0 of weight 1 - m(u_j), and exactly a CP
+    tensor with the same components (agent j's factor rows of D scaled by m). With
+    L_j(a, s') a certified lower bound of D over the joint actions with u_j = a
+    (`fibre_lower_bounds` with ``keep=j``), m(a) = min(1, min over s' with
+    L_j(a, s') < -q_0(s') of (1 - MARGIN) q_0(s') / -L_j(a, s')) is the largest factor that
+    keeps every entry with u_j = a nonnegative; the agent j with the largest mean m is
+    used. Rows still sum to one (D's do to zero). Without a positive intercept,
+    `lift_to_distribution` is used instead.
+
+    Returns
+    -------
+    (CPTensor, Projection)
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from tesseract_mb.cp import CPTensor, to_dense
+    >>> ones, sign = np.ones((2, 1)), np.array([[1.0], [-1.0]])
+    >>> # q_0 + 0.3 a(u) c with a zero-sum c: entry (u=1, s'=0) is 0.2 - 0.3 < 0
+    >>> p = CPTensor((np.array([1.0, 0.3]), [np.hstack([ones, sign]),
+    ...                                       np.array([[0.2, 1.0], [0.8, -1.0]])]))
+    >>> q, info = shrink_to_distribution(p)
+    >>> info.method, info.factors.round(3).tolist()  # only action 1 is shrunk
+    ('shrink', [1.0, 0.667])
+    >>> bool(to_dense(q).min() >= 0), to_dense(q).sum(axis=1).round(12).tolist()
+    (True, [1.0, 1.0])
+    """
+    f = "shrink_to_distribution"
+    p = as_cp(p, name="p")
+    max_entries = check_int(max_entries, "max_entries", low=1, func=f)
+    *acts, last = p.factors
+    if not acts:
+        raise ValueError(f"The 'p' parameter of {f} must have order >= 2.")
+    whole = _lower_bounds(p.weights, acts, last, None, max_entries)
+    raw = float(whole.lower.min())
+    if raw >= 0.0:
+        return p, Projection("none", -1, np.zeros(0), raw, raw, whole.exact)
+    r0 = _intercept(p)
+    q0 = None if r0 is None else p.weights[r0] * np.prod([a[0, r0] for a in acts]) * last[:, r0]
+    if q0 is None or float(q0.min()) <= 0.0:
+        lifted, deficit, _ = lift_to_distribution(p, max_entries=max_entries)
+        total = float(deficit.sum())
+        cert = float(((whole.lower + deficit) / (1.0 + total)).min())
+        return lifted, Projection("lift", -1, np.zeros(0), raw, cert, whole.exact)
+    rest = [r for r in range(p.weights.shape[0]) if r != r0]
+    w, facs, c = p.weights[rest], [a[:, rest] for a in acts], last[:, rest]
+    best: tuple[float, int, NDArray[np.float64], NDArray[np.float64], bool] | None = None
+    for j in range(len(acts)):
+        b = _lower_bounds(w, facs, c, j, max_entries)  # bounds of D per action of agent j
+        low = b.lower
+        bad = low < -q0[None, :]
+        ratio = np.where(bad, (1.0 - MARGIN) * q0[None, :] / np.where(bad, -low, 1.0), 1.0)
+        m = np.minimum(ratio.min(axis=1), 1.0)
+        if best is None or float(m.mean()) > best[0]:
+            best = (float(m.mean()), j, m, low, b.exact)
+    assert best is not None  # at least one agent
+    _, j, m, low, exact = best
+    factors = [a.copy() for a in p.factors]
+    factors[j][:, rest] *= m[:, None]
+    cert = float((q0[None, :] + m[:, None] * np.minimum(low, 0.0)).min())
+    return CPTensor((p.weights.copy(), factors)), Projection("shrink", j, m, raw, cert, exact)
+
+
+def lift_to_distribution(
+    p: CPTensor, *, max_entries: int = BOUND_ENTRIES
+) -> tuple[CPTensor, NDArray[np.float64], FibreBounds]:
+    """P' = (P + d) / (1 + sum d), d = max(0, -L): every entry of P' certified nonnegative.
+
+    ``p`` is an order-(n+1) CP tensor whose fibres over the last mode sum to one (a P-hat(s)),
+    L its certified lower bounds (`fibre_lower_bounds`). P' is the mixture
+    (1 - lambda) P + lambda d / sum d with lambda = sum d / (1 + sum d), the smallest weight
+    of any mixture of P with a fixed distribution q that is nonnegative: such a mixture needs
+    lambda q(s') >= (1 - lambda) d(s') at every s', and summing over s' gives
+    lambda >= sum d / (1 + sum d). It is the fallback of `shrink_to_distribution` (no
+    positive intercept), and far worse than it when a few joint actions are bad (the weight
+    is the same for all of them). The deficit is folded into a component whose action
+    factors are constant (the intercept of a ``simplex_rows`` fit), so the number of
+    components is unchanged; without such a component one is appended.
+
+    Returns
+    -------
+    (CPTensor, float array (d,), FibreBounds)
+        The lifted tensor, the deficit d and the bounds of ``p``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from tesseract_mb.cp import CPTensor, to_dense
+    >>> w = np.array([1.0, 0.3])  # q_0 + 0.3 a(u) c with a zero-sum c: entries down to -0.1
+    >>> a, c = np.array([[1.0, 1.0], [1.0, -1.0]]), np.array([[0.2, 1.0], [0.8, -1.0]])
+    >>> p = CPTensor((w, [a, c]))
+    >>> lifted, deficit, _ = lift_to_distribution(p)
+    >>> deficit.round(3).tolist(), bool(to_dense(lifted).min() >= 0)
+    ([0.1, 0.0], True)
+    >>> to_dense(lifted).sum(axis=1).round(12).tolist()
+    [1.0, 1.0]
+    """
+    p = as_cp(p, name="p")
+    bounds = fibre_lower_bounds(p, max_entries=max_entries)
+    deficit = np.maximum(-bounds.lower, 0.0)
+    total = float(deficit.sum())
+    if total == 0.0:
+        return p, deficit, bounds
+    *acts, last = p.factors
+    r = _intercept(p)
+    inv = 1.0 / (1.0 + total)
+    if r is not None:
+        level = p.weights[r] * float(np.prod([f[0, r] for f in acts]))
+        weights = p.weights * inv
+        weights[r] = inv
+        new_acts = [f.copy() for f in acts]
+        for f in new_acts:
+            f[:, r] = 1.0
+        new_last = last.copy()
+        new_last[:, r] = level * last[:, r] + deficit
+        return CPTensor((weights, [*new_acts, new_last])), deficit, bounds
+    weights = np.concatenate([p.weights * inv, [inv]])
+    factors = [np.hstack([f, np.ones((f.shape[0], 1))]) for f in acts]
+    factors.append(np.hstack([last, deficit[:, None]]))
+    return CPTensor((weights, factors)), deficit, bounds
+
+
+# ---------------------------------------------------------------------- the joint fit
+@dataclass(frozen=True)
+class JointDiagnostics(ModelDiagnostics):
+    """`ModelDiagnostics` of a model fitted with structure shared across states.
+
+    Attributes (besides those of `ModelDiagnostics`)
+    ----------
+    reward_structure, transition_structure : {"per-state", "joint"}
+        How each part was fitted (`choose_structure` may pick them separately).
+    raw_lower_bound : float array (|S|,)
+        Certified lower bound of the entries P-hat(s)(u, s') as fitted, before the
+        projection (`shrink_to_distribution`).
+    certified_min : float array (|S|,)
+        Certified lower bound of every entry of the returned P-hat(s) (>= 0 unless fitted
+        with ``project=False``).
+    shrink_agent : int array (|S|,)
+        The agent whose actions carry the shrink factors (-1: none needed, or the lift).
+    shrink_min : float array (|S|,)
+        The smallest shrink factor m(a) (1: the fit was left as it was).
+    bound_exact : bool array (|S|,)
+        Whether the bounds are exact minima (every agent enumerated).
+    """
+
+    reward_structure: str
+    transition_structure: str
+    raw_lower_bound: NDArray[np.float64]
+    certified_min: NDArray[np.float64]
+    shrink_agent: NDArray[np.int64]
+    shrink_min: NDArray[np.float64]
+    bound_exact: NDArray[np.bool_]
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready scalars, with the structures, the smallest shrink factor and the
+        certified smallest entry."""
+        out = super().summary()
+        out.update(
+            reward_structure=self.reward_structure,
+            transition_structure=self.transition_structure,
+            min_shrink_factor=float(np.min(self.shrink_min, initial=1.0)),
+            certified_min=float(np.min(self.certified_min, initial=np.inf)),
+        )
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class _JointData:
+    """The distinct observed (s, u) of a dataset with their counts, means and frequencies."""
+
+    coords: NDArray[np.int64]  # (m, 1 + n): state, then the joint action
+    counts: NDArray[np.int64]
+    reward_mean: NDArray[np.float64]
+    next_freq: NDArray[np.float64]
+    shape: tuple[int, ...]  # (|S|, |U_1|, ..., |U_n|)
+    state_counts: NDArray[np.int64]
+    distinct_counts: NDArray[np.int64]
+    per_state_coords: tuple[NDArray[np.int64], ...]
+
+
+def _joint_data(dataset: Dataset) -> _JointData:
+    obs = group_observations(dataset)
+    ns = obs.n_states
+    parts = [o for o in obs.states if o.n_distinct]
+    coords = np.concatenate(
+        [np.concatenate([np.full((o.n_distinct, 1), o.state), o.coords], axis=1) for o in parts]
+    )
+    return _JointData(
+        coords=coords.astype(np.int64),
+        counts=np.concatenate([o.counts for o in parts]),
+        reward_mean=np.concatenate([o.reward_mean for o in parts]),
+        next_freq=np.concatenate([o.next_freq for o in parts]),
+        shape=(ns, *obs.shape),
+        state_counts=obs.state_counts,
+        distinct_counts=np.array([o.n_distinct for o in obs.states], dtype=np.int64),
+        per_state_coords=tuple(o.coords for o in obs.states),
+    )
+
+
+def _identifiable(rank: int, distinct: int, shape: tuple[int, ...]) -> int:
+    """The largest rank <= ``rank`` whose degrees of freedom the distinct entries cover."""
+    k = rank
+    while k >= 1 and degrees_of_freedom(k, len(shape), shape) > distinct:
+        k -= 1
+    return k
+
+
+def _slice(cp: CPTensor, s: int) -> CPTensor:
+    """The state-s slice of a CP tensor whose mode 0 is the state: exact, same components."""
+    return CPTensor((cp.weights * cp.factors[0][s], [f.copy() for f in cp.factors[1:]]))
+
+
+def _fit_joint_tensor(
+    data: _JointData,
+    values: NDArray[np.float64],
+    rank: int,
+    simplex_rows: bool,
+    holdout: float,
+    rng: np.random.Generator,
+) -> tuple[CPTensor, float]:
+    cv = fit_cp_als_cv(
+        data.coords,
+        values,
+        data.shape,
+        rank,
+        counts=data.counts,
+        simplex_rows=simplex_rows,
+        holdout=holdout,
+        rng=rng,
+    )
+    return cv.cp, cv.ridge
+
+
+def _check_common(
+    f: str,
+    dataset: Any,
+    reward_rank: Any,
+    transition_rank: Any,
+    holdout: Any,
+    gamma: Any,
+) -> tuple[int, int, float, float | None]:
+    if not isinstance(dataset, Dataset):
+        raise TypeError(
+            f"The 'dataset' parameter of {f} must be a Dataset. "
+            f"Got {type(dataset).__name__} instead."
+        )
+    k1 = check_int(reward_rank, "reward_rank", low=1, func=f)
+    k2 = check_int(transition_rank, "transition_rank", low=1, func=f)
+    holdout = check_float(holdout, "holdout", low=0.0, high=0.5, low_open=True, func=f)
+    if gamma is not None:
+        gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
+    if dataset.n_samples == 0:
+        raise ValueError(f"The 'dataset' parameter of {f} holds no samples.")
+    return k1, k2, holdout, gamma
+
+
+def fit_joint_model(
+    dataset: Dataset,
+    *,
+    reward_rank: int,
+    transition_rank: int,
+    holdout: float = 0.2,
+    rng: int | np.random.Generator | None = None,
+    gamma: float | None = None,
+    project: bool = True,
+) -> CPModel:
+    """R-hat and P-hat as one CP fit each with the state as a mode, sliced per state.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    reward_rank : int >= 1
+        Rank of the joint R-hat over (s, u_1..u_n); every R-hat(s) has at most this rank.
+    transition_rank : int >= 1
+        Components of the joint P-hat over (s, u_1..u_n, s'), the intercept q_0 included
+        (as in `estimate_model`; the ``"shared"`` generator's k2); every P-hat(s) has at
+        most this many (one if the ridge validation chose the constant).
+    holdout : float in (0, 0.5], default 0.2
+        Fraction of the distinct observed (s, u) held out to choose each ridge.
+    rng : int, Generator or None
+    gamma : float in [0, 1), optional
+        A discount to store with the model.
+    project : bool, default True
+        Make every P-hat(s) a certified distribution (`shrink_to_distribution`); False
+        keeps the fit as it is (rows sum to one, entries may be negative; the diagnostics
+        still certify how negative).
+
+    Returns
+    -------
+    CPModel
+        ``method="als-joint"``; every P-hat(s)(u, .) is a distribution for every u (rows sum
+        to one, entries certified nonnegative: see the module docstring); the diagnostics
+        are a `JointDiagnostics`.
+
+    Warns
+    -----
+    InsufficientDataWarning
+        For states never visited (R-hat(s) the dataset's mean reward, P-hat(s) its next-state
+        frequencies, as in `estimate_model`), and when the distinct observed (s, u) are fewer
+        than the degrees of freedom of a requested rank (fitted at the largest rank they
+        identify).
+
+    Examples
+    --------
+    >>> from tesseract_mb import generate_mmdp, sample_transitions, uniform_policy
+    >>> m = generate_mmdp(3, 4, 4, transition_rank=3, structure="shared", rng=0)
+    >>> data = sample_transitions(m, uniform_policy(4, 3, 4), 3000, rng=1)
+    >>> est = fit_joint_model(data, reward_rank=4, transition_rank=3, rng=2)
+    >>> est.method, len(est.transitions), bool(est.diagnostics.certified_min.min() >= 0)
+    ('als-joint', 4, True)
+    """
+    f = "fit_joint_model"
+    k1, k2, holdout, gamma = _check_common(f, dataset, reward_rank, transition_rank, holdout, gamma)
+    if not isinstance(project, bool):
+        raise TypeError(f"The 'project' parameter of {f} must be a bool. Got {project!r} instead.")
+    gen = as_generator(rng)
+    r_stream, p_stream = gen.spawn(2)
+    data = _joint_data(dataset)
+    ns, shape = data.shape[0], data.shape[1:]
+    m = int(data.coords.shape[0])
+    fit_k1 = _identifiable(k1, m, data.shape)
+    want_k2 = k2 - 1 if ns > 1 else 0  # one state: every row is the distribution (1,)
+    fit_k2 = _identifiable(want_k2, m, data.shape) if want_k2 else 0
+    if fit_k1 < k1 or fit_k2 < want_k2:
+        warnings.warn(
+            f"The data have {m} distinct (state, joint action) pairs, fewer than the degrees "
+            f"of freedom of the requested joint ranks: fitting R-hat at rank {max(fit_k1, 0)} "
+            f"and P-hat with {max(fit_k2, 0) + 1} components (rank 0 means the constant).",
+            InsufficientDataWarning,
+            stacklevel=2,
+        )
+    mean_r = float(dataset.rewards.mean())
+    global_next = np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples
+    if fit_k1 >= 1:
+        reward, r_ridge = _fit_joint_tensor(
+            data, data.reward_mean, fit_k1, False, holdout, r_stream
+        )
+    else:
+        reward, r_ridge = constant_cp(mean_r, data.shape), math.inf
+    if fit_k2 >= 1:
+        trans, p_ridge = _fit_joint_tensor(data, data.next_freq, fit_k2, True, holdout, p_stream)
+    else:
+        trans, p_ridge = constant_cp(1.0, data.shape, last=global_next), math.inf
+    unvisited = tuple(int(s) for s in np.flatnonzero(data.state_counts == 0))
+    if unvisited:
+        warnings.warn(
+            f"States {list(unvisited)} were never visited: their R-hat(s) is the dataset's mean "
+            "reward and their P-hat(s) its overall next-state frequencies.",
+            InsufficientDataWarning,
+            stacklevel=2,
+        )
+    rewards, transitions, projections = [], [], []
+    for s in range(ns):
+        if s in unvisited:
+            rewards.append(constant_cp(mean_r, shape))
+            transitions.append(constant_cp(1.0, shape, last=global_next))
+            low = float(global_next.min())
+            projections.append(Projection("none", -1, np.zeros(0), low, low, True))
+            continue
+        rewards.append(_slice(reward, s))
+        raw = _slice(trans, s)
+        if project:
+            raw, proj = shrink_to_distribution(raw)
+        else:
+            b = fibre_lower_bounds(raw)
+            low = float(b.lower.min())
+            proj = Projection("none", -1, np.zeros(0), low, low, b.exact)
+        transitions.append(raw)
+        projections.append(proj)
+    diagnostics = _joint_diagnostics(
+        data,
+        transitions,
+        unvisited,
+        (fit_k1, fit_k2 + 1, r_ridge, p_ridge),
+        projections,
+        gen,
+    )
+    return CPModel(
+        rewards=tuple(rewards),
+        transitions=tuple(transitions),
+        method="als-joint",
+        reward_rank=k1,
+        transition_rank=k2,
+        diagnostics=diagnostics,
+        gamma=gamma,
+    )
+
+
+def _probe_fibres(
+    p: CPTensor, observed: NDArray[np.int64], probe: NDArray[np.int64]
+) -> NDArray[np.float64]:
+    pts = np.concatenate([observed, probe]) if observed.shape[0] else probe
+    return evaluate_fibers(p, pts, mode=-1)
+
+
+def _joint_diagnostics(
+    data: _JointData,
+    transitions: Sequence[CPTensor],
+    unvisited: tuple[int, ...],
+    fitted: tuple[int, int, float, float],
+    projections: Sequence[Projection],
+    rng: np.random.Generator,
+) -> JointDiagnostics:
+    """The `estimate_model` diagnostics (min entry and Lemma 1's f on the observed joint
+    actions and `PROBE_ACTIONS` random ones), plus the projections' certificates."""
+    ns, shape = data.shape[0], data.shape[1:]
+    k1, k2, r_ridge, p_ridge = fitted
+    probe = rng.integers(0, np.array(shape), size=(PROBE_ACTIONS, len(shape)))
+    row_rms, min_p, f_rng = np.empty(ns), np.empty(ns), np.empty((ns, 2))
+    for s, p in enumerate(transitions):
+        row_rms[s] = row_sum_deviation(p)
+        fib = _probe_fibres(p, data.per_state_coords[s], probe)
+        min_p[s] = float(fib.min())
+        inv = 1.0 / fib.sum(axis=1)
+        f_rng[s] = (float(inv.min()), float(inv.max()))
+    fitted_states = np.array([s not in unvisited for s in range(ns)])
+    return JointDiagnostics(
+        state_counts=data.state_counts,
+        distinct_counts=data.distinct_counts,
+        unvisited=unvisited,
+        fallback_states=unvisited,
+        reward_ranks=np.where(fitted_states, k1, 0).astype(np.int64),
+        transition_ranks=np.where(fitted_states, k2, 1).astype(np.int64),
+        reward_ridges=np.where(fitted_states, r_ridge, np.nan),
+        transition_ridges=np.where(fitted_states, p_ridge, np.nan),
+        row_sum_rms=row_rms,
+        min_probability=min_p,
+        f_range=f_rng,
+        reward_structure="joint",
+        transition_structure="joint",
+        raw_lower_bound=np.array([pr.raw_lower for pr in projections]),
+        certified_min=np.array([pr.certified_min for pr in projections]),
+        shrink_agent=np.array([pr.agent for pr in projections], dtype=np.int64),
+        shrink_min=np.array([pr.factors.min(initial=1.0) for pr in projections]),
+        bound_exact=np.array([pr.exact for pr in projections], dtype=bool),
+    )
+
+
+# ---------------------------------------------------------------------- choosing the structure
+@dataclass(frozen=True)
+class Comparison:
+    """One part's held-out comparison in `choose_structure`, by the one-standard-error rule.
+
+    Attributes
+    ----------
+    criterion : str
+        "next_state_loglik" (higher is better) or "reward_mse" (lower is better).
+    joint_minus_per_state : float
+        Mean over the held-out transitions of the joint fit's per-transition score minus the
+        per-state fit's (log-likelihood, or squared reward error).
+    standard_error : float
+        Standard error of that mean of paired differences.
+    simpler : {"per-state", "joint"}
+        The structure with fewer degrees of freedom (the joint one unless its ranks are
+        much larger): it wins unless the other is better by more than one standard error.
+    winner : {"per-state", "joint"}
+    """
+
+    criterion: str
+    joint_minus_per_state: float
+    standard_error: float
+    simpler: str
+    winner: str
+
+
+@dataclass(frozen=True)
+class StructureChoice:
+    """Result of `choose_structure`.
+
+    Attributes
+    ----------
+    transition_structure : {"per-state", "joint"}
+        The winner on the held-out next-state log-likelihood (`Comparison`).
+    reward_structure : {"per-state", "joint"}
+        The winner on the held-out squared reward error.
+    scores : tuple of HeldoutMetrics
+        The per-state and the joint fit on the training split, scored on the held-out
+        transitions (``method`` is the structure's name).
+    transitions, rewards : Comparison
+        The two comparisons behind the choices.
+    n_train, n_test : int
+        Transitions in the two splits.
+    refit_seconds : float
+        Time of the winner's refit on all the data (0 without a refit).
+    model : CPModel or None
+        The winner refitted on all the data: P-hat from the transition winner, R-hat from
+        the reward winner (``method`` "als", "als-joint", or "als-mixed" when they differ);
+        None with ``refit=False``.
+    """
+
+    transition_structure: str
+    reward_structure: str
+    scores: tuple[Any, ...]
+    transitions: Comparison
+    rewards: Comparison
+    n_train: int
+    n_test: int
+    refit_seconds: float
+    model: CPModel | None
+
+    @property
+    def structure(self) -> str:
+        """The structure both parts chose ("per-state" or "joint"), else "mixed"."""
+        if self.transition_structure == self.reward_structure:
+            return self.transition_structure
+        return "mixed"
+
+    def score(self, structure: str) -> Any:
+        """The `HeldoutMetrics` of ``structure`` ("per-state" or "joint")."""
+        for m in self.scores:
+            if m.method == structure:
+                return m
+        raise KeyError(f"No scores for {structure!r}; choose from {list(STRUCTURE_CHOICES)}.")
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready: the choices, the split sizes and every candidate's scores."""
+        return {
+            "transition_structure": self.transition_structure,
+            "reward_structure": self.reward_structure,
+            "structure": self.structure,
+            "n_train": self.n_train,
+            "n_test": self.n_test,
+            "refit_seconds": self.refit_seconds,
+            "scores": [asdict(m) for m in self.scores],
+            "transitions": asdict(self.transitions),
+            "rewards": asdict(self.rewards),
+        }
+
+
+def _quiet_fit(fit: Any, *args: Any, **kwargs: Any) -> tuple[CPModel, float]:
+    """A fit whose fallbacks and unconverged refits are its answer on this split."""
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InsufficientDataWarning)
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        model = fit(*args, **kwargs)
+    return model, time.perf_counter() - start
+
+
+def _combine(reward_model: CPModel, transition_model: CPModel, reward_structure: str) -> CPModel:
+    """R-hat of one model with P-hat of the other (the transition side's diagnostics, with
+    the reward fields of the reward side)."""
+    rd, td = reward_model.diagnostics, transition_model.diagnostics
+    ns = transition_model.n_states
+    if not isinstance(td, JointDiagnostics):
+        nan = np.full(ns, np.nan)
+        td = JointDiagnostics(
+            **{name: getattr(td, name) for name in _BASE_FIELDS},
+            reward_structure=reward_structure,
+            transition_structure="per-state",
+            raw_lower_bound=nan,
+            certified_min=nan,
+            shrink_agent=np.full(ns, -1, dtype=np.int64),
+            shrink_min=np.ones(ns),
+            bound_exact=np.zeros(ns, dtype=bool),
+        )
+    diagnostics = replace(
+        td,
+        reward_structure=reward_structure,
+        reward_ranks=rd.reward_ranks,
+        reward_ridges=rd.reward_ridges,
+        fallback_states=tuple(sorted(set(rd.fallback_states) | set(td.fallback_states))),
+    )
+    return CPModel(
+        rewards=reward_model.rewards,
+        transitions=transition_model.transitions,
+        method="als-mixed",
+        reward_rank=reward_model.reward_rank,
+        transition_rank=transition_model.transition_rank,
+        diagnostics=diagnostics,
+        gamma=transition_model.gamma,
+    )
+
+
+_BASE_FIELDS = tuple(f.name for f in fields(ModelDiagnostics))
+
+
+def _dof(rank: int, shape: tuple[int, ...]) -> int:
+    return degrees_of_freedom(rank, len(shape), shape)
+
+
+def _per_transition(
+    model: CPModel, test: Dataset
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per held-out transition: log P-hat(s'|s, u) (rows floored at `PROB_FLOOR` and
+    renormalised, as `heldout_metrics` scores them) and the squared reward error."""
+    from .heldout import PROB_FLOOR
+
+    p = np.maximum(model.next_state_probs(test.states, test.actions), PROB_FLOOR)
+    p /= p.sum(axis=1, keepdims=True)
+    ll = np.log(p[np.arange(test.n_samples), test.next_states])
+    sq = (test.rewards - model.reward_at(test.states, test.actions)) ** 2
+    return ll, sq
+
+
+def _compare(
+    criterion: str, diff: NDArray[np.float64], dof: tuple[int, int], *, higher: bool
+) -> Comparison:
+    """The one-standard-error rule on paired differences (joint minus per-state)."""
+    mean = float(diff.mean())
+    se = float(diff.std(ddof=1) / math.sqrt(diff.size)) if diff.size > 1 else math.inf
+    simpler = "joint" if dof[1] <= dof[0] else "per-state"
+    gain = mean if higher else -mean  # how much better the joint fit is
+    if simpler == "joint":
+        winner = "per-state" if -gain > se else "joint"
+    else:
+        winner = "joint" if gain > se else "per-state"
+    return Comparison(criterion, mean, se, simpler, winner)
+
+
+def choose_structure(
+    dataset: Dataset,
+    *,
+    reward_rank: int,
+    transition_rank: int,
+    joint_reward_rank: int | None = None,
+    joint_transition_rank: int | None = None,
+    test_fraction: float = 0.2,
+    holdout: float = 0.2,
+    refit: bool = True,
+    gamma: float | None = None,
+    rng: int | np.random.Generator | None = None,
+) -> StructureChoice:
+    """Per-state or joint: fit both on a training split, compare on held-out transitions.
+
+    ``estimate_model(method="als")`` (one CP fit per state) and `fit_joint_model` (one fit
+    with the state as a mode) are fitted on the same random ``1 - test_fraction`` of the
+    transitions (`split_holdout`) and scored on the rest by `heldout_metrics`: the
+    transitions by the next-state log-likelihood (rows floored at `PROB_FLOOR` and
+    renormalised), the rewards by their squared error. The two parts are chosen
+    separately, each by the one-standard-error rule on the paired per-transition
+    differences: the structure with fewer degrees of freedom (the joint one at equal ranks,
+    |S| times fewer) wins unless the other's mean score is better by more than one
+    standard error (`Comparison`). The held-out transitions follow the behaviour policy,
+    so this judges prediction where the data are, not at joint actions it never tries.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    reward_rank, transition_rank : int >= 1
+        The per-state fit's ranks (as in `estimate_model`).
+    joint_reward_rank, joint_transition_rank : int >= 1, optional
+        The joint fit's ranks (over (s, u) and (s, u, s')); default the per-state ones.
+        A joint rank bounds every state's rank, so independent per-state rewards of rank
+        k1 need up to |S| k1 jointly.
+    test_fraction : float in (0, 1), default 0.2
+        Fraction of the transitions held out for the comparison.
+    holdout : float in (0, 0.5], default 0.2
+        Each fit's own ridge-validation fraction (of its distinct observed entries).
+    refit : bool, default True
+        Refit the winners on all the data (`StructureChoice.model`).
+    gamma : float in [0, 1), optional
+        A discount to store with the refitted model.
+    rng : int, Generator or None
+        Drives the split and every fit (independent streams).
+
+    Returns
+    -------
+    StructureChoice
+
+    Examples
+    --------
+    >>> from tesseract_mb import generate_mmdp, sample_transitions, uniform_policy
+    >>> m = generate_mmdp(2, 3, 6, transition_rank=3, structure="shared", rng=0)
+    >>> data = sample_transitions(m, uniform_policy(6, 2, 3), 3000, rng=1)
+    >>> choice = choose_structure(data, reward_rank=2, transition_rank=3, refit=False, rng=2)
+    >>> choice.transition_structure in STRUCTURE_CHOICES, choice.n_test
+    (True, 600)
+    """
+    # heldout imports the registry, which may import this module: import it when used.
+    from .heldout import heldout_metrics, split_holdout
+
+    f = "choose_structure"
+    k1, k2, holdout, gamma = _check_common(f, dataset, reward_rank, transition_rank, holdout, gamma)
+    jk1 = (
+        k1
+        if joint_reward_rank is None
+        else check_int(joint_reward_rank, "joint_reward_rank", low=1, func=f)
+    )
+    jk2 = (
+        k2
+        if joint_transition_rank is None
+        else check_int(joint_transition_rank, "joint_transition_rank", low=1, func=f)
+    )
+    test_fraction = check_float(
+        test_fraction, "test_fraction", low=0.0, high=1.0, low_open=True, high_open=True, func=f
+    )
+    if not isinstance(refit, bool):
+        raise TypeError(f"The 'refit' parameter of {f} must be a bool. Got {refit!r} instead.")
+    split_rng, per_rng, joint_rng, per_refit, joint_refit = as_generator(rng).spawn(5)
+    train, test = split_holdout(dataset, test_fraction, rng=split_rng)
+
+    def per_state(data: Dataset, stream: np.random.Generator) -> tuple[CPModel, float]:
+        return _quiet_fit(
+            estimate_model,
+            data,
+            reward_rank=k1,
+            transition_rank=k2,
+            method="als",
+            holdout=holdout,
+            gamma=gamma,
+            rng=stream,
+        )
+
+    def joint(data: Dataset, stream: np.random.Generator) -> tuple[CPModel, float]:
+        return _quiet_fit(
+            fit_joint_model,
+            data,
+            reward_rank=jk1,
+            transition_rank=jk2,
+            holdout=holdout,
+            gamma=gamma,
+            rng=stream,
+        )
+
+    scores, loglik, sq_err = [], [], []
+    for name, fit, stream in (("per-state", per_state, per_rng), ("joint", joint, joint_rng)):
+        candidate, seconds = fit(train, stream)
+        scores.append(replace(heldout_metrics(candidate, test, method=name), fit_seconds=seconds))
+        ll, sq = _per_transition(candidate, test)
+        loglik.append(ll)
+        sq_err.append(sq)
+    shape = (dataset.n_states, *dataset.action_shape)
+    ns = dataset.n_states
+    # Degrees of freedom: |S| per-state tensors against one tensor with a state mode.
+    r_dof = (ns * degrees_of_freedom(k1, len(shape) - 1, shape[1:]), _dof(jk1, shape))
+    p_dof = (
+        ns * degrees_of_freedom(k2, len(shape), (*shape[1:], ns)),
+        _dof(jk2, (*shape, ns)),
+    )
+    transitions = _compare("next_state_loglik", loglik[1] - loglik[0], p_dof, higher=True)
+    rewards = _compare("reward_mse", sq_err[1] - sq_err[0], r_dof, higher=False)
+    p_winner, r_winner = transitions.winner, rewards.winner
+    model: CPModel | None = None
+    refit_seconds = 0.0
+    if refit:
+        fitted = {}
+        for name in dict.fromkeys((p_winner, r_winner)):
+            fit, stream = (joint, joint_refit) if name == "joint" else (per_state, per_refit)
+            fitted[name], seconds = fit(dataset, stream)
+            refit_seconds += seconds
+        if p_winner == r_winner:
+            model = fitted[p_winner]
+        else:
+            model = _combine(fitted[r_winner], fitted[p_winner], r_winner)
+    return StructureChoice(
+        transition_structure=p_winner,
+        reward_structure=r_winner,
+        scores=tuple(scores),
+        transitions=transitions,
+        rewards=rewards,
+        n_train=train.n_samples,
+        n_test=test.n_samples,
+        refit_seconds=refit_seconds,
+        model=model,
+    )
