@@ -21,6 +21,7 @@ smallest entry and the seconds, and how often ``auto`` chose the joint transitio
 
     python benchmarks/bench_joint.py            # full: 5 seeds
     python benchmarks/bench_joint.py --quick    # one seed, 10 states, 10^4 samples
+    python benchmarks/bench_joint.py --structure mixture   # no structure shared
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ from tesseract_mb.estimators.joint import (
     shrink_to_distribution,
 )
 from tesseract_mb.estimators.model import InsufficientDataWarning, estimate_model
-from tesseract_mb.mmdp import generate_mmdp
+from tesseract_mb.mmdp import GENERATOR_STRUCTURES, generate_mmdp
 from tesseract_mb.policies import deterministic_policy, mix_policies, uniform_policy
 from tesseract_mb.sampling import sample_transitions
 from tesseract_mb.theory import dense_model
@@ -59,7 +60,7 @@ ROWS = (
 
 
 def instance(seed: int, args: argparse.Namespace) -> tuple[Any, Any]:
-    """The shared-structure MMDP and its epsilon-greedy samples."""
+    """The MMDP (``--structure``, "shared" by default) and its epsilon-greedy samples."""
     ns, n, u = args.states, args.agents, args.actions
     m = generate_mmdp(
         n,
@@ -67,7 +68,7 @@ def instance(seed: int, args: argparse.Namespace) -> tuple[Any, Any]:
         ns,
         reward_rank=args.reward_rank,
         transition_rank=args.rank,
-        structure="shared",
+        structure=args.structure,
         rng=seed,
     )
     greedy = np.random.default_rng([seed, 1]).integers(0, u, size=(ns, n))
@@ -175,6 +176,13 @@ def main() -> None:
     ap.add_argument("--joint-reward-rank", type=int, default=5, help="joint reward rank (5)")
     ap.add_argument("--samples", type=int, default=20_000)
     ap.add_argument("--epsilon", type=float, default=0.3)
+    ap.add_argument(
+        "--structure",
+        choices=GENERATOR_STRUCTURES,
+        default="shared",
+        help="the MMDP's transition structure; 'mixture' checks what auto does without "
+        "shared structure (shared)",
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     if args.quick:
@@ -185,9 +193,9 @@ def main() -> None:
         print(json.dumps(summary, indent=2))
         return
     print(
-        f"|S| = {args.states}, n = {args.agents}, |U| = {args.actions}, joint rank "
-        f"{args.rank}, {args.samples} epsilon-greedy samples (epsilon {args.epsilon}), "
-        f"{args.seeds} seed(s); medians (min entry: the worst seed)"
+        f"{args.structure} structure, |S| = {args.states}, n = {args.agents}, |U| = "
+        f"{args.actions}, rank {args.rank}, {args.samples} epsilon-greedy samples "
+        f"(epsilon {args.epsilon}), {args.seeds} seed(s); medians (min entry: the worst seed)"
     )
     never = np.median([r["never_observed_fraction"] for r in runs])
     print(f"never-observed (s, u): {never:.1%} of all")
