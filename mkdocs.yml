@@ -112,6 +112,10 @@ nav:
           - observations: api/estimators-observations.md
           - tabular: api/estimators-tabular.md
           - als: api/estimators-als.md
+          - lm: api/estimators-lm.md
+          - robust: api/estimators-robust.md
+          - ranks: api/estimators-ranks.md
+          - joint: api/estimators-joint.md
           - rtpm: api/estimators-rtpm.md
           - mom: api/estimators-mom.md
           - convex: api/estimators-convex.md
