@@ -41,8 +41,8 @@ from .estimators.registry import ESTIMATORS, Option, estimator_names, fit_model,
 from .experiments import EXPERIMENTS, run_experiment
 from .logs import read_transitions, transition_format, write_transitions
 from .mmdp import (
+    GENERATOR_STRUCTURES,
     MMDP,
-    STRUCTURES,
     generate_mmdp,
     import_dense,
     load_mmdp,
@@ -213,9 +213,10 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--structure",
-        choices=(*STRUCTURES, "game"),
+        choices=(*GENERATOR_STRUCTURES, "game"),
         default="mixture",
-        help="transition structure, or the stateless tensor game (mixture)",
+        help="transition structure (shared: every P(s) a slice of one CP tensor over "
+        "(s, u, s') with k2 components), or the stateless tensor game (mixture)",
     )
     g.add_argument(
         "--gamma",

@@ -337,3 +337,28 @@ def test_als_beats_tabular_on_heldout_rewards_of_a_low_rank_model() -> None:
     # Bernoulli rewards: no model can go below the noise, sqrt(mean R(1 - R)) on the test set
     r = m.reward_at(data.states, data.actions)
     assert als.reward_rmse >= 0.9 * math.sqrt(float(np.mean(r * (1 - r))))
+
+
+@pytest.mark.filterwarnings("ignore::tesseract_mb.estimators.als.ConvergenceWarning")
+def test_als_structure_option_fits_joint_and_auto_and_round_trips(tmp_path: Path) -> None:
+    m = generate_mmdp(3, 4, 6, structure="shared", rng=0)
+    data = sample_transitions(m, uniform_policy(6, 3, 4), 3000, rng=1)
+    kw = dict(reward_rank=2, transition_rank=2, rng=0, gamma=0.9)
+    per_state = fit_model("als", data, **kw)
+    joint = fit_model("als", data, structure="joint", **kw)
+    auto = fit_model("als", data, structure="auto", **kw)
+    assert per_state.method == "als"
+    assert joint.method == "als-joint"
+    # states that share factors: the joint fit is the better P-hat, and auto finds it
+    err = {
+        k: model_errors(m, v).transition_relative
+        for k, v in (("per-state", per_state), ("joint", joint), ("auto", auto))
+    }
+    assert err["joint"] < err["per-state"], err
+    assert auto.method.startswith("als-")
+    path = save_model(joint, tmp_path / "joint.npz")
+    back = load_model(path)
+    assert back.method == "als-joint"
+    np.testing.assert_array_equal(policy_iteration(back).actions, policy_iteration(joint).actions)
+    with pytest.raises(ValueError, match="'structure'"):
+        fit_model("als", data, structure="both", **kw)

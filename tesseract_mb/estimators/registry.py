@@ -10,6 +10,8 @@ Examples
 --------
 >>> sorted(ESTIMATORS)
 ['als', 'als-mom', 'rtpm', 'square-deal', 'tabular']
+>>> ESTIMATORS["als"].option_names
+('holdout', 'structure')
 >>> ESTIMATORS["als-mom"].option_names
 ('holdout', 'n_folds', 'fold_mode', 'rule', 'eps')
 """
@@ -30,7 +32,8 @@ from ..sampling import Dataset
 from ..sparse import Tensor
 from .als import fit_cp_als_cv
 from .convex import estimate_square_deal, unfolding_shape
-from .model import FOLD_MODES, estimate_model
+from .joint import choose_structure, fit_joint_model
+from .model import FOLD_MODES, CPModel, estimate_model
 from .mom import MOM_RULES
 from .observations import StateObservations
 from .rtpm import moment_entries, whitened_rtpm
@@ -188,6 +191,33 @@ def _cp_fit(method: str) -> Callable[..., Model]:
     return fit
 
 
+STRUCTURES: tuple[str, ...] = ("per-state", "joint", "auto")
+
+
+def _fit_als(
+    dataset: Dataset,
+    *,
+    reward_rank: int,
+    transition_rank: int,
+    gamma: float | None = None,
+    rng: int | np.random.Generator | None = None,
+    holdout: float = 0.2,
+    structure: str = "per-state",
+    init: Model | None = None,
+) -> Model:
+    """ALS per state, one joint fit with the state as a mode, or the better on held-out."""
+    check_choice(structure, "structure", STRUCTURES, func="fit_model('als')")
+    kw: dict[str, Any] = dict(
+        reward_rank=reward_rank, transition_rank=transition_rank, holdout=holdout, gamma=gamma
+    )
+    if structure == "joint":
+        return fit_joint_model(dataset, rng=rng, **kw)
+    if structure == "auto":
+        return choose_structure(dataset, rng=rng, **kw).model
+    init_cp = init if isinstance(init, CPModel) else None
+    return estimate_model(dataset, method="als", init=init_cp, rng=rng, **kw)
+
+
 def _fit_square_deal(
     dataset: Dataset,
     *,
@@ -277,8 +307,20 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
         "als": Estimator(
             "als",
             "CP-ALS on the observed entries, ridge chosen on held-out entries",
-            _cp_fit("als"),
-            (_HOLDOUT,),
+            _fit_als,
+            (
+                _HOLDOUT,
+                Option(
+                    "structure",
+                    "--fit-structure",
+                    "per-state",
+                    "one CP fit per state, one joint fit with the state as a mode "
+                    "(states sharing factors; P-hat a certified distribution), or auto: "
+                    "the better on held-out transitions (per-state)",
+                    "choice",
+                    choices=STRUCTURES,
+                ),
+            ),
             fit_reward=_als_reward,
             warm_start=True,
         ),
