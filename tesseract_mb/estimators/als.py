@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.sparse
@@ -161,8 +161,11 @@ class _Work:
 
     def __init__(self, n: int, k: int, m: int, trailing: bool) -> None:
         self.pairs = [(p, q) for p in range(k) for q in range(p, k)]
-        self.iu = np.array([p for p, _ in self.pairs], dtype=np.intp)
-        self.ju = np.array([q for _, q in self.pairs], dtype=np.intp)
+        # Entry (p, q) of a k x k Gram block is pairwise product number full[p k + q].
+        index = {pq: i for i, pq in enumerate(self.pairs)}
+        self.full = np.array(
+            [index[(min(p, q), max(p, q))] for p in range(k) for q in range(k)], dtype=np.intp
+        )
         self.suffix = np.empty((max(n - 1, 1), k, m))
         self.prefix = np.empty((k, m))
         self.z = np.empty((k, m))
@@ -353,29 +356,27 @@ def _update_mode(
     k = z.shape[0]
     zs, prods = ws.zs, ws.prods
     np.take(z, g.perm, axis=1, out=zs, mode="clip")
-    weight = np.outer(scale, scale)
+    weight = scale[:, None] * scale[None, :]
     if ctc is not None:
         weight *= ctc
-    gram = np.empty((g.actions.shape[0], k, k))
+    na = g.actions.shape[0]
     if k <= _PAIRWISE_MAX_RANK:
         npair = len(ws.pairs)
         for i, (p, q) in enumerate(ws.pairs):
             np.multiply(zs[p], zs[q], out=prods[i])
         np.multiply(zs, t, out=prods[npair:])
         sums = np.add.reduceat(prods, g.starts, axis=1)  # (P, observed actions)
-        upper = (sums[:npair] * weight[ws.iu, ws.ju][:, None]).T
-        gram[:, ws.iu, ws.ju] = upper
-        gram[:, ws.ju, ws.iu] = upper
-        rhs = sums[npair:].T * scale[None, :]
+        gram = sums[ws.full].T.reshape(na, k, k) * weight
+        rhs = sums[npair:].T * scale
     else:
+        gram = np.empty((na, k, k))
         for i, (lo, hi) in enumerate(zip(g.starts.tolist(), g.stops.tolist(), strict=True)):
             seg = zs[:, lo:hi]
             np.matmul(seg, seg.T, out=gram[i])
-        gram *= weight[None, :, :]
+        gram *= weight
         np.multiply(zs, t, out=prods)
-        rhs = np.add.reduceat(prods, g.starts, axis=1).T * scale[None, :]
-    diag = np.arange(k)
-    gram[:, diag, diag] += ridge
+        rhs = np.add.reduceat(prods, g.starts, axis=1).T * scale
+    gram.reshape(na, k * k)[:, :: k + 1] += ridge
     out = np.zeros((g.size, k))  # an action never observed gets a zero row
     if k == 1 and ridge > 0:
         out[g.actions] = rhs / gram[:, 0, :]
@@ -394,9 +395,9 @@ def _balance(norms: NDArray[np.float64]) -> NDArray[np.float64]:
     Their product over the modes is one (same tensor); equal norms minimise the ridge
     penalty among the rescalings. Components with a zero column are left alone.
     """
+    if norms.min() > 0:
+        return norms.prod(axis=0) ** (1.0 / norms.shape[0]) / norms
     alive = np.all(norms > 0, axis=0)
-    if alive.all():
-        return np.prod(norms, axis=0) ** (1.0 / norms.shape[0]) / norms
     safe = np.where(alive[None, :], norms, 1.0)
     target = np.prod(safe, axis=0) ** (1.0 / norms.shape[0])
     return np.where(alive[None, :], target[None, :] / safe, 1.0)
@@ -426,9 +427,9 @@ def _objective(
             _gather(f, col, ws.gath)
             x *= ws.gath
     x *= pb.w
-    pen = sum(float(np.sum(f * f)) for f in st.a)
+    pen = sum(float(np.vdot(f, f)) for f in st.a)
     if pb.trailing:
-        pen += float(np.sum(st.c * st.c))
+        pen += float(np.vdot(st.c, st.c))
     return _loss(pb, st.c @ x, st.q0, ridge * pen)
 
 
@@ -457,7 +458,7 @@ def _sweep(st: _State, pb: _Problem, ridge: float, ws: _Work) -> tuple[float, ND
     trailing = pb.trailing
     norms = np.array([_col_norms(f) for f in st.a + ([st.c] if trailing else [])])
     pend = np.ones_like(norms)
-    acc = np.ones((n + 1, k))  # row n: C's multiplier since t was formed
+    acc = np.ones_like(norms)  # row n (trailing): C's multiplier since t was formed
     suffix = ws.suffix
     run = w[None, :]
     for i in range(n - 1, 0, -1):
@@ -483,18 +484,14 @@ def _sweep(st: _State, pb: _Problem, ridge: float, ws: _Work) -> tuple[float, ND
         else:
             rhs = pb.sorted_yw(j)
         # z_j leaves mode j out: the multipliers of every other mode since its gather.
-        dj = np.prod(acc[:j], axis=0) * np.prod(acc[j + 1 : n], axis=0)
-        if trailing:
-            dj = dj * acc[n]
+        dj = acc[:j].prod(axis=0) * acc[j + 1 :].prod(axis=0)
         st.a[j] = _update_mode(pb.groups[j], z, rhs, ws, dj, ctc, ridge)
         pend[j] = 1.0
         norms[j] = _col_norms(st.a[j])
         scales = _balance(norms)
         pend *= scales
         norms *= scales
-        acc[:n] *= scales[:n]
-        if trailing:
-            acc[n] *= scales[n]
+        acc *= scales
         acc[j] = 1.0
         if j == 0:
             _gather(st.a[0] * pend[0], cols[0], ws.prefix)
@@ -506,9 +503,9 @@ def _sweep(st: _State, pb: _Problem, ridge: float, ws: _Work) -> tuple[float, ND
         else:
             _gather(st.a[j] * pend[j], cols[j], ws.gath)
             x *= ws.gath  # z (prefix * w) times the last mode: the full row product
-    d_all = np.prod(acc[:n], axis=0)  # x times d_all is the product of the current factors
+    d_all = acc[:n].prod(axis=0)  # x times d_all is the product of the current factors
     if trailing:
-        gram = (x @ x.T) * np.outer(d_all, d_all)
+        gram = (x @ x.T) * (d_all[:, None] * d_all[None, :])
         xw = (x @ w) * d_all  # sum_j c_j z_j
         rhs_c = (pb.yw @ x.T) * d_all[None, :] - np.outer(st.q0, xw)  # (d, k)
         st.c = np.linalg.solve(gram + ridge_eye, rhs_c.T).T
@@ -521,7 +518,7 @@ def _sweep(st: _State, pb: _Problem, ridge: float, ws: _Work) -> tuple[float, ND
         scales = _balance(norms)
         pend *= scales
         norms *= scales
-        d_all = d_all * np.prod(scales[:n], axis=0)
+        d_all = d_all * scales[:n].prod(axis=0)
     for f, sc in zip(st.a + ([st.c] if trailing else []), pend, strict=True):
         f *= sc
     fitted = (st.c * d_all[None, :]) @ x
@@ -762,7 +759,41 @@ def fit_cp_als(
         as_generator(rng),
         warn=True,
         accelerate=bool(extrapolate),
-    )[0]
+    ).fit
+
+
+#: Path fits whose held-out error stays above the best candidate's this many sweeps in a
+#: row are stopped (see `_Watch`).
+WATCH_SWEEPS = 3
+
+
+class _Run(NamedTuple):
+    """A fit, the power sum_j c_j ||T(u_j, .)||^2 of its fitted values, its held-out error.
+
+    The held-out error is NaN for a fit that was not watched.
+    """
+
+    fit: CPFit
+    power: float
+    held_out: float
+
+
+@dataclass(frozen=True, eq=False)
+class _Watch:
+    """Held-out entries watched during a path fit, and the error that makes it a loser.
+
+    A fit whose held-out error stays above ``above`` (the best candidate's so far) for
+    ``sweeps`` sweeps in a row is stopped there: along the path such fits are the slow
+    drifts into overfitting at ridges past the best, and their ranking is already plain.
+    """
+
+    val: _Problem
+    above: float
+    sweeps: int = WATCH_SWEEPS
+
+    def held_out(self, st: _State) -> float:
+        """sum_j c_j ||y_j - T(u_j, .)||^2 over the held-out entries."""
+        return _objective(st, self.val, 0.0, self.val.work(st.c.shape[1]))[0]
 
 
 def _fit(
@@ -777,8 +808,8 @@ def _fit(
     *,
     warn: bool,
     accelerate: bool = True,
-) -> tuple[CPFit, float]:
-    """The fit, and the count-weighted power sum_j c_j ||T(u_j, .)||^2 of its fitted values."""
+    watch: _Watch | None = None,
+) -> _Run:
     ws = pb.work(rank)
     best: tuple[_State, list[float], bool, int, float] | None = None
     for r, stream in enumerate(rng.spawn(n_restarts)):
@@ -787,6 +818,7 @@ def _fit(
         losses = [loss]
         converged = False
         beta, beta_max = 0.5, 1.0
+        above = 0
         for _ in range(max_iter):
             prev = _copy_state(st) if accelerate else None
             loss, new = _sweep(st, pb, ridge, ws)
@@ -813,6 +845,10 @@ def _fit(
             if change <= tol * tol * float(np.vdot(new, new)):
                 converged = True
                 break
+            if watch is not None:
+                above = above + 1 if watch.held_out(st) > watch.above else 0
+                if above >= watch.sweeps:
+                    break
         if best is None or losses[-1] < best[1][-1]:
             best = (st, losses, converged, r, float(np.vdot(pred, pred)))
     assert best is not None  # n_restarts >= 1
@@ -832,7 +868,7 @@ def _fit(
         ridge=ridge,
         restart=r,
     )
-    return fit, power
+    return _Run(fit, power, math.nan if watch is None else watch.held_out(st))
 
 
 @dataclass(frozen=True)
@@ -865,7 +901,9 @@ class CVFit:
 
 #: Sweep cap of the fits along the ridge path: they only rank the ridges (the final refit
 #: runs to ``tol``), and a revived component can otherwise spend 100 sweeps per ridge.
-PATH_MAX_ITER = 30
+#: Measured on the n = 10 job of issue 13 (N = 2.5e4 to 1e6): 15 sweeps choose the ridges
+#: that 30 do, or better ones; 10 lose 30 % accuracy at N = 1e5, 6 pick a tiny ridge.
+PATH_MAX_ITER = 15
 
 #: Default ridge grid, in units of mean(y^2) / tau^2 (tau: the typical factor entry).
 RIDGE_GRID: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0, 0.3, 0.1, 0.01, 1e-9)
@@ -902,7 +940,7 @@ def fit_cp_als_cv(
     max_iter: int = 300,
     tol: float = 1e-7,
     path_tol: float = 1e-4,
-    patience: int | None = None,
+    patience: int | None = 2,
     rng: int | np.random.Generator | None = None,
 ) -> CVFit:
     """CP-ALS with the ridge chosen on held-out observed entries, then refit on all of them.
@@ -912,6 +950,13 @@ def fit_cp_als_cv(
     observed joint actions is set aside; each ridge of the grid (descending, warm-started)
     is fitted on the rest and scored by the count-weighted squared error on the held-out
     entries; the best is refitted on everything, warm-started from its training fit.
+
+    The path is one warm-started sequence of short fits, not a grid of full refits
+    (ALGORITHMS.md sec. 9): each fit stops at ``path_tol`` or ``PATH_MAX_ITER`` sweeps, or
+    as soon as its held-out error has stayed above the best candidate's (the constant
+    included) for ``WATCH_SWEEPS`` sweeps; and the path ends once the live fits' held-out
+    error has risen ``patience`` ridges in a row. The slow fits are those at ridges past
+    the best, drifting into overfitting: they are the ones cut short.
 
     Parameters not listed below are those of `fit_cp_als`.
 
@@ -923,9 +968,10 @@ def fit_cp_als_cv(
     path_tol : float > 0, default 1e-4
         Looser tolerance (and at most ``PATH_MAX_ITER`` sweeps) for the fits along the
         ridge path: they only rank the ridges; the final refit uses ``tol`` and ``max_iter``.
-    patience : int >= 1 or None, default None
-        Stop the path once the held-out error has risen this many ridges in a row past the
-        best live fit's (their scores are ``inf``); None fits the whole grid.
+    patience : int >= 1 or None, default 2
+        Stop the path once the held-out error of the live (not collapsed) fits has risen
+        this many ridges in a row; the ridges left are not fitted (their scores are
+        ``inf``). None fits the whole grid.
 
     Returns
     -------
@@ -960,13 +1006,13 @@ def fit_cp_als_cv(
     m = idx.shape[0]
     n_val = int(round(holdout * m))
     if n_val < 1 or m - n_val < 1:
-        fit = _fit(full_pb, rank, float(grid[-1]), init, 1, max_iter, tol, fit_rng, warn=True)[0]
+        fit = _fit(full_pb, rank, float(grid[-1]), init, 1, max_iter, tol, fit_rng, warn=True).fit
         return CVFit(fit, grid, np.full(grid.shape, np.nan), float(grid[-1]))
     perm = split_rng.permutation(m)
     val, train = perm[:n_val], perm[n_val:]
     scores, candidates = _ridge_path(
         full_pb.subset(train),
-        (idx[val], y[val], c[val]),
+        full_pb.subset(val),
         grid,
         rank,
         init,
@@ -980,7 +1026,7 @@ def fit_cp_als_cv(
     if isinstance(chosen, CPFit):
         fit = _fit(
             full_pb, rank, float(all_ridges[best]), chosen.cp, 1, max_iter, tol, fit_rng, warn=True
-        )[0]
+        ).fit
     else:
         full = _constant_cp(y, c, shape, trailing, simplex_rows)
         fit = CPFit(
@@ -991,7 +1037,7 @@ def fit_cp_als_cv(
 
 def _ridge_path(
     pb: _Problem,
-    val: tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]],
+    val_pb: _Problem,
     grid: NDArray[np.float64],
     rank: int,
     init: str | CPTensor,
@@ -1010,10 +1056,11 @@ def _ridge_path(
     # overfits or collapses towards zero (a fixed point of ridge ALS).
     const = _constant_cp(pb.y, pb.c, pb.shape, trailing, simplex_rows)
     scores = np.full(grid.size + 1, np.inf)
-    scores[0] = _score(const, *val, trailing)
+    scores[0] = _score(const, val_pb.idx, val_pb.y, val_pb.c, trailing)
     candidates: list[CPTensor | CPFit | None] = [const] + [None] * grid.size
     warm: str | CPTensor = init
-    best, worse = math.inf, 0
+    last, rises = math.inf, 0  # the previous live fit's score; rises in a row since
+    best = math.inf  # the best live fit's score
     for i, lam in enumerate(grid):
         # A live warm start continues the path (its vanished components re-seeded, see
         # _revive); otherwise (first ridge, or after a total collapse) try the
@@ -1026,25 +1073,30 @@ def _ridge_path(
             starts = [warm, "svd"]
         else:
             starts = [warm]
-        tries = [_fit(pb, rank, float(lam), s, 1, *stop, rng, warn=False) for s in starts]
+        watch = _Watch(val_pb, min(best, float(scores[0])))
+        tries = [
+            _fit(pb, rank, float(lam), s, 1, *stop, rng, warn=False, watch=watch) for s in starts
+        ]
         if len(tries) == 2 and not isinstance(starts[0], str):
             # The earlier fit against a fresh start: kept on the held-out entries, not the
             # training loss (a fit that interpolates the training entries can be wrong
             # elsewhere, ALGORITHMS.md sec. 9).
-            fit, power = min(tries, key=lambda t: _score(t[0].cp, *val, trailing))
+            fit, power, score = min(tries, key=lambda t: t.held_out)
         else:
-            fit, power = min(tries, key=lambda t: t[0].loss)
-        scores[i + 1] = _score(fit.cp, *val, trailing)
+            fit, power, score = min(tries, key=lambda t: t.fit.loss)
+        scores[i + 1] = score
         candidates[i + 1] = fit
         alive = power > 1e-6 * data_norm
-        # Past the best live fit, smaller ridges only overfit more: once the held-out error
-        # has risen `patience` ridges in a row, the rest of the (slow, small-ridge) path is
-        # not fitted. Collapsed fits at the large-ridge end do not start the count.
-        if alive and scores[i + 1] <= best:
-            best, worse = float(scores[i + 1]), 0
-        elif scores[i + 1] > best:
-            worse += 1
-        if patience is not None and worse >= patience:
+        # Past the best ridge smaller ones only overfit more, slowly: once the held-out error
+        # of the live fits has risen `patience` ridges in a row, the rest of the path is not
+        # fitted. A rise followed by a fall (a bump) restarts the count; a fit that collapsed
+        # (to zero, or to the intercept with simplex rows: it scores as the constant) does
+        # not count.
+        if alive and abs(scores[i + 1] - scores[0]) > 1e-9 * scores[0]:
+            rises = rises + 1 if scores[i + 1] > last else 0
+            last = float(scores[i + 1])
+            best = min(best, last)
+        if patience is not None and rises >= patience:
             break
         revived = _revive(fit.cp, trailing, simplex_rows, rng) if alive else None
         warm = init if revived is None else revived
