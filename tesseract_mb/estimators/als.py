@@ -33,6 +33,7 @@ gap this module fills.
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -269,6 +270,15 @@ class _Problem:
         q0 = (self.c @ self.y) / self.c.sum()
         return q0 + (1.0 - q0.sum()) / q0.shape[0]
 
+    @functools.cached_property
+    def start(self) -> tuple[NDArray[np.float64], float]:
+        """The starting q_0 (the intercept, or zeros) and the rms of the rest of the data."""
+        d = self.y.shape[1]
+        q0 = self.intercept() if self.simplex_rows else np.zeros(d)
+        target = self.y - q0[None, :]
+        rms = float(np.sqrt(np.average(np.sum(target**2, axis=1), weights=self.c) / max(d, 1)))
+        return q0, rms or 1.0
+
     def svd_directions(self, mode: int) -> NDArray[np.float64]:
         """Eigenvectors (descending) of the Gram matrix of the zero-filled unfolding, cached."""
         if mode not in self._svd_dirs:
@@ -378,11 +388,30 @@ def _update_mode(
         rhs = np.add.reduceat(prods, g.starts, axis=1).T * scale
     gram.reshape(na, k * k)[:, :: k + 1] += ridge
     out = np.zeros((g.size, k))  # an action never observed gets a zero row
-    if k == 1 and ridge > 0:
-        out[g.actions] = rhs / gram[:, 0, :]
-    else:
-        out[g.actions] = np.linalg.solve(gram, rhs[..., None])[..., 0]
+    out[g.actions] = _solve_spd(gram, rhs, ridge > 0)
     return out
+
+
+def _solve_spd(
+    gram: NDArray[np.float64], rhs: NDArray[np.float64], definite: bool
+) -> NDArray[np.float64]:
+    """x with gram[i] x[i] = rhs[i] for a stack of symmetric k x k systems, (s, k).
+
+    For k <= 2 and positive definite systems (a positive ridge) the closed form is used: a
+    stacked LAPACK call costs more than the arithmetic there, and Cramer's rule is forward
+    stable for 2 x 2 systems (Higham, Accuracy and Stability of Numerical Algorithms, ch. 1).
+    """
+    k = gram.shape[1]
+    if definite and k == 1:
+        return rhs / gram[:, 0, :]
+    if definite and k == 2:
+        a, b, d = gram[:, 0, 0], gram[:, 0, 1], gram[:, 1, 1]
+        det = a * d - b * b
+        return (
+            np.stack([d * rhs[:, 0] - b * rhs[:, 1], a * rhs[:, 1] - b * rhs[:, 0]], 1)
+            / det[:, None]
+        )
+    return np.asarray(np.linalg.solve(gram, rhs[..., None])[..., 0])
 
 
 def _col_norms(f: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -545,10 +574,9 @@ def unfolding_gram(
     act = coords[:, mode]
     shared, col = _shared_columns(coords, shape, others)
     out = np.zeros((size, size))
-    single = ~shared
-    out[np.diag_indices(size)] = np.bincount(
-        act[single], weights=np.sum(y[single] ** 2, axis=1), minlength=size
-    )
+    sq = np.einsum("ij,ij->i", y, y)
+    sq[shared] = 0.0
+    out[np.diag_indices(size)] = np.bincount(act, weights=sq, minlength=size)
     if shared.any():
         d = y.shape[1]
         _, sub = np.unique(col, return_inverse=True)
@@ -585,12 +613,11 @@ def _shared_columns(
 
 
 def _init_state(init: Any, pb: _Problem, rank: int, rng: np.random.Generator) -> _State:
-    y, c, shape, trailing = pb.y, pb.c, pb.shape, pb.trailing
-    d = y.shape[1]
+    shape, trailing = pb.shape, pb.trailing
+    d = pb.y.shape[1]
     order = len(shape) + (1 if trailing else 0)
-    q0 = pb.intercept() if pb.simplex_rows else np.zeros(d)
-    target = y - q0[None, :]
-    rms = float(np.sqrt(np.average(np.sum(target**2, axis=1), weights=c) / max(d, 1))) or 1.0
+    q0, rms = pb.start
+    q0 = q0.copy()
     scale = (rms / rank) ** (1.0 / order)
     if isinstance(init, str) and init == "random":
         a = [scale * rng.uniform(0.2, 1.0, size=(s, rank)) for s in shape]
