@@ -743,3 +743,181 @@ def test_noisy_recovery_acceptance_full() -> None:
     """
     slope = noisy_table((5, 20, 50, 100, 200, 500, 1000, 2000), range(6), slope_from=50)
     assert -0.6 <= slope <= -0.4, f"slope {slope:.3f}"
+
+
+# ---------------------------------------------------------------------- fast paths vs plain
+# The sweep works on sqrt(c)-weighted (k, m) products from prefix / suffix gathers, sorts each
+# mode once (a training split inherits the sort), folds the rebalancing multipliers into the
+# k x k normal equations, assembles them pairwise (k <= 3) or by one GEMM per action (k > 3)
+# and solves 1x1 / 2x2 systems in closed form. The reference below is the textbook sweep:
+# per action a dense least-squares system, then an explicit rebalancing of every factor.
+def plain_rebalance(mats: list[np.ndarray]) -> list[np.ndarray]:
+    norms = np.array([np.linalg.norm(f, axis=0) for f in mats])
+    alive = np.all(norms > 0, axis=0)
+    safe = np.where(alive, norms, 1.0)
+    target = np.prod(safe, axis=0) ** (1.0 / len(mats))
+    return [f * np.where(alive, target / s, 1.0) for f, s in zip(mats, safe, strict=True)]
+
+
+def plain_sweep(
+    a: list[np.ndarray],
+    cmat: np.ndarray,
+    q0: np.ndarray,
+    pb: dict[str, Any],
+    ridge: float,
+    trailing: bool,
+    simplex: bool,
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    coords, c = pb["coords"], pb["counts"].astype(float)
+    y = pb["values"] if trailing else pb["values"][:, None]
+    n, k = len(a), cmat.shape[1]
+    for j in range(n):
+        z = np.prod([a[i][coords[:, i]] for i in range(n) if i != j], axis=0)
+        z = z if n > 1 else np.ones((coords.shape[0], k))
+        t = (y - q0) @ cmat
+        new = np.zeros_like(a[j])
+        for u in range(a[j].shape[0]):
+            rows = coords[:, j] == u
+            if rows.any():
+                gram = (z[rows].T * c[rows]) @ z[rows] * (cmat.T @ cmat) + ridge * np.eye(k)
+                new[u] = np.linalg.solve(gram, (c[rows, None] * z[rows] * t[rows]).sum(axis=0))
+        a[j] = new
+        mats = plain_rebalance(a + ([cmat] if trailing else []))
+        a, cmat = mats[:n], (mats[n] if trailing else cmat)
+    if trailing:
+        z = np.prod([a[i][coords[:, i]] for i in range(n)], axis=0)
+        rhs = ((y - q0) * c[:, None]).T @ z
+        cmat = np.linalg.solve((z.T * c) @ z + ridge * np.eye(k), rhs.T).T
+        if simplex:
+            cmat = cmat - cmat.mean(axis=0, keepdims=True)
+            q0 = ((y - z @ cmat.T).T @ c) / c.sum()
+            q0 = q0 + (1.0 - q0.sum()) / q0.shape[0]
+        mats = plain_rebalance([*a, cmat])
+        a, cmat = mats[:n], mats[n]
+    return a, cmat, q0
+
+
+def plain_dense(
+    a: list[np.ndarray], cmat: np.ndarray, q0: np.ndarray, shape: tuple[int, ...], trailing: bool
+) -> np.ndarray:
+    u = all_joint_actions(shape)
+    z = np.prod([f[u[:, i]] for i, f in enumerate(a)], axis=0)
+    if not trailing:
+        return z.sum(axis=1).reshape(shape)
+    return (q0[None, :] + z @ cmat.T).reshape(*shape, cmat.shape[0])
+
+
+SWEEP_CASES = [
+    pytest.param(variant, k, ridge, id=f"{variant}-k{k}-ridge{ridge:g}")
+    for variant in ("scalar", "trailing", "simplex")
+    for k in (1, 2, 3, 4)
+    for ridge in (1e-3, 0.3)
+    if not (variant == "simplex" and k == 4)  # (5, 5, 5): k <= 3 free components fit
+]
+
+
+@pytest.mark.parametrize(("variant", "k", "ridge"), SWEEP_CASES)
+def test_sweeps_match_the_plain_reference(variant: str, k: int, ridge: float) -> None:
+    pb = VARIANTS[variant]()
+    trailing, simplex = variant != "scalar", variant == "simplex"
+    d = pb["values"].shape[1] if trailing else 1
+    rng = np.random.default_rng(k)
+    a = [rng.uniform(0.2, 1.0, (s, k)) for s in pb["shape"]]
+    cmat = rng.standard_normal((d, k)) if trailing else np.ones((1, k))
+    q0 = np.zeros(d)
+    if simplex:
+        cmat -= cmat.mean(axis=0, keepdims=True)
+        q0 = np.full(d, 1.0 / d)
+    factors = [*a, cmat] if trailing else a
+    weights = np.ones(k)
+    if simplex:  # the intercept is component 0, with constant action factors
+        factors = [np.hstack([np.ones((f.shape[0], 1)), f]) for f in a] + [
+            np.hstack([q0[:, None], cmat])
+        ]
+        weights = np.ones(k + 1)
+    init = CPTensor((weights, factors))
+    mats = plain_rebalance(a + ([cmat] if trailing else []))  # as the fit starts
+    ref_a, ref_c = mats[: len(a)], (mats[-1] if trailing else cmat)
+    for sweeps in (1, 2, 3):
+        ref_a, ref_c, q0 = plain_sweep(ref_a, ref_c, q0, pb, ridge, trailing, simplex)
+        fit = fit_quietly(pb, k, ridge=ridge, init=init, max_iter=sweeps, extrapolate=False)
+        want = plain_dense(ref_a, ref_c, q0, pb["shape"], trailing)
+        err = np.linalg.norm(to_dense(fit.cp) - want) / np.linalg.norm(want)
+        assert err < 1e-10, f"{variant}, k={k}, ridge={ridge}: sweep {sweeps} off by {err:.1e}"
+
+
+@pytest.mark.parametrize("k", [2, 4])
+def test_objective_is_monotone_at_higher_rank(k: int) -> None:
+    """k = 4 takes the per-action GEMM path of the normal equations (k = 2: pairwise)."""
+    p = planted(4, 6, k, 3, 0, nonnegative=True)
+    noisy = p.values + 0.05 * np.random.default_rng(0).standard_normal(p.values.shape)
+    for ridge in (1e-6, 0.1):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            fit = fit_cp_als(p.coords, noisy, p.shape, k, ridge=ridge, max_iter=80, rng=1)
+        rises = np.flatnonzero(fit.losses[1:] > fit.losses[:-1] * (1 + 1e-10) + 1e-12)
+        assert rises.size == 0, f"k={k}, ridge={ridge}: objective rose at sweeps {rises[:5]}"
+
+
+def test_training_split_inherits_the_grouping() -> None:
+    """A subset's per-mode segments hold the rows a fresh sort of the subset would give."""
+    from tesseract_mb.estimators.als import _Problem
+
+    pb = VARIANTS["trailing"]()
+    coords = pb["coords"].astype(np.int64)
+    y, c = pb["values"], pb["counts"].astype(float)
+    full = _Problem(coords, y, c, pb["shape"], True, False)
+    rows = np.random.default_rng(0).permutation(coords.shape[0])[:30]
+    sub, fresh = (
+        full.subset(rows),
+        _Problem(coords[rows], y[rows], c[rows], pb["shape"], True, False),
+    )
+    for mode, (g, h) in enumerate(zip(sub.groups, fresh.groups, strict=True)):
+        np.testing.assert_array_equal(g.actions, h.actions)
+        np.testing.assert_array_equal(g.starts, h.starts)
+        for lo, hi in zip(g.starts, g.stops, strict=True):
+            assert set(g.perm[lo:hi]) == set(h.perm[lo:hi]), f"mode {mode}"
+            assert np.all(sub.cols[mode][g.perm[lo:hi]] == sub.cols[mode][g.perm[lo]])
+    np.testing.assert_array_equal(sub.yw, fresh.yw)
+
+
+def test_unfolding_gram_sums_repeated_entries_and_shared_columns() -> None:
+    """Duplicate joint actions are summed; columns with one entry and with several mix."""
+    rng = np.random.default_rng(3)
+    shape = (4, 3, 5)
+    coords = np.concatenate([rng.integers(0, s, (25, 1)) for s in shape], axis=1)
+    coords = np.concatenate([coords, coords[:4]])  # four repeated joint actions
+    values = rng.standard_normal((coords.shape[0], 2))
+    dense = np.zeros((*shape, 2))
+    np.add.at(dense, tuple(coords.T), values)
+    for mode in range(len(shape)):  # the joint-action modes (the trailing one is y^T y)
+        x = unfold(dense, mode)
+        got = unfolding_gram(coords, values, shape, mode)
+        np.testing.assert_allclose(got, x @ x.T, rtol=1e-12, atol=1e-12, err_msg=f"mode {mode}")
+    # Sparse: hardly two of 60 entries of a (10,)^6 tensor share their other five modes.
+    sparse = np.stack(np.unravel_index(rng.choice(10**6, 60, replace=False), (10,) * 6), axis=1)
+    yv = rng.standard_normal(60)
+    dense6 = np.zeros((10,) * 6)
+    dense6[tuple(sparse.T)] = yv
+    for mode in (0, 3, 5):
+        x = unfold(dense6, mode)
+        got = unfolding_gram(sparse, yv, (10,) * 6, mode)
+        np.testing.assert_allclose(got, x @ x.T, rtol=1e-12, atol=1e-12, err_msg=f"mode {mode}")
+
+
+def test_cv_patience_ends_the_path_early() -> None:
+    """Noisy data: the path stops after `patience` rises; None fits every ridge; same scores."""
+    rng = np.random.default_rng(0)
+    coords = np.unique(rng.integers(0, 6, size=(200, 3)), axis=0)
+    truth = random_cp((6, 6, 6), 2, rng=rng, nonnegative=True)
+    y = evaluate(truth, coords) + 0.3 * rng.standard_normal(coords.shape[0])
+    full = fit_cp_als_cv(coords, y, (6, 6, 6), 2, patience=None, rng=4)
+    early = fit_cp_als_cv(coords, y, (6, 6, 6), 2, rng=4)
+    assert np.all(np.isfinite(full.scores)), full.scores
+    fitted = np.isfinite(early.scores)
+    assert not fitted.all(), f"the default patience fitted every ridge: {early.scores}"
+    assert fitted[: int(np.argmin(~fitted))].all(), "unfitted ridges are the tail of the path"
+    np.testing.assert_array_equal(early.scores[fitted], full.scores[fitted])
+    assert early.ridge == early.ridges[int(np.argmin(early.scores))]
+    with pytest.raises(ValueError, match="'patience'"):
+        fit_cp_als_cv(coords, y, (6, 6, 6), 2, patience=0)
