@@ -15,11 +15,13 @@ ridge penalty), and an extrapolated step is kept only when it lowers the objecti
 objective decreases monotonically.
 
 Speed (ALGORITHMS.md sec. 9): the per-mode sort of the observations is built once per
-problem (a counting sort) and inherited by the training split of `fit_cp_als_cv`, so it is
-shared by every sweep, restart, fold and ridge; the (k, m) work arrays are allocated once per
-problem and rank; rebalancing touches only k x k numbers (its multipliers are folded into
-the next normal equations); everything per observation is vectorised (``np.take``, segment
-sums with ``np.add.reduceat``), with Python loops over modes and actions only.
+problem (a counting sort) and inherited by the training and held-out splits of
+`fit_cp_als_cv`, so every sweep, restart and ridge shares it; the (k, m) work arrays are
+allocated once per problem and rank; rebalancing touches only k x k numbers (its multipliers
+are folded into the next normal equations); everything per observation is vectorised
+(``np.take``, segment sums with ``np.add.reduceat``), with Python loops over modes and
+actions only. `fit_cp_als_cv` ranks its ridges by one warm-started path of short fits and
+stops the path once the held-out error keeps rising.
 
 ``simplex_rows=True`` fits P(s) as ``q_0(s') + sum_r (x)_i a_{r,i}(u_i) c_r(s')`` with
 ``sum_{s'} q_0 = 1`` and every ``c_r`` summing to zero, so every fibre P-hat(s)(u, .) sums to
