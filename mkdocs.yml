@@ -116,6 +116,7 @@ nav:
           - robust: api/estimators-robust.md
           - ranks: api/estimators-ranks.md
           - joint: api/estimators-joint.md
+          - distributions: api/estimators-distributions.md
           - rtpm: api/estimators-rtpm.md
           - mom: api/estimators-mom.md
           - convex: api/estimators-convex.md

@@ -36,6 +36,7 @@ from ..cp import CPTensor, concatenate, constant_cp, evaluate_fibers
 from ..protocols import CPModelMixin
 from ..sampling import Dataset
 from .als import fit_cp_als_cv
+from .distributions import shrink_to_distribution
 from .mom import MOM_RULES, select_median_of_means
 from .observations import StateObservations, group_observations
 from .rtpm import moment_entries, whitened_rtpm
@@ -489,6 +490,7 @@ def estimate_model(
     slice_rank: int | None = None,
     gamma: float | None = None,
     init: CPModel | None = None,
+    project: bool = True,
     rng: int | np.random.Generator | None = None,
 ) -> CPModel:
     """Estimate R-hat(s) and P-hat(s) for every state of ``dataset`` in CP form.
@@ -526,13 +528,21 @@ def estimate_model(
         An earlier fit on the same states and joint actions (Algorithm 1's previous
         iteration) that warm-starts every ALS fit whose ranks it matches (``"als"`` and
         ``"als-mom"``; ``"rtpm"`` has nothing to warm-start).
+    project : bool, default True
+        ``"als"`` and ``"als-mom"``: make every P-hat(s) a certified distribution by
+        shrinking its action-dependent part toward the intercept q_0 where it would be
+        negative (`tesseract_mb.estimators.distributions.shrink_to_distribution`: an exact
+        CP tensor with the same components, rows still summing to one, untouched where the
+        fit is already nonnegative). ``"rtpm"``'s slices do not sum to one and are left as
+        fitted (Lemma 1's f in the diagnostics).
     rng : int, Generator or None
 
     Returns
     -------
     CPModel
         Every P-hat(s)(u, .) sums to one over s' for every joint action u (the diagnostics
-        report the RMS deviation, computed without densifying).
+        report the RMS deviation, computed without densifying); with ``project`` (ALS
+        methods) its entries are certified nonnegative.
 
     Warns
     -----
@@ -602,6 +612,9 @@ def estimate_model(
         fits = _fit_als_states(ctx)
     else:
         fits = _fit_als_mom_states(ctx, dataset, n_folds, fold_mode, rule, eps, gen)
+    if project and method != "rtpm":
+        for fit in fits:
+            fit.transition = shrink_to_distribution(fit.transition)[0]
     obs = ctx.obs
     diag = _diagnostics(obs, fits, gen)
     return CPModel(
