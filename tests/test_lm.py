@@ -151,3 +151,15 @@ def test_nonnegative_factors_recovered_from_few_entries(seed: int) -> None:
     coords = np.unique(rng.integers(0, 10, size=(4 * dof, 5)), axis=0)
     fit = fit_cp_lm(coords, evaluate(truth, coords), shape, 3, rng=seed)
     assert relative_error(fit.cp, truth) < 1e-4
+
+
+def test_fit_cp_als_dispatches_to_lm() -> None:
+    shape = (6, 6, 6, 6)
+    truth, coords, values = _observed(shape, 2, 0.4, 0)
+    fit = fit_cp_als(coords, values, shape, 2, n_restarts=3, solver="lm", rng=0)
+    assert isinstance(fit, L.LMFit)
+    assert relative_error(fit.cp, truth) < 1e-6
+    with pytest.raises(ValueError, match="solver='lm' of fit_cp_als fits scalar values"):
+        fit_cp_als(coords, np.stack([values, values], 1), shape, 2, solver="lm")
+    with pytest.raises(ValueError, match="'solver'"):
+        fit_cp_als(coords, values, shape, 2, solver="newton")

@@ -52,6 +52,7 @@ from ..sparse import row_keys
 __all__ = [
     "INITS",
     "RIDGE_GRID",
+    "SOLVERS",
     "CPFit",
     "CVFit",
     "ConvergenceWarning",
@@ -62,6 +63,8 @@ __all__ = [
 ]
 
 INITS: tuple[str, ...] = ("svd", "random")
+#: Solvers of `fit_cp_als`: alternating least squares, or Levenberg-Marquardt (lm.py).
+SOLVERS: tuple[str, ...] = ("als", "lm")
 
 
 class ConvergenceWarning(UserWarning):
@@ -701,6 +704,7 @@ def fit_cp_als(
     max_iter: int = 500,
     tol: float = 1e-8,
     extrapolate: bool = True,
+    solver: str = "als",
     rng: int | np.random.Generator | None = None,
 ) -> CPFit:
     """Fit a rank-``rank`` CP tensor to observed entries by alternating least squares.
@@ -739,11 +743,17 @@ def fit_cp_als(
         if it lowers the objective (Ang & Gillis' HER, step adapted between 0 and 1): the
         objective still never increases, and on nearly collinear factors the tolerance is
         met in about 0.6 times the sweeps (measured on fully observed rank-4 tensors).
+    solver : {"als", "lm"}, default "als"
+        "lm": Levenberg-Marquardt (`tesseract_mb.estimators.lm.fit_cp_lm`, all factors at
+        once, restarts chosen on held-out entries; scalar values without ``simplex_rows``
+        only; ``extrapolate`` does not apply). On nonnegative noise-free problems it
+        recovers as often as ALS at 1-7x its speed (``benchmarks/bench_recovery.py``).
     rng : int, Generator or None
 
     Returns
     -------
     CPFit
+        With ``solver="lm"`` an `~tesseract_mb.estimators.lm.LMFit` (held-out diagnostics).
 
     Warns
     -----
@@ -766,6 +776,28 @@ def fit_cp_als(
     True
     """
     f = "fit_cp_als"
+    check_choice(solver, "solver", SOLVERS, func=f)
+    if solver == "lm":
+        if simplex_rows or np.ndim(values) != 1:
+            raise ValueError(
+                "solver='lm' of fit_cp_als fits scalar values (shape (m,)) without "
+                "simplex_rows; use solver='als' for tensors with a trailing mode."
+            )
+        from .lm import fit_cp_lm  # lm builds on this module's CPFit: imported on use
+
+        return fit_cp_lm(
+            coords,
+            values,
+            shape,
+            rank,
+            counts=counts,
+            ridge=ridge,
+            init=init,
+            n_restarts=n_restarts,
+            max_iter=max_iter,
+            tol=tol,
+            rng=rng,
+        )
     shape = tuple(check_int(s, "shape", low=1, func=f) for s in shape)
     rank = check_int(rank, "rank", low=1, func=f)
     idx, y, c, trailing = _check_problem(coords, values, shape, counts)
