@@ -86,6 +86,16 @@ def _int_at_least(low: int) -> Callable[[str], int]:
     return parse
 
 
+def _rank_or_auto(text: str) -> int | str:
+    """A CP rank (int >= 1) or "auto" (chosen from data)."""
+    if text == "auto":
+        return text
+    try:
+        return _int_at_least(1)(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"must be an int >= 1 or 'auto', got {text!r}") from None
+
+
 def _float_in(low: float, high: float, *, high_open: bool = False) -> Callable[[str], float]:
     right = ")" if high_open else "]"
 
@@ -420,15 +430,16 @@ def _build_parser() -> _Parser:
     )
     g.add_argument(
         "--reward-rank",
-        type=_int_at_least(1),
+        type=_rank_or_auto,
         default=DEFAULT_FIT_RANK,
-        help=f"CP rank of R-hat(s) ({DEFAULT_FIT_RANK})",
+        help=f"CP rank of R-hat(s), or auto (als, with --transition-rank auto): each "
+        f"state's ranks chosen on held-out entries ({DEFAULT_FIT_RANK})",
     )
     g.add_argument(
         "--transition-rank",
-        type=_int_at_least(1),
+        type=_rank_or_auto,
         default=DEFAULT_FIT_RANK,
-        help=f"CP components of P-hat(s), intercept included ({DEFAULT_FIT_RANK})",
+        help=f"CP components of P-hat(s), intercept included, or auto ({DEFAULT_FIT_RANK})",
     )
     g.add_argument(
         "--holdout",
@@ -1129,6 +1140,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     if skipped:
         raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
     k1, k2 = args.reward_rank, args.transition_rank
+    if "auto" in (k1, k2) and (k1 != k2 or method != "als"):
+        raise ValueError(
+            "--reward-rank auto and --transition-rank auto go together, with --method als "
+            f"(got {k1}/{k2}, --method {method})."
+        )
     rep, _ = _heldout(args, data, [method], options, k1, k2)
     start = time.perf_counter()
     with _quiet_fits():
@@ -1150,6 +1166,12 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     }
     path = save_model(model, args.output, n_samples=data.n_samples, seed=args.seed, metadata=meta)
     ranks = f"ranks {k1}/{k2}" if est.uses_ranks else "no ranks"
+    if k1 == "auto":
+        chosen = model.diagnostics  # type: ignore[attr-defined]
+        ranks = (
+            f"ranks chosen per state: R-hat {chosen.reward_ranks.tolist()}, P-hat "
+            f"{chosen.transition_ranks.tolist()} components"
+        )
     plan = f"{PROG} plan --model {path}" + ("" if args.gamma is not None else " --gamma 0.9")
     lines = [
         _describe_data(data, args.data),

@@ -95,3 +95,59 @@ def test_too_few_entries_returns_the_largest_unscored() -> None:
     )
     assert choice.rank == 2
     assert np.all(np.isnan(choice.errors))
+
+
+@pytest.mark.filterwarnings(
+    "ignore::tesseract_mb.estimators.als.ConvergenceWarning",
+    "ignore::tesseract_mb.estimators.model.InsufficientDataWarning",
+)
+def test_estimate_model_auto_ranks_are_reported_and_fit_as_well() -> None:
+    from tesseract_mb import generate_mmdp, model_errors, sample_transitions, uniform_policy
+    from tesseract_mb.estimators import estimate_model
+
+    m = generate_mmdp(4, 6, 2, reward_rank=3, transition_rank=2, rng=3)
+    data = sample_transitions(m, uniform_policy(2, 4, 6), 20_000, rng=1)
+    auto = estimate_model(data, reward_rank="auto", transition_rank="auto", rng=0)
+    given = estimate_model(data, reward_rank=3, transition_rank=2, rng=0)
+    d = auto.diagnostics
+    assert d.reward_ranks.shape == (2,)
+    assert np.all((d.reward_ranks >= 0) & (d.reward_ranks <= 6))
+    assert auto.reward_rank == max(1, int(d.reward_ranks.max()))
+    assert auto.transition_rank == int(d.transition_ranks.max())
+    e_auto, e_given = model_errors(m, auto), model_errors(m, given)
+    assert e_auto.reward_relative < 1.5 * e_given.reward_relative
+    assert e_auto.transition_relative < 1.5 * e_given.transition_relative
+    with pytest.raises(ValueError, match="'auto' together"):
+        estimate_model(data, reward_rank="auto", transition_rank=2)
+    with pytest.raises(ValueError, match="method='als' only"):
+        estimate_model(data, reward_rank="auto", transition_rank="auto", method="als-mom")
+
+
+@pytest.mark.filterwarnings(
+    "ignore::tesseract_mb.estimators.als.ConvergenceWarning",
+    "ignore::tesseract_mb.estimators.model.InsufficientDataWarning",
+)
+def test_cli_fit_with_auto_ranks(tmp_path, capsys) -> None:
+    from tesseract_mb import generate_mmdp, sample_transitions, uniform_policy
+    from tesseract_mb.cli import main
+    from tesseract_mb.estimators.files import load_model
+    from tesseract_mb.logs import write_transitions
+
+    m = generate_mmdp(4, 6, 2, rng=0)
+    write_transitions(
+        sample_transitions(m, uniform_policy(2, 4, 6), 5000, rng=1), tmp_path / "l.csv"
+    )
+    out = tmp_path / "m.npz"
+    args = ["fit", "--data", str(tmp_path / "l.csv"), "--output", str(out)]
+    assert main([*args, "--reward-rank", "auto", "--transition-rank", "auto"]) == 0
+    assert "ranks chosen per state" in capsys.readouterr().out
+    model = load_model(out)
+    assert model.reward_rank >= 1
+    out.unlink()
+    assert main([*args, "--reward-rank", "auto", "--transition-rank", "2"]) == 2
+    assert "go together" in capsys.readouterr().err
+    assert not out.exists()
+    with pytest.raises(SystemExit) as info:
+        main([*args, "--reward-rank", "two"])
+    assert info.value.code == 2
+    assert "int >= 1 or 'auto'" in capsys.readouterr().err

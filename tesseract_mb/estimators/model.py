@@ -32,13 +32,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._validation import as_generator, check_choice, check_float, check_int
-from ..cp import CPTensor, concatenate, constant_cp, evaluate_fibers
+from ..cp import CPTensor, concatenate, constant_cp, evaluate, evaluate_fibers
 from ..protocols import CPModelMixin
 from ..sampling import Dataset
-from .als import fit_cp_als_cv
+from .als import ConvergenceWarning, fit_cp_als_cv
 from .distributions import shrink_to_distribution
 from .mom import MOM_RULES, select_median_of_means
 from .observations import StateObservations, group_observations
+from .ranks import select_rank
 from .rtpm import moment_entries, whitened_rtpm
 
 __all__ = [
@@ -433,6 +434,108 @@ def _fit_als_states(ctx: _Context) -> list[_StateFit]:
     return [ctx.fit_state(ctx.obs[s], ctx.state_streams[s]) for s in range(ctx.n_states)]
 
 
+#: Largest rank ``"auto"`` considers (each state's data may cap it lower: the identifiable
+#: rank, degrees of freedom <= distinct observed joint actions).
+AUTO_MAX_RANK = 6
+
+
+def _choose_ranks(
+    obs: StateObservations, holdout: float, max_rank: int, n_states: int, rng: np.random.Generator
+) -> tuple[int | None, int | None]:
+    """Per-state ranks by held-out error and the one-standard-error rule (`select_rank`).
+
+    Candidates run from 0 (the constant tensor) to the largest identifiable rank up to
+    ``max_rank``; the reward tensor and the transition tensor's free components (besides
+    q_0) are chosen separately, on the same split of the state's distinct joint actions.
+    Returns (k1, k2 free) or None where there is nothing to choose (no samples).
+    """
+    if obs.n_samples == 0:
+        return None, None
+    shape = obs.shape
+    top = max(_identifiable_rank(max_rank, obs.n_distinct, shape), 0)
+    r_rng, p_rng = rng.spawn(2)
+
+    def fitter(simplex: bool) -> Any:
+        def fit(coords: Any, values: Any, counts: Any, rank: int, stream: Any) -> CPTensor:
+            if rank == 0:
+                mean = (counts @ (values if simplex else values[:, None])) / counts.sum()
+                if simplex:
+                    return _constant_transition(mean, shape)
+                return _constant_reward(float(mean[0]), shape)
+            return fit_cp_als_cv(
+                coords,
+                values,
+                shape,
+                rank,
+                counts=counts,
+                simplex_rows=simplex,
+                holdout=holdout,
+                rng=stream,
+            ).cp
+
+        return fit
+
+    def fibres(cp: CPTensor, coords: Any) -> NDArray[np.float64]:
+        return evaluate_fibers(cp, coords, mode=-1)
+
+    def entries(cp: CPTensor, coords: Any) -> NDArray[np.float64]:
+        return evaluate(cp, coords)[:, None]
+
+    candidates = range(top + 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        k1 = select_rank(
+            fitter(False),
+            entries,
+            obs.coords,
+            obs.reward_mean,
+            obs.counts,
+            candidates,
+            holdout=holdout,
+            rng=r_rng,
+        ).rank
+        k2 = 0
+        if n_states > 1:
+            k2 = select_rank(
+                fitter(True),
+                fibres,
+                obs.coords,
+                obs.next_freq,
+                obs.counts,
+                candidates,
+                holdout=holdout,
+                rng=p_rng,
+            ).rank
+    return k1, k2
+
+
+def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
+    """``method="als"`` with ``"auto"`` ranks: each state's ranks chosen, then fitted."""
+    fits = []
+    for s in range(ctx.n_states):
+        choose_rng, fit_rng = ctx.state_streams[s].spawn(2)
+        obs = ctx.obs[s]
+        k1, k2 = _choose_ranks(obs, ctx.holdout, max_rank, ctx.n_states, choose_rng)
+        r = ctx.reward_rank if k1 is None else k1
+        t = ctx.transition_rank if k2 is None else k2 + 1
+        init = None if ctx.init is None else (ctx.init.rewards[s], ctx.init.transitions[s])
+        fits.append(
+            _fit_state(
+                obs,
+                r,
+                t,
+                ctx.n_states,
+                ctx.holdout,
+                fit_rng,
+                ctx.global_reward,
+                ctx.global_next,
+                warn=True,
+                init=init,
+            )
+        )
+    return fits
+
+
 def _fit_als_mom_states(
     ctx: _Context,
     dataset: Dataset,
@@ -479,8 +582,8 @@ def _fit_als_mom_states(
 def estimate_model(
     dataset: Dataset,
     *,
-    reward_rank: int,
-    transition_rank: int,
+    reward_rank: int | str,
+    transition_rank: int | str,
     method: str = "als",
     n_folds: int = 5,
     fold_mode: str = "contiguous",
@@ -491,6 +594,7 @@ def estimate_model(
     gamma: float | None = None,
     init: CPModel | None = None,
     project: bool = True,
+    max_rank: int = AUTO_MAX_RANK,
     rng: int | np.random.Generator | None = None,
 ) -> CPModel:
     """Estimate R-hat(s) and P-hat(s) for every state of ``dataset`` in CP form.
@@ -528,6 +632,12 @@ def estimate_model(
         An earlier fit on the same states and joint actions (Algorithm 1's previous
         iteration) that warm-starts every ALS fit whose ranks it matches (``"als"`` and
         ``"als-mom"``; ``"rtpm"`` has nothing to warm-start).
+    max_rank : int >= 1, default `AUTO_MAX_RANK`
+        With ``reward_rank="auto"`` and ``transition_rank="auto"`` (method ``"als"``): each
+        state's ranks are chosen from 0 (the constant tensor) up to this (and the
+        identifiable rank of its data) by held-out error with the one-standard-error rule
+        (`tesseract_mb.estimators.ranks.select_rank`); the chosen ranks are in
+        ``diagnostics.reward_ranks`` / ``transition_ranks`` (components, q_0 included).
     project : bool, default True
         ``"als"`` and ``"als-mom"``: make every P-hat(s) a certified distribution by
         shrinking its action-dependent part toward the intercept q_0 where it would be
@@ -565,9 +675,20 @@ def estimate_model(
             f"The 'dataset' parameter of {f} must be a Dataset. "
             f"Got {type(dataset).__name__} instead."
         )
-    reward_rank = check_int(reward_rank, "reward_rank", low=1, func=f)
-    transition_rank = check_int(transition_rank, "transition_rank", low=1, func=f)
     check_choice(method, "method", CP_METHODS, func=f)
+    auto = reward_rank == "auto" or transition_rank == "auto"
+    if auto and (reward_rank, transition_rank) != ("auto", "auto"):
+        raise ValueError(
+            f"{f}: 'reward_rank' and 'transition_rank' are 'auto' together (both chosen from "
+            f"data) or both integers; got {reward_rank!r} and {transition_rank!r}."
+        )
+    if auto and method != "als":
+        raise ValueError(f"{f}: ranks 'auto' are chosen for method='als' only; got {method!r}.")
+    max_rank = check_int(max_rank, "max_rank", low=1, func=f)
+    reward_rank = max_rank if auto else check_int(reward_rank, "reward_rank", low=1, func=f)
+    transition_rank = (
+        max_rank + 1 if auto else check_int(transition_rank, "transition_rank", low=1, func=f)
+    )
     check_choice(fold_mode, "fold_mode", FOLD_MODES, func=f)
     if slice_rank is not None:
         slice_rank = check_int(slice_rank, "slice_rank", low=1, func=f)
@@ -608,10 +729,15 @@ def estimate_model(
     )
     if method == "rtpm":
         fits = _fit_rtpm_states(ctx, slice_rank or transition_rank)
+    elif method == "als" and auto:
+        fits = _fit_als_auto_states(ctx, max_rank)
     elif method == "als":
         fits = _fit_als_states(ctx)
     else:
         fits = _fit_als_mom_states(ctx, dataset, n_folds, fold_mode, rule, eps, gen)
+    if auto:  # the model's ranks: the largest chosen over the states
+        reward_rank = max(1, max(fit.reward_rank for fit in fits))
+        transition_rank = max(fit.transition_rank for fit in fits)
     if project and method != "rtpm":
         for fit in fits:
             fit.transition = shrink_to_distribution(fit.transition)[0]
