@@ -246,22 +246,24 @@ class _Problem:
         return self._work[rank]
 
     def blocks(self) -> list[tuple[tuple[int, ...], NDArray[np.intp]]]:
-        """Modes taken two at a time, each pair with its joint index u_i |U_j| + u_j.
+        """Consecutive modes grouped while their joint actions number at most 4096, each
+        group with its joint index (row-major over the group's modes).
 
-        A full row product from the |U_i| |U_j| x k table of a pair gathers half as often
-        as one mode at a time; a pair with more than 4096 joint actions stays split.
+        A full row product from the small table of a group (at most 4096 x k) gathers once
+        per group instead of once per mode: 4 gathers instead of 10 at n = 10, |U| = 10.
         """
         if self._blocks is None:
             self._blocks = []
             i = 0
             while i < self.n:
-                if i + 1 < self.n and self.shape[i] * self.shape[i + 1] <= 4096:
-                    joint = self.cols[i] * self.shape[i + 1] + self.cols[i + 1]
-                    self._blocks.append(((i, i + 1), joint))
-                    i += 2
-                else:
-                    self._blocks.append(((i,), self.cols[i]))
-                    i += 1
+                modes, size, joint = [i], self.shape[i], self.cols[i]
+                while i + len(modes) < self.n and size * self.shape[i + len(modes)] <= 4096:
+                    nxt = i + len(modes)
+                    joint = joint * self.shape[nxt] + self.cols[nxt]
+                    size *= self.shape[nxt]
+                    modes.append(nxt)
+                self._blocks.append((tuple(modes), joint))
+                i += len(modes)
         return self._blocks
 
     def sorted_yw(self, mode: int) -> NDArray[np.float64]:
@@ -452,9 +454,8 @@ def _objective(
     x = ws.z
     for b, (modes, col) in enumerate(pb.blocks()):
         f = st.a[modes[0]]
-        if len(modes) == 2:
-            g = st.a[modes[1]]
-            f = (f[:, None, :] * g[None, :, :]).reshape(-1, f.shape[1])
+        for i in modes[1:]:  # the group's table: row-major products of its modes' rows
+            f = (f[:, None, :] * st.a[i][None, :, :]).reshape(-1, f.shape[1])
         if b == 0:
             _gather(f, col, x)
         else:
@@ -660,6 +661,18 @@ def _init_state(init: Any, pb: _Problem, rank: int, rng: np.random.Generator) ->
     st = _State(a=[np.array(f, dtype=float) for f in a], c=np.array(cm, dtype=float), q0=q0)
     _rebalance(st, trailing)
     return st
+
+
+def _collapsed(st: _State) -> bool:
+    """Every free component has an all-zero factor column: a fixed point of ridge ALS.
+
+    (Its normal equations are then zero for the next sweeps too; only q_0 could still move,
+    and it is already the mean residual.)
+    """
+    dead = np.zeros(st.c.shape[1], dtype=bool)
+    for f in st.a:
+        dead |= ~f.any(axis=0)
+    return bool(dead.all())
 
 
 def _copy_state(st: _State) -> _State:
@@ -903,7 +916,7 @@ def _fit(
             pred -= new
             change = float(np.vdot(pred, pred))
             pred = new
-            if change <= tol * tol * float(np.vdot(new, new)):
+            if change <= tol * tol * float(np.vdot(new, new)) or _collapsed(st):
                 converged = True
                 break
             if watch is not None:
