@@ -288,10 +288,10 @@ class _Problem:
 
     def svd_directions(self, mode: int) -> NDArray[np.float64]:
         """Eigenvectors (descending) of the Gram matrix of the zero-filled unfolding, cached."""
-        if mode not in self._svd_dirs:
+        if not self._svd_dirs:
             target = self.y - self.intercept()[None, :] if self.simplex_rows else self.y
-            g = unfolding_gram(self.idx, target, self.shape, mode)
-            self._svd_dirs[mode] = np.linalg.eigh(g)[1][:, ::-1]
+            for j, g in enumerate(_unfolding_grams(self.cols, target, self.shape)):
+                self._svd_dirs[j] = np.linalg.eigh(g)[1][:, ::-1]
         return self._svd_dirs[mode]
 
 
@@ -576,16 +576,50 @@ def unfolding_gram(
     if mode == n:
         return y.T @ y
     others = [i for i in range(n) if i != mode]
-    size = shape[mode]
-    act = coords[:, mode]
-    shared, col = _shared_columns(coords, shape, others)
+    sizes = tuple(shape[i] for i in others)
+    if math.prod(sizes) >= 2**62:  # byte keys
+        keys: NDArray[Any] = row_keys(coords[:, others], sizes)
+    else:  # the row-major index over the other modes
+        keys = np.zeros(coords.shape[0], dtype=np.int64)
+        for i, size in zip(others, sizes, strict=True):
+            keys *= size
+            keys += coords[:, i]
+    return _mode_gram(coords[:, mode], keys, y, shape[mode])
+
+
+def _unfolding_grams(
+    cols: list[NDArray[np.intp]], y: NDArray[np.float64], shape: tuple[int, ...]
+) -> list[NDArray[np.float64]]:
+    """`unfolding_gram` of every joint-action mode, the column keys from one linear index."""
+    n = len(shape)
+    if math.prod(shape) >= 2**62 or n == 1:
+        idx = np.stack(cols, axis=1)
+        return [unfolding_gram(idx, y, shape, j) for j in range(n)]
+    strides = [math.prod(shape[i + 1 :]) for i in range(n)]
+    full = np.zeros(cols[0].shape[0], dtype=np.int64)
+    for col, stride in zip(cols, strides, strict=True):
+        full += col * stride
+    return [_mode_gram(cols[j], full - cols[j] * strides[j], y, shape[j]) for j in range(n)]
+
+
+def _mode_gram(
+    act: NDArray[Any], keys: NDArray[Any], y: NDArray[np.float64], size: int
+) -> NDArray[np.float64]:
+    """sum over columns (equal ``keys``) of x x^T, x the column's values at rows ``act``."""
+    if keys.dtype == np.int64:
+        srt = np.sort(keys)
+        repeated = srt[1:][srt[1:] == srt[:-1]]
+        shared = np.isin(keys, repeated) if repeated.size else np.zeros(keys.shape[0], bool)
+    else:  # byte keys (more than 2^62 columns)
+        _, inv, per = np.unique(keys, return_inverse=True, return_counts=True)
+        shared = per[inv.ravel()] > 1
     out = np.zeros((size, size))
     sq = np.einsum("ij,ij->i", y, y)
     sq[shared] = 0.0
     out[np.diag_indices(size)] = np.bincount(act, weights=sq, minlength=size)
     if shared.any():
         d = y.shape[1]
-        _, sub = np.unique(col, return_inverse=True)
+        _, sub = np.unique(keys[shared], return_inverse=True)
         n_cols = int(sub.max()) + 1
         # Columns (other-mode key, t): duplicates are summed by the COO -> CSR conversion.
         keys_t = (sub.ravel()[:, None] * d + np.arange(d)[None, :]).ravel()
@@ -593,29 +627,6 @@ def unfolding_gram(
         x = scipy.sparse.csr_matrix((y[shared].ravel(), (rows_t, keys_t)), shape=(size, n_cols * d))
         out += (x @ x.T).toarray()
     return out
-
-
-def _shared_columns(
-    coords: NDArray[np.int64], shape: tuple[int, ...], others: list[int]
-) -> tuple[NDArray[np.bool_], NDArray[Any]]:
-    """Rows whose other-mode key (their unfolding column) is shared, and those rows' keys."""
-    m = coords.shape[0]
-    if not others:
-        return np.ones(m, dtype=bool), np.zeros(m, dtype=np.int64)
-    sizes = [shape[i] for i in others]
-    if math.prod(sizes) >= 2**62:  # byte keys: group them all
-        keys = row_keys(coords[:, others], tuple(sizes))
-        _, inv, per = np.unique(keys, return_inverse=True, return_counts=True)
-        shared = per[inv.ravel()] > 1
-        return shared, inv.ravel()[shared]
-    keys = np.zeros(m, dtype=np.int64)
-    for i, s in zip(others, sizes, strict=True):
-        keys *= s
-        keys += coords[:, i]
-    srt = np.sort(keys)
-    repeated = srt[1:][srt[1:] == srt[:-1]]
-    shared = np.isin(keys, repeated) if repeated.size else np.zeros(m, dtype=bool)
-    return shared, keys[shared]
 
 
 def _init_state(init: Any, pb: _Problem, rank: int, rng: np.random.Generator) -> _State:
