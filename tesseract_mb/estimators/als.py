@@ -494,27 +494,20 @@ def _sweep(st: _State, pb: _Problem, ridge: float, ws: _Work) -> tuple[float, ND
     norms = np.array([_col_norms(f) for f in st.a + ([st.c] if trailing else [])])
     pend = np.ones_like(norms)
     acc = np.ones_like(norms)  # row n (trailing): C's multiplier since t was formed
-    suffix = ws.suffix
-    run = w[None, :]
-    for i in range(n - 1, 0, -1):
-        _gather(st.a[i], cols[i], ws.gath)
-        np.multiply(run, ws.gath, out=suffix[i - 1])
-        run = suffix[i - 1]
+    _suffixes(st, pb, ws)
     ctc = None
     if trailing:
         ctc = st.c.T @ st.c
-        t = ws.t
-        np.matmul(st.c.T, pb.yw, out=t)  # C^T (w y - w q_0), (k, m)
+        np.matmul(st.c.T, pb.yw, out=ws.t)  # C^T (w y - w q_0), (k, m)
         if pb.simplex_rows:
-            t -= np.outer(st.q0 @ st.c, w)
-    ridge_eye = ridge * np.eye(k)
+            ws.t -= np.outer(st.q0 @ st.c, w)
     x = ws.z
     for j in range(n):
-        sfx = w[None, :] if j == n - 1 else suffix[j]
+        sfx = w[None, :] if j == n - 1 else ws.suffix[j]
         # The (k, m) row product prod_{i != j} A_i[cols_i], weighted by w.
         z = np.broadcast_to(sfx, (k, m)) if j == 0 else np.multiply(ws.prefix, sfx, out=ws.z)
         if trailing:
-            np.take(t, pb.groups[j].perm, axis=1, out=ws.ts, mode="clip")
+            np.take(ws.t, pb.groups[j].perm, axis=1, out=ws.ts, mode="clip")
             rhs = ws.ts
         else:
             rhs = pb.sorted_yw(j)
@@ -532,32 +525,60 @@ def _sweep(st: _State, pb: _Problem, ridge: float, ws: _Work) -> tuple[float, ND
             _gather(st.a[0] * pend[0], cols[0], ws.prefix)
             if n == 1:
                 np.multiply(ws.prefix, w, out=x)
-        elif j < n - 1:
-            _gather(st.a[j] * pend[j], cols[j], ws.gath)
-            ws.prefix *= ws.gath
         else:
             _gather(st.a[j] * pend[j], cols[j], ws.gath)
-            x *= ws.gath  # z (prefix * w) times the last mode: the full row product
+            if j < n - 1:
+                ws.prefix *= ws.gath
+            else:  # z (prefix * w) times the last mode: the full row product
+                x *= ws.gath
     d_all = acc[:n].prod(axis=0)  # x times d_all is the product of the current factors
     if trailing:
-        gram = (x @ x.T) * (d_all[:, None] * d_all[None, :])
-        xw = (x @ w) * d_all  # sum_j c_j z_j
-        rhs_c = (pb.yw @ x.T) * d_all[None, :] - np.outer(st.q0, xw)  # (d, k)
-        st.c = np.linalg.solve(gram + ridge_eye, rhs_c.T).T
-        if pb.simplex_rows:
-            st.c -= st.c.mean(axis=0, keepdims=True)
-            st.q0 = (pb.yw @ w - st.c @ xw) / float(np.sum(pb.c))
-            st.q0 += (1.0 - st.q0.sum()) / st.q0.shape[0]
-        pend[n] = 1.0
-        norms[n] = _col_norms(st.c)
-        scales = _balance(norms)
-        pend *= scales
-        norms *= scales
-        d_all = d_all * scales[:n].prod(axis=0)
+        d_all = _update_trailing(st, pb, x, d_all, ridge, norms, pend)
     for f, sc in zip(st.a + ([st.c] if trailing else []), pend, strict=True):
         f *= sc
     fitted = (st.c * d_all[None, :]) @ x
     return _loss(pb, fitted, st.q0, ridge * float(np.sum(norms * norms)))
+
+
+def _suffixes(st: _State, pb: _Problem, ws: _Work) -> None:
+    """ws.suffix[j] = w * prod_{i > j} A_i[cols_i] for j < n - 1, from the current factors."""
+    run = pb.w[None, :]
+    for i in range(pb.n - 1, 0, -1):
+        _gather(st.a[i], pb.cols[i], ws.gath)
+        np.multiply(run, ws.gath, out=ws.suffix[i - 1])
+        run = ws.suffix[i - 1]
+
+
+def _update_trailing(
+    st: _State,
+    pb: _Problem,
+    x: NDArray[np.float64],
+    d_all: NDArray[np.float64],
+    ridge: float,
+    norms: NDArray[np.float64],
+    pend: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """The trailing factor C (and q_0 with simplex rows) given the full row product.
+
+    ``x * d_all`` is the weighted product of the action factors (k, m). Rebalances after the
+    update and returns the new ``d_all``; ``norms`` and ``pend`` are updated in place.
+    """
+    n = pb.n
+    k = st.c.shape[1]
+    gram = (x @ x.T) * (d_all[:, None] * d_all[None, :])
+    xw = (x @ pb.w) * d_all  # sum_j c_j z_j
+    rhs = (pb.yw @ x.T) * d_all[None, :] - np.outer(st.q0, xw)  # (d, k)
+    st.c = np.asarray(np.linalg.solve(gram + ridge * np.eye(k), rhs.T).T, dtype=float)
+    if pb.simplex_rows:
+        st.c -= st.c.mean(axis=0, keepdims=True)
+        st.q0 = (pb.yw @ pb.w - st.c @ xw) / float(np.sum(pb.c))
+        st.q0 += (1.0 - st.q0.sum()) / st.q0.shape[0]
+    pend[n] = 1.0
+    norms[n] = _col_norms(st.c)
+    scales = _balance(norms)
+    pend *= scales
+    norms *= scales
+    return d_all * scales[:n].prod(axis=0)
 
 
 def unfolding_gram(
