@@ -286,6 +286,12 @@ class _Problem:
         rms = float(np.sqrt(np.average(np.sum(target**2, axis=1), weights=self.c) / max(d, 1)))
         return q0, rms or 1.0
 
+    @functools.cached_property
+    def free_power(self) -> float:
+        """sum_j c_j ||y_j - q_0||^2 (q_0 the starting intercept, zero without simplex rows)."""
+        q0 = self.start[0]
+        return float(np.sum(self.c @ (self.y - q0[None, :]) ** 2))
+
     def svd_directions(self, mode: int) -> NDArray[np.float64]:
         """Eigenvectors (descending) of the Gram matrix of the zero-filled unfolding, cached."""
         if not self._svd_dirs:
@@ -449,8 +455,9 @@ def _rebalance(st: _State, trailing: bool) -> None:
 
 def _objective(
     st: _State, pb: _Problem, ridge: float, ws: _Work
-) -> tuple[float, NDArray[np.float64]]:
-    """The objective and the weighted fitted values w T(u_j, .) (d, m), from scratch."""
+) -> tuple[float, NDArray[np.float64], float]:
+    """`_loss` of the state from scratch: objective, weighted fitted values w T(u_j, .) (d, m)
+    and the power of their free part."""
     x = ws.z
     for b, (modes, col) in enumerate(pb.blocks()):
         f = st.a[modes[0]]
@@ -470,16 +477,20 @@ def _objective(
 
 def _loss(
     pb: _Problem, fitted: NDArray[np.float64], q0: NDArray[np.float64], penalty: float
-) -> tuple[float, NDArray[np.float64]]:
-    """Objective and weighted fitted values, given C z weighted (d, m) and the intercept."""
+) -> tuple[float, NDArray[np.float64], float]:
+    """Objective, weighted fitted values and the power of their free part, given C z weighted
+    (d, m) and the intercept (the free part is C z: without q_0)."""
+    free = float(np.vdot(fitted, fitted))
     if pb.simplex_rows:
         fitted += q0[:, None] * pb.w[None, :]
     resid = pb.yw - fitted
-    return float(np.vdot(resid, resid)) + penalty, fitted
+    return float(np.vdot(resid, resid)) + penalty, fitted, free
 
 
-def _sweep(st: _State, pb: _Problem, ridge: float, ws: _Work) -> tuple[float, NDArray[np.float64]]:
-    """One ALS sweep over every mode; returns the objective and the weighted fitted values.
+def _sweep(
+    st: _State, pb: _Problem, ridge: float, ws: _Work
+) -> tuple[float, NDArray[np.float64], float]:
+    """One ALS sweep over every mode; returns `_loss` after it.
 
     The row products prod_{i != j} A_i[cols_i] come from a prefix (updated factors, modes < j)
     and a suffix (factors at the start of the sweep, modes > j) product, so a sweep gathers
@@ -695,18 +706,6 @@ def _init_state(init: Any, pb: _Problem, rank: int, rng: np.random.Generator) ->
     return st
 
 
-def _collapsed(st: _State) -> bool:
-    """Every free component has an all-zero factor column: a fixed point of ridge ALS.
-
-    (Its normal equations are then zero for the next sweeps too; only q_0 could still move,
-    and it is already the mean residual.)
-    """
-    dead = np.zeros(st.c.shape[1], dtype=bool)
-    for f in st.a:
-        dead |= ~f.any(axis=0)
-    return bool(dead.all())
-
-
 def _copy_state(st: _State) -> _State:
     return _State(a=[f.copy() for f in st.a], c=st.c.copy(), q0=st.q0.copy())
 
@@ -920,22 +919,22 @@ def _fit(
     best: tuple[_State, list[float], bool, int, float] | None = None
     for r, stream in enumerate(rng.spawn(n_restarts)):
         st = _init_state(init if r == 0 else "random", pb, rank, stream)
-        loss, pred = _objective(st, pb, ridge, ws)
+        loss, pred, _ = _objective(st, pb, ridge, ws)
         losses = [loss]
         converged = False
         beta, beta_max = 0.5, 1.0
         above = 0
         for _ in range(max_iter):
             prev = _copy_state(st) if accelerate else None
-            loss, new = _sweep(st, pb, ridge, ws)
+            loss, new, free = _sweep(st, pb, ridge, ws)
             if prev is not None:
                 # Extrapolation (Ang & Gillis' HER): try st + beta (st - prev); keep it only
                 # if it lowers the objective, so the loss still never increases. It shortens
                 # the swamps of ALS on nearly collinear factors.
                 trial = _extrapolate(st, prev, beta)
-                t_loss, t_pred = _objective(trial, pb, ridge, ws)
+                t_loss, t_pred, t_free = _objective(trial, pb, ridge, ws)
                 if t_loss < loss:
-                    st, loss, new = trial, t_loss, t_pred
+                    st, loss, new, free = trial, t_loss, t_pred, t_free
                     beta = min(beta_max, 1.05 * beta)
                     beta_max = min(1.0, 1.01 * beta_max)
                 else:
@@ -948,7 +947,9 @@ def _fit(
             pred -= new
             change = float(np.vdot(pred, pred))
             pred = new
-            if change <= tol * tol * float(np.vdot(new, new)) or _collapsed(st):
+            # A fit whose free components died (their fitted power is at rounding level) sits
+            # at a fixed point of ridge ALS: the next sweeps keep it there.
+            if change <= tol * tol * float(np.vdot(new, new)) or free <= 1e-20 * pb.free_power:
                 converged = True
                 break
             if watch is not None:
