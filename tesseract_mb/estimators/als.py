@@ -168,6 +168,8 @@ class _Work:
     def __init__(self, n: int, k: int, m: int, trailing: bool) -> None:
         self.pairs = [(p, q) for p in range(k) for q in range(p, k)]
         # Entry (p, q) of a k x k Gram block is pairwise product number full[p k + q].
+        self.iu = np.array([p for p, _ in self.pairs], dtype=np.intp)
+        self.ju = np.array([q for _, q in self.pairs], dtype=np.intp)
         index = {pq: i for i, pq in enumerate(self.pairs)}
         self.full = np.array(
             [index[(min(p, q), max(p, q))] for p in range(k) for q in range(k)], dtype=np.intp
@@ -356,7 +358,7 @@ def _table(f: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def _gather(f: NDArray[np.float64], col: NDArray[np.intp], out: NDArray[np.float64]) -> None:
     """out[:] = F[col].T, (k, m); ``mode="clip"`` lets numpy write into ``out`` unbuffered."""
-    np.take(_table(f), col, axis=1, out=out, mode="clip")
+    _table(f).take(col, axis=1, out=out, mode="clip")
 
 
 def _update_mode(
@@ -378,53 +380,53 @@ def _update_mode(
     """
     k = z.shape[0]
     zs, prods = ws.zs, ws.prods
-    np.take(z, g.perm, axis=1, out=zs, mode="clip")
-    weight = scale[:, None] * scale[None, :]
+    z.take(g.perm, axis=1, out=zs, mode="clip")
+    weight = np.outer(scale, scale)
     if ctc is not None:
         weight *= ctc
-    na = g.actions.shape[0]
+    out = np.zeros((g.size, k))  # an action never observed gets a zero row
     if k <= _PAIRWISE_MAX_RANK:
         npair = len(ws.pairs)
         for i, (p, q) in enumerate(ws.pairs):
             np.multiply(zs[p], zs[q], out=prods[i])
         np.multiply(zs, t, out=prods[npair:])
         sums = np.add.reduceat(prods, g.starts, axis=1)  # (P, observed actions)
-        gram = sums[ws.full].T.reshape(na, k, k) * weight
-        rhs = sums[npair:].T * scale
+        rhs = sums[npair:] * scale[:, None]  # (k, observed actions)
+        if k <= 2 and ridge > 0:
+            out[g.actions] = _solve_small(sums[:npair] * weight[ws.iu, ws.ju][:, None], rhs, ridge)
+            return out
+        gram = sums[ws.full].T.reshape(-1, k, k) * weight
     else:
-        gram = np.empty((na, k, k))
+        gram = np.empty((g.actions.shape[0], k, k))
         for i, (lo, hi) in enumerate(zip(g.starts.tolist(), g.stops.tolist(), strict=True)):
             seg = zs[:, lo:hi]
             np.matmul(seg, seg.T, out=gram[i])
         gram *= weight
         np.multiply(zs, t, out=prods)
-        rhs = np.add.reduceat(prods, g.starts, axis=1).T * scale
-    gram.reshape(na, k * k)[:, :: k + 1] += ridge
-    out = np.zeros((g.size, k))  # an action never observed gets a zero row
-    out[g.actions] = _solve_spd(gram, rhs, ridge > 0)
+        rhs = np.add.reduceat(prods, g.starts, axis=1) * scale[:, None]
+    gram.reshape(-1, k * k)[:, :: k + 1] += ridge
+    out[g.actions] = np.linalg.solve(gram, rhs.T[..., None])[..., 0]
     return out
 
 
-def _solve_spd(
-    gram: NDArray[np.float64], rhs: NDArray[np.float64], definite: bool
+def _solve_small(
+    upper: NDArray[np.float64], rhs: NDArray[np.float64], ridge: float
 ) -> NDArray[np.float64]:
-    """x with gram[i] x[i] = rhs[i] for a stack of symmetric k x k systems, (s, k).
+    """Closed-form solutions of the stacked ridge systems at k = 1, 2, (s, k).
 
-    For k <= 2 and positive definite systems (a positive ridge) the closed form is used: a
-    stacked LAPACK call costs more than the arithmetic there, and Cramer's rule is forward
-    stable for 2 x 2 systems (Higham, Accuracy and Stability of Numerical Algorithms, ch. 1).
+    ``upper`` holds the Gram entries (a,) or (a, b, d) of every system, (P, s), ``rhs`` the
+    right-hand sides (k, s); ridge > 0 keeps the systems positive definite. A stacked LAPACK
+    call costs more than this arithmetic, and Cramer's rule is forward stable for 2 x 2
+    systems (Higham, Accuracy and Stability of Numerical Algorithms, ch. 1).
     """
-    k = gram.shape[1]
-    if definite and k == 1:
-        return rhs / gram[:, 0, :]
-    if definite and k == 2:
-        a, b, d = gram[:, 0, 0], gram[:, 0, 1], gram[:, 1, 1]
-        det = a * d - b * b
-        return (
-            np.stack([d * rhs[:, 0] - b * rhs[:, 1], a * rhs[:, 1] - b * rhs[:, 0]], 1)
-            / det[:, None]
-        )
-    return np.asarray(np.linalg.solve(gram, rhs[..., None])[..., 0])
+    if rhs.shape[0] == 1:
+        return (rhs / (upper + ridge)).T
+    a, b, d = upper[0] + ridge, upper[1], upper[2] + ridge
+    det = a * d - b * b
+    x = np.empty((rhs.shape[1], 2))
+    x[:, 0] = (d * rhs[0] - b * rhs[1]) / det
+    x[:, 1] = (a * rhs[1] - b * rhs[0]) / det
+    return x
 
 
 def _col_norms(f: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -495,16 +497,17 @@ def _sweep(
     The row products prod_{i != j} A_i[cols_i] come from a prefix (updated factors, modes < j)
     and a suffix (factors at the start of the sweep, modes > j) product, so a sweep gathers
     O(m n k) values, not O(m n^2 k). After every update the components are rebalanced; the
-    multipliers are not applied to the (k, m) products but tracked per mode (``acc``: since
-    that mode was gathered, ``pend``: not yet applied to the factor) and folded into the
-    k x k normal equations, so rebalancing costs O(n k) per update.
+    multipliers are not applied to the (k, m) products nor to the other factors but tracked
+    per mode (``acc``) and folded into the k x k normal equations, so rebalancing costs
+    O(n k) per update.
     """
     cols, w, n = pb.cols, pb.w, pb.n
     k, m = st.c.shape[1], pb.m
     trailing = pb.trailing
     norms = np.array([_col_norms(f) for f in st.a + ([st.c] if trailing else [])])
-    pend = np.ones_like(norms)
-    acc = np.ones_like(norms)  # row n (trailing): C's multiplier since t was formed
+    # acc[i]: the rebalancing multipliers not yet applied to factor i, nor to its gathered
+    # values (row n, trailing: to C and to t).
+    acc = np.ones_like(norms)
     _suffixes(st, pb, ws)
     ctc = None
     if trailing:
@@ -518,34 +521,34 @@ def _sweep(
         # The (k, m) row product prod_{i != j} A_i[cols_i], weighted by w.
         z = np.broadcast_to(sfx, (k, m)) if j == 0 else np.multiply(ws.prefix, sfx, out=ws.z)
         if trailing:
-            np.take(ws.t, pb.groups[j].perm, axis=1, out=ws.ts, mode="clip")
+            ws.t.take(pb.groups[j].perm, axis=1, out=ws.ts, mode="clip")
             rhs = ws.ts
         else:
             rhs = pb.sorted_yw(j)
         # z_j leaves mode j out: the multipliers of every other mode since its gather.
         dj = acc[:j].prod(axis=0) * acc[j + 1 :].prod(axis=0)
         st.a[j] = _update_mode(pb.groups[j], z, rhs, ws, dj, ctc, ridge)
-        pend[j] = 1.0
         norms[j] = _col_norms(st.a[j])
+        acc[j] = 1.0
         scales = _balance(norms)
-        pend *= scales
         norms *= scales
         acc *= scales
+        st.a[j] *= acc[j]  # applied to the new factor before it is gathered
         acc[j] = 1.0
         if j == 0:
-            _gather(st.a[0] * pend[0], cols[0], ws.prefix)
+            _gather(st.a[0], cols[0], ws.prefix)
             if n == 1:
                 np.multiply(ws.prefix, w, out=x)
         else:
-            _gather(st.a[j] * pend[j], cols[j], ws.gath)
+            _gather(st.a[j], cols[j], ws.gath)
             if j < n - 1:
                 ws.prefix *= ws.gath
             else:  # z (prefix * w) times the last mode: the full row product
                 x *= ws.gath
     d_all = acc[:n].prod(axis=0)  # x times d_all is the product of the current factors
     if trailing:
-        d_all = _update_trailing(st, pb, x, d_all, ridge, norms, pend)
-    for f, sc in zip(st.a + ([st.c] if trailing else []), pend, strict=True):
+        d_all = _update_trailing(st, pb, x, d_all, ridge, norms, acc)
+    for f, sc in zip(st.a + ([st.c] if trailing else []), acc, strict=True):
         f *= sc
     fitted = (st.c * d_all[None, :]) @ x
     return _loss(pb, fitted, st.q0, ridge * float(np.sum(norms * norms)))
@@ -567,12 +570,12 @@ def _update_trailing(
     d_all: NDArray[np.float64],
     ridge: float,
     norms: NDArray[np.float64],
-    pend: NDArray[np.float64],
+    acc: NDArray[np.float64],
 ) -> NDArray[np.float64]:
     """The trailing factor C (and q_0 with simplex rows) given the full row product.
 
     ``x * d_all`` is the weighted product of the action factors (k, m). Rebalances after the
-    update and returns the new ``d_all``; ``norms`` and ``pend`` are updated in place.
+    update and returns the new ``d_all``; ``norms`` and ``acc`` are updated in place.
     """
     n = pb.n
     k = st.c.shape[1]
@@ -584,10 +587,10 @@ def _update_trailing(
         st.c -= st.c.mean(axis=0, keepdims=True)
         st.q0 = (pb.yw @ pb.w - st.c @ xw) / float(np.sum(pb.c))
         st.q0 += (1.0 - st.q0.sum()) / st.q0.shape[0]
-    pend[n] = 1.0
+    acc[n] = 1.0
     norms[n] = _col_norms(st.c)
     scales = _balance(norms)
-    pend *= scales
+    acc *= scales
     norms *= scales
     return d_all * scales[:n].prod(axis=0)
 
