@@ -304,8 +304,14 @@ class _Problem:
 
 
 def _check_problem(
-    coords: ArrayLike, values: ArrayLike, shape: tuple[int, ...], counts: ArrayLike | None
+    coords: ArrayLike,
+    values: ArrayLike,
+    shape: tuple[int, ...],
+    counts: ArrayLike | None,
+    func: str = "fit_cp_als",
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], bool]:
+    """Validated (coords, values as (m, d), counts, whether values had a trailing mode);
+    errors name ``func`` (the completion solvers share this check)."""
     idx = np.asarray(coords)
     n = len(shape)
     if (
@@ -314,32 +320,32 @@ def _check_problem(
         or (idx.size and not np.issubdtype(idx.dtype, np.integer))
     ):
         raise ValueError(
-            f"The 'coords' parameter of fit_cp_als must be an integer array (m, {n}). "
+            f"The 'coords' parameter of {func} must be an integer array (m, {n}). "
             f"Got {idx.dtype} array of shape {idx.shape}."
         )
     m = idx.shape[0]
     if m == 0:
-        raise ValueError("fit_cp_als needs at least one observed entry; 'coords' is empty.")
+        raise ValueError(f"{func} needs at least one observed entry; 'coords' is empty.")
     if idx.min() < 0 or np.any(idx.max(axis=0) >= np.asarray(shape)):
-        raise ValueError(f"The 'coords' parameter of fit_cp_als must lie inside shape {shape}.")
+        raise ValueError(f"The 'coords' parameter of {func} must lie inside shape {shape}.")
     y = np.asarray(values, dtype=float)
     trailing = y.ndim == 2
     if y.ndim == 1:
         y = y[:, None]
     if y.ndim != 2 or y.shape[0] != m:
         raise ValueError(
-            f"The 'values' parameter of fit_cp_als must have shape ({m},) or ({m}, d). "
+            f"The 'values' parameter of {func} must have shape ({m},) or ({m}, d). "
             f"Got {np.shape(values)}."
         )
     if not np.all(np.isfinite(y)):
-        raise ValueError("The 'values' parameter of fit_cp_als contains NaN or infinity.")
+        raise ValueError(f"The 'values' parameter of {func} contains NaN or infinity.")
     if counts is None:
         c = np.ones(m)
     else:
         c = np.asarray(counts, dtype=float)
         if c.shape != (m,) or not np.all(np.isfinite(c)) or c.min() < 0:
             raise ValueError(
-                f"The 'counts' parameter of fit_cp_als must be {m} finite non-negative weights."
+                f"The 'counts' parameter of {func} must be {m} finite non-negative weights."
             )
     return idx.astype(np.int64, copy=False), y, c, trailing
 

@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_generator, check_choice, check_float, check_int
 from ..cp import CPTensor, as_cp, cp_shape
-from .als import ConvergenceWarning, CPFit, unfolding_gram
+from .als import ConvergenceWarning, CPFit, _check_problem, unfolding_gram
 
 __all__ = ["LM_INITS", "LMFit", "SuspectFitWarning", "fit_cp_lm", "lm_cost"]
 
@@ -373,7 +373,13 @@ def fit_cp_lm(
     f = "fit_cp_lm"
     shape = tuple(check_int(s, "shape", low=1, func=f) for s in shape)
     rank = check_int(rank, "rank", low=1, func=f)
-    idx, y, c = _check(coords, values, shape, counts)
+    idx, y2, c, trailing = _check_problem(coords, values, shape, counts, f)
+    if trailing:
+        raise ValueError(
+            f"The 'values' parameter of {f} must have shape ({idx.shape[0]},): one value per "
+            f"entry. Got {np.shape(values)}."
+        )
+    y = y2[:, 0]
     ridge = check_float(ridge, "ridge", low=0.0, func=f)
     n_restarts = check_int(n_restarts, "n_restarts", low=1, func=f)
     holdout = check_float(holdout, "holdout", low=0.0, high=0.5, low_open=True, func=f)
@@ -440,40 +446,3 @@ def fit_cp_lm(
         restart_errors=errors,
         suspect=suspect,
     )
-
-
-def _check(
-    coords: ArrayLike, values: ArrayLike, shape: tuple[int, ...], counts: ArrayLike | None
-) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
-    idx = np.asarray(coords)
-    n = len(shape)
-    if (
-        idx.ndim != 2
-        or idx.shape[1] != n
-        or (idx.size and not np.issubdtype(idx.dtype, np.integer))
-    ):
-        raise ValueError(
-            f"The 'coords' parameter of fit_cp_lm must be an integer array (m, {n}). "
-            f"Got {idx.dtype} array of shape {idx.shape}."
-        )
-    m = idx.shape[0]
-    if m == 0:
-        raise ValueError("fit_cp_lm needs at least one observed entry; 'coords' is empty.")
-    if idx.min() < 0 or np.any(idx.max(axis=0) >= np.asarray(shape)):
-        raise ValueError(f"The 'coords' parameter of fit_cp_lm must lie inside shape {shape}.")
-    y = np.asarray(values, dtype=float)
-    if y.shape != (m,):
-        raise ValueError(
-            f"The 'values' parameter of fit_cp_lm must have shape ({m},). Got {np.shape(values)}."
-        )
-    if not np.all(np.isfinite(y)):
-        raise ValueError("The 'values' parameter of fit_cp_lm contains NaN or infinity.")
-    if counts is None:
-        c = np.ones(m)
-    else:
-        c = np.asarray(counts, dtype=float)
-        if c.shape != (m,) or not np.all(np.isfinite(c)) or c.min() < 0:
-            raise ValueError(
-                f"The 'counts' parameter of fit_cp_lm must be {m} finite non-negative weights."
-            )
-    return idx.astype(np.int64, copy=False), y, c
