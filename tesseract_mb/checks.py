@@ -331,7 +331,8 @@ def _estimate(config: dict[str, Any], seed: int) -> tuple[MMDP, Any, np.random.G
     method = config["estimator"]
     per_method: dict[str, dict[str, Any]] = {
         "tabular": {"reward_fill": "mean", "transition_fill": "marginal"},
-        "rtpm": {"slice_rank": m.transition_rank},
+        # RTPM's slices as fitted: rows that do not sum to one, Lemma 1's f != 1.
+        "rtpm": {"slice_rank": m.transition_rank, "rows": "as-fitted"},
     }
     options = per_method.get(method, {})
     import warnings

@@ -108,8 +108,16 @@ def test_estimate_runs_every_method_and_als_beats_tabular(
     diag = rows["als"]["diagnostics"]
     assert diag["max_row_sum_rms"] < 1e-9  # P-hat rows sum to one for every joint action
     assert diag["unvisited_states"] == []
-    # RTPM estimates every slice separately: its rows are not normalised, and it says so.
-    assert rows["rtpm"]["diagnostics"]["max_row_sum_rms"] > 1e-6
+    # RTPM estimates every slice separately; its rows are then completed to sum to one and
+    # shrunk where negative, so its P-hat is a distribution like ALS's ...
+    rtpm = rows["rtpm"]["diagnostics"]
+    assert rtpm["max_row_sum_rms"] < 1e-9
+    assert rtpm["min_probability"] >= 0.0
+    # ... and the slices as fitted are not (which the diagnostics say).
+    doc = estimate_json(
+        capsys, "--method", "rtpm", "--samples", "6000", "--fit-rtpm-rows", "as-fitted"
+    )
+    assert doc["results"][0]["diagnostics"]["max_row_sum_rms"] > 1e-6
     # With ~90 samples per joint action, tabular is good here; RTPM is consistent but noisy.
     assert rows["rtpm"]["reward_relative"] < 0.5
 

@@ -13,6 +13,7 @@ import pytest
 
 from tesseract_mb.cp import CPTensor, random_cp, to_dense
 from tesseract_mb.estimators.als import ConvergenceWarning
+from tesseract_mb.estimators.distributions import complete_rows
 from tesseract_mb.estimators.heldout import heldout_metrics, split_holdout
 from tesseract_mb.estimators.joint import (
     STRUCTURE_CHOICES,
@@ -134,6 +135,52 @@ def test_shrink_leaves_a_nonnegative_fit_alone_and_falls_back_to_the_lift() -> N
     assert dense.min() >= -1e-15
     assert info.certified_min >= -1e-15
     np.testing.assert_allclose(dense.sum(axis=1), 1.0, rtol=0, atol=ROW_TOL)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_complete_rows_sums_to_one_and_keeps_rows_that_already_did(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    p = random_cp((3, 4, 5), 3, rng=rng)  # signed, rows summing to anything
+    q0 = rng.random(5) + 0.1
+    done = complete_rows(p, q0)
+    dense, before = to_dense(done), to_dense(p)
+    np.testing.assert_allclose(dense.sum(axis=-1), 1.0, rtol=0, atol=ROW_TOL)
+    # The dense reference: P + q (1 - row sums).
+    want = before + (q0 / q0.sum()) * (1.0 - before.sum(axis=-1, keepdims=True))
+    np.testing.assert_allclose(dense, want, rtol=0, atol=1e-12)
+    assert done.weights.shape[0] == p.weights.shape[0] + 1  # the intercept, no more
+    # A tensor whose rows already sum to one is unchanged, and the shrink then certifies it.
+    ok = signed_distribution_tensor((3, 4), 5, 2, 0.2, seed)
+    np.testing.assert_allclose(to_dense(complete_rows(ok, q0)), to_dense(ok), atol=1e-12)
+    fixed, _ = shrink_to_distribution(done)
+    assert to_dense(fixed).min() >= 0.0
+    np.testing.assert_allclose(to_dense(fixed).sum(axis=-1), 1.0, rtol=0, atol=ROW_TOL)
+    with pytest.raises(ValueError, match="'default' parameter of complete_rows"):
+        complete_rows(p, np.zeros(5))
+    with pytest.raises(ValueError, match="'default' parameter of complete_rows"):
+        complete_rows(p, np.ones(4))
+
+
+def test_rtpm_estimates_are_distributions_unless_asked_for_the_slices() -> None:
+    m = generate_mmdp(4, 4, 2, rng=0)
+    data = sample_transitions(m, uniform_policy(2, 4, 4), 3000, rng=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InsufficientDataWarning)
+        est = estimate_model(data, reward_rank=2, transition_rank=2, method="rtpm", rng=2)
+        raw = estimate_model(
+            data, reward_rank=2, transition_rank=2, method="rtpm", project=False, rng=2
+        )
+    _, truth = dense_model(m)
+    for s in range(m.n_states):
+        p, p_raw = to_dense(est.transitions[s]), to_dense(raw.transitions[s])
+        assert p.min() >= 0.0
+        np.testing.assert_allclose(p.sum(axis=-1), 1.0, rtol=0, atol=ROW_TOL)
+        assert abs(p_raw.sum(axis=-1) - 1.0).max() > 1e-3, "RTPM's slices do not sum to one"
+        # Completing and shrinking does not cost accuracy against the truth.
+        err = np.linalg.norm(p - truth[s])
+        assert err <= 1.05 * np.linalg.norm(p_raw - truth[s]) + 1e-12
+    assert est.diagnostics.row_sum_rms.max() < 1e-9
+    assert raw.diagnostics.row_sum_rms.max() > 1e-6
 
 
 @pytest.mark.parametrize("seed", range(3))

@@ -10,6 +10,10 @@ the same components, its rows still sum to one, and actions whose slices are non
 untouched. `lift_to_distribution` is the fallback without a positive intercept. Used by
 `estimate_model` (per-state ALS fits) and `fit_joint_model`; measured in the docstring of
 `tesseract_mb.estimators.joint` and in ``benchmarks/bench_joint.py``.
+
+Estimates whose rows do not sum to one (RTPM's slices, fitted one next state at a time) are
+first put in that form by `complete_rows`: P + q (1 - sum_s' P), exactly a CP tensor with
+the same components plus the intercept q (a data-chosen default distribution).
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .._validation import check_int
 from ..cp import CPTensor, as_cp
@@ -28,6 +32,7 @@ __all__ = [
     "MARGIN",
     "FibreBounds",
     "Projection",
+    "complete_rows",
     "fibre_lower_bounds",
     "lift_to_distribution",
     "shrink_to_distribution",
@@ -329,3 +334,44 @@ def lift_to_distribution(
     factors = [np.hstack([f, np.ones((f.shape[0], 1))]) for f in acts]
     factors.append(np.hstack([last, deficit[:, None]]))
     return CPTensor((weights, factors)), deficit, bounds
+
+
+def complete_rows(p: CPTensor, default: ArrayLike) -> CPTensor:
+    """P + q (1 - sum_s' P): rows summing to one, in the intercept-plus-zero-sum form.
+
+    ``p`` is an order-(n+1) CP tensor over (u_1, ..., u_n, s') whose fibres need not sum to
+    one (RTPM fits every slice P(s, s') on its own); ``default`` is a distribution q over s'
+    with q > 0. With P = sum_r w_r a_r(u) (x) c_r,
+    P'(u, s') = q(s') + sum_r w_r a_r(u) (c_r(s') - q(s') sum_s' c_r(s')): the same
+    components with zero-sum next-state factors, plus the intercept q. Every row of P' sums
+    to one exactly, and wherever P's row sums to one already P' = P. Follow with
+    `shrink_to_distribution` for nonnegative entries (it shrinks toward q where needed).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from tesseract_mb.cp import CPTensor, to_dense
+    >>> p = CPTensor((np.ones(1), [np.array([[1.0], [0.5]]), np.array([[0.6], [0.6]])]))
+    >>> q = complete_rows(p, [0.5, 0.5])  # rows of p sum to 1.2 and 0.6
+    >>> to_dense(q).round(3).tolist()
+    [[0.5, 0.5], [0.5, 0.5]]
+    >>> q.weights.shape[0]  # one component plus the intercept
+    2
+    """
+    f = "complete_rows"
+    p = as_cp(p, name="p")
+    *acts, last = p.factors
+    if not acts:
+        raise ValueError(f"The 'p' parameter of {f} must have order >= 2.")
+    q = np.asarray(default, dtype=float)
+    if q.shape != (last.shape[0],) or not np.all(np.isfinite(q)) or float(q.min()) <= 0.0:
+        raise ValueError(
+            f"The 'default' parameter of {f} must be {last.shape[0]} positive finite numbers "
+            f"(a distribution over the last mode). Got shape {q.shape}."
+        )
+    q = q / q.sum()
+    zero_sum = last - q[:, None] * last.sum(axis=0, keepdims=True)
+    weights = np.concatenate([[1.0], p.weights])
+    factors = [np.hstack([np.ones((a.shape[0], 1)), a]) for a in acts]
+    factors.append(np.hstack([q[:, None], zero_sum]))
+    return CPTensor((weights, factors))

@@ -36,7 +36,7 @@ from ..cp import CPTensor, concatenate, constant_cp, evaluate, evaluate_fibers
 from ..protocols import CPModelMixin
 from ..sampling import Dataset
 from .als import ConvergenceWarning, fit_cp_als_cv
-from .distributions import shrink_to_distribution
+from .distributions import complete_rows, shrink_to_distribution
 from .mom import MOM_RULES, select_median_of_means
 from .observations import StateObservations, group_observations
 from .ranks import select_rank
@@ -609,7 +609,8 @@ def estimate_model(
         "mixture" generator's P(s) has ``transition_rank`` components in this sense).
     method : {"als", "als-mom", "rtpm"}, default "als"
         ``"rtpm"``: whitened RTPM on the importance-weighted moments (R-hat(s) and every
-        slice P-hat(s, s') separately; rows are not renormalised).
+        slice P-hat(s, s') separately; with ``project`` its rows are then completed to sum
+        to one, `tesseract_mb.estimators.distributions.complete_rows`).
     n_folds : int >= 3, default 5
         M of median-of-means (``"als-mom"`` only).
     fold_mode : {"random", "contiguous", "chains"}, default "contiguous"
@@ -639,20 +640,23 @@ def estimate_model(
         (`tesseract_mb.estimators.ranks.select_rank`); the chosen ranks are in
         ``diagnostics.reward_ranks`` / ``transition_ranks`` (components, q_0 included).
     project : bool, default True
-        ``"als"`` and ``"als-mom"``: make every P-hat(s) a certified distribution by
-        shrinking its action-dependent part toward the intercept q_0 where it would be
-        negative (`tesseract_mb.estimators.distributions.shrink_to_distribution`: an exact
-        CP tensor with the same components, rows still summing to one, untouched where the
-        fit is already nonnegative). ``"rtpm"``'s slices do not sum to one and are left as
-        fitted (Lemma 1's f in the diagnostics).
+        Make every P-hat(s) a certified distribution by shrinking its action-dependent part
+        toward the intercept q_0 where it would be negative
+        (`tesseract_mb.estimators.distributions.shrink_to_distribution`: an exact CP tensor
+        with the same components, rows still summing to one, untouched where the fit is
+        already nonnegative). ``"rtpm"``'s slices, which do not sum to one, are first
+        completed with the state's smoothed next-state frequencies as q_0 (`complete_rows`:
+        P + q_0 (1 - sum_s' P), one more component). False leaves RTPM's P-hat as fitted
+        (Lemma 1's f in the diagnostics).
     rng : int, Generator or None
 
     Returns
     -------
     CPModel
-        Every P-hat(s)(u, .) sums to one over s' for every joint action u (the diagnostics
-        report the RMS deviation, computed without densifying); with ``project`` (ALS
-        methods) its entries are certified nonnegative.
+        With ``project`` (the default), every P-hat(s)(u, .) sums to one over s' for every
+        joint action u and its entries are certified nonnegative (the diagnostics report the
+        RMS row-sum deviation and the smallest entry seen, computed without densifying);
+        without it, ALS fits still have rows summing to one and RTPM's need not.
 
     Warns
     -----
@@ -738,7 +742,13 @@ def estimate_model(
     if auto:  # the model's ranks: the largest chosen over the states
         reward_rank = max(1, max(fit.reward_rank for fit in fits))
         transition_rank = max(fit.transition_rank for fit in fits)
-    if project and method != "rtpm":
+    if project and method == "rtpm":
+        # RTPM's slices are fitted one next state at a time: complete every row to sum to
+        # one with the state's smoothed next-state frequencies as the default, then shrink
+        # toward them where an entry would be negative.
+        for s, fit in enumerate(fits):
+            fit.transition = complete_rows(fit.transition, _smoothed_next(ctx, s))
+    if project:
         for fit in fits:
             fit.transition = shrink_to_distribution(fit.transition)[0]
     obs = ctx.obs
@@ -752,6 +762,13 @@ def estimate_model(
         diagnostics=diag,
         gamma=gamma,
     )
+
+
+def _smoothed_next(ctx: _Context, s: int) -> NDArray[np.float64]:
+    """State s's next-state frequencies with one pseudo-count per next state (all positive)."""
+    counts = ctx.obs[s].next_counts.sum(axis=0) if ctx.obs[s].n_samples else ctx.global_next
+    smoothed = np.asarray(counts, dtype=float) + 1.0 / ctx.n_states
+    return smoothed / smoothed.sum()
 
 
 def _diagnostics(obs: Any, fits: list[_StateFit], rng: np.random.Generator) -> ModelDiagnostics:

@@ -124,9 +124,7 @@ class Estimator:
         """Every option at its default."""
         return {o.name: o.default for o in self.options}
 
-    def skip_reason(
-        self, dataset: Dataset, options: Mapping[str, Any] | None = None
-    ) -> str | None:
+    def skip_reason(self, dataset: Dataset, options: Mapping[str, Any] | None = None) -> str | None:
         """Why the method cannot run on ``dataset`` (None: it can): behaviour probabilities
         it needs and the data lack, or a joint space too large for a dense method."""
         if self.needs_behaviour_prob and not dataset.has_behaviour_prob:
@@ -176,6 +174,9 @@ def _cp_fit(method: str) -> Callable[..., Model]:
         rng: int | np.random.Generator | None = None,
         **options: Any,
     ) -> Model:
+        if "rows" in options:  # rtpm: P-hat made a distribution, or its slices as fitted
+            options = dict(options)
+            options["project"] = options.pop("rows") == "distribution"
         return estimate_model(
             dataset,
             reward_rank=reward_rank,
@@ -192,6 +193,7 @@ def _cp_fit(method: str) -> Callable[..., Model]:
 
 
 STRUCTURES: tuple[str, ...] = ("per-state", "joint", "auto")
+RTPM_ROWS: tuple[str, ...] = ("distribution", "as-fitted")
 
 
 def _fit_als(
@@ -298,6 +300,16 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
                     "int",
                     low=1,
                     default_from="transition_rank",
+                ),
+                Option(
+                    "rows",
+                    "--fit-rtpm-rows",
+                    "distribution",
+                    "rtpm's P-hat rows: 'distribution' completes them to sum to one (default "
+                    "q_0: the state's next-state frequencies) and shrinks toward q_0 where an "
+                    "entry would be negative; 'as-fitted' keeps the slices (Lemma 1's f)",
+                    "choice",
+                    choices=RTPM_ROWS,
                 ),
             ),
             needs_behaviour_prob=True,
