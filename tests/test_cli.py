@@ -122,6 +122,13 @@ def test_estimate_runs_every_method_and_als_beats_tabular(
     assert rows["rtpm"]["reward_relative"] < 0.5
 
 
+def test_estimate_takes_the_huber_reward_loss(capsys: pytest.CaptureFixture[str]) -> None:
+    doc = estimate_json(capsys, "--method", "als", "--fit-reward-loss", "huber")
+    assert doc["results"][0]["reward_relative"] < 1.0
+    assert main(["estimate", "--method", "rtpm", "--fit-reward-loss", "huber"]) == 2
+    assert "--fit-reward-loss" in capsys.readouterr().err
+
+
 def test_square_deal_runs_where_the_size_allows(capsys: pytest.CaptureFixture[str]) -> None:
     doc = estimate_json(capsys, "--method", "tabular,square-deal")
     rows = {r["method"]: r for r in doc["results"]}

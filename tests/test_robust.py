@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
+from tesseract_mb import generate_mmdp, model_errors, sample_transitions, uniform_policy
 from tesseract_mb.cp import evaluate, random_cp, relative_error
-from tesseract_mb.estimators.als import fit_cp_als_cv
+from tesseract_mb.estimators.als import ConvergenceWarning, fit_cp_als_cv
+from tesseract_mb.estimators.model import REWARD_LOSSES, estimate_model
+from tesseract_mb.estimators.registry import fit_model
 from tesseract_mb.estimators.robust import fit_cp_huber, huber_weights
+from tesseract_mb.sampling import Dataset
 
 pytestmark = pytest.mark.filterwarnings("ignore::tesseract_mb.estimators.als.ConvergenceWarning")
 
@@ -64,3 +70,44 @@ def test_bad_input_names_the_parameter(kwargs: dict, match: str) -> None:
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         fit_cp_huber(**args)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_estimate_model_huber_rewards_resist_gross_errors(seed: int) -> None:
+    # 1 % of the logged rewards replaced by 100 (a logging fault): least squares follows them
+    # (relative reward error about 2-2.5 at these seeds), the Huber loss does not.
+    m = generate_mmdp(4, 6, 2, reward_rank=2, transition_rank=2, rng=seed)
+    clean = sample_transitions(m, uniform_policy(2, 4, 6), 20000, rng=seed + 10)
+    r = clean.rewards.copy()
+    r[np.random.default_rng(seed).random(r.size) < 0.01] = 100.0
+    bad = Dataset.from_arrays(
+        clean.states, clean.actions, r, clean.next_states, n_states=2, n_actions=6
+    )
+    err = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        for name, data in (("clean", clean), ("bad", bad)):
+            for loss in REWARD_LOSSES:
+                est = estimate_model(
+                    data, reward_rank=2, transition_rank=2, reward_loss=loss, rng=1
+                )
+                err[name, loss] = model_errors(m, est).reward_relative
+    assert err["bad", "squared"] > 1.0, "the test needs outliers that hurt least squares"
+    assert err["bad", "huber"] < 0.1 * err["bad", "squared"]
+    assert err["clean", "huber"] < 1.5 * err["clean", "squared"] + 0.01  # little lost on clean
+    # The registry and its CLI flag reach the same fit.
+    via = fit_model("als", bad, reward_rank=2, transition_rank=2, reward_loss="huber", rng=1)
+    assert model_errors(m, via).reward_relative == pytest.approx(err["bad", "huber"])
+
+
+def test_huber_rewards_bad_combinations_are_refused() -> None:
+    m = generate_mmdp(3, 4, 2, rng=0)
+    data = sample_transitions(m, uniform_policy(2, 3, 4), 2000, rng=1)
+    with pytest.raises(ValueError, match="'reward_loss' parameter of estimate_model"):
+        estimate_model(data, reward_rank=2, transition_rank=2, reward_loss="l1")
+    with pytest.raises(ValueError, match="method='rtpm' estimates moments"):
+        estimate_model(data, reward_rank=2, transition_rank=2, method="rtpm", reward_loss="huber")
+    with pytest.raises(ValueError, match="needs structure='per-state'"):
+        fit_model(
+            "als", data, reward_rank=2, transition_rank=2, reward_loss="huber", structure="joint"
+        )

@@ -23,6 +23,7 @@ can identify (the constant tensor if even rank 1 is too much).
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -40,12 +41,14 @@ from .distributions import complete_rows, shrink_to_distribution
 from .mom import MOM_RULES, select_median_of_means
 from .observations import StateObservations, group_observations
 from .ranks import select_rank
+from .robust import fit_cp_huber
 from .rtpm import moment_entries, whitened_rtpm
 
 __all__ = [
     "CP_METHODS",
     "FOLD_MODES",
     "CPModel",
+    "REWARD_LOSSES",
     "InsufficientDataWarning",
     "ModelDiagnostics",
     "degrees_of_freedom",
@@ -55,6 +58,8 @@ __all__ = [
 
 CP_METHODS: tuple[str, ...] = ("als", "als-mom", "rtpm")
 FOLD_MODES: tuple[str, ...] = ("random", "contiguous", "chains")
+#: Losses of the R-hat fits (`estimate_model`'s ``reward_loss``).
+REWARD_LOSSES: tuple[str, ...] = ("squared", "huber")
 
 
 class InsufficientDataWarning(UserWarning):
@@ -221,11 +226,14 @@ def _fit_state(
     global_next: NDArray[np.float64],
     warn: bool,
     init: tuple[CPTensor, CPTensor] | None = None,
+    reward_loss: str = "squared",
 ) -> _StateFit:
     """Fit one state: ridge-validated ALS for R-hat(s) and P-hat(s), or a fallback.
 
     ``init`` = (R-hat(s), P-hat(s)) of an earlier fit warm-starts each fit whose number of
-    components matches (k1, and the intercept plus k2 - 1 for P-hat).
+    components matches (k1, and the intercept plus k2 - 1 for P-hat). With ``reward_loss``
+    "huber", R-hat(s) is fitted by `fit_cp_huber` instead (IRLS over the same ridge-validated
+    ALS, no warm start).
     """
     shape = obs.shape
     s = obs.state
@@ -262,7 +270,12 @@ def _fit_state(
             stacklevel=4,
         )
     r_stream, p_stream = rng.spawn(2)
-    if k1 >= 1:
+    if k1 >= 1 and reward_loss == "huber":
+        reward = fit_cp_huber(
+            obs.coords, obs.reward_mean, shape, k1, counts=obs.counts, holdout=holdout, rng=r_stream
+        ).cp
+        r_ridge = math.nan
+    elif k1 >= 1:
         warm_r = init[0] if init is not None and init[0].weights.shape[0] == k1 else "svd"
         reward, r_ridge = _fit_cp(obs, obs.reward_mean, k1, False, holdout, r_stream, warm_r)
     else:
@@ -393,6 +406,7 @@ class _Context:
     global_next: NDArray[np.float64]
     state_streams: tuple[np.random.Generator, ...]
     init: CPModel | None = None
+    reward_loss: str = "squared"
 
     def fit_state(
         self, obs: StateObservations, rng: np.random.Generator, *, warn: bool = True
@@ -410,6 +424,7 @@ class _Context:
             self.global_next,
             warn=warn,
             init=init,
+            reward_loss=self.reward_loss,
         )
 
 
@@ -531,6 +546,7 @@ def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
                 ctx.global_next,
                 warn=True,
                 init=init,
+                reward_loss=ctx.reward_loss,
             )
         )
     return fits
@@ -595,6 +611,7 @@ def estimate_model(
     init: CPModel | None = None,
     project: bool = True,
     max_rank: int = AUTO_MAX_RANK,
+    reward_loss: str = "squared",
     rng: int | np.random.Generator | None = None,
 ) -> CPModel:
     """Estimate R-hat(s) and P-hat(s) for every state of ``dataset`` in CP form.
@@ -648,6 +665,12 @@ def estimate_model(
         completed with the state's smoothed next-state frequencies as q_0 (`complete_rows`:
         P + q_0 (1 - sum_s' P), one more component). False leaves RTPM's P-hat as fitted
         (Lemma 1's f in the diagnostics).
+    reward_loss : {"squared", "huber"}, default "squared"
+        The loss of every R-hat(s) fit (``"als"`` and ``"als-mom"``): least squares, or the
+        Huber loss by IRLS (`tesseract_mb.estimators.robust.fit_cp_huber`), which bounds the
+        pull of joint actions whose mean reward is grossly off (a logging fault). It acts on
+        the per-joint-action means, so an outlier is diluted by the other samples of its
+        joint action first. With "auto" ranks, the ranks are chosen under least squares.
     rng : int, Generator or None
 
     Returns
@@ -689,6 +712,12 @@ def estimate_model(
     if auto and method != "als":
         raise ValueError(f"{f}: ranks 'auto' are chosen for method='als' only; got {method!r}.")
     max_rank = check_int(max_rank, "max_rank", low=1, func=f)
+    check_choice(reward_loss, "reward_loss", REWARD_LOSSES, func=f)
+    if reward_loss != "squared" and method == "rtpm":
+        raise ValueError(
+            f"{f}: reward_loss={reward_loss!r} is a loss of the ALS fits ('als', 'als-mom'); "
+            "method='rtpm' estimates moments and has no loss."
+        )
     reward_rank = max_rank if auto else check_int(reward_rank, "reward_rank", low=1, func=f)
     transition_rank = (
         max_rank + 1 if auto else check_int(transition_rank, "transition_rank", low=1, func=f)
@@ -730,6 +759,7 @@ def estimate_model(
         global_next=np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples,
         state_streams=tuple(gen.spawn(ns)),
         init=init,
+        reward_loss=reward_loss,
     )
     if method == "rtpm":
         fits = _fit_rtpm_states(ctx, slice_rank or transition_rank)

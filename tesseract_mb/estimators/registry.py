@@ -33,7 +33,7 @@ from ..sparse import Tensor
 from .als import fit_cp_als_cv
 from .convex import estimate_square_deal, unfolding_shape
 from .joint import choose_structure, fit_joint_model
-from .model import FOLD_MODES, CPModel, estimate_model
+from .model import FOLD_MODES, REWARD_LOSSES, CPModel, estimate_model
 from .mom import MOM_RULES
 from .observations import StateObservations
 from .rtpm import moment_entries, whitened_rtpm
@@ -205,10 +205,17 @@ def _fit_als(
     rng: int | np.random.Generator | None = None,
     holdout: float = 0.2,
     structure: str = "per-state",
+    reward_loss: str = "squared",
     init: Model | None = None,
 ) -> Model:
     """ALS per state, one joint fit with the state as a mode, or the better on held-out."""
     check_choice(structure, "structure", STRUCTURES, func="fit_model('als')")
+    check_choice(reward_loss, "reward_loss", REWARD_LOSSES, func="fit_model('als')")
+    if reward_loss != "squared" and structure != "per-state":
+        raise ValueError(
+            f"fit_model('als'): reward_loss={reward_loss!r} needs structure='per-state' "
+            f"(the joint fit has least squares only); got structure={structure!r}."
+        )
     kw: dict[str, Any] = dict(
         reward_rank=reward_rank, transition_rank=transition_rank, holdout=holdout, gamma=gamma
     )
@@ -217,7 +224,9 @@ def _fit_als(
     if structure == "auto":
         return choose_structure(dataset, rng=rng, **kw).model
     init_cp = init if isinstance(init, CPModel) else None
-    return estimate_model(dataset, method="als", init=init_cp, rng=rng, **kw)
+    return estimate_model(
+        dataset, method="als", init=init_cp, reward_loss=reward_loss, rng=rng, **kw
+    )
 
 
 def _fit_square_deal(
@@ -257,6 +266,15 @@ _HOLDOUT = Option(
     "float",
     low=0.0,
     high=0.5,
+)
+_REWARD_LOSS = Option(
+    "reward_loss",
+    "--fit-reward-loss",
+    "squared",
+    "loss of the R-hat fits: least squares, or huber (IRLS) for logs with gross reward "
+    "errors (squared)",
+    "choice",
+    choices=REWARD_LOSSES,
 )
 
 ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
@@ -332,6 +350,7 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
                     "choice",
                     choices=STRUCTURES,
                 ),
+                _REWARD_LOSS,
             ),
             fit_reward=_als_reward,
             warm_start=True,
@@ -342,6 +361,7 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
             _cp_fit("als-mom"),
             (
                 _HOLDOUT,
+                _REWARD_LOSS,
                 Option(
                     "n_folds", "--folds", 5, "median-of-means folds M of als-mom (5)", "int", low=3
                 ),
