@@ -3,7 +3,7 @@
 For each episodic iteration: roll out the behaviour policy in the environment (``n_chains``
 parallel episodes of ``episode_length`` steps, `collect_transitions`), add the transitions
 to the dataset D, re-estimate R-hat and P-hat in CP form from all of D with a registered
-estimator (`fit_model`, optionally warm-started from the previous iteration's fit), run the
+estimator (`fit_model`, warm-started from the previous iteration's fit by default), run the
 internal
 Bellman iterations Q <- Pi_k T^pi Q under the estimated model (or evaluate pi exactly), and
 improve pi greedily. The behaviour policy mixes the greedy policy with the uniform one so that
@@ -174,8 +174,8 @@ class _Setup:
     env: Environment
     judge: MMDP | None
     gamma: float
-    k1: int
-    k2: int
+    k1: int | str
+    k2: int | str
     delta: float
     options: dict[str, Any]
 
@@ -184,8 +184,8 @@ def _setup(
     env: Any,
     gamma: float | None,
     judge: MMDP | None,
-    reward_rank: int | None,
-    transition_rank: int | None,
+    reward_rank: int | str | None,
+    transition_rank: int | str | None,
     delta: float | None,
     method: str,
     method_options: Mapping[str, Any] | None,
@@ -218,13 +218,26 @@ def _setup(
     gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
     k1_default = judge.reward_rank if judge is not None else DEFAULT_RANK
     k2_default = int(judge.transition_weights.shape[1]) if judge is not None else DEFAULT_RANK
-    k1 = check_int(k1_default if reward_rank is None else reward_rank, "reward_rank", low=1, func=f)
-    k2 = check_int(
-        k2_default if transition_rank is None else transition_rank,
-        "transition_rank",
-        low=1,
-        func=f,
-    )
+    k1: int | str
+    k2: int | str
+    if "auto" in (reward_rank, transition_rank):
+        if (reward_rank, transition_rank) != ("auto", "auto") or method != "als":
+            raise ValueError(
+                f"{f}: ranks 'auto' (chosen from data every iteration) are given together, "
+                f"reward_rank='auto' and transition_rank='auto', with method='als'; got "
+                f"{reward_rank!r} and {transition_rank!r} with method={method!r}."
+            )
+        k1 = k2 = "auto"
+    else:
+        k1 = check_int(
+            k1_default if reward_rank is None else reward_rank, "reward_rank", low=1, func=f
+        )
+        k2 = check_int(
+            k2_default if transition_rank is None else transition_rank,
+            "transition_rank",
+            low=1,
+            func=f,
+        )
     nu = max(environment.action_shape)
     delta = 0.5 / nu if delta is None else delta
     delta = check_float(delta, "delta", low=0.0, high=1.0 / nu, low_open=True, func=f)
@@ -241,14 +254,14 @@ def run_tesseract(
     episode_length: int = 10,
     n_chains: int = 100,
     reset: bool = False,
-    reward_rank: int | None = None,
-    transition_rank: int | None = None,
+    reward_rank: int | str | None = None,
+    transition_rank: int | str | None = None,
     q_rank: int | None = None,
     internal_iterations: int = 20,
     delta: float | None = None,
     method: str = "als",
     method_options: Mapping[str, Any] | None = None,
-    warm_start: bool = False,
+    warm_start: bool = True,
     behaviour: str = "epsilon-greedy",
     temperature: float = 0.1,
     reward_noise: str = "bernoulli",
@@ -280,9 +293,11 @@ def run_tesseract(
         episode continues from where the last iteration stopped (one long run per chain,
         which keeps the state distribution near stationarity). Episodes the environment
         ends restart by themselves either way.
-    reward_rank, transition_rank : int >= 1, optional
+    reward_rank, transition_rank : int >= 1 or "auto", optional
         Ranks of R-hat and P-hat (default: the judge's declared k1 and number of P(s)
-        components, else 2).
+        components, else 2). "auto" (both, method "als"): every iteration chooses each
+        state's ranks on held-out entries (`estimate_model`'s one-standard-error rule, up to
+        the ``max_rank`` option, default `AUTO_MAX_RANK`).
     q_rank : int >= 1, optional
         k of Pi_k in the internal iterations Q <- Pi_k T^pi Q; default None evaluates pi
         exactly under the estimated model (rank k1 + rank(P-hat(s)), Theorem 1).
@@ -296,12 +311,13 @@ def run_tesseract(
         (`tesseract_mb.estimators.registry`; "als", "als-mom", "rtpm", "tabular", ...).
     method_options : mapping, optional
         The estimator's own options.
-    warm_start : bool, default False
-        Start every iteration's fit from the previous one (for the estimators that can,
-        `fit_model`'s ``init``). Off by default: on the n = 5, |U| = 10, rank-8 tensor game
-        at fit rank 8 (seeds 0-4, 500 steps per iteration) it did not steady the fits but
-        made two of five seeds jump further (relative reward errors of 130-180 at one
-        iteration, against at most 0.34 from scratch).
+    warm_start : bool, default True
+        Start every iteration's fit from the previous one as well as afresh (for the
+        estimators that can, `fit_model`'s ``init``; the two compete on held-out entries,
+        at the largest and at the smallest ridge). On the n = 5, |U| = 10, rank-8 tensor game
+        (fit rank 8 or auto, seeds 0-4, 500 steps per iteration, docs/planning.md) a fit that
+        was exact stays exact with it; from scratch, four of five rank-8 runs lost an exact
+        fit at some later iteration (relative reward error back to 0.1-800).
     behaviour : {"epsilon-greedy", "softmax"}, default "epsilon-greedy"
         The behaviour policy of the next rollouts, before the ``delta`` floor is mixed in:
         the greedy policy (so epsilon = delta |U|), or the factorised softmax of

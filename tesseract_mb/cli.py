@@ -241,15 +241,18 @@ def _add_fit_ranks(g: Any) -> None:
     """The estimator ranks shared by ``estimate`` and ``run``."""
     g.add_argument(
         "--fit-reward-rank",
-        type=_int_at_least(1),
+        type=_rank_or_auto,
         default=None,
-        help="CP rank of R-hat(s) (default: the model's declared k1)",
+        help="CP rank of R-hat(s) (default: the model's declared k1), or auto (als, with "
+        "--fit-transition-rank auto): each state's ranks chosen on held-out entries, up to "
+        "--fit-max-rank",
     )
     g.add_argument(
         "--fit-transition-rank",
-        type=_int_at_least(1),
+        type=_rank_or_auto,
         default=None,
-        help="CP components of P-hat(s), intercept included (default: those of the model)",
+        help="CP components of P-hat(s), intercept included (default: those of the model), "
+        "or auto",
     )
 
 
@@ -653,9 +656,11 @@ def _build_parser() -> _Parser:
     )
     g.add_argument(
         "--warm-start",
-        action="store_true",
-        help="start every iteration's fit from the previous one (default: from scratch; on "
-        "the rank-8 tensor game it made fits jump more, see docs/planning.md)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="start every iteration's fit from the previous one as well as afresh, the "
+        "better on held-out entries kept (default); --no-warm-start fits from scratch (on "
+        "the rank-8 tensor game exact fits were then lost again, see docs/planning.md)",
     )
     g.add_argument(
         "--behaviour",
@@ -676,6 +681,7 @@ def _build_parser() -> _Parser:
         default=None,
         help="observation noise of rewards (none for a tensor game, else bernoulli)",
     )
+    _add_estimator_options(p.add_argument_group("estimator options"))
     _add_common(p)
     p.set_defaults(func=_cmd_run)
 
@@ -985,6 +991,13 @@ def _runnable(
 
 def _cmd_estimate(args: argparse.Namespace) -> int:
     options = _method_options(args, args.method)
+    _check_auto_ranks(
+        args.fit_reward_rank,
+        args.fit_transition_rank,
+        list(args.method),
+        "--fit-reward-rank",
+        "--fit-transition-rank",
+    )
     if args.data is not None and args.model is None:
         return _estimate_heldout(args, _read_data(args), options)
     model_rng, sample_rng = _streams(args.seed, 2)
@@ -1130,6 +1143,20 @@ def _estimate_heldout(
     return 0
 
 
+def _check_auto_ranks(
+    k1: int | str | None, k2: int | str | None, methods: list[str], flag1: str, flag2: str
+) -> None:
+    """Ranks 'auto' go together and only with estimators that choose them (als)."""
+    if "auto" not in (k1, k2):
+        return
+    ranked = [m for m in methods if get_estimator(m).uses_ranks]
+    if k1 != k2 or any(m != "als" for m in ranked):
+        raise ValueError(
+            f"{flag1} auto and {flag2} auto go together, with the als method (the others "
+            f"take ints); got {k1}/{k2} with --method {','.join(methods)}."
+        )
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     _check_output(args.output, inputs=[args.data], suffixes=[".npz"])
     method = args.method
@@ -1140,11 +1167,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     if skipped:
         raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
     k1, k2 = args.reward_rank, args.transition_rank
-    if "auto" in (k1, k2) and (k1 != k2 or method != "als"):
-        raise ValueError(
-            "--reward-rank auto and --transition-rank auto go together, with --method als "
-            f"(got {k1}/{k2}, --method {method})."
-        )
+    _check_auto_ranks(k1, k2, [method], "--reward-rank", "--transition-rank")
     rep, _ = _heldout(args, data, [method], options, k1, k2)
     start = time.perf_counter()
     with _quiet_fits():
@@ -1553,6 +1576,14 @@ def _run_rows(res: Any, judged: bool) -> tuple[tuple[str, ...], list[tuple[str, 
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    _check_auto_ranks(
+        args.fit_reward_rank,
+        args.fit_transition_rank,
+        [args.method],
+        "--fit-reward-rank",
+        "--fit-transition-rank",
+    )
+    method_options = _method_options(args, [args.method])[args.method]
     model_rng, run_rng = _streams(args.seed, 2)
     for path, suffixes in ((args.save_model, [".npz"]), (args.save_policy, [".npz", ".csv"])):
         if path is not None:
@@ -1616,6 +1647,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             internal_iterations=args.internal_iterations,
             delta=args.delta,
             method=args.method,
+            method_options=method_options,
             warm_start=args.warm_start,
             behaviour=args.behaviour,
             temperature=args.temperature,
@@ -1640,6 +1672,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             "internal_iterations": args.internal_iterations,
             "delta": args.delta,
             "method": args.method,
+            "method_options": method_options,
             "warm_start": args.warm_start,
             "behaviour": args.behaviour,
             "temperature": args.temperature,

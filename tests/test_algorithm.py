@@ -32,8 +32,8 @@ def game_run(seed: int, approx_rank: int, steps: int) -> list[float]:
 def test_tensor_game_rank_8_finds_the_optimum() -> None:
     """n = 5, |U| = 10, game rank 8, approximation rank 8: reward 1 within 5000 steps.
 
-    Measured (seeds 0-4): first optimal at 1000, 1000, 1500, 1000, 1000 steps; at 5000 steps
-    all five greedy joint actions earn 1.
+    Every iteration's fit warm-started (the default): at 5000 steps all five greedy joint
+    actions earn 1 (the CLI's seeds: docs/planning.md).
     """
     finals = []
     for seed in range(5):
@@ -52,6 +52,37 @@ def test_tensor_game_rank_2_approximation() -> None:
     finals = [game_run(seed, 2, 10_000)[-1] for seed in range(5)]
     print("final greedy rewards", finals)
     assert float(np.mean(finals)) >= 0.9, finals
+
+
+def test_warm_started_auto_ranks_keep_an_exact_fit() -> None:
+    """Ranks chosen every iteration, each fit warm-started from the last: once R-hat is
+    exact it stays so. The CLI's seed-1 run (`run --game tensor --agents 5 --actions 10
+    --reward-rank 8 --fit-reward-rank auto --fit-transition-rank auto --fit-max-rank 10
+    --warm-start --chains 500 --episode-length 1`) was exact at 2000 samples (relative
+    error 3e-6) and lost it at 2500 (0.21) before two fixes: exact candidates tie in the
+    rank choice (rank 9 no longer beats rank 8 on rounding noise), and the previous fit
+    starts a fit at the smallest ridge instead of only at the largest."""
+    from tesseract_mb.cli import _streams
+
+    game_rng, run_rng = _streams(1, 2)
+    game = tensor_game(5, 10, 8, rng=game_rng)
+    res = run_tesseract(
+        game,
+        n_episodes=6,
+        episode_length=1,
+        n_chains=500,
+        reward_rank="auto",
+        transition_rank="auto",
+        method_options={"max_rank": 10},
+        warm_start=True,
+        reward_noise="none",
+        rng=run_rng,
+    )
+    errors = [h.reward_error for h in res.history]
+    first = next(i for i, e in enumerate(errors) if e < 1e-4)
+    assert first <= 4, errors
+    assert max(errors[first:]) < 1e-4, errors
+    assert res.history[-1].regret < 1e-9
 
 
 # ---------------------------------------------------------------------- small MMDPs
@@ -164,6 +195,8 @@ def test_seeded() -> None:
         ({"q_rank": 0}, "'q_rank'"),
         ({"reward_rank": 0}, "'reward_rank'"),
         ({"transition_rank": 0}, "'transition_rank'"),
+        ({"reward_rank": "auto"}, "ranks 'auto'"),
+        ({"reward_rank": "auto", "transition_rank": "auto", "method": "tabular"}, "ranks 'auto'"),
         ({"method": "nope"}, "'method'"),
         ({"reward_noise": "loud"}, "'reward_noise'"),
         ({"behaviour": "greedy"}, "'behaviour'"),

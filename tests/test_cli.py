@@ -129,6 +129,23 @@ def test_estimate_takes_the_huber_reward_loss(capsys: pytest.CaptureFixture[str]
     assert "--fit-reward-loss" in capsys.readouterr().err
 
 
+def test_auto_ranks_in_estimate_and_run(capsys: pytest.CaptureFixture[str]) -> None:
+    auto = ["--fit-reward-rank", "auto", "--fit-transition-rank", "auto"]
+    doc = estimate_json(capsys, "--method", "tabular,als", *auto)
+    rows = {r["method"]: r for r in doc["results"]}
+    assert rows["als"]["reward_relative"] < rows["tabular"]["reward_relative"]
+    # 'auto' goes with als only, and for both tensors.
+    for bad in (
+        ["estimate", "--method", "rtpm", *auto],
+        ["estimate", "--fit-reward-rank", "auto"],
+        ["run", "--game", "tensor", "--agents", "3", "--actions", "3", "--method", "rtpm", *auto],
+    ):
+        assert main(bad) == 2, bad
+        err = capsys.readouterr().err
+        assert "--fit-reward-rank auto and --fit-transition-rank auto go together" in err, err
+        assert "Traceback" not in err
+
+
 def test_square_deal_runs_where_the_size_allows(capsys: pytest.CaptureFixture[str]) -> None:
     doc = estimate_json(capsys, "--method", "tabular,square-deal")
     rows = {r["method"]: r for r in doc["results"]}

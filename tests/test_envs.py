@@ -582,7 +582,7 @@ def test_warm_starts_run_and_change_nothing_else(
     assert all(isinstance(m, tm.CPModel) for m in inits[1:])
     assert len(inits) == 3
     inits.clear()
-    cold = tm.run_tesseract(game, **kw)
+    cold = tm.run_tesseract(game, warm_start=False, **kw)
     assert inits == [None, None, None]
     np.testing.assert_array_equal(warm.dataset.actions[:200], cold.dataset.actions[:200])
     assert [h.samples for h in warm.history] == [200, 400, 600]

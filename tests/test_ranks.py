@@ -27,6 +27,25 @@ def test_one_standard_error_takes_the_smallest_rank_within_one_se_of_the_best() 
     assert one_standard_error(keys, [errors[k] for k in keys], w).rank == 3
 
 
+def test_exact_candidates_tie_and_the_smallest_wins() -> None:
+    # Two candidates interpolate noise-free entries to rounding error (rank 8 and the
+    # over-parameterised rank 9): the differences are rounding noise, so rank 8 is chosen;
+    # without the scale floor the rule would follow the noise to rank 9.
+    w = np.ones(50)
+    rng = np.random.default_rng(0)
+    errors = {
+        7: 1e-4 * (1.0 + rng.random(50)),
+        8: 1e-13 * rng.random(50),
+        9: 1e-14 * rng.random(50),
+    }
+    ranks, per_entry = list(errors), list(errors.values())
+    assert one_standard_error(ranks, per_entry, w).rank == 9
+    assert one_standard_error(ranks, per_entry, w, scale=0.02).rank == 8
+    # A real improvement (rank 8 off by 1e-6 of the scale, above the floor) is still seen.
+    errors[8] = 1e-6 * 0.02 * (1.0 + rng.random(50))
+    assert one_standard_error(ranks, list(errors.values()), w, scale=0.02).rank == 9
+
+
 def _fit(coords, values, counts, rank, rng):
     if rank == 0:
         from tesseract_mb.cp import CPTensor

@@ -1057,6 +1057,7 @@ def fit_cp_als_cv(
     tol: float = 1e-7,
     path_tol: float = 1e-4,
     patience: int | None = 2,
+    refine_init: bool = True,
     rng: int | np.random.Generator | None = None,
 ) -> CVFit:
     """CP-ALS with the ridge chosen on held-out observed entries, then refit on all of them.
@@ -1088,6 +1089,12 @@ def fit_cp_als_cv(
         Stop the path once the held-out error of the live (not collapsed) fits has risen
         this many ridges in a row; the ridges left are not fitted (their scores are
         ``inf``). None fits the whole grid.
+    refine_init : bool, default True
+        With a CP tensor as ``init`` (an earlier fit to the same kind of data, e.g.
+        Algorithm 1's previous iteration), also start a fit from it at the smallest ridge,
+        kept if it scores better there on held-out entries: the path meets ``init`` at the
+        largest ridge first, whose shrinkage can lose an earlier fit that was already
+        right. False only seeds the path with it.
 
     Returns
     -------
@@ -1135,6 +1142,7 @@ def fit_cp_als_cv(
         (min(max_iter, PATH_MAX_ITER), max(tol, path_tol)),
         patience,
         fit_rng,
+        refine_init,
     )
     best = int(np.argmin(scores))
     all_ridges = np.concatenate([[np.inf], grid])
@@ -1143,6 +1151,8 @@ def fit_cp_als_cv(
         fit = _fit(
             full_pb, rank, float(all_ridges[best]), chosen.cp, 1, max_iter, tol, fit_rng, warn=True
         ).fit
+        if _extrapolates(fit.cp, float(np.abs(y).max())):
+            fit = chosen  # the refit drifted into a wild extrapolation: keep the validated fit
     else:
         full = _constant_cp(y, c, shape, trailing, simplex_rows)
         fit = CPFit(
@@ -1160,6 +1170,7 @@ def _ridge_path(
     stop: tuple[int, float],
     patience: int | None,
     rng: np.random.Generator,
+    refine_init: bool = True,
 ) -> tuple[NDArray[np.float64], list[CPTensor | CPFit | None]]:
     """Held-out scores and fits of the constant and of each ridge, warm-started down the grid.
 
@@ -1171,6 +1182,7 @@ def _ridge_path(
     # estimate that scarce data can always afford, and the fallback when every ALS fit
     # overfits or collapses towards zero (a fixed point of ridge ALS).
     const = _constant_cp(pb.y, pb.c, pb.shape, trailing, simplex_rows)
+    y_max = float(np.abs(pb.y).max()) if pb.y.size else 0.0
     scores = np.full(grid.size + 1, np.inf)
     scores[0] = _score(const, val_pb.idx, val_pb.y, val_pb.c, trailing)
     candidates: list[CPTensor | CPFit | None] = [const] + [None] * grid.size
@@ -1200,6 +1212,8 @@ def _ridge_path(
             fit, power, score = min(tries, key=lambda t: t.held_out)
         else:
             fit, power, score = min(tries, key=lambda t: t.fit.loss)
+        if _extrapolates(fit.cp, y_max):
+            score = math.inf  # not a candidate; the path goes on from it all the same
         scores[i + 1] = score
         candidates[i + 1] = fit
         alive = power > 1e-6 * data_norm
@@ -1216,6 +1230,16 @@ def _ridge_path(
             break
         revived = _revive(fit.cp, trailing, simplex_rows, rng) if alive else None
         warm = init if revived is None else revived
+    if refine_init and not isinstance(init, str):
+        # A given init (Algorithm 1's previous fit) also starts a fit at the smallest ridge:
+        # the path meets it at the largest ridges first, whose shrinkage (and the short path
+        # fits after it) loses an earlier fit that was already right; kept on held-out.
+        watch = _Watch(val_pb, min(best, float(scores[0])))
+        fit, power, score = _fit(
+            pb, rank, float(grid[-1]), init, 1, *stop, rng, warn=False, watch=watch
+        )
+        if score < scores[-1] and not _extrapolates(fit.cp, y_max):
+            scores[-1], candidates[-1] = score, fit
     return scores, candidates
 
 
@@ -1264,6 +1288,28 @@ def _constant_cp(
     if trailing:
         return CPTensor((np.ones(1), [*factors, mean[:, None]]))
     return CPTensor((np.array([float(mean[0])]), factors))
+
+
+#: A path fit whose RMS over *all* entries exceeds this many times the largest observed
+#: magnitude extrapolates wildly (huge components cancelling on the observed entries) and
+#: is no candidate, whatever its held-out score: the held-out entries come from the same
+#: behaviour distribution as the training ones, so they cannot see it.
+EXTRAPOLATION_GUARD = 3.0
+
+
+def _extrapolates(cp: CPTensor, y_max: float) -> bool:
+    """Whether the RMS of ``cp`` over every entry exceeds `EXTRAPOLATION_GUARD` * ``y_max``.
+
+    ||T||_F^2 = w^T (Hadamard product of the factor Grams) w: O(n |U| k^2), never dense.
+    """
+    w = np.asarray(cp.weights, dtype=float)
+    gram = np.outer(w, w)
+    size = 1.0
+    for f in cp.factors:
+        gram = gram * (f.T @ f)
+        size *= f.shape[0]
+    mean_square = max(float(gram.sum()), 0.0) / size
+    return mean_square > (EXTRAPOLATION_GUARD * y_max) ** 2
 
 
 def _score(

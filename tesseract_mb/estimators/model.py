@@ -225,7 +225,7 @@ def _fit_state(
     global_reward: float,
     global_next: NDArray[np.float64],
     warn: bool,
-    init: tuple[CPTensor, CPTensor] | None = None,
+    init: tuple[CPTensor | None, CPTensor | None] | None = None,
     reward_loss: str = "squared",
 ) -> _StateFit:
     """Fit one state: ridge-validated ALS for R-hat(s) and P-hat(s), or a fallback.
@@ -276,16 +276,21 @@ def _fit_state(
         ).cp
         r_ridge = math.nan
     elif k1 >= 1:
-        warm_r = init[0] if init is not None and init[0].weights.shape[0] == k1 else "svd"
+        warm_r = _warm(None if init is None else init[0], k1)
         reward, r_ridge = _fit_cp(obs, obs.reward_mean, k1, False, holdout, r_stream, warm_r)
     else:
         reward, r_ridge = _constant_reward(mean_r, shape), np.inf
     if k2 >= 1 and n_states > 1:
-        warm_p = init[1] if init is not None and init[1].weights.shape[0] == k2 + 1 else "svd"
+        warm_p = _warm(None if init is None else init[1], k2 + 1)
         transition, p_ridge = _fit_cp(obs, obs.next_freq, k2, True, holdout, p_stream, warm_p)
     else:
         transition, p_ridge = _constant_transition(marginal, shape), np.inf
     return _StateFit(reward, transition, r_ridge, p_ridge, max(k1, 0), max(k2, 0) + 1, fallback)
+
+
+def _warm(cp: CPTensor | None, n_components: int) -> str | CPTensor:
+    """An earlier fit as a warm start if it has the components asked for, else "svd"."""
+    return cp if cp is not None and cp.weights.shape[0] == n_components else "svd"
 
 
 def _fit_cp(
@@ -455,17 +460,25 @@ AUTO_MAX_RANK = 6
 
 
 def _choose_ranks(
-    obs: StateObservations, holdout: float, max_rank: int, n_states: int, rng: np.random.Generator
-) -> tuple[int | None, int | None]:
+    obs: StateObservations,
+    holdout: float,
+    max_rank: int,
+    n_states: int,
+    rng: np.random.Generator,
+    init: tuple[CPTensor, CPTensor] | None = None,
+) -> tuple[int | None, int | None, Any, Any]:
     """Per-state ranks by held-out error and the one-standard-error rule (`select_rank`).
 
     Candidates run from 0 (the constant tensor) to the largest identifiable rank up to
     ``max_rank``; the reward tensor and the transition tensor's free components (besides
     q_0) are chosen separately, on the same split of the state's distinct joint actions.
-    Returns (k1, k2 free) or None where there is nothing to choose (no samples).
+    ``init`` (an earlier fit's R-hat(s), P-hat(s)) warm-starts the candidate of its own rank
+    (competing with a fresh start on held-out entries), so a rank that fitted well before
+    is not lost to a bad fresh start. Returns (k1, k2 free, the chosen candidates' fits on
+    the training entries), with None where there is nothing to choose (no samples).
     """
     if obs.n_samples == 0:
-        return None, None
+        return None, None, None, None
     shape = obs.shape
     top = max(_identifiable_rank(max_rank, obs.n_distinct, shape), 0)
     r_rng, p_rng = rng.spawn(2)
@@ -477,6 +490,8 @@ def _choose_ranks(
                 if simplex:
                     return _constant_transition(mean, shape)
                 return _constant_reward(float(mean[0]), shape)
+            prev = None if init is None else init[1 if simplex else 0]
+            warm = prev.weights.shape[0] == rank + simplex if prev is not None else False
             return fit_cp_als_cv(
                 coords,
                 values,
@@ -485,6 +500,7 @@ def _choose_ranks(
                 counts=counts,
                 simplex_rows=simplex,
                 holdout=holdout,
+                init=prev if warm else "svd",
                 rng=stream,
             ).cp
 
@@ -499,7 +515,7 @@ def _choose_ranks(
     candidates = range(top + 1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        k1 = select_rank(
+        r_choice = select_rank(
             fitter(False),
             entries,
             obs.coords,
@@ -508,10 +524,10 @@ def _choose_ranks(
             candidates,
             holdout=holdout,
             rng=r_rng,
-        ).rank
-        k2 = 0
+        )
+        k2, p_fit = 0, None
         if n_states > 1:
-            k2 = select_rank(
+            p_choice = select_rank(
                 fitter(True),
                 fibres,
                 obs.coords,
@@ -520,8 +536,9 @@ def _choose_ranks(
                 candidates,
                 holdout=holdout,
                 rng=p_rng,
-            ).rank
-    return k1, k2
+            )
+            k2, p_fit = p_choice.rank, p_choice.fit
+    return r_choice.rank, k2, r_choice.fit, p_fit
 
 
 def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
@@ -530,10 +547,16 @@ def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
     for s in range(ctx.n_states):
         choose_rng, fit_rng = ctx.state_streams[s].spawn(2)
         obs = ctx.obs[s]
-        k1, k2 = _choose_ranks(obs, ctx.holdout, max_rank, ctx.n_states, choose_rng)
+        init = None if ctx.init is None else (ctx.init.rewards[s], ctx.init.transitions[s])
+        k1, k2, r_fit, p_fit = _choose_ranks(
+            obs, ctx.holdout, max_rank, ctx.n_states, choose_rng, init
+        )
         r = ctx.reward_rank if k1 is None else k1
         t = ctx.transition_rank if k2 is None else k2 + 1
-        init = None if ctx.init is None else (ctx.init.rewards[s], ctx.init.transitions[s])
+        # The refit on all entries starts from the candidates that won the choice (fitted on
+        # the training entries; a fresh start may land elsewhere, and an earlier iteration's
+        # fit, if any, already competed in them).
+        init = (r_fit, p_fit)
         fits.append(
             _fit_state(
                 obs,

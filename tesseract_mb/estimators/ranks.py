@@ -12,6 +12,7 @@ per-entry errors of the best rank (ALGORITHMS.md sec. 9, "Ranks from data").
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -21,7 +22,11 @@ from numpy.typing import NDArray
 
 from ..cp import CPTensor
 
-__all__ = ["RankChoice", "one_standard_error", "select_rank"]
+__all__ = ["EXACT_TIE", "RankChoice", "one_standard_error", "select_rank"]
+
+#: Held-out mean squared errors within this fraction of the values' mean square of the best
+#: are ties (a relative RMS error of 1e-5: rounding error of an interpolating fit).
+EXACT_TIE = 1e-10
 
 #: fit(coords, values, counts, rank, rng) -> CP tensor; predict(cp, coords) -> (m, d) values
 Fit = Callable[
@@ -44,6 +49,9 @@ class RankChoice:
         error (NaN where nothing was held out).
     best : int
         The candidate with the lowest held-out error (``rank <= best``).
+    fit : object or None
+        `select_rank`: the chosen candidate's fit on the training entries (a warm start
+        for the refit on all of them); None where nothing was fitted.
     """
 
     rank: int
@@ -51,6 +59,7 @@ class RankChoice:
     errors: NDArray[np.float64]
     standard_errors: NDArray[np.float64]
     best: int
+    fit: object | None = None
 
     def summary(self) -> dict[str, object]:
         """JSON-ready: the chosen rank and the curve."""
@@ -63,12 +72,20 @@ class RankChoice:
 
 
 def one_standard_error(
-    ranks: Sequence[int], per_entry: Sequence[NDArray[np.float64]], weights: NDArray[np.float64]
+    ranks: Sequence[int],
+    per_entry: Sequence[NDArray[np.float64]],
+    weights: NDArray[np.float64],
+    *,
+    scale: float = 0.0,
 ) -> RankChoice:
     """Apply the one-standard-error rule to per-entry held-out errors of every candidate.
 
     ``per_entry[i]`` holds candidate ``ranks[i]``'s squared errors on the held-out entries
-    (weighted by ``weights``). Candidates are taken in increasing rank order.
+    (weighted by ``weights``). Candidates are taken in increasing rank order. ``scale``, the
+    held-out values' mean square, sets a floor under the tolerance: errors within
+    `EXACT_TIE` ``* scale`` of the best are ties (every candidate that interpolates
+    noise-free entries to rounding error is as good as the best, so the smallest wins; the
+    standard error of an exact fit's errors is itself rounding noise).
     """
     order = np.argsort(np.asarray(ranks))
     rk = np.asarray(ranks, dtype=np.int64)[order]
@@ -85,7 +102,7 @@ def one_standard_error(
         ses.append(math.sqrt(var / n_eff) if n_eff > 1 else math.inf)
     err, se = np.array(means), np.array(ses)
     best = int(np.argmin(err))
-    within = np.flatnonzero(err <= err[best] + se[best])
+    within = np.flatnonzero(err <= err[best] + max(float(se[best]), EXACT_TIE * scale))
     chosen = int(within.min())
     return RankChoice(int(rk[chosen]), rk, err, se, int(rk[best]))
 
@@ -118,9 +135,13 @@ def select_rank(
     split_rng, *streams = rng.spawn(len(candidates) + 1)
     perm = split_rng.permutation(m)
     val, train = perm[:n_val], perm[n_val:]
-    per_entry = []
+    per_entry, fits = [], {}
     for rank, stream in zip(candidates, streams, strict=True):
         cp = fit(coords[train], values[train], counts[train], rank, stream)
+        fits[rank] = cp
         pred = predict(cp, coords[val])
         per_entry.append(np.sum((y[val] - pred) ** 2, axis=1))
-    return one_standard_error(candidates, per_entry, counts[val])
+    w = counts[val]
+    scale = float(w @ np.sum(y[val] ** 2, axis=1)) / float(w.sum())
+    choice = one_standard_error(candidates, per_entry, w, scale=scale)
+    return dataclasses.replace(choice, fit=fits[choice.rank])

@@ -11,9 +11,9 @@ Examples
 >>> sorted(ESTIMATORS)
 ['als', 'als-mom', 'rtpm', 'square-deal', 'tabular']
 >>> ESTIMATORS["als"].option_names
-('holdout', 'structure')
+('holdout', 'structure', 'reward_loss', 'max_rank')
 >>> ESTIMATORS["als-mom"].option_names
-('holdout', 'n_folds', 'fold_mode', 'rule', 'eps')
+('holdout', 'reward_loss', 'n_folds', 'fold_mode', 'rule', 'eps')
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from ..sparse import Tensor
 from .als import fit_cp_als_cv
 from .convex import estimate_square_deal, unfolding_shape
 from .joint import choose_structure, fit_joint_model
-from .model import FOLD_MODES, REWARD_LOSSES, CPModel, estimate_model
+from .model import AUTO_MAX_RANK, FOLD_MODES, REWARD_LOSSES, CPModel, estimate_model
 from .mom import MOM_RULES
 from .observations import StateObservations
 from .rtpm import moment_entries, whitened_rtpm
@@ -199,13 +199,14 @@ RTPM_ROWS: tuple[str, ...] = ("distribution", "as-fitted")
 def _fit_als(
     dataset: Dataset,
     *,
-    reward_rank: int,
+    reward_rank: int | str,
     transition_rank: int,
     gamma: float | None = None,
     rng: int | np.random.Generator | None = None,
     holdout: float = 0.2,
     structure: str = "per-state",
     reward_loss: str = "squared",
+    max_rank: int = AUTO_MAX_RANK,
     init: Model | None = None,
 ) -> Model:
     """ALS per state, one joint fit with the state as a mode, or the better on held-out."""
@@ -224,6 +225,8 @@ def _fit_als(
     if structure == "auto":
         return choose_structure(dataset, rng=rng, **kw).model
     init_cp = init if isinstance(init, CPModel) else None
+    if reward_rank == "auto":
+        kw["max_rank"] = max_rank
     return estimate_model(
         dataset, method="als", init=init_cp, reward_loss=reward_loss, rng=rng, **kw
     )
@@ -351,6 +354,15 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
                     choices=STRUCTURES,
                 ),
                 _REWARD_LOSS,
+                Option(
+                    "max_rank",
+                    "--fit-max-rank",
+                    AUTO_MAX_RANK,
+                    "largest rank tried with ranks 'auto' (R-hat; P-hat gets one more "
+                    f"component for its intercept) ({AUTO_MAX_RANK})",
+                    "int",
+                    low=1,
+                ),
             ),
             fit_reward=_als_reward,
             warm_start=True,
@@ -439,7 +451,7 @@ def fit_model(
     method: str,
     dataset: Dataset,
     *,
-    reward_rank: int | None = None,
+    reward_rank: int | str | None = None,
     transition_rank: int | None = None,
     gamma: float | None = None,
     init: Model | None = None,

@@ -144,8 +144,18 @@ def fit_cp_huber(
         # like the rest): without it, noisy scarce data makes any solver overfit and blow up.
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
+            # The previous round's fit only seeds the ridge path here (refine_init=False):
+            # a round is a reweighted problem, not the same one with more data.
             return fit_cp_als_cv(
-                idx, y, shape, rank, counts=weights, init=init, holdout=holdout, rng=stream
+                idx,
+                y,
+                shape,
+                rank,
+                counts=weights,
+                init=init,
+                holdout=holdout,
+                refine_init=False,
+                rng=stream,
             ).cp
 
     # Round 0 reweights around the median (a constant fit that outliers cannot move), so a
