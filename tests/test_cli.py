@@ -134,6 +134,10 @@ def test_auto_ranks_in_estimate_and_run(capsys: pytest.CaptureFixture[str]) -> N
     doc = estimate_json(capsys, "--method", "tabular,als", *auto)
     rows = {r["method"]: r for r in doc["results"]}
     assert rows["als"]["reward_relative"] < rows["tabular"]["reward_relative"]
+    chosen = rows["als"]["diagnostics"]  # the ranks chosen per state are in the JSON
+    n_states = doc["model"]["n_states"]
+    assert len(chosen["reward_ranks"]) == len(chosen["transition_ranks"]) == n_states
+    assert all(0 <= k <= 6 for k in chosen["reward_ranks"])
     # 'auto' goes with als only, and for both tensors.
     for bad in (
         ["estimate", "--method", "rtpm", *auto],

@@ -163,3 +163,54 @@ def test_fit_cp_als_dispatches_to_lm() -> None:
         fit_cp_als(coords, np.stack([values, values], 1), shape, 2, solver="lm")
     with pytest.raises(ValueError, match="'solver'"):
         fit_cp_als(coords, values, shape, 2, solver="newton")
+
+
+def _planted_dof(n: int, k: int, ratio: float, seed: int, nonneg: bool = False):
+    """As benchmarks/bench_recovery.py: |U| = 10, N = ratio * D entries (repeats removed)."""
+    rng = np.random.default_rng([seed, n, k, int(ratio * 10), not nonneg])
+    truth = random_cp((10,) * n, k, rng=rng, nonnegative=nonneg)
+    coords = np.unique(rng.integers(0, 10, size=(int(ratio * k * (9 * n + 1)), n)), axis=0)
+    return truth, coords, evaluate(truth, coords)
+
+
+@pytest.mark.parametrize(("n", "k", "seed"), [(5, 3, 0), (6, 2, 1), (5, 1, 2)])
+def test_signed_factors_at_high_order_are_solved_by_the_sign_start(
+    n: int, k: int, seed: int
+) -> None:
+    # Products of n >= 5 Gaussian factors: LM from random or SVD starts recovered 0 of 10
+    # seeds here (docs/estimators.md); magnitudes from a nonnegative fit of |y| plus signs
+    # solved over GF(2) recover them (init="auto" picks it for signed values).
+    truth, coords, values = _planted_dof(n, k, 8.0, seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        warnings.simplefilter("ignore", SuspectFitWarning)  # the old start's fits are
+        fit = fit_cp_lm(coords, values, (10,) * n, k, rng=seed)
+        old = fit_cp_lm(coords, values, (10,) * n, k, init="svd", rng=seed)
+    assert relative_error(fit.cp, truth) < 1e-6
+    assert fit.heldout_error < 1e-6
+    assert not fit.suspect
+    assert relative_error(old.cp, truth) > 1e-2, "the old start was expected to fail here"
+
+
+def test_gf2_solver_keeps_consistent_equations_and_drops_contradictions() -> None:
+    rng = np.random.default_rng(0)
+    x_true = int(rng.integers(0, 2**20))
+    rows = [int(v) for v in rng.integers(1, 2**20, size=60)]
+    rhs = [bin(r & x_true).count("1") & 1 for r in rows]
+    x = L._gf2_solve(rows, rhs)
+    assert all(bin(r & x).count("1") & 1 == b for r, b in zip(rows, rhs, strict=True))
+    # A later equation contradicting the earlier ones is dropped, an earlier one is kept.
+    x = L._gf2_solve([0b11, 0b01, 0b10], [1, 1, 1])
+    assert (x & 0b01, (x >> 1) & 1) == (1, 0)
+
+
+def test_auto_init_keeps_the_svd_start_for_nonnegative_values() -> None:
+    truth, coords, values = _planted_dof(4, 2, 4.0, 0, nonneg=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        warnings.simplefilter("ignore", SuspectFitWarning)
+        auto = fit_cp_lm(coords, values, (10,) * 4, 2, rng=3)
+        svd = fit_cp_lm(coords, values, (10,) * 4, 2, init="svd", rng=3)
+    np.testing.assert_array_equal(auto.losses, svd.losses)
+    with pytest.raises(ValueError, match="'init' parameter of fit_cp_lm"):
+        fit_cp_lm(coords, values, (10,) * 4, 2, init="magic")

@@ -784,7 +784,9 @@ def fit_cp_als(
     init : {"svd", "random"} or CPTensor, default "svd"
         "svd": leading eigenvectors of the Gram matrices of the zero-filled unfoldings
         (Jain & Oh's initialisation); "random": uniform positive factors; a CPTensor: warm
-        start. Restarts after the first are random.
+        start. Restarts after the first are random. With ``solver="lm"``, "svd" is LM's
+        "auto" start (`tesseract_mb.estimators.lm.fit_cp_lm`: for signed values, magnitudes
+        from a nonnegative fit and signs solved exactly).
     n_restarts : int >= 1, default 1
         Independent fits; the lowest objective wins.
     max_iter : int >= 1, default 500
@@ -845,7 +847,9 @@ def fit_cp_als(
             rank,
             counts=counts,
             ridge=ridge,
-            init=init,
+            # "svd", the default here, is LM's default there: its SVD start for nonnegative
+            # values, its sign-solving start for signed ones.
+            init="auto" if isinstance(init, str) and init == "svd" else init,
             n_restarts=n_restarts,
             max_iter=max_iter,
             tol=tol,

@@ -15,6 +15,14 @@ the gradient in O(m n k), and the step is one Cholesky solve of that size. The d
 indeterminacy of CP. Where ALS swamps or stalls (signed or collinear factors; measured in
 ``benchmarks/bench_recovery.py``), second-order steps converge in tens of iterations.
 
+Signed factors defeat every local start from n = 5 (a sign flip of a factor entry passes
+through zero, so the sign pattern is a parity puzzle no descent solves). For signed values
+the default start (``init="auto"`` -> ``"signs"``, `_sign_start`) takes the magnitudes from
+a nonnegative fit of |y|, where the landscape is benign, and solves each component's signs
+exactly, as parity equations over GF(2) from the entries it dominates, before LM polishes:
+10/10 planted tensors at 8 D for n = 4-6, k = 2-3 where LM from its SVD start recovered
+none (``benchmarks/bench_recovery.py``, docs/estimators.md).
+
 Restarts are compared on held-out observed entries, not on the training objective (a fit
 that interpolates the entries it saw can be wrong everywhere else, ALGORITHMS.md sec. 9); the
 winner is refined on all entries, and a fit whose held-out error is far above its training
@@ -43,7 +51,20 @@ from .als import ConvergenceWarning, CPFit, _check_problem, unfolding_gram
 
 __all__ = ["LM_INITS", "LMFit", "SuspectFitWarning", "fit_cp_lm", "lm_cost"]
 
-LM_INITS: tuple[str, ...] = ("svd", "random")
+LM_INITS: tuple[str, ...] = ("auto", "svd", "random", "signs")
+
+#: init="signs": the weights 1 / (|y| + eps median|y|)^2 of the magnitude fits, cycled over
+#: the restarts (None: unweighted). Heavy-tailed entries (products of n signed factors)
+#: would otherwise leave the small entries, which pin down the signs, no weight.
+SIGN_EPS: tuple[float | None, ...] = (1.0, None, 0.1)
+
+#: init="signs": an entry's sign constrains component r's factor signs when r's predicted
+#: magnitude exceeds this many times the others' together.
+DOMINANCE = 2.0
+
+#: init="signs": sign-assignment and polish rounds per restart, and LM iterations per polish.
+SIGN_ROUNDS = 3
+SIGN_POLISH_ITER = 100
 
 #: Iteration cap of each restart on the training entries: LM converges in tens of steps
 #: where it converges at all (measured: 12-17 at n = 6, k = 3); the winner is then refined
@@ -286,6 +307,146 @@ def _initial(
     return factors
 
 
+def _gf2_solve(rows: list[int], rhs: list[int]) -> int:
+    """A solution of the parity equations popcount(rows[j] & x) = rhs[j] (mod 2), greedy.
+
+    Equations are taken in order and each is kept only if it is consistent with those kept
+    before it (incremental Gaussian elimination over GF(2), one Python int bitmask per
+    equation, pivot on the highest set bit); free bits are 0. numpy and scipy have no GF(2)
+    elimination, and the greedy rule (drop the contradicted, later = less trusted equations)
+    is sequential by nature: this loop over equations is the gap it fills.
+    """
+    basis: dict[int, tuple[int, int]] = {}
+    for v, b in zip(rows, rhs, strict=True):
+        while v:
+            p = v.bit_length() - 1
+            if p not in basis:
+                basis[p] = (v, b)
+                break
+            bv, bb = basis[p]
+            v, b = v ^ bv, b ^ bb
+    x = 0
+    for p in sorted(basis):  # back-substitution: lower pivots are already set
+        v, b = basis[p]
+        if b ^ (bin(v & ~(1 << p) & x).count("1") & 1):
+            x |= 1 << p
+    return x
+
+
+def _assign_signs(
+    mags: list[NDArray[np.float64]], idx: NDArray[np.int64], y: NDArray[np.float64]
+) -> list[NDArray[np.float64]]:
+    """Signed factors with magnitudes ``mags``, signs solved from the entries' signs.
+
+    Where component r dominates entry j (its magnitude prod_i M_i[u_ji, r] above
+    `DOMINANCE` times the others' sum), sign(y_j) = prod_i sign(A_i[u_ji, r]): one parity
+    equation in component r's sign bits (one per factor entry), the most dominated entries
+    first (`_gf2_solve`).
+    """
+    n, k = len(mags), mags[0].shape[1]
+    offsets = np.concatenate([[0], np.cumsum([f.shape[0] for f in mags])])
+    bits = (idx + offsets[:-1][None, :]).astype(object)
+    masks = (np.ones_like(bits) << bits).sum(axis=1)  # one bit per mode: the sum is the OR
+    comp = np.ones((idx.shape[0], k))
+    for i in range(n):
+        comp *= mags[i][idx[:, i]]
+    out = [np.array(f, dtype=float) for f in mags]
+    for r in range(k):
+        dominance = comp[:, r] / (comp.sum(axis=1) - comp[:, r] + 1e-300)
+        sel = np.flatnonzero((dominance > DOMINANCE) & (y != 0))
+        sel = sel[np.argsort(-dominance[sel], kind="stable")]
+        x = _gf2_solve(masks[sel].tolist(), (y[sel] < 0).astype(int).tolist())
+        flips = np.array([(x >> b) & 1 for b in range(int(offsets[-1]))], dtype=float)
+        for i in range(n):
+            out[i][:, r] *= 1.0 - 2.0 * flips[offsets[i] : offsets[i + 1]]
+    return out
+
+
+def _magnitudes(
+    idx: NDArray[np.int64],
+    y: NDArray[np.float64],
+    c: NDArray[np.float64],
+    shape: tuple[int, ...],
+    rank: int,
+    rng: np.random.Generator,
+    eps: float | None,
+) -> list[NDArray[np.float64]]:
+    """|A_i| of a nonnegative-start LM fit of |y| (weighted, see `SIGN_EPS`)."""
+    ay = np.abs(y)
+    w = c if eps is None else c / (ay + eps * float(np.median(ay)) + 1e-300) ** 2
+    start = _initial("random", idx, ay, c, shape, rank, rng)  # positive: |y| >= 0
+    run = _lm(start, _Layout(idx, shape, rank), ay, w, 0.0, SIGN_POLISH_ITER, 1e-10)
+    return [np.abs(f) for f in run.a]
+
+
+def _sign_start(
+    idx: NDArray[np.int64],
+    y: NDArray[np.float64],
+    c: NDArray[np.float64],
+    shape: tuple[int, ...],
+    rank: int,
+    lay: _Layout,
+    ridge: float,
+    rng: np.random.Generator,
+    eps: float | None,
+    tol: float,
+) -> _Run:
+    """One restart of init="signs": magnitudes, signs, polish; repeated, best run kept.
+
+    Products of n signed factors behave like a parity puzzle for local methods: flipping a
+    factor entry's sign passes it through zero, which empties its predictions, so LM from a
+    random start stalls in wrong sign patterns (0 of 20 restarts at n = 5 even at rank one).
+    Nonnegative fits have no such barrier. So: (1) fit |y| from a positive start, M_i =
+    |A_i|; (2) solve every component's signs from the entries it dominates
+    (`_assign_signs`); (3) polish with LM on y. If that does not interpolate, (4) replace
+    one component's magnitudes by a rank-one fit of |y - the other components| (the |y| fit
+    tends to miss one component) and redo 2-3, for each component; then start 2 again from
+    the magnitudes of the polished fit (`SIGN_ROUNDS` rounds).
+    """
+    power = float(c @ (y * y)) or 1.0
+    mags = _magnitudes(idx, y, c, shape, rank, rng, eps)
+    best: _Run | None = None
+
+    def polish(m: list[NDArray[np.float64]]) -> _Run:
+        nonlocal best
+        run = _lm(_assign_signs(m, idx, y), lay, y, c, ridge, SIGN_POLISH_ITER, tol)
+        if best is None or run.losses[-1] < best.losses[-1]:
+            best = run
+        return run
+
+    def done() -> bool:
+        return best is not None and best.losses[-1] <= tol * tol * power
+
+    for _ in range(SIGN_ROUNDS):
+        run = polish(mags)
+        if done():
+            break
+        for r in range(rank if rank > 1 else 0):
+            others = _predict_without(run.a, idx, r)
+            single = _magnitudes(idx, y - others, c, shape, 1, rng, eps)
+            swapped = [np.abs(f).copy() for f in run.a]
+            for i, f in enumerate(swapped):
+                f[:, r] = single[i][:, 0]
+            polish(swapped)
+            if done():
+                break
+        if done():
+            break
+        mags = [np.abs(f) for f in run.a]
+    assert best is not None
+    return best
+
+
+def _predict_without(
+    a: list[NDArray[np.float64]], idx: NDArray[np.int64], r: int
+) -> NDArray[np.float64]:
+    """The entries of every component but r at ``idx``."""
+    comp = np.ones((idx.shape[0], a[0].shape[1]))
+    for i, f in enumerate(a):
+        comp *= f[idx[:, i]]
+    return comp.sum(axis=1) - comp[:, r]
+
+
 def _relative(
     a: list[NDArray[np.float64]], lay: _Layout, y: NDArray[np.float64], c: NDArray[np.float64]
 ) -> float:
@@ -309,7 +470,7 @@ def fit_cp_lm(
     *,
     counts: ArrayLike | None = None,
     ridge: float = 0.0,
-    init: str | CPTensor = "svd",
+    init: str | CPTensor = "auto",
     n_restarts: int = 3,
     holdout: float = 0.1,
     max_iter: int = 200,
@@ -331,10 +492,14 @@ def fit_cp_lm(
         Weights (visit counts); default ones.
     ridge : float >= 0, default 0
         Penalty on the squared Frobenius norms of the factors, as in `fit_cp_als`.
-    init : {"svd", "random"} or CPTensor, default "svd"
+    init : {"auto", "svd", "random", "signs"} or CPTensor, default "auto"
         Start of the first restart ("svd": leading eigenvectors of the zero-filled
         unfoldings' Gram matrices; "random": Gaussian, signed factors; a CPTensor: warm
-        start). Restarts after the first are random.
+        start); restarts after the first are random. "signs" (every restart): magnitudes
+        from a nonnegative fit of |values|, each component's signs solved exactly from the
+        entries it dominates (parity equations over GF(2)), then LM on the values
+        (`_sign_start`); the eps of `SIGN_EPS` cycles over the restarts. "auto": "signs" if
+        any value is negative, else "svd".
     n_restarts : int >= 1, default 3
         With more than one, each restart is fitted on all but a ``holdout`` fraction of the
         entries (at most ``RESTART_ITER`` iterations each) and the restart with the lowest
@@ -387,6 +552,8 @@ def fit_cp_lm(
     tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
     if isinstance(init, str):
         check_choice(init, "init", LM_INITS, func=f)
+        if init == "auto":  # signed data: the sign-solving start; nonnegative: the SVD one
+            init = "signs" if bool(np.any(y < 0)) else "svd"
     gen = as_generator(rng)
     split_rng, *streams = gen.spawn(n_restarts + 1)
     full = _Layout(idx, shape, rank)
@@ -399,10 +566,21 @@ def fit_cp_lm(
         lay_t, lay_v = full.subset(train, idx), full.subset(val, idx)
         runs = []
         for r, stream in enumerate(streams):
-            start = _initial(
-                init if r == 0 else "random", idx[train], y[train], c[train], shape, rank, stream
-            )
-            run = _lm(start, lay_t, y[train], c[train], ridge, min(max_iter, RESTART_ITER), tol)
+            if init == "signs":
+                eps = SIGN_EPS[r % len(SIGN_EPS)]
+                it, yt, ct = idx[train], y[train], c[train]
+                run = _sign_start(it, yt, ct, shape, rank, lay_t, ridge, stream, eps, tol)
+            else:
+                start = _initial(
+                    init if r == 0 else "random",
+                    idx[train],
+                    y[train],
+                    c[train],
+                    shape,
+                    rank,
+                    stream,
+                )
+                run = _lm(start, lay_t, y[train], c[train], ridge, min(max_iter, RESTART_ITER), tol)
             errors[r] = _relative(run.a, lay_v, y[val], c[val])
             runs.append(run)
             if errors[r] <= EXACT:  # predicts unseen entries exactly: no restart can beat it
@@ -412,6 +590,12 @@ def fit_cp_lm(
         val_err = float(errors[best])
         final = _lm(runs[best].a, full, y, c, ridge, max_iter, tol)
         losses = runs[best].losses + final.losses[1:]
+    elif init == "signs":
+        best = 0
+        run = _sign_start(idx, y, c, shape, rank, full, ridge, streams[0], SIGN_EPS[0], tol)
+        final = _lm(run.a, full, y, c, ridge, max_iter, tol)
+        losses = run.losses + final.losses[1:]
+        train_err, val_err = _relative(final.a, full, y, c), math.nan
     else:
         best = 0
         start = _initial(init, idx, y, c, shape, rank, streams[0])

@@ -117,6 +117,8 @@ class ModelDiagnostics:
         return {
             "unvisited_states": list(self.unvisited),
             "fallback_states": list(self.fallback_states),
+            "reward_ranks": self.reward_ranks.tolist(),
+            "transition_ranks": self.transition_ranks.tolist(),
             "max_row_sum_rms": float(np.max(self.row_sum_rms)),
             "min_probability": float(np.min(self.min_probability)),
             "f_min": float(np.min(self.f_range[:, 0])),
