@@ -347,9 +347,7 @@ def _assign_signs(
     offsets = np.concatenate([[0], np.cumsum([f.shape[0] for f in mags])])
     bits = (idx + offsets[:-1][None, :]).astype(object)
     masks = (np.ones_like(bits) << bits).sum(axis=1)  # one bit per mode: the sum is the OR
-    comp = np.ones((idx.shape[0], k))
-    for i in range(n):
-        comp *= mags[i][idx[:, i]]
+    comp = _components(mags, idx)
     out = [np.array(f, dtype=float) for f in mags]
     for r in range(k):
         dominance = comp[:, r] / (comp.sum(axis=1) - comp[:, r] + 1e-300)
@@ -437,13 +435,19 @@ def _sign_start(
     return best
 
 
+def _components(a: list[NDArray[np.float64]], idx: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Every component's value at every observed entry: (m, k), prod_i A_i[u_ji, r]."""
+    comp = np.ones((idx.shape[0], a[0].shape[1]))
+    for i, f in enumerate(a):
+        comp *= f[idx[:, i]]
+    return comp
+
+
 def _predict_without(
     a: list[NDArray[np.float64]], idx: NDArray[np.int64], r: int
 ) -> NDArray[np.float64]:
     """The entries of every component but r at ``idx``."""
-    comp = np.ones((idx.shape[0], a[0].shape[1]))
-    for i, f in enumerate(a):
-        comp *= f[idx[:, i]]
+    comp = _components(a, idx)
     return comp.sum(axis=1) - comp[:, r]
 
 
