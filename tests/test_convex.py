@@ -599,3 +599,26 @@ def test_helpers_bad_input():
         fit.evaluate([[5, 0, 0, 0]])
     with pytest.raises(ValueError, match="'rtol'"):
         fit.numerical_rank(-1.0)
+
+
+def test_square_deal_transitions_are_distributions_unless_asked_for_the_slices() -> None:
+    from tesseract_mb import generate_mmdp, sample_transitions, uniform_policy
+    from tesseract_mb.theory import dense_model
+
+    m = generate_mmdp(3, 5, 3, rng=1)
+    data = sample_transitions(m, uniform_policy(3, 3, 5), 3000, rng=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        est = convex.estimate_square_deal(data, rng=1)
+        raw = convex.estimate_square_deal(data, project=False, rng=1)
+    _, p = dense_model(est)
+    _, p_raw = dense_model(raw)
+    _, truth = dense_model(m)
+    np.testing.assert_allclose(p.sum(axis=-1), 1.0, rtol=0, atol=1e-12)
+    assert p.min() >= -1e-12  # the exact CP conversion's rounding, nothing more
+    assert p_raw.min() < -1e-3, "the slices as fitted have negative entries here"
+    assert np.abs(p_raw.sum(axis=-1) - 1.0).max() > 0.1, "and rows that do not sum to one"
+    coords = np.argwhere(np.ones(m.action_shape, dtype=bool))
+    probs = est.next_state_probs(np.zeros(len(coords), dtype=int), coords)
+    assert probs.min() >= 0.0  # read off the dense fits: exactly nonnegative
+    assert np.linalg.norm(p - truth) <= 1.05 * np.linalg.norm(p_raw - truth)

@@ -35,7 +35,7 @@ import importlib
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Any
 
@@ -1164,18 +1164,40 @@ def _fit_state(
     ).fit
 
 
+def _as_distribution(fits: Sequence[ConvexFit], default: NDArray[np.float64]) -> list[ConvexFit]:
+    """The slices of one P-hat(s) clipped at zero, every row renormalised over s'.
+
+    Dense, as Square Deal is: the slices' unfoldings are stacked, clipped and divided by
+    their row sums (a row that clips to zero everywhere takes ``default``, the state's
+    next-state frequencies); singular values and ranks are recomputed for the new matrices.
+    """
+    p = np.clip(np.stack([f.matrix for f in fits], axis=-1), 0.0, None)
+    sums = p.sum(axis=-1, keepdims=True)
+    p = np.where(sums > 0, p / np.where(sums > 0, sums, 1.0), default)
+    out = []
+    for sn, f in enumerate(fits):
+        m = np.ascontiguousarray(p[..., sn])
+        m.setflags(write=False)
+        sv = np.linalg.svd(m, compute_uv=False)
+        out.append(replace(f, matrix=m, singular_values=sv, rank=_numerical_rank(sv, f.rank_rtol)))
+    return out
+
+
 def estimate_square_deal(
     dataset: Dataset,
     *,
     max_entries: int | None = DEFAULT_MAX_ENTRIES,
     gamma: float | None = None,
+    project: bool = True,
     rng: int | np.random.Generator | None = None,
 ) -> SquareDealModel:
     """Square Deal (lam by held-out entries) for R(s) and every P(s, s') of every state.
 
     A reference for small problems: each fit holds a dense square unfolding, refused above
     ``max_entries`` entries (`DenseSizeError`). Every state needs
-    at least two distinct observed joint actions.
+    at least two distinct observed joint actions. With ``project`` (default) every P-hat(s)
+    is made a distribution: the slices, fitted one next state at a time, are clipped at
+    zero and every row renormalised (`_as_distribution`; dense, like the fits).
     """
     if not isinstance(dataset, Dataset):
         raise TypeError(
@@ -1200,12 +1222,11 @@ def estimate_square_deal(
 
         rewards.append(_fit_state(o, o.reward_mean, r_stream, max_entries))
         freq = o.next_freq
-        transitions.append(
-            SlicedEstimate(
-                tuple(
-                    _fit_state(o, freq[:, sn], p_streams[sn], max_entries)
-                    for sn in range(obs.n_states)
-                )
-            )
-        )
+        slices = [
+            _fit_state(o, freq[:, sn], p_streams[sn], max_entries) for sn in range(obs.n_states)
+        ]
+        if project:
+            counts = o.next_counts.sum(axis=0) + 1.0 / obs.n_states  # positive frequencies
+            slices = _as_distribution(slices, counts / counts.sum())
+        transitions.append(SlicedEstimate(tuple(slices)))
     return SquareDealModel(tuple(rewards), tuple(transitions), gamma=gamma)
