@@ -294,3 +294,30 @@ def test_nan_rewards_cannot_be_built(bad: float) -> None:
     rewards[3] = bad
     with pytest.raises(ValueError, match="'rewards'"):
         dataclasses.replace(d, rewards=rewards)  # re-validated on construction
+
+
+@pytest.mark.parametrize(("distinct", "fitted"), [(20, 2), (19, 1), (10, 1), (9, 0)])
+def test_identifiability_boundary_is_exact(distinct: int, fitted: int) -> None:
+    """n = 3, |U| = 4: D(k) = k (n |U| - n + 1) = 10 k. A state with exactly D(2) = 20
+    distinct joint actions is fitted at rank 2; with D(2) - 1 = 19 it falls back to rank 1,
+    with 9 to the constant (rank 0)."""
+    rng = np.random.default_rng(distinct)
+    flat = rng.choice(64, size=distinct, replace=False)
+    actions = np.stack(np.unravel_index(np.repeat(flat, 3), (4, 4, 4)), axis=1)
+    m = len(actions)
+    data = Dataset.from_arrays(
+        np.zeros(m, dtype=int),
+        actions,
+        rng.random(m),
+        np.zeros(m, dtype=int),
+        n_states=1,
+        n_actions=4,
+    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        est = estimate_model(data, reward_rank=2, transition_rank=2, rng=0)
+    assert est.diagnostics.distinct_counts.tolist() == [distinct]
+    assert est.diagnostics.reward_ranks.tolist() == [fitted]
+    scarce = [w for w in caught if issubclass(w.category, InsufficientDataWarning)]
+    assert bool(scarce) == (fitted < 2)
+    assert est.diagnostics.fallback_states == (() if fitted == 2 else (0,))

@@ -992,3 +992,64 @@ def test_iteration_without_error_tracking():
     ref = bellman_iteration(m, pi, 2, n_iter=3, rng=0)
     for x, y in zip(it.q, ref.q, strict=True):
         np.testing.assert_array_equal(x.weights, y.weights)
+
+
+# ---------------------------------------------------- CP weights matter (issue 15 item 6)
+def _weighted_q(seed: int) -> CPTensor:
+    """A rank-3 Q with signed, far-from-unit weights whose argmax moves if they are dropped."""
+    rng = np.random.default_rng(seed)
+    while True:
+        factors = [rng.standard_normal((4, 3)) for _ in range(3)]
+        q = CPTensor((np.array([0.2, -3.0, 1.7]), factors))
+        dense = to_dense(q)
+        unit = to_dense(CPTensor((np.ones(3), factors)))
+        if np.argmax(dense) != np.argmax(unit):
+            return q
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_best_responses_and_softmax_use_the_cp_weights(seed: int) -> None:
+    q = _weighted_q(seed)
+    dense = to_dense(q)
+    # exact_max_entries=1 forces the per-agent best responses; 64 starts on 64 entries.
+    acts, vals = greedy_actions([q], exact_max_entries=1, n_restarts=64, rng=seed)
+    assert vals[0] == pytest.approx(dense.max(), abs=1e-12)
+    assert dense[tuple(acts[0])] == pytest.approx(dense.max(), abs=1e-12)
+    # Softmax improvement: agent i's probabilities follow exp(Q(a, u*_-i) / T), weights in.
+    pol = improve_policy([q], kind="softmax", temperature=0.5, actions=acts)
+    for i in range(3):
+        index = list(acts[0])
+        index[i] = slice(None)
+        z = dense[tuple(index)] / 0.5
+        want = np.exp(z - z.max())
+        np.testing.assert_allclose(pol[0, i], want / want.sum(), atol=1e-12)
+
+
+def test_policy_iteration_improves_every_block_of_a_reducible_mmdp() -> None:
+    """Two closed blocks: A (state 0) already optimal under the start policy, B a chain of
+    states 1..L where only 'right' (joint action (1, 1)) moves toward the rewarding end, so
+    greedy steps fix one B state per iteration. A stopping rule that ends when ANY state
+    (instead of every state) gains nothing stops while B is still wrong."""
+    from tesseract_mb.mmdp import MMDP
+
+    chain, gamma = 5, 0.9
+    ns = 1 + chain
+    r = np.zeros((ns, 2, 2))
+    p = np.zeros((ns, 2, 2, ns))
+    r[0, 0, 0] = 1.0  # block A: action (0, 0) pays, the state never changes
+    p[0, :, :, 0] = 1.0
+    for j in range(chain):
+        s = 1 + j
+        nxt = min(s + 1, ns - 1)
+        p[s, :, :, s] = 1.0  # anything but 'right' stays
+        p[s, 1, 1, s] = 0.0
+        p[s, 1, 1, nxt] = 1.0
+    r[ns - 1, 1, 1] = 1.0  # the chain's end pays for 'right'
+    m = MMDP.from_dense(r, p, gamma)
+    start = np.zeros((ns, 2, 2))
+    start[:, :, 0] = 1.0  # everyone plays action 0: optimal in A, wrong all along B
+    res = policy_iteration(m, gamma=gamma, policy=start)
+    assert res.converged
+    np.testing.assert_array_equal(res.actions[0], [0, 0])
+    np.testing.assert_array_equal(res.actions[1:], np.ones((chain, 2)))
+    assert res.n_iter >= 3, "the test needs several improvement steps in B"
