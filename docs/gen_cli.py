@@ -33,15 +33,16 @@ def render() -> str:
         "command also takes `--seed`, `--json` and `--quiet`.",
         "",
     ]
-    for cmd in COMMANDS:
+    for cmd in ("", *COMMANDS):  # "": the top-level help (commands, --debug, exit statuses)
         text = subprocess.run(
-            [sys.executable, "-m", "tesseract_mb.cli", cmd, "--help"],
+            [sys.executable, "-m", "tesseract_mb.cli", *([cmd] if cmd else []), "--help"],
             capture_output=True,
             text=True,
             env=env,
             check=True,
         ).stdout.rstrip()
-        out += [f"## tesseract-mb {cmd}", "", "```text", text, "```", ""]
+        title = f"tesseract-mb {cmd}" if cmd else "tesseract-mb (exit statuses)"
+        out += [f"## {title}", "", "```text", text, "```", ""]
     return "\n".join(out)
 
 

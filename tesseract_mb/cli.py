@@ -329,8 +329,15 @@ def _build_parser() -> _Parser:
     parser = _Parser(
         prog=PROG,
         description="Model-based multi-agent RL with low-rank tensors (model-based Tesseract).",
+        epilog=EXIT_CODES_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        help="show the Python traceback of an error instead of its one-line message",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
@@ -1883,10 +1890,28 @@ def _grid(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join([line, "-" * len(line), *(fmt(r) for r in rows)])
 
 
+#: Exit statuses of `main` (also in ``--help`` and docs/cli.md).
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_MEMORY, EXIT_OVERFLOW, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
+EXIT_CODES_HELP = """exit status:
+  0    success
+  1    a run failed (a sweep's run, a theory check's violation)
+  2    bad input: the one-line message names the parameter and what is allowed
+  3    out of memory: the input asks for arrays larger than this machine holds
+  4    numeric overflow: a number too large for the computation
+  130  interrupted (Ctrl-C)
+--debug (before the command) shows the traceback instead of the one-line message."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``tesseract-mb`` console script; returns the exit status."""
+    """Entry point of the ``tesseract-mb`` console script; returns the exit status.
+
+    Errors print one line (``tesseract-mb COMMAND: error: ...``) and return the statuses
+    of `EXIT_CODES_HELP`; with ``--debug`` they propagate with their traceback.
+    """
     parser = _build_parser()
     args = parser.parse_args(argv)
+    if args.debug:
+        return int(args.func(args))
     try:
         return int(args.func(args))
     except BrokenPipeError:  # stdout closed early (e.g. piped into head): not an error
@@ -1894,20 +1919,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     except SweepRunError as exc:  # a run of a sweep failed: say which, without a traceback
         print(f"{PROG} {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 1
+        return EXIT_FAILED
     except (ValueError, TypeError, OSError) as exc:
         print(f"{PROG} {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except MemoryError as exc:  # a size no guard caught: one line, not a traceback
         print(
             f"{PROG} {args.command}: error: out of memory ({' '.join(str(exc).split())}); "
             "the input asks for arrays larger than this machine holds.",
             file=sys.stderr,
         )
-        return 1
+        return EXIT_MEMORY
+    except OverflowError as exc:  # e.g. an int too large for a C integer
+        print(
+            f"{PROG} {args.command}: error: numeric overflow ({' '.join(str(exc).split())}); "
+            "a number given is too large for the computation.",
+            file=sys.stderr,
+        )
+        return EXIT_OVERFLOW
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":  # pragma: no cover

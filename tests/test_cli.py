@@ -570,3 +570,42 @@ def test_run_json_is_strict_when_regret_is_unknown(capsys: pytest.CaptureFixture
     doc = json.loads(out, parse_constant=refuse)
     assert doc["history"]["regret"] == [None]
     assert doc["optimal_values"] is None
+
+
+@pytest.mark.parametrize(
+    ("error", "status", "says"),
+    [
+        (MemoryError("cannot allocate"), 3, "out of memory"),
+        (OverflowError("too large"), 4, "numeric overflow"),
+        (KeyboardInterrupt(), 130, "interrupted"),
+        (ValueError("The 'x' parameter is bad."), 2, "The 'x' parameter is bad."),
+    ],
+)
+def test_errors_are_one_line_with_distinct_statuses_unless_debug(
+    error: BaseException, status: int, says: str, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    import tesseract_mb.cli as cli
+
+    def boom(args: object) -> int:
+        raise error
+
+    monkeypatch.setattr(cli, "_cmd_generate", boom)
+    assert main(["generate", "--agents", "2", "--actions", "2"]) == status
+    err = capsys.readouterr().err
+    assert says in err
+    assert "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    with pytest.raises(type(error)):
+        main(["--debug", "generate", "--agents", "2", "--actions", "2"])
+
+
+def test_huge_integers_end_in_one_line_not_a_traceback(capsys) -> None:
+    huge = "99999999999999999999"
+    for argv in (
+        ["run", "--game", "tensor", "--agents", "3", "--actions", "3", "--episodes", huge],
+        ["estimate", "--method", "als-mom", "--folds", huge],
+    ):
+        assert main(argv) in (2, 3, 4), argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1, err
+        assert "Traceback" not in err
