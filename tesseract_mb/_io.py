@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import stat
 import tempfile
 import zipfile
 from collections.abc import Callable
@@ -13,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["atomic_write", "open_npz", "package_version"]
+__all__ = ["atomic_write", "check_replaceable", "open_npz", "package_version"]
 
 
 def package_version() -> str:
@@ -24,20 +25,47 @@ def package_version() -> str:
         return "0.0.0+unknown"
 
 
-def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None]) -> Path:
-    """Write a file through ``write(fileobj)`` into a temporary file, then rename it into place.
+def check_replaceable(path: str | os.PathLike[str]) -> Path:
+    """Refuse an output path that is anything but a new or a regular file.
 
-    Nothing is left half-written: on any error the temporary file is removed and the target
-    (if it existed) is untouched.
+    The atomic rename of `atomic_write` would replace whatever is there: a symlink (and not
+    the file it points to), a FIFO, a device node. Those, and directories, are refused with a
+    clear error; so is a missing directory.
     """
     target = Path(path)
     directory = target.parent if str(target.parent) else Path(".")
     if not directory.is_dir():
         raise ValueError(f"The directory {str(directory)!r} of the output file does not exist.")
+    try:
+        mode = os.lstat(target).st_mode
+    except FileNotFoundError:
+        return target
+    if stat.S_ISDIR(mode):
+        raise ValueError(f"The output {str(target)!r} is a directory; name a file.")
+    if not stat.S_ISREG(mode):
+        kind = "a symbolic link" if stat.S_ISLNK(mode) else "not a regular file"
+        raise ValueError(
+            f"The output {str(target)!r} is {kind}; refusing to replace it (name a new or a "
+            "regular file)."
+        )
+    return target
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None]) -> Path:
+    """Write a file through ``write(fileobj)`` into a temporary file, then rename it into place.
+
+    Nothing is left half-written: on any error the temporary file is removed and the target
+    (if it existed) is untouched. The data are flushed to disk (fsync) before the rename, and
+    only a new or regular file is replaced (`check_replaceable`).
+    """
+    target = check_replaceable(path)
+    directory = target.parent if str(target.parent) else Path(".")
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
     try:
         with os.fdopen(fd, "wb") as fh:
             write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
         # mkstemp creates the file 0600; give it the permissions a plain open() would.
         umask = os.umask(0)
         os.umask(umask)

@@ -28,7 +28,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import __version__
-from ._io import atomic_write
+from ._io import atomic_write, check_replaceable
 from .algorithm import EpisodeRecord, run_tesseract
 from .checks import CHECK_NAMES, CheckReport, run_check
 from .dense import LAYOUTS
@@ -763,7 +763,14 @@ def _build_parser() -> _Parser:
         "-o",
         type=Path,
         default=Path("experiments/results"),
-        help="where NAME.csv, NAME.png and NAME.svg go (experiments/results)",
+        help="where NAME.csv, NAME.png and NAME.svg go (experiments/results); created if its "
+        "parent exists",
+    )
+    p.add_argument(
+        "--parents",
+        action="store_true",
+        help="also create the output directory's missing parents (default: an error naming "
+        "the first one missing)",
     )
     p.add_argument(
         "--seeds", type=_int_at_least(1), default=None, help="instances per configuration"
@@ -956,12 +963,9 @@ def _check_output(
     path: Path, *, inputs: Sequence[Path | None] = (), suffixes: Sequence[str] = ()
 ) -> None:
     """Fail before the work if the output cannot be written as asked (nothing is created):
-    a missing directory, a directory, one of the command's inputs, or a wrong suffix."""
-    directory = path.parent if str(path.parent) else Path(".")
-    if not directory.is_dir():
-        raise ValueError(f"The directory {str(directory)!r} of the output file does not exist.")
-    if path.is_dir():
-        raise ValueError(f"The output {str(path)!r} is a directory; name a file.")
+    a missing directory, anything but a new or regular file (a directory, a symlink, a FIFO,
+    a device), one of the command's inputs, or a wrong suffix."""
+    check_replaceable(path)
     for src in inputs:
         if src is not None and path.resolve() == Path(src).resolve():
             raise ValueError(f"The output {str(path)!r} is also an input; name another file.")
@@ -1852,6 +1856,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         workers=args.workers,
         in_process=args.in_process,
         progress=_progress(args),
+        parents=args.parents,
     )
     seconds = time.perf_counter() - t0
     payload = {

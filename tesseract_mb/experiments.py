@@ -608,11 +608,14 @@ def run_experiment(
     workers: int = 2,
     in_process: bool = False,
     progress: bool = True,
+    parents: bool = False,
 ) -> ExperimentResult:
     """Run (or resume) one experiment's sweep and draw its figure.
 
     Writes ``NAME.csv`` (one row per run; an interrupted run resumes where it stopped),
     ``NAME.png`` and ``NAME.svg`` into ``output_dir`` (``NAME-quick.*`` with ``quick``).
+    ``output_dir`` is created if its parent exists; missing parents are created only with
+    ``parents`` (otherwise the error names the first one missing).
     """
     name = check_choice(name, "name", EXPERIMENTS, func="run_experiment")
     spec = _SPECS[name]
@@ -624,7 +627,17 @@ def run_experiment(
     )
     root_seed = check_int(root_seed, "root_seed", low=0, func="run_experiment")
     out = Path(output_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"The output directory {str(out)!r} exists and is not a directory.")
+    if not out.is_dir():
+        missing = next((p for p in reversed(out.parents) if not p.is_dir()), None)
+        if missing is not None and not parents:
+            raise ValueError(
+                f"The directory {str(missing)!r} (a parent of the output directory "
+                f"{str(out)!r}) does not exist; create it, or pass parents=True (CLI: "
+                "--parents) to create the missing ones."
+            )
+        out.mkdir(parents=True, exist_ok=True)
     stem = f"{name}-quick" if quick else name
     # Instances are explicit in the configurations (so that every method sees the same
     # ones); the sweep runs each configuration once.

@@ -609,3 +609,47 @@ def test_huge_integers_end_in_one_line_not_a_traceback(capsys) -> None:
         err = capsys.readouterr().err
         assert err.count("\n") == 1, err
         assert "Traceback" not in err
+
+
+def test_outputs_never_replace_a_fifo_a_symlink_or_a_directory(tmp_path, capsys) -> None:
+    import os
+
+    fifo = tmp_path / "pipe.npz"
+    os.mkfifo(fifo)
+    real = tmp_path / "real.npz"
+    real.write_bytes(b"keep me")
+    link = tmp_path / "link.npz"
+    link.symlink_to(real)
+    folder = tmp_path / "dir.npz"
+    folder.mkdir()
+    for target, says in (
+        (fifo, "not a regular file"),
+        (link, "symbolic link"),
+        (folder, "directory"),
+    ):
+        assert main(["generate", "--agents", "2", "--actions", "2", "-o", str(target)]) == 2
+        assert says in capsys.readouterr().err
+    assert fifo.is_fifo()
+    assert link.is_symlink()
+    assert folder.is_dir()
+    assert real.read_bytes() == b"keep me"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "dir.npz",
+        "link.npz",
+        "pipe.npz",
+        "real.npz",
+    ]
+    # A regular file is replaced atomically, leaving no temporary file behind.
+    assert main(["generate", "--agents", "2", "--actions", "2", "-o", str(real)]) == 0
+    assert real.read_bytes() != b"keep me"
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_experiment_output_parents_are_created_only_when_asked(tmp_path, capsys) -> None:
+    deep = tmp_path / "a" / "b"
+    argv = ["experiment", "planner", "--quick", "--quiet", "--in-process", "-o", str(deep)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "a") in err
+    assert "--parents" in err
+    assert not (tmp_path / "a").exists()
