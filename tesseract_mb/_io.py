@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import stat
 import tempfile
@@ -77,6 +78,56 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Any], None]) -> 
     return target
 
 
+#: `open_npz` refuses archives whose arrays would take more than this when read ...
+MAX_NPZ_BYTES = 16 * 2**30
+#: ... and any member whose array is larger than `RATIO_CHECK_BYTES` and inflates more than
+#: `MAX_RATIO` times its compressed size (a zip bomb; tesseract-mb's own arrays of floats
+#: and small integers compress 1-20x).
+RATIO_CHECK_BYTES = 64 * 2**20
+MAX_RATIO = 200.0
+
+
+def _check_inflated_sizes(path: Path, what: str) -> None:
+    """The sizes the archive's arrays would take, from their .npy headers, before inflating.
+
+    Each member's header (its first bytes: magic, shape, dtype) is all that is decompressed
+    here; an archive that would inflate beyond `MAX_NPZ_BYTES`, or a member far more
+    compressed than any array tesseract-mb writes, is refused with the sizes.
+    """
+    total = 0
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for info in archive.infolist():
+                if not info.filename.endswith(".npy"):
+                    continue
+                with archive.open(info) as member:
+                    major, _ = np.lib.format.read_magic(member)
+                    if major == 1:
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(member)
+                    else:
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(member)
+                nbytes = math.prod(shape) * dtype.itemsize
+                total += nbytes
+                ratio = nbytes / max(info.compress_size, 1)
+                if nbytes > RATIO_CHECK_BYTES and ratio > MAX_RATIO:
+                    raise ValueError(
+                        f"{str(path)!r}: the array {info.filename[:-4]!r} would inflate to "
+                        f"{nbytes / 2**20:.0f} MiB from {info.compress_size / 2**20:.2f} MiB "
+                        f"({ratio:.0f}x); refusing a {what} file compressed far beyond what "
+                        "tesseract-mb writes (a zip bomb?)."
+                    )
+    except ValueError:
+        raise
+    except Exception as exc:  # a damaged archive or header: np.load's own error says more
+        del exc
+        return
+    if total > MAX_NPZ_BYTES:
+        raise ValueError(
+            f"{str(path)!r}: its arrays would take {total / 2**30:.1f} GiB when read, more "
+            f"than the {MAX_NPZ_BYTES / 2**30:.0f} GiB a {what} file may take."
+        )
+
+
 def open_npz(
     path: str | Path, fmt: str, version: int | tuple[int, ...], what: str
 ) -> dict[str, NDArray[Any]]:
@@ -87,6 +138,7 @@ def open_npz(
         raise ValueError(f"The {what} file {str(p)!r} does not exist.")
     if not zipfile.is_zipfile(p):
         raise ValueError(f"{str(p)!r} is not a tesseract-mb {what} file (not an .npz archive).")
+    _check_inflated_sizes(p, what)
     try:
         with np.load(p, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}

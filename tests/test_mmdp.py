@@ -1364,3 +1364,22 @@ def test_saved_file_holds_format_tag_and_no_objects(saved: Path) -> None:
     assert str(fields["format"]) == MMDP_FORMAT
     assert int(fields["format_version"]) == MMDP_FORMAT_VERSION
     assert all(a.dtype != object for a in fields.values())
+
+
+def test_a_zip_bomb_npz_is_refused_before_it_is_inflated(tmp_path) -> None:
+    import time
+    import tracemalloc
+
+    from tesseract_mb.mmdp import load_mmdp
+
+    bomb = tmp_path / "bomb.npz"
+    np.savez_compressed(bomb, format=np.array("tesseract-mb-mmdp"), zeros=np.zeros(2**24))
+    assert bomb.stat().st_size < 2**20  # 128 MiB of zeros in about 130 kB
+    tracemalloc.start()
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match="zip bomb"):
+        load_mmdp(bomb)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert peak < 64 * 2**20, f"{peak / 2**20:.0f} MiB allocated before refusing"
+    assert time.perf_counter() - start < 5.0
