@@ -134,6 +134,8 @@ def open_npz(
     """Read every array of a ``.npz`` file and check its format tag and version (or versions)."""
     versions = (version,) if isinstance(version, int) else tuple(version)
     p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"The {what} file {str(p)!r} is a directory; name an .npz file.")
     if not p.is_file():
         raise ValueError(f"The {what} file {str(p)!r} does not exist.")
     if not zipfile.is_zipfile(p):

@@ -1031,6 +1031,10 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
             if opt.default_from is not None:
                 opts.setdefault(opt.name, getattr(mmdp, opt.default_from))
     methods, skipped = _runnable(args.method, data, options)
+    if not methods:
+        raise ValueError(
+            "every method was skipped: " + "; ".join(" ".join(x.split()) for x in skipped)
+        )
     bar = tqdm(methods, desc="estimating", unit="method", disable=not _progress(args), leave=False)
     for method in bar:
         bar.set_postfix_str(method)
@@ -1883,7 +1887,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def _grid(head: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+    widths = [max([len(h), *(len(r[i]) for r in rows)]) for i, h in enumerate(head)]
 
     def fmt(cells: Sequence[str]) -> str:
         return "  ".join(

@@ -764,6 +764,12 @@ def generate_mmdp(
     k2 = check_int(transition_rank, "transition_rank", low=1, func=f)
     gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
     structure = check_choice(structure, "structure", GENERATOR_STRUCTURES, func=f)
+    if isinstance(min_prob, (int, float)) and math.isfinite(min_prob) and min_prob * ns >= 1:
+        raise ValueError(
+            f"{f}: 'n_states' times 'min_prob' must be below 1 (every next-state probability "
+            f"is at least min_prob); got n_states={ns} and min_prob={min_prob:g}. Use fewer "
+            f"states or a smaller min_prob (below {1.0 / ns:.3g})."
+        )
     min_prob = check_float(min_prob, "min_prob", low=0.0, high=1.0 / ns, high_open=True, func=f)
     gen = as_generator(rng)
     r_stream, p_stream = gen.spawn(2)

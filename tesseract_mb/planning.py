@@ -640,6 +640,11 @@ def greedy_actions(
     exact_max_entries = check_int(exact_max_entries, "exact_max_entries", low=1, func=f)
     n_restarts = check_int(n_restarts, "n_restarts", low=1, func=f)
     max_rounds = check_int(max_rounds, "max_rounds", low=1, func=f)
+    if isinstance(q, (str, bytes)) or len(q) == 0:
+        raise ValueError(
+            f"The 'q' parameter of {f} must be a non-empty sequence of CP tensors (one per "
+            "state)."
+        )
     gen = as_generator(rng)
     acts, vals = [], []
     for x in q:

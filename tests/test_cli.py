@@ -653,3 +653,20 @@ def test_experiment_output_parents_are_created_only_when_asked(tmp_path, capsys)
     assert str(tmp_path / "a") in err
     assert "--parents" in err
     assert not (tmp_path / "a").exists()
+
+
+def test_messages_name_what_is_wrong(tmp_path, capsys) -> None:
+    (tmp_path / "d.npz").mkdir()
+    cases = [
+        (["plan", "-m", str(tmp_path / "d.npz")], "is a directory"),
+        (["generate", "--states", "100000000", "-o", str(tmp_path / "x.npz")], "'n_states'"),
+        (
+            ["estimate", "--method", "square-deal", "--square-deal-max-entries", "1"],
+            "every method was skipped",
+        ),
+    ]
+    for argv, says in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert says in err, err
+        assert "not iterable" not in err

@@ -1231,8 +1231,8 @@ def test_load_rejects_missing_and_foreign_files(tmp_path: Path, saved: Path) -> 
     load_mmdp(saved)  # control
     with pytest.raises(ValueError, match="does not exist"):
         load_mmdp(tmp_path / "absent.npz")
-    with pytest.raises(ValueError, match="does not exist"):
-        load_mmdp(tmp_path)  # a directory is not a file
+    with pytest.raises(ValueError, match="is a directory"):
+        load_mmdp(tmp_path)  # a directory is not a file, and the message says so
     junk = tmp_path / "junk.npz"
     junk.write_bytes(np.random.default_rng(0).bytes(4096))
     with pytest.raises(ValueError, match="not a tesseract-mb MMDP file"):

@@ -321,3 +321,11 @@ def test_identifiability_boundary_is_exact(distinct: int, fitted: int) -> None:
     scarce = [w for w in caught if issubclass(w.category, InsufficientDataWarning)]
     assert bool(scarce) == (fitted < 2)
     assert est.diagnostics.fallback_states == (() if fitted == 2 else (0,))
+
+
+@pytest.mark.parametrize("eps", [float("nan"), -1.0, 0.0, "0.9"])
+def test_a_bad_eps_is_refused_whatever_the_method(eps: Any) -> None:
+    m = generate_mmdp(3, 4, 2, rng=0)
+    data = sample_transitions(m, uniform_policy(2, 3, 4), 500, rng=1)
+    with pytest.raises((ValueError, TypeError), match="'eps'"):
+        estimate_model(data, reward_rank=2, transition_rank=2, eps=eps)

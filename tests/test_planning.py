@@ -1053,3 +1053,8 @@ def test_policy_iteration_improves_every_block_of_a_reducible_mmdp() -> None:
     np.testing.assert_array_equal(res.actions[0], [0, 0])
     np.testing.assert_array_equal(res.actions[1:], np.ones((chain, 2)))
     assert res.n_iter >= 3, "the test needs several improvement steps in B"
+
+
+def test_greedy_actions_refuses_an_empty_q() -> None:
+    with pytest.raises(ValueError, match="'q' parameter of greedy_actions"):
+        greedy_actions([])

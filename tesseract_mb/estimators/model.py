@@ -752,9 +752,9 @@ def estimate_model(
         slice_rank = check_int(slice_rank, "slice_rank", low=1, func=f)
     n_folds = check_int(n_folds, "n_folds", low=3, func=f)
     check_choice(rule, "rule", MOM_RULES, func=f)
-    if rule == "cluster" and method == "als-mom":
-        if eps is None:
-            raise ValueError("The 'cluster' rule of estimate_model needs 'eps'.")
+    if rule == "cluster" and method == "als-mom" and eps is None:
+        raise ValueError("The 'cluster' rule of estimate_model needs 'eps'.")
+    if eps is not None:  # validated whatever the method, so a bad value is never ignored
         eps = check_float(eps, "eps", low=0.0, low_open=True, func=f)
     holdout = check_float(holdout, "holdout", low=0.0, high=0.5, low_open=True, func=f)
     if gamma is not None:
