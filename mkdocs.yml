@@ -127,6 +127,7 @@ nav:
           - files: api/estimators-files.md
       - tesseract_mb.planning: api/planning.md
       - tesseract_mb.algorithm: api/algorithm.md
+      - tesseract_mb.baselines: api/baselines.md
       - tesseract_mb.theory: api/theory.md
       - tesseract_mb.scaling: api/scaling.md
       - tesseract_mb.checks: api/checks.md
