@@ -280,13 +280,30 @@ def _plot_scaling(rows: list[dict[str, str]], ax_pair: Any) -> None:
 
 
 # ---------------------------------------------------------------------- tensor games
-def tensor_games_run(config: dict[str, Any], seed: int) -> dict[str, Any]:
-    """One learning curve on one tensor game: Algorithm 1 at a rank, or the tabular baseline.
+#: The methods of the tensor-games experiment, in legend order (one colour each).
+GAME_METHODS: tuple[str, ...] = ("tesseract", "tac", "vdn", "qmix", "iac", "tabular")
+_METHOD_LABELS = {
+    "tesseract": "Tesseract (model-based)",
+    "tac": "TAC",
+    "vdn": "VDN",
+    "qmix": "QMIX",
+    "iac": "IAC",
+    "tabular": "tabular (best seen)",
+}
 
-    Every iteration rolls out ``chains`` one-step episodes (deterministic rewards, the
-    game's own scale), so the x axis is environment steps; the curve is the true reward of
-    the greedy joint action after each iteration (1 is the optimum).
+
+def tensor_games_run(config: dict[str, Any], seed: int) -> dict[str, Any]:
+    """One learning curve on one tensor game, for any method of `GAME_METHODS`.
+
+    Every method gets ``iterations * chains`` one-step episodes (deterministic rewards, the
+    game's own scale) and is scored after every ``chains`` of them by the true reward of its
+    greedy joint action (1 is the optimum): Algorithm 1 at fit rank ``approx_rank`` (an
+    iteration of ``chains`` parallel episodes each), TAC with a rank-``approx_rank`` critic,
+    VDN, QMIX and IAC (`tesseract_mb.baselines`, a training step per environment step), and
+    the tabular best-seen baseline.
     """
+    from .baselines import BASELINES, run_baseline  # the baselines build on this stage
+
     game = tensor_game(
         int(config["agents"]),
         int(config["actions"]),
@@ -294,8 +311,16 @@ def tensor_games_run(config: dict[str, Any], seed: int) -> dict[str, Any]:
         rng=int(config["model_seed"]),
     )
     iterations, chains = int(config["iterations"]), int(config["chains"])
-    if config["method"] == "tabular":
+    method = config["method"]
+    check_choice(method, "method", GAME_METHODS, func="tensor_games_run")
+    if method == "tabular":
         curve = _tabular_game_curve(game, iterations, chains, np.random.default_rng(seed))
+    elif method in BASELINES:
+        options = {"critic_rank": int(config["approx_rank"])} if method == "tac" else {}
+        res = run_baseline(
+            method, game, steps=iterations * chains, rng=seed, eval_every=chains, **options
+        )
+        curve = [float(x) for x in res.rewards]
     else:
         res = run_tesseract(
             game,
@@ -344,34 +369,59 @@ def _tabular_game_curve(
     return curve
 
 
+@dataclass(frozen=True)
+class _Panel:
+    """One panel of Figure 11: the games (n, game rank) and the (method, rank) lines."""
+
+    title: str
+    games: tuple[tuple[int, int], ...]
+    lines: tuple[tuple[str, int], ...]
+
+
+def _game_panels(quick: bool) -> dict[str, _Panel]:
+    """Figure 11's panels: (a) n = 5 and (b) n = 6 on the rank-8 game, every method at rank 2
+    (Tesseract also at 8); (c) approximation ranks 2..32 on the n = 5 rank-8 game; (d) game
+    ranks 8..128 at approximation rank 2. ``quick``: the same panels on small games."""
+    n_a, n_b, g = (3, 4, 4) if quick else (5, 6, 8)
+    ranks = (2, 4) if quick else (2, 8, 32)
+    games_d = (4, 8) if quick else (8, 32, 128)
+    every = tuple((m, 2 if m in ("tesseract", "tac") else 0) for m in GAME_METHODS)
+    every = every[:1] + ((("tesseract", g),) if not quick else (("tesseract", 4),)) + every[1:]
+    return {
+        "a": _Panel(f"(a) n = {n_a}, game rank {g}", ((n_a, g),), every),
+        "b": _Panel(f"(b) n = {n_b}, game rank {g}", ((n_b, g),), every),
+        "c": _Panel(
+            f"(c) n = {n_a}, game rank {g}: approximation ranks",
+            ((n_a, g),),
+            tuple((m, r) for m in ("tesseract", "tac") for r in ranks),
+        ),
+        "d": _Panel(
+            f"(d) n = {n_a}, approximation rank 2: game ranks",
+            tuple((n_a, r) for r in games_d),
+            (("tesseract", 2), ("tac", 2)),
+        ),
+    }
+
+
 def _tensor_games_configs(quick: bool, seeds: int, root: int) -> list[dict[str, Any]]:
-    games: list[tuple[int, int, int, tuple[int, ...]]]
-    if quick:
-        games = [(3, 6, 4, (2, 4))]
-        iterations, chains = 6, 50
-    else:
-        # Figure 11: n = 5 and 6, |U| = 10, game rank 8 at approximation ranks 2 / 8 / 32;
-        # game ranks 8 / 32 / 128 at approximation rank 2.
-        games = [
-            (5, 10, 8, (2, 8, 32)),
-            (5, 10, 32, (2,)),
-            (5, 10, 128, (2,)),
-            (6, 10, 8, (2, 8, 32)),
-        ]
-        iterations, chains = 20, 500
+    actions, iterations, chains = (6, 6, 50) if quick else (10, 20, 500)
+    wanted: dict[tuple[int, int], set[tuple[str, int]]] = {}
+    for panel in _game_panels(quick).values():
+        for game in panel.games:
+            wanted.setdefault(game, set()).update(panel.lines)
     out = []
-    for n, u, game_rank, ranks in games:
+    for (n, game_rank), lines in sorted(wanted.items()):
         for inst in range(seeds):
             model_seed = run_seed(
                 root, {"experiment": "tensor-games", "n": n, "r": game_rank}, inst
             )
-            for method, approx in [("tesseract", r) for r in ranks] + [("tabular", 0)]:
+            for method, approx in sorted(lines, key=lambda x: (GAME_METHODS.index(x[0]), x[1])):
                 out.append(
                     {
                         "method": method,
                         "approx_rank": approx,
                         "agents": n,
-                        "actions": u,
+                        "actions": actions,
                         "game_rank": game_rank,
                         "iterations": iterations,
                         "chains": chains,
@@ -382,44 +432,66 @@ def _tensor_games_configs(quick: bool, seeds: int, root: int) -> list[dict[str, 
     return out
 
 
-def _plot_tensor_games(rows: list[dict[str, str]], ax_pair: Any) -> None:
-    games = sorted({(int(r["agents"]), int(r["game_rank"])) for r in rows})
-    first = games[0]
-    others = [g for g in games if g != first]
-    if not others:
-        ax_pair[1].axis("off")
-        ax_pair[1].text(0.5, 0.5, "one game only (--quick)", ha="center", va="center")
-    for ax, keep in ((ax_pair[0], [first]), (ax_pair[1], others)):
-        if not keep:
-            continue
-        for n, game_rank in keep:
-            sel = [r for r in rows if (int(r["agents"]), int(r["game_rank"])) == (n, game_rank)]
-            for label_key in sorted({(r["method"], int(r["approx_rank"])) for r in sel}):
-                runs = [r for r in sel if (r["method"], int(r["approx_rank"])) == label_key]
-                steps = np.array([int(x) for x in runs[0]["steps"].split(";")])
-                curves = np.array([[float(x) for x in r["reward"].split(";")] for r in runs])
-                method, approx = label_key
-                label = f"n={n}, game rank {game_rank}: " + (
-                    "tabular" if method == "tabular" else f"Tesseract rank {approx}"
+def _plot_game_panel(rows: list[dict[str, str]], panel: _Panel, ax: Any) -> None:
+    """Median and interquartile band over seeds of every line of one panel."""
+    import matplotlib.pyplot as plt
+
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    styles = ["-", "--", ":", "-."]
+    several_games = len(panel.games) > 1
+    ranks_of = {m: sorted({r for mm, r in panel.lines if mm == m}) for m, _ in panel.lines}
+    for gi, (n, game_rank) in enumerate(panel.games):
+        for method, approx in panel.lines:
+            runs = [
+                r
+                for r in rows
+                if (int(r["agents"]), int(r["game_rank"])) == (n, game_rank)
+                and r["method"] == method
+                and int(r["approx_rank"]) == approx
+            ]
+            if not runs:
+                continue
+            steps = np.array([int(x) for x in runs[0]["steps"].split(";")])
+            curves = np.array([[float(x) for x in r["reward"].split(";")] for r in runs])
+            lo, mid, hi = np.percentile(curves, [25, 50, 75], axis=0)
+            label = _METHOD_LABELS[method]
+            if method in ("tesseract", "tac") and len(ranks_of[method]) > 1 or approx > 2:
+                label += f" rank {approx}"
+            if several_games:
+                label += f", game rank {game_rank}"
+            style = (
+                styles[gi % len(styles)]
+                if several_games
+                else (
+                    styles[ranks_of[method].index(approx) % len(styles)]
+                    if method in ranks_of
+                    else "-"
                 )
-                (line,) = ax.plot(
-                    steps,
-                    curves.mean(axis=0),
-                    label=label,
-                    linestyle="--" if method == "tabular" else "-",
-                )
-                ax.fill_between(
-                    steps,
-                    curves.min(axis=0),
-                    curves.max(axis=0),
-                    color=line.get_color(),
-                    alpha=0.15,
-                )
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("reward of the greedy joint action (optimum 1)")
-        ax.set_ylim(0, 1.05)
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
+            )
+            colour = colours[GAME_METHODS.index(method) % len(colours)]
+            ax.plot(steps, mid, label=label, color=colour, linestyle=style)
+            ax.fill_between(steps, lo, hi, color=colour, alpha=0.12, linewidth=0)
+    ax.axhline(1.0, color="k", linewidth=0.8, alpha=0.6)
+    ax.text(ax.get_xlim()[0], 1.01, " optimum", fontsize=7, va="bottom")
+    ax.set_title(panel.title, fontsize=9)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("reward of the greedy joint action")
+    ax.set_ylim(0, 1.08)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=6, loc="lower right")
+
+
+def _plot_tensor_games(rows: list[dict[str, str]], axes: Any) -> None:
+    quick = int(rows[0]["actions"]) != 10 if rows else True
+    panels = _game_panels(quick)
+    for ax, key in zip(np.ravel(axes), "abcd", strict=True):
+        _plot_game_panel(rows, panels[key], ax)
+
+
+def _tensor_game_panels(rows: list[dict[str, str]]) -> dict[str, Callable[[Any], None]]:
+    quick = int(rows[0]["actions"]) != 10 if rows else True
+    panels = _game_panels(quick)
+    return {k: (lambda ax, p=p: _plot_game_panel(rows, p, ax)) for k, p in panels.items()}
 
 
 # ---------------------------------------------------------------------- theorem3
@@ -574,6 +646,10 @@ class _Spec:
     plot: Callable[[list[dict[str, str]], Any], None]
     seeds: int
     quick_seeds: int
+    layout: tuple[int, int] = (1, 2)
+    figsize: tuple[float, float] = (11, 4.2)
+    # Extra figures, one per key (NAME-KEY.png / .svg), each drawn on its own axes.
+    panels: Callable[[list[dict[str, str]]], dict[str, Callable[[Any], None]]] | None = None
 
 
 _SPECS: dict[str, _Spec] = {
@@ -581,7 +657,16 @@ _SPECS: dict[str, _Spec] = {
         _sample_vs_error_configs, sample_vs_error_run, _plot_sample_vs_error, 5, 2
     ),
     "scaling": _Spec(_scaling_configs, scaling_run, _plot_scaling, 5, 2),
-    "tensor-games": _Spec(_tensor_games_configs, tensor_games_run, _plot_tensor_games, 5, 2),
+    "tensor-games": _Spec(
+        _tensor_games_configs,
+        tensor_games_run,
+        _plot_tensor_games,
+        5,
+        2,
+        layout=(2, 2),
+        figsize=(11, 8.4),
+        panels=_tensor_game_panels,
+    ),
     "theorem3": _Spec(_theorem3_configs, theorem3_run, _plot_theorem3, 5, 1),
     "planner": _Spec(_planner_configs, planner_run, _plot_planner, 5, 2),
 }
@@ -664,17 +749,29 @@ def _draw(spec: _Spec, rows: list[dict[str, str]], stem: Path) -> tuple[Path, ..
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def save(fig: Any, path_stem: Path) -> list[Path]:
+        paths = []
+        for ext, meta in (("png", {"Software": None}), ("svg", {"Date": None})):
+            path = path_stem.with_name(f"{path_stem.name}.{ext}")
+            tmp = path.with_name(path.name + ".tmp")
+            fig.savefig(tmp, format=ext, metadata=meta)
+            tmp.replace(path)
+            paths.append(path)
+        return paths
+
+    paths: list[Path] = []
     with matplotlib.rc_context({"svg.hashsalt": "tesseract-mb", "figure.dpi": 100}):
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+        fig, axes = plt.subplots(*spec.layout, figsize=spec.figsize, constrained_layout=True)
         try:
             spec.plot(rows, axes)
-            paths = []
-            for ext, meta in (("png", {"Software": None}), ("svg", {"Date": None})):
-                path = stem.with_suffix(f".{ext}")
-                tmp = path.with_name(path.name + ".tmp")
-                fig.savefig(tmp, format=ext, metadata=meta)
-                tmp.replace(path)
-                paths.append(path)
+            paths += save(fig, stem)
         finally:
             plt.close(fig)
+        for key, draw in (spec.panels(rows) if spec.panels is not None else {}).items():
+            fig, ax = plt.subplots(figsize=(6, 4.2), constrained_layout=True)
+            try:
+                draw(ax)
+                paths += save(fig, stem.with_name(f"{stem.name}-{key}"))
+            finally:
+                plt.close(fig)
     return tuple(paths)

@@ -126,6 +126,25 @@ def test_cli_experiment_json_and_bad_input(
         run_experiment("planner", output_dir=tmp_path, seeds=0)
 
 
+def test_tensor_games_quick_has_every_method_and_a_figure_per_panel(quick_runs: dict) -> None:
+    from tesseract_mb.experiments import GAME_METHODS
+
+    res = quick_runs["tensor-games"]
+    rows = _rows(res.csv)
+    assert {r["method"] for r in rows} == set(GAME_METHODS)
+    names = {f.name for f in res.figures}
+    for key in "abcd":
+        assert {f"tensor-games-quick-{key}.png", f"tensor-games-quick-{key}.svg"} <= names
+    # Every method sees the same instances and the same step budget.
+    for method in GAME_METHODS:
+        mine = [r for r in rows if r["method"] == method]
+        assert {r["steps"] for r in mine} == {"50;100;150;200;250;300"}
+        assert {r["model_seed"] for r in mine} <= {r["model_seed"] for r in rows}
+        for r in mine:
+            curve = [float(x) for x in r["reward"].split(";")]
+            assert all(0.0 <= v <= 1.0 + 1e-12 for v in curve), (method, curve)
+
+
 def test_tensor_games_tesseract_finds_the_optimum_and_tabular_is_monotone() -> None:
     """n = 4, |U| = 8, game rank 4, 600 steps: Algorithm 1 at rank 4 ends at the optimum on
     three seeds (measured: first at 300-400 steps); the tabular baseline's greedy joint action
