@@ -284,8 +284,15 @@ def q_distance(
 
 def _state_weights(weights: ArrayLike | None, n_states: int, name: str) -> NDArray[np.float64]:
     rho = np.ones(n_states) if weights is None else np.asarray(weights, dtype=float)
-    if rho.shape != (n_states,) or not np.all(np.isfinite(rho)) or rho.min() < 0:
-        raise ValueError(f"The {name!r} parameter must be {n_states} non-negative numbers.")
+    if (
+        rho.shape != (n_states,)
+        or not np.all(np.isfinite(rho))
+        or rho.min() < 0
+        or not rho.sum() > 0
+    ):
+        raise ValueError(
+            f"The {name!r} parameter must be {n_states} non-negative numbers, not all zero."
+        )
     return rho
 
 

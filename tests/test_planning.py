@@ -1058,3 +1058,9 @@ def test_policy_iteration_improves_every_block_of_a_reducible_mmdp() -> None:
 def test_greedy_actions_refuses_an_empty_q() -> None:
     with pytest.raises(ValueError, match="'q' parameter of greedy_actions"):
         greedy_actions([])
+
+
+def test_state_weights_that_are_all_zero_are_refused() -> None:
+    m = generate_mmdp(2, 3, 2, rng=0)
+    with pytest.raises(ValueError, match="'state_weights' parameter must be 2 non-negative"):
+        bellman_iteration(m, uniform_policy(2, 2, 3), rank=2, state_weights=[0, 0])
