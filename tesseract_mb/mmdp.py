@@ -56,6 +56,9 @@ STRUCTURES: tuple[str, ...] = ("mixture", "independent")
 #: Every structure `generate_mmdp` builds: the per-state ones and ``"shared"`` (one CP tensor
 #: over (s, u, s') whose slices are the P(s)).
 GENERATOR_STRUCTURES: tuple[str, ...] = (*STRUCTURES, "shared")
+#: Every ``structure`` an MMDP file may carry: the generators', tensor games', imported
+#: dense models' and hand-built (`MMDP.from_cp`) ones.
+SAVED_STRUCTURES: tuple[str, ...] = (*GENERATOR_STRUCTURES, "game", "imported", "custom")
 
 #: Format tag and version written into every MMDP file.
 MMDP_FORMAT = "tesseract-mb/mmdp"
@@ -967,6 +970,24 @@ def load_mmdp(path: str | Path) -> MMDP:
             raise ValueError(
                 f"MMDP file {str(path)!r} is invalid: the field {key!r} must be a scalar. "
                 f"Got shape {data[key].shape}."
+            )
+    if data["structure"].dtype.kind != "U" or str(data["structure"]) not in SAVED_STRUCTURES:
+        raise ValueError(
+            f"MMDP file {str(path)!r} is invalid: the field 'structure' must be one of "
+            f"{', '.join(SAVED_STRUCTURES)}; got {data['structure']!r}."
+        )
+    arrays = {
+        "reward_weights": data["reward_weights"],
+        "transition_weights": data["transition_weights"],
+        "next_state_factors": data["next_state_factors"],
+    }
+    arrays.update({f"reward_factors[{i}]": f for i, f in enumerate(reward_factors)})
+    arrays.update({f"transition_factors[{i}]": f for i, f in enumerate(transition_factors)})
+    for key, arr in arrays.items():
+        if arr.dtype.kind != "f" or arr.dtype.itemsize < 4:
+            raise ValueError(
+                f"MMDP file {str(path)!r} is invalid: the field {key!r} must hold real floats "
+                f"(float32 or float64); got dtype {arr.dtype}."
             )
     try:
         # .item() hands MMDP the stored Python scalar, so its type checks apply (a rank of

@@ -1383,3 +1383,30 @@ def test_a_zip_bomb_npz_is_refused_before_it_is_inflated(tmp_path) -> None:
     tracemalloc.stop()
     assert peak < 64 * 2**20, f"{peak / 2**20:.0f} MiB allocated before refusing"
     assert time.perf_counter() - start < 5.0
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "says"),
+    [
+        ("structure", np.array("nonsense"), "'structure' must be one of"),
+        ("structure", np.array(3), "'structure' must be one of"),
+        ("reward_weights", "complex", "real floats"),
+        ("reward_weights", "int8", "real floats"),
+        ("reward_weights", "str", "real floats"),
+    ],
+)
+def test_load_refuses_odd_dtypes_and_unknown_structures(
+    tmp_path: Path, saved: Path, field: str, value: Any, says: str
+) -> None:
+    from tesseract_mb.mmdp import load_mmdp
+
+    with np.load(saved, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    if isinstance(value, str):
+        data[field] = data[field].astype({"complex": complex, "int8": np.int8, "str": str}[value])
+    else:
+        data[field] = value
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **data)
+    with pytest.raises(ValueError, match=says):
+        load_mmdp(bad)
