@@ -266,6 +266,20 @@ class Method:
         raise NotImplementedError
 
 
+class SoftmaxActors(Method):
+    """A method whose agents play factorised softmax policies (``policies(params)``: (n, |U|)):
+    it acts by sampling them and its greedy joint action is each agent's most probable one."""
+
+    def policies(self, params: Arrays) -> NDArray[np.float64]:
+        raise NotImplementedError
+
+    def act(self, params: Arrays, t: int, rng: np.random.Generator) -> NDArray[np.intp]:
+        return sample_categorical(self.policies(params), rng)
+
+    def greedy(self, params: Arrays) -> NDArray[np.intp]:
+        return np.argmax(self.policies(params), axis=1).astype(np.intp)
+
+
 def scatter_columns(
     values: NDArray[np.float64], actions: NDArray[np.intp], n_actions: int
 ) -> NDArray[np.float64]:

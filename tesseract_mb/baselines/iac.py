@@ -21,14 +21,13 @@ from numpy.typing import NDArray
 from .._validation import check_float
 from ._common import (
     Arrays,
-    Method,
+    SoftmaxActors,
     constant_input,
     entropy_and_grad,
     entropy_coefficient,
     mlp_backward,
     mlp_forward,
     mlp_init,
-    sample_categorical,
     scatter_columns,
     softmax,
 )
@@ -36,7 +35,7 @@ from ._common import (
 __all__ = ["IAC"]
 
 
-class IAC(Method):
+class IAC(SoftmaxActors):
     """Independent actor-critic (REINFORCE with a learnt baseline and an entropy bonus)."""
 
     name = "iac"
@@ -70,12 +69,6 @@ class IAC(Method):
     def baseline(self, params: Arrays) -> float:
         out, _ = mlp_forward(params, "baseline", self._x_base)
         return float(out[0, 0, 0])
-
-    def act(self, params: Arrays, t: int, rng: np.random.Generator) -> NDArray[np.intp]:
-        return sample_categorical(self.policies(params), rng)
-
-    def greedy(self, params: Arrays) -> NDArray[np.intp]:
-        return np.argmax(self.policies(params), axis=1).astype(np.intp)
 
     def loss_and_grads(
         self,

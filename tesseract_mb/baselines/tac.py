@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from .._validation import check_float, check_int
 from ._common import (
     Arrays,
-    Method,
+    SoftmaxActors,
     constant_input,
     entropy_and_grad,
     entropy_coefficient,
@@ -36,7 +36,6 @@ from ._common import (
     mlp_backward,
     mlp_forward,
     mlp_init,
-    sample_categorical,
     scatter_columns,
     softmax,
     softmax_backward,
@@ -78,7 +77,7 @@ def _sigmoid(z: NDArray[np.float64]) -> NDArray[np.float64]:
     return 0.5 * (1.0 + np.tanh(0.5 * z))
 
 
-class TAC(Method):
+class TAC(SoftmaxActors):
     """Tesseract actor-critic on a stateless game (rank-k CP critic, exact actor gradient)."""
 
     name = "tac"
@@ -123,12 +122,6 @@ class TAC(Method):
         w, a = self.critic(params)
         rows = a[np.arange(self.n_agents)[None, :], actions]  # (B, n, k)
         return np.prod(rows, axis=1) @ w
-
-    def act(self, params: Arrays, t: int, rng: np.random.Generator) -> NDArray[np.intp]:
-        return sample_categorical(self.policies(params), rng)
-
-    def greedy(self, params: Arrays) -> NDArray[np.intp]:
-        return np.argmax(self.policies(params), axis=1).astype(np.intp)
 
     def loss_and_grads(
         self,
