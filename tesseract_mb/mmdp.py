@@ -56,6 +56,8 @@ STRUCTURES: tuple[str, ...] = ("mixture", "independent")
 #: Every structure `generate_mmdp` builds: the per-state ones and ``"shared"`` (one CP tensor
 #: over (s, u, s') whose slices are the P(s)).
 GENERATOR_STRUCTURES: tuple[str, ...] = (*STRUCTURES, "shared")
+#: Factor entries `generate_mmdp` may create (8 bytes each: 0.75 GiB), checked before any.
+MAX_GENERATED_ENTRIES = 10**8
 #: Every ``structure`` an MMDP file may carry: the generators', tensor games', imported
 #: dense models' and hand-built (`MMDP.from_cp`) ones.
 SAVED_STRUCTURES: tuple[str, ...] = (*GENERATOR_STRUCTURES, "game", "imported", "custom")
@@ -774,6 +776,13 @@ def generate_mmdp(
             f"states or a smaller min_prob (below {1.0 / ns:.3g})."
         )
     min_prob = check_float(min_prob, "min_prob", low=0.0, high=1.0 / ns, high_open=True, func=f)
+    entries = ns * n * u * (k1 + k2) + ns * k2 * ns  # factor entries of R and P, all states
+    if entries > MAX_GENERATED_ENTRIES:
+        raise ValueError(
+            f"{f}: n_agents={n}, n_actions={u}, n_states={ns}, reward_rank={k1} and "
+            f"transition_rank={k2} make {entries:.3g} factor entries ({entries * 8 / 2**30:.3g} "
+            f"GiB); at most {MAX_GENERATED_ENTRIES:.0e} are generated."
+        )
     gen = as_generator(rng)
     r_stream, p_stream = gen.spawn(2)
 

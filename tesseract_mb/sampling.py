@@ -34,6 +34,10 @@ __all__ = [
     "save_dataset",
 ]
 
+#: Burn-in steps (each a step of every chain) `sample_transitions` accepts: more would run
+#: for hours, and the chains mix long before (the generated MMDPs' floor min_prob).
+MAX_BURN_IN = 10**6
+
 REWARD_NOISES: tuple[str, ...] = ("bernoulli", "gaussian", "none")
 #: Largest |S| and per-agent |U_i| a dataset may declare: models hold arrays of these sizes
 #: (next-state factors are |S| long per component, factors |U_i| long), never their product.
@@ -673,7 +677,7 @@ def sample_transitions(
     chains = (
         min(n_samples, 1000) if n_chains is None else check_int(n_chains, "n_chains", low=1, func=f)
     )
-    burn_in = check_int(burn_in, "burn_in", low=0, func=f)
+    burn_in = check_int(burn_in, "burn_in", low=0, high=MAX_BURN_IN, func=f)
     reward_noise = check_choice(reward_noise, "reward_noise", REWARD_NOISES, func=f)
     noise_scale = check_float(noise_scale, "noise_scale", low=0.0, func=f)
     gen = as_generator(rng)

@@ -670,3 +670,21 @@ def test_messages_name_what_is_wrong(tmp_path, capsys) -> None:
         err = capsys.readouterr().err
         assert says in err, err
         assert "not iterable" not in err
+
+
+def test_sizes_that_would_hang_are_refused_before_any_work(tmp_path, capsys) -> None:
+    model = tmp_path / "m.npz"
+    assert main(["generate", "--agents", "2", "--actions", "2", "-o", str(model)]) == 0
+    capsys.readouterr()
+    cases = [
+        (["generate", "--agents", "1000000000", "-o", str(tmp_path / "g.npz")], "factor entries"),
+        (
+            ["sample", "-m", str(model), "--burn-in", "10000000000", "-o", str(tmp_path / "s.npz")],
+            "'burn_in'",
+        ),
+        (["estimate", "--folds", "100000", "--samples", "300", "--method", "als-mom"], "n_folds"),
+    ]
+    for argv, says in cases:
+        assert main(argv) == 2, argv
+        assert says in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.npz"]

@@ -751,6 +751,12 @@ def estimate_model(
     if slice_rank is not None:
         slice_rank = check_int(slice_rank, "slice_rank", low=1, func=f)
     n_folds = check_int(n_folds, "n_folds", low=3, func=f)
+    if method == "als-mom" and n_folds > dataset.n_samples:
+        raise ValueError(
+            f"The 'n_folds' parameter of {f} must be at most the number of samples "
+            f"({dataset.n_samples}) with method='als-mom' (every fold needs samples); got "
+            f"{n_folds}."
+        )
     check_choice(rule, "rule", MOM_RULES, func=f)
     if rule == "cluster" and method == "als-mom" and eps is None:
         raise ValueError("The 'cluster' rule of estimate_model needs 'eps'.")
