@@ -73,6 +73,11 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
 
 
+#: The largest integer any option takes: numpy's int64 holds it, and no size, count or
+#: seed of this toolkit comes near it (larger values overflowed deep inside, unnamed).
+MAX_INT_OPTION = 2**62
+
+
 def _int_at_least(low: int) -> Callable[[str], int]:
     def parse(text: str) -> int:
         try:
@@ -81,6 +86,11 @@ def _int_at_least(low: int) -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(f"must be an int >= {low}, got {text!r}") from None
         if value < low:
             raise argparse.ArgumentTypeError(f"must be an int >= {low}, got {text!r}")
+        if value > MAX_INT_OPTION:
+            raise argparse.ArgumentTypeError(
+                f"must be an int in [{low}, 2^62], got {text!r} (far beyond any size this "
+                "toolkit can use)"
+            )
         return value
 
     return parse

@@ -605,10 +605,15 @@ def test_huge_integers_end_in_one_line_not_a_traceback(capsys) -> None:
         ["run", "--game", "tensor", "--agents", "3", "--actions", "3", "--episodes", huge],
         ["estimate", "--method", "als-mom", "--folds", huge],
     ):
-        assert main(argv) in (2, 3, 4), argv
+        try:
+            status = main(argv)
+        except SystemExit as exc:  # argparse refuses the value itself
+            status = exc.code
+        assert status == 2, argv
         err = capsys.readouterr().err
         assert err.count("\n") == 1, err
         assert "Traceback" not in err
+        assert "--episodes" in err or "--folds" in err  # the option is named
 
 
 def test_outputs_never_replace_a_fifo_a_symlink_or_a_directory(tmp_path, capsys) -> None:
