@@ -87,14 +87,11 @@ RATIO_CHECK_BYTES = 64 * 2**20
 MAX_RATIO = 200.0
 
 
-def _check_inflated_sizes(path: Path, what: str) -> None:
-    """The sizes the archive's arrays would take, from their .npy headers, before inflating.
-
-    Each member's header (its first bytes: magic, shape, dtype) is all that is decompressed
-    here; an archive that would inflate beyond `MAX_NPZ_BYTES`, or a member far more
-    compressed than any array tesseract-mb writes, is refused with the sizes.
-    """
-    total = 0
+def _declared_sizes(path: Path) -> list[tuple[str, int, int]] | None:
+    """(array name, bytes it would take, compressed bytes) of every .npy member, read from
+    the members' headers alone; None for an archive too damaged to say (np.load's own error
+    then says more)."""
+    sizes = []
     try:
         with zipfile.ZipFile(path) as archive:
             for info in archive.infolist():
@@ -102,25 +99,39 @@ def _check_inflated_sizes(path: Path, what: str) -> None:
                     continue
                 with archive.open(info) as member:
                     major, _ = np.lib.format.read_magic(member)
-                    if major == 1:
-                        shape, _, dtype = np.lib.format.read_array_header_1_0(member)
-                    else:
-                        shape, _, dtype = np.lib.format.read_array_header_2_0(member)
-                nbytes = math.prod(shape) * dtype.itemsize
-                total += nbytes
-                ratio = nbytes / max(info.compress_size, 1)
-                if nbytes > RATIO_CHECK_BYTES and ratio > MAX_RATIO:
-                    raise ValueError(
-                        f"{str(path)!r}: the array {info.filename[:-4]!r} would inflate to "
-                        f"{nbytes / 2**20:.0f} MiB from {info.compress_size / 2**20:.2f} MiB "
-                        f"({ratio:.0f}x); refusing a {what} file compressed far beyond what "
-                        "tesseract-mb writes (a zip bomb?)."
+                    read = (
+                        np.lib.format.read_array_header_1_0
+                        if major == 1
+                        else np.lib.format.read_array_header_2_0
                     )
-    except ValueError:
-        raise
-    except Exception as exc:  # a damaged archive or header: np.load's own error says more
-        del exc
+                    shape, _, dtype = read(member)
+                sizes.append(
+                    (info.filename[:-4], math.prod(shape) * dtype.itemsize, info.compress_size)
+                )
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        return None
+    return sizes
+
+
+def _check_inflated_sizes(path: Path, what: str) -> None:
+    """The sizes the archive's arrays would take, from their .npy headers, before inflating.
+
+    Only each member's header (magic, shape, dtype) is decompressed here; an archive that
+    would inflate beyond `MAX_NPZ_BYTES`, or a member far more compressed than any array
+    tesseract-mb writes, is refused with the sizes.
+    """
+    sizes = _declared_sizes(path)
+    if sizes is None:
         return
+    for name, nbytes, packed in sizes:
+        ratio = nbytes / max(packed, 1)
+        if nbytes > RATIO_CHECK_BYTES and ratio > MAX_RATIO:
+            raise ValueError(
+                f"{str(path)!r}: the array {name!r} would inflate to {nbytes / 2**20:.0f} MiB "
+                f"from {packed / 2**20:.2f} MiB ({ratio:.0f}x); refusing a {what} file "
+                "compressed far beyond what tesseract-mb writes (a zip bomb?)."
+            )
+    total = sum(nbytes for _, nbytes, _ in sizes)
     if total > MAX_NPZ_BYTES:
         raise ValueError(
             f"{str(path)!r}: its arrays would take {total / 2**30:.1f} GiB when read, more "

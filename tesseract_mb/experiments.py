@@ -30,6 +30,7 @@ import numpy as np
 
 from ._validation import check_choice, check_int
 from .algorithm import run_tesseract
+from .baselines import BASELINES, run_baseline
 from .checks import measure_instance
 from .cp import CPTensor, inner_rank1
 from .estimators.als import ConvergenceWarning
@@ -302,8 +303,6 @@ def tensor_games_run(config: dict[str, Any], seed: int) -> dict[str, Any]:
     VDN, QMIX and IAC (`tesseract_mb.baselines`, a training step per environment step), and
     the tabular best-seen baseline.
     """
-    from .baselines import BASELINES, run_baseline  # the baselines build on this stage
-
     game = tensor_game(
         int(config["agents"]),
         int(config["actions"]),
@@ -385,8 +384,12 @@ def _game_panels(quick: bool) -> dict[str, _Panel]:
     n_a, n_b, g = (3, 4, 4) if quick else (5, 6, 8)
     ranks = (2, 4) if quick else (2, 8, 32)
     games_d = (4, 8) if quick else (8, 32, 128)
-    every = tuple((m, 2 if m in ("tesseract", "tac") else 0) for m in GAME_METHODS)
-    every = every[:1] + ((("tesseract", g),) if not quick else (("tesseract", 4),)) + every[1:]
+    # Every method at rank 2 (0: the method has no rank), and Tesseract at the game's rank.
+    every = (
+        ("tesseract", 2),
+        ("tesseract", g),
+        *((m, 2 if m == "tac" else 0) for m in GAME_METHODS[1:]),
+    )
     return {
         "a": _Panel(f"(a) n = {n_a}, game rank {g}", ((n_a, g),), every),
         "b": _Panel(f"(b) n = {n_b}, game rank {g}", ((n_b, g),), every),
@@ -455,19 +458,13 @@ def _plot_game_panel(rows: list[dict[str, str]], panel: _Panel, ax: Any) -> None
             curves = np.array([[float(x) for x in r["reward"].split(";")] for r in runs])
             lo, mid, hi = np.percentile(curves, [25, 50, 75], axis=0)
             label = _METHOD_LABELS[method]
-            if method in ("tesseract", "tac") and len(ranks_of[method]) > 1 or approx > 2:
+            if len(ranks_of[method]) > 1:  # the panel compares this method's ranks
                 label += f" rank {approx}"
             if several_games:
                 label += f", game rank {game_rank}"
-            style = (
-                styles[gi % len(styles)]
-                if several_games
-                else (
-                    styles[ranks_of[method].index(approx) % len(styles)]
-                    if method in ranks_of
-                    else "-"
-                )
-            )
+            # Line style tells games apart in a panel of several, else the method's ranks.
+            shade = gi if several_games else ranks_of[method].index(approx)
+            style = styles[shade % len(styles)]
             colour = colours[GAME_METHODS.index(method) % len(colours)]
             ax.plot(steps, mid, label=label, color=colour, linestyle=style)
             ax.fill_between(steps, lo, hi, color=colour, alpha=0.12, linewidth=0)

@@ -921,3 +921,13 @@ def test_cv_patience_ends_the_path_early() -> None:
     assert early.ridge == early.ridges[int(np.argmin(early.scores))]
     with pytest.raises(ValueError, match="'patience'"):
         fit_cp_als_cv(coords, y, (6, 6, 6), 2, patience=0)
+
+
+def test_extrapolation_guard_matches_the_dense_rms() -> None:
+    from tesseract_mb.estimators.als import EXTRAPOLATION_GUARD, _extrapolates
+
+    for seed in range(4):
+        cp = random_cp((4, 5, 3), 3, rng=np.random.default_rng(seed))
+        rms = float(np.sqrt(np.mean(to_dense(cp) ** 2)))
+        assert _extrapolates(cp, 0.99 * rms / EXTRAPOLATION_GUARD)
+        assert not _extrapolates(cp, 1.01 * rms / EXTRAPOLATION_GUARD)

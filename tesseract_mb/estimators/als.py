@@ -46,7 +46,7 @@ import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
 
 from .._validation import as_generator, check_choice, check_float, check_int
-from ..cp import CPTensor, as_cp, cp_shape, evaluate, evaluate_fibers
+from ..cp import CPTensor, as_cp, cp_shape, evaluate, evaluate_fibers, norm
 from ..sparse import row_keys
 
 __all__ = [
@@ -1304,16 +1304,10 @@ EXTRAPOLATION_GUARD = 3.0
 def _extrapolates(cp: CPTensor, y_max: float) -> bool:
     """Whether the RMS of ``cp`` over every entry exceeds `EXTRAPOLATION_GUARD` * ``y_max``.
 
-    ||T||_F^2 = w^T (Hadamard product of the factor Grams) w: O(n |U| k^2), never dense.
+    ||T||_F from the factor Grams (`tesseract_mb.cp.norm`): O(n |U| k^2), never dense.
     """
-    w = np.asarray(cp.weights, dtype=float)
-    gram = np.outer(w, w)
-    size = 1.0
-    for f in cp.factors:
-        gram = gram * (f.T @ f)
-        size *= f.shape[0]
-    mean_square = max(float(gram.sum()), 0.0) / size
-    return mean_square > (EXTRAPOLATION_GUARD * y_max) ** 2
+    rms = norm(cp) / math.sqrt(math.prod(f.shape[0] for f in cp.factors))
+    return rms > EXTRAPOLATION_GUARD * y_max
 
 
 def _score(

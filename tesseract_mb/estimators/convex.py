@@ -1226,7 +1226,6 @@ def estimate_square_deal(
             _fit_state(o, freq[:, sn], p_streams[sn], max_entries) for sn in range(obs.n_states)
         ]
         if project:
-            counts = o.next_counts.sum(axis=0) + 1.0 / obs.n_states  # positive frequencies
-            slices = _as_distribution(slices, counts / counts.sum())
+            slices = _as_distribution(slices, o.smoothed_next)
         transitions.append(SlicedEstimate(tuple(slices)))
     return SquareDealModel(tuple(rewards), tuple(transitions), gamma=gamma)

@@ -808,7 +808,7 @@ def estimate_model(
         # one with the state's smoothed next-state frequencies as the default, then shrink
         # toward them where an entry would be negative.
         for s, fit in enumerate(fits):
-            fit.transition = complete_rows(fit.transition, _smoothed_next(ctx, s))
+            fit.transition = complete_rows(fit.transition, ctx.obs[s].smoothed_next)
     if project:
         for fit in fits:
             fit.transition = shrink_to_distribution(fit.transition)[0]
@@ -823,13 +823,6 @@ def estimate_model(
         diagnostics=diag,
         gamma=gamma,
     )
-
-
-def _smoothed_next(ctx: _Context, s: int) -> NDArray[np.float64]:
-    """State s's next-state frequencies with one pseudo-count per next state (all positive)."""
-    counts = ctx.obs[s].next_counts.sum(axis=0) if ctx.obs[s].n_samples else ctx.global_next
-    smoothed = np.asarray(counts, dtype=float) + 1.0 / ctx.n_states
-    return smoothed / smoothed.sum()
 
 
 def _diagnostics(obs: Any, fits: list[_StateFit], rng: np.random.Generator) -> ModelDiagnostics:

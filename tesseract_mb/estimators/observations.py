@@ -79,6 +79,14 @@ class StateObservations:
         """Empirical next-state distribution of each observed joint action: (m, |S|)."""
         return self.next_counts / np.maximum(self.counts, 1)[:, None]
 
+    @property
+    def smoothed_next(self) -> NDArray[np.float64]:
+        """The state's next-state frequencies over all its samples, with one pseudo-count
+        spread evenly over the next states (1/|S| each): every entry positive, uniform for
+        an unvisited state. The default q_0 that completed estimates shrink toward."""
+        counts = self.next_counts.sum(axis=0) + 1.0 / self.next_counts.shape[1]
+        return counts / counts.sum()
+
 
 @dataclass(frozen=True, eq=False)
 class Observations:
