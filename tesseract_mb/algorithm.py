@@ -216,10 +216,18 @@ def _setup(
             f"The 'gamma' parameter of {f} is needed: the environment has no discount."
         )
     gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
-    k1_default = judge.reward_rank if judge is not None else DEFAULT_RANK
-    k2_default = int(judge.transition_weights.shape[1]) if judge is not None else DEFAULT_RANK
-    k1: int | str
-    k2: int | str
+    k1: int | str | None = reward_rank
+    k2: int | str | None = transition_rank
+    if judge is not None:
+        k1_default: int | str = judge.reward_rank
+        k2_default: int | str = int(judge.transition_weights.shape[1])
+    elif method == "als" and k1 is None and k2 is None:
+        k1_default = k2_default = "auto"  # nothing declares the ranks: chosen from data
+    else:
+        k1_default = k2_default = DEFAULT_RANK
+    k1 = k1_default if k1 is None else k1
+    k2 = k2_default if k2 is None else k2
+    reward_rank, transition_rank = k1, k2
     if "auto" in (reward_rank, transition_rank):
         if (reward_rank, transition_rank) != ("auto", "auto") or method != "als":
             raise ValueError(
@@ -229,15 +237,8 @@ def _setup(
             )
         k1 = k2 = "auto"
     else:
-        k1 = check_int(
-            k1_default if reward_rank is None else reward_rank, "reward_rank", low=1, func=f
-        )
-        k2 = check_int(
-            k2_default if transition_rank is None else transition_rank,
-            "transition_rank",
-            low=1,
-            func=f,
-        )
+        k1 = check_int(k1, "reward_rank", low=1, func=f)
+        k2 = check_int(k2, "transition_rank", low=1, func=f)
     nu = max(environment.action_shape)
     delta = 0.5 / nu if delta is None else delta
     delta = check_float(delta, "delta", low=0.0, high=1.0 / nu, low_open=True, func=f)
@@ -295,7 +296,8 @@ def run_tesseract(
         ends restart by themselves either way.
     reward_rank, transition_rank : int >= 1 or "auto", optional
         Ranks of R-hat and P-hat (default: the judge's declared k1 and number of P(s)
-        components, else 2). "auto" (both, method "als"): every iteration chooses each
+        components; without a judge "auto" for method "als" when neither is given, else
+        2). "auto" (both, method "als"): every iteration chooses each
         state's ranks on held-out entries (`estimate_model`'s one-standard-error rule, up to
         the ``max_rank`` option, default `AUTO_MAX_RANK`).
     q_rank : int >= 1, optional

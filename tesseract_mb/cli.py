@@ -451,15 +451,18 @@ def _build_parser() -> _Parser:
     g.add_argument(
         "--reward-rank",
         type=_rank_or_auto,
-        default=DEFAULT_FIT_RANK,
+        default=None,
         help=f"CP rank of R-hat(s), or auto (als, with --transition-rank auto): each "
-        f"state's ranks chosen on held-out entries ({DEFAULT_FIT_RANK})",
+        f"state's ranks chosen on held-out entries, up to --fit-max-rank (default: auto for als "
+        f"when "
+        f"neither rank is given, otherwise {DEFAULT_FIT_RANK})",
     )
     g.add_argument(
         "--transition-rank",
         type=_rank_or_auto,
-        default=DEFAULT_FIT_RANK,
-        help=f"CP components of P-hat(s), intercept included, or auto ({DEFAULT_FIT_RANK})",
+        default=None,
+        help="CP components of P-hat(s), intercept included, or auto (default: as "
+        "--reward-rank)",
     )
     g.add_argument(
         "--holdout",
@@ -1182,6 +1185,21 @@ def _check_auto_ranks(
         )
 
 
+def _default_ranks(
+    method: str, k1: int | str | None, k2: int | str | None
+) -> tuple[int | str, int | str]:
+    """``fit``'s ranks where not given: chosen from data (auto) for als when neither is
+    given; a rank left out follows the other if that is auto, else `DEFAULT_FIT_RANK`."""
+    if k1 is None and k2 is None:
+        auto = method == "als"
+        return ("auto", "auto") if auto else (DEFAULT_FIT_RANK, DEFAULT_FIT_RANK)
+    if k1 is None:
+        k1 = "auto" if k2 == "auto" else DEFAULT_FIT_RANK
+    if k2 is None:
+        k2 = "auto" if k1 == "auto" else DEFAULT_FIT_RANK
+    return k1, k2
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     _check_output(args.output, inputs=[args.data], suffixes=[".npz"])
     method = args.method
@@ -1191,7 +1209,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     _, skipped = _runnable([method], data, options)
     if skipped:
         raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
-    k1, k2 = args.reward_rank, args.transition_rank
+    k1, k2 = _default_ranks(method, args.reward_rank, args.transition_rank)
     _check_auto_ranks(k1, k2, [method], "--reward-rank", "--transition-rank")
     rep, _ = _heldout(args, data, [method], options, k1, k2)
     start = time.perf_counter()

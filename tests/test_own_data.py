@@ -95,7 +95,10 @@ def test_fit_from_csv_and_parquet_equals_estimate(
     truth = tm.load_mmdp(logs["truth"])
     for ext in ("csv", "parquet"):
         out = tmp_path / f"model-{ext}.npz"
-        doc = run_json(capsys, "fit", "--data", logs[ext], "--output", out, "--gamma", "0.9")
+        doc = run_json(
+            capsys, "fit", "--data", logs[ext], "--output", out, "--gamma", "0.9",
+            "--reward-rank", "2", "--transition-rank", "2",
+        )  # fmt: skip
         assert doc["data"]["n_samples"] == 100_000
         assert doc["data"]["has_behaviour_prob"]
         model = load_model(out)
@@ -118,7 +121,10 @@ def test_plan_on_the_saved_model_equals_planning_in_memory(
     data = read_transitions(logs["csv"])
     from tesseract_mb.cli import _fit_stream
 
-    in_memory = fit_model("als", data, reward_rank=2, transition_rank=2, rng=_fit_stream(0, "als"))
+    # fit's default ranks with als: chosen from data
+    in_memory = fit_model(
+        "als", data, reward_rank="auto", transition_rank="auto", rng=_fit_stream(0, "als")
+    )
     plan_rng = np.random.default_rng(np.random.SeedSequence(0).spawn(3)[2])  # plan's stream
     res = tm.policy_iteration(in_memory, gamma=0.9, rng=plan_rng)
     assert doc["policy_iteration"]["actions"] == res.actions.tolist()

@@ -11,20 +11,28 @@ from tesseract_mb.estimators.ranks import one_standard_error, select_rank
 
 
 def test_one_standard_error_takes_the_smallest_rank_within_one_se_of_the_best() -> None:
-    w = np.ones(100)
+    w = np.ones(400)
     rng = np.random.default_rng(0)
-    noise = rng.normal(0, 0.1, 100)
-    errors = {1: 2.0 + noise, 2: 1.0 + noise, 3: 0.998 + noise, 4: 0.996 + noise}
-    choice = one_standard_error(list(errors), list(errors.values()), w)
+    common = rng.normal(0, 0.5, 400)  # the held-out noise every candidate sees
+    own = {k: rng.normal(0, 0.02, 400) for k in range(1, 5)}  # each candidate's own
+    own = {k: x - x.mean() for k, x in own.items()}  # mean zero: the gains are as planted
+
+    def errors(means: dict[int, float]) -> dict[int, np.ndarray]:
+        return {k: m + common + own[k] for k, m in means.items()}
+
+    e = errors({1: 2.0, 2: 1.0, 3: 0.9995, 4: 0.999})
+    choice = one_standard_error(list(e), list(e.values()), w)
     assert choice.best == 4
-    assert choice.rank == 2  # 3 and 4 improve on 2 by less than the standard error
-    # with a clear improvement at rank 3 it is taken
-    errors[3] = 0.5 + noise
-    errors[4] = 0.5 + noise
-    assert one_standard_error(list(errors), list(errors.values()), w).rank == 3
+    assert choice.rank == 2  # 3 and 4 improve on 2 by less than the paired standard error
+    # A gain of 0.02 is below the unpaired standard error (0.5 / sqrt(400) = 0.025) but
+    # about 14 paired ones: the common noise cancels in the difference, so it is taken.
+    e = errors({1: 2.0, 2: 1.0, 3: 0.98, 4: 0.98})
+    choice = one_standard_error(list(e), list(e.values()), w)
+    assert choice.standard_errors[1] < 0.1 * 0.025 < 0.02
+    assert one_standard_error(list(e), list(e.values()), w).rank == 3
     # order of the candidates does not matter
     keys = [4, 1, 3, 2]
-    assert one_standard_error(keys, [errors[k] for k in keys], w).rank == 3
+    assert one_standard_error(keys, [e[k] for k in keys], w).rank == 3
 
 
 def test_exact_candidates_tie_and_the_smallest_wins() -> None:

@@ -471,9 +471,10 @@ def _choose_ranks(
 ) -> tuple[int | None, int | None, Any, Any]:
     """Per-state ranks by held-out error and the one-standard-error rule (`select_rank`).
 
-    Candidates run from 0 (the constant tensor) to the largest identifiable rank up to
-    ``max_rank``; the reward tensor and the transition tensor's free components (besides
-    q_0) are chosen separately, on the same split of the state's distinct joint actions.
+    Reward candidates run from 1 (whose ridge path includes the constant tensor) and the
+    transition tensor's free components (besides q_0) from 0, to the largest identifiable
+    rank up to ``max_rank`` (0 for both when nothing is identifiable); they are chosen
+    separately, on the same split of the state's distinct joint actions.
     ``init`` (an earlier fit's R-hat(s), P-hat(s)) warm-starts the candidate of its own rank
     (competing with a fresh start on held-out entries), so a rank that fitted well before
     is not lost to a bad fresh start. Returns (k1, k2 free, the chosen candidates' fits on
@@ -523,7 +524,7 @@ def _choose_ranks(
             obs.coords,
             obs.reward_mean,
             obs.counts,
-            candidates,
+            range(min(1, top), top + 1),
             holdout=holdout,
             rng=r_rng,
         )

@@ -6,8 +6,12 @@ and scores each on the held-out entries by its count-weighted mean squared error
 *one-standard-error rule* (Hastie, Tibshirani & Friedman, "Elements of Statistical
 Learning", sec. 7.10) then takes the smallest rank whose held-out error is within one
 standard error of the best: a larger rank must earn its extra parameters by more than the
-noise of the comparison itself. The standard error is that of the weighted mean of the
-per-entry errors of the best rank (ALGORITHMS.md sec. 9, "Ranks from data").
+noise of the comparison itself. The standard error is *paired*: that of the weighted mean
+of the entry-by-entry difference between a candidate's errors and the best's. Both see the
+same held-out noise, which cancels in the difference; the standard error of either mean
+alone is dominated by that noise and hides gains well below it (measured: on 2 x 10^4
+Bernoulli rewards it let the constant beat every rank, benchmarks/bench_auto_rank.py;
+ALGORITHMS.md sec. 9, "Ranks from data").
 """
 
 from __future__ import annotations
@@ -45,8 +49,8 @@ class RankChoice:
     rank : int
         The chosen rank (0: the constant tensor).
     ranks, errors, standard_errors : arrays
-        Every candidate, its held-out weighted mean squared error and that mean's standard
-        error (NaN where nothing was held out).
+        Every candidate, its held-out weighted mean squared error and the standard error of
+        its mean difference to the best candidate's (NaN where nothing was held out).
     best : int
         The candidate with the lowest held-out error (``rank <= best``).
     fit : object or None
@@ -91,18 +95,17 @@ def one_standard_error(
     rk = np.asarray(ranks, dtype=np.int64)[order]
     w = np.asarray(weights, dtype=float)
     total = float(w.sum())
-    means, ses = [], []
-    for i in order:
-        e = np.asarray(per_entry[i], dtype=float)
-        mean = float(w @ e) / total
-        # standard error of a weighted mean (effective sample size sum(w)^2 / sum(w^2))
-        var = float(w @ (e - mean) ** 2) / total
-        n_eff = total**2 / float(w @ w)
-        means.append(mean)
-        ses.append(math.sqrt(var / n_eff) if n_eff > 1 else math.inf)
-    err, se = np.array(means), np.array(ses)
+    n_eff = total**2 / float(w @ w)  # effective sample size of a weighted mean
+    e = np.stack([np.asarray(per_entry[i], dtype=float) for i in order])
+    err = e @ w / total
     best = int(np.argmin(err))
-    within = np.flatnonzero(err <= err[best] + max(float(se[best]), EXACT_TIE * scale))
+    # Paired: the standard error of the mean *difference* to the best, entry by entry. The
+    # held-out noise is common to both candidates and cancels in the difference, so the
+    # rule resolves gains far below the noise level of either error alone.
+    diff = e - e[best]
+    var = ((diff - (err - err[best])[:, None]) ** 2) @ w / total
+    se = np.sqrt(var / n_eff) if n_eff > 1 else np.full(len(rk), math.inf)
+    within = np.flatnonzero(err - err[best] <= np.maximum(se, EXACT_TIE * scale))
     chosen = int(within.min())
     return RankChoice(int(rk[chosen]), rk, err, se, int(rk[best]))
 
