@@ -146,6 +146,25 @@ def test_algorithm_1_learns_a_terminating_environment() -> None:
         tm.run_tesseract(Corridor(), n_episodes=1)
 
 
+def test_without_a_judge_als_chooses_its_ranks_from_data() -> None:
+    # Nothing declares an environment's ranks, so als picks them (ranks "auto"): the default
+    # run is the explicit auto run, not the rank-2 one; an int for one rank keeps 2 for the
+    # other.
+    game = tm.tensor_game(3, 4, 3, rng=1)
+    env = envs.from_pettingzoo(lambda: envs.to_pettingzoo(game, episode_length=1), reward="shared")
+    kw: dict = dict(gamma=0.0, n_episodes=1, episode_length=1, n_chains=60, method="als", rng=0)
+    res, auto, two = (
+        tm.run_tesseract(env, **kw, **ranks)
+        for ranks in ({}, {"reward_rank": "auto", "transition_rank": "auto"}, {"reward_rank": 2})
+    )
+    np.testing.assert_array_equal(
+        tm.cp.to_dense(res.model.rewards[0]), tm.cp.to_dense(auto.model.rewards[0])
+    )
+    ranks = [r.model.diagnostics.reward_ranks.tolist() for r in (res, auto, two)]  # type: ignore[attr-defined]
+    assert ranks[0] == ranks[1] != ranks[2] == [2]
+    assert two.model.transition_rank == 2
+
+
 # ---------------------------------------------------------------------- out
 def test_exported_pettingzoo_envs_pass_pettingzoo_tests(mixture: tm.MMDP, game: tm.MMDP) -> None:
     api, seed = _pz_tests()
