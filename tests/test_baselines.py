@@ -276,3 +276,20 @@ def test_bad_game() -> None:
     r = np.full((1, 2, 3), 0.5)
     with pytest.raises(ValueError, match="same number of actions"):
         make_method("vdn", tm.MMDP.from_dense(r, np.ones((1, 2, 3, 1)), 0.0), 5)
+
+
+def test_method_options_are_read_from_init_and_reach_the_method() -> None:
+    # One source of truth: a method's options are its __init__ keywords, with their defaults.
+    from tesseract_mb.baselines import _CLASSES, make_method
+
+    assert _CLASSES["tac"].options() == {"entropy_start": 0.1, "critic_rank": 2}
+    assert _CLASSES["qmix"].options() == {
+        "epsilon_start": 0.9,
+        "epsilon_end": 0.05,
+        "embed_dim": 32,
+    }
+    game = tm.tensor_game(3, 3, 2, rng=0)
+    method, opts = make_method("tac", game, 100, critic_rank=3, lr=0.02)
+    assert (method.critic_rank, opts["critic_rank"], opts["lr"]) == (3, 3, 0.02)
+    with pytest.raises(ValueError, match="'embed_dim' parameter is not an option .* 'vdn'"):
+        make_method("vdn", game, 100, embed_dim=8)

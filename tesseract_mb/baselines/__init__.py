@@ -63,7 +63,7 @@ def make_method(name: str, game: MMDP, steps: int, **options: Any) -> tuple[Meth
     steps = check_int(steps, "steps", low=1, func=f)
     cls = _CLASSES[name]
     opts = check_options(cls, options, steps, f)
-    own = {k: opts[k] for k in cls.OPTIONS}
+    own = {k: opts[k] for k in cls.options()}
     return cls(n, u, steps, hidden=opts["hidden"], **own), opts
 
 

@@ -23,6 +23,7 @@ to ``"recent"``, which keeps their policy-gradient / critic updates nearly on-po
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -227,7 +228,8 @@ class Adam:
 class Method:
     """One baseline: its parameters, how it acts, its loss gradients and its greedy action.
 
-    Subclasses set ``name`` and ``OPTIONS`` (their own options and defaults) and implement
+    Subclasses set ``name``, take their own options as keyword arguments of ``__init__``
+    after the common ones (`options` reads them and their defaults from there), and implement
     `init_params`, `act`, `loss_and_grads` and `greedy`. ``loss_and_grads(params, actions,
     rewards, t, frozen)`` returns the loss and its gradient w.r.t. ``params``, where the
     quantities a semi-gradient holds fixed (IAC's baseline in the advantage, TAC's critic in
@@ -235,8 +237,18 @@ class Method:
     """
 
     name: str = ""
-    OPTIONS: dict[str, Any] = {}
     DEFAULT_REPLAY: str = "buffer"
+
+    @classmethod
+    def options(cls) -> dict[str, Any]:
+        """The method's own options and their defaults: the parameters its ``__init__``
+        adds to `Method`'s (one source of truth for the trainer, the CLI and the docs)."""
+        common = set(inspect.signature(Method.__init__).parameters)
+        return {
+            name: p.default
+            for name, p in inspect.signature(cls.__init__).parameters.items()
+            if name not in common
+        }
 
     def __init__(self, n_agents: int, n_actions: int, steps: int, hidden: int = 64) -> None:
         self.n_agents, self.n_actions, self.steps, self.hidden = (
@@ -358,7 +370,7 @@ def check_options(
     method_cls: type[Method], options: dict[str, Any], steps: int, func: str
 ) -> dict[str, Any]:
     """Fill in defaults and validate the common options (methods validate their own)."""
-    allowed = {**COMMON_OPTIONS, **method_cls.OPTIONS}
+    allowed = {**COMMON_OPTIONS, **method_cls.options()}
     unknown = sorted(set(options) - set(allowed))
     if unknown:
         raise ValueError(

@@ -13,8 +13,6 @@ entropy bonus (0.1, halved after every tenth of the steps).
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from numpy.typing import NDArray
 
@@ -39,7 +37,6 @@ class IAC(SoftmaxActors):
     """Independent actor-critic (REINFORCE with a learnt baseline and an entropy bonus)."""
 
     name = "iac"
-    OPTIONS: dict[str, Any] = {"entropy_start": 0.1}
     DEFAULT_REPLAY = "recent"
 
     def __init__(

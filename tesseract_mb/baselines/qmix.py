@@ -15,8 +15,6 @@ argmax the argmax of Q_tot).
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from numpy.typing import NDArray
 
@@ -38,7 +36,6 @@ class QMIX(VDN):
     """QMIX with a state-free (constant-input) hypernetwork."""
 
     name = "qmix"
-    OPTIONS: dict[str, Any] = {**VDN.OPTIONS, "embed_dim": 32}
 
     def __init__(
         self,

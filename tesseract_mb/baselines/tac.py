@@ -20,8 +20,6 @@ are equal for a factorised policy), computed without sampling noise.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -81,7 +79,6 @@ class TAC(SoftmaxActors):
     """Tesseract actor-critic on a stateless game (rank-k CP critic, exact actor gradient)."""
 
     name = "tac"
-    OPTIONS: dict[str, Any] = {"entropy_start": 0.1, "critic_rank": 2}
     DEFAULT_REPLAY = "recent"
 
     def __init__(

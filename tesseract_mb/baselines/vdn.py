@@ -9,8 +9,6 @@ over the first half of the steps); the greedy joint action is the per-agent argm
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from numpy.typing import NDArray
 
@@ -33,7 +31,6 @@ class VDN(Method):
     """Value decomposition network with epsilon-greedy exploration."""
 
     name = "vdn"
-    OPTIONS: dict[str, Any] = {"epsilon_start": 0.9, "epsilon_end": 0.05}
     DEFAULT_REPLAY = "buffer"
 
     def __init__(
