@@ -6,15 +6,41 @@ One message template for every bad parameter (after scikit-learn's):
 
 from __future__ import annotations
 
+import functools
+import inspect
+import math
 import numbers
-from typing import Any
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
+    "MAX_EXHAUSTIVE",
+    "MAX_ITER",
+    "MAX_RANK",
+    "MAX_RESTARTS",
+    "NONE",
+    "PATH",
     "PROB_TOL",
+    "SEED",
+    "Checked",
+    "Flag",
+    "Instance",
+    "Int",
+    "InvalidParameterError",
+    "Options",
+    "Real",
+    "Seed",
     "as_generator",
+    "check_memory",
+    "check_param",
+    "user_stacklevel",
+    "validate_params",
     "check_choice",
     "check_finite_array",
     "check_float",
@@ -138,6 +164,40 @@ def check_finite_array(
     return arr
 
 
+_PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__)) + os.sep
+
+
+def user_stacklevel() -> int:
+    """The ``stacklevel`` for a ``warnings.warn`` called right after this: the first frame
+    outside the package, so a warning points at the user's line however deep the package's
+    own calls (and `validate_params`'s wrappers) nest."""
+    frame = sys._getframe(1)  # the function about to warn: stacklevel 1
+    level = 1
+    while frame is not None and frame.f_code.co_filename.startswith(_PACKAGE_DIR):
+        frame = frame.f_back  # type: ignore[assignment]
+        level += 1
+    return level
+
+
+def physical_memory() -> int | None:
+    """Bytes of physical memory, or None where the platform does not say."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_memory(n_bytes: float, what: str, func: str) -> None:
+    """Refuse, before allocating, work whose arrays alone would not fit in this machine's
+    physical memory, saying how much they need."""
+    total = physical_memory()
+    if total is not None and n_bytes > total:
+        raise ValueError(
+            f"{func}: {what} need about {n_bytes / 2**30:.3g} GiB; this machine has "
+            f"{total / 2**30:.3g} GiB."
+        )
+
+
 def as_generator(seed: int | np.random.Generator | None, name: str = "rng") -> np.random.Generator:
     """Normalise ``int | Generator | None`` into a ``numpy.random.Generator``."""
     if isinstance(seed, np.random.Generator):
@@ -150,3 +210,259 @@ def as_generator(seed: int | np.random.Generator | None, name: str = "rng") -> n
             f"Got {seed!r} instead."
         )
     return np.random.default_rng(int(seed))
+
+
+# --- Parameter constraints declared as data (after scikit-learn's `_parameter_constraints`) ---
+#
+# A public function states what each parameter accepts next to its signature:
+#
+#     @validate_params(n_agents=Int(1), gamma=Real(0.0, 1.0, high_open=True),
+#                      structure=Options(GENERATOR_STRUCTURES), rng=SEED,
+#                      policy=Checked("an (|S|, n, |U|) array, checked with the model"))
+#     def f(n_agents, gamma, structure, rng, policy): ...
+#
+# and one validator checks them before the body runs, with the one message template above
+# (function, parameter, what is allowed, what was given), and passes the converted values on
+# (an int-like numpy scalar becomes an int). Checks that relate parameters to each other or to
+# sizes (memory estimates before allocation) stay in the body, next to the work they guard.
+# The declarations are kept on the function as ``__parameter_constraints__`` so tests (and
+# readers) can see them; every parameter of a decorated function must be declared.
+
+
+class InvalidParameterError(ValueError, TypeError):
+    """A parameter outside its declared constraints (both a ValueError and a TypeError, as
+    scikit-learn's: a wrong type and a wrong value are one mistake, the caller's)."""
+
+
+class _Rejected(Exception):
+    """A constraint's refusal of a value (the validator then tries the next one)."""
+
+
+@dataclass(frozen=True)
+class Int:
+    """An int (not a bool) in [low, high]; None bounds are open-ended."""
+
+    low: int | None = None
+    high: int | None = None
+
+    def describe(self) -> str:
+        lo = "-inf" if self.low is None else str(self.low)
+        hi = "inf)" if self.high is None else f"{self.high}]"
+        return f"an int in [{lo}, {hi}" if self.low is not None else f"an int in (-inf, {hi}"
+
+    def convert(self, value: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise _Rejected()
+        v = int(value)
+        if (self.low is not None and v < self.low) or (self.high is not None and v > self.high):
+            raise _Rejected()
+        return v
+
+
+@dataclass(frozen=True)
+class Real:
+    """A finite real number (not a bool) in the interval; the result is a float."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+
+    def describe(self) -> str:
+        left = "(" if (self.low_open or self.low is None) else "["
+        right = ")" if (self.high_open or self.high is None) else "]"
+        lo = "-inf" if self.low is None else repr(self.low)
+        hi = "inf" if self.high is None else repr(self.high)
+        return f"a finite float in {left}{lo}, {hi}{right}"
+
+    def convert(self, value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise _Rejected()
+        v = float(value)
+        bad = not math.isfinite(v)
+        if self.low is not None:
+            bad |= v <= self.low if self.low_open else v < self.low
+        if self.high is not None:
+            bad |= v >= self.high if self.high_open else v > self.high
+        if bad:
+            raise _Rejected()
+        return v
+
+
+@dataclass(frozen=True)
+class Options:
+    """One of the given strings."""
+
+    choices: tuple[str, ...]
+
+    def describe(self) -> str:
+        return "one of " + ", ".join(repr(c) for c in self.choices)
+
+    def convert(self, value: Any) -> str:
+        if not isinstance(value, str):
+            raise _Rejected()
+        if value not in self.choices:
+            raise _Rejected()
+        return value
+
+
+@dataclass(frozen=True)
+class Flag:
+    """A bool (numpy's included); ints are refused, so a swapped argument is caught."""
+
+    def describe(self) -> str:
+        return "a bool"
+
+    def convert(self, value: Any) -> bool:
+        if not isinstance(value, (bool, np.bool_)):
+            raise _Rejected()
+        return bool(value)
+
+
+@dataclass(frozen=True)
+class Seed:
+    """A seed for `as_generator`: a non-negative int, a numpy Generator or None (passed on
+    unchanged, so the body's stream is the caller's)."""
+
+    def describe(self) -> str:
+        return "a non-negative int, a numpy.random.Generator or None"
+
+    def convert(self, value: Any) -> Any:
+        if value is None or isinstance(value, np.random.Generator):
+            return value
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise _Rejected()
+        if value < 0:
+            raise _Rejected()
+        return int(value)
+
+
+@dataclass(frozen=True)
+class Null:
+    """None."""
+
+    def describe(self) -> str:
+        return "None"
+
+    def convert(self, value: Any) -> None:
+        if value is not None:
+            raise _Rejected()
+        return None
+
+
+@dataclass(frozen=True)
+class Instance:
+    """An instance of ``cls`` (described as ``what``)."""
+
+    cls: type | tuple[type, ...]
+    what: str
+
+    def describe(self) -> str:
+        return self.what
+
+    def convert(self, value: Any) -> Any:
+        if not isinstance(value, self.cls):
+            raise _Rejected()
+        return value
+
+
+@dataclass(frozen=True)
+class Checked:
+    """A parameter the body checks itself (arrays against the model's sizes, models, files):
+    declared, with what it must be, but not checked here."""
+
+    what: str
+
+    def describe(self) -> str:
+        return self.what
+
+    def convert(self, value: Any) -> Any:
+        return value
+
+
+Constraint = Int | Real | Options | Flag | Seed | Null | Instance | Checked
+
+#: the usual seed parameter
+SEED = Seed()
+#: Upper bounds on counts that only cost time (iterations, restarts) or grow cubic work
+#: (ranks): far above any useful value, and far below a hang.
+MAX_ITER = 10**6
+MAX_RESTARTS = 10**4
+MAX_RANK = 1000
+#: Exhaustive searches and dense references: entries evaluated one chunk at a time, so memory
+#: stays small, but 10^10 of them already take minutes.
+MAX_EXHAUSTIVE = 10**10
+#: None
+NONE = Null()
+#: a file path
+PATH = Instance((str, os.PathLike), "a path (str or os.PathLike)")
+
+
+def _any_of(constraints: tuple[Constraint, ...]) -> str:
+    described = [c.describe() for c in constraints]
+    return (
+        described[0] if len(described) == 1 else ", ".join(described[:-1]) + " or " + described[-1]
+    )
+
+
+def _shown(value: Any) -> str:
+    """How a rejected value is quoted: scalars and short strings as they are, anything
+    else by its type (a dataset's repr would bury the message)."""
+    if value is None or isinstance(value, (bool, numbers.Number, np.generic)):
+        return repr(value)
+    if isinstance(value, (str, bytes)):
+        text = repr(value)
+        return text if len(text) <= 80 else text[:77] + "..."
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape} and dtype {value.dtype}"
+    return f"a {type(value).__name__}"
+
+
+def check_param(
+    value: Any, name: str, allowed: Constraint | tuple[Constraint, ...], func: str
+) -> Any:
+    """Check one value against its declared constraint(s); the first that accepts converts it."""
+    options = allowed if isinstance(allowed, tuple) else (allowed,)
+    for c in options:
+        try:
+            return c.convert(value)
+        except _Rejected:
+            pass
+    raise InvalidParameterError(
+        f"The {name!r} parameter{_where(func)} must be {_any_of(options)}. "
+        f"Got {_shown(value)} instead."
+    )
+
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def validate_params(**constraints: Constraint | tuple[Constraint, ...]) -> Callable[[F], F]:
+    """Declare every parameter's constraints on a public function; checked on each call."""
+
+    def decorate(fn: F) -> F:
+        sig = inspect.signature(fn)
+        params = [p for p in sig.parameters if p not in ("self", "cls")]
+        missing = sorted(set(params) - set(constraints))
+        unknown = sorted(set(constraints) - set(params))
+        if missing or unknown:  # a programming error in the package, caught at import
+            raise AssertionError(
+                f"validate_params on {fn.__qualname__}: undeclared {missing}, unknown {unknown}"
+            )
+        func = fn.__name__
+
+        @functools.wraps(fn)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            try:
+                bound = sig.bind(*args, **kwargs)
+            except TypeError as exc:
+                raise TypeError(f"{func}: {exc}") from None
+            for name, value in bound.arguments.items():
+                if name in constraints:
+                    bound.arguments[name] = check_param(value, name, constraints[name], func)
+            return fn(*bound.args, **bound.kwargs)
+
+        wrapper.__parameter_constraints__ = dict(constraints)  # type: ignore[attr-defined]
+        return wrapper  # type: ignore[return-value]
+
+    return decorate

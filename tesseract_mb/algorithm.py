@@ -40,7 +40,23 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ._validation import as_generator, check_choice, check_float, check_int
+from ._validation import (
+    MAX_EXHAUSTIVE,
+    MAX_ITER,
+    MAX_RANK,
+    NONE,
+    SEED,
+    Checked,
+    Flag,
+    Int,
+    Options,
+    Real,
+    as_generator,
+    check_choice,
+    check_float,
+    check_int,
+    validate_params,
+)
 from .cp import CPTensor, constant_cp, evaluate
 from .environment import as_environment, collect_transitions
 from .estimators import InsufficientDataWarning, model_errors
@@ -192,7 +208,6 @@ def _setup(
     reward_noise: str,
 ) -> _Setup:
     f = "run_tesseract"
-    check_choice(reward_noise, "reward_noise", REWARD_NOISES, func=f)
     if isinstance(env, MMDP):
         judge = env if judge is None else judge
         gamma = env.gamma if gamma is None else gamma
@@ -246,6 +261,36 @@ def _setup(
     return _Setup(environment, judge, gamma, k1, k2, delta, dict(method_options or {}))
 
 
+#: Most environment steps a run may take (n_episodes x episode_length x n_chains): every
+#: step is kept in the dataset, about 8 (n + 4) bytes each.
+MAX_TOTAL_STEPS = 10**8
+
+_RANK = (Int(1, MAX_RANK), Options(("auto",)), NONE)
+
+
+@validate_params(
+    env=Checked("an Environment, an MMDP, or a PettingZoo / Gymnasium environment"),
+    gamma=(Real(0.0, 1.0, high_open=True), NONE),
+    judge=Checked("an MMDP of the environment's sizes, or None"),
+    n_episodes=Int(1, MAX_ITER),
+    episode_length=Int(1, MAX_TOTAL_STEPS),
+    n_chains=Int(1, MAX_TOTAL_STEPS),
+    reset=Flag(),
+    reward_rank=_RANK,
+    transition_rank=_RANK,
+    q_rank=(Int(1, MAX_RANK), NONE),
+    internal_iterations=Int(1, MAX_ITER),
+    delta=(Real(0.0, 1.0, low_open=True), NONE),  # and at most 1 / |U|, checked below
+    method=Checked("a registered estimator's name (tesseract_mb.ESTIMATORS)"),
+    method_options=Checked("the method's options as a mapping, or None"),
+    warm_start=Flag(),
+    behaviour=Options(BEHAVIOURS),
+    temperature=Real(0.0, low_open=True),
+    reward_noise=Options(REWARD_NOISES),
+    exact_max_entries=Int(1, MAX_EXHAUSTIVE),
+    rng=SEED,
+    callback=Checked("a callable taking each EpisodeRecord, or None"),
+)
 def run_tesseract(
     env: Environment | MMDP,
     *,
@@ -349,15 +394,14 @@ def run_tesseract(
     (3, 300)
     """
     f = "run_tesseract"
-    n_episodes = check_int(n_episodes, "n_episodes", low=1, func=f)
-    episode_length = check_int(episode_length, "episode_length", low=1, func=f)
-    n_chains = check_int(n_chains, "n_chains", low=1, func=f)
-    if q_rank is not None:
-        q_rank = check_int(q_rank, "q_rank", low=1, func=f)
-    internal_iterations = check_int(internal_iterations, "internal_iterations", low=1, func=f)
-    check_choice(behaviour, "behaviour", BEHAVIOURS, func=f)
-    temperature = check_float(temperature, "temperature", low=0.0, low_open=True, func=f)
-    exact_max_entries = check_int(exact_max_entries, "exact_max_entries", low=1, func=f)
+    steps = n_episodes * episode_length * n_chains
+    if steps > MAX_TOTAL_STEPS:
+        raise ValueError(
+            f"{f}: n_episodes={n_episodes} x episode_length={episode_length} x "
+            f"n_chains={n_chains} make {steps:.3g} environment steps, all kept in the dataset "
+            f"(about {steps * 8 * 9 / 2**30:.3g} GiB for 5 agents); at most "
+            f"{MAX_TOTAL_STEPS:.0e}."
+        )
     if callback is not None and not callable(callback):
         raise TypeError(f"The 'callback' parameter of {f} must be callable or None.")
     cfg = _setup(

@@ -17,23 +17,35 @@ fed in to show that the runner catches it (tests/test_checks.py does).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from ._validation import check_choice, check_int
+from ._validation import (
+    NONE,
+    Checked,
+    Flag,
+    Int,
+    Options,
+    Real,
+    check_choice,
+    check_int,
+    validate_params,
+)
 from .cp import CPTensor, to_dense
 from .estimators.model import degrees_of_freedom
 from .estimators.registry import estimator_names, fit_model
 from .mmdp import MMDP, STRUCTURES, generate_mmdp
 from .planning import bellman_iteration
-from .policies import deterministic_policy, random_policy, uniform_policy
+from .policies import _approx, deterministic_policy, random_policy, uniform_policy
 from .sampling import sample_transitions
-from .scaling import SCALING_METHODS, ScalingSweep, scaling_instance, scaling_sweep
+from .scaling import MAX_SEEDS, SCALING_METHODS, ScalingSweep, scaling_instance, scaling_sweep
 from .sparse import frobenius_norm
 from .theory import (
+    DEFAULT_MAX_THEORY_ENTRIES,
+    MAX_UNFOLDING_ORDER,
     EvaluationError,
     NonPositiveRowSumError,
     TransitionTV,
@@ -65,6 +77,20 @@ ESTIMATORS: tuple[str, ...] = ("als", "rtpm", "tabular")
 #: Relative slack for rounding when comparing a measurement with its bound.
 REL_TOL = 1e-9
 ABS_TOL = 1e-12
+
+#: Instances per configuration (theorem2: seeds per point), as `scaling.MAX_SEEDS`: five
+#: times the full default; instance j has seed ``seed + j``, so a later ``seed`` runs more.
+MAX_INSTANCES = MAX_SEEDS
+#: Instances one `run_check` runs at most (configurations times instances per
+#: configuration), checked before the first is built: each is a model, maybe a fit, and
+#: dense references (about 10 ms at the smallest sizes).
+MAX_CHECK_INSTANCES = 10**4
+#: Bellman iterations of corollary1 per instance: corollary1 draws gamma <= 0.95, whose
+#: gamma^500 < 1e-11, so past t = 500 the comparison is within rounding (`ABS_TOL`).
+MAX_CHECK_ITER = 500
+#: Largest agents, actions and states of a checked configuration (each one alone; the dense
+#: references bound their product |S| |U|^n |S| by `DEFAULT_MAX_THEORY_ENTRIES`).
+MAX_CHECK_SIZES = {"agents": 64, "actions": DEFAULT_MAX_THEORY_ENTRIES, "states": 1000}
 
 CLAIMS = {
     "theorem1": "rank(Q^pi(s)) <= k1 + k2 |S| (lower bound: largest unfolding rank)",
@@ -463,6 +489,43 @@ THEOREM2_SWEEPS = {
 }
 
 
+def _sizes_of(key: str, given: Any, default: tuple[int, ...], func: str) -> tuple[int, ...]:
+    """One swept size (agents, actions or states): the given ints >= 1, or the grid's."""
+    if given is None:
+        return default
+    allowed = "a non-empty sequence of ints >= 1, or None"
+    if isinstance(given, str | bytes) or not isinstance(given, Sequence | np.ndarray):
+        raise TypeError(
+            f"The {key!r} parameter of {func} must be {allowed}. Got {given!r} instead."
+        )
+    if len(given) > MAX_CHECK_INSTANCES:  # before converting each of them
+        raise ValueError(
+            f"The {key!r} parameter of {func} must be {allowed}, at most "
+            f"{MAX_CHECK_INSTANCES} of them. Got {len(given)} values instead."
+        )
+    vals = tuple(check_int(v, key, low=1, high=MAX_CHECK_SIZES[key], func=func) for v in given)
+    return vals or default
+
+
+def _check_dense(n: int, u: int, ns: int, name: str, func: str) -> None:
+    """Every grid check compares with dense references of |S| |U|^n |S| entries (refused above
+    `DEFAULT_MAX_THEORY_ENTRIES`), and theorem1 with the 2^(n-1) - 1 unfoldings of each
+    Q^pi(s): a configuration above either is refused before any work."""
+    log10 = n * math.log10(u) + 2.0 * math.log10(ns)  # no big int for a huge n
+    if log10 > 30 or ns * ns * u**n > DEFAULT_MAX_THEORY_ENTRIES:
+        shown = _approx(ns * ns * u**n) if log10 <= 30 else f"about 1e{math.floor(log10)}"
+        raise ValueError(
+            f"{func}: the {name} check at agents={n}, actions={u} and states={ns} compares "
+            f"with a dense model of |S| |U|^n |S| = {shown} entries; at most "
+            f"{DEFAULT_MAX_THEORY_ENTRIES:.0e} are built (fewer agents, actions or states)."
+        )
+    if name == "theorem1" and n > MAX_UNFOLDING_ORDER:
+        raise ValueError(
+            f"{func}: the theorem1 check at agents={n} measures the 2^{n - 1} - 1 unfoldings of "
+            f"every order-{n} Q^pi(s); at most order {MAX_UNFOLDING_ORDER} (fewer agents)."
+        )
+
+
 def _configs(
     name: str,
     quick: bool,
@@ -470,18 +533,52 @@ def _configs(
     actions: Sequence[int] | None,
     states: Sequence[int] | None,
     estimators: Sequence[str] | None,
+    count: int,
+    func: str,
 ) -> list[dict[str, Any]]:
+    """The check's configurations; sizes, the dense references and the number of instances
+    (``count`` per configuration) checked before any configuration is built."""
     grid = _GRIDS[name]
     base = grid["quick"] if quick else grid
     sizes = {
-        "agents": tuple(agents) if agents else base["agents"],
-        "actions": tuple(actions) if actions else base["actions"],
-        "states": tuple(states) if states else base["states"],
+        key: _sizes_of(key, given, base[key], func)
+        for key, given in (("agents", agents), ("actions", actions), ("states", states))
     }
-    sizes = {
-        key: tuple(check_int(v, key, low=1, func=f"check {name}") for v in vals)
-        for key, vals in sizes.items()
-    }
+    methods: tuple[str | None, ...] = (None,)
+    if name in ("lemma1", "theorem3"):
+        if estimators is not None and (
+            isinstance(estimators, str | bytes) or not isinstance(estimators, Sequence)
+        ):
+            raise TypeError(
+                f"The 'estimators' parameter of {func} must be a sequence of registered "
+                f"estimator names, or None. Got {estimators!r} instead."
+            )
+        names = estimator_names()
+        methods = tuple(
+            dict.fromkeys(
+                check_choice(e, "estimator", names, func=func) for e in estimators or ESTIMATORS
+            )
+        )
+    total = (
+        len(sizes["agents"])
+        * len(sizes["actions"])
+        * len(sizes["states"])
+        * len(STRUCTURES)
+        * len(methods)
+        * count
+    )
+    if total > MAX_CHECK_INSTANCES:
+        raise ValueError(
+            f"{func}: {len(sizes['agents'])} agents x {len(sizes['actions'])} actions x "
+            f"{len(sizes['states'])} states sizes x {len(STRUCTURES)} structures"
+            + (f" x {len(methods)} estimators" if name in ("lemma1", "theorem3") else "")
+            + f" x instances={count} make {total} instances; at most {MAX_CHECK_INSTANCES} are "
+            "run (fewer sizes or instances)."
+        )
+    for n in sizes["agents"]:
+        for u in sizes["actions"]:
+            for ns in sizes["states"]:
+                _check_dense(n, u, ns, name, func)
     out = []
     for n in sizes["agents"]:
         for u in sizes["actions"]:
@@ -489,21 +586,45 @@ def _configs(
                 for st in STRUCTURES:
                     cfg = {"agents": n, "actions": u, "states": ns, "structure": st}
                     if name in ("lemma1", "theorem3"):
-                        for e in estimators or ESTIMATORS:
-                            method = check_choice(e, "estimator", estimator_names())
-                            out.append({**cfg, "estimator": method})
+                        out.extend({**cfg, "estimator": method} for method in methods)
                     else:
                         out.append(cfg)
     return out
 
 
+_CONFIG_KEYS = ("agents", "actions", "states", "structure")
+
+
+@validate_params(
+    name=Options(tuple(_GRIDS)),
+    config=Checked(
+        "a mapping with agents, actions, states (ints >= 1), structure (and estimator for "
+        "lemma1 and theorem3)"
+    ),
+    seed=Int(0),
+)
 def measure_instance(name: str, config: dict[str, Any], seed: int) -> dict[str, Any]:
     """One instance of a check with the paper's bound: measured, bound, tightness and extras.
 
     ``config`` holds agents, actions, states, structure (and estimator for lemma1 / theorem3);
     the instance is the one `run_check` builds for that configuration and seed.
     """
-    name = check_choice(name, "name", tuple(_GRIDS), func="measure_instance")
+    f = "measure_instance"
+    keys = _CONFIG_KEYS + (("estimator",) if name in ("lemma1", "theorem3") else ())
+    if not isinstance(config, Mapping) or any(k not in config for k in keys):
+        raise TypeError(
+            f"The 'config' parameter of {f} must be a mapping with the keys {list(keys)} for "
+            f"the {name} check. Got {config!r} instead."
+        )
+    config = dict(config)
+    for key in _CONFIG_KEYS[:3]:
+        config[key] = check_int(
+            config[key], f"config[{key}]", low=1, high=MAX_CHECK_SIZES[key], func=f
+        )
+    check_choice(config["structure"], "config[structure]", STRUCTURES, func=f)
+    if "estimator" in keys:
+        check_choice(config["estimator"], "config[estimator]", estimator_names(), func=f)
+    _check_dense(config["agents"], config["actions"], config["states"], name, f)
     bound = _default_bound(name)
     if name == "theorem1":
         out = _theorem1(config, seed, bound)
@@ -534,6 +655,23 @@ def _default_bound(name: str) -> Callable[[Any], Any]:
     return lambda sweep: sweep.reference["paper"]
 
 
+_SIZES = Checked("a non-empty sequence of ints >= 1, or None (the check's grid)")
+
+
+@validate_params(
+    name=Options(CHECK_NAMES),
+    quick=Flag(),
+    instances=(Int(1, MAX_INSTANCES), NONE),  # and those of the whole grid, in the body
+    seed=Int(0),
+    agents=_SIZES,
+    actions=_SIZES,
+    states=_SIZES,
+    estimators=Checked("a sequence of registered estimator names, or None"),
+    bound=Checked("a callable, or None (the paper's bound)"),
+    n_iter=(Int(1, MAX_CHECK_ITER), NONE),
+    exponent_tol=Real(0.0),
+    progress=Checked("a callable(done, total), or None"),
+)
 def run_check(
     name: str,
     *,
@@ -556,11 +694,14 @@ def run_check(
     name : {"theorem1", "corollary1", "lemma1", "theorem3", "theorem2"}
     quick : bool, default False
         Smaller grids and fewer instances (the CI version).
-    instances : int >= 1, optional
-        Instances per configuration; instance j has seed ``seed + j``.
+    instances : int in [1, 100], optional
+        Instances per configuration; instance j has seed ``seed + j`` (so a later ``seed``
+        runs more). At most `MAX_CHECK_INSTANCES` over the whole grid.
     seed : int >= 0, default 0
     agents, actions, states : sequences of int, optional
-        The sizes swept (default: the check's grid).
+        The sizes swept (default: the check's grid). Every configuration's dense references
+        (|S| |U|^n |S| entries) must fit `DEFAULT_MAX_THEORY_ENTRIES`; checked before any
+        instance runs.
     estimators : sequence of {"als", "rtpm", "tabular"}, optional
         Estimators whose outputs Lemma 1 and Theorem 3 are checked on (default all).
     bound : callable, optional
@@ -569,7 +710,7 @@ def run_check(
         convergence is claimed; lemma1 ``f(TransitionTV) -> array (|S|, *U)``; theorem3
         ``f(EvaluationError) -> float``; theorem2 ``f(ScalingSweep) -> largest allowed ALS
         exponent`` (default the paper's).
-    n_iter : int >= 1, optional
+    n_iter : int in [1, 500], optional
         Bellman iterations of corollary1 (default 20, quick 10).
     exponent_tol : float, default 0.25
         Theorem 2: slack on the fitted exponent before it counts as a violation.
@@ -579,20 +720,21 @@ def run_check(
     -------
     CheckReport
     """
-    name = check_choice(name, "name", CHECK_NAMES, func="run_check")
-    seed = check_int(seed, "seed", low=0, func="run_check")
+    f = "run_check"
+    for key, value in (("bound", bound), ("progress", progress)):
+        if value is not None and not callable(value):
+            raise TypeError(
+                f"The {key!r} parameter of {f} must be a callable, or None. Got {value!r} instead."
+            )
     the_bound = bound if bound is not None else _default_bound(name)
     if name == "theorem2":
         return _run_theorem2(quick, seed, the_bound, exponent_tol, instances, progress)
     grid = _GRIDS[name]
-    count = check_int(
-        instances if instances is not None else grid["quick_instances" if quick else "instances"],
-        "instances",
-        low=1,
-        func="run_check",
+    count = (
+        instances if instances is not None else grid["quick_instances" if quick else "instances"]
     )
-    configs = _configs(name, quick, agents, actions, states, estimators)
-    iters = check_int(n_iter if n_iter is not None else (10 if quick else 20), "n_iter", low=1)
+    configs = _configs(name, quick, agents, actions, states, estimators, count, f)
+    iters = n_iter if n_iter is not None else (10 if quick else 20)
     run: Callable[[dict[str, Any], int], _Outcome]
     if name == "theorem1":
         run = lambda c, s: _theorem1(c, s, the_bound)  # noqa: E731
@@ -673,7 +815,7 @@ def _run_theorem2(
     progress: Callable[[int, int], None] | None,
 ) -> CheckReport:
     sweeps_spec, default_seeds = THEOREM2_SWEEPS["quick" if quick else "full"]
-    n_seeds = check_int(seeds if seeds is not None else default_seeds, "instances", low=1)
+    n_seeds = seeds if seeds is not None else default_seeds
     total = sum(len(v) for _, v, _ in sweeps_spec) * len(SCALING_METHODS)
     done = [0]
 

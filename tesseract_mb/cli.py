@@ -261,8 +261,7 @@ def _add_fit_ranks(g: Any) -> None:
         "--fit-transition-rank",
         type=_rank_or_auto,
         default=None,
-        help="CP components of P-hat(s), intercept included (default: those of the model), "
-        "or auto",
+        help="CP components of P-hat(s), intercept included (default: those of the model), or auto",
     )
 
 
@@ -461,8 +460,7 @@ def _build_parser() -> _Parser:
         "--transition-rank",
         type=_rank_or_auto,
         default=None,
-        help="CP components of P-hat(s), intercept included, or auto (default: as "
-        "--reward-rank)",
+        help="CP components of P-hat(s), intercept included, or auto (default: as --reward-rank)",
     )
     g.add_argument(
         "--holdout",

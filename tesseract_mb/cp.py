@@ -16,7 +16,7 @@ validation with messages that name the parameter.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -24,7 +24,7 @@ import tensorly as tl
 from numpy.typing import ArrayLike, NDArray
 from tensorly.cp_tensor import CPTensor
 
-from ._validation import check_int
+from ._validation import check_float, check_int
 
 if TYPE_CHECKING:
     from ._dense_cp import DenseCP
@@ -71,8 +71,12 @@ def check_dense_size(
     Every dense code path in the package goes through this one function, so a test can prove
     that a pipeline never densifies by patching it.
     """
+    if max_entries is not None:
+        max_entries = check_int(max_entries, "max_entries", low=1)
+    if isinstance(shape, (str, bytes)) or not isinstance(shape, Iterable):
+        raise TypeError(f"The 'shape' of the {what} must be a sequence of ints.")
     limit = DEFAULT_MAX_DENSE if max_entries is None else max_entries
-    size = math.prod(int(s) for s in shape)
+    size = math.prod(check_int(s, "shape", low=0) for s in shape)
     if size > limit:
         raise DenseSizeError(
             f"Refusing to densify a {what} of shape {tuple(int(s) for s in shape)} "
@@ -86,6 +90,11 @@ def make_cp(
     weights: ArrayLike | None, factors: Sequence[ArrayLike], *, name: str = "cp"
 ) -> CPTensor:
     """Build a validated float ``CPTensor`` from weights (``None`` means ones) and factors."""
+    if isinstance(factors, (str, bytes, np.ndarray)) or not isinstance(factors, Iterable):
+        raise TypeError(
+            f"The 'factors' parameter of make_cp must be a sequence of 2-d arrays. "
+            f"Got {type(factors).__name__} instead."
+        )
     return as_cp((weights, list(factors)), name=name)
 
 
@@ -116,7 +125,13 @@ def as_cp(cp: Any, *, name: str = "cp") -> CPTensor:
         )
     mats = []
     for i, f in enumerate(factors):
-        arr = np.asarray(f, dtype=float)
+        try:
+            arr = np.asarray(f, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(
+                f"factors[{i}] of {name!r} must be a 2-d array of numbers. "
+                f"Got {type(f).__name__} instead."
+            ) from exc
         if arr.ndim != 2:
             raise ValueError(
                 f"factors[{i}] of {name!r} must be a 2-d array of shape (mode size, rank). "
@@ -137,7 +152,13 @@ def as_cp(cp: Any, *, name: str = "cp") -> CPTensor:
     if weights is None:
         w = np.ones(rank)
     else:
-        w = np.asarray(weights, dtype=float)
+        try:
+            w = np.asarray(weights, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(
+                f"The weights of {name!r} must be {rank} numbers. "
+                f"Got {type(weights).__name__} instead."
+            ) from exc
         if w.shape != (rank,):
             raise ValueError(
                 f"The weights of {name!r} must have shape ({rank},) to match the factors. "
@@ -150,17 +171,24 @@ def as_cp(cp: Any, *, name: str = "cp") -> CPTensor:
 
 def cp_shape(cp: CPTensor) -> tuple[int, ...]:
     """Shape of the full tensor."""
+    if not isinstance(cp, CPTensor):
+        cp = as_cp(cp)
     return tuple(int(f.shape[0]) for f in cp.factors)
 
 
 def cp_rank(cp: CPTensor) -> int:
     """Number of components (the rank of the decomposition, an upper bound on the CP rank)."""
+    if not isinstance(cp, CPTensor):
+        cp = as_cp(cp)
     return int(cp.factors[0].shape[1])
 
 
-def _check_same_shape(a: CPTensor, b: CPTensor) -> None:
+def _check_same_shape(a: CPTensor, b: CPTensor, names: tuple[str, str] = ("a", "b")) -> None:
     if cp_shape(a) != cp_shape(b):
-        raise ValueError(f"CP tensors have different shapes: {cp_shape(a)} and {cp_shape(b)}.")
+        raise ValueError(
+            f"CP tensors have different shapes: {cp_shape(a)} and {cp_shape(b)} (the "
+            f"{names[0]!r} and {names[1]!r} parameters)."
+        )
 
 
 def inner_rank1(cp: CPTensor, vectors: Sequence[ArrayLike]) -> float:
@@ -169,6 +197,11 @@ def inner_rank1(cp: CPTensor, vectors: Sequence[ArrayLike]) -> float:
     ``vectors[i]`` has length ``I_i``; a factorised policy is such a rank-1 tensor.
     """
     cp = as_cp(cp)
+    if isinstance(vectors, (str, bytes)) or not isinstance(vectors, Sequence | np.ndarray):
+        raise TypeError(
+            f"The 'vectors' parameter must be a sequence of {len(cp.factors)} vectors. "
+            f"Got {type(vectors).__name__} instead."
+        )
     if len(vectors) != len(cp.factors):
         raise ValueError(
             f"The 'vectors' parameter must hold one vector per mode ({len(cp.factors)}). "
@@ -176,12 +209,17 @@ def inner_rank1(cp: CPTensor, vectors: Sequence[ArrayLike]) -> float:
         )
     prod = cp.weights.copy()
     for i, (f, v) in enumerate(zip(cp.factors, vectors, strict=True)):
-        v = np.asarray(v, dtype=float)
+        try:
+            v = np.asarray(v, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"vectors[{i}] must be a vector of numbers.") from exc
         if v.shape != (f.shape[0],):
             raise ValueError(
                 f"vectors[{i}] must have shape ({f.shape[0]},) to match mode {i}. "
                 f"Got shape {v.shape} instead."
             )
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"vectors[{i}] contains NaN or infinity.")
         prod *= v @ f
     return float(prod.sum())
 
@@ -225,6 +263,8 @@ def distance(a: CPTensor, b: CPTensor) -> float:
 
 def relative_error(estimate: CPTensor, truth: CPTensor) -> float:
     """``||estimate - truth||_F / ||truth||_F`` (infinite if the truth is zero and they differ)."""
+    estimate, truth = as_cp(estimate, name="estimate"), as_cp(truth, name="truth")
+    _check_same_shape(truth, estimate, ("truth", "estimate"))
     d = distance(estimate, truth)
     t = norm(truth)
     if t == 0.0:
@@ -237,8 +277,8 @@ def concatenate(*cps: CPTensor) -> CPTensor:
     if not cps:
         raise ValueError("concatenate needs at least one CP tensor.")
     parts = [as_cp(c, name=f"cps[{i}]") for i, c in enumerate(cps)]
-    for p in parts[1:]:
-        _check_same_shape(parts[0], p)
+    for i, p in enumerate(parts[1:], start=1):
+        _check_same_shape(parts[0], p, ("cps[0]", f"cps[{i}]"))
     weights = np.concatenate([p.weights for p in parts])
     factors = [
         np.concatenate([p.factors[i] for p in parts], axis=1) for i in range(len(parts[0].factors))
@@ -265,13 +305,18 @@ def contract(cp: CPTensor, mode: int, vector: ArrayLike) -> CPTensor | float:
     order = len(cp.factors)
     mode = check_int(mode, "mode", low=-order, high=order - 1)
     mode %= order
-    v = np.asarray(vector, dtype=float)
+    try:
+        v = np.asarray(vector, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise TypeError("The 'vector' parameter must be a vector of numbers.") from exc
     size = cp.factors[mode].shape[0]
     if v.shape != (size,):
         raise ValueError(
             f"The 'vector' parameter must have shape ({size},) to contract mode {mode}. "
             f"Got shape {v.shape} instead."
         )
+    if not np.all(np.isfinite(v)):
+        raise ValueError("The 'vector' parameter contains NaN or infinity.")
     w = cp.weights * (v @ cp.factors[mode])
     if order == 1:
         return float(w.sum())
@@ -416,9 +461,7 @@ def _point_entries(
     return (uniq % size).astype(np.intp), (uniq // size).astype(np.intp), summed
 
 
-def constant_cp(
-    value: float, shape: Sequence[int], *, last: ArrayLike | None = None
-) -> CPTensor:
+def constant_cp(value: float, shape: Sequence[int], *, last: ArrayLike | None = None) -> CPTensor:
     """The rank-1 CP tensor equal to ``value`` everywhere on ``shape``; with ``last`` (a
     vector), an extra final mode carrying ``value * last`` (e.g. one next-state row for
     every joint action).
@@ -430,7 +473,11 @@ def constant_cp(
     >>> to_dense(constant_cp(1.0, (2,), last=[0.25, 0.75])).tolist()
     [[0.25, 0.75], [0.25, 0.75]]
     """
-    factors = [np.ones((int(s), 1)) for s in shape]
+    if isinstance(shape, (str, bytes)) or not isinstance(shape, Iterable):
+        raise TypeError("The 'shape' parameter of constant_cp must be a sequence of ints >= 1.")
+    shape = [check_int(s, "shape", low=1, func="constant_cp") for s in shape]
+    value = check_float(value, "value", func="constant_cp")
+    factors = [np.ones((s, 1)) for s in shape]
     if last is not None:
         factors.append(np.asarray(last, dtype=float).reshape(-1, 1))
     return CPTensor((np.array([float(value)]), factors))
@@ -472,7 +519,20 @@ def random_cp(
 ) -> CPTensor:
     """A random CP tensor with weights one and Gaussian (uniform [0, 1) if nonnegative) factors."""
     rank = check_int(rank, "rank", low=1, func="random_cp")
+    if isinstance(shape, (str, bytes)) or not isinstance(shape, Iterable):
+        raise TypeError("The 'shape' parameter of random_cp must be a sequence of ints >= 1.")
     shape = [check_int(s, "shape", low=1, func="random_cp") for s in shape]
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(
+            f"The 'rng' parameter of random_cp must be a numpy.random.Generator. "
+            f"Got {type(rng).__name__} instead."
+        )
+    entries = sum(shape) * rank
+    if entries > 10**9:
+        raise ValueError(
+            f"random_cp: shape and rank={rank} make {entries:.3g} factor entries "
+            f"({entries * 8 / 2**30:.3g} GiB); at most 1e+09."
+        )
     if nonnegative:
         factors = [rng.random((s, rank)) for s in shape]
     else:

@@ -35,8 +35,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._io import atomic_write
-from ._validation import check_choice, check_int
-from .sampling import DATASET_NOISES, Dataset, load_dataset, save_dataset
+from ._validation import NONE, Checked, Instance, Int, Options, check_int, validate_params
+from .sampling import (
+    DATASET_NOISES,
+    MAX_ACTIONS,
+    MAX_STATES,
+    Dataset,
+    load_dataset,
+    save_dataset,
+)
 
 __all__ = [
     "CANONICAL",
@@ -121,7 +128,12 @@ def _rebuild_error(
 
 # --------------------------------------------------------------------------- parameters
 
+_PATH = Instance((str, os.PathLike), "a str or path-like")
+_COLUMNS = "a 'canonical=yours,...' string, a mapping of canonical names to the file's, or None"
+_FORMAT = (Options(FORMATS), NONE)
 
+
+@validate_params(spec=Checked(_COLUMNS))
 def parse_columns(spec: str | Mapping[str, str] | None) -> dict[str, str]:
     """Read a column mapping: canonical name -> the file's column name.
 
@@ -215,6 +227,7 @@ def parse_columns(spec: str | Mapping[str, str] | None) -> dict[str, str]:
     return out
 
 
+@validate_params(path=_PATH)
 def transition_format(path: str | os.PathLike[str]) -> str:
     """The format of a transitions file, from its suffix.
 
@@ -238,7 +251,7 @@ def transition_format(path: str | os.PathLike[str]) -> str:
     >>> transition_format("logs/run1.csv.gz"), transition_format("run1.PQ")
     ('csv', 'parquet')
     """
-    name = Path(_as_path(path, "transition_format")).name.lower()
+    name = Path(path).name.lower()
     for suffix, fmt in _SUFFIXES.items():
         if name.endswith(suffix) and len(name) > len(suffix):
             return fmt
@@ -249,32 +262,24 @@ def transition_format(path: str | os.PathLike[str]) -> str:
     )
 
 
-def _format_of(path: Path, format: str | None, func: str) -> str:
-    if format is None:
-        return transition_format(path)
-    return check_choice(format, "format", FORMATS, func=func)
-
-
-def _as_path(path: Any, func: str) -> Path:
-    if isinstance(path, bytes) or not isinstance(path, str | os.PathLike):
-        raise TypeError(
-            f"The 'path' parameter of {func} must be a str or path-like. "
-            f"Got {type(path).__name__} instead."
-        )
-    return Path(path)
+def _format_of(path: Path, format: str | None) -> str:
+    """``format`` (declared one of `FORMATS` or None by the caller), else from the suffix."""
+    return transition_format(path) if format is None else format
 
 
 def _check_n_actions(n_actions: Any, func: str) -> int | tuple[int, ...] | None:
     if n_actions is None:
         return None
+    if isinstance(n_actions, np.ndarray) and n_actions.ndim == 0:
+        n_actions = n_actions.item()
     if isinstance(n_actions, numbers.Integral) and not isinstance(n_actions, bool):
-        return check_int(n_actions, "n_actions", low=1, func=func)
+        return check_int(n_actions, "n_actions", low=1, high=MAX_ACTIONS, func=func)
     if isinstance(n_actions, str | bytes) or not isinstance(n_actions, Sequence | np.ndarray):
         raise TypeError(
             f"The 'n_actions' parameter of {func} must be an int or a sequence of ints (one "
             f"per agent). Got {n_actions!r} instead."
         )
-    counts = tuple(check_int(c, "n_actions", low=1, func=func) for c in n_actions)
+    counts = tuple(check_int(c, "n_actions", low=1, high=MAX_ACTIONS, func=func) for c in n_actions)
     if not counts:
         raise ValueError(
             f"The 'n_actions' parameter of {func} must be an int or a non-empty sequence of "
@@ -922,6 +927,20 @@ def _counts_for(n_actions: int | tuple[int, ...], n_agents: int) -> tuple[int, .
     return n_actions
 
 
+@validate_params(
+    path=_PATH,
+    columns=(
+        Instance(str, "a 'canonical=yours,...' string"),
+        Instance(Mapping, "a mapping of canonical names to the file's"),
+        NONE,
+    ),
+    n_states=(Int(1, MAX_STATES), NONE),
+    n_actions=Checked(
+        f"an int in [1, {MAX_ACTIONS}] or a non-empty sequence of them (one per agent), or None"
+    ),
+    reward_noise=Options(DATASET_NOISES),
+    format=_FORMAT,
+)
 def read_transitions(
     path: str | os.PathLike[str],
     *,
@@ -994,12 +1013,11 @@ def read_transitions(
     >>> tmp.cleanup()
     """
     f = "read_transitions"
-    p = _as_path(path, f)
-    fmt = _format_of(p, format, f)
+    p = Path(path)
+    fmt = _format_of(p, format)
     mapping = parse_columns(columns)
-    ns = None if n_states is None else check_int(n_states, "n_states", low=1, func=f)
+    ns = n_states
     counts = _check_n_actions(n_actions, f)
-    check_choice(reward_noise, "reward_noise", DATASET_NOISES, func=f)
     where = f"Transitions file {str(p)!r}"
     if fmt == "npz" and mapping:
         raise ValueError(
@@ -1076,6 +1094,7 @@ def _to_dataset(
 # --------------------------------------------------------------------------- writing
 
 
+@validate_params(dataset=Instance(Dataset, "a Dataset"), path=_PATH, format=_FORMAT)
 def write_transitions(
     dataset: Dataset, path: str | os.PathLike[str], *, format: str | None = None
 ) -> Path:
@@ -1117,12 +1136,8 @@ def write_transitions(
     >>> tmp.cleanup()
     """
     f = "write_transitions"
-    if not isinstance(dataset, Dataset):
-        raise TypeError(
-            f"The 'dataset' parameter of {f} must be a Dataset. Got {type(dataset).__name__}."
-        )
-    p = _as_path(path, f)
-    fmt = _format_of(p, format, f)
+    p = Path(path)
+    fmt = _format_of(p, format)
     if p.is_dir():
         raise ValueError(
             f"The 'path' parameter of {f} must name a file. Got the directory {str(p)!r}."

@@ -28,13 +28,22 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._io import atomic_write, open_npz
 from ._validation import (
+    NONE,
+    PATH,
     PROB_TOL,
+    SEED,
+    Checked,
+    Flag,
+    Instance,
+    Int,
+    Options,
+    Real,
     as_generator,
-    check_choice,
     check_float,
     check_int,
+    validate_params,
 )
-from .cp import CPTensor, as_cp, cp_shape, max_entry
+from .cp import DEFAULT_MAX_DENSE, CPTensor, DenseSizeError, as_cp, cp_shape, max_entry
 from .dense import DenseConversion, convert_dense
 from .protocols import check_batch
 
@@ -685,6 +694,17 @@ def _shared_transitions(
     return weights, factors, np.array(np.broadcast_to(nxt, (n_states, n_states, k2)))
 
 
+@validate_params(
+    n_agents=Int(1),
+    n_actions=Int(1),
+    n_states=Int(1),
+    reward_rank=Int(1),
+    transition_rank=Int(1),
+    gamma=Real(0.0, 1.0, high_open=True),
+    structure=Options(GENERATOR_STRUCTURES),
+    min_prob=Real(0.0, 1.0, high_open=True),  # and below 1 / n_states, checked in the body
+    rng=SEED,
+)
 def generate_mmdp(
     n_agents: int,
     n_actions: int,
@@ -762,20 +782,13 @@ def generate_mmdp(
     True
     """
     f = "generate_mmdp"
-    n = check_int(n_agents, "n_agents", low=1, func=f)
-    u = check_int(n_actions, "n_actions", low=1, func=f)
-    ns = check_int(n_states, "n_states", low=1, func=f)
-    k1 = check_int(reward_rank, "reward_rank", low=1, func=f)
-    k2 = check_int(transition_rank, "transition_rank", low=1, func=f)
-    gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
-    structure = check_choice(structure, "structure", GENERATOR_STRUCTURES, func=f)
-    if isinstance(min_prob, (int, float)) and math.isfinite(min_prob) and min_prob * ns >= 1:
+    n, u, ns, k1, k2 = n_agents, n_actions, n_states, reward_rank, transition_rank
+    if min_prob * ns >= 1:
         raise ValueError(
             f"{f}: 'n_states' times 'min_prob' must be below 1 (every next-state probability "
             f"is at least min_prob); got n_states={ns} and min_prob={min_prob:g}. Use fewer "
             f"states or a smaller min_prob (below {1.0 / ns:.3g})."
         )
-    min_prob = check_float(min_prob, "min_prob", low=0.0, high=1.0 / ns, high_open=True, func=f)
     entries = ns * n * u * (k1 + k2) + ns * k2 * ns  # factor entries of R and P, all states
     if entries > MAX_GENERATED_ENTRIES:
         raise ValueError(
@@ -828,6 +841,13 @@ def generate_mmdp(
     )
 
 
+@validate_params(
+    n_agents=Int(1),
+    n_actions=Int(1),
+    rank=Int(1),
+    rng=SEED,
+    max_entries=(Int(1), NONE),
+)
 def tensor_game(
     n_agents: int,
     n_actions: int,
@@ -849,9 +869,20 @@ def tensor_game(
     (1, 0.0)
     """
     f = "tensor_game"
-    n = check_int(n_agents, "n_agents", low=1, func=f)
-    u = check_int(n_actions, "n_actions", low=1, func=f)
-    k = check_int(rank, "rank", low=1, func=f)
+    n, u, k = n_agents, n_actions, rank
+    # Sizes before any allocation: the exhaustive search's entries (exactly in max_entry,
+    # once the factors are known to be small), and the factors.
+    limit = DEFAULT_MAX_DENSE if max_entries is None else max_entries
+    if u > 1 and n * math.log2(u) > math.log2(limit) + 1:
+        raise DenseSizeError(
+            f"{f}: n_actions={u} and n_agents={n} make {u}^{n} joint actions; finding the "
+            f"maximum searches them all, at most max_entries={limit:.3g}."
+        )
+    if n * u * k > MAX_GENERATED_ENTRIES:
+        raise ValueError(
+            f"{f}: n_agents={n}, n_actions={u} and rank={k} make {n * u * k:.3g} factor "
+            f"entries; at most {MAX_GENERATED_ENTRIES:.0e} are generated."
+        )
     gen = as_generator(rng)
     factors = [np.abs(gen.standard_normal((u, k))) for _ in range(n)]
     best, _ = max_entry(CPTensor((np.ones(k), factors)), max_entries=max_entries)
@@ -887,6 +918,15 @@ class DenseImport:
     conversion: DenseConversion
 
 
+@validate_params(
+    rewards=Checked("a dense reward array, R[s, u_1, .., u_n] or mdptoolbox's R[s, a]"),
+    transitions=Checked("a dense transition array, P[s, u_1, .., u_n, s'] or P[a, s, s']"),
+    gamma=Real(0.0, 1.0, high_open=True),
+    action_counts=Checked("the agents' action counts (ints >= 1) or None"),
+    layout=Checked("a layout of tesseract_mb.dense (e.g. 'auto')"),
+    rescale_rewards=Flag(),
+    max_entries=(Int(1), NONE),
+)
 def import_dense(
     rewards: ArrayLike,
     transitions: ArrayLike,
@@ -911,7 +951,6 @@ def import_dense(
     ((3, 3), [1, 1])
     """
     f = "import_dense"
-    gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
     conv = convert_dense(
         rewards,
         transitions,
@@ -929,10 +968,9 @@ def import_dense(
 _MMDP_ARRAYS = ("reward_weights", "transition_weights", "next_state_factors")
 
 
+@validate_params(mmdp=Instance(MMDP, "an MMDP"), path=PATH)
 def save_mmdp(mmdp: MMDP, path: str | Path) -> Path:
     """Save to a single ``.npz`` file (written to a temporary file, then renamed)."""
-    if not isinstance(mmdp, MMDP):
-        raise TypeError(f"The 'mmdp' parameter must be an MMDP. Got {type(mmdp).__name__}.")
     arrays: dict[str, Any] = {
         "format": np.array(MMDP_FORMAT),
         "format_version": np.array(MMDP_FORMAT_VERSION),
@@ -954,6 +992,7 @@ def save_mmdp(mmdp: MMDP, path: str | Path) -> Path:
     return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
 
 
+@validate_params(path=PATH)
 def load_mmdp(path: str | Path) -> MMDP:
     """Load and fully validate an MMDP saved by `save_mmdp` (no pickles are read)."""
     data = open_npz(path, MMDP_FORMAT, (MMDP_FORMAT_VERSION, MMDP_RAGGED_FORMAT_VERSION), "MMDP")

@@ -33,7 +33,22 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_generator, check_choice, check_float, check_int
+from ._validation import (
+    MAX_EXHAUSTIVE,
+    MAX_ITER,
+    MAX_RESTARTS,
+    NONE,
+    SEED,
+    Checked,
+    Flag,
+    Int,
+    Options,
+    Real,
+    as_generator,
+    check_float,
+    user_stacklevel,
+    validate_params,
+)
 from .cp import (
     CPTensor,
     as_cp,
@@ -48,6 +63,10 @@ from .cp import (
 from .estimators.als import ConvergenceWarning
 from .policies import check_policy, deterministic_policy, mix_policies, uniform_policy
 from .protocols import CPModelMixin, Model
+
+#: Largest rank of Pi_k: Q^pi(s) has rank at most k1 + k2 |S| (Theorem 1), and a projection
+#: onto more components than that is the identity; far above, the request is a mistake.
+MAX_PLAN_RANK = 10**6
 
 __all__ = [
     "IMPROVEMENTS",
@@ -199,6 +218,12 @@ def _backup(pm: PlanningModel, v: NDArray[np.float64]) -> list[CPTensor]:
     return out
 
 
+@validate_params(
+    model=Checked("a Model (an MMDP, a fitted model, a PlanningModel)"),
+    q=Checked("a sequence of CP tensors, one per state"),
+    policy=Checked("an (|S|, n, |U|) array of per-agent distributions"),
+    gamma=(Real(0.0, 1.0, high_open=True), NONE),
+)
 def bellman_operator(
     model: Model, q: Sequence[CPTensor], policy: ArrayLike, *, gamma: float | None = None
 ) -> list[CPTensor]:
@@ -240,6 +265,11 @@ class PolicyEvaluation:
     p_pi: NDArray[np.float64]
 
 
+@validate_params(
+    model=Checked("a Model (an MMDP, a fitted model, a PlanningModel)"),
+    policy=Checked("an (|S|, n, |U|) array of per-agent distributions"),
+    gamma=(Real(0.0, 1.0, high_open=True), NONE),
+)
 def evaluate_policy(
     model: Model, policy: ArrayLike, *, gamma: float | None = None
 ) -> PolicyEvaluation:
@@ -410,6 +440,15 @@ def _check_projectable(components: int, what: str, func: str) -> None:
         )
 
 
+@validate_params(
+    cp=Checked("a CP tensor"),
+    rank=Int(1, MAX_PLAN_RANK),
+    init=Checked("a CP tensor of rank components, or None"),
+    n_restarts=Int(1, MAX_RESTARTS),
+    max_iter=Int(1, MAX_ITER),
+    tol=Real(0.0, low_open=True),
+    rng=SEED,
+)
 def project_rank(
     cp: CPTensor,
     rank: int,
@@ -454,10 +493,6 @@ def project_rank(
     """
     f = "project_rank"
     t = as_cp(cp)
-    rank = check_int(rank, "rank", low=1, func=f)
-    n_restarts = check_int(n_restarts, "n_restarts", low=1, func=f)
-    max_iter = check_int(max_iter, "max_iter", low=1, func=f)
-    tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
     if cp_rank(t) <= rank:
         return ProjectionResult(t, 0.0, 0.0, 0, True)
     _check_projectable(cp_rank(t), "The 'cp' parameter", f)
@@ -528,6 +563,19 @@ def _zero_q(pm: PlanningModel) -> list[CPTensor]:
     return [constant_cp(0.0, pm.action_shape)] * pm.n_states
 
 
+@validate_params(
+    model=Checked("a Model (an MMDP, a fitted model, a PlanningModel)"),
+    policy=Checked("an (|S|, n, |U|) array of per-agent distributions"),
+    rank=Int(1, MAX_PLAN_RANK),
+    gamma=(Real(0.0, 1.0, high_open=True), NONE),
+    n_iter=Int(1, MAX_ITER),
+    tol=(Real(0.0), NONE),
+    q0=(Checked("a sequence of CP tensors, one per state"), NONE),
+    state_weights=Checked("|S| non-negative weights, not all zero, or None"),
+    max_iter_projection=Int(1, MAX_ITER),
+    track_errors=Flag(),
+    rng=SEED,
+)
 def bellman_iteration(
     model: Model,
     policy: ArrayLike,
@@ -565,10 +613,6 @@ def bellman_iteration(
     """
     f = "bellman_iteration"
     pm, pi = _check_model_policy(model, policy, gamma)
-    rank = check_int(rank, "rank", low=1, func=f)
-    n_iter = check_int(n_iter, "n_iter", low=1, func=f)
-    if tol is not None:
-        tol = check_float(tol, "tol", low=0.0, func=f)
     gen = as_generator(rng)
     backup_size = max(
         cp_rank(r) + cp_rank(p) for r, p in zip(pm.rewards, pm.transitions, strict=True)
@@ -628,6 +672,13 @@ def _best_responses(
     return u, value
 
 
+@validate_params(
+    q=Checked("a non-empty sequence of CP tensors, one per state"),
+    exact_max_entries=Int(1, MAX_EXHAUSTIVE),
+    n_restarts=Int(1, MAX_RESTARTS),
+    max_rounds=Int(1, MAX_ITER),
+    rng=SEED,
+)
 def greedy_actions(
     q: Sequence[CPTensor],
     *,
@@ -644,13 +695,9 @@ def greedy_actions(
     random joint actions, the best local maximum kept (not guaranteed global).
     """
     f = "greedy_actions"
-    exact_max_entries = check_int(exact_max_entries, "exact_max_entries", low=1, func=f)
-    n_restarts = check_int(n_restarts, "n_restarts", low=1, func=f)
-    max_rounds = check_int(max_rounds, "max_rounds", low=1, func=f)
     if isinstance(q, (str, bytes)) or len(q) == 0:
         raise ValueError(
-            f"The 'q' parameter of {f} must be a non-empty sequence of CP tensors (one per "
-            "state)."
+            f"The 'q' parameter of {f} must be a non-empty sequence of CP tensors (one per state)."
         )
     gen = as_generator(rng)
     acts, vals = [], []
@@ -684,6 +731,16 @@ def greedy_actions(
     return np.array(acts, dtype=np.intp), np.array(vals)
 
 
+@validate_params(
+    q=Checked("a non-empty sequence of CP tensors, one per state"),
+    kind=Options(IMPROVEMENTS),
+    epsilon=Real(0.0, 1.0),
+    temperature=Real(0.0, low_open=True),
+    exact_max_entries=Int(1, MAX_EXHAUSTIVE),
+    n_restarts=Int(1, MAX_RESTARTS),
+    actions=Checked("greedy joint actions, an int array (|S|, n), or None"),
+    rng=SEED,
+)
 def improve_policy(
     q: Sequence[CPTensor],
     *,
@@ -708,9 +765,6 @@ def improve_policy(
       (the factorised analogue of a Boltzmann policy).
     """
     f = "improve_policy"
-    check_choice(kind, "kind", IMPROVEMENTS, func=f)
-    epsilon = check_float(epsilon, "epsilon", low=0.0, high=1.0, func=f)
-    temperature = check_float(temperature, "temperature", low=0.0, low_open=True, func=f)
     shape = cp_shape(as_cp(q[0], name="q"))
     if actions is None:
         acts, _ = greedy_actions(
@@ -775,6 +829,15 @@ class PolicyIterationResult:
         return len(self.values)
 
 
+@validate_params(
+    model=Checked("a Model (an MMDP, a fitted model, a PlanningModel)"),
+    gamma=(Real(0.0, 1.0, high_open=True), NONE),
+    policy=(Checked("an (|S|, n, |U|) array of per-agent distributions"), NONE),
+    max_iter=Int(1, MAX_ITER),
+    exact_max_entries=Int(1, MAX_EXHAUSTIVE),
+    n_restarts=Int(1, MAX_RESTARTS),
+    rng=SEED,
+)
 def policy_iteration(
     model: Model,
     *,
@@ -797,11 +860,9 @@ def policy_iteration(
     ConvergenceWarning
         If ``max_iter`` is reached.
     """
-    f = "policy_iteration"
     pm = as_planning_model(model, gamma)
     shape = pm.action_shape
     ns, n = pm.n_states, len(shape)
-    max_iter = check_int(max_iter, "max_iter", low=1, func=f)
     gen = as_generator(rng)
     pi = (
         uniform_policy(ns, n, shape)
@@ -828,6 +889,6 @@ def policy_iteration(
     warnings.warn(
         f"policy_iteration stopped at max_iter={max_iter} with the policy still changing.",
         ConvergenceWarning,
-        stacklevel=2,
+        stacklevel=user_stacklevel(),
     )
     return PolicyIterationResult(pi, acts, ev, values, False)

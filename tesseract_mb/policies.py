@@ -8,13 +8,27 @@ never |U|^n.
 
 from __future__ import annotations
 
+import math
 import numbers
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_generator, check_float, check_int
+from ._validation import (
+    NONE,
+    SEED,
+    Checked,
+    Instance,
+    Int,
+    Real,
+    as_generator,
+    check_float,
+    check_int,
+    check_param,
+    validate_params,
+)
 from .cp import inner_rank1
 from .mmdp import MMDP
 
@@ -32,8 +46,21 @@ __all__ = [
 ]
 
 POLICY_TOL = 1e-9
+#: Entries (|S| n |U|, 8 bytes each: 0.75 GiB) a policy constructor builds, checked before any.
+MAX_POLICY_ENTRIES = 10**8
+
+_POLICY = "an (|S|, n, |U|) array of per-agent distributions"
+_COUNTS = "an int >= 1 or a sequence of ints >= 1 (one per agent)"
 
 
+@validate_params(
+    policy=Checked(_POLICY),
+    n_states=(Int(1), NONE),
+    n_agents=(Int(1), NONE),
+    n_actions=(Int(1), NONE),
+    action_counts=Checked("a non-empty sequence of ints >= 1 (one per agent), or None"),
+    name=Instance(str, "a str"),
+)
 def check_policy(
     policy: ArrayLike,
     *,
@@ -51,7 +78,7 @@ def check_policy(
     ``policy[s, i, |U_i|:]`` must be zero.
     """
     if action_counts is not None:
-        counts = tuple(int(c) for c in action_counts)
+        counts = _check_counts(action_counts)
         n_agents, n_actions = len(counts), max(counts)
     try:
         pi = np.asarray(policy, dtype=float)
@@ -91,9 +118,69 @@ def check_policy(
     return pi
 
 
+def _check_counts(action_counts: Any) -> tuple[int, ...]:
+    """check_policy's ``action_counts`` as a tuple of ints (a clear error otherwise)."""
+    f = "check_policy"
+    allowed = "a non-empty sequence of ints >= 1 (one per agent), or None"
+    if isinstance(action_counts, str | bytes) or not isinstance(
+        action_counts, Sequence | np.ndarray
+    ):
+        raise TypeError(
+            f"The 'action_counts' parameter of {f} must be {allowed}. "
+            f"Got {action_counts!r} instead."
+        )
+    counts = tuple(check_param(c, "action_counts", Int(1), f) for c in action_counts)
+    if not counts:
+        raise ValueError(
+            f"The 'action_counts' parameter of {f} must be {allowed}. "
+            f"Got {action_counts!r} instead."
+        )
+    return counts
+
+
+def _approx(x: float) -> str:
+    """``x`` to 3 significant digits, also for an int too large for a float."""
+    if x < 1e300:
+        return f"{x:.3g}"
+    return f"about 1e{math.floor(math.log10(x))}"
+
+
+def _gib(n_bytes: int) -> str:
+    """A byte count in GiB (3 significant digits), also for an int too large for a float."""
+    return _approx(n_bytes / 2**30 if n_bytes < 2**1000 else n_bytes >> 30)
+
+
+def _check_size(shape: tuple[int, int, int], sizes: str, func: str) -> None:
+    """Refuse a policy of more than `MAX_POLICY_ENTRIES` entries, before allocating it."""
+    entries = shape[0] * shape[1] * shape[2]
+    if entries > MAX_POLICY_ENTRIES:
+        raise ValueError(
+            f"{func}: {sizes} make a policy of {_approx(entries)} entries ({_gib(8 * entries)} "
+            f"GiB); at most {MAX_POLICY_ENTRIES:.0e} are built."
+        )
+
+
+def _counts_within(ns: int, n_agents: int, n_actions: Any, func: str) -> tuple[int, ...]:
+    """The per-agent counts of a policy constructor, its size checked before any allocation
+    (the counts tuple itself has n_agents entries, so n_agents is bounded first)."""
+    if ns * n_agents > MAX_POLICY_ENTRIES:
+        raise ValueError(
+            f"{func}: n_states={ns} and n_agents={n_agents} make {_approx(ns * n_agents)} "
+            f"per-agent distributions, more than the {MAX_POLICY_ENTRIES:.0e} policy entries "
+            "built at most."
+        )
+    counts = action_counts_of(n_agents, n_actions, func)
+    u = max(counts)
+    what = f"n_actions={u}" if len(set(counts)) == 1 else f"max(n_actions)={u}"
+    _check_size((ns, n_agents, u), f"n_states={ns}, n_agents={n_agents} and {what}", func)
+    return counts
+
+
 def action_counts_of(n_agents: int, n_actions: int | Sequence[int], func: str) -> tuple[int, ...]:
     """(|U_1|, ..., |U_n|) from one count for every agent or a count per agent."""
     n = check_int(n_agents, "n_agents", low=1, func=func)
+    if isinstance(n_actions, np.ndarray) and n_actions.ndim == 0:
+        n_actions = n_actions.item()
     if isinstance(n_actions, numbers.Integral) and not isinstance(n_actions, bool):
         return (check_int(n_actions, "n_actions", low=1, func=func),) * n
     if isinstance(n_actions, str | bytes) or not isinstance(n_actions, Sequence | np.ndarray):
@@ -115,6 +202,11 @@ def _padding(counts: tuple[int, ...]) -> NDArray[np.bool_]:
     return np.arange(max(counts))[None, :] < np.array(counts)[:, None]
 
 
+@validate_params(
+    n_states=Int(1, MAX_POLICY_ENTRIES),
+    n_agents=Int(1, MAX_POLICY_ENTRIES),
+    n_actions=Checked(_COUNTS),  # and the policy's size, checked in the body
+)
 def uniform_policy(
     n_states: int, n_agents: int, n_actions: int | Sequence[int]
 ) -> NDArray[np.float64]:
@@ -132,8 +224,8 @@ def uniform_policy(
            [0.25, 0.25, 0.25, 0.25]])
     """
     f = "uniform_policy"
-    ns = check_int(n_states, "n_states", low=1, func=f)
-    counts = action_counts_of(n_agents, n_actions, f)
+    ns = n_states
+    counts = _counts_within(ns, n_agents, n_actions, f)
     n, u = len(counts), max(counts)
     if len(set(counts)) == 1:
         return np.full((ns, n, u), 1.0 / u)
@@ -141,6 +233,14 @@ def uniform_policy(
     return np.broadcast_to(row, (ns, n, u)).copy()
 
 
+@validate_params(
+    n_states=Int(1, MAX_POLICY_ENTRIES),
+    n_agents=Int(1, MAX_POLICY_ENTRIES),
+    n_actions=Checked(_COUNTS),  # and the policy's size, checked in the body
+    delta=Real(0.0, 1.0),  # and at most 1 / |U|, checked in the body
+    concentration=Real(0.0, low_open=True),
+    rng=SEED,
+)
 def random_policy(
     n_states: int,
     n_agents: int,
@@ -158,16 +258,17 @@ def random_policy(
     ``n_actions`` is |U| for every agent or one count per agent.
     """
     f = "random_policy"
-    ns = check_int(n_states, "n_states", low=1, func=f)
-    counts = action_counts_of(n_agents, n_actions, f)
+    ns = n_states
+    counts = _counts_within(ns, n_agents, n_actions, f)
     n, u = len(counts), max(counts)
     delta = check_float(delta, "delta", low=0.0, high=1.0 / u, func=f)
-    concentration = check_float(concentration, "concentration", low=0.0, low_open=True, func=f)
     gen = as_generator(rng)
     if len(set(counts)) == 1:
-        d = gen.dirichlet(np.full(u, concentration), size=(ns, n))
-        pi = delta + (1.0 - u * delta) * d
-        return pi / pi.sum(axis=2, keepdims=True)
+        pi = gen.dirichlet(np.full(u, concentration), size=(ns, n))
+        pi *= 1.0 - u * delta  # in place: one (|S|, n, |U|) array at a time
+        pi += delta
+        pi /= pi.sum(axis=2, keepdims=True)
+        return pi
     pi = np.zeros((ns, n, u))
     for i, c in enumerate(counts):
         d = gen.dirichlet(np.full(c, concentration), size=ns)
@@ -176,6 +277,7 @@ def random_policy(
     return pi
 
 
+@validate_params(actions=Checked("an integer array (|S|, n)"), n_actions=Checked(_COUNTS))
 def deterministic_policy(actions: ArrayLike, n_actions: int | Sequence[int]) -> NDArray[np.float64]:
     """One action per agent per state: ``actions`` has shape (|S|, n), result (|S|, n, |U|).
 
@@ -190,6 +292,7 @@ def deterministic_policy(actions: ArrayLike, n_actions: int | Sequence[int]) -> 
         )
     if isinstance(n_actions, numbers.Integral) and not isinstance(n_actions, bool):
         u = check_int(n_actions, "n_actions", low=1, func=f)
+        _check_size((*a.shape, u), f"'actions' of shape {a.shape} and n_actions={u}", f)
         if a.size and (a.min() < 0 or a.max() >= u):
             raise ValueError(f"The 'actions' parameter must hold actions in [0, {u - 1}].")
         return _one_hot(a, u)
@@ -204,7 +307,9 @@ def deterministic_policy(actions: ArrayLike, n_actions: int | Sequence[int]) -> 
             f"The 'actions' parameter of {f} must hold, for agent i, actions in "
             f"[0, n_actions[i] - 1] with n_actions = {counts}."
         )
-    return _one_hot(a, max(counts))
+    u = max(counts)
+    _check_size((*a.shape, u), f"'actions' of shape {a.shape} and max(n_actions)={u}", f)
+    return _one_hot(a, u)
 
 
 def _one_hot(a: NDArray[np.integer], u: int) -> NDArray[np.float64]:
@@ -214,14 +319,18 @@ def _one_hot(a: NDArray[np.integer], u: int) -> NDArray[np.float64]:
     return out
 
 
+@validate_params(
+    policy=Checked(_POLICY),
+    other=Checked("a policy array of the same shape as 'policy'"),
+    weight=Real(0.0, 1.0),
+)
 def mix_policies(policy: ArrayLike, other: ArrayLike, weight: float) -> NDArray[np.float64]:
     """Per-agent mixture ``(1 - weight) policy + weight other`` (e.g. epsilon-greedy)."""
     pi = check_policy(policy)
     pj = check_policy(
         other, n_states=pi.shape[0], n_agents=pi.shape[1], n_actions=pi.shape[2], name="other"
     )
-    w = check_float(weight, "weight", low=0.0, high=1.0, func="mix_policies")
-    return (1.0 - w) * pi + w * pj
+    return (1.0 - weight) * pi + weight * pj
 
 
 def cumulative_policy(pi: NDArray[np.float64], counts: tuple[int, ...]) -> NDArray[np.float64]:
@@ -235,6 +344,11 @@ def cumulative_policy(pi: NDArray[np.float64], counts: tuple[int, ...]) -> NDArr
     return cum
 
 
+@validate_params(
+    policy=Checked(_POLICY),
+    states=Checked("an int array (N,) of states of the policy"),
+    actions=Checked("an int array (N, n) of actions of the policy"),
+)
 def joint_probability(
     policy: ArrayLike, states: ArrayLike, actions: ArrayLike
 ) -> NDArray[np.float64]:
@@ -257,11 +371,10 @@ def joint_probability(
 
 
 def _check_for(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64]:
-    if not isinstance(mmdp, MMDP):
-        raise TypeError(f"The 'mmdp' parameter must be an MMDP. Got {type(mmdp).__name__}.")
     return check_policy(policy, n_states=mmdp.n_states, action_counts=mmdp.action_shape)
 
 
+@validate_params(mmdp=Instance(MMDP, "an MMDP"), policy=Checked(_POLICY + " for the MMDP"))
 def state_transition_matrix(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64]:
     """P^pi(s, s') = sum_u pi(u|s) P(s)(u, s'), through rank-1 inner products: (|S|, |S|)."""
     pi = _check_for(mmdp, policy)
@@ -274,6 +387,7 @@ def state_transition_matrix(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64
     return out
 
 
+@validate_params(mmdp=Instance(MMDP, "an MMDP"), policy=Checked(_POLICY + " for the MMDP"))
 def expected_rewards(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64]:
     """R^pi(s) = <R(s), (x)_i pi_i(.|s)>: shape (|S|,)."""
     pi = _check_for(mmdp, policy)
@@ -286,6 +400,7 @@ def expected_rewards(mmdp: MMDP, policy: ArrayLike) -> NDArray[np.float64]:
     )
 
 
+@validate_params(transition_matrix=Checked("a square row-stochastic matrix"))
 def stationary_distribution(transition_matrix: ArrayLike) -> NDArray[np.float64]:
     """The stationary distribution rho of a row-stochastic matrix: rho P = rho, sum rho = 1.
 

@@ -21,7 +21,22 @@ from numpy.typing import ArrayLike, NDArray
 from tqdm.auto import tqdm
 
 from ._io import atomic_write, open_npz
-from ._validation import as_generator, check_choice, check_float, check_int
+from ._validation import (
+    NONE,
+    PATH,
+    SEED,
+    Checked,
+    Flag,
+    Instance,
+    Int,
+    Options,
+    Real,
+    as_generator,
+    check_choice,
+    check_int,
+    check_memory,
+    validate_params,
+)
 from .mmdp import MMDP, draw_categorical
 from .policies import action_counts_of, check_policy, cumulative_policy
 
@@ -621,6 +636,23 @@ def _check_below(
         )
 
 
+#: Largest Gaussian reward noise (rewards lie in [0, 1]; far above, the data is only noise
+#: and the estimators' moments overflow).
+MAX_NOISE_SCALE = 1e6
+
+
+@validate_params(
+    mmdp=Instance(MMDP, "an MMDP"),
+    policy=Checked("an (|S|, n, |U|) array of per-agent distributions"),
+    n_samples=Int(1),
+    n_chains=(Int(1), NONE),
+    burn_in=Int(0, MAX_BURN_IN),
+    reward_noise=Options(REWARD_NOISES),
+    noise_scale=Real(0.0, MAX_NOISE_SCALE),
+    initial_states=Checked("n_chains integers in [0, |S| - 1], or None"),
+    rng=SEED,
+    progress=Flag(),
+)
 def sample_transitions(
     mmdp: MMDP,
     policy: ArrayLike,
@@ -669,17 +701,13 @@ def sample_transitions(
     (500, (500, 3))
     """
     f = "sample_transitions"
-    if not isinstance(mmdp, MMDP):
-        raise TypeError(f"The 'mmdp' parameter of {f} must be an MMDP. Got {type(mmdp).__name__}.")
     ns, n, nu = mmdp.n_states, mmdp.n_agents, mmdp.n_actions
     pi = check_policy(policy, n_states=ns, action_counts=mmdp.action_shape)
-    n_samples = check_int(n_samples, "n_samples", low=1, func=f)
-    chains = (
-        min(n_samples, 1000) if n_chains is None else check_int(n_chains, "n_chains", low=1, func=f)
-    )
-    burn_in = check_int(burn_in, "burn_in", low=0, high=MAX_BURN_IN, func=f)
-    reward_noise = check_choice(reward_noise, "reward_noise", REWARD_NOISES, func=f)
-    noise_scale = check_float(noise_scale, "noise_scale", low=0.0, func=f)
+    chains = min(n_samples, 1000) if n_chains is None else n_chains
+    # the dataset's arrays: states, actions (n), rewards, next states, behaviour
+    # probabilities, policy index and chain, 8 bytes each, and as much again while drawing
+    size = math.ceil(n_samples / chains) * chains
+    check_memory(2 * 8 * (n + 6) * size, f"n_samples={n_samples}: the samples", f)
     gen = as_generator(rng)
     if initial_states is None:
         state = gen.integers(0, ns, size=chains)
@@ -754,10 +782,12 @@ _DATASET_FIELDS = (
 )
 
 
+@validate_params(
+    dataset=Instance(Dataset, "a Dataset"),
+    path=PATH,
+)
 def save_dataset(dataset: Dataset, path: str | Path) -> Path:
     """Save to one ``.npz`` file (temporary file, then rename)."""
-    if not isinstance(dataset, Dataset):
-        raise TypeError(f"The 'dataset' parameter must be a Dataset. Got {type(dataset).__name__}.")
     arrays: dict[str, Any] = {name: getattr(dataset, name) for name in _DATASET_FIELDS}
     arrays.update(
         format=np.array(DATASET_FORMAT),
@@ -771,6 +801,7 @@ def save_dataset(dataset: Dataset, path: str | Path) -> Path:
     return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
 
 
+@validate_params(path=PATH)
 def load_dataset(path: str | Path) -> Dataset:
     """Load and validate a dataset saved by `save_dataset` (no pickles are read)."""
     data = open_npz(path, DATASET_FORMAT, DATASET_FORMAT_VERSION, "dataset")

@@ -30,7 +30,6 @@ Bernoulli rewards at joint actions drawn from the uniform behaviour policy. The 
 from __future__ import annotations
 
 import math
-import numbers
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -39,7 +38,20 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._validation import check_choice, check_float, check_int
+from ._validation import (
+    MAX_RANK,
+    NONE,
+    SEED,
+    Checked,
+    Flag,
+    Int,
+    Options,
+    Real,
+    check_choice,
+    check_float,
+    check_int,
+    validate_params,
+)
 from .cp import relative_error
 from .estimators.als import ConvergenceWarning
 from .estimators.errors import model_errors
@@ -47,8 +59,8 @@ from .estimators.model import degrees_of_freedom
 from .estimators.observations import group_observations
 from .estimators.registry import estimator_names, fit_model, get_estimator
 from .mmdp import MMDP, generate_mmdp
-from .policies import uniform_policy
-from .sampling import sample_transitions
+from .policies import _approx, _gib, uniform_policy
+from .sampling import MAX_ACTIONS, sample_transitions
 
 __all__ = [
     "scaling_instance",
@@ -78,6 +90,28 @@ SCALING_AXES: tuple[str, ...] = ("actions", "agents")
 # hopeless run sample forever.
 _CAP_PER_D = 4000
 _CAP_PER_JOINT = 1000
+
+# Bounds checked before any work (a measurement samples and fits at every grid point for
+# every seed, so sizes and counts far above any useful value would exhaust memory or time):
+#: Random instances of one measurement (each is fitted at every grid point).
+MAX_SEEDS = 100
+#: Largest n of a measurement (instances hold one factor per agent).
+MAX_SCALING_AGENTS = 1000
+#: Points of one grid (`samples_grid`).
+MAX_GRID_POINTS = 10_000
+#: Fits of one measurement: seeds times grid points.
+MAX_FITS = 100_000
+#: Transitions one measurement may draw if the target is never reached (seeds times the sum
+#: of the grid): at about 10^6 transitions a second, 15 minutes of sampling alone.
+MAX_DRAWS = 10**9
+#: Memory of one measurement: its instances' factor entries and its largest dataset
+#: (`DATASET_FIELDS` numbers per transition besides the n actions), 8 bytes each.
+MAX_SCALING_BYTES = 2**30
+#: Numbers per transition of a dataset besides its actions (state, reward, next state,
+#: behaviour probability, policy index, chain).
+DATASET_FIELDS = 6
+#: Values of one sweep.
+MAX_SWEEP_VALUES = 100
 
 
 # ---------------------------------------------------------------------- results
@@ -189,6 +223,21 @@ class ScalingSweep:
 
 
 # ---------------------------------------------------------------------- grid and seeds
+def _measurable() -> tuple[str, ...]:
+    """Registered estimators whose scaling can be measured (no dense unfolding)."""
+    return estimator_names(dense=False)
+
+
+_METHOD = Options(_measurable())
+_AGENTS = Int(2, MAX_SCALING_AGENTS)
+_ACTIONS = Int(2, MAX_ACTIONS)
+_RANK = Int(1, MAX_RANK)
+_SEEDS = Int(1, MAX_SEEDS)
+_TARGET = Real(0.0, low_open=True)
+_GROWTH = Real(1.0, low_open=True)
+
+
+@validate_params(method=_METHOD, n_agents=_AGENTS, n_actions=_ACTIONS, rank=_RANK)
 def default_start(method: str, n_agents: int, n_actions: int, rank: int) -> int:
     """First N of the default grid: D for ``"als"`` and ``"rtpm"``, max(1, |U|^n // 4) for
     ``"tabular"``.
@@ -198,14 +247,13 @@ def default_start(method: str, n_agents: int, n_actions: int, rank: int) -> int:
     >>> default_start("als", 3, 4, 2), default_start("tabular", 3, 4, 2)
     (20, 16)
     """
-    f = "default_start"
-    check_choice(method, "method", _measurable(), func=f)
-    n, u, k = _check_size(n_agents, n_actions, rank, f)
+    n, u, k = n_agents, n_actions, rank
     if get_estimator(method).sample_scale == "joint":
         return max(1, int(u**n) // 4)
     return degrees_of_freedom(k, n, u)
 
 
+@validate_params(method=_METHOD, n_agents=_AGENTS, n_actions=_ACTIONS, rank=_RANK)
 def default_max_samples(method: str, n_agents: int, n_actions: int, rank: int) -> int:
     """Largest N of the default grid: 4000 D for ``"als"`` and ``"rtpm"``, 1000 |U|^n for
     ``"tabular"``.
@@ -219,14 +267,40 @@ def default_max_samples(method: str, n_agents: int, n_actions: int, rank: int) -
     >>> default_max_samples("als", 3, 4, 2), default_max_samples("tabular", 3, 4, 2)
     (80000, 64000)
     """
-    f = "default_max_samples"
-    check_choice(method, "method", _measurable(), func=f)
-    n, u, k = _check_size(n_agents, n_actions, rank, f)
+    n, u, k = n_agents, n_actions, rank
     if get_estimator(method).sample_scale == "joint":
         return _CAP_PER_JOINT * int(u**n)
     return _CAP_PER_D * degrees_of_freedom(k, n, u)
 
 
+def _grid_points(start: int, max_samples: int, growth: float) -> int:
+    """An upper bound on the points of `samples_grid` (from the sizes, before building it).
+
+    Point i is at least round(start growth^i), so i <= log((max_samples + 1/2) / start) /
+    log(growth); and the points are distinct integers in [start, max_samples].
+    """
+    logs = math.log(max_samples) - math.log(start) + math.log1p(0.5 / max_samples)
+    return min(max_samples - start + 1, math.floor(logs / math.log(growth)) + 1)
+
+
+def _check_grid(start: int, max_samples: int, growth: float, func: str) -> int:
+    """The grid's point count, refused above `MAX_GRID_POINTS` (``max_samples >= start``)."""
+    if max_samples < start:
+        raise ValueError(
+            f"The 'max_samples' parameter of {func} must be an int in [{start}, inf) (at least "
+            f"start). Got {max_samples!r} instead."
+        )
+    points = _grid_points(start, max_samples, growth)
+    if points > MAX_GRID_POINTS:
+        raise ValueError(
+            f"{func}: start={start}, max_samples={max_samples} and growth={growth!r} make a "
+            f"grid of up to {_approx(points)} sample sizes; at most {MAX_GRID_POINTS} are "
+            "built (a larger growth or a narrower range)."
+        )
+    return points
+
+
+@validate_params(start=Int(1), max_samples=Int(1), growth=_GROWTH)  # max_samples >= start
 def samples_grid(start: int, max_samples: int, growth: float = 2**0.5) -> tuple[int, ...]:
     """The geometric grid ``round(start * growth^i)`` up to ``max_samples``, strictly increasing.
 
@@ -240,10 +314,12 @@ def samples_grid(start: int, max_samples: int, growth: float = 2**0.5) -> tuple[
     >>> samples_grid(1, 5, 1.2)
     (1, 2, 3, 4, 5)
     """
-    f = "samples_grid"
-    start = check_int(start, "start", low=1, func=f)
-    max_samples = check_int(max_samples, "max_samples", low=start, func=f)
-    growth = check_float(growth, "growth", low=1.0, low_open=True, func=f)
+    _check_grid(start, max_samples, growth, "samples_grid")
+    return _grid(start, max_samples, growth)
+
+
+def _grid(start: int, max_samples: int, growth: float) -> tuple[int, ...]:
+    """`samples_grid` of checked parameters."""
     grid = [start]
     i = 1
     while True:
@@ -254,17 +330,12 @@ def samples_grid(start: int, max_samples: int, growth: float = 2**0.5) -> tuple[
         i += 1
 
 
-def _entropy(rng: Any, func: str) -> int:
-    """The integer ``SeedSequence`` entropy of ``rng`` (int, Generator or None)."""
+def _entropy(rng: int | np.random.Generator | None) -> int:
+    """The integer ``SeedSequence`` entropy of ``rng`` (declared `SEED` by every caller)."""
     if isinstance(rng, np.random.Generator):
         return int(rng.integers(0, 2**63))
     if rng is None:
         return int(np.random.SeedSequence().entropy)  # type: ignore[arg-type]
-    if isinstance(rng, bool) or not isinstance(rng, numbers.Integral) or rng < 0:
-        raise TypeError(
-            f"The 'rng' parameter of {func} must be a non-negative int, a "
-            f"numpy.random.Generator or None. Got {rng!r} instead."
-        )
     return int(rng)
 
 
@@ -276,15 +347,13 @@ _INSTANCE_KEY = 0
 _DRAW_KEY = 1
 
 
+@validate_params(n_agents=_AGENTS, n_actions=_ACTIONS, rank=_RANK, seed=Int(0), rng=SEED)
 def scaling_instance(
     n_agents: int, n_actions: int, *, rank: int = 2, seed: int = 0, rng: int = 0
 ) -> MMDP:
     """The one-state MMDP that seed ``seed`` of a sweep with ``rng`` measures at (n, |U|, k)."""
-    f = "scaling_instance"
-    n = check_int(n_agents, "n_agents", low=2, func=f)
-    u = check_int(n_actions, "n_actions", low=2, func=f)
-    k = check_int(rank, "rank", low=1, func=f)
-    return _instance(_entropy(rng, f), n, u, k, check_int(seed, "seed", low=0, func=f))
+    _check_memory(n_agents, n_actions, rank, None, None, "scaling_instance")
+    return _instance(_entropy(rng), n_agents, n_actions, rank, seed)
 
 
 def _instance(entropy: int, n: int, u: int, k: int, seed: int) -> MMDP:
@@ -301,11 +370,6 @@ def _draw_streams(
 
 
 # ---------------------------------------------------------------------- one measurement
-def _measurable() -> tuple[str, ...]:
-    """Registered estimators whose scaling can be measured (no dense unfolding)."""
-    return estimator_names(dense=False)
-
-
 def _relative_error(
     method: str,
     mmdp: MMDP,
@@ -333,14 +397,87 @@ def _relative_error(
     return relative_error(cp, mmdp.reward(0))
 
 
-def _check_size(n_agents: Any, n_actions: Any, rank: Any, func: str) -> tuple[int, int, int]:
-    n = check_int(n_agents, "n_agents", low=2, func=func)
-    u = check_int(n_actions, "n_actions", low=2, func=func)
-    k = check_int(rank, "rank", low=1, func=func)
-    return n, u, k
+#: Transition rank of the instances (`generate_mmdp`'s default) and their states.
+_INSTANCE_TRANSITION_RANK = 2
+
+
+def _instance_entries(n: int, u: int, k: int) -> int:
+    """Factor entries of one instance (as `generate_mmdp` counts them, one state)."""
+    k2 = _INSTANCE_TRANSITION_RANK
+    return n * u * (k + k2) + k2
+
+
+def _check_memory(
+    n: int, u: int, k: int, seeds: int | None, max_samples: int | None, func: str
+) -> None:
+    """Refuse a measurement whose instances (``seeds`` of them, None: one) and largest dataset
+    (None: none) exceed `MAX_SCALING_BYTES`, estimated from the sizes before any allocation."""
+    instances = 8 * (seeds or 1) * _instance_entries(n, u, k)
+    data = 0 if max_samples is None else 8 * max_samples * (n + DATASET_FIELDS)
+    if instances + data > MAX_SCALING_BYTES:
+        which = "an instance" if seeds is None else f"seeds={seeds} instances"
+        what = f"{which} of n_agents={n}, n_actions={u} and rank={k}"
+        if max_samples is not None:
+            what += (
+                f" ({_gib(instances)} GiB) and datasets of up to "
+                f"max_samples={_approx(max_samples)} transitions ({_gib(data)} GiB)"
+            )
+        advice = "smaller sizes" if seeds is None else "fewer seeds, smaller sizes"
+        if max_samples is not None:
+            advice += " or a smaller max_samples"
+        raise ValueError(
+            f"{func}: {what} would need {_gib(instances + data)} GiB; at most "
+            f"{MAX_SCALING_BYTES / 2**30:g} GiB are allocated. Use {advice}."
+        )
+
+
+def _plan(
+    method: str,
+    n: int,
+    u: int,
+    k: int,
+    seeds: int,
+    start: int | None,
+    max_samples: int | None,
+    growth: float,
+    func: str,
+) -> tuple[int, ...]:
+    """The grid of one measurement, every size checked before any allocation: the instances,
+    the method's largest rank, the largest dataset, the grid, the fits and the draws."""
+    _check_memory(n, u, k, seeds, None, func)  # bounds the instances (and the rank) first
+    _check_method_size(method, n, u, k, func)
+    if start is None:
+        start = default_start(method, n, u, k)
+    if max_samples is None:
+        max_samples = max(start, default_max_samples(method, n, u, k))
+    _check_memory(n, u, k, seeds, max_samples, func)
+    points = _check_grid(start, max_samples, growth, func)
+    if seeds * points > MAX_FITS:
+        raise ValueError(
+            f"{func}: seeds={seeds} and a grid of up to {points} sample sizes (start={start}, "
+            f"max_samples={max_samples}, growth={growth!r}) make up to {seeds * points} fits; "
+            f"at most {MAX_FITS} are run. Use fewer seeds, a larger growth or a narrower range."
+        )
+    grid = _grid(start, max_samples, growth)
+    draws = seeds * sum(grid)
+    if draws > MAX_DRAWS:
+        raise ValueError(
+            f"{func}: seeds={seeds} and the grid {start}..{grid[-1]} (max_samples={max_samples}, "
+            f"growth={growth!r}) draw up to {_approx(draws)} transitions if the target is never "
+            f"reached; at most {MAX_DRAWS:.0e} are drawn. Use fewer seeds or a smaller max_samples."
+        )
+    return grid
 
 
 def _check_method_size(method: str, n: int, u: int, k: int, func: str) -> None:
+    # No |U|^n tensor has a CP rank above |U|^(n-1) (one component per fibre along a mode),
+    # so a larger rank is no rank-k instance (and only costs time).
+    if (n - 1) * math.log2(u) < math.log2(MAX_RANK) + 1 and k > u ** (n - 1):
+        raise ValueError(
+            f"The 'rank' parameter of {func} must be an int in [1, {u ** (n - 1)}] at "
+            f"n_agents={n} and n_actions={u}: no {u}^{n} tensor has a larger CP rank. "
+            f"Got {k!r} instead."
+        )
     limit = get_estimator(method).max_rank
     top = None if limit is None else limit((u,) * n)
     if top is not None and k > top:
@@ -350,6 +487,18 @@ def _check_method_size(method: str, n: int, u: int, k: int, func: str) -> None:
         )
 
 
+@validate_params(
+    method=_METHOD,
+    n_agents=_AGENTS,
+    n_actions=_ACTIONS,
+    rank=_RANK,  # and at most the method's largest rank at n_actions, checked in the body
+    target=_TARGET,
+    seeds=_SEEDS,
+    start=(Int(1), NONE),
+    max_samples=(Int(1), NONE),  # and at least start, checked in the body
+    growth=_GROWTH,
+    rng=SEED,
+)
 def samples_to_accuracy(
     method: str,
     n_agents: int,
@@ -375,15 +524,16 @@ def samples_to_accuracy(
     ----------
     method : {"als", "rtpm", "tabular"}
         The estimator (see the module docstring).
-    n_agents : int >= 2
+    n_agents : int in [2, 1000]
         n, the order of R(0).
-    n_actions : int >= 2
+    n_actions : int in [2, 10^6]
         |U|.
-    rank : int >= 1, default 2
-        k, the CP rank of the true R(0) and of the fit (at most ``n_actions`` for ``"rtpm"``).
+    rank : int in [1, 1000], default 2
+        k, the CP rank of the true R(0) and of the fit: at most |U|^(n-1) (no larger rank
+        exists) and at most ``n_actions`` for ``"rtpm"``.
     target : float in (0, inf), default 0.1
         Relative Frobenius error to reach.
-    seeds : int >= 1, default 3
+    seeds : int in [1, 100], default 3
         Random instances (MMDP and samples) per N; the median error over them is compared
         with ``target``. Seed j is the same MMDP instance at every N and for every method.
     start : int >= 1, optional
@@ -409,7 +559,11 @@ def samples_to_accuracy(
     TypeError
         If a parameter has the wrong type.
     ValueError
-        If ``method`` is unknown or a parameter is out of range; the message names it.
+        If ``method`` is unknown or a parameter is out of range; the message names it. Also,
+        before anything is allocated, if the measurement would exceed its budgets: the
+        instances and the largest dataset `MAX_SCALING_BYTES` (1 GiB), the grid
+        `MAX_GRID_POINTS` sample sizes, seeds x grid points `MAX_FITS` fits, and the draws
+        if the target is never reached (seeds x the grid's sum) `MAX_DRAWS` transitions.
 
     References
     ----------
@@ -423,24 +577,14 @@ def samples_to_accuracy(
     (9, 10, True)
     """
     f = "samples_to_accuracy"
-    method = check_choice(method, "method", _measurable(), func=f)
-    n, u, k = _check_size(n_agents, n_actions, rank, f)
-    _check_method_size(method, n, u, k, f)
-    target = check_float(target, "target", low=0.0, low_open=True, func=f)
-    seeds = check_int(seeds, "seeds", low=1, func=f)
-    if start is None:
-        start = default_start(method, n, u, k)
-    start = check_int(start, "start", low=1, func=f)
-    if max_samples is None:
-        max_samples = max(start, default_max_samples(method, n, u, k))
-    max_samples = check_int(max_samples, "max_samples", low=start, func=f)
-    growth = check_float(growth, "growth", low=1.0, low_open=True, func=f)
-    entropy = _entropy(rng, f)
+    n, u, k = n_agents, n_actions, rank
+    grid = _plan(method, n, u, k, seeds, start, max_samples, growth, f)
+    entropy = _entropy(rng)
 
     instances = [_instance(entropy, n, u, k, j) for j in range(seeds)]
     curve: list[tuple[int, float]] = []
     needed = None
-    for n_samples in samples_grid(start, max_samples, growth):
+    for n_samples in grid:
         errs = [
             _relative_error(
                 method, mmdp, k, n_samples, _draw_streams(entropy, n, u, k, j, n_samples)
@@ -467,6 +611,11 @@ def samples_to_accuracy(
 
 
 # ---------------------------------------------------------------------- exponents
+@validate_params(
+    x=Checked("a 1-d array of finite floats (positive with log_x)"),
+    needed=Checked("a sequence of positive numbers or None, one per x"),
+    log_x=Flag(),
+)
 def fit_exponent(
     x: ArrayLike, needed: Sequence[float | None], *, log_x: bool = True
 ) -> ExponentFit:
@@ -510,8 +659,6 @@ def fit_exponent(
     (3, 1)
     """
     f = "fit_exponent"
-    if not isinstance(log_x, bool):
-        raise TypeError(f"The 'log_x' parameter of {f} must be a bool. Got {log_x!r} instead.")
     try:
         xs = np.asarray(x, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -565,6 +712,18 @@ def _describe(res: SamplesNeeded) -> str:
     )
 
 
+@validate_params(
+    axis=Options(SCALING_AXES),
+    values=Checked(f"a sequence of 2 to {MAX_SWEEP_VALUES} distinct ints >= 2"),
+    fixed=Int(2),  # and at most the axis's largest size, checked in the body
+    methods=Checked(f"a non-empty sequence of {_measurable()}"),
+    rank=_RANK,
+    target=_TARGET,
+    seeds=_SEEDS,
+    growth=_GROWTH,
+    rng=SEED,
+    progress=Checked("a callable(str) or None"),
+)
 def scaling_sweep(
     axis: str,
     values: Sequence[int],
@@ -590,9 +749,9 @@ def scaling_sweep(
     axis : {"actions", "agents"}
         Vary |U| at n = ``fixed``, or n at |U| = ``fixed``.
     values : sequence of int
-        At least 2 distinct values >= 2 (sorted before use).
+        2 to 100 distinct values >= 2 (sorted before use): n at most 1000, |U| at most 10^6.
     fixed : int >= 2
-        The fixed n or |U|.
+        The fixed n (at most 1000) or |U| (at most 10^6).
     methods : sequence of str, default SCALING_METHODS
         A non-empty subset of `SCALING_METHODS`.
     rank, target, seeds, growth : see `samples_to_accuracy`.
@@ -612,8 +771,9 @@ def scaling_sweep(
     TypeError
         If a parameter has the wrong type.
     ValueError
-        If ``axis`` or a method is unknown or a parameter is out of range (checked before any
-        work is done); the message names it.
+        If ``axis`` or a method is unknown, a parameter is out of range or a measurement of
+        the sweep exceeds the budgets of `samples_to_accuracy` (all checked before any work
+        is done); the message names it.
 
     Examples
     --------
@@ -624,34 +784,43 @@ def scaling_sweep(
     (1.0, 2.0, [4, 9])
     """
     f = "scaling_sweep"
-    axis = check_choice(axis, "axis", SCALING_AXES, func=f)
     if isinstance(methods, str) or not isinstance(methods, Sequence) or not methods:
         raise ValueError(
             f"The 'methods' parameter of {f} must be a non-empty sequence of "
             f"{_measurable()}. Got {methods!r} instead."
         )
     meths = tuple(dict.fromkeys(check_choice(m, "methods", _measurable(), func=f) for m in methods))
-    fixed = check_int(fixed, "fixed", low=2, func=f)
+    # |U| (axis "actions") or n (axis "agents") is what the values give; the other is fixed.
+    value_high, fixed_high = (MAX_ACTIONS, MAX_SCALING_AGENTS)
+    if axis == "agents":
+        value_high, fixed_high = fixed_high, value_high
+    fixed = check_int(fixed, "fixed", low=2, high=fixed_high, func=f)
     if isinstance(values, str) or not isinstance(values, Sequence):
         raise TypeError(
             f"The 'values' parameter of {f} must be a sequence of ints. Got {values!r} instead."
         )
-    vals = tuple(sorted({check_int(v, "values", low=2, func=f) for v in values}))
-    if len(vals) < 2:
+    if len(values) > 10 * MAX_SWEEP_VALUES:  # before converting each of them
         raise ValueError(
-            f"The 'values' parameter of {f} must hold at least 2 distinct ints >= 2. "
-            f"Got {values!r} instead."
+            f"The 'values' parameter of {f} must hold at most {MAX_SWEEP_VALUES} distinct "
+            f"ints. Got {len(values)} values instead."
         )
-    rank = check_int(rank, "rank", low=1, func=f)
+    vals = tuple(sorted({check_int(v, "values", low=2, high=value_high, func=f) for v in values}))
+    if not 2 <= len(vals) <= MAX_SWEEP_VALUES:
+        got = repr(values) if len(vals) < 2 else f"{len(vals)} distinct values"
+        raise ValueError(
+            f"The 'values' parameter of {f} must hold 2 to {MAX_SWEEP_VALUES} distinct ints "
+            f">= 2. Got {got} instead."
+        )
+    if progress is not None and not callable(progress):
+        raise TypeError(
+            f"The 'progress' parameter of {f} must be a callable(str) or None. "
+            f"Got {progress!r} instead."
+        )
+    # Every measurement's sizes, before any of them runs.
     for m in meths:
         for v in vals:
-            _check_method_size(m, *_sizes(axis, v, fixed), rank, f)
-    target = check_float(target, "target", low=0.0, low_open=True, func=f)
-    seeds = check_int(seeds, "seeds", low=1, func=f)
-    growth = check_float(growth, "growth", low=1.0, low_open=True, func=f)
-    if progress is not None and not callable(progress):
-        raise TypeError(f"The 'progress' parameter of {f} must be callable or None.")
-    entropy = _entropy(rng, f)
+            _plan(m, *_sizes(axis, v, fixed), rank, seeds, None, None, growth, f)
+    entropy = _entropy(rng)
 
     points: dict[str, tuple[SamplesNeeded, ...]] = {}
     for m in meths:

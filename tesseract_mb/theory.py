@@ -38,9 +38,20 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import check_float, check_int
+from ._validation import (
+    MAX_ITER,
+    MAX_RANK,
+    NONE,
+    Checked,
+    Flag,
+    Instance,
+    Int,
+    Real,
+    check_float,
+    validate_params,
+)
 from .cp import CPTensor, as_cp, check_dense_size, cp_shape, to_dense
-from .estimators.errors import native_tensors
+from .estimators.errors import _native
 from .mmdp import MMDP
 from .planning import as_planning_model, evaluate_policy
 from .policies import check_policy, state_transition_matrix, stationary_distribution
@@ -79,9 +90,24 @@ DEFAULT_MAX_THEORY_ENTRIES = 10**6
 
 #: Relative singular-value tolerance of the unfolding ranks: sigma > rtol * sigma_max.
 DEFAULT_RANK_RTOL = 1e-11
+#: Largest order `unfolding_ranks` accepts: an order-d tensor has 2^(d-1) - 1 unfoldings,
+#: one SVD each (2^15 of them at order 16, even when every mode has size one).
+MAX_UNFOLDING_ORDER = 16
+
+_GAMMA = Real(0.0, 1.0, high_open=True)
+_MODEL = Instance(
+    Model,
+    "a Model (an MMDP or an estimator's model, with per-state CP 'rewards' and 'transitions')",
+)
+_MMDP = Instance(MMDP, "an MMDP")
+_POLICY = Checked("an (|S|, n, |U|) array of per-agent distributions for the MMDP")
+_CP = Checked("a CP tensor (weights, factors)")
+_F = Checked("a positive finite float or an array of them (f = 1 / row sum of P-hat)")
+_MAX_ENTRIES = (Int(1), NONE)
 
 
 # ====================================================================== bounds
+@validate_params(reward_rank=Int(1), transition_rank=Int(1), n_states=Int(1))
 def theorem1_bound(reward_rank: int, transition_rank: int, n_states: int) -> int:
     """Theorem 1: rank(Q^pi(s)) <= k1 + k2 |S| for every state and every policy.
 
@@ -89,13 +115,10 @@ def theorem1_bound(reward_rank: int, transition_rank: int, n_states: int) -> int
     (Assumption 2); the proof unrolls T^pi Q(s) = R(s) + gamma sum_{s'} V(s') P(s, s') and
     uses the sub-additivity of the CP rank.
     """
-    f = "theorem1_bound"
-    k1 = check_int(reward_rank, "reward_rank", low=1, func=f)
-    k2 = check_int(transition_rank, "transition_rank", low=1, func=f)
-    ns = check_int(n_states, "n_states", low=1, func=f)
-    return k1 + k2 * ns
+    return reward_rank + transition_rank * n_states
 
 
+@validate_params(cp=_CP)
 def component_count(cp: CPTensor) -> int:
     """Non-zero components (weight times factor-column norms): an upper bound on the CP rank.
 
@@ -103,11 +126,17 @@ def component_count(cp: CPTensor) -> int:
     of P(s) that touches no slice P(s, s')) is the zero tensor and is not counted; counting
     it could make `sharp_rank_bound` exceed k1 + k2 |S|.
     """
+    return _component_count(cp)
+
+
+def _component_count(cp: CPTensor) -> int:
+    """`component_count` without the parameter declaration (called once per state)."""
     cp = as_cp(cp)
     norms = np.prod([np.linalg.norm(f, axis=0) for f in cp.factors], axis=0)
     return int(np.count_nonzero(cp.weights * norms))
 
 
+@validate_params(model=_MODEL)
 def sharp_rank_bound(model: Model) -> NDArray[np.int64]:
     """k1(s) + rank(P(s)) for every state: the sharper form of Theorem 1 (DESIGN.md).
 
@@ -117,28 +146,36 @@ def sharp_rank_bound(model: Model) -> NDArray[np.int64]:
     Component counts (non-zero weights) stand in for the ranks, so the bound is what the
     model's own CP form certifies.
     """
+    return _sharp_rank_bound(model)
+
+
+def _sharp_rank_bound(model: Model) -> NDArray[np.int64]:
+    """`sharp_rank_bound` of a checked model (`rank_certificate` calls it directly)."""
     pm = as_planning_model(model, gamma=0.0)
     return np.array(
         [
-            component_count(r) + component_count(p)
+            _component_count(r) + _component_count(p)
             for r, p in zip(pm.rewards, pm.transitions, strict=True)
         ],
         dtype=np.int64,
     )
 
 
+@validate_params(
+    initial_error=Real(0.0),
+    gamma=_GAMMA,
+    t=Checked("an iteration count or an array of them"),
+)
 def corollary1_bound(initial_error: float, gamma: float, t: int | ArrayLike) -> Any:
     """Corollary 1.1: for k >= k1 + k2 |S|, ||Q_t - Q^pi||_inf <= gamma^t ||Q_0 - Q^pi||_inf.
 
     At sufficient rank Pi_k leaves T^pi Q unchanged (Theorem 1), and T^pi is a
     gamma-contraction in the sup norm over (s, u), so the iteration converges geometrically.
     """
-    f = "corollary1_bound"
-    e0 = check_float(initial_error, "initial_error", low=0.0, func=f)
-    gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
-    return e0 * np.power(gamma, np.asarray(t, dtype=float))
+    return initial_error * np.power(gamma, np.asarray(t, dtype=float))
 
 
+@validate_params(eps=Real(0.0), n_states=Int(1))
 def lemma1_f_interval(eps: float, n_states: int) -> tuple[float, float]:
     """Lemma 1's range of f = 1 / sum_{s'} P-hat(s' | s, u): [1 / (1 + eps |S|), 1 / (1 - eps |S|)].
 
@@ -146,33 +183,41 @@ def lemma1_f_interval(eps: float, n_states: int) -> tuple[float, float]:
     bounded by the Frobenius error of its slice), so the row sum is within eps |S| of one. The
     upper end is infinite when eps |S| >= 1.
     """
-    eps = check_float(eps, "eps", low=0.0, func="lemma1_f_interval")
-    ns = check_int(n_states, "n_states", low=1, func="lemma1_f_interval")
+    ns = n_states
     return 1.0 / (1.0 + eps * ns), (1.0 / (1.0 - eps * ns) if eps * ns < 1 else math.inf)
 
 
-def _f_array(f: float | ArrayLike, name: str = "f") -> NDArray[np.float64]:
-    arr = np.asarray(f, dtype=float)
-    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise ValueError(
-            f"The {name!r} parameter must be positive and finite (f = 1 / row sum of P-hat)."
-        )
+def _f_array(f: float | ArrayLike, *, func: str) -> NDArray[np.float64]:
+    allowed = "a positive finite float or an array of them (f = 1 / row sum of P-hat)"
+    try:
+        arr = np.asarray(f, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(
+            f"The 'f' parameter of {func} must be {allowed}. Got {type(f).__name__} instead."
+        ) from None
+    bad = ~(np.isfinite(arr) & (arr > 0))
+    if np.any(bad):
+        where = np.unravel_index(int(np.argmax(bad)), arr.shape) if arr.ndim else ()
+        got = repr(float(arr[where]))
+        if where:
+            got += f" at index {tuple(int(i) for i in where)}"
+        raise ValueError(f"The 'f' parameter of {func} must be {allowed}. Got {got} instead.")
     return arr
 
 
+@validate_params(f=_F, eps=Real(0.0), n_states=Int(1))
 def lemma1_bound(f: float | ArrayLike, eps: float, n_states: int) -> Any:
     """Lemma 1: TV(P'(.|s, u), P(.|s, u)) <= (|1 - f| + f |S| eps) / 2, with P' = f P-hat.
 
     ``f`` may be an array (one value per (s, u)); the bound is returned with its shape. For a
     policy pi, TV(P^pi(.|s), P'^pi(.|s)) obeys the same bound with the worst f of the state.
     """
-    eps = check_float(eps, "eps", low=0.0, func="lemma1_bound")
-    ns = check_int(n_states, "n_states", low=1, func="lemma1_bound")
-    fa = _f_array(f)
-    out = 0.5 * (np.abs(1.0 - fa) + fa * ns * eps)
+    fa = _f_array(f, func="lemma1_bound")
+    out = 0.5 * (np.abs(1.0 - fa) + fa * n_states * eps)
     return float(out) if out.ndim == 0 else out
 
 
+@validate_params(f=_F, eps=Real(0.0), n_states=Int(1), gamma=_GAMMA, first_term=Flag())
 def theorem3_bound(
     f: float | ArrayLike, eps: float, n_states: int, gamma: float, *, first_term: bool = True
 ) -> Any:
@@ -188,11 +233,8 @@ def theorem3_bound(
     above one and the error is not bounded (tests/test_theory.py has a two-state example
     with eps = 0.05 whose error is 750 times the bound).
     """
-    eps = check_float(eps, "eps", low=0.0, func="theorem3_bound")
-    gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func="theorem3_bound")
-    ns = check_int(n_states, "n_states", low=1, func="theorem3_bound")
-    fa = _f_array(f)
-    trans = (np.abs(1.0 - fa) + fa * ns * eps) * gamma / (2.0 * (1.0 - gamma) ** 2)
+    fa = _f_array(f, func="theorem3_bound")
+    trans = (np.abs(1.0 - fa) + fa * n_states * eps) * gamma / (2.0 * (1.0 - gamma) ** 2)
     out = (trans if first_term else 0.0 * trans) + eps / (1.0 - gamma)
     return float(out) if np.ndim(out) == 0 else out
 
@@ -219,6 +261,7 @@ class Coherence:
     rank: int
 
 
+@validate_params(cp=_CP)
 def coherence(cp: CPTensor) -> Coherence:
     """mu, w_max and w_min of a CP tensor, factors normalised to unit columns.
 
@@ -226,6 +269,11 @@ def coherence(cp: CPTensor) -> Coherence:
     n is the dimension of each mode; here n is the number of agents, so the dimension
     sqrt(|U|) is used (the normalisation under which mu is 1 for evenly spread factors).
     """
+    return _coherence(cp)
+
+
+def _coherence(cp: CPTensor) -> Coherence:
+    """`coherence` without the parameter declaration (called once per slice)."""
     cp = as_cp(cp)
     norms = np.stack([np.linalg.norm(fac, axis=0) for fac in cp.factors])  # (order, K)
     w = np.abs(cp.weights) * np.prod(norms, axis=0)
@@ -241,12 +289,15 @@ def coherence(cp: CPTensor) -> Coherence:
     )
 
 
-def _check_eps_delta(eps: float, delta: float, func: str) -> tuple[float, float]:
-    eps = check_float(eps, "eps", low=0.0, low_open=True, func=func)
-    delta = check_float(delta, "delta", low=0.0, high=1.0, low_open=True, high_open=True, func=func)
-    return eps, delta
+_POSITIVE = Real(0.0, low_open=True)
 
 
+@validate_params(
+    rewards=Checked("a non-empty sequence of CP tensors, one R(s) per state"),
+    eps=_POSITIVE,
+    c1=_POSITIVE,
+    rank=(Int(1, MAX_RANK), NONE),
+)
 def theorem2_policy_floor(
     rewards: Sequence[CPTensor], eps: float, *, c1: float = 1.0, rank: int | None = None
 ) -> float:
@@ -259,23 +310,21 @@ def theorem2_policy_floor(
     the uniform policy's |U|^-n means no policy meets the condition at that C1.
     """
     f = "theorem2_policy_floor"
-    eps = check_float(eps, "eps", low=0.0, low_open=True, func=f)
-    c1 = check_float(c1, "c1", low=0.0, low_open=True, func=f)
+    allowed = "a non-empty sequence of CP tensors, one R(s) per state"
+    if isinstance(rewards, CPTensor) or not isinstance(rewards, Sequence):
+        raise TypeError(
+            f"The 'rewards' parameter of {f} must be {allowed}. "
+            f"Got {type(rewards).__name__} instead."
+        )
     rs = [as_cp(r, name="rewards") for r in rewards]
     if not rs:
-        raise ValueError(
-            "The 'rewards' parameter of theorem2_policy_floor needs one tensor per state."
-        )
+        raise ValueError(f"The 'rewards' parameter of {f} must be {allowed}. Got [] instead.")
     shape = cp_shape(rs[0])
     n, u = len(shape), max(shape)
-    k = (
-        max(component_count(r) for r in rs)
-        if rank is None
-        else check_int(rank, "rank", low=1, func=f)
-    )
+    k = max(_component_count(r) for r in rs) if rank is None else rank
     best = 0.0
     for r in rs:
-        c = coherence(r)
+        c = _coherence(r)
         if c.rank == 0:
             continue
         ratio = 3.0 * k * frobenius_norm(r) / eps
@@ -298,15 +347,19 @@ def theorem2_policy_floor(
     return best
 
 
+@validate_params(
+    transition_matrix=Checked("a square row-stochastic matrix"),
+    x=Real(0.0, low_open=True),
+    max_steps=Int(0, MAX_ITER),
+)
 def mixing_time(transition_matrix: ArrayLike, x: float, *, max_steps: int = 10**6) -> int:
     """t_mix(x): the first t with max_s TV(rho_t from s, rho) <= x (Appendix A.1).
 
     ``transition_matrix`` is the |S| x |S| chain P^pi of a fixed policy; rho its stationary
     distribution. Powers are taken by repeated multiplication (|S|^3 per step).
     """
+    rho = stationary_distribution(transition_matrix)
     p = np.asarray(transition_matrix, dtype=float)
-    x = check_float(x, "x", low=0.0, low_open=True, func="mixing_time")
-    rho = stationary_distribution(p)
     dist = np.eye(p.shape[0])
     for t in range(max_steps + 1):
         if 0.5 * np.abs(dist - rho).sum(axis=1).max() <= x:
@@ -341,7 +394,8 @@ class Theorem2Terms:
     n3 : float
         8 ln(6|S|/delta) / rho'^2: samples for the empirical state distribution.
     n0 : float
-        t_mix + max{2 M N1, 2 N2 / Delta, N3}.
+        t_mix + max{2 M N1, 2 N2 / Delta, N3}; inf when M is, or when Delta is 0 (a tiny
+        ``c1`` underflows it) or a term overflows a float (extreme ``eps``, ``delta``, ``c2``).
     """
 
     policy_floor: float
@@ -367,6 +421,15 @@ class Theorem2Terms:
         }
 
 
+@validate_params(
+    mmdp=_MMDP,
+    policy=_POLICY,
+    eps=_POSITIVE,
+    delta=Real(0.0, 1.0, low_open=True, high_open=True),
+    c1=_POSITIVE,
+    c2=_POSITIVE,
+    rank=(Int(1, MAX_RANK), NONE),
+)
 def theorem2_terms(
     mmdp: MMDP,
     policy: ArrayLike,
@@ -395,22 +458,19 @@ def theorem2_terms(
         Approximation rank k >= k1, k2 (default max(k1, k2) as declared by the MMDP).
     """
     f = "theorem2_terms"
-    if not isinstance(mmdp, MMDP):
-        raise TypeError(f"The 'mmdp' parameter of {f} must be an MMDP. Got {type(mmdp).__name__}.")
-    eps, delta = _check_eps_delta(eps, delta, f)
-    c2 = check_float(c2, "c2", low=0.0, low_open=True, func=f)
     pi = check_policy(
         policy, n_states=mmdp.n_states, n_agents=mmdp.n_agents, n_actions=mmdp.n_actions
     )
-    k = (
-        max(mmdp.reward_rank, mmdp.transition_rank)
-        if rank is None
-        else check_int(rank, "rank", low=1, func=f)
-    )
+    k = max(mmdp.reward_rank, mmdp.transition_rank) if rank is None else rank
     ns, n, u = mmdp.n_states, mmdp.n_agents, mmdp.n_actions
     p_pi = state_transition_matrix(mmdp, pi)
     rho = stationary_distribution(p_pi)
     rho_min = float(rho.min())
+    if not rho_min > 0:
+        raise ValueError(
+            f"{f}: the chain of the 'policy' parameter leaves state {int(np.argmin(rho))} with "
+            "stationary probability 0; Theorem 2 needs every state visited (Assumption 3)."
+        )
     t_mix = mixing_time(p_pi, rho_min / 4.0)
     r_norms = np.array([frobenius_norm(mmdp.reward(s)) for s in range(ns)])
     n1 = float(max(math.log(12.0 * math.sqrt(k) * r_norms[s] / eps) / rho[s] for s in range(ns)))
@@ -418,23 +478,26 @@ def theorem2_terms(
     log_prod = float(np.sum(np.log2(r_norms))) + math.log2(12.0 * math.sqrt(k) / eps)
     p_eps = float(np.clip(1.0 - u**-5.0 * log_prod, 0.0, 1.0))
     eta = 0.5 * (p_eps - 0.5)
-    m_folds = math.log(3.0 * ns / delta) / (2.0 * eta**2) if eta > 0 else math.inf
+    # Products and quotients, never a power of a tiny float (which would underflow to a zero
+    # divisor): the terms grow to inf for extreme eps or delta instead of failing.
+    m_folds = math.log(3.0 * ns / delta) / (2.0 * eta) / eta if eta > 0 else math.inf
     n2 = 0.0
-    base = c2 * k**10 * ns**2 * math.log(3.0 * ns / delta) ** 2 / delta**2
+    base = c2 * float(k) ** 10 * ns**2 * math.log(3.0 * ns / delta) ** 2 / delta / delta
     for s in range(ns):
         for sn in range(ns):
-            c = coherence(mmdp.transition_slice(s, sn))
+            c = _coherence(mmdp.transition_slice(s, sn))
             if c.rank == 0:
                 continue
-            eps_p = eps / (7.0 * n**2 * k * c.mu**2 * c.w_max**2)
-            n2 = max(n2, float(base / eps_p**2 / rho[s]))
-    n3 = 8.0 * math.log(6.0 * ns / delta) / rho_min**2
+            inv_eps_p = 7.0 * n**2 * k * c.mu**2 * c.w_max**2 / eps  # 1 / eps'
+            n2 = max(n2, float(base * inv_eps_p * inv_eps_p / rho[s]))
+    n3 = 8.0 * math.log(6.0 * ns / delta) / rho_min / rho_min
     floor = theorem2_policy_floor(mmdp.rewards, eps, c1=c1, rank=k)
     n0 = t_mix + max(2.0 * m_folds * n1, 2.0 * n2 / floor if floor > 0 else math.inf, n3)
     return Theorem2Terms(floor, rho, t_mix, n1, p_eps, m_folds, n2, n3, float(n0))
 
 
 # ====================================================================== measurements
+@validate_params(model=_MODEL, max_entries=_MAX_ENTRIES)
 def dense_model(
     model: Model, *, max_entries: int | None = DEFAULT_MAX_THEORY_ENTRIES
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -443,6 +506,13 @@ def dense_model(
     ``model`` is any `Model` (an MMDP, an estimate; a tabular estimate's sparse tables are
     densified directly, with their fill values). Refused above ``max_entries`` entries of P.
     """
+    return _dense_model(model, max_entries)
+
+
+def _dense_model(
+    model: Model, max_entries: int | None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """`dense_model` of a checked model (the measurements call it without re-checking)."""
     rewards, transitions = _model_tensors(model)
     shape = _tensor_shape(rewards[0])
     ns = len(rewards)
@@ -453,13 +523,11 @@ def dense_model(
 
 
 def _model_tensors(model: Model) -> tuple[tuple[Any, ...], tuple[Any, ...]]:
-    """The model's tensors: sparse tables where it has them (exact), else its CP tensors."""
-    if not isinstance(model, Model):
-        raise TypeError(
-            "The 'model' parameter must be a Model (an MMDP or an estimator's model, with "
-            f"per-state CP 'rewards' and 'transitions'). Got {type(model).__name__}."
-        )
-    rewards, transitions = native_tensors(model)
+    """The model's tensors: sparse tables where it has them (exact), else its CP tensors.
+
+    Every caller declares its model parameter a `Model` (checked before the body runs).
+    """
+    rewards, transitions = _native(model)
     if all(isinstance(t, SparseTensor) for t in (*rewards, *transitions)):
         return tuple(rewards), tuple(transitions)
     pm = as_planning_model(model, gamma=0.0)
@@ -505,6 +573,13 @@ def _dense_values(
     return q, v
 
 
+@validate_params(
+    model=_MODEL,
+    policy=Checked("an (|S|, n, |U|) array of per-agent distributions for the model"),
+    gamma=(_GAMMA, NONE),
+    normalise=Flag(),
+    max_entries=_MAX_ENTRIES,
+)
 def dense_q_values(
     model: Model,
     policy: ArrayLike,
@@ -519,14 +594,26 @@ def dense_q_values(
     Q^pi = R + gamma P V. ``normalise=True`` first divides every row P(s)(u, .) by its sum
     (Lemma 1's P' = f P-hat, for estimates whose rows do not sum to one).
     """
-    r, p = dense_model(model, max_entries=max_entries)
+    return _dense_q_values(model, policy, gamma, normalise, max_entries)
+
+
+def _dense_q_values(
+    model: Model,
+    policy: ArrayLike,
+    gamma: float | None,
+    normalise: bool,
+    max_entries: int | None,
+) -> NDArray[np.float64]:
+    """`dense_q_values` of checked parameters (`rank_certificate` calls it directly)."""
+    f = "dense_q_values"
     if gamma is None:
         gamma = getattr(model, "gamma", None)
         if gamma is None:
             raise ValueError(
-                "The 'gamma' parameter is needed: the model does not carry a discount."
+                f"The 'gamma' parameter of {f} is needed: the model does not carry a discount."
             )
-    gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func="dense_q_values")
+        gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
+    r, p = _dense_model(model, max_entries)
     ns, shape = r.shape[0], r.shape[1:]
     pi = check_policy(policy, n_states=ns, action_counts=shape)
     if normalise:
@@ -556,6 +643,11 @@ def _row_f(p: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 # ---------------------------------------------------------------------- Theorem 1
+@validate_params(
+    tensor=Checked("a dense array of order 2..max_order"),
+    rtol=_POSITIVE,
+    max_order=Int(2, MAX_UNFOLDING_ORDER),
+)
 def unfolding_ranks(
     tensor: ArrayLike, *, rtol: float = DEFAULT_RANK_RTOL, max_order: int = 10
 ) -> dict[tuple[int, ...], int]:
@@ -566,10 +658,21 @@ def unfolding_ranks(
     usually giving the largest. A singular value counts when it exceeds ``rtol`` times the
     largest one of that unfolding.
     """
-    t = np.asarray(tensor, dtype=float)
-    rtol = check_float(rtol, "rtol", low=0.0, low_open=True, func="unfolding_ranks")
+    f = "unfolding_ranks"
+    try:
+        t = np.asarray(tensor, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(
+            f"The 'tensor' parameter of {f} must be a dense array of floats. "
+            f"Got {type(tensor).__name__} instead."
+        ) from None
     if t.ndim < 2 or t.ndim > max_order:
-        raise ValueError(f"unfolding_ranks needs a tensor of order 2..{max_order}; got {t.ndim}.")
+        raise ValueError(
+            f"The 'tensor' parameter of {f} must be of order 2..{max_order} (max_order); "
+            f"got order {t.ndim} (shape {t.shape})."
+        )
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"The 'tensor' parameter of {f} contains NaN or infinity.")
     out: dict[tuple[int, ...], int] = {}
     others = range(1, t.ndim)
     for size in range(0, t.ndim - 1):
@@ -613,6 +716,7 @@ class RankCertificate:
     sharp: NDArray[np.int64]
 
 
+@validate_params(mmdp=_MMDP, policy=_POLICY, rtol=_POSITIVE, max_entries=_MAX_ENTRIES)
 def rank_certificate(
     mmdp: MMDP,
     policy: ArrayLike,
@@ -626,16 +730,19 @@ def rank_certificate(
     it against the dense Q^pi and the lower bounds need the dense Q^pi, refused above
     ``max_entries`` entries.
     """
-    if not isinstance(mmdp, MMDP):
-        raise TypeError(f"The 'mmdp' parameter must be an MMDP. Got {type(mmdp).__name__}.")
-    ev = evaluate_policy(mmdp, policy)
-    dense = dense_q_values(mmdp, policy, max_entries=max_entries)
     n = mmdp.n_agents
+    if n > MAX_UNFOLDING_ORDER:  # before any work: 2^(n-1) - 1 SVDs per state
+        raise ValueError(
+            f"rank_certificate: an MMDP of {n} agents has order-{n} Q^pi(s), whose 2^{n - 1} - 1 "
+            f"unfoldings are measured; at most order {MAX_UNFOLDING_ORDER}."
+        )
+    ev = evaluate_policy(mmdp, policy)
+    dense = _dense_q_values(mmdp, policy, None, False, max_entries)
     cert = np.stack([_to_dense(q) for q in ev.q])
     lows, squares = [], []
     for s in range(mmdp.n_states):
         if n >= 2:
-            ranks = unfolding_ranks(dense[s], rtol=rtol)
+            ranks = unfolding_ranks(dense[s], rtol=rtol, max_order=max(n, 2))
             lows.append(max(ranks.values()))
             squares.append(ranks[tuple(range(n // 2))])
         else:
@@ -644,19 +751,18 @@ def rank_certificate(
             squares.append(rank1)
     return RankCertificate(
         q=ev.q,
-        components=np.array([component_count(q) for q in ev.q], dtype=np.int64),
+        components=np.array([_component_count(q) for q in ev.q], dtype=np.int64),
         certificate_error=float(np.abs(cert - dense).max()),
         lower_bounds=np.array(lows, dtype=np.int64),
         square_ranks=np.array(squares, dtype=np.int64),
         bound=theorem1_bound(mmdp.reward_rank, mmdp.transition_rank, mmdp.n_states),
-        sharp=sharp_rank_bound(mmdp),
+        sharp=_sharp_rank_bound(mmdp),
     )
 
 
 # ---------------------------------------------------------------------- Lemma 1, Theorem 3
-def _check_pair(truth: Any, estimate: Model) -> None:
-    if not isinstance(truth, MMDP):
-        raise TypeError(f"The 'truth' parameter must be an MMDP. Got {type(truth).__name__}.")
+def _check_pair(truth: MMDP, estimate: Model) -> None:
+    """The estimate's sizes against the truth's (both declared by the caller: MMDP, Model)."""
     rewards, _ = _model_tensors(estimate)
     if len(rewards) != truth.n_states or _tensor_shape(rewards[0]) != truth.action_shape:
         raise ValueError(
@@ -679,6 +785,10 @@ def _dense_eps(
     return eps_r, eps_p
 
 
+_TRUTH = Instance(MMDP, "an MMDP (the true model)")
+
+
+@validate_params(truth=_TRUTH, estimate=_MODEL)
 def model_eps(truth: MMDP, estimate: Model) -> tuple[float, float]:
     """(max_s ||R-hat(s) - R(s)||_F, max_{s,s'} ||P-hat(s, s') - P(s, s')||_F).
 
@@ -726,6 +836,12 @@ class TransitionTV:
     policy_bound: NDArray[np.float64] | None
 
 
+@validate_params(
+    truth=_TRUTH,
+    estimate=_MODEL,
+    policy=Checked("an (|S|, n, |U|) array of per-agent distributions for the truth, or None"),
+    max_entries=_MAX_ENTRIES,
+)
 def transition_tv(
     truth: MMDP,
     estimate: Model,
@@ -739,8 +855,8 @@ def transition_tv(
     distances lose absolute accuracy near zero).
     """
     _check_pair(truth, estimate)
-    r_hat, p_hat = dense_model(estimate, max_entries=max_entries)
-    r, p = dense_model(truth, max_entries=max_entries)
+    r_hat, p_hat = _dense_model(estimate, max_entries)
+    r, p = _dense_model(truth, max_entries)
     _, eps = _dense_eps(r_hat, p_hat, r, p)
     f = _row_f(p_hat)
     p_norm = p_hat * f[..., None]
@@ -811,6 +927,13 @@ class EvaluationError:
         return self.sup_error / self.bound if self.bound > 0 else math.inf
 
 
+@validate_params(
+    truth=_TRUTH,
+    estimate=_MODEL,
+    policy=Checked("an (|S|, n, |U|) array of per-agent distributions for the truth"),
+    gamma=(_GAMMA, NONE),
+    max_entries=_MAX_ENTRIES,
+)
 def evaluation_error(
     truth: MMDP,
     estimate: Model,
@@ -825,13 +948,10 @@ def evaluation_error(
     P' = f P-hat, as the proof does), with ``gamma`` (default the truth's). The bound
     assumes P-hat >= 0 (see `theorem3_bound`).
     """
-    if not isinstance(truth, MMDP):
-        raise TypeError(f"The 'truth' parameter must be an MMDP. Got {type(truth).__name__}.")
     gamma = truth.gamma if gamma is None else gamma
-    gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func="evaluation_error")
     _check_pair(truth, estimate)
-    r_true, p_true = dense_model(truth, max_entries=max_entries)
-    r_hat, p_hat = dense_model(estimate, max_entries=max_entries)
+    r_true, p_true = _dense_model(truth, max_entries)
+    r_hat, p_hat = _dense_model(estimate, max_entries)
     eps_r, eps_p = _dense_eps(r_hat, p_hat, r_true, p_true)
     eps = max(eps_r, eps_p)
     pi = check_policy(policy, n_states=truth.n_states, action_counts=truth.action_shape)

@@ -215,3 +215,51 @@ def test_cli_check_refuses_flags_the_check_does_not_use(
     assert "--estimators" in capsys.readouterr().err
     assert main(["check", "theorem2", "--agents", "3"]) == 2
     assert main(["check", "lemma1", "--iterations", "3"]) == 2
+
+
+@pytest.mark.parametrize(
+    ("name", "kwargs", "pattern"),
+    [
+        ("theorem1", {"instances": 101}, r"'instances' parameter of run_check .*\[1, 100\]"),
+        ("theorem2", {"instances": 101}, r"'instances' parameter of run_check .*\[1, 100\]"),
+        ("corollary1", {"n_iter": 501}, r"'n_iter' parameter of run_check .*\[1, 500\]"),
+        ("theorem1", {"agents": [65]}, r"'agents' parameter of run_check .*\[1, 64\]"),
+        ("theorem1", {"agents": [2**62]}, r"'agents' parameter of run_check"),
+        ("lemma1", {"agents": [20], "actions": [3]}, r"dense model of .* at most 1e\+06"),
+        ("theorem1", {"agents": [17], "actions": [1]}, r"2\^16 - 1 unfoldings"),
+        (
+            "lemma1",
+            {"agents": [1, 2, 3, 4], "actions": [2, 3], "states": [2, 3, 4], "instances": 100},
+            r"make 14400 instances; at most 10000 are run",
+        ),
+    ],
+)
+def test_run_check_refuses_what_would_exhaust_memory_or_time_before_any_work(
+    monkeypatch: pytest.MonkeyPatch, name: str, kwargs: dict, pattern: str
+) -> None:
+    def never(*args: object, **kw: object) -> None:
+        raise AssertionError("an instance was built before the grid was checked")
+
+    monkeypatch.setattr(checks, "generate_mmdp", never)
+    monkeypatch.setattr(checks, "scaling_sweep", never)
+    with pytest.raises(ValueError, match=pattern):
+        run_check(name, **kwargs)
+
+
+def test_run_check_declares_its_callables_and_flags() -> None:
+    for key in ("bound", "progress"):
+        with pytest.raises(TypeError, match=f"'{key}' parameter of run_check must be a callable"):
+            run_check("theorem1", **{key: "x"})
+    with pytest.raises(TypeError, match="'quick' parameter of run_check must be a bool"):
+        run_check("theorem1", quick=1)
+
+
+def test_measure_instance_checks_its_configuration() -> None:
+    with pytest.raises(TypeError, match=r"'config' parameter of measure_instance .*'structure'"):
+        checks.measure_instance("theorem1", {"agents": 2}, 0)
+    with pytest.raises(ValueError, match=r"'config\[agents\]' parameter of measure_instance"):
+        checks.measure_instance(
+            "theorem1", {"agents": 0, "actions": 2, "states": 2, "structure": "mixture"}, 0
+        )
+    cfg = {"agents": 2, "actions": 2, "states": 2, "structure": "mixture"}
+    assert checks.measure_instance("theorem1", cfg, 0)["violated"] is False

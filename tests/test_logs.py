@@ -302,6 +302,14 @@ def test_parameter_errors(tmp_path: Path) -> None:
         read_transitions(path, reward_noise="poisson")
     with pytest.raises(TypeError, match="'dataset' parameter of write_transitions"):
         write_transitions("data", tmp_path / "x.csv")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"'n_states' parameter of read_transitions.*100000\]"):
+        read_transitions(path, n_states=10**9)
+    with pytest.raises(ValueError, match=r"'n_actions' parameter of read_transitions.*1000000\]"):
+        read_transitions(path, n_actions=(2, 10**9))
+    with pytest.raises(TypeError, match="'columns' parameter of read_transitions"):
+        read_transitions(path, columns=3)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="'path' parameter of read_transitions"):
+        read_transitions(b"ok.csv")  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------- file errors

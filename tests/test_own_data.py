@@ -340,6 +340,7 @@ def test_fit_reports_the_options_it_saves(
         capsys, "fit", "-d", logs["csv"], "-o", tmp_path / "z.npz", "--method", "tabular"
     )
     zrows = {m["method"]: m for m in zero["heldout"]["metrics"]}
+
     def scores(row: dict) -> dict:
         return {k: v for k, v in row.items() if k != "fit_seconds"}
 

@@ -527,3 +527,51 @@ def test_dense_joint_reference_is_a_distribution() -> None:
     assert joint.shape == (4, 4, 4)
     assert math.isclose(joint.sum(), 1.0, abs_tol=TOL)
     assert joint[1, 2, 3] == pytest.approx(pi[0, 1] * pi[1, 2] * pi[2, 3], rel=1e-15)
+
+
+# ---------------------------------------------------------------------------- size bounds
+@pytest.mark.parametrize(
+    ("call", "pattern"),
+    [
+        (lambda: uniform_policy(2, 2, 10**9), r"uniform_policy: n_states=2, n_agents=2 and "),
+        (lambda: uniform_policy(2, 3, [2, 2, 10**9]), r"max\(n_actions\)=1000000000 make"),
+        (lambda: random_policy(10**5, 10**4, 2, rng=0), "per-agent distributions"),
+        (lambda: random_policy(4, 2, 2**40, rng=0), r"random_policy: .* GiB\); at most 1e\+08"),
+        (
+            lambda: deterministic_policy(np.zeros((2, 2), dtype=int), 10**9),
+            r"'actions' of shape \(2, 2\) and n_actions=1000000000 make",
+        ),
+    ],
+)
+def test_policy_constructors_refuse_huge_policies_before_allocating(
+    call: Any, pattern: str
+) -> None:
+    with pytest.raises(ValueError, match=pattern):
+        call()
+
+
+def test_policy_sizes_are_declared_and_numpy_ints_accepted() -> None:
+    with pytest.raises(ValueError, match=r"'n_states' parameter of uniform_policy.*\[1, 1"):
+        uniform_policy(2**62, 2, 2)
+    with pytest.raises(ValueError, match="'n_agents' parameter of random_policy"):
+        random_policy(2, 10**20, 2)
+    pi = uniform_policy(np.int64(2), np.int32(3), np.int8(4))
+    assert pi.shape == (2, 3, 4)
+    assert uniform_policy(1, 2, np.array(3)).shape == (1, 2, 3)
+
+
+@pytest.mark.parametrize(
+    ("counts", "exc", "pattern"),
+    [
+        ([0], ValueError, r"'action_counts' parameter of check_policy must be an int in \[1"),
+        ([], ValueError, "'action_counts' parameter of check_policy must be a non-empty"),
+        ("ab", TypeError, "'action_counts' parameter of check_policy"),
+        ([1.5], TypeError, "'action_counts'"),
+    ],
+)
+def test_check_policy_rejects_bad_action_counts(counts: Any, exc: type, pattern: str) -> None:
+    np.testing.assert_array_equal(
+        check_policy(np.full((1, 1, 2), 0.5), action_counts=np.array([2])), 0.5
+    )
+    with pytest.raises(exc, match=pattern):
+        check_policy(np.full((1, 1, 2), 0.5), action_counts=counts)

@@ -572,7 +572,7 @@ def test_atomic_save_leaves_no_temporary_file(
 
 
 def test_save_rejects_bad_arguments(tmp_path: Path, dataset: Dataset) -> None:
-    with pytest.raises(TypeError, match="'dataset' parameter must be a Dataset"):
+    with pytest.raises(TypeError, match="'dataset' parameter of save_dataset must be a Dataset"):
         save_dataset({"states": dataset.states}, tmp_path / "x.npz")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="does not exist"):
         save_dataset(dataset, tmp_path / "no" / "such" / "dir.npz")
@@ -671,7 +671,8 @@ def bad_sampler_inputs() -> list[tuple[dict[str, object], type[Exception], str]]
         ({"burn_in": -1}, ValueError, r"'burn_in'"),
         ({"reward_noise": "poisson"}, ValueError, r"'reward_noise'.*'bernoulli'"),
         ({"reward_noise": None}, ValueError, r"'reward_noise'"),
-        ({"noise_scale": -0.1}, ValueError, r"'noise_scale'.*\[0.0, inf\)"),
+        ({"noise_scale": -0.1}, ValueError, r"'noise_scale'.*\[0.0, 1000000.0\]"),
+        ({"noise_scale": 1e300}, ValueError, r"'noise_scale'.*\[0.0, 1000000.0\]"),
         ({"noise_scale": math.inf}, ValueError, r"'noise_scale'"),
         ({"noise_scale": "0.1"}, TypeError, r"'noise_scale'"),
         ({"initial_states": [0, 1, 2]}, ValueError, r"'initial_states'.*4 integers"),

@@ -270,3 +270,71 @@ def test_scaling_sweep_bad_input(kwargs: dict[str, object], name: str) -> None:
     args: dict[str, object] = {"axis": "actions", "values": (3, 4), "fixed": 3, **kwargs}
     with pytest.raises(ValueError, match=f"'{name}' parameter of scaling_sweep"):
         scaling_sweep(**args)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------- budgets
+@pytest.mark.parametrize(
+    ("kwargs", "pattern"),
+    [
+        ({"seeds": 101}, r"'seeds' parameter of samples_to_accuracy .*\[1, 100\]"),
+        ({"n_agents": 1001}, r"'n_agents' parameter of samples_to_accuracy .*\[2, 1000\]"),
+        ({"n_agents": 2, "n_actions": 2, "rank": 3}, r"\[1, 2\] at n_agents=2 .* no 2\^2 tensor"),
+        ({"max_samples": 2**62}, r"would need .* GiB; at most 1 GiB are allocated"),
+        (
+            {"start": 1, "max_samples": 10**7, "growth": 1.0000001},
+            r"grid of up to 1e\+07 sample sizes; at most 10000",
+        ),
+        (
+            {"seeds": 100, "start": 1, "max_samples": 10**4, "growth": 1.001},
+            r"make up to \d+ fits; at most 100000",
+        ),
+        (
+            {"seeds": 100, "start": 10**6, "max_samples": 10**7, "growth": 1.1},
+            r"draw up to .* transitions if the target is never reached; at most 1e\+09",
+        ),
+    ],
+)
+def test_samples_to_accuracy_refuses_what_would_exhaust_memory_or_time(
+    monkeypatch: pytest.MonkeyPatch, kwargs: dict[str, Any], pattern: str
+) -> None:
+    def never(*args: Any, **kw: Any) -> MMDP:
+        raise AssertionError("an instance was built before the budgets were checked")
+
+    monkeypatch.setattr(scaling, "generate_mmdp", never)
+    args: dict[str, Any] = {"method": "als", "n_agents": 3, "n_actions": 4, **kwargs}
+    with pytest.raises(ValueError, match=pattern):
+        samples_to_accuracy(**args)
+
+
+def test_defaults_of_the_largest_sizes_are_big_ints_not_hangs() -> None:
+    assert default_start("tabular", 1000, 10**6, 1) == 10**6000 // 4
+    assert default_max_samples("als", 1000, 10**6, 1) == 4000 * degrees_of_freedom(1, 1000, 10**6)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "pattern"),
+    [
+        ({"values": tuple(range(2, 200))}, r"2 to 100 distinct ints >= 2. Got 198 distinct"),
+        ({"axis": "agents", "values": (2, 2000), "fixed": 2}, r"'values' .*\[2, 1000\]"),
+        ({"axis": "agents", "values": (2, 30), "fixed": 2}, r"scaling_sweep: .* GiB"),
+        ({"progress": 3}, r"'progress' parameter of scaling_sweep must be a callable"),
+    ],
+)
+def test_scaling_sweep_checks_every_measurement_before_any_work(
+    monkeypatch: pytest.MonkeyPatch, kwargs: dict[str, Any], pattern: str
+) -> None:
+    def never(*args: Any, **kw: Any) -> MMDP:
+        raise AssertionError("an instance was built before the sweep was checked")
+
+    monkeypatch.setattr(scaling, "generate_mmdp", never)
+    args: dict[str, Any] = {"axis": "actions", "values": (3, 4), "fixed": 3, **kwargs}
+    with pytest.raises((ValueError, TypeError), match=pattern):
+        scaling_sweep(**args)
+
+
+def test_samples_grid_refuses_a_grid_too_long() -> None:
+    with pytest.raises(ValueError, match=r"samples_grid: .* at most 10000 are built"):
+        samples_grid(1, 2**62, 1.0000000001)
+    with pytest.raises(ValueError, match=r"'max_samples' parameter of samples_grid"):
+        samples_grid(10, 5)
+    assert len(samples_grid(1, 10**4, 1.001)) <= scaling.MAX_GRID_POINTS

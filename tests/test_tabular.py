@@ -225,9 +225,7 @@ def test_fit_tabular_is_deterministic_and_read_only(problem: Problem) -> None:
     b = fit_tabular(problem.data)
     for s in range(problem.data.n_states):
         np.testing.assert_array_equal(a.reward_tables[s].values, b.reward_tables[s].values)
-        np.testing.assert_array_equal(
-            a.transition_tables[s].values, b.transition_tables[s].values
-        )
+        np.testing.assert_array_equal(a.transition_tables[s].values, b.transition_tables[s].values)
         for arr in (
             a.reward_tables[s].values,
             a.transition_tables[s].coords,
@@ -386,7 +384,7 @@ def test_exact_sparse_estimate_with_full_coverage_has_zero_error(cp_problem: MMD
 def test_model_errors_rejects_bad_input(cp_problem: MMDP) -> None:
     m = cp_problem
     good = Estimate(m.rewards, m.transitions)
-    with pytest.raises(TypeError, match="'mmdp' parameter must be an MMDP"):
+    with pytest.raises(TypeError, match="'mmdp' parameter of model_errors must be an MMDP"):
         model_errors("mmdp", good)  # type: ignore[arg-type]
     with pytest.raises(TypeError, match="'estimate' parameter"):
         model_errors(m, object())  # type: ignore[arg-type]

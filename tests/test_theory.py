@@ -1050,11 +1050,11 @@ def small() -> dict[str, Any]:
         (lambda m, pi: theorem2_terms(m.rewards, pi, 0.1, 0.1), TypeError, "'mmdp'"),
         (lambda m, pi: rank_certificate(m.rewards, pi), TypeError, "'mmdp'"),
         (lambda m, pi: model_eps(m.rewards, m), TypeError, "'truth'"),
-        (lambda m, pi: model_eps(m, "estimate"), TypeError, "'model'"),
+        (lambda m, pi: model_eps(m, "estimate"), TypeError, "'estimate' parameter of model_eps"),
         (lambda m, pi: evaluation_error("truth", m, pi), TypeError, "'truth'"),
         (lambda m, pi: evaluation_error(m, m, pi, gamma=1.0), ValueError, "'gamma'"),
         (lambda m, pi: dense_q_values(m, pi, gamma=1.0), ValueError, "'gamma'"),
-        (lambda m, pi: transition_tv(m, 3.0), TypeError, "'model'"),
+        (lambda m, pi: transition_tv(m, 3.0), TypeError, "'estimate' parameter of transition_tv"),
         (lambda m, pi: model_eps(m, generate_mmdp(2, 3, 2, rng=0)), ValueError, "states of shape"),
         (lambda m, pi: rank_certificate(m, pi[:1]), ValueError, "'policy'"),
     ],
@@ -1082,3 +1082,33 @@ def test_transition_tv_refuses_a_row_that_does_not_sum_to_a_positive_number() ->
     with pytest.raises(NonPositiveRowSumError):
         dense_q_values(est, uniform_policy(2, 1, 2), normalise=True)
     assert issubclass(NonPositiveRowSumError, ValueError)
+
+
+# ====================================================================== declared bounds
+def test_time_bounds_are_declared(small: dict[str, Any]) -> None:
+    m, pi = small["m"], small["pi"]
+    with pytest.raises(ValueError, match=r"'max_order' parameter of unfolding_ranks.*\[2, 16\]"):
+        unfolding_ranks(np.ones((2, 2)), max_order=40)
+    with pytest.raises(ValueError, match=r"'rank' parameter of theorem2_terms.*\[1, 1000\]"):
+        theorem2_terms(m, pi, 0.1, 0.1, rank=2**62)
+    with pytest.raises(ValueError, match=r"'max_steps' parameter of mixing_time.*1000000\]"):
+        mixing_time(np.eye(2), 0.1, max_steps=10**7)
+    with pytest.raises(TypeError, match="'first_term' parameter of theorem3_bound must be a bool"):
+        theorem3_bound(1.0, 0.1, 2, 0.5, first_term=1)
+    with pytest.raises(ValueError, match=r"'f' parameter of lemma1_bound.*Got 0.0 at index \(1,\)"):
+        lemma1_bound(np.array([1.0, 0.0]), 0.1, 2)
+
+
+def test_theorem2_terms_of_extreme_eps_and_delta_are_infinite_not_an_error(
+    small: dict[str, Any],
+) -> None:
+    """Powers of a tiny eps' or delta underflow to a zero divisor; the terms grow to inf."""
+    terms = theorem2_terms(small["m"], small["pi"], 1e-300, 5e-324)
+    assert terms.n0 == math.inf
+    assert terms.t_mix >= 0
+
+
+def test_rank_certificate_refuses_too_many_unfoldings_before_any_work() -> None:
+    m = generate_mmdp(17, 1, 1, rng=0)  # one joint action: the dense side is tiny
+    with pytest.raises(ValueError, match=r"rank_certificate: .* 2\^16 - 1 unfoldings"):
+        rank_certificate(m, uniform_policy(1, 17, 1))

@@ -45,7 +45,23 @@ import numpy as np
 import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
 
-from .._validation import as_generator, check_choice, check_float, check_int
+from .._validation import (
+    MAX_ITER,
+    MAX_RANK,
+    MAX_RESTARTS,
+    NONE,
+    SEED,
+    Checked,
+    Flag,
+    Int,
+    Options,
+    Real,
+    as_generator,
+    check_choice,
+    check_int,
+    user_stacklevel,
+    validate_params,
+)
 from ..cp import CPTensor, as_cp, cp_shape, evaluate, evaluate_fibers, norm
 from ..sparse import row_keys
 
@@ -743,6 +759,22 @@ def _to_cp(st: _State, trailing: bool, simplex_rows: bool) -> CPTensor:
     return CPTensor((weights, factors))
 
 
+@validate_params(
+    coords=Checked("an int array (m, n) of entries inside shape"),
+    values=Checked("m finite values, shape (m,) or (m, d)"),
+    shape=Checked("a tuple of ints >= 1"),
+    rank=Int(1, MAX_RANK),
+    counts=Checked("m finite non-negative weights, or None"),
+    ridge=Real(0.0),
+    simplex_rows=Flag(),
+    init=Checked("'svd', 'random' (with solver='lm' also 'auto', 'signs') or a CP tensor"),
+    n_restarts=Int(1, MAX_RESTARTS),
+    max_iter=Int(1, MAX_ITER),
+    tol=Real(0.0, low_open=True),
+    extrapolate=Flag(),
+    solver=Options(SOLVERS),
+    rng=SEED,
+)
 def fit_cp_als(
     coords: ArrayLike,
     values: ArrayLike,
@@ -831,7 +863,6 @@ def fit_cp_als(
     True
     """
     f = "fit_cp_als"
-    check_choice(solver, "solver", SOLVERS, func=f)
     if solver == "lm":
         if simplex_rows or np.ndim(values) != 1:
             raise ValueError(
@@ -856,12 +887,7 @@ def fit_cp_als(
             rng=rng,
         )
     shape = tuple(check_int(s, "shape", low=1, func=f) for s in shape)
-    rank = check_int(rank, "rank", low=1, func=f)
     idx, y, c, trailing = _check_problem(coords, values, shape, counts)
-    ridge = check_float(ridge, "ridge", low=0.0, func=f)
-    n_restarts = check_int(n_restarts, "n_restarts", low=1, func=f)
-    max_iter = check_int(max_iter, "max_iter", low=1, func=f)
-    tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
     if isinstance(init, str):
         check_choice(init, "init", INITS, func=f)
     _check_simplex(y, simplex_rows, trailing)
@@ -978,7 +1004,7 @@ def _fit(
             f"fit_cp_als stopped at max_iter={max_iter} before the fitted values changed by "
             f"less than tol={tol:g} (relative) in a sweep.",
             ConvergenceWarning,
-            stacklevel=3,
+            stacklevel=user_stacklevel(),
         )
     fit = CPFit(
         cp=_to_cp(st, pb.trailing, pb.simplex_rows),
@@ -1046,6 +1072,23 @@ def ridge_unit(values: ArrayLike, counts: ArrayLike | None, rank: int, order: in
     return power / tau2
 
 
+@validate_params(
+    coords=Checked("an int array (m, n) of entries inside shape"),
+    values=Checked("m finite values, shape (m,) or (m, d)"),
+    shape=Checked("a tuple of ints >= 1"),
+    rank=Int(1, MAX_RANK),
+    counts=Checked("m finite non-negative weights, or None"),
+    ridges=Checked("non-negative finite ridge values, or None"),
+    holdout=Real(0.0, 0.5, low_open=True),
+    simplex_rows=Flag(),
+    init=Checked("'svd', 'random' or a CP tensor"),
+    max_iter=Int(1, MAX_ITER),
+    tol=Real(0.0, low_open=True),
+    path_tol=Real(0.0, low_open=True),
+    patience=(Int(1, MAX_ITER), NONE),
+    refine_init=Flag(),
+    rng=SEED,
+)
 def fit_cp_als_cv(
     coords: ArrayLike,
     values: ArrayLike,
@@ -1106,9 +1149,7 @@ def fit_cp_als_cv(
     """
     f = "fit_cp_als_cv"
     shape = tuple(check_int(s, "shape", low=1, func=f) for s in shape)
-    rank = check_int(rank, "rank", low=1, func=f)
     idx, y, c, trailing = _check_problem(coords, values, shape, counts)
-    holdout = check_float(holdout, "holdout", low=0.0, high=0.5, low_open=True, func=f)
     order = len(shape) + (1 if trailing else 0)
     if ridges is None:
         # With simplex rows the free components fit y - q_0, so that is the signal's scale.
@@ -1120,11 +1161,6 @@ def fit_cp_als_cv(
         if grid.ndim != 1 or grid.size == 0 or not np.all(np.isfinite(grid)) or grid.min() < 0:
             raise ValueError(f"The 'ridges' parameter of {f} must be non-negative finite numbers.")
     _check_simplex(y, simplex_rows, trailing)
-    max_iter = check_int(max_iter, "max_iter", low=1, func=f)
-    tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
-    path_tol = check_float(path_tol, "path_tol", low=0.0, low_open=True, func=f)
-    if patience is not None:
-        patience = check_int(patience, "patience", low=1, func=f)
     if isinstance(init, str):
         check_choice(init, "init", INITS, func=f)
     gen = as_generator(rng)

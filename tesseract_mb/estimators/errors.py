@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .._validation import Checked, Instance, validate_params
 from ..cp import CPTensor, as_cp, cp_shape, evaluate, evaluate_fibers
 from ..mmdp import MMDP
 from ..protocols import Model
@@ -21,9 +22,15 @@ __all__ = ["ModelErrors", "ModelEstimate", "model_errors", "native_tensors"]
 ModelEstimate = Model
 
 
+@validate_params(model=Checked("a Model (per-state 'rewards' and 'transitions')"))
 def native_tensors(model: Model) -> tuple[Sequence[Any], Sequence[Any]]:
     """A model's per-state tensors in their own exact form (sparse tables, dense fits) if it
     has one (``native_rewards`` / ``native_transitions``), else its CP tensors."""
+    return _native(model)
+
+
+def _native(model: Model) -> tuple[Sequence[Any], Sequence[Any]]:
+    """`native_tensors` without the parameter declaration."""
     rewards = getattr(model, "native_rewards", None)
     transitions = getattr(model, "native_transitions", None)
     if rewards is None or transitions is None:
@@ -141,6 +148,18 @@ def _errors_one_state(
     return r_err, p_err, slices
 
 
+def _has(obj: Any, name: str) -> bool:
+    """Whether ``obj`` has the attribute, without evaluating a property (a tabular model's
+    ``rewards`` is its CP form, built on first access)."""
+    if name in getattr(obj, "__dict__", {}) or hasattr(type(obj), name):
+        return True
+    return hasattr(obj, name)  # a dynamic attribute (no class attribute to evaluate)
+
+
+@validate_params(
+    mmdp=Instance(MMDP, "an MMDP"),
+    estimate=Checked("a model with per-state 'rewards' and 'transitions' (any Model)"),
+)
 def model_errors(mmdp: MMDP, estimate: Model) -> ModelErrors:
     """Compare an estimate (any estimator's `Model`) with the true MMDP.
 
@@ -150,15 +169,14 @@ def model_errors(mmdp: MMDP, estimate: Model) -> ModelErrors:
     estimate that is exact wherever it has data has error exactly 0 once every joint action
     is observed.
     """
-    if not isinstance(mmdp, MMDP):
-        raise TypeError(f"The 'mmdp' parameter must be an MMDP. Got {type(mmdp).__name__}.")
     ns = mmdp.n_states
-    if not (hasattr(estimate, "rewards") and hasattr(estimate, "transitions")):
+    if not (_has(estimate, "rewards") and _has(estimate, "transitions")):
         raise TypeError(
-            "The 'estimate' parameter must have per-state 'rewards' and 'transitions' "
-            f"sequences (e.g. a TabularModel). Got {type(estimate).__name__}."
+            "The 'estimate' parameter of model_errors must be a model with per-state "
+            f"'rewards' and 'transitions' sequences (e.g. a TabularModel). "
+            f"Got {type(estimate).__name__} instead."
         )
-    rewards, transitions = native_tensors(estimate)
+    rewards, transitions = _native(estimate)
     if len(rewards) != ns or len(transitions) != ns:
         raise ValueError(
             f"The estimate must hold one reward and one transition tensor per state ({ns}). "

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -26,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._io import atomic_write, open_npz, package_version
+from .._validation import NONE, Instance, Int, validate_params
 from ..cp import CPTensor, as_cp, cp_shape
 from ..mmdp import MMDP_FORMAT, load_mmdp
 from ..protocols import Model
@@ -58,6 +60,9 @@ _CONVEX_SCALARS = (
     "status",
     "objective",
 )
+
+
+_PATH = Instance((str, os.PathLike), "a str or path-like")
 
 
 # ---------------------------------------------------------------------- writing
@@ -110,6 +115,16 @@ def _model_arrays(model: Model) -> tuple[str, dict[str, Any]]:
     )
 
 
+@validate_params(
+    model=Instance(
+        (CPModel, TabularModel, SquareDealModel),
+        "a fitted model (CPModel, TabularModel or SquareDealModel; save an MMDP with save_mmdp)",
+    ),
+    path=_PATH,
+    n_samples=(Int(0), NONE),
+    seed=(Int(0), NONE),
+    metadata=(Instance(Mapping, "a mapping of str to JSON-serialisable values"), NONE),
+)
 def save_model(
     model: Model,
     path: str | Path,
@@ -145,13 +160,20 @@ def save_model(
     >>> load_model(p).method, read_model_metadata(p)["n_samples"]
     ('tabular', 200)
     """
+    f = "save_model"
+    bad_keys = [k for k in (metadata or {}) if not isinstance(k, str)]
+    if bad_keys:  # JSON would turn them into strings: the file would not give them back
+        raise TypeError(
+            f"The 'metadata' parameter of {f} must be a mapping of str to JSON-serialisable "
+            f"values. Got the key {bad_keys[0]!r} instead."
+        )
     kind, arrays = _model_arrays(model)
     meta = {
         "method": getattr(model, "method", kind),
         "reward_rank": getattr(model, "reward_rank", None),
         "transition_rank": getattr(model, "transition_rank", None),
-        "n_samples": None if n_samples is None else int(n_samples),
-        "seed": None if seed is None else int(seed),
+        "n_samples": n_samples,
+        "seed": seed,
         "package_version": package_version(),
         **dict(metadata or {}),
     }
@@ -159,7 +181,8 @@ def save_model(
         text = json.dumps(meta, allow_nan=False, sort_keys=True)
     except (TypeError, ValueError) as exc:
         raise ValueError(
-            f"The 'metadata' parameter of save_model must be JSON-serialisable: {exc}"
+            f"The 'metadata' parameter of {f} must be a mapping of str to JSON-serialisable "
+            f"values: {exc}."
         ) from exc
     arrays.update(
         format=np.array(MODEL_FORMAT),
@@ -267,6 +290,7 @@ def _read(path: str | Path) -> tuple[_Reader, dict[str, Any]]:
     return rd, meta
 
 
+@validate_params(path=_PATH)
 def read_model_metadata(path: str | Path) -> dict[str, Any]:
     """The metadata saved with a model (method, ranks, n_samples, seed, package version...)."""
     return _read(path)[1]
@@ -283,6 +307,7 @@ def _is_mmdp_file(path: Path) -> bool:
         return False
 
 
+@validate_params(path=_PATH)
 def load_model(path: str | Path) -> Model:
     """Load a fitted model saved by `save_model`, or an MMDP saved by `save_mmdp`.
 

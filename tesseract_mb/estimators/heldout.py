@@ -36,13 +36,25 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._validation import as_generator, check_float
+from .._validation import (
+    MAX_RANK,
+    NONE,
+    SEED,
+    Checked,
+    Instance,
+    Int,
+    Options,
+    Real,
+    as_generator,
+    check_choice,
+    validate_params,
+)
 from ..protocols import Model
 from ..sampling import Dataset
 from ..sparse import row_keys
 from .als import ConvergenceWarning
 from .model import InsufficientDataWarning
-from .registry import ESTIMATORS, fit_model, get_estimator
+from .registry import ESTIMATORS, fit_model
 
 __all__ = [
     "BASELINE",
@@ -159,6 +171,22 @@ class HeldoutReport:
         }
 
 
+_DATASET = Instance(Dataset, "a Dataset")
+_FRACTION = Real(0.0, 1.0, low_open=True, high_open=True)
+
+
+def _test_count(n: int, fraction: float, name: str, func: str) -> int:
+    """Transitions held out of ``n`` at ``fraction``; both splits must be non-empty."""
+    n_test = int(round(fraction * n))
+    if n_test < 1 or n_test >= n:
+        raise ValueError(
+            f"The {name!r} parameter of {func} ({fraction}) leaves {n_test} of {n} transitions "
+            "for testing; both splits need at least one."
+        )
+    return n_test
+
+
+@validate_params(dataset=_DATASET, fraction=_FRACTION, rng=SEED)
 def split_holdout(
     dataset: Dataset, fraction: float, *, rng: int | np.random.Generator | None = None
 ) -> tuple[Dataset, Dataset]:
@@ -169,17 +197,8 @@ def split_holdout(
     ValueError
         If either split would be empty.
     """
-    f = "split_holdout"
-    fraction = check_float(
-        fraction, "holdout", low=0.0, high=1.0, low_open=True, high_open=True, func=f
-    )
     n = dataset.n_samples
-    n_test = int(round(fraction * n))
-    if n_test < 1 or n_test >= n:
-        raise ValueError(
-            f"The 'holdout' parameter of {f} ({fraction}) leaves {n_test} of {n} transitions "
-            "for testing; both splits need at least one."
-        )
+    n_test = _test_count(n, fraction, "fraction", "split_holdout")
     test = np.zeros(n, dtype=bool)
     test[as_generator(rng).permutation(n)[:n_test]] = True
     return dataset.subset(~test), dataset.subset(test)
@@ -192,6 +211,13 @@ def _clipped_rows(p: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[
     return q / q.sum(axis=1, keepdims=True), bad
 
 
+@validate_params(
+    # Not Instance(Model): isinstance with a runtime protocol evaluates every property (a
+    # tabular model's CP form included); reward_at / next_state_probs are what is used.
+    model=Checked("a Model (an MMDP or a fitted model)"),
+    test=_DATASET,
+    method=Instance(str, "a str"),
+)
 def heldout_metrics(model: Model, test: Dataset, *, method: str = "") -> HeldoutMetrics:
     """Score ``model`` on the transitions of ``test`` (see the module docstring)."""
     if test.n_samples == 0:
@@ -227,6 +253,18 @@ def heldout_metrics(model: Model, test: Dataset, *, method: str = "") -> Heldout
     )
 
 
+_RANK = (Int(1, MAX_RANK), Options(("auto",)), NONE)
+
+
+@validate_params(
+    dataset=_DATASET,
+    methods=Checked("a sequence of registered estimator names"),
+    holdout=_FRACTION,
+    reward_rank=_RANK,
+    transition_rank=_RANK,
+    options=(Instance(Mapping, "a mapping of method name to its options"), NONE),
+    rng=SEED,
+)
 def heldout_report(
     dataset: Dataset,
     methods: Sequence[str],
@@ -268,8 +306,28 @@ def heldout_report(
     >>> [x.method for x in rep.metrics], rep.n_test
     (['als', 'baseline'], 300)
     """
+    f = "heldout_report"
+    if isinstance(methods, str | bytes) or not isinstance(methods, Sequence):
+        raise TypeError(
+            f"The 'methods' parameter of {f} must be a sequence of registered estimator names. "
+            f"Got {methods!r} instead."
+        )
+    names = tuple(ESTIMATORS)
     for name in methods:
-        get_estimator(name, func="heldout_report")
+        check_choice(name, "methods", names, func=f)
+    for name, opts in (options or {}).items():
+        if name not in names:
+            raise ValueError(
+                f"The 'options' parameter of {f} must map registered methods (one of "
+                f"{', '.join(repr(n) for n in names)}) to their options. Got options for "
+                f"{name!r} instead."
+            )
+        if not isinstance(opts, Mapping):
+            raise TypeError(
+                f"The 'options' parameter of {f} must map each method to a mapping of its "
+                f"options. Got {opts!r} for {name!r} instead."
+            )
+    _test_count(dataset.n_samples, holdout, "holdout", f)  # before any fit
     gen = as_generator(rng)
     # One stream per registered method (and the baseline), so a method's fit does not depend
     # on which others are asked for.

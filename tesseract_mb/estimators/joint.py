@@ -76,7 +76,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._validation import as_generator, check_float, check_int
+from .._validation import as_generator, check_float, check_int, user_stacklevel
 from ..cp import CPTensor, constant_cp, evaluate_fibers
 from ..sampling import Dataset
 from .als import ConvergenceWarning, fit_cp_als_cv
@@ -328,7 +328,7 @@ def fit_joint_model(
             f"of freedom of the requested joint ranks: fitting R-hat at rank {max(fit_k1, 0)} "
             f"and P-hat with {max(fit_k2, 0) + 1} components (rank 0 means the constant).",
             InsufficientDataWarning,
-            stacklevel=2,
+            stacklevel=user_stacklevel(),
         )
     mean_r = float(dataset.rewards.mean())
     global_next = np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples
@@ -348,7 +348,7 @@ def fit_joint_model(
             f"States {list(unvisited)} were never visited: their R-hat(s) is the dataset's mean "
             "reward and their P-hat(s) its overall next-state frequencies.",
             InsufficientDataWarning,
-            stacklevel=2,
+            stacklevel=user_stacklevel(),
         )
     rewards, transitions, projections = [], [], []
     for s in range(ns):

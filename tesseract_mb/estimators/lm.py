@@ -45,7 +45,20 @@ import scipy.linalg
 import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
 
-from .._validation import as_generator, check_choice, check_float, check_int
+from .._validation import (
+    MAX_ITER,
+    MAX_RANK,
+    MAX_RESTARTS,
+    SEED,
+    Checked,
+    Int,
+    Real,
+    as_generator,
+    check_choice,
+    check_int,
+    user_stacklevel,
+    validate_params,
+)
 from ..cp import CPTensor, as_cp, cp_shape
 from .als import ConvergenceWarning, CPFit, _check_problem, unfolding_gram
 
@@ -466,6 +479,20 @@ def _to_cp(a: list[NDArray[np.float64]]) -> CPTensor:
     return CPTensor((np.prod(norms, axis=0), [f / s for f, s in zip(a, safe, strict=True)]))
 
 
+@validate_params(
+    coords=Checked("an int array (m, n) of entries inside shape"),
+    values=Checked("m finite values, shape (m,) or (m, d)"),
+    shape=Checked("a tuple of ints >= 1"),
+    rank=Int(1, MAX_RANK),
+    counts=Checked("m finite non-negative weights, or None"),
+    ridge=Real(0.0),
+    init=Checked(f"one of {', '.join(map(repr, LM_INITS))}, or a CP tensor"),
+    n_restarts=Int(1, MAX_RESTARTS),
+    holdout=Real(0.0, 0.5, low_open=True),
+    max_iter=Int(1, MAX_ITER),
+    tol=Real(0.0, low_open=True),
+    rng=SEED,
+)
 def fit_cp_lm(
     coords: ArrayLike,
     values: ArrayLike,
@@ -541,7 +568,6 @@ def fit_cp_lm(
     """
     f = "fit_cp_lm"
     shape = tuple(check_int(s, "shape", low=1, func=f) for s in shape)
-    rank = check_int(rank, "rank", low=1, func=f)
     idx, y2, c, trailing = _check_problem(coords, values, shape, counts, f)
     if trailing:
         raise ValueError(
@@ -549,15 +575,11 @@ def fit_cp_lm(
             f"entry. Got {np.shape(values)}."
         )
     y = y2[:, 0]
-    ridge = check_float(ridge, "ridge", low=0.0, func=f)
-    n_restarts = check_int(n_restarts, "n_restarts", low=1, func=f)
-    holdout = check_float(holdout, "holdout", low=0.0, high=0.5, low_open=True, func=f)
-    max_iter = check_int(max_iter, "max_iter", low=1, func=f)
-    tol = check_float(tol, "tol", low=0.0, low_open=True, func=f)
     if isinstance(init, str):
         check_choice(init, "init", LM_INITS, func=f)
-        if init == "auto":  # signed data: the sign-solving start; nonnegative: the SVD one
-            init = "signs" if bool(np.any(y < 0)) else "svd"
+    if isinstance(init, str) and init == "auto":
+        # signed data: the sign-solving start; nonnegative: the SVD one
+        init = "signs" if bool(np.any(y < 0)) else "svd"
     gen = as_generator(rng)
     split_rng, *streams = gen.spawn(n_restarts + 1)
     full = _Layout(idx, shape, rank)
@@ -612,7 +634,7 @@ def fit_cp_lm(
             f"fit_cp_lm stopped at max_iter={max_iter} before a step changed the fitted "
             f"values by less than tol={tol:g} (relative).",
             ConvergenceWarning,
-            stacklevel=2,
+            stacklevel=user_stacklevel(),
         )
     if suspect:
         warnings.warn(
@@ -620,7 +642,7 @@ def fit_cp_lm(
             f"error {train_err:.3g}; the fit interpolates the entries it saw (too few entries "
             "for this rank?).",
             SuspectFitWarning,
-            stacklevel=2,
+            stacklevel=user_stacklevel(),
         )
     return LMFit(
         cp=_to_cp(final.a),

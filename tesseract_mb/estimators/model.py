@@ -32,7 +32,20 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._validation import as_generator, check_choice, check_float, check_int
+from .._validation import (
+    MAX_RANK,
+    NONE,
+    SEED,
+    Checked,
+    Flag,
+    Instance,
+    Int,
+    Options,
+    Real,
+    as_generator,
+    user_stacklevel,
+    validate_params,
+)
 from ..cp import CPTensor, concatenate, constant_cp, evaluate, evaluate_fibers
 from ..protocols import CPModelMixin
 from ..sampling import Dataset
@@ -245,7 +258,7 @@ def _fit_state(
                 f"State {s} was never visited: R-hat({s}) is the dataset's mean reward and "
                 f"P-hat({s}) its overall next-state frequencies.",
                 InsufficientDataWarning,
-                stacklevel=4,
+                stacklevel=user_stacklevel(),
             )
         return _StateFit(
             _constant_reward(global_reward, shape),
@@ -269,7 +282,7 @@ def _fit_state(
             f"R-hat({s}) at rank {max(k1, 0)} and P-hat({s}) with {max(k2, 0) + 1} components "
             "(rank 0 means the constant tensor).",
             InsufficientDataWarning,
-            stacklevel=4,
+            stacklevel=user_stacklevel(),
         )
     r_stream, p_stream = rng.spawn(2)
     if k1 >= 1 and reward_loss == "huber":
@@ -354,7 +367,7 @@ def _fit_state_rtpm(
             f"{obs.n_distinct} distinct joint actions): its pairwise moments do not have the "
             "requested rank. Using the constant fit (mean reward, next-state frequencies).",
             InsufficientDataWarning,
-            stacklevel=4,
+            stacklevel=user_stacklevel(),
         )
     n_s = obs.n_samples
     mean_r = float(obs.reward_sum.sum() / n_s) if n_s else global_reward
@@ -454,6 +467,11 @@ def _fit_rtpm_states(ctx: _Context, slice_rank: int) -> list[_StateFit]:
 def _fit_als_states(ctx: _Context) -> list[_StateFit]:
     """``method="als"``: ridge-validated ALS of every state on all its data."""
     return [ctx.fit_state(ctx.obs[s], ctx.state_streams[s]) for s in range(ctx.n_states)]
+
+
+#: Most median-of-means folds: each is a full fit, and the rule needs only a handful (the
+#: paper's M grows as log(1/delta)).
+MAX_FOLDS = 1000
 
 
 #: Largest rank ``"auto"`` considers (each state's data may cap it lower: the identifiable
@@ -621,6 +639,24 @@ def _fit_als_mom_states(
     return fits
 
 
+@validate_params(
+    dataset=Instance(Dataset, "a Dataset"),
+    reward_rank=(Int(1, MAX_RANK), Options(("auto",))),
+    transition_rank=(Int(1, MAX_RANK), Options(("auto",))),
+    method=Options(CP_METHODS),
+    n_folds=Int(3, MAX_FOLDS),  # and at most the samples with als-mom, checked below
+    fold_mode=Options(FOLD_MODES),
+    rule=Options(MOM_RULES),
+    eps=(Real(0.0, low_open=True), NONE),
+    holdout=Real(0.0, 0.5, low_open=True),
+    slice_rank=(Int(1, MAX_RANK), NONE),
+    gamma=(Real(0.0, 1.0, high_open=True), NONE),
+    init=Checked("a CPModel of the dataset's states and joint actions, or None"),
+    project=Flag(),
+    max_rank=Int(1, MAX_RANK),
+    reward_loss=Options(REWARD_LOSSES),
+    rng=SEED,
+)
 def estimate_model(
     dataset: Dataset,
     *,
@@ -723,12 +759,6 @@ def estimate_model(
     (2, True)
     """
     f = "estimate_model"
-    if not isinstance(dataset, Dataset):
-        raise TypeError(
-            f"The 'dataset' parameter of {f} must be a Dataset. "
-            f"Got {type(dataset).__name__} instead."
-        )
-    check_choice(method, "method", CP_METHODS, func=f)
     auto = reward_rank == "auto" or transition_rank == "auto"
     if auto and (reward_rank, transition_rank) != ("auto", "auto"):
         raise ValueError(
@@ -737,35 +767,21 @@ def estimate_model(
         )
     if auto and method != "als":
         raise ValueError(f"{f}: ranks 'auto' are chosen for method='als' only; got {method!r}.")
-    max_rank = check_int(max_rank, "max_rank", low=1, func=f)
-    check_choice(reward_loss, "reward_loss", REWARD_LOSSES, func=f)
     if reward_loss != "squared" and method == "rtpm":
         raise ValueError(
             f"{f}: reward_loss={reward_loss!r} is a loss of the ALS fits ('als', 'als-mom'); "
             "method='rtpm' estimates moments and has no loss."
         )
-    reward_rank = max_rank if auto else check_int(reward_rank, "reward_rank", low=1, func=f)
-    transition_rank = (
-        max_rank + 1 if auto else check_int(transition_rank, "transition_rank", low=1, func=f)
-    )
-    check_choice(fold_mode, "fold_mode", FOLD_MODES, func=f)
-    if slice_rank is not None:
-        slice_rank = check_int(slice_rank, "slice_rank", low=1, func=f)
-    n_folds = check_int(n_folds, "n_folds", low=3, func=f)
+    reward_rank = max_rank if auto else reward_rank
+    transition_rank = max_rank + 1 if auto else transition_rank
     if method == "als-mom" and n_folds > dataset.n_samples:
         raise ValueError(
             f"The 'n_folds' parameter of {f} must be at most the number of samples "
             f"({dataset.n_samples}) with method='als-mom' (every fold needs samples); got "
             f"{n_folds}."
         )
-    check_choice(rule, "rule", MOM_RULES, func=f)
     if rule == "cluster" and method == "als-mom" and eps is None:
         raise ValueError("The 'cluster' rule of estimate_model needs 'eps'.")
-    if eps is not None:  # validated whatever the method, so a bad value is never ignored
-        eps = check_float(eps, "eps", low=0.0, low_open=True, func=f)
-    holdout = check_float(holdout, "holdout", low=0.0, high=0.5, low_open=True, func=f)
-    if gamma is not None:
-        gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
     gen = as_generator(rng)
     ns = dataset.n_states
     if dataset.n_samples == 0:

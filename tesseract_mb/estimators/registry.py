@@ -25,7 +25,18 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .._validation import check_choice
+from .._validation import (
+    MAX_RANK,
+    NONE,
+    SEED,
+    Checked,
+    Instance,
+    Int,
+    Options,
+    Real,
+    check_choice,
+    validate_params,
+)
 from ..cp import constant_cp
 from ..protocols import Model
 from ..sampling import Dataset
@@ -447,6 +458,16 @@ def get_estimator(name: str, *, func: str | None = None) -> Estimator:
     return ESTIMATORS[name]
 
 
+@validate_params(
+    method=Checked("a registered estimator's name (ESTIMATORS)"),
+    dataset=Instance(Dataset, "a Dataset"),
+    reward_rank=(Int(1, MAX_RANK), Options(("auto",)), NONE),
+    transition_rank=(Int(1, MAX_RANK), Options(("auto",)), NONE),
+    gamma=(Real(0.0, 1.0, high_open=True), NONE),
+    init=Checked("an earlier fit (a Model) to warm-start from, or None"),
+    rng=SEED,
+    options=Checked("the method's own options (ESTIMATORS[method].options)"),
+)
 def fit_model(
     method: str,
     dataset: Dataset,
@@ -499,10 +520,6 @@ def fit_model(
         raise TypeError(
             f"The estimator {method!r} has no option {', '.join(repr(u) for u in unknown)}; "
             f"its options are: {takes}."
-        )
-    if not isinstance(dataset, Dataset):
-        raise TypeError(
-            f"The 'dataset' parameter of {f} must be a Dataset. Got {type(dataset).__name__}."
         )
     if est.uses_ranks and (reward_rank is None or transition_rank is None):
         raise ValueError(

@@ -15,7 +15,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .._validation import check_choice, check_float
+from .._validation import NONE, Instance, Options, Real, validate_params
 from ..cp import CPTensor
 from ..protocols import by_state, check_batch
 from ..sampling import Dataset
@@ -100,6 +100,12 @@ class TabularModel:
         return by_state(st, ac, self.n_states, lambda s, a: tables[s].evaluate(a), self.n_states)
 
 
+@validate_params(
+    dataset=Instance(Dataset, "a Dataset"),
+    reward_fill=(Options(REWARD_FILLS), Real()),
+    transition_fill=Options(TRANSITION_FILLS),
+    gamma=(Real(0.0, 1.0, high_open=True), NONE),
+)
 def fit_tabular(
     dataset: Dataset,
     *,
@@ -130,18 +136,6 @@ def fit_tabular(
     One sort of the (s, u) keys groups all samples; sums are ``np.bincount`` scatter-sums,
     so the cost is O(N log N + N n), whatever |U|^n is.
     """
-    f = "fit_tabular"
-    if not isinstance(dataset, Dataset):
-        raise TypeError(
-            f"The 'dataset' parameter of {f} must be a Dataset. Got {type(dataset).__name__}."
-        )
-    if isinstance(reward_fill, str):
-        check_choice(reward_fill, "reward_fill", REWARD_FILLS, func=f)
-    else:
-        reward_fill = check_float(reward_fill, "reward_fill", func=f)
-    check_choice(transition_fill, "transition_fill", TRANSITION_FILLS, func=f)
-    if gamma is not None:
-        gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
     obs = group_observations(dataset)
     ns, shape = obs.n_states, obs.shape
     state_counts = obs.state_counts
