@@ -211,7 +211,17 @@ def cp_from_dense(
     # Modes of size 1 carry no information: decompose the squeezed array, give them ones.
     kept = [i for i, s in enumerate(shape) if s > 1]
     core = arr.reshape([shape[i] for i in kept])
-    weights, factors, lower, method, err = _decompose(core, atol, max_rank_search)
+    # Decompose the array scaled to a largest entry of one: near the float range (1e308)
+    # the SVD's and the dense check's intermediate products would overflow.
+    weights, factors, lower, method, err = _decompose(core / scale, rtol, max_rank_search)
+    with np.errstate(over="ignore"):
+        weights, err = weights * scale, err * scale
+    if not np.all(np.isfinite(weights)):
+        raise ValueError(
+            f"The {name!r} parameter of {_FUNC} is too large for a CP form in floats: its "
+            f"components' weights (up to its Frobenius norm) exceed {np.finfo(float).max:.3g} "
+            f"(largest |entry| {scale:.3g}, {arr.size} entries)."
+        )
     rank = weights.shape[0]
     full = [np.ones((1, rank)) for _ in shape]
     for i, f in zip(kept, factors, strict=True):

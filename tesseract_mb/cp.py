@@ -24,7 +24,7 @@ import tensorly as tl
 from numpy.typing import ArrayLike, NDArray
 from tensorly.cp_tensor import CPTensor
 
-from ._validation import check_float, check_int
+from ._validation import Flag, check_finite_array, check_float, check_int, check_param
 
 if TYPE_CHECKING:
     from ._dense_cp import DenseCP
@@ -479,7 +479,8 @@ def constant_cp(value: float, shape: Sequence[int], *, last: ArrayLike | None = 
     value = check_float(value, "value", func="constant_cp")
     factors = [np.ones((s, 1)) for s in shape]
     if last is not None:
-        factors.append(np.asarray(last, dtype=float).reshape(-1, 1))
+        last = check_finite_array(last, "last", ndim=1, func="constant_cp")
+        factors.append(last.reshape(-1, 1))
     return CPTensor((np.array([float(value)]), factors))
 
 
@@ -533,7 +534,7 @@ def random_cp(
             f"random_cp: shape and rank={rank} make {entries:.3g} factor entries "
             f"({entries * 8 / 2**30:.3g} GiB); at most 1e+09."
         )
-    if nonnegative:
+    if check_param(nonnegative, "nonnegative", Flag(), "random_cp"):
         factors = [rng.random((s, rank)) for s in shape]
     else:
         factors = [rng.standard_normal((s, rank)) for s in shape]

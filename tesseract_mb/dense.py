@@ -102,7 +102,13 @@ class DenseConversion:
 def _as_real(value: Any, name: str, func: str) -> NDArray[np.float64]:
     if isinstance(value, list | tuple) and value and all(np.ndim(v) == 2 for v in value):
         value = np.stack([np.asarray(v) for v in value])  # mdptoolbox's list of |A| matrices
-    arr = np.asarray(value)
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:  # ragged nested lists
+        raise TypeError(
+            f"The {name!r} parameter of {func} must be a real array. Got a "
+            f"{type(value).__name__} that is not one ({exc})."
+        ) from None
     if arr.dtype.kind not in "biuf":
         raise TypeError(
             f"The {name!r} parameter of {func} must be a real array. Got dtype {arr.dtype}."
@@ -155,10 +161,12 @@ def _detect(
         return "tensor"
     if toolbox:
         return "mdptoolbox"
+    given = "" if counts is None else f" with action_counts={counts}"
     raise ValueError(
-        f"{func} could not read the layout of rewards {r.shape} and transitions {p.shape}: "
-        "expected R[s, u_1..u_n] with P[s, u_1..u_n, s'] (tensor layout), or P[a, s, s'] with "
-        "R[s, a] and the agents' action counts (mdptoolbox layout)."
+        f"{func} could not read the layout of 'rewards' {r.shape} and 'transitions' "
+        f"{p.shape}{given}: expected R[s, u_1..u_n] with P[s, u_1..u_n, s'] (tensor layout, "
+        "the action counts, if given, those of u_1..u_n), or P[a, s, s'] with R[s, a] and "
+        "the agents' action counts, whose product is the number of a (mdptoolbox layout)."
     )
 
 

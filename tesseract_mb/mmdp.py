@@ -425,21 +425,25 @@ class MMDP:
             if r.min() < -PROB_TOL or r.max() > 1 + PROB_TOL:
                 bad = joint[np.argmax((r < -PROB_TOL) | (r > 1 + PROB_TOL))]
                 raise ValueError(
-                    f"Rewards must lie in [0, 1]: R(s={s}) at joint action {tuple(bad.tolist())} "
+                    "Rewards must lie in [0, 1] (parameters 'reward_weights', 'reward_factors'): "
+                    f"R(s={s}) at joint action {tuple(bad.tolist())} "
                     f"is {r[np.argmax((r < -PROB_TOL) | (r > 1 + PROB_TOL))]:.6g}."
                 )
             p = self._next_state_probs(st, joint)
             if p.min() < -PROB_TOL:
                 j, sn = np.unravel_index(np.argmin(p), p.shape)
                 raise ValueError(
-                    "Transition probabilities must be non-negative: "
+                    "Transition probabilities must be non-negative (parameters "
+                    "'transition_weights', 'transition_factors', 'next_state_factors'): "
                     f"P(s={s})(u={tuple(joint[j].tolist())}, s'={sn}) = {p[j, sn]:.6g}."
                 )
             dev = np.abs(p.sum(axis=1) - 1.0)
             if dev.max() > PROB_TOL:
                 worst = int(np.argmax(dev))
                 raise ValueError(
-                    f"Transition probabilities must sum to one over s': for s={s}, "
+                    "Transition probabilities must sum to one over s' (parameters "
+                    "'transition_weights', 'transition_factors', 'next_state_factors'): "
+                    f"for s={s}, "
                     f"u={tuple(joint[worst].tolist())} they sum to {p[worst].sum():.15g}."
                 )
             if not exhaustive:
@@ -459,7 +463,9 @@ class MMDP:
         mean_sq_dev = max(sq - 2.0 * cross + total, 0.0) / total
         if mean_sq_dev > 1e-10:
             raise ValueError(
-                f"Transition probabilities must sum to one over s': for s={s} the mean squared "
+                "Transition probabilities must sum to one over s' (parameters "
+                "'transition_weights', 'transition_factors', 'next_state_factors'): "
+                f"for s={s} the mean squared "
                 f"deviation over all joint actions is {mean_sq_dev:.3g}."
             )
 

@@ -42,6 +42,7 @@ from ._validation import (
     Checked,
     Flag,
     Int,
+    InvalidParameterError,
     Options,
     Real,
     as_generator,
@@ -163,14 +164,20 @@ def _check_model_policy(
 
 
 def _check_q(q: Sequence[CPTensor], pm: PlanningModel, name: str = "q") -> tuple[CPTensor, ...]:
-    if isinstance(q, CPTensor) or len(q) != pm.n_states:
+    if isinstance(q, (CPTensor, str, bytes)) or not isinstance(q, Sequence):
+        raise InvalidParameterError(
+            f"The {name!r} parameter must be a sequence of CP tensors, one per state "
+            f"({pm.n_states}). Got {type(q).__name__} instead."
+        )
+    if len(q) != pm.n_states:
         raise ValueError(
-            f"The {name!r} parameter must hold one CP tensor per state ({pm.n_states})."
+            f"The {name!r} parameter must hold one CP tensor per state ({pm.n_states}). "
+            f"Got {len(q)} instead."
         )
     out = tuple(as_cp(x, name=name) for x in q)
     for s, x in enumerate(out):
         if cp_shape(x) != pm.action_shape:
-            raise ValueError(f"{name}[{s}] has shape {cp_shape(x)}; expected {pm.action_shape}.")
+            raise ValueError(f"'{name}[{s}]' has shape {cp_shape(x)}; expected {pm.action_shape}.")
     return out
 
 

@@ -79,6 +79,10 @@ __all__ = [
 ]
 
 INITS: tuple[str, ...] = ("svd", "random")
+#: Largest |value| a fit accepts: sums of squares over 10^10 samples stay finite (1e144^2 *
+#: 1e10 < 1.8e308), and no reward or probability comes near it.
+MAX_ABS_VALUE = 1e144
+
 #: Solvers of `fit_cp_als`: alternating least squares, or Levenberg-Marquardt (lm.py).
 SOLVERS: tuple[str, ...] = ("als", "lm")
 
@@ -355,6 +359,12 @@ def _check_problem(
         )
     if not np.all(np.isfinite(y)):
         raise ValueError(f"The 'values' parameter of {func} contains NaN or infinity.")
+    if np.max(np.abs(y)) > MAX_ABS_VALUE:
+        raise ValueError(
+            f"The 'values' parameter of {func} must lie in [-{MAX_ABS_VALUE:.0e}, "
+            f"{MAX_ABS_VALUE:.0e}] (their squares, summed over the samples, enter the normal "
+            f"equations). Got {float(np.max(np.abs(y))):.3g}; rescale them."
+        )
     if counts is None:
         c = np.ones(m)
     else:

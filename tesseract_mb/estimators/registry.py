@@ -464,7 +464,7 @@ def get_estimator(name: str, *, func: str | None = None) -> Estimator:
     reward_rank=(Int(1, MAX_RANK), Options(("auto",)), NONE),
     transition_rank=(Int(1, MAX_RANK), Options(("auto",)), NONE),
     gamma=(Real(0.0, 1.0, high_open=True), NONE),
-    init=Checked("an earlier fit (a Model) to warm-start from, or None"),
+    init=(Instance(Model, "an earlier fit (a Model) to warm-start from"), NONE),
     rng=SEED,
     options=Checked("the method's own options (ESTIMATORS[method].options)"),
 )
