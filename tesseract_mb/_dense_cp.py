@@ -163,12 +163,11 @@ def cp_from_dense(
         If ``tensor`` is not a real numeric array, or a parameter has the wrong type.
     ValueError
         If ``tensor`` is 0-d, has an empty mode or contains NaN or infinity, or a parameter
-        is out of range.
+        is out of range; or if ``rtol`` is below rounding (even the full-rank form misses it).
     DenseSizeError
         If ``tensor`` has more than ``max_entries`` entries.
     RuntimeError
-        If not even the Tucker expansion meets the tolerance (not expected: it is exact up to
-        rounding).
+        If the returned form misses the tolerance (every candidate is verified: a bug).
 
     References
     ----------
@@ -329,7 +328,7 @@ def _from_svd(m: Array, atol: float) -> tuple[Array, list[Array], int, str, floa
         err = _dense_error(weights, factors, m)
         if err <= atol:
             return weights, factors, lower, "svd", err
-    raise RuntimeError(f"{_FUNC}: the full SVD misses the tolerance {atol:.3g}.")
+    raise _below_rounding(atol, err)
 
 
 # ------------------------------------------------------------------------- order >= 3
@@ -421,7 +420,17 @@ def _tucker(
             err = _tucker_dense_error(weights, factors[m], used, m, core)
         if err <= atol:
             return weights, factors, err
-    raise RuntimeError(f"{_FUNC}: the Tucker expansion misses the tolerance {atol:.3g}.")
+    raise _below_rounding(atol, err)
+
+
+def _below_rounding(rtol: float, err: float) -> ValueError:
+    """The error for a tolerance no exact form meets (the array is scaled to max one here,
+    so ``rtol`` is the caller's): the full-rank forms are exact up to rounding only."""
+    return ValueError(
+        f"The 'rtol' parameter of {_FUNC} ({rtol:.3g}) is below what floating point can "
+        f"certify for this tensor: even the full-rank form is off by {err:.3g} times its "
+        "largest entry (rounding). Use rtol >= 1e-14."
+    )
 
 
 def _tucker_expansion(t: Array, bases: list[Array]) -> tuple[Array, list[Array], int]:

@@ -12,7 +12,7 @@ import math
 import numbers
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -28,6 +28,7 @@ __all__ = [
     "PATH",
     "PROB_TOL",
     "SEED",
+    "SHAPE",
     "Checked",
     "Flag",
     "Instance",
@@ -36,9 +37,12 @@ __all__ = [
     "Options",
     "Real",
     "Seed",
+    "as_array",
     "as_generator",
+    "as_real",
     "check_memory",
     "check_param",
+    "shown",
     "user_stacklevel",
     "validate_params",
     "check_choice",
@@ -100,7 +104,12 @@ def check_float(
         raise TypeError(
             f"The {name!r} parameter{_where(func)} must be {allowed}. Got {value!r} instead."
         )
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # an int beyond the float range
+        raise ValueError(
+            f"The {name!r} parameter{_where(func)} must be {allowed}. Got {_shown(value)} instead."
+        ) from None
     bad = not np.isfinite(value)
     if low is not None:
         bad |= value <= low if low_open else value < low
@@ -123,6 +132,33 @@ def check_choice(
             f"The {name!r} parameter{_where(func)} must be one of {allowed}. Got {value!r} instead."
         )
     return value
+
+
+def as_array(value: Any, name: str, func: str | None = None, dtype: Any = None) -> NDArray[Any]:
+    """``np.asarray(value, dtype)``, with a ragged or unconvertible value refused naming the
+    parameter (numpy's own message names neither)."""
+    try:
+        return np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError, OverflowError) as exc:
+        what = "an array" if dtype is None else f"an array of {np.dtype(dtype).name}"
+        reason = "ragged nested sequences" if "inhomogeneous" in str(exc) else str(exc)
+        raise InvalidParameterError(
+            f"The {name!r} parameter{_where(func)} must be {what}. Got {_shown(value)} "
+            f"instead ({reason})."
+        ) from None
+
+
+def as_real(value: Any, name: str, func: str | None = None) -> NDArray[np.float64]:
+    """The value as a float array; complex, string, object and ragged values are refused
+    naming the parameter (``np.asarray(value, dtype=float)`` would drop imaginary parts with
+    a warning and parse numeric strings)."""
+    arr = as_array(value, name, func)
+    if arr.dtype.kind not in "biuf":
+        raise InvalidParameterError(
+            f"The {name!r} parameter{_where(func)} must be real numbers. Got "
+            f"{_shown(value)} instead."
+        )
+    return arr.astype(float, copy=False)
 
 
 def check_finite_array(
@@ -278,7 +314,10 @@ class Real:
     def convert(self, value: Any) -> float:
         if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise _Rejected()
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an int beyond the float range
+            raise _Rejected() from None
         bad = not math.isfinite(v)
         if self.low is not None:
             bad |= v <= self.low if self.low_open else v < self.low
@@ -338,6 +377,26 @@ class Seed:
 
 
 @dataclass(frozen=True)
+class Shape:
+    """A tensor shape: a non-empty sequence of ints >= 1 (converted to a tuple)."""
+
+    def describe(self) -> str:
+        return "a non-empty sequence of ints >= 1 (a tensor shape)"
+
+    def convert(self, value: Any) -> tuple[int, ...]:
+        if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)):
+            raise _Rejected()
+        if np.ndim(value) != 1 or len(value) == 0:
+            raise _Rejected()
+        out = []
+        for v in value:
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Integral) or v < 1:
+                raise _Rejected()
+            out.append(int(v))
+        return tuple(out)
+
+
+@dataclass(frozen=True)
 class Null:
     """None."""
 
@@ -380,7 +439,7 @@ class Checked:
         return value
 
 
-Constraint = Int | Real | Options | Flag | Seed | Null | Instance | Checked
+Constraint = Int | Real | Options | Flag | Seed | Shape | Null | Instance | Checked
 
 #: the usual seed parameter
 SEED = Seed()
@@ -394,6 +453,8 @@ MAX_RANK = 1000
 MAX_EXHAUSTIVE = 10**10
 #: None
 NONE = Null()
+#: a tensor shape
+SHAPE = Shape()
 #: a file path
 PATH = Instance((str, os.PathLike), "a path (str or os.PathLike)")
 
@@ -408,6 +469,10 @@ def _any_of(constraints: tuple[Constraint, ...]) -> str:
 def _shown(value: Any) -> str:
     """How a rejected value is quoted: scalars and short strings as they are, anything
     else by its type (a dataset's repr would bury the message)."""
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        digits = len(str(abs(int(value))))
+        if digits > 24:
+            return f"an int of {digits} digits"
     if value is None or isinstance(value, (bool, numbers.Number, np.generic)):
         return repr(value)
     if isinstance(value, (str, bytes)):
@@ -416,6 +481,10 @@ def _shown(value: Any) -> str:
     if isinstance(value, np.ndarray):
         return f"an array of shape {value.shape} and dtype {value.dtype}"
     return f"a {type(value).__name__}"
+
+
+#: How error messages quote a value (public name for the other modules).
+shown = _shown
 
 
 def check_param(

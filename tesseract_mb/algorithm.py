@@ -42,12 +42,12 @@ from numpy.typing import NDArray
 
 from ._validation import (
     MAX_EXHAUSTIVE,
-    MAX_ITER,
     MAX_RANK,
     NONE,
     SEED,
     Checked,
     Flag,
+    Instance,
     Int,
     Options,
     Real,
@@ -67,6 +67,7 @@ from .estimators.registry import estimator_names, fit_model
 from .estimators.tabular import TabularModel
 from .mmdp import MMDP
 from .planning import (
+    MAX_BELLMAN_ITER,
     PlanningModel,
     bellman_iteration,
     evaluate_policy,
@@ -236,7 +237,12 @@ def _setup(
     if judge is not None:
         k1_default: int | str = judge.reward_rank
         k2_default: int | str = int(judge.transition_weights.shape[1])
-    elif method == "als" and k1 is None and k2 is None:
+    elif (
+        method == "als"
+        and k1 is None
+        and k2 is None
+        and (method_options or {}).get("structure", "per-state") == "per-state"
+    ):
         k1_default = k2_default = "auto"  # nothing declares the ranks: chosen from data
     else:
         k1_default = k2_default = DEFAULT_RANK
@@ -268,21 +274,27 @@ MAX_TOTAL_STEPS = 10**8
 _RANK = (Int(1, MAX_RANK), Options(("auto",)), NONE)
 
 
+#: Largest ``n_episodes``: every episode refits the model on all the data so far and plans,
+#: so the cost grows with the square of the episodes (1600 one-step episodes of the smallest
+#: game take about 12 s); far beyond the paper's 20 iterations.
+MAX_EPISODES = 10**4
+
+
 @validate_params(
     env=Checked("an Environment, an MMDP, or a PettingZoo / Gymnasium environment"),
     gamma=(Real(0.0, 1.0, high_open=True), NONE),
     judge=Checked("an MMDP of the environment's sizes, or None"),
-    n_episodes=Int(1, MAX_ITER),
+    n_episodes=Int(1, MAX_EPISODES),
     episode_length=Int(1, MAX_TOTAL_STEPS),
     n_chains=Int(1, MAX_TOTAL_STEPS),
     reset=Flag(),
     reward_rank=_RANK,
     transition_rank=_RANK,
     q_rank=(Int(1, MAX_RANK), NONE),
-    internal_iterations=Int(1, MAX_ITER),
+    internal_iterations=Int(1, MAX_BELLMAN_ITER),
     delta=(Real(0.0, 1.0, low_open=True), NONE),  # and at most 1 / |U|, checked below
     method=Checked("a registered estimator's name (tesseract_mb.ESTIMATORS)"),
-    method_options=Checked("the method's options as a mapping, or None"),
+    method_options=(Instance(Mapping, "the method's options as a mapping"), NONE),
     warm_start=Flag(),
     behaviour=Options(BEHAVIOURS),
     temperature=Real(0.0, low_open=True),

@@ -365,14 +365,21 @@ def _estimate(config: dict[str, Any], seed: int) -> tuple[MMDP, Any, np.random.G
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # scarce states fall back as documented; measured anyway
-        est = fit_model(
-            method,
-            data,
-            reward_rank=m.reward_rank,
-            transition_rank=k_p,
-            rng=fit_rng,
-            **options,
-        )
+        try:
+            est = fit_model(
+                method,
+                data,
+                reward_rank=m.reward_rank,
+                transition_rank=k_p,
+                rng=fit_rng,
+                **options,
+            )
+        except ValueError as exc:  # e.g. too few samples for the method at this size
+            raise ValueError(
+                f"The estimator {method!r} (of the 'estimators' checked) cannot fit this "
+                f"check's instance ({m.n_agents} agents, {m.n_actions} actions, "
+                f"{m.n_states} states, {n_samples} samples): {exc}"
+            ) from exc
     return m, est, rng
 
 
@@ -503,8 +510,9 @@ def _sizes_of(key: str, given: Any, default: tuple[int, ...], func: str) -> tupl
             f"The {key!r} parameter of {func} must be {allowed}, at most "
             f"{MAX_CHECK_INSTANCES} of them. Got {len(given)} values instead."
         )
-    vals = tuple(check_int(v, key, low=1, high=MAX_CHECK_SIZES[key], func=func) for v in given)
-    return vals or default
+    if len(given) == 0:
+        raise ValueError(f"The {key!r} parameter of {func} must be {allowed}. Got an empty one.")
+    return tuple(check_int(v, key, low=1, high=MAX_CHECK_SIZES[key], func=func) for v in given)
 
 
 def _check_dense(n: int, u: int, ns: int, name: str, func: str) -> None:
@@ -552,6 +560,11 @@ def _configs(
             raise TypeError(
                 f"The 'estimators' parameter of {func} must be a sequence of registered "
                 f"estimator names, or None. Got {estimators!r} instead."
+            )
+        if estimators is not None and len(estimators) == 0:
+            raise ValueError(
+                f"The 'estimators' parameter of {func} must name at least one estimator, or be "
+                "None (all of them)."
             )
         names = estimator_names()
         methods = tuple(

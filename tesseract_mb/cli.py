@@ -1184,12 +1184,13 @@ def _check_auto_ranks(
 
 
 def _default_ranks(
-    method: str, k1: int | str | None, k2: int | str | None
+    method: str, k1: int | str | None, k2: int | str | None, structure: str = "per-state"
 ) -> tuple[int | str, int | str]:
-    """``fit``'s ranks where not given: chosen from data (auto) for als when neither is
-    given; a rank left out follows the other if that is auto, else `DEFAULT_FIT_RANK`."""
+    """``fit``'s ranks where not given: chosen from data (auto) for als per state when
+    neither is given; a rank left out follows the other if that is auto, else
+    `DEFAULT_FIT_RANK` (also for a joint fit, whose ranks are not chosen)."""
     if k1 is None and k2 is None:
-        auto = method == "als"
+        auto = method == "als" and structure == "per-state"
         return ("auto", "auto") if auto else (DEFAULT_FIT_RANK, DEFAULT_FIT_RANK)
     if k1 is None:
         k1 = "auto" if k2 == "auto" else DEFAULT_FIT_RANK
@@ -1207,7 +1208,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     _, skipped = _runnable([method], data, options)
     if skipped:
         raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
-    k1, k2 = _default_ranks(method, args.reward_rank, args.transition_rank)
+    structure = options.get(method, {}).get("structure", "per-state")
+    k1, k2 = _default_ranks(method, args.reward_rank, args.transition_rank, structure)
     _check_auto_ranks(k1, k2, [method], "--reward-rank", "--transition-rank")
     rep, _ = _heldout(args, data, [method], options, k1, k2)
     start = time.perf_counter()
@@ -1558,7 +1560,8 @@ def _user_environment(args: argparse.Namespace) -> Any:
     try:
         probe = make()
     except Exception as exc:  # the user's code: its failure, named, in one line
-        raise ValueError(f"--env {args.env} raised {type(exc).__name__}: {exc}") from exc
+        given = f" with --env-kwargs {args.env_kwargs}" if kwargs else ""
+        raise ValueError(f"--env {args.env}{given} raised {type(exc).__name__}: {exc}") from exc
     kind = envs.environment_kind(probe)
     if kind == "pettingzoo":
         return envs.from_pettingzoo(
@@ -1944,6 +1947,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     of `EXIT_CODES_HELP`; with ``--debug`` they propagate with their traceback.
     """
     parser = _build_parser()
+    tokens = sys.argv[1:] if argv is None else list(argv)
+    for tok in tokens:
+        # argparse drops a value "--" given as --option=-- and keeps the default silently
+        if isinstance(tok, str) and tok.startswith("--") and tok.endswith("=--"):
+            parser.error(f"argument {tok[:-3]}: expected a value, got '--'")
     args = parser.parse_args(argv)
     if args.debug:
         return int(args.func(args))

@@ -24,7 +24,17 @@ import tensorly as tl
 from numpy.typing import ArrayLike, NDArray
 from tensorly.cp_tensor import CPTensor
 
-from ._validation import Flag, check_finite_array, check_float, check_int, check_param
+from ._validation import (
+    Flag,
+    InvalidParameterError,
+    as_array,
+    as_real,
+    check_finite_array,
+    check_float,
+    check_int,
+    check_param,
+    shown,
+)
 
 if TYPE_CHECKING:
     from ._dense_cp import DenseCP
@@ -98,6 +108,17 @@ def make_cp(
     return as_cp((weights, list(factors)), name=name)
 
 
+def _real(value: Any, what: str, allowed: str) -> NDArray[np.float64]:
+    """``value`` as a float array; complex, string, object and ragged values refused."""
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.dtype.kind not in "biuf":
+        raise InvalidParameterError(f"{what} must be {allowed}. Got {shown(value)} instead.")
+    return arr.astype(float, copy=False)
+
+
 def as_cp(cp: Any, *, name: str = "cp") -> CPTensor:
     """Validate ``cp`` (a ``CPTensor`` or a ``(weights, factors)`` pair) and return a CPTensor.
 
@@ -125,13 +146,7 @@ def as_cp(cp: Any, *, name: str = "cp") -> CPTensor:
         )
     mats = []
     for i, f in enumerate(factors):
-        try:
-            arr = np.asarray(f, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(
-                f"factors[{i}] of {name!r} must be a 2-d array of numbers. "
-                f"Got {type(f).__name__} instead."
-            ) from exc
+        arr = _real(f, f"factors[{i}] of {name!r}", "a 2-d array of real numbers")
         if arr.ndim != 2:
             raise ValueError(
                 f"factors[{i}] of {name!r} must be a 2-d array of shape (mode size, rank). "
@@ -152,13 +167,7 @@ def as_cp(cp: Any, *, name: str = "cp") -> CPTensor:
     if weights is None:
         w = np.ones(rank)
     else:
-        try:
-            w = np.asarray(weights, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(
-                f"The weights of {name!r} must be {rank} numbers. "
-                f"Got {type(weights).__name__} instead."
-            ) from exc
+        w = _real(weights, f"The weights of {name!r}", f"{rank} real numbers")
         if w.shape != (rank,):
             raise ValueError(
                 f"The weights of {name!r} must have shape ({rank},) to match the factors. "
@@ -289,9 +298,8 @@ def concatenate(*cps: CPTensor) -> CPTensor:
 def scale(cp: CPTensor, c: float) -> CPTensor:
     """``c * T``, by scaling the weights."""
     cp = as_cp(cp)
-    if not np.isfinite(c):
-        raise ValueError(f"The scale 'c' must be finite. Got {c!r} instead.")
-    return CPTensor((cp.weights * float(c), [f.copy() for f in cp.factors]))
+    c = check_float(c, "c", func="scale")
+    return CPTensor((cp.weights * c, [f.copy() for f in cp.factors]))
 
 
 def contract(cp: CPTensor, mode: int, vector: ArrayLike) -> CPTensor | float:
@@ -305,10 +313,7 @@ def contract(cp: CPTensor, mode: int, vector: ArrayLike) -> CPTensor | float:
     order = len(cp.factors)
     mode = check_int(mode, "mode", low=-order, high=order - 1)
     mode %= order
-    try:
-        v = np.asarray(vector, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError("The 'vector' parameter must be a vector of numbers.") from exc
+    v = as_real(vector, "vector")
     size = cp.factors[mode].shape[0]
     if v.shape != (size,):
         raise ValueError(
@@ -324,7 +329,7 @@ def contract(cp: CPTensor, mode: int, vector: ArrayLike) -> CPTensor | float:
 
 
 def _check_indices(cp: CPTensor, indices: ArrayLike, modes: Sequence[int]) -> NDArray[np.intp]:
-    idx = np.asarray(indices)
+    idx = as_array(indices, "indices")
     if idx.ndim == 1 and len(modes) > 0:
         idx = idx.reshape(1, -1) if idx.size == len(modes) else idx
     if idx.ndim != 2 or idx.shape[1] != len(modes):
@@ -395,6 +400,7 @@ def max_entry(
     estimate) are scatter-added instead, so they cost O(1) each, not O(prod_i I_i).
     """
     cp = as_cp(cp)
+    chunk = check_int(chunk, "chunk", low=1, high=2**40, func="max_entry")
     shape = cp_shape(cp)
     check_dense_size(shape, max_entries, what="CP tensor (exhaustive max)")
     point = np.ones(cp.weights.shape[0], dtype=bool)
@@ -523,6 +529,8 @@ def random_cp(
     if isinstance(shape, (str, bytes)) or not isinstance(shape, Iterable):
         raise TypeError("The 'shape' parameter of random_cp must be a sequence of ints >= 1.")
     shape = [check_int(s, "shape", low=1, func="random_cp") for s in shape]
+    if not shape:
+        raise ValueError("The 'shape' parameter of random_cp needs at least one mode.")
     if not isinstance(rng, np.random.Generator):
         raise TypeError(
             f"The 'rng' parameter of random_cp must be a numpy.random.Generator. "

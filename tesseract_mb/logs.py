@@ -26,6 +26,7 @@ import io
 import numbers
 import os
 import re
+import stat
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -867,6 +868,12 @@ def _check_readable(path: Path, where: str, fmt: str) -> None:
         raise TransitionFileError(f"{where} does not exist.", path=p)
     if path.is_dir():
         raise TransitionFileError(f"{where} is a directory, not a file.", path=p)
+    if not stat.S_ISREG(path.stat().st_mode):  # a FIFO or device would block or never end
+        raise TransitionFileError(
+            f"{where} is not a regular file (a FIFO, socket or device); save the log to a "
+            "file first.",
+            path=p,
+        )
     if not os.access(path, os.R_OK):
         raise TransitionFileError(f"{where} cannot be read (permission denied).", path=p)
     try:

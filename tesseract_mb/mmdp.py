@@ -28,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._io import atomic_write, open_npz
 from ._validation import (
+    MAX_RANK,
     NONE,
     PATH,
     PROB_TOL,
@@ -39,8 +40,10 @@ from ._validation import (
     Options,
     Real,
     as_generator,
+    as_real,
     check_float,
     check_int,
+    check_param,
     validate_params,
 )
 from .cp import DEFAULT_MAX_DENSE, CPTensor, DenseSizeError, as_cp, cp_shape, max_entry
@@ -79,6 +82,9 @@ MMDP_RAGGED_FORMAT_VERSION = 2
 
 #: Joint-action spaces up to this size are checked exhaustively; larger ones on random entries.
 EXHAUSTIVE_CHECK_LIMIT = 2**17
+#: Largest number of agents the generators build: every agent is one factor array per tensor,
+#: and 10^4 is far beyond any experiment (the paper's have 5 and 6).
+MAX_AGENTS = 10**4
 RANDOM_CHECK_ENTRIES = 4096
 
 
@@ -181,17 +187,13 @@ class MMDP:
             "transition_rank",
             check_int(self.transition_rank, "transition_rank", low=1, func="MMDP"),
         )
-        if not isinstance(self.structure, str):
-            raise TypeError("The 'structure' parameter of MMDP must be a string.")
+        check_param(self.structure, "structure", Options(SAVED_STRUCTURES), "MMDP")
         self._check_shapes()
         self._check_values()
 
     @staticmethod
     def _arr(value: Any, name: str, ndim: int) -> NDArray[np.float64]:
-        try:
-            arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(f"The {name!r} parameter of MMDP must be a float array.") from exc
+        arr = as_real(value, name, "MMDP")
         if arr.ndim != ndim:
             raise ValueError(
                 f"The {name!r} parameter of MMDP must be a {ndim}-d array. Got shape {arr.shape}."
@@ -412,7 +414,11 @@ class MMDP:
     def _check_values(self) -> None:
         rng = np.random.default_rng(0)  # fixed: validation must be deterministic
         n, ns = self.n_agents, self.n_states
-        exhaustive = self.n_joint_actions <= EXHAUSTIVE_CHECK_LIMIT
+        # by logs: the exact |U|^n of a million agents is a big-int product that takes minutes
+        log_joint = float(np.sum(np.log(self.action_shape)))
+        exhaustive = log_joint <= math.log(EXHAUSTIVE_CHECK_LIMIT) and (
+            self.n_joint_actions <= EXHAUSTIVE_CHECK_LIMIT
+        )
         if exhaustive:
             joint = np.stack(
                 np.unravel_index(np.arange(self.n_joint_actions), self.action_shape), axis=1
@@ -451,16 +457,15 @@ class MMDP:
 
     def _check_normalisation_gram(self, s: int) -> None:
         """Test that sum_{s'} P(s)(u, s') = 1 for every u at once, through Gram matrices."""
+        # mean over u of (row sum - 1)^2 = <S, S> / |U^n| - 2 <S, 1> / |U^n| + 1, each mean a
+        # product over agents of per-agent means (no |U|^n, which overflows a float by n ~ 300)
         w = self.transition_weights[s] * self.next_state_factors[s].sum(axis=0)
-        facs = [f[s] for f in self.transition_factors]
-        ones = [np.ones(f.shape[0]) for f in facs]
         g = np.outer(w, w)
-        for f in facs:
-            g *= f.T @ f
-        sq = g.sum()
-        cross = float(np.sum(w * np.prod([o @ f for o, f in zip(ones, facs, strict=True)], axis=0)))
-        total = float(self.n_joint_actions)
-        mean_sq_dev = max(sq - 2.0 * cross + total, 0.0) / total
+        c = w.copy()
+        for f, u in zip(self.transition_factors, self.action_shape, strict=True):
+            g *= (f[s].T @ f[s]) / u
+            c *= f[s].sum(axis=0) / u
+        mean_sq_dev = max(float(g.sum()) - 2.0 * float(c.sum()) + 1.0, 0.0)
         if mean_sq_dev > 1e-10:
             raise ValueError(
                 "Transition probabilities must sum to one over s' (parameters "
@@ -701,11 +706,11 @@ def _shared_transitions(
 
 
 @validate_params(
-    n_agents=Int(1),
+    n_agents=Int(1, MAX_AGENTS),
     n_actions=Int(1),
     n_states=Int(1),
-    reward_rank=Int(1),
-    transition_rank=Int(1),
+    reward_rank=Int(1, MAX_RANK),
+    transition_rank=Int(1, MAX_RANK),
     gamma=Real(0.0, 1.0, high_open=True),
     structure=Options(GENERATOR_STRUCTURES),
     min_prob=Real(0.0, 1.0, high_open=True),  # and below 1 / n_states, checked in the body
@@ -848,9 +853,9 @@ def generate_mmdp(
 
 
 @validate_params(
-    n_agents=Int(1),
+    n_agents=Int(1, MAX_AGENTS),
     n_actions=Int(1),
-    rank=Int(1),
+    rank=Int(1, MAX_RANK),
     rng=SEED,
     max_entries=(Int(1), NONE),
 )

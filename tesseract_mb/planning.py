@@ -46,7 +46,9 @@ from ._validation import (
     Options,
     Real,
     as_generator,
+    as_real,
     check_float,
+    shown,
     user_stacklevel,
     validate_params,
 )
@@ -68,6 +70,12 @@ from .protocols import CPModelMixin, Model
 #: Largest rank of Pi_k: Q^pi(s) has rank at most k1 + k2 |S| (Theorem 1), and a projection
 #: onto more components than that is the identity; far above, the request is a mistake.
 MAX_PLAN_RANK = 10**6
+#: Largest ``n_iter`` of `bellman_iteration`: an iteration of even a two-state model costs about
+#: 2 ms (a backup and a Pi_k projection per state), so 10^4 take tens of seconds, and Q_t
+#: converges as gamma^t (10^4 iterations reach 4.5e-5 at gamma = 0.999).
+MAX_BELLMAN_ITER = 10**4
+#: Largest total of projection sweeps, ``n_iter * max_iter_projection``.
+MAX_PROJECTION_SWEEPS = 10**7
 
 __all__ = [
     "IMPROVEMENTS",
@@ -121,14 +129,19 @@ def as_planning_model(model: Model, gamma: float | None = None) -> PlanningModel
     """
     if isinstance(model, PlanningModel) and gamma is None:
         return model
+    what = (
+        "The 'model' parameter must have per-state 'rewards' and 'transitions' CP tensors "
+        f"(an MMDP or an estimator's model). Got {type(model).__name__}"
+    )
     try:
-        rewards = tuple(as_cp(r, name="rewards") for r in model.rewards)
-        transitions = tuple(as_cp(p, name="transitions") for p in model.transitions)
+        raw_rewards, raw_transitions = model.rewards, model.transitions
     except AttributeError as exc:
-        raise TypeError(
-            "The 'model' parameter must have per-state 'rewards' and 'transitions' CP tensors "
-            f"(an MMDP or an estimator's model). Got {type(model).__name__}."
-        ) from exc
+        raise TypeError(what + ".") from exc
+    try:
+        rewards = tuple(as_cp(r, name="model.rewards") for r in raw_rewards)
+        transitions = tuple(as_cp(p, name="model.transitions") for p in raw_transitions)
+    except (TypeError, ValueError) as exc:
+        raise InvalidParameterError(f"{what}: {exc}") from None
     if gamma is None:
         gamma = getattr(model, "gamma", None)
         if gamma is None:
@@ -179,6 +192,16 @@ def _check_q(q: Sequence[CPTensor], pm: PlanningModel, name: str = "q") -> tuple
         if cp_shape(x) != pm.action_shape:
             raise ValueError(f"'{name}[{s}]' has shape {cp_shape(x)}; expected {pm.action_shape}.")
     return out
+
+
+def _q_states(q: Sequence[CPTensor], func: str) -> tuple[CPTensor, ...]:
+    """Q as one CP tensor per state, checked (no model to compare the count with)."""
+    if isinstance(q, (CPTensor, str, bytes)) or not isinstance(q, Sequence) or len(q) == 0:
+        raise InvalidParameterError(
+            f"The 'q' parameter of {func} must be a non-empty sequence of CP tensors (one per "
+            f"state). Got {shown(q)} instead."
+        )
+    return tuple(as_cp(x, name=f"q[{s}]") for s, x in enumerate(q))
 
 
 # ---------------------------------------------------------------------- Bellman operator
@@ -320,7 +343,7 @@ def q_distance(
 
 
 def _state_weights(weights: ArrayLike | None, n_states: int, name: str) -> NDArray[np.float64]:
-    rho = np.ones(n_states) if weights is None else np.asarray(weights, dtype=float)
+    rho = np.ones(n_states) if weights is None else as_real(weights, name)
     if (
         rho.shape != (n_states,)
         or not np.all(np.isfinite(rho))
@@ -575,7 +598,7 @@ def _zero_q(pm: PlanningModel) -> list[CPTensor]:
     policy=Checked("an (|S|, n, |U|) array of per-agent distributions"),
     rank=Int(1, MAX_PLAN_RANK),
     gamma=(Real(0.0, 1.0, high_open=True), NONE),
-    n_iter=Int(1, MAX_ITER),
+    n_iter=Int(1, MAX_BELLMAN_ITER),
     tol=(Real(0.0), NONE),
     q0=(Checked("a sequence of CP tensors, one per state"), NONE),
     state_weights=Checked("|S| non-negative weights, not all zero, or None"),
@@ -619,6 +642,12 @@ def bellman_iteration(
         off inside Algorithm 1, where the exact evaluation is what the iteration replaces.
     """
     f = "bellman_iteration"
+    if n_iter * max_iter_projection > MAX_PROJECTION_SWEEPS:
+        raise ValueError(
+            f"{f}: 'n_iter' ({n_iter}) times 'max_iter_projection' ({max_iter_projection}) "
+            f"allows {n_iter * max_iter_projection:.3g} projection sweeps; at most "
+            f"{MAX_PROJECTION_SWEEPS:.0e}."
+        )
     pm, pi = _check_model_policy(model, policy, gamma)
     gen = as_generator(rng)
     backup_size = max(
@@ -702,14 +731,10 @@ def greedy_actions(
     random joint actions, the best local maximum kept (not guaranteed global).
     """
     f = "greedy_actions"
-    if isinstance(q, (str, bytes)) or len(q) == 0:
-        raise ValueError(
-            f"The 'q' parameter of {f} must be a non-empty sequence of CP tensors (one per state)."
-        )
+    q = _q_states(q, f)
     gen = as_generator(rng)
     acts, vals = [], []
-    for x in q:
-        cp = as_cp(x, name="q")
+    for cp in q:
         shape = cp_shape(cp)
         if math.prod(shape) <= exact_max_entries:
             value, index = max_entry(cp, max_entries=exact_max_entries)
@@ -772,7 +797,8 @@ def improve_policy(
       (the factorised analogue of a Boltzmann policy).
     """
     f = "improve_policy"
-    shape = cp_shape(as_cp(q[0], name="q"))
+    q = _q_states(q, f)
+    shape = cp_shape(q[0])
     if actions is None:
         acts, _ = greedy_actions(
             q, exact_max_entries=exact_max_entries, n_restarts=n_restarts, rng=rng

@@ -23,7 +23,9 @@ from ._validation import (
     Instance,
     Int,
     Real,
+    as_array,
     as_generator,
+    as_real,
     check_float,
     check_int,
     check_param,
@@ -80,10 +82,7 @@ def check_policy(
     if action_counts is not None:
         counts = _check_counts(action_counts)
         n_agents, n_actions = len(counts), max(counts)
-    try:
-        pi = np.asarray(policy, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"The {name!r} parameter must be a float array (|S|, n, |U|).") from exc
+    pi = as_real(policy, name)
     want = (n_states, n_agents, n_actions)
     if pi.ndim != 3 or any(w is not None and w != g for w, g in zip(want, pi.shape, strict=True)):
         shown = "(" + ", ".join("*" if w is None else str(w) for w in want) + ")"
@@ -284,11 +283,11 @@ def deterministic_policy(actions: ArrayLike, n_actions: int | Sequence[int]) -> 
     ``n_actions`` is |U| for every agent or one count per agent (|U| is then the largest).
     """
     f = "deterministic_policy"
-    a = np.asarray(actions)
-    if a.ndim != 2 or not np.issubdtype(a.dtype, np.integer):
+    a = as_array(actions, "actions", "deterministic_policy")
+    if a.ndim != 2 or not np.issubdtype(a.dtype, np.integer) or 0 in a.shape:
         raise ValueError(
             "The 'actions' parameter of deterministic_policy must be an integer array of shape "
-            f"(|S|, n). Got {a.dtype} array of shape {a.shape}."
+            f"(|S|, n) with |S|, n >= 1. Got {a.dtype} array of shape {a.shape}."
         )
     if isinstance(n_actions, numbers.Integral) and not isinstance(n_actions, bool):
         u = check_int(n_actions, "n_actions", low=1, func=f)
@@ -407,7 +406,7 @@ def stationary_distribution(transition_matrix: ArrayLike) -> NDArray[np.float64]
     Solved as a least-squares system ``[P^T - I; 1^T] rho = [0; 1]`` (LAPACK), which is exact
     for an ergodic chain (Assumption 3).
     """
-    p = np.asarray(transition_matrix, dtype=float)
+    p = as_real(transition_matrix, "transition_matrix", "stationary_distribution")
     if p.ndim != 2 or p.shape[0] != p.shape[1] or p.shape[0] < 1:
         raise ValueError(
             f"The 'transition_matrix' must be square with at least one state. Got shape {p.shape}."

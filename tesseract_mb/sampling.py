@@ -31,6 +31,7 @@ from ._validation import (
     Int,
     Options,
     Real,
+    as_array,
     as_generator,
     check_choice,
     check_int,
@@ -49,9 +50,13 @@ __all__ = [
     "save_dataset",
 ]
 
-#: Burn-in steps (each a step of every chain) `sample_transitions` accepts: more would run
-#: for hours, and the chains mix long before (the generated MMDPs' floor min_prob).
-MAX_BURN_IN = 10**6
+#: Burn-in steps (each a step of every chain) `sample_transitions` accepts: a step costs
+#: about 0.1 ms even for two agents (1 ms at n = 10 with 1000 chains), so more would run for
+#: minutes, and the chains mix long before (the generated MMDPs' floor min_prob).
+MAX_BURN_IN = 10**5
+#: Largest burn-in in transitions (burn_in * n_chains): 0.3 us each at n = 2, 1.3 us at
+#: n = 10 (measured with 10^5 chains), so at most about 30 s of discarded steps.
+MAX_BURN_IN_TRANSITIONS = 2 * 10**7
 
 REWARD_NOISES: tuple[str, ...] = ("bernoulli", "gaussian", "none")
 #: Largest |S| and per-agent |U_i| a dataset may declare: models hold arrays of these sizes
@@ -238,8 +243,19 @@ class Dataset:
                 "Dataset 'policies' must have shape (m, |S|, n, |U|) = "
                 f"(m, {self.n_states}, {self.n_agents}, {self.n_actions}). Got {pols.shape}."
             )
-        for j in range(pols.shape[0]):
-            check_policy(pols[j], action_counts=self.action_counts, name=f"policies[{j}]")
+        if pols.shape[0]:
+            # all policies in one check (a dataset grown episode by episode holds thousands);
+            # only a failure is located policy by policy, for the message
+            try:
+                check_policy(
+                    pols.reshape(-1, *pols.shape[2:]),
+                    action_counts=self.action_counts,
+                    name="policies",
+                )
+            except ValueError:
+                for j in range(pols.shape[0]):
+                    check_policy(pols[j], action_counts=self.action_counts, name=f"policies[{j}]")
+                raise
         if self.n_samples and (
             self.policy_index.min() < -1 or self.policy_index.max() >= pols.shape[0]
         ):
@@ -316,7 +332,7 @@ class Dataset:
         n_rows = st.shape[0]
         if n_rows == 0:
             raise ValueError(f"The 'states' parameter of {f} holds no transitions; need N >= 1.")
-        ac_raw = np.asarray(actions)
+        ac_raw = as_array(actions, "actions", f)
         if ac_raw.ndim == 1:
             ac_raw = ac_raw[:, None]
         ac = _int_column(ac_raw, "actions", f, ndim=2, rows=n_rows)
@@ -704,10 +720,21 @@ def sample_transitions(
     ns, n, nu = mmdp.n_states, mmdp.n_agents, mmdp.n_actions
     pi = check_policy(policy, n_states=ns, action_counts=mmdp.action_shape)
     chains = min(n_samples, 1000) if n_chains is None else n_chains
+    if burn_in * chains > MAX_BURN_IN_TRANSITIONS:
+        raise ValueError(
+            f"{f}: 'burn_in' ({burn_in}) steps of n_chains={chains} chains are "
+            f"{burn_in * chains:.3g} discarded transitions; at most "
+            f"{MAX_BURN_IN_TRANSITIONS:.0e} (fewer chains or a shorter burn-in)."
+        )
     # the dataset's arrays: states, actions (n), rewards, next states, behaviour
     # probabilities, policy index and chain, 8 bytes each, and as much again while drawing
     size = math.ceil(n_samples / chains) * chains
-    check_memory(2 * 8 * (n + 6) * size, f"n_samples={n_samples}: the samples", f)
+    check_memory(
+        2 * 8 * (n + 6) * size,
+        f"n_samples={n_samples} in n_chains={chains} chains ({size} samples, a whole step of "
+        "every chain)",
+        f,
+    )
     gen = as_generator(rng)
     if initial_states is None:
         state = gen.integers(0, ns, size=chains)
@@ -827,6 +854,10 @@ def load_dataset(path: str | Path) -> Dataset:
         raise ValueError(
             f"Dataset file {str(path)!r} is invalid: the field 'action_counts' must be a 1-d "
             f"integer array. Got a {counts.dtype} array of shape {counts.shape}."
+        )
+    if data["states"].size == 0:
+        raise ValueError(
+            f"Dataset file {str(path)!r} holds no transitions; a dataset needs at least one."
         )
     try:
         # .item() hands Dataset the stored Python scalar, so its type checks apply (a size of

@@ -283,12 +283,15 @@ def _grid_points(start: int, max_samples: int, growth: float) -> int:
     return min(max_samples - start + 1, math.floor(logs / math.log(growth)) + 1)
 
 
-def _check_grid(start: int, max_samples: int, growth: float, func: str) -> int:
-    """The grid's point count, refused above `MAX_GRID_POINTS` (``max_samples >= start``)."""
+def _check_grid(
+    start: int, max_samples: int, growth: float, func: str, start_from: str = ""
+) -> int:
+    """The grid's point count, refused above `MAX_GRID_POINTS` (``max_samples >= start``);
+    ``start_from`` says where a default start came from."""
     if max_samples < start:
         raise ValueError(
             f"The 'max_samples' parameter of {func} must be an int in [{start}, inf) (at least "
-            f"start). Got {max_samples!r} instead."
+            f"start{start_from}). Got {max_samples!r} instead."
         )
     points = _grid_points(start, max_samples, growth)
     if points > MAX_GRID_POINTS:
@@ -446,12 +449,14 @@ def _plan(
     the method's largest rank, the largest dataset, the grid, the fits and the draws."""
     _check_memory(n, u, k, seeds, None, func)  # bounds the instances (and the rank) first
     _check_method_size(method, n, u, k, func)
+    start_from = ""
     if start is None:
         start = default_start(method, n, u, k)
+        start_from = f", whose default is {method}'s for n_agents={n}, n_actions={u} and rank={k}"
     if max_samples is None:
         max_samples = max(start, default_max_samples(method, n, u, k))
     _check_memory(n, u, k, seeds, max_samples, func)
-    points = _check_grid(start, max_samples, growth, func)
+    points = _check_grid(start, max_samples, growth, func, start_from)
     if seeds * points > MAX_FITS:
         raise ValueError(
             f"{func}: seeds={seeds} and a grid of up to {points} sample sizes (start={start}, "

@@ -47,6 +47,7 @@ from ._validation import (
     Instance,
     Int,
     Real,
+    as_real,
     check_float,
     validate_params,
 )
@@ -189,12 +190,7 @@ def lemma1_f_interval(eps: float, n_states: int) -> tuple[float, float]:
 
 def _f_array(f: float | ArrayLike, *, func: str) -> NDArray[np.float64]:
     allowed = "a positive finite float or an array of them (f = 1 / row sum of P-hat)"
-    try:
-        arr = np.asarray(f, dtype=float)
-    except (TypeError, ValueError):
-        raise TypeError(
-            f"The 'f' parameter of {func} must be {allowed}. Got {type(f).__name__} instead."
-        ) from None
+    arr = as_real(f, "f", func)  # strings, complex, ragged and huge ints refused
     bad = ~(np.isfinite(arr) & (arr > 0))
     if np.any(bad):
         where = np.unravel_index(int(np.argmax(bad)), arr.shape) if arr.ndim else ()
@@ -327,13 +323,14 @@ def theorem2_policy_floor(
         c = _coherence(r)
         if c.rank == 0:
             continue
-        ratio = 3.0 * k * frobenius_norm(r) / eps
-        if ratio <= 1.0:
+        scale = 3.0 * k * frobenius_norm(r)
+        # a difference of logs: the ratio itself overflows for a subnormal eps
+        log_term = math.log(scale) - math.log(eps)
+        if log_term <= 0.0:
             raise ValueError(
-                f"The 'eps' parameter ({eps:g}) must be below 3 k ||R(s)||_F = {ratio * eps:.4g} "
+                f"The 'eps' parameter ({eps:g}) must be below 3 k ||R(s)||_F = {scale:.4g} "
                 "for Eq. (4): its log(3 k ||R(s)||_F / eps) is not positive otherwise."
             )
-        log_term = math.log(ratio)
         val = (
             c1
             * c.mu**6
@@ -473,9 +470,12 @@ def theorem2_terms(
         )
     t_mix = mixing_time(p_pi, rho_min / 4.0)
     r_norms = np.array([frobenius_norm(mmdp.reward(s)) for s in range(ns)])
-    n1 = float(max(math.log(12.0 * math.sqrt(k) * r_norms[s] / eps) / rho[s] for s in range(ns)))
+    log_eps = math.log(eps)  # logs of ratios as differences: r / eps overflows for tiny eps
+    n1 = float(
+        max((math.log(12.0 * math.sqrt(k) * r_norms[s]) - log_eps) / rho[s] for s in range(ns))
+    )
     n1 = max(n1, 0.0)
-    log_prod = float(np.sum(np.log2(r_norms))) + math.log2(12.0 * math.sqrt(k) / eps)
+    log_prod = float(np.sum(np.log2(r_norms))) + math.log2(12.0 * math.sqrt(k)) - math.log2(eps)
     p_eps = float(np.clip(1.0 - u**-5.0 * log_prod, 0.0, 1.0))
     eta = 0.5 * (p_eps - 0.5)
     # Products and quotients, never a power of a tiny float (which would underflow to a zero

@@ -682,7 +682,11 @@ def test_sizes_that_would_hang_are_refused_before_any_work(tmp_path, capsys) -> 
     assert main(["generate", "--agents", "2", "--actions", "2", "-o", str(model)]) == 0
     capsys.readouterr()
     cases = [
-        (["generate", "--agents", "1000000000", "-o", str(tmp_path / "g.npz")], "factor entries"),
+        (["generate", "--agents", "1000000000", "-o", str(tmp_path / "g.npz")], "'n_agents'"),
+        (
+            ["generate", "--agents", "5000", "--actions", "100000", "-o", str(tmp_path / "g.npz")],
+            "factor entries",
+        ),
         (
             ["sample", "-m", str(model), "--burn-in", "10000000000", "-o", str(tmp_path / "s.npz")],
             "'burn_in'",

@@ -282,7 +282,7 @@ def test_scale_matches_dense_and_copies(c):
 
 @pytest.mark.parametrize("c", [np.nan, np.inf, -np.inf])
 def test_scale_rejects_non_finite(c):
-    with pytest.raises(ValueError, match="The scale 'c' must be finite"):
+    with pytest.raises(ValueError, match="The 'c' parameter of scale must be a finite float"):
         scale(rand_cp((2, 2), 1, 0), c)
 
 

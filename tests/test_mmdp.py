@@ -1076,7 +1076,7 @@ BAD_GENERATE = [
     ({"n_agents": True}, TypeError, "'n_agents'"),
     ({"n_actions": 3.0}, TypeError, "'n_actions'"),
     ({"n_states": "2"}, TypeError, "'n_states'"),
-    ({"reward_rank": 0}, ValueError, r"'reward_rank'.*\[1, inf\).*Got 0"),
+    ({"reward_rank": 0}, ValueError, r"'reward_rank'.*\[1, 1000\].*Got 0"),
     ({"transition_rank": -1}, ValueError, "'transition_rank'"),
     ({"reward_rank": True}, TypeError, "'reward_rank'"),
     ({"transition_rank": 2.0}, TypeError, "'transition_rank'"),

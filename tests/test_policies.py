@@ -256,7 +256,7 @@ def test_check_policy_names_the_parameter_and_rejects_non_numbers() -> None:
         check_policy(bad, name="behaviour")
     with pytest.raises(ValueError, match="'behaviour' parameter must have shape"):
         check_policy(np.ones(3), name="behaviour")
-    with pytest.raises(TypeError, match="'policy' parameter must be a float array"):
+    with pytest.raises(TypeError, match="'policy' parameter must be real numbers"):
         check_policy("uniform")
     with pytest.raises(TypeError, match="'policy'"):
         check_policy([[[0.5, "x"]]])

@@ -50,7 +50,7 @@ def test_one_message_template_names_function_parameter_allowed_and_given() -> No
     with pytest.raises(InvalidParameterError) as err:
         tm.generate_mmdp(0, 3, 2)
     assert str(err.value) == (
-        "The 'n_agents' parameter of generate_mmdp must be an int in [1, inf). Got 0 instead."
+        "The 'n_agents' parameter of generate_mmdp must be an int in [1, 10000]. Got 0 instead."
     )
     # a wrong type and a wrong value are the same mistake: both except clauses catch it
     assert isinstance(err.value, ValueError)
@@ -169,8 +169,16 @@ def test_bounds_refuse_values_that_would_hang() -> None:
         tm.greedy_actions(tm.evaluate_policy(m, tm.uniform_policy(1, 3, 3)).q, n_restarts=10**9)
     with pytest.raises(ValueError, match=r"environment steps, .* at most 1e\+08"):
         tm.run_tesseract(m, n_episodes=10**4, episode_length=10**3, n_chains=100)
-    with pytest.raises(ValueError, match=r"10\^1000000000 joint actions|10\^1000000000"):
+    with pytest.raises(ValueError, match=r"'n_agents' parameter of tensor_game .* 10000\]"):
         tm.tensor_game(10**9, 10, 2)
+    with pytest.raises(ValueError, match=r"10\^200 joint actions"):
+        tm.tensor_game(200, 10, 2)  # the dense reward would need 10^200 entries
+    with pytest.raises(ValueError, match=r"'n_episodes' parameter of run_tesseract .* 10000\]"):
+        tm.run_tesseract(m, n_episodes=10**5, episode_length=1, n_chains=1)
+    with pytest.raises(ValueError, match=r"'n_iter' parameter of bellman_iteration .* 10000\]"):
+        tm.bellman_iteration(m, tm.uniform_policy(1, 3, 3), 2, n_iter=10**6)
+    with pytest.raises(ValueError, match=r"'burn_in' \(100\) steps of n_chains=1000000 chains"):
+        tm.sample_transitions(m, tm.uniform_policy(1, 3, 3), 50, n_chains=10**6)
 
 
 def test_warnings_point_at_the_callers_line() -> None:

@@ -51,12 +51,15 @@ from .._validation import (
     MAX_RESTARTS,
     NONE,
     SEED,
+    SHAPE,
     Checked,
     Flag,
     Int,
     Options,
     Real,
+    as_array,
     as_generator,
+    as_real,
     check_choice,
     check_int,
     user_stacklevel,
@@ -332,7 +335,7 @@ def _check_problem(
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], bool]:
     """Validated (coords, values as (m, d), counts, whether values had a trailing mode);
     errors name ``func`` (the completion solvers share this check)."""
-    idx = np.asarray(coords)
+    idx = as_array(coords, "coords", func)
     n = len(shape)
     if (
         idx.ndim != 2
@@ -348,7 +351,7 @@ def _check_problem(
         raise ValueError(f"{func} needs at least one observed entry; 'coords' is empty.")
     if idx.min() < 0 or np.any(idx.max(axis=0) >= np.asarray(shape)):
         raise ValueError(f"The 'coords' parameter of {func} must lie inside shape {shape}.")
-    y = np.asarray(values, dtype=float)
+    y = as_real(values, "values", func)
     trailing = y.ndim == 2
     if y.ndim == 1:
         y = y[:, None]
@@ -368,7 +371,7 @@ def _check_problem(
     if counts is None:
         c = np.ones(m)
     else:
-        c = np.asarray(counts, dtype=float)
+        c = as_real(counts, "counts", func)
         if c.shape != (m,) or not np.all(np.isfinite(c)) or c.min() < 0:
             raise ValueError(
                 f"The 'counts' parameter of {func} must be {m} finite non-negative weights."
@@ -772,7 +775,7 @@ def _to_cp(st: _State, trailing: bool, simplex_rows: bool) -> CPTensor:
 @validate_params(
     coords=Checked("an int array (m, n) of entries inside shape"),
     values=Checked("m finite values, shape (m,) or (m, d)"),
-    shape=Checked("a tuple of ints >= 1"),
+    shape=SHAPE,
     rank=Int(1, MAX_RANK),
     counts=Checked("m finite non-negative weights, or None"),
     ridge=Real(0.0),
@@ -1085,7 +1088,7 @@ def ridge_unit(values: ArrayLike, counts: ArrayLike | None, rank: int, order: in
 @validate_params(
     coords=Checked("an int array (m, n) of entries inside shape"),
     values=Checked("m finite values, shape (m,) or (m, d)"),
-    shape=Checked("a tuple of ints >= 1"),
+    shape=SHAPE,
     rank=Int(1, MAX_RANK),
     counts=Checked("m finite non-negative weights, or None"),
     ridges=Checked("non-negative finite ridge values, or None"),

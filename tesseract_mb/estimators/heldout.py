@@ -313,6 +313,11 @@ def heldout_report(
             f"Got {methods!r} instead."
         )
     names = tuple(ESTIMATORS)
+    if len(methods) == 0:
+        raise ValueError(
+            f"The 'methods' parameter of {f} must name at least one estimator (the tabular "
+            "baseline is always scored beside them)."
+        )
     for name in methods:
         check_choice(name, "methods", names, func=f)
     for name, opts in (options or {}).items():

@@ -50,6 +50,7 @@ from .._validation import (
     MAX_RANK,
     MAX_RESTARTS,
     SEED,
+    SHAPE,
     Checked,
     Int,
     Real,
@@ -482,7 +483,7 @@ def _to_cp(a: list[NDArray[np.float64]]) -> CPTensor:
 @validate_params(
     coords=Checked("an int array (m, n) of entries inside shape"),
     values=Checked("m finite values, shape (m,) or (m, d)"),
-    shape=Checked("a tuple of ints >= 1"),
+    shape=SHAPE,
     rank=Int(1, MAX_RANK),
     counts=Checked("m finite non-negative weights, or None"),
     ridge=Real(0.0),

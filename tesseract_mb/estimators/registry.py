@@ -228,6 +228,12 @@ def _fit_als(
             f"fit_model('als'): reward_loss={reward_loss!r} needs structure='per-state' "
             f"(the joint fit has least squares only); got structure={structure!r}."
         )
+    if structure != "per-state" and "auto" in (reward_rank, transition_rank):
+        raise ValueError(
+            f"fit_model('als'): ranks 'auto' are chosen per state; structure={structure!r} "
+            "needs int 'reward_rank' and 'transition_rank' (CLI: --fit-structure with "
+            "--reward-rank K --transition-rank K)."
+        )
     kw: dict[str, Any] = dict(
         reward_rank=reward_rank, transition_rank=transition_rank, holdout=holdout, gamma=gamma
     )
