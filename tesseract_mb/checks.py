@@ -553,19 +553,19 @@ def _configs(
         for key, given in (("agents", agents), ("actions", actions), ("states", states))
     }
     methods: tuple[str | None, ...] = (None,)
+    if estimators is not None and (
+        isinstance(estimators, str | bytes) or not isinstance(estimators, Sequence)
+    ):
+        raise TypeError(
+            f"The 'estimators' parameter of {func} must be a sequence of registered "
+            f"estimator names, or None. Got {estimators!r} instead."
+        )
+    if estimators is not None and len(estimators) == 0:
+        raise ValueError(
+            f"The 'estimators' parameter of {func} must name at least one estimator, or be "
+            "None (all of them)."
+        )
     if name in ("lemma1", "theorem3"):
-        if estimators is not None and (
-            isinstance(estimators, str | bytes) or not isinstance(estimators, Sequence)
-        ):
-            raise TypeError(
-                f"The 'estimators' parameter of {func} must be a sequence of registered "
-                f"estimator names, or None. Got {estimators!r} instead."
-            )
-        if estimators is not None and len(estimators) == 0:
-            raise ValueError(
-                f"The 'estimators' parameter of {func} must name at least one estimator, or be "
-                "None (all of them)."
-            )
         names = estimator_names()
         methods = tuple(
             dict.fromkeys(

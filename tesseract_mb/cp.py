@@ -467,6 +467,10 @@ def _point_entries(
     return (uniq % size).astype(np.intp), (uniq // size).astype(np.intp), summed
 
 
+#: Largest number of factor entries `constant_cp` and `random_cp` allocate (8 GB of floats).
+MAX_FACTOR_ENTRIES = 10**9
+
+
 def constant_cp(value: float, shape: Sequence[int], *, last: ArrayLike | None = None) -> CPTensor:
     """The rank-1 CP tensor equal to ``value`` everywhere on ``shape``; with ``last`` (a
     vector), an extra final mode carrying ``value * last`` (e.g. one next-state row for
@@ -483,9 +487,18 @@ def constant_cp(value: float, shape: Sequence[int], *, last: ArrayLike | None = 
         raise TypeError("The 'shape' parameter of constant_cp must be a sequence of ints >= 1.")
     shape = [check_int(s, "shape", low=1, func="constant_cp") for s in shape]
     value = check_float(value, "value", func="constant_cp")
+    if not shape and last is None:
+        raise ValueError("The 'shape' parameter of constant_cp needs at least one mode.")
+    if sum(shape) > MAX_FACTOR_ENTRIES:
+        raise ValueError(
+            f"The 'shape' parameter of constant_cp makes {sum(shape):.3g} factor entries; at "
+            f"most {MAX_FACTOR_ENTRIES:.0e}."
+        )
     factors = [np.ones((s, 1)) for s in shape]
     if last is not None:
         last = check_finite_array(last, "last", ndim=1, func="constant_cp")
+        if last.size == 0:
+            raise ValueError("The 'last' parameter of constant_cp must not be empty.")
         factors.append(last.reshape(-1, 1))
     return CPTensor((np.array([float(value)]), factors))
 
@@ -537,10 +550,10 @@ def random_cp(
             f"Got {type(rng).__name__} instead."
         )
     entries = sum(shape) * rank
-    if entries > 10**9:
+    if entries > MAX_FACTOR_ENTRIES:
         raise ValueError(
             f"random_cp: shape and rank={rank} make {entries:.3g} factor entries "
-            f"({entries * 8 / 2**30:.3g} GiB); at most 1e+09."
+            f"({entries * 8 / 2**30:.3g} GiB); at most {MAX_FACTOR_ENTRIES:.0e}."
         )
     if check_param(nonnegative, "nonnegative", Flag(), "random_cp"):
         factors = [rng.random((s, rank)) for s in shape]

@@ -50,6 +50,10 @@ __all__ = [
     "save_dataset",
 ]
 
+#: Largest number of states a dataset declares: every policy it holds is an (|S|, n, |U|)
+#: array.
+MAX_STATES = 10**8
+
 #: Burn-in steps (each a step of every chain) `sample_transitions` accepts: a step costs
 #: about 0.1 ms even for two agents (1 ms at n = 10 with 1000 chains), so more would run for
 #: minutes, and the chains mix long before (the generated MMDPs' floor min_prob).
@@ -348,7 +352,7 @@ class Dataset:
             _check_inferred(np.concatenate([st, nx]), "'states' / 'next_states'", "n_states", f)
             ns = seen_states
         else:
-            ns = check_int(n_states, "n_states", low=1, func=f)
+            ns = check_int(n_states, "n_states", low=1, high=MAX_STATES, func=f)
             for name, arr in (("states", st), ("next_states", nx)):
                 _check_below(arr, ns, name, f, what="n_states")
         for i in range(n_agents):
@@ -591,7 +595,7 @@ def _int_column(
 
 
 def _float_column(value: ArrayLike, name: str, func: str, *, rows: int) -> NDArray[np.float64]:
-    arr = np.asarray(value)
+    arr = as_array(value, name, func)
     if arr.dtype.kind not in "iuf" or arr.ndim != 1 or arr.shape[0] != rows:
         raise TypeError(
             f"The {name!r} parameter of {func} must be a 1-d array of {rows} numbers. "

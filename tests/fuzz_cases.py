@@ -262,8 +262,10 @@ def _cli_verdict(case: CliCase, facts: Mapping[str, Any], seconds: float) -> Ver
     if code not in (1, 2):
         return Verdict("traceback", f"undocumented exit {code}: {lines[0]}", seconds)
     names = list(case.names)
-    if isinstance(case.value, str) and len(case.value) >= 3 and not case.value.startswith("-"):
-        names.append(f"@{case.value}")  # e.g. a subcommand's name: "... 'check theorem2'"
+    given = case.value if isinstance(case.value, tuple) else (case.value,)
+    for v in given:  # e.g. a check's name: "... not used by 'check theorem2'"
+        if isinstance(v, str) and len(v) >= 3 and not v.startswith("-"):
+            names.append(f"@{v}")
     if case.is_path and case.option:
         value = _flag_value(facts.get("argv", ()), case.option)
         if value is not None:
@@ -1618,7 +1620,8 @@ def _api_targets() -> dict[str, Target]:
         },
         {
             "dataset": DATASET,
-            "reward_fill": Spec("choice", choices=("zero", "mean"), low=0.0, high=1.0),
+            # a number is a documented fill (e.g. pessimistic -1 for unseen joint actions)
+            "reward_fill": Spec("choice", choices=("zero", "mean"), low=-1e300, high=1e300),
             "transition_fill": C("uniform", "marginal", "zero"),
             "gamma": GAMMA_OPT,
         },
@@ -2313,11 +2316,11 @@ def _api_targets() -> dict[str, Target]:
         _tm("MMDP"),
         mf,
         {
-            "reward_weights": A(mf["reward_weights"], nonneg=True),
+            "reward_weights": A(mf["reward_weights"]),
             "reward_factors": _factor_tuple(mf["reward_factors"]),
-            "transition_weights": A(mf["transition_weights"], nonneg=True),
+            "transition_weights": A(mf["transition_weights"]),
             "transition_factors": _factor_tuple(mf["transition_factors"]),
-            "next_state_factors": A(mf["next_state_factors"], nonneg=True),
+            "next_state_factors": A(mf["next_state_factors"]),
             "gamma": GAMMA,
             "reward_rank": I(1),
             "transition_rank": I(1),

@@ -583,7 +583,7 @@ def _choice_param(s: fc.Spec) -> st.SearchStrategy[tuple[Any, bool, str]]:
         ("", True, "''"),
         ("bogus", True, "'bogus'"),
         (None, not s.optional, "None"),
-        (3, True, "3"),
+        (3, s.high is None or not s.low <= 3 <= s.high, "3"),  # a number where one is allowed
         (list(s.choices[:1]), True, repr(list(s.choices[:1]))),
     ]
     fixed += [(c.upper(), c.upper() not in s.choices, repr(c.upper())) for c in s.choices]

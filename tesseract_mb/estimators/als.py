@@ -372,9 +372,10 @@ def _check_problem(
         c = np.ones(m)
     else:
         c = as_real(counts, "counts", func)
-        if c.shape != (m,) or not np.all(np.isfinite(c)) or c.min() < 0:
+        if c.shape != (m,) or not np.all(np.isfinite(c)) or c.min() < 0 or not c.sum() > 0:
             raise ValueError(
-                f"The 'counts' parameter of {func} must be {m} finite non-negative weights."
+                f"The 'counts' parameter of {func} must be {m} finite non-negative weights, "
+                "not all zero."
             )
     return idx.astype(np.int64, copy=False), y, c, trailing
 
