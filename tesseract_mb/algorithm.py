@@ -270,6 +270,10 @@ def _setup(
 #: Most environment steps a run may take (n_episodes x episode_length x n_chains): every
 #: step is kept in the dataset, about 8 (n + 4) bytes each.
 MAX_TOTAL_STEPS = 10**8
+#: Largest number of sequential steps (n_episodes * episode_length): a step of even the
+#: smallest game costs about 0.1 ms (an environment's own step usually more), so 2 x 10^5
+#: take tens of seconds.
+MAX_SEQUENTIAL_STEPS = 2 * 10**5
 
 _RANK = (Int(1, MAX_RANK), Options(("auto",)), NONE)
 
@@ -413,6 +417,13 @@ def run_tesseract(
             f"n_chains={n_chains} make {steps:.3g} environment steps, all kept in the dataset "
             f"(about {steps * 8 * 9 / 2**30:.3g} GiB for 5 agents); at most "
             f"{MAX_TOTAL_STEPS:.0e}."
+        )
+    if n_episodes * episode_length > MAX_SEQUENTIAL_STEPS:
+        raise ValueError(
+            f"{f}: n_episodes={n_episodes} x episode_length={episode_length} make "
+            f"{n_episodes * episode_length:.3g} steps one after the other (the chains run side "
+            f"by side); at most {MAX_SEQUENTIAL_STEPS:.0e} (more chains and shorter episodes "
+            "collect as much data faster)."
         )
     if callback is not None and not callable(callback):
         raise TypeError(f"The 'callback' parameter of {f} must be callable or None.")

@@ -565,13 +565,14 @@ def _configs(
             f"The 'estimators' parameter of {func} must name at least one estimator, or be "
             "None (all of them)."
         )
-    if name in ("lemma1", "theorem3"):
-        names = estimator_names()
-        methods = tuple(
-            dict.fromkeys(
-                check_choice(e, "estimator", names, func=func) for e in estimators or ESTIMATORS
-            )
+    names = estimator_names()
+    chosen = tuple(
+        dict.fromkeys(
+            check_choice(e, "estimators", names, func=func) for e in estimators or ESTIMATORS
         )
+    )
+    if name in ("lemma1", "theorem3"):
+        methods = chosen
     total = (
         len(sizes["agents"])
         * len(sizes["actions"])

@@ -784,7 +784,10 @@ def _build_parser() -> _Parser:
         "the first one missing)",
     )
     p.add_argument(
-        "--seeds", type=_int_at_least(1), default=None, help="instances per configuration"
+        "--seeds",
+        type=_int_at_least(1),
+        default=None,
+        help="instances per configuration (at most 100)",
     )
     p.add_argument(
         "--scheduler",

@@ -679,6 +679,12 @@ class ExperimentResult:
     sweep: SweepResult
 
 
+#: Largest ``seeds`` (instances per configuration) of an experiment: the figures show medians
+#: and interquartile bands, which 100 instances pin down (the paper uses 5-10); more would run
+#: for hours on the full grids.
+MAX_SEEDS = 100
+
+
 def run_experiment(
     name: str,
     *,
@@ -705,6 +711,7 @@ def run_experiment(
         seeds if seeds is not None else (spec.quick_seeds if quick else spec.seeds),
         "seeds",
         low=1,
+        high=MAX_SEEDS,
         func="run_experiment",
     )
     root_seed = check_int(root_seed, "root_seed", low=0, func="run_experiment")

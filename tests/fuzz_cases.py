@@ -2384,7 +2384,11 @@ def _api_targets() -> dict[str, Target]:
     t["cp.constant_cp"] = Target(
         _tm("cp.constant_cp"),
         {"value": 0.5, "shape": (2, 3), "last": None},
-        {"value": Fl(), "shape": Spec("ints", low=1), "last": A(np.ones(3), optional=True)},
+        {
+            "value": Fl(),
+            "shape": Spec("ints", low=1),
+            "last": A(np.ones(3), optional=True, fixed_shape=False),
+        },
         related={"last": ("shape",), "shape": ("last",)},
     )
     t["cp.contract"] = Target(

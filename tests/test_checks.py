@@ -144,7 +144,7 @@ def test_cli_check_json_lists_every_check(capsys: pytest.CaptureFixture[str]) ->
         ({"name": "theorem4"}, "'name'"),
         ({"name": "theorem1", "instances": 0}, "'instances'"),
         ({"name": "theorem1", "agents": (0,)}, "'agents'"),
-        ({"name": "lemma1", "estimators": ("magic",)}, "'estimator'"),
+        ({"name": "lemma1", "estimators": ("magic",)}, "'estimators'"),
         ({"name": "theorem1", "seed": -1}, "'seed'"),
     ],
 )

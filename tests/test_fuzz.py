@@ -750,7 +750,8 @@ def _bad_array(s: fc.Spec, a: np.ndarray) -> bool:
         return True
     if s.unit and np.any((a < 0) | (a > 1)):
         return True
-    return bool(s.simplex and not np.allclose(a.sum(axis=-1), 1.0, atol=1e-9))
+    with np.errstate(over="ignore", invalid="ignore"):  # 1e308 entries overflow the row sum
+        return bool(s.simplex and not np.allclose(a.sum(axis=-1), 1.0, atol=1e-9))
 
 
 def _array_param(s: fc.Spec) -> st.SearchStrategy[tuple[Any, bool, str]]:

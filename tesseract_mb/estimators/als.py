@@ -86,6 +86,16 @@ INITS: tuple[str, ...] = ("svd", "random")
 #: 1e10 < 1.8e308), and no reward or probability comes near it.
 MAX_ABS_VALUE = 1e144
 
+#: The constraints of a completion problem's parameters (coords, values, shape, rank, counts),
+#: shared by the solvers' `validate_params` declarations; `_check_problem` checks them.
+PROBLEM_CONSTRAINTS: dict[str, Any] = dict(
+    coords=Checked("an int array (m, n) of entries inside shape"),
+    values=Checked("m finite values, shape (m,) or (m, d)"),
+    shape=SHAPE,
+    rank=Int(1, MAX_RANK),
+    counts=Checked("m finite non-negative weights, not all zero, or None"),
+)
+
 #: Solvers of `fit_cp_als`: alternating least squares, or Levenberg-Marquardt (lm.py).
 SOLVERS: tuple[str, ...] = ("als", "lm")
 
@@ -774,11 +784,7 @@ def _to_cp(st: _State, trailing: bool, simplex_rows: bool) -> CPTensor:
 
 
 @validate_params(
-    coords=Checked("an int array (m, n) of entries inside shape"),
-    values=Checked("m finite values, shape (m,) or (m, d)"),
-    shape=SHAPE,
-    rank=Int(1, MAX_RANK),
-    counts=Checked("m finite non-negative weights, or None"),
+    **PROBLEM_CONSTRAINTS,
     ridge=Real(0.0),
     simplex_rows=Flag(),
     init=Checked("'svd', 'random' (with solver='lm' also 'auto', 'signs') or a CP tensor"),
@@ -1087,11 +1093,7 @@ def ridge_unit(values: ArrayLike, counts: ArrayLike | None, rank: int, order: in
 
 
 @validate_params(
-    coords=Checked("an int array (m, n) of entries inside shape"),
-    values=Checked("m finite values, shape (m,) or (m, d)"),
-    shape=SHAPE,
-    rank=Int(1, MAX_RANK),
-    counts=Checked("m finite non-negative weights, or None"),
+    **PROBLEM_CONSTRAINTS,
     ridges=Checked("non-negative finite ridge values, or None"),
     holdout=Real(0.0, 0.5, low_open=True),
     simplex_rows=Flag(),

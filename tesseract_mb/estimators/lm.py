@@ -47,10 +47,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from .._validation import (
     MAX_ITER,
-    MAX_RANK,
     MAX_RESTARTS,
     SEED,
-    SHAPE,
     Checked,
     Int,
     Real,
@@ -61,7 +59,7 @@ from .._validation import (
     validate_params,
 )
 from ..cp import CPTensor, as_cp, cp_shape
-from .als import ConvergenceWarning, CPFit, _check_problem, unfolding_gram
+from .als import PROBLEM_CONSTRAINTS, ConvergenceWarning, CPFit, _check_problem, unfolding_gram
 
 __all__ = ["LM_INITS", "LMFit", "SuspectFitWarning", "fit_cp_lm", "lm_cost"]
 
@@ -481,11 +479,7 @@ def _to_cp(a: list[NDArray[np.float64]]) -> CPTensor:
 
 
 @validate_params(
-    coords=Checked("an int array (m, n) of entries inside shape"),
-    values=Checked("m finite values, shape (m,) or (m, d)"),
-    shape=SHAPE,
-    rank=Int(1, MAX_RANK),
-    counts=Checked("m finite non-negative weights, or None"),
+    **PROBLEM_CONSTRAINTS,
     ridge=Real(0.0),
     init=Checked(f"one of {', '.join(map(repr, LM_INITS))}, or a CP tensor"),
     n_restarts=Int(1, MAX_RESTARTS),
