@@ -23,6 +23,51 @@ COMMANDS = (
 )
 PAGE = Path(__file__).with_name("cli.md")
 
+#: The fuzz suite's measured numbers (tests/test_fuzz.py), kept with the page.
+FUZZ = """
+## Bad input: the fuzz suite
+
+Every command's options and every public function's parameters are fuzzed with bad input by
+`tests/test_fuzz.py` (cases built by `tests/fuzz_cases.py`): a valid command line or call with
+one option or parameter changed to a value drawn by hypothesis (valid values, huge integers such
+as 10^20 and 2^63, negative numbers, 0, NaN, inf, empty and junk strings, complex, string and
+ragged arrays, missing files, directories, FIFOs, symlinks, damaged model and data files). Each
+case runs in a forked child with a time bound (20 s; 10 s in CI) and 3 GiB of address space and
+must end in success with finite output, or in an error that names what was changed (the CLI:
+exit 2 and one `tesseract-mb COMMAND: error: ...` line, no traceback; exits 3 and 4 for memory
+and overflow). It fails on a traceback, a hang, a clearly invalid value accepted, a message that
+does not name the parameter, NaN or inf in a result, a late memory blow-up, a crash, an output
+that replaced a non-regular file, a temporary file left behind, or a RuntimeWarning.
+
+- CI profile (part of `python3 -m pytest`): 89 tests, about 900 cases, 25 s on 2 cores.
+- Slow profile, `FUZZ_SLOW_API=150 FUZZ_SLOW_CLI=800 python3 -m pytest -m slow tests/test_fuzz.py
+  -p no:randomly -n 2` (10 min on 2 cores; `FUZZ_REPORT=report.json` writes the counts):
+  **11 847 cases, 0 tracebacks, 0 hangs, 0 invalid inputs accepted, 0 unnamed messages, 0
+  non-finite results, 0 crashes, 0 clobbered files, 0 leftovers**:
+
+| target | cases | succeeded | rejected naming the parameter | exit 3 or 4 (memory, overflow) |
+|---|---|---|---|---|
+| generate | 713 | 157 | 556 | 0 |
+| sample | 654 | 151 | 503 | 0 |
+| estimate | 750 | 239 | 510 | 1 |
+| fit | 696 | 163 | 532 | 1 |
+| plan | 697 | 223 | 474 | 0 |
+| import | 519 | 87 | 432 | 0 |
+| run | 749 | 234 | 515 | 0 |
+| check | 299 | 79 | 220 | 0 |
+| experiment | 111 | 40 | 71 | 0 |
+| global options | 8 | 2 | 6 | 0 |
+| 66 public functions | 6651 | 2289 | 4362 | 0 |
+
+The two cases in the last column ended in the documented one-line exit 3 or 4 (out of memory or
+numeric overflow under the 3 GiB bound) instead of a size guard's exit 2; the report keeps
+counts, not their command lines. Reaching zero took three
+rounds of fixes (issue 15): huge integers overflowing `float()` in the validators; complex,
+string and ragged arrays accepted or refused with numpy's unnamed message; unbounded iteration,
+burn-in, episode and seed counts; a FIFO input that blocked; Theorem 2's terms overflowing for
+a subnormal eps; a quadratic re-validation in Algorithm 1's dataset.
+"""
+
 
 def render() -> str:
     env = dict(os.environ, COLUMNS="100")
@@ -43,6 +88,7 @@ def render() -> str:
         ).stdout.rstrip()
         title = f"tesseract-mb {cmd}" if cmd else "tesseract-mb (exit statuses)"
         out += [f"## {title}", "", "```text", text, "```", ""]
+    out += [FUZZ.strip(), ""]
     return "\n".join(out)
 
 

@@ -171,6 +171,8 @@ def check_finite_array(
     func: str | None = None,
 ) -> NDArray[Any]:
     """Convert to an array of ``dtype`` and check dimensions, shape and finiteness."""
+    if np.dtype(dtype).kind == "f":  # complex parts, strings and ragged lists refused
+        value = as_real(value, name, func)
     try:
         arr = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
