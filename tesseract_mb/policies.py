@@ -86,8 +86,16 @@ def check_policy(
     want = (n_states, n_agents, n_actions)
     if pi.ndim != 3 or any(w is not None and w != g for w, g in zip(want, pi.shape, strict=True)):
         shown = "(" + ", ".join("*" if w is None else str(w) for w in want) + ")"
+        given = {"n_states": n_states}
+        if action_counts is not None:
+            given["action_counts"] = tuple(counts)
+        else:
+            given.update(n_agents=n_agents, n_actions=n_actions)
+        sizes = ", ".join(f"{k}={v}" for k, v in given.items() if v is not None)
         raise ValueError(
-            f"The {name!r} parameter must have shape {shown} (|S|, n, |U|). Got {pi.shape} instead."
+            f"The {name!r} parameter must have shape {shown} (|S|, n, |U|"
+            + (f"; {sizes}" if sizes else "")
+            + f"). Got {pi.shape} instead."
         )
     if not np.all(np.isfinite(pi)):
         raise ValueError(f"The {name!r} parameter contains NaN or infinity.")

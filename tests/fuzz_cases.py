@@ -76,7 +76,10 @@ FAILURES: tuple[str, ...] = (
     "leftover",
     "noise",
 )
-PASSES: tuple[str, ...] = ("ok", "rejected", "oom")
+#: "related": rejected with a message that names a parameter related to the changed one (a
+#: constraint over both, e.g. n_states x min_prob) but not the changed one itself: a pass,
+#: counted apart (with examples in the report) so that such messages can be reviewed.
+PASSES: tuple[str, ...] = ("ok", "rejected", "related", "oom")
 
 PROG = "tesseract-mb"
 HERE = Path(__file__).resolve().parent
@@ -313,6 +316,10 @@ def _api_verdict(case: ApiCase, facts: Mapping[str, Any], seconds: float) -> Ver
         names += path_names(facts["path_value"])
     if not _names_in(exc["msg"], names):
         return Verdict("unnamed", _exc_text(exc), seconds)
+    related = set(target.related.get(case.param, ()))
+    own = [n for n in names if n.lstrip("@~") not in related]
+    if related and not _names_in(exc["msg"], own):
+        return Verdict("related", f"{exc['type']}: {exc['msg'][:300]}", seconds)
     return Verdict("rejected", f"{exc['type']}: {exc['msg'][:300]}", seconds)
 
 
@@ -324,12 +331,15 @@ class Tally:
         self.test = test
         self.counts: dict[str, int] = dict.fromkeys((*PASSES, *FAILURES), 0)
         self.failures: list[dict[str, Any]] = []
+        self.related: list[str] = []  # examples of the "related" class
         self.skipped = 0
         self.seconds = 0.0
 
     def add(self, case: CliCase | ApiCase, v: Verdict, repro: str) -> None:
         self.counts[v.cls] = self.counts.get(v.cls, 0) + 1
         self.seconds += v.seconds
+        if v.cls == "related" and len(self.related) < 5:
+            self.related.append(f"{repro} -> {v.detail[:300]}")
         if v.cls in FAILURES:
             where = case.command if isinstance(case, CliCase) else case.target
             what = case.option if isinstance(case, CliCase) else case.param
@@ -388,6 +398,7 @@ class Tally:
                 "counts": self.counts,
                 "case_seconds": round(self.seconds, 1),
                 "distinct_failures": self.distinct(),
+                "related_examples": self.related,
             }
             total: dict[str, int] = {}
             for t in doc["tests"].values():
