@@ -40,32 +40,39 @@ does not name the parameter, NaN or inf in a result, a late memory blow-up, a cr
 that replaced a non-regular file, a temporary file left behind, or a RuntimeWarning.
 
 - CI profile (part of `python3 -m pytest`): 89 tests, about 900 cases, 25 s on 2 cores.
-- Slow profile, `FUZZ_SLOW_API=150 FUZZ_SLOW_CLI=800 python3 -m pytest -m slow tests/test_fuzz.py
-  -p no:randomly -n 2` (10 min on 2 cores; `FUZZ_REPORT=report.json` writes the counts):
-  **11 847 cases, 0 tracebacks, 0 hangs, 0 invalid inputs accepted, 0 unnamed messages, 0
-  non-finite results, 0 crashes, 0 clobbered files, 0 leftovers**:
+- Slow profile, `python3 -m pytest -m slow tests/test_fuzz.py
+  -p no:randomly -n 2` (12 min on 2 cores; `FUZZ_REPORT=report.json` writes the counts):
+  **11 833 cases, 0 tracebacks, 0 hangs, 0 invalid inputs accepted, 0 unnamed messages, 0
+  non-finite results, 0 crashes, 0 clobbered files, 0 leftovers** (the final run; its `run`
+  and `sample` targets re-run after valid counts that are minutes of work were capped, see
+  `COSTLY` in `tests/test_fuzz.py`):
 
 | target | cases | succeeded | rejected naming the parameter | exit 3 or 4 (memory, overflow) |
 |---|---|---|---|---|
 | generate | 713 | 157 | 556 | 0 |
-| sample | 654 | 151 | 503 | 0 |
+| sample | 642 | 149 | 493 | 0 |
 | estimate | 750 | 239 | 510 | 1 |
 | fit | 696 | 163 | 532 | 1 |
 | plan | 697 | 223 | 474 | 0 |
 | import | 519 | 87 | 432 | 0 |
-| run | 749 | 234 | 515 | 0 |
+| run | 747 | 235 | 512 | 0 |
 | check | 299 | 79 | 220 | 0 |
 | experiment | 111 | 40 | 71 | 0 |
 | global options | 8 | 2 | 6 | 0 |
 | 66 public functions | 6651 | 2289 | 4362 | 0 |
 
-The two cases in the last column ended in the documented one-line exit 3 or 4 (out of memory or
-numeric overflow under the 3 GiB bound) instead of a size guard's exit 2; the report keeps
-counts, not their command lines. Reaching zero took three
-rounds of fixes (issue 15): huge integers overflowing `float()` in the validators; complex,
-string and ragged arrays accepted or refused with numpy's unnamed message; unbounded iteration,
-burn-in, episode and seed counts; a FIFO input that blocked; Theorem 2's terms overflowing for
-a subnormal eps; a quadratic re-validation in Algorithm 1's dataset.
+Of the API rejections, 36 name another parameter than the one changed, counted apart (class
+`related`) for review: each is a mismatch between two given parameters whose message names
+the other side with the sizes it was checked against (a policy shaped for another model: "The
+'policy' parameter must have shape (3, 3, 2) (|S|, n, |U|; n_states=3, action_counts=(2, 2,
+2))"), or a parameter the changed value makes necessary ("The estimator 'als' needs
+'reward_rank' and 'transition_rank'"). The two cases in the last column ended in the
+documented one-line exit 3 or 4 instead of a size guard's exit 2; the report keeps counts,
+not their command lines. Reaching zero took four rounds of fixes (issue 15): huge integers
+overflowing `float()` in the validators; complex, string and ragged arrays accepted or refused
+with numpy's unnamed message; unbounded iteration, burn-in, episode and seed counts; a FIFO
+input that blocked; Theorem 2's terms overflowing for a subnormal eps; a quadratic
+re-validation in Algorithm 1's dataset.
 """
 
 

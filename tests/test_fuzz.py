@@ -48,8 +48,8 @@ from hypothesis.extra import numpy as hnp
 #: Cases per command / per function in CI, and in the slow profile.
 CI_CLI = int(os.environ.get("FUZZ_CI_CLI", "24"))
 CI_API = int(os.environ.get("FUZZ_CI_API", "10"))
-SLOW_CLI = int(os.environ.get("FUZZ_SLOW_CLI", "700"))
-SLOW_API = int(os.environ.get("FUZZ_SLOW_API", "110"))
+SLOW_CLI = int(os.environ.get("FUZZ_SLOW_CLI", "800"))
+SLOW_API = int(os.environ.get("FUZZ_SLOW_API", "150"))
 #: Commands whose valid cases take seconds (a sweep): the share of valid values drawn, and
 #: fewer cases in CI.
 EXPENSIVE = {"experiment": 0.15, "check": 0.5}
@@ -64,6 +64,11 @@ SLOWER = {"experiment": 2}
 MAX_HANGS = 3
 CI_SKIP = {("check", "--exponent-tol"), ("experiment", "--quick"), ("experiment", "--in-process")}
 CI_SKIP_VALUES = {("check", "name"): ("theorem2", "all")}
+#: Counts whose valid values cost time in proportion (an episode of `run --env` with a
+#: PettingZoo game takes about 30 ms: 1000 of them take 30 s, legitimately; writing 10^7
+#: samples compressed takes longer than 20 s): a valid value
+#: drawn above the limit is tried at the limit, so the time bound catches hangs, not work.
+COSTLY = {("run", "--episodes"): 300, ("sample", "--samples"): 10**6}
 
 OPTIONS = fc.cli_options()
 COMMANDS = sorted(OPTIONS)
@@ -427,6 +432,11 @@ def cli_cases(draw: Any, command: str, ci: bool = False) -> fc.CliCase:
     base_name = draw(st.sampled_from(bases))
     base = fc.with_context(fc.CLI_BASES[command][base_name], extra, command, table, OPTIONS)
     values, invalid, more = draw(_option_value(o, base, ci))
+    limit = COSTLY.get((command, o.flag))
+    if limit is not None and not invalid and len(values) == 1 and isinstance(values[0], str):
+        drawn = _parse_int(values[0].strip())
+        if drawn is not None and drawn > limit:
+            values = (str(limit),)  # a valid count this large is minutes of work, not a hang
     equals = (
         o.kind not in ("flag", "boolopt")
         and o.flag.startswith("--")
