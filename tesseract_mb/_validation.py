@@ -37,11 +37,13 @@ __all__ = [
     "Options",
     "Real",
     "Seed",
+    "approx",
     "as_array",
     "as_generator",
     "as_real",
     "check_memory",
     "check_param",
+    "gib",
     "shown",
     "user_stacklevel",
     "validate_params",
@@ -68,20 +70,9 @@ def check_int(
     high: int | None = None,
     func: str | None = None,
 ) -> int:
-    """Return ``value`` as an ``int`` after checking its type and range (inclusive bounds)."""
-    lo = "-inf" if low is None else str(low)
-    hi = "inf)" if high is None else f"{high}]"
-    allowed = f"an int in [{lo}, {hi}" if low is not None else f"an int in (-inf, {hi}"
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(
-            f"The {name!r} parameter{_where(func)} must be {allowed}. Got {value!r} instead."
-        )
-    value = int(value)
-    if (low is not None and value < low) or (high is not None and value > high):
-        raise ValueError(
-            f"The {name!r} parameter{_where(func)} must be {allowed}. Got {value!r} instead."
-        )
-    return value
+    """Return ``value`` as an ``int`` after checking its type and range (inclusive bounds):
+    `check_param` with `Int`, for checks that depend on other values (made in a body)."""
+    return check_param(value, name, Int(low, high), func)
 
 
 def check_float(
@@ -94,32 +85,8 @@ def check_float(
     high_open: bool = False,
     func: str | None = None,
 ) -> float:
-    """Return ``value`` as a finite ``float`` in the given interval."""
-    left = "(" if (low_open or low is None) else "["
-    right = ")" if (high_open or high is None) else "]"
-    lo = "-inf" if low is None else repr(low)
-    hi = "inf" if high is None else repr(high)
-    allowed = f"a finite float in {left}{lo}, {hi}{right}"
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(
-            f"The {name!r} parameter{_where(func)} must be {allowed}. Got {value!r} instead."
-        )
-    try:
-        value = float(value)
-    except OverflowError:  # an int beyond the float range
-        raise ValueError(
-            f"The {name!r} parameter{_where(func)} must be {allowed}. Got {_shown(value)} instead."
-        ) from None
-    bad = not np.isfinite(value)
-    if low is not None:
-        bad |= value <= low if low_open else value < low
-    if high is not None:
-        bad |= value >= high if high_open else value > high
-    if bad:
-        raise ValueError(
-            f"The {name!r} parameter{_where(func)} must be {allowed}. Got {value!r} instead."
-        )
-    return value
+    """Return ``value`` as a finite ``float`` in the given interval: `check_param` with `Real`."""
+    return check_param(value, name, Real(low, high, low_open, high_open), func)
 
 
 def check_choice(
@@ -217,6 +184,18 @@ def user_stacklevel() -> int:
     return level
 
 
+def approx(x: float) -> str:
+    """``x`` to 3 significant digits, also for an int too large for a float."""
+    if x < 1e300:
+        return f"{x:.3g}"
+    return f"about 1e{math.floor(math.log10(x))}"
+
+
+def gib(n_bytes: float) -> str:
+    """A byte count in GiB (3 significant digits), also for an int too large for a float."""
+    return approx(n_bytes / 2**30 if n_bytes < 2**1000 else int(n_bytes) >> 30)
+
+
 def physical_memory() -> int | None:
     """Bytes of physical memory, or None where the platform does not say."""
     try:
@@ -231,23 +210,14 @@ def check_memory(n_bytes: float, what: str, func: str) -> None:
     total = physical_memory()
     if total is not None and n_bytes > total:
         raise ValueError(
-            f"{func}: {what} need about {n_bytes / 2**30:.3g} GiB; this machine has "
-            f"{total / 2**30:.3g} GiB."
+            f"{func}: {what} need about {gib(n_bytes)} GiB; this machine has {gib(total)} GiB."
         )
 
 
 def as_generator(seed: int | np.random.Generator | None, name: str = "rng") -> np.random.Generator:
-    """Normalise ``int | Generator | None`` into a ``numpy.random.Generator``."""
-    if isinstance(seed, np.random.Generator):
-        return seed
-    if seed is None:
-        return np.random.default_rng()
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-        raise TypeError(
-            f"The {name!r} parameter must be a non-negative int, a numpy.random.Generator or None. "
-            f"Got {seed!r} instead."
-        )
-    return np.random.default_rng(int(seed))
+    """``int | Generator | None`` (checked as `SEED`) as a ``numpy.random.Generator``."""
+    value = check_param(seed, name, SEED, None)
+    return value if isinstance(value, np.random.Generator) else np.random.default_rng(value)
 
 
 # --- Parameter constraints declared as data (after scikit-learn's `_parameter_constraints`) ---
@@ -490,7 +460,7 @@ shown = _shown
 
 
 def check_param(
-    value: Any, name: str, allowed: Constraint | tuple[Constraint, ...], func: str
+    value: Any, name: str, allowed: Constraint | tuple[Constraint, ...], func: str | None
 ) -> Any:
     """Check one value against its declared constraint(s); the first that accepts converts it."""
     options = allowed if isinstance(allowed, tuple) else (allowed,)

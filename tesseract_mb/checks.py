@@ -30,6 +30,7 @@ from ._validation import (
     Int,
     Options,
     Real,
+    approx,
     check_choice,
     check_int,
     validate_params,
@@ -39,7 +40,7 @@ from .estimators.model import degrees_of_freedom
 from .estimators.registry import estimator_names, fit_model
 from .mmdp import MMDP, STRUCTURES, generate_mmdp
 from .planning import bellman_iteration
-from .policies import _approx, deterministic_policy, random_policy, uniform_policy
+from .policies import deterministic_policy, random_policy, uniform_policy
 from .sampling import sample_transitions
 from .scaling import MAX_SEEDS, SCALING_METHODS, ScalingSweep, scaling_instance, scaling_sweep
 from .sparse import frobenius_norm
@@ -521,7 +522,7 @@ def _check_dense(n: int, u: int, ns: int, name: str, func: str) -> None:
     Q^pi(s): a configuration above either is refused before any work."""
     log10 = n * math.log10(u) + 2.0 * math.log10(ns)  # no big int for a huge n
     if log10 > 30 or ns * ns * u**n > DEFAULT_MAX_THEORY_ENTRIES:
-        shown = _approx(ns * ns * u**n) if log10 <= 30 else f"about 1e{math.floor(log10)}"
+        shown = approx(ns * ns * u**n) if log10 <= 30 else f"about 1e{math.floor(log10)}"
         raise ValueError(
             f"{func}: the {name} check at agents={n}, actions={u} and states={ns} compares "
             f"with a dense model of |S| |U|^n |S| = {shown} entries; at most "

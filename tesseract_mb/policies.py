@@ -8,7 +8,6 @@ never |U|^n.
 
 from __future__ import annotations
 
-import math
 import numbers
 from collections.abc import Sequence
 from typing import Any
@@ -23,12 +22,14 @@ from ._validation import (
     Instance,
     Int,
     Real,
+    approx,
     as_array,
     as_generator,
     as_real,
     check_float,
     check_int,
     check_param,
+    gib,
     validate_params,
 )
 from .cp import inner_rank1
@@ -145,24 +146,12 @@ def _check_counts(action_counts: Any) -> tuple[int, ...]:
     return counts
 
 
-def _approx(x: float) -> str:
-    """``x`` to 3 significant digits, also for an int too large for a float."""
-    if x < 1e300:
-        return f"{x:.3g}"
-    return f"about 1e{math.floor(math.log10(x))}"
-
-
-def _gib(n_bytes: int) -> str:
-    """A byte count in GiB (3 significant digits), also for an int too large for a float."""
-    return _approx(n_bytes / 2**30 if n_bytes < 2**1000 else n_bytes >> 30)
-
-
 def _check_size(shape: tuple[int, int, int], sizes: str, func: str) -> None:
     """Refuse a policy of more than `MAX_POLICY_ENTRIES` entries, before allocating it."""
     entries = shape[0] * shape[1] * shape[2]
     if entries > MAX_POLICY_ENTRIES:
         raise ValueError(
-            f"{func}: {sizes} make a policy of {_approx(entries)} entries ({_gib(8 * entries)} "
+            f"{func}: {sizes} make a policy of {approx(entries)} entries ({gib(8 * entries)} "
             f"GiB); at most {MAX_POLICY_ENTRIES:.0e} are built."
         )
 
@@ -172,7 +161,7 @@ def _counts_within(ns: int, n_agents: int, n_actions: Any, func: str) -> tuple[i
     (the counts tuple itself has n_agents entries, so n_agents is bounded first)."""
     if ns * n_agents > MAX_POLICY_ENTRIES:
         raise ValueError(
-            f"{func}: n_states={ns} and n_agents={n_agents} make {_approx(ns * n_agents)} "
+            f"{func}: n_states={ns} and n_agents={n_agents} make {approx(ns * n_agents)} "
             f"per-agent distributions, more than the {MAX_POLICY_ENTRIES:.0e} policy entries "
             "built at most."
         )

@@ -47,9 +47,11 @@ from ._validation import (
     Int,
     Options,
     Real,
+    approx,
     check_choice,
     check_float,
     check_int,
+    gib,
     validate_params,
 )
 from .cp import relative_error
@@ -59,7 +61,7 @@ from .estimators.model import degrees_of_freedom
 from .estimators.observations import group_observations
 from .estimators.registry import estimator_names, fit_model, get_estimator
 from .mmdp import MMDP, generate_mmdp
-from .policies import _approx, _gib, uniform_policy
+from .policies import uniform_policy
 from .sampling import MAX_ACTIONS, sample_transitions
 
 __all__ = [
@@ -297,7 +299,7 @@ def _check_grid(
     if points > MAX_GRID_POINTS:
         raise ValueError(
             f"{func}: start={start}, max_samples={max_samples} and growth={growth!r} make a "
-            f"grid of up to {_approx(points)} sample sizes; at most {MAX_GRID_POINTS} are "
+            f"grid of up to {approx(points)} sample sizes; at most {MAX_GRID_POINTS} are "
             "built (a larger growth or a narrower range)."
         )
     return points
@@ -422,14 +424,14 @@ def _check_memory(
         what = f"{which} of n_agents={n}, n_actions={u} and rank={k}"
         if max_samples is not None:
             what += (
-                f" ({_gib(instances)} GiB) and datasets of up to "
-                f"max_samples={_approx(max_samples)} transitions ({_gib(data)} GiB)"
+                f" ({gib(instances)} GiB) and datasets of up to "
+                f"max_samples={approx(max_samples)} transitions ({gib(data)} GiB)"
             )
         advice = "smaller sizes" if seeds is None else "fewer seeds, smaller sizes"
         if max_samples is not None:
             advice += " or a smaller max_samples"
         raise ValueError(
-            f"{func}: {what} would need {_gib(instances + data)} GiB; at most "
+            f"{func}: {what} would need {gib(instances + data)} GiB; at most "
             f"{MAX_SCALING_BYTES / 2**30:g} GiB are allocated. Use {advice}."
         )
 
@@ -468,7 +470,7 @@ def _plan(
     if draws > MAX_DRAWS:
         raise ValueError(
             f"{func}: seeds={seeds} and the grid {start}..{grid[-1]} (max_samples={max_samples}, "
-            f"growth={growth!r}) draw up to {_approx(draws)} transitions if the target is never "
+            f"growth={growth!r}) draw up to {approx(draws)} transitions if the target is never "
             f"reached; at most {MAX_DRAWS:.0e} are drawn. Use fewer seeds or a smaller max_samples."
         )
     return grid
