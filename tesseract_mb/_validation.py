@@ -32,6 +32,7 @@ __all__ = [
     "Checked",
     "Flag",
     "Instance",
+    "Implements",
     "Int",
     "InvalidParameterError",
     "Options",
@@ -44,6 +45,7 @@ __all__ = [
     "check_memory",
     "check_param",
     "gib",
+    "has_member",
     "shown",
     "user_stacklevel",
     "validate_params",
@@ -397,6 +399,33 @@ class Instance:
         return value
 
 
+def has_member(obj: Any, name: str) -> bool:
+    """Whether ``obj`` has the attribute, without evaluating a property (a tabular model's
+    ``rewards`` is its CP form, built on first access)."""
+    if name in getattr(obj, "__dict__", {}) or hasattr(type(obj), name):
+        return True
+    return hasattr(obj, name)  # a dynamic attribute (no class attribute to evaluate)
+
+
+@dataclass(frozen=True)
+class Implements:
+    """An object with every member of the runtime protocol ``protocol``, looked up without
+    evaluating properties (``isinstance`` with a runtime protocol calls each property: a
+    tabular model's CP form would be built just to check the argument)."""
+
+    protocol: type
+    what: str
+
+    def describe(self) -> str:
+        return self.what
+
+    def convert(self, value: Any) -> Any:
+        members = {*vars(self.protocol).get("__annotations__", {}), *vars(self.protocol)}
+        if not all(has_member(value, m) for m in members if not m.startswith("_")):
+            raise _Rejected()
+        return value
+
+
 @dataclass(frozen=True)
 class Checked:
     """A parameter the body checks itself (arrays against the model's sizes, models, files):
@@ -411,7 +440,7 @@ class Checked:
         return value
 
 
-Constraint = Int | Real | Options | Flag | Seed | Shape | Null | Instance | Checked
+Constraint = Int | Real | Options | Flag | Seed | Shape | Null | Instance | Implements | Checked
 
 #: the usual seed parameter
 SEED = Seed()

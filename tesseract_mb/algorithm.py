@@ -63,7 +63,7 @@ from .estimators import InsufficientDataWarning, model_errors
 from .estimators.als import ConvergenceWarning
 from .estimators.heldout import heldout_metrics
 from .estimators.model import CPModel
-from .estimators.registry import estimator_names, fit_model
+from .estimators.registry import chooses_ranks, estimator_names, fit_model
 from .estimators.tabular import TabularModel
 from .mmdp import MMDP
 from .planning import (
@@ -237,12 +237,7 @@ def _setup(
     if judge is not None:
         k1_default: int | str = judge.reward_rank
         k2_default: int | str = int(judge.transition_weights.shape[1])
-    elif (
-        method == "als"
-        and k1 is None
-        and k2 is None
-        and (method_options or {}).get("structure", "per-state") == "per-state"
-    ):
+    elif k1 is None and k2 is None and chooses_ranks(method, method_options):
         k1_default = k2_default = "auto"  # nothing declares the ranks: chosen from data
     else:
         k1_default = k2_default = DEFAULT_RANK

@@ -37,7 +37,14 @@ from .estimators.als import ConvergenceWarning
 from .estimators.files import load_model, save_model
 from .estimators.heldout import HeldoutReport, heldout_report
 from .estimators.model import InsufficientDataWarning
-from .estimators.registry import ESTIMATORS, Option, estimator_names, fit_model, get_estimator
+from .estimators.registry import (
+    ESTIMATORS,
+    Option,
+    chooses_ranks,
+    estimator_names,
+    fit_model,
+    get_estimator,
+)
 from .experiments import EXPERIMENTS, run_experiment
 from .logs import read_transitions, transition_format, write_transitions
 from .mmdp import (
@@ -1187,13 +1194,13 @@ def _check_auto_ranks(
 
 
 def _default_ranks(
-    method: str, k1: int | str | None, k2: int | str | None, structure: str = "per-state"
+    method: str, k1: int | str | None, k2: int | str | None, options: dict[str, Any]
 ) -> tuple[int | str, int | str]:
-    """``fit``'s ranks where not given: chosen from data (auto) for als per state when
-    neither is given; a rank left out follows the other if that is auto, else
-    `DEFAULT_FIT_RANK` (also for a joint fit, whose ranks are not chosen)."""
+    """``fit``'s ranks where not given: chosen from data (auto) when neither is given and the
+    method can (`chooses_ranks`); a rank left out follows the other if that is auto, else
+    `DEFAULT_FIT_RANK`."""
     if k1 is None and k2 is None:
-        auto = method == "als" and structure == "per-state"
+        auto = chooses_ranks(method, options)
         return ("auto", "auto") if auto else (DEFAULT_FIT_RANK, DEFAULT_FIT_RANK)
     if k1 is None:
         k1 = "auto" if k2 == "auto" else DEFAULT_FIT_RANK
@@ -1211,8 +1218,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     _, skipped = _runnable([method], data, options)
     if skipped:
         raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
-    structure = options.get(method, {}).get("structure", "per-state")
-    k1, k2 = _default_ranks(method, args.reward_rank, args.transition_rank, structure)
+    k1, k2 = _default_ranks(method, args.reward_rank, args.transition_rank, options[method])
     _check_auto_ranks(k1, k2, [method], "--reward-rank", "--transition-rank")
     rep, _ = _heldout(args, data, [method], options, k1, k2)
     start = time.perf_counter()

@@ -42,7 +42,7 @@ from .planning import bellman_iteration
 from .policies import random_policy, uniform_policy
 from .protocols import Model
 from .sampling import sample_transitions
-from .scaling import fit_exponent, samples_to_accuracy
+from .scaling import MAX_SEEDS, fit_exponent, samples_to_accuracy
 from .sparse import frobenius_norm
 from .sweep import SweepResult, run_seed, run_sweep
 from .theory import theorem1_bound
@@ -679,12 +679,6 @@ class ExperimentResult:
     sweep: SweepResult
 
 
-#: Largest ``seeds`` (instances per configuration) of an experiment: the figures show medians
-#: and interquartile bands, which 100 instances pin down (the paper uses 5-10); more would run
-#: for hours on the full grids.
-MAX_SEEDS = 100
-
-
 def run_experiment(
     name: str,
     *,
@@ -711,7 +705,7 @@ def run_experiment(
         seeds if seeds is not None else (spec.quick_seeds if quick else spec.seeds),
         "seeds",
         low=1,
-        high=MAX_SEEDS,
+        high=MAX_SEEDS,  # as a scaling measurement's: 100 instances pin a median down
         func="run_experiment",
     )
     root_seed = check_int(root_seed, "root_seed", low=0, func="run_experiment")

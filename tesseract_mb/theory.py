@@ -44,6 +44,7 @@ from ._validation import (
     NONE,
     Checked,
     Flag,
+    Implements,
     Instance,
     Int,
     Real,
@@ -96,7 +97,7 @@ DEFAULT_RANK_RTOL = 1e-11
 MAX_UNFOLDING_ORDER = 16
 
 _GAMMA = Real(0.0, 1.0, high_open=True)
-_MODEL = Instance(
+_MODEL = Implements(
     Model,
     "a Model (an MMDP or an estimator's model, with per-state CP 'rewards' and 'transitions')",
 )

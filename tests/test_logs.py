@@ -843,3 +843,26 @@ def test_random_corruptions_are_reported(
         else:
             assert f"column name {column!r} more than once" in message, message
             assert (err.row, err.column) == (None, column), message
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs")
+def test_a_fifo_or_device_input_is_refused_before_it_is_opened(tmp_path: Path) -> None:
+    # Opening a FIFO for reading blocks until a writer comes: the reader must not open it.
+    import signal
+
+    def hung(signum: int, frame: Any) -> None:
+        raise AssertionError("read_transitions opened the FIFO and blocked")
+
+    fifo = tmp_path / "log.csv"
+    os.mkfifo(fifo)
+    previous = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(10)  # a regression fails here instead of hanging the suite
+    try:
+        with pytest.raises(TransitionFileError, match="not a regular file"):
+            read_transitions(fifo)
+        if os.path.exists("/dev/zero"):  # a device that never ends
+            with pytest.raises(TransitionFileError, match="not a regular file"):
+                read_transitions("/dev/zero", format="csv")
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)

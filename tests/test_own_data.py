@@ -498,3 +498,30 @@ def test_corrupt_logs_through_the_cli_are_one_line_and_write_nothing(
         if kind != "no-column":
             assert f"row {row + 1}" in lines[0], (kind, lines[0])
         assert sorted(p.name for p in Path(tmp).iterdir()) == ["log.csv"]
+
+
+def test_fit_chooses_ranks_only_where_the_method_can(logs, tmp_path, capsys) -> None:
+    from tesseract_mb.estimators.registry import chooses_ranks
+
+    assert chooses_ranks("als")
+    assert chooses_ranks("als", {"structure": "per-state"})
+    assert not chooses_ranks("als", {"structure": "joint"})
+    assert not chooses_ranks("als", {"structure": "auto"})
+    assert not chooses_ranks("tabular")
+    assert not chooses_ranks("als-mom")
+    # A joint fit takes int ranks: without ranks, fit uses the fixed default instead of
+    # failing on "auto" (it named an internal parameter of fit_joint_model before).
+    out = tmp_path / "joint.npz"
+    code, _, err = run(
+        capsys, "fit", "-d", logs["npz"], "-o", out, "--fit-structure", "joint", "--quiet"
+    )
+    assert code == 0, err
+    assert load_model(out).n_states == 2
+    # Ranks auto given explicitly with a joint fit: refused, naming the structure.
+    code, _, err = run(
+        capsys, "fit", "-d", logs["npz"], "-o", tmp_path / "x.npz", "--fit-structure", "joint",
+        "--reward-rank", "auto", "--transition-rank", "auto",
+    )  # fmt: skip
+    assert code == 2, err
+    assert "structure='joint'" in err, err
+    assert not (tmp_path / "x.npz").exists()

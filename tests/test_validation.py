@@ -189,3 +189,21 @@ def test_warnings_point_at_the_callers_line() -> None:
         warnings.simplefilter("always")
         warn()  # outside the package: the function's own frame is the user's
     assert record[0].filename == __file__
+
+
+def test_a_model_argument_is_checked_without_building_its_cp_form() -> None:
+    # isinstance with the runtime Model protocol would evaluate every property: a tabular
+    # model's `rewards` is its CP form, built on first access (Algorithm 1 passes its previous
+    # fit as `init` every episode).
+    from tesseract_mb._validation import Implements
+    from tesseract_mb.estimators.registry import fit_model
+    from tesseract_mb.protocols import Model
+
+    m = tm.generate_mmdp(2, 3, 2, rng=0)
+    data = tm.sample_transitions(m, tm.uniform_policy(2, 2, 3), 500, rng=1)
+    tab = fit_model("tabular", data)
+    assert check_param(tab, "init", Implements(Model, "a Model"), "f") is tab
+    assert "rewards" not in tab.__dict__  # the cached CP form was not built
+    assert check_param(m, "init", Implements(Model, "a Model"), "f") is m
+    with pytest.raises(ValueError, match="The 'init' parameter of fit_model must be"):
+        fit_model("tabular", data, init=data)  # a Dataset is no Model

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._validation import Checked, Instance, validate_params
+from .._validation import Checked, Instance, has_member, validate_params
 from ..cp import CPTensor, as_cp, cp_shape, evaluate, evaluate_fibers
 from ..mmdp import MMDP
 from ..protocols import Model
@@ -148,14 +148,6 @@ def _errors_one_state(
     return r_err, p_err, slices
 
 
-def _has(obj: Any, name: str) -> bool:
-    """Whether ``obj`` has the attribute, without evaluating a property (a tabular model's
-    ``rewards`` is its CP form, built on first access)."""
-    if name in getattr(obj, "__dict__", {}) or hasattr(type(obj), name):
-        return True
-    return hasattr(obj, name)  # a dynamic attribute (no class attribute to evaluate)
-
-
 @validate_params(
     mmdp=Instance(MMDP, "an MMDP"),
     estimate=Checked("a model with per-state 'rewards' and 'transitions' (any Model)"),
@@ -170,7 +162,7 @@ def model_errors(mmdp: MMDP, estimate: Model) -> ModelErrors:
     is observed.
     """
     ns = mmdp.n_states
-    if not (_has(estimate, "rewards") and _has(estimate, "transitions")):
+    if not (has_member(estimate, "rewards") and has_member(estimate, "transitions")):
         raise TypeError(
             "The 'estimate' parameter of model_errors must be a model with per-state "
             f"'rewards' and 'transitions' sequences (e.g. a TabularModel). "

@@ -41,6 +41,7 @@ from .._validation import (
     NONE,
     SEED,
     Checked,
+    Implements,
     Instance,
     Int,
     Options,
@@ -212,9 +213,7 @@ def _clipped_rows(p: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[
 
 
 @validate_params(
-    # Not Instance(Model): isinstance with a runtime protocol evaluates every property (a
-    # tabular model's CP form included); reward_at / next_state_probs are what is used.
-    model=Checked("a Model (an MMDP or a fitted model)"),
+    model=Implements(Model, "a Model (an MMDP or a fitted model)"),
     test=_DATASET,
     method=Instance(str, "a str"),
 )

@@ -30,6 +30,7 @@ from .._validation import (
     NONE,
     SEED,
     Checked,
+    Implements,
     Instance,
     Int,
     Options,
@@ -458,6 +459,13 @@ def estimator_names(
     )
 
 
+def chooses_ranks(method: str, options: Mapping[str, Any] | None = None) -> bool:
+    """Whether ``method`` with ``options`` can choose its ranks from data (ranks "auto"):
+    als fitted per state (a joint fit, or the choice of structure, takes int ranks). Callers
+    with no ranks given (`fit`, `run_tesseract` without a judge) default to "auto" then."""
+    return method == "als" and (options or {}).get("structure", "per-state") == "per-state"
+
+
 def get_estimator(name: str, *, func: str | None = None) -> Estimator:
     """The registered `Estimator` called ``name`` (a clear error listing the others)."""
     check_choice(name, "method", tuple(ESTIMATORS), func=func)
@@ -470,7 +478,7 @@ def get_estimator(name: str, *, func: str | None = None) -> Estimator:
     reward_rank=(Int(1, MAX_RANK), Options(("auto",)), NONE),
     transition_rank=(Int(1, MAX_RANK), Options(("auto",)), NONE),
     gamma=(Real(0.0, 1.0, high_open=True), NONE),
-    init=(Instance(Model, "an earlier fit (a Model) to warm-start from"), NONE),
+    init=(Implements(Model, "an earlier fit (a Model) to warm-start from"), NONE),
     rng=SEED,
     options=Checked("the method's own options (ESTIMATORS[method].options)"),
 )
