@@ -39,7 +39,8 @@ and overflow). It fails on a traceback, a hang, a clearly invalid value accepted
 does not name the parameter, NaN or inf in a result, a late memory blow-up, a crash, an output
 that replaced a non-regular file, a temporary file left behind, or a RuntimeWarning.
 
-- CI profile (part of `python3 -m pytest`): 89 tests, about 900 cases, 25 s on 2 cores.
+- CI profile (part of `python3 -m pytest`): 89 tests, 824 cases (derandomized: the same every
+  run), 28 s on 2 cores (`python3 -m pytest tests/test_fuzz.py -n 2`), none failing.
 - Slow profile, `python3 -m pytest -m slow tests/test_fuzz.py
   -p no:randomly -n 2` (12 min on 2 cores; `FUZZ_REPORT=report.json` writes the counts):
   **11 833 cases, 0 tracebacks, 0 hangs, 0 invalid inputs accepted, 0 unnamed messages, 0
