@@ -5,7 +5,9 @@ The n = 10 job is ``tesseract-mb estimate --agents 10 --actions 10 --states 3 --
 behaviour, Bernoulli rewards, seed 0). It runs in this process through the command itself
 (``--json``), so data, random streams, errors and seconds are exactly the command's; a
 method's seconds are its fit plus the error evaluation against the true model, as the
-command's table reports them. The tabular estimate of the same run is the baseline.
+command's table reports them. The tabular estimate of the same run is the baseline. The
+command fits the states on ``--jobs`` threads, by default the cores available (2 on the
+machines of these measurements); the job is also run with ``--jobs 1`` (the same fits).
 
 Reported: median seconds of tabular and ALS over the repeats, their ratio, both methods'
 relative reward and transition errors, ALS seconds against N (2.5e4 to 1e6, the job
@@ -29,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from tesseract_mb._parallel import available_cores
 from tesseract_mb.cli import main as cli_main
 
 FULL_N = (25_000, 50_000, 100_000, 200_000, 500_000, 1_000_000)
@@ -55,19 +58,23 @@ def job_args(samples: int, seed: int) -> list[str]:
     ]
 
 
-def estimate(samples: int, seed: int, methods: str = "tabular,als") -> dict[str, dict[str, Any]]:
-    """One in-process run of the job; its JSON rows by method."""
+def estimate(
+    samples: int, seed: int, methods: str = "tabular,als", jobs: int | None = None
+) -> dict[str, dict[str, Any]]:
+    """One in-process run of the job (``--jobs``: the command's default, the cores, if
+    None); its JSON rows by method."""
     out = io.StringIO()
+    threads = [] if jobs is None else ["--jobs", str(jobs)]
     with contextlib.redirect_stdout(out):
-        status = cli_main([*job_args(samples, seed), "--method", methods, "--json"])
+        status = cli_main([*job_args(samples, seed), "--method", methods, "--json", *threads])
     if status != 0:
         raise RuntimeError(f"tesseract-mb estimate exited with status {status}")
     return {row["method"]: row for row in json.loads(out.getvalue())["results"]}
 
 
-def repeated(samples: int, seed: int, repeats: int) -> dict[str, Any]:
+def repeated(samples: int, seed: int, repeats: int, jobs: int | None = None) -> dict[str, Any]:
     """Median seconds of tabular and ALS over ``repeats`` runs; errors (the same every run)."""
-    runs = [estimate(samples, seed) for _ in range(repeats)]
+    runs = [estimate(samples, seed, jobs=jobs) for _ in range(repeats)]
     row: dict[str, Any] = {"samples": samples}
     for method in ("tabular", "als"):
         row[f"{method}_seconds"] = float(np.median([r[method]["seconds"] for r in runs]))
@@ -110,9 +117,12 @@ def main() -> None:
     grid = QUICK_N if args.quick else FULL_N
 
     job = repeated(job_n, args.seed, repeats)
+    single = repeated(job_n, args.seed, repeats, jobs=1)
     scale = [job if n == job_n else repeated(n, args.seed, repeats) for n in grid]
     summary: dict[str, Any] = {
         "job": job,
+        "job_one_thread": single,
+        "cores": available_cores(),
         "scale": scale,
         "slope": slope(scale),
         "command_seconds": None if args.no_command else whole_command(job_n, args.seed),
@@ -124,7 +134,8 @@ def main() -> None:
         return
     print(
         f"n = 10 job: 10 agents x 10 actions, 3 states, N = {job_n}, seed {args.seed}; "
-        f"median of {repeats} run(s); seconds = fit + error evaluation, as the command reports"
+        f"median of {repeats} run(s); seconds = fit + error evaluation, as the command reports; "
+        f"--jobs {summary['cores']} (the default: the cores available)"
     )
     print(f"{'method':<8} {'seconds':>8} {'reward rel':>11} {'transition rel':>15}")
     for method in ("tabular", "als"):
@@ -134,13 +145,21 @@ def main() -> None:
             f"{job[f'{method}_transition_relative']:>15.4f}"
         )
     print(f"ALS / tabular: {job['ratio']:.1f}x (target <= {TARGET_RATIO:g}x)")
+    print(
+        f"with --jobs 1: ALS {single['als_seconds']:.2f} s, tabular "
+        f"{single['tabular_seconds']:.2f} s, {single['ratio']:.1f}x (the same fits: errors "
+        f"{single['als_reward_relative']:.4f} / {single['als_transition_relative']:.4f})"
+    )
     if summary["command_seconds"] is not None:
         print(
             f"whole command (every method, fresh interpreter): "
             f"{summary['command_seconds']:.1f} s (target < {TARGET_COMMAND_SECONDS:g} s)"
         )
     print()
-    print(f"ALS seconds against N (the job otherwise unchanged), median of {repeats} run(s)")
+    print(
+        f"ALS seconds against N (the job otherwise unchanged, --jobs {summary['cores']}), "
+        f"median of {repeats} run(s)"
+    )
     print(
         f"{'N':>9} {'ALS s':>8} {'tabular s':>10} {'ratio':>6} {'ALS reward':>11} "
         f"{'ALS transition':>15}"

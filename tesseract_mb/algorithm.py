@@ -62,7 +62,7 @@ from .environment import as_environment, collect_transitions
 from .estimators import InsufficientDataWarning, model_errors
 from .estimators.als import ConvergenceWarning
 from .estimators.heldout import heldout_metrics
-from .estimators.model import CPModel
+from .estimators.model import MAX_JOBS, CPModel
 from .estimators.registry import chooses_ranks, estimator_names, fit_model
 from .estimators.tabular import TabularModel
 from .mmdp import MMDP
@@ -299,6 +299,7 @@ MAX_EPISODES = 10**4
     temperature=Real(0.0, low_open=True),
     reward_noise=Options(REWARD_NOISES),
     exact_max_entries=Int(1, MAX_EXHAUSTIVE),
+    n_jobs=Int(1, MAX_JOBS),
     rng=SEED,
     callback=Checked("a callable taking each EpisodeRecord, or None"),
 )
@@ -323,6 +324,7 @@ def run_tesseract(
     temperature: float = 0.1,
     reward_noise: str = "bernoulli",
     exact_max_entries: int = 10**6,
+    n_jobs: int = 1,
     rng: int | np.random.Generator | None = None,
     callback: Callable[[EpisodeRecord], None] | None = None,
 ) -> TesseractResult:
@@ -387,6 +389,8 @@ def run_tesseract(
     exact_max_entries : int, default 10^6
         Joint spaces up to this size use the exact greedy step (and the judge's optimum is
         computed by exact policy iteration); larger ones use per-agent best responses.
+    n_jobs : int >= 1, default 1
+        Threads of every fit (`fit_model`'s ``n_jobs``; the same fits for every value).
     rng : int, Generator or None
     callback : callable, optional
         Called with every EpisodeRecord (e.g. a progress bar).
@@ -467,6 +471,7 @@ def run_tesseract(
                 reward_rank=cfg.k1,
                 transition_rank=cfg.k2,
                 init=init,
+                n_jobs=n_jobs,
                 rng=fit_rng,
                 **cfg.options,
             )

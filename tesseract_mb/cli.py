@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 
 from . import __version__
 from ._io import atomic_write, check_replaceable
+from ._parallel import available_cores
 from .algorithm import EpisodeRecord, run_tesseract
 from .checks import CHECK_NAMES, CheckReport, run_check
 from .dense import LAYOUTS
@@ -36,7 +37,7 @@ from .estimators import model_errors
 from .estimators.als import ConvergenceWarning
 from .estimators.files import load_model, save_model
 from .estimators.heldout import HeldoutReport, heldout_report
-from .estimators.model import InsufficientDataWarning
+from .estimators.model import MAX_JOBS, InsufficientDataWarning
 from .estimators.registry import (
     ESTIMATORS,
     Option,
@@ -159,8 +160,27 @@ def _option_type(opt: Option) -> Callable[[str], Any]:
     return str
 
 
+def _int_in(low: int, high: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        value = _int_at_least(low)(text)
+        if value > high:
+            raise argparse.ArgumentTypeError(f"must be an int in [{low}, {high}], got {text!r}")
+        return value
+
+    return parse
+
+
 def _add_estimator_options(g: Any) -> None:
-    """Every registered estimator's own options, each flag once (shared options included)."""
+    """Every registered estimator's own options, each flag once (shared options included),
+    and ``--jobs``."""
+    threaded = [e.name for e in ESTIMATORS.values() if e.threads]
+    g.add_argument(
+        "--jobs",
+        type=_int_in(1, MAX_JOBS),
+        default=None,
+        help=f"[{', '.join(threaded)}] threads fitting the states side by side; the model is "
+        "the same for every value (default: the cores available to the process)",
+    )
     seen: set[str] = set()
     for est in ESTIMATORS.values():
         for opt in est.options:
@@ -880,6 +900,11 @@ def _sample_config(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def _jobs(args: argparse.Namespace) -> int:
+    """``--jobs``, by default the cores available (at most `MAX_JOBS`)."""
+    return args.jobs if args.jobs is not None else min(available_cores(), MAX_JOBS)
+
+
 def _progress(args: argparse.Namespace) -> bool:
     return not args.quiet and not args.json and sys.stderr.isatty()
 
@@ -1066,6 +1091,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
                 data,
                 reward_rank=k1,
                 transition_rank=k2,
+                n_jobs=_jobs(args),
                 rng=_fit_stream(args.seed, method),
                 **options[method],
             )
@@ -1141,6 +1167,7 @@ def _heldout(
         reward_rank=k1,
         transition_rank=k2,
         options=options,
+        n_jobs=_jobs(args),
         rng=_report_stream(args.seed),
     )
     return rep, skipped
@@ -1229,6 +1256,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             reward_rank=k1,
             transition_rank=k2,
             gamma=args.gamma,
+            n_jobs=_jobs(args),
             rng=_fit_stream(args.seed, method),
             **options[method],
         )
@@ -1705,6 +1733,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             behaviour=args.behaviour,
             temperature=args.temperature,
             reward_noise=noise or "bernoulli",
+            n_jobs=_jobs(args),
             rng=run_rng,
             callback=tick,
         )

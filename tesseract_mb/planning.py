@@ -26,13 +26,13 @@ Agents may have different action counts; policies are then padded arrays (|S|, n
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import _parallel
 from ._validation import (
     MAX_EXHAUSTIVE,
     MAX_ITER,
@@ -49,7 +49,6 @@ from ._validation import (
     as_real,
     check_float,
     shown,
-    user_stacklevel,
     validate_params,
 )
 from .cp import (
@@ -919,9 +918,8 @@ def policy_iteration(
             return PolicyIterationResult(new_pi, new_acts, new_ev, values, True)
         acts, pi, ev = new_acts, new_pi, new_ev
         values.append(ev.v)
-    warnings.warn(
+    _parallel.warn(
         f"policy_iteration stopped at max_iter={max_iter} with the policy still changing.",
         ConvergenceWarning,
-        stacklevel=user_stacklevel(),
     )
     return PolicyIterationResult(pi, acts, ev, values, False)

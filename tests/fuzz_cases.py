@@ -480,6 +480,7 @@ CLI_ALIASES: dict[str, tuple[str, ...]] = {
     "--fit-structure": ("structure",),
     "--fit-reward-loss": ("reward_loss",),
     "--fit-max-rank": ("max_rank",),
+    "--jobs": ("n_jobs",),
     "--square-deal-max-entries": ("max_entries",),
     "--seed": ("seed", "rng", "root_seed"),
     "--seeds": ("seeds", "n_seeds"),
@@ -1560,6 +1561,7 @@ def _api_targets() -> dict[str, Target]:
             "project": True,
             "max_rank": 6,
             "reward_loss": "squared",
+            "n_jobs": 1,
             "rng": 0,
         },
         {
@@ -1578,6 +1580,7 @@ def _api_targets() -> dict[str, Target]:
             "project": B,
             "max_rank": I(1),
             "reward_loss": C("squared", "huber"),
+            "n_jobs": I(1, 1024),
             "rng": RNG,
         },
         related={
@@ -1598,6 +1601,7 @@ def _api_targets() -> dict[str, Target]:
             "transition_rank": None,
             "gamma": None,
             "init": None,
+            "n_jobs": 1,
             "rng": 0,
         },
         {
@@ -1607,6 +1611,7 @@ def _api_targets() -> dict[str, Target]:
             "transition_rank": I(1, optional=True),
             "gamma": GAMMA_OPT,
             "init": O((ctx("tabular"), False), ("x", True), (3, True), optional=True),
+            "n_jobs": I(1, 1024),
             "rng": RNG,
             "**options": Spec(
                 "options",
@@ -1787,6 +1792,7 @@ def _api_targets() -> dict[str, Target]:
             "temperature": 0.1,
             "reward_noise": "bernoulli",
             "exact_max_entries": 10**6,
+            "n_jobs": 1,
             "rng": 0,
             "callback": None,
         },
@@ -1832,6 +1838,7 @@ def _api_targets() -> dict[str, Target]:
             "temperature": Fl(0.0, lo_open=True),
             "reward_noise": C("bernoulli", "gaussian", "none"),
             "exact_max_entries": I(1),
+            "n_jobs": I(1, 1024),
             "rng": RNG,
             "callback": CALLBACK,
         },
@@ -1975,6 +1982,7 @@ def _api_targets() -> dict[str, Target]:
             "reward_rank": None,
             "transition_rank": None,
             "options": None,
+            "n_jobs": 1,
             "rng": 0,
         },
         {
@@ -1999,6 +2007,7 @@ def _api_targets() -> dict[str, Target]:
                 ("x", True),
                 optional=True,
             ),
+            "n_jobs": I(1, 1024),
             "rng": RNG,
         },
         related={

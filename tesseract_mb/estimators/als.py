@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import functools
 import math
-import warnings
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -45,6 +44,7 @@ import numpy as np
 import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
 
+from .. import _parallel
 from .._validation import (
     MAX_ITER,
     MAX_RANK,
@@ -62,7 +62,6 @@ from .._validation import (
     as_real,
     check_choice,
     check_int,
-    user_stacklevel,
     validate_params,
 )
 from ..cp import CPTensor, as_cp, cp_shape, evaluate, evaluate_fibers, norm
@@ -232,7 +231,8 @@ class _Problem:
     shape: tuple[int, ...]
     trailing: bool
     simplex_rows: bool
-    groups: list[_Groups] = field(default_factory=list)
+    #: How to group a subset from its parent's groups (parent, new_row), instead of sorting.
+    _parent: tuple[_Problem, NDArray[np.intp]] | None = None
     cols: list[NDArray[np.intp]] = field(init=False)
     w: NDArray[np.float64] = field(init=False)
     yw: NDArray[np.float64] = field(init=False)
@@ -240,15 +240,22 @@ class _Problem:
     _sorted_yw: dict[int, NDArray[np.float64]] = field(init=False, default_factory=dict)
     _work: dict[int, _Work] = field(init=False, default_factory=dict)
     _blocks: list[tuple[tuple[int, ...], NDArray[np.intp]]] | None = field(init=False, default=None)
+    _svd_informative: bool = field(init=False, default=True)
 
     def __post_init__(self) -> None:
         self.cols = [np.ascontiguousarray(self.idx[:, i], dtype=np.intp) for i in range(self.n)]
         self.w = np.sqrt(self.c)
         self.yw = np.ascontiguousarray(self.y.T * self.w[None, :])  # (d, m)
-        if not self.groups:
-            self.groups = [
-                _Groups.build(col, s) for col, s in zip(self.cols, self.shape, strict=True)
-            ]
+
+    @functools.cached_property
+    def groups(self) -> list[_Groups]:
+        """Every mode's `_Groups`, built when first needed (never for held-out entries,
+        which are only scored): inherited from the parent problem's order, or sorted."""
+        if self._parent is not None:
+            parent, new_row = self._parent
+            self._parent = None  # the parent's arrays need not outlive this
+            return [g.subset(new_row, col) for g, col in zip(parent.groups, self.cols, strict=True)]
+        return [_Groups.build(col, s) for col, s in zip(self.cols, self.shape, strict=True)]
 
     @property
     def n(self) -> int:
@@ -262,9 +269,6 @@ class _Problem:
         """The problem on ``rows`` (in that order), its groupings inherited, not re-sorted."""
         new_row = np.full(self.m, -1, dtype=np.intp)
         new_row[rows] = np.arange(rows.shape[0])
-        groups = [
-            g.subset(new_row, col[rows]) for g, col in zip(self.groups, self.cols, strict=True)
-        ]
         return _Problem(
             self.idx[rows],
             self.y[rows],
@@ -272,7 +276,7 @@ class _Problem:
             self.shape,
             self.trailing,
             self.simplex_rows,
-            groups,
+            (self, new_row),
         )
 
     def work(self, rank: int) -> _Work:
@@ -330,10 +334,33 @@ class _Problem:
     def svd_directions(self, mode: int) -> NDArray[np.float64]:
         """Eigenvectors (descending) of the Gram matrix of the zero-filled unfolding, cached."""
         if not self._svd_dirs:
-            target = self.y - self.intercept()[None, :] if self.simplex_rows else self.y
-            for j, g in enumerate(_unfolding_grams(self.cols, target, self.shape)):
-                self._svd_dirs[j] = np.linalg.eigh(g)[1][:, ::-1]
+            self._svd_grams()
         return self._svd_dirs[mode]
+
+    @property
+    def svd_informative(self) -> bool:
+        """Whether the "svd" start says more than each action's energy: some unfolding's
+        Gram matrix is not diagonal (off-diagonal norm >= `SVD_MIN_OFFDIAG` of the diagonal's).
+
+        When no column of any unfolding holds two observed entries (data this sparse, e.g.
+        10^5 entries of a 10^10 tensor), every Gram is diagonal and its eigenvectors are
+        coordinate vectors: the start is supported on a single joint action per component,
+        which ridge ALS shrinks to zero in one sweep (measured on the n = 10 job of
+        issue 13: every such start collapsed).
+        """
+        if not self._svd_dirs:
+            self._svd_grams()
+        return self._svd_informative
+
+    def _svd_grams(self) -> None:
+        target = self.y - self.intercept()[None, :] if self.simplex_rows else self.y
+        informative = False
+        for j, g in enumerate(_unfolding_grams(self.cols, target, self.shape)):
+            self._svd_dirs[j] = np.linalg.eigh(g)[1][:, ::-1]
+            diag = np.diag(g)
+            off = np.sqrt(max(float(np.sum(g * g) - diag @ diag), 0.0))
+            informative = informative or off >= SVD_MIN_OFFDIAG * float(np.linalg.norm(diag))
+        self._svd_informative = informative
 
 
 def _check_problem(
@@ -1020,11 +1047,10 @@ def _fit(
     assert best is not None  # n_restarts >= 1
     st, losses, converged, r, power = best
     if not converged and warn:
-        warnings.warn(
+        _parallel.warn(
             f"fit_cp_als stopped at max_iter={max_iter} before the fitted values changed by "
             f"less than tol={tol:g} (relative) in a sweep.",
             ConvergenceWarning,
-            stacklevel=user_stacklevel(),
         )
     fit = CPFit(
         cp=_to_cp(st, pb.trailing, pb.simplex_rows),
@@ -1070,6 +1096,10 @@ class CVFit:
 #: Measured on the n = 10 job of issue 13 (N = 2.5e4 to 1e6): 15 sweeps choose the ridges
 #: that 30 do, or better ones; 10 lose 30 % accuracy at N = 1e5, 6 pick a tiny ridge.
 PATH_MAX_ITER = 15
+
+#: The "svd" start of the ridge path is skipped when every unfolding's Gram matrix has an
+#: off-diagonal norm below this fraction of its diagonal's (`_Problem.svd_informative`).
+SVD_MIN_OFFDIAG = 1e-2
 
 #: Default ridge grid, in units of mean(y^2) / tau^2 (tau: the typical factor entry).
 RIDGE_GRID: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0, 0.3, 0.1, 0.01, 1e-9)
@@ -1258,9 +1288,12 @@ def _ridge_path(
         else:
             starts = [warm]
         watch = _Watch(val_pb, min(best, float(scores[0])))
-        tries = [
-            _fit(pb, rank, float(lam), s, 1, *stop, rng, warn=False, watch=watch) for s in starts
-        ]
+        tries = []
+        for s in starts:
+            if isinstance(s, str) and s == "svd" and not pb.svd_informative:
+                rng.spawn(1)  # its stream, drawn anyway: the other starts do not depend on it
+                continue
+            tries.append(_fit(pb, rank, float(lam), s, 1, *stop, rng, warn=False, watch=watch))
         if len(tries) == 2 and not isinstance(starts[0], str):
             # The earlier fit against a fresh start: kept on the held-out entries, not the
             # training loss (a fit that interpolates the training entries can be wrong

@@ -44,7 +44,8 @@ import scipy.sparse.linalg
 import tensorly as tl
 from numpy.typing import ArrayLike, NDArray
 
-from .._validation import as_generator, check_choice, check_float, check_int, user_stacklevel
+from .. import _parallel
+from .._validation import as_generator, check_choice, check_float, check_int
 from ..cp import (
     CPTensor,
     DenseSizeError,
@@ -806,7 +807,7 @@ def _warn_unconverged(fit: ConvexFit, func: str, max_iter: int, tol: float) -> N
             f"{func}: Soft-Impute stopped at max_iter={max_iter} at its final lam before the "
             f"relative change of X fell below tol={tol:g}."
         )
-    warnings.warn(msg, ConvergenceWarning, stacklevel=user_stacklevel())
+    _parallel.warn(msg, ConvergenceWarning)
 
 
 def _check_iter_args(

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from typing import Any
@@ -36,6 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .. import _parallel
 from .._validation import (
     MAX_RANK,
     NONE,
@@ -54,7 +54,7 @@ from ..protocols import Model
 from ..sampling import Dataset
 from ..sparse import row_keys
 from .als import ConvergenceWarning
-from .model import InsufficientDataWarning
+from .model import MAX_JOBS, InsufficientDataWarning
 from .registry import ESTIMATORS, fit_model
 
 __all__ = [
@@ -262,6 +262,7 @@ _RANK = (Int(1, MAX_RANK), Options(("auto",)), NONE)
     reward_rank=_RANK,
     transition_rank=_RANK,
     options=(Instance(Mapping, "a mapping of method name to its options"), NONE),
+    n_jobs=Int(1, MAX_JOBS),
     rng=SEED,
 )
 def heldout_report(
@@ -272,6 +273,7 @@ def heldout_report(
     reward_rank: int | None = None,
     transition_rank: int | None = None,
     options: Mapping[str, Mapping[str, Any]] | None = None,
+    n_jobs: int = 1,
     rng: int | np.random.Generator | None = None,
 ) -> HeldoutReport:
     """Fit ``methods`` and the tabular baseline on one split, score them on the other.
@@ -287,6 +289,8 @@ def heldout_report(
     reward_rank, transition_rank : int >= 1, optional
         For the methods that use ranks.
     options : mapping of method name to its options, optional
+    n_jobs : int >= 1, default 1
+        Threads of every fit (`fit_model`'s ``n_jobs``; the same fits for every value).
     rng : int, Generator or None
         Drives the split and the fits (one stream each, a method's the same whichever other
         methods are asked for).
@@ -347,15 +351,14 @@ def heldout_report(
             name, fit_rng = label, streams[list(ESTIMATORS).index(label)]
             opts = dict(options.get(name, {}))
         start = time.perf_counter()
-        with warnings.catch_warnings():
+        with _parallel.suppress(InsufficientDataWarning, ConvergenceWarning):
             # Fallback states and unconverged refits are this method's answer on this split.
-            warnings.simplefilter("ignore", InsufficientDataWarning)
-            warnings.simplefilter("ignore", ConvergenceWarning)
             model = fit_model(
                 name,
                 train,
                 reward_rank=reward_rank,
                 transition_rank=transition_rank,
+                n_jobs=n_jobs,
                 rng=fit_rng,
                 **opts,
             )

@@ -68,7 +68,6 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
@@ -76,7 +75,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._validation import as_generator, check_float, check_int, user_stacklevel
+from .. import _parallel
+from .._validation import as_generator, check_float, check_int
 from ..cp import CPTensor, constant_cp, evaluate_fibers
 from ..sampling import Dataset
 from .als import ConvergenceWarning, fit_cp_als_cv
@@ -90,6 +90,7 @@ from .distributions import (
     shrink_to_distribution,
 )
 from .model import (
+    MAX_JOBS,
     CPModel,
     InsufficientDataWarning,
     ModelDiagnostics,
@@ -323,12 +324,11 @@ def fit_joint_model(
     want_k2 = k2 - 1 if ns > 1 else 0  # one state: every row is the distribution (1,)
     fit_k2 = _identifiable(want_k2, m, data.shape) if want_k2 else 0
     if fit_k1 < k1 or fit_k2 < want_k2:
-        warnings.warn(
+        _parallel.warn(
             f"The data have {m} distinct (state, joint action) pairs, fewer than the degrees "
             f"of freedom of the requested joint ranks: fitting R-hat at rank {max(fit_k1, 0)} "
             f"and P-hat with {max(fit_k2, 0) + 1} components (rank 0 means the constant).",
             InsufficientDataWarning,
-            stacklevel=user_stacklevel(),
         )
     mean_r = float(dataset.rewards.mean())
     global_next = np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples
@@ -344,11 +344,10 @@ def fit_joint_model(
         trans, p_ridge = constant_cp(1.0, data.shape, last=global_next), math.inf
     unvisited = tuple(int(s) for s in np.flatnonzero(data.state_counts == 0))
     if unvisited:
-        warnings.warn(
+        _parallel.warn(
             f"States {list(unvisited)} were never visited: their R-hat(s) is the dataset's mean "
             "reward and their P-hat(s) its overall next-state frequencies.",
             InsufficientDataWarning,
-            stacklevel=user_stacklevel(),
         )
     rewards, transitions, projections = [], [], []
     for s in range(ns):
@@ -531,9 +530,7 @@ class StructureChoice:
 def _quiet_fit(fit: Any, *args: Any, **kwargs: Any) -> tuple[CPModel, float]:
     """A fit whose fallbacks and unconverged refits are its answer on this split."""
     start = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", InsufficientDataWarning)
-        warnings.simplefilter("ignore", ConvergenceWarning)
+    with _parallel.suppress(InsufficientDataWarning, ConvergenceWarning):
         model = fit(*args, **kwargs)
     return model, time.perf_counter() - start
 
@@ -620,6 +617,7 @@ def choose_structure(
     holdout: float = 0.2,
     refit: bool = True,
     gamma: float | None = None,
+    n_jobs: int = 1,
     rng: int | np.random.Generator | None = None,
 ) -> StructureChoice:
     """Per-state or joint: fit both on a training split, compare on held-out transitions.
@@ -652,6 +650,8 @@ def choose_structure(
         Refit the winners on all the data (`StructureChoice.model`).
     gamma : float in [0, 1), optional
         A discount to store with the refitted model.
+    n_jobs : int >= 1, default 1
+        Threads of the per-state fits (`estimate_model`'s ``n_jobs``; same result).
     rng : int, Generator or None
         Drives the split and every fit (independent streams).
 
@@ -688,6 +688,7 @@ def choose_structure(
     )
     if not isinstance(refit, bool):
         raise TypeError(f"The 'refit' parameter of {f} must be a bool. Got {refit!r} instead.")
+    n_jobs = check_int(n_jobs, "n_jobs", low=1, high=MAX_JOBS, func=f)
     split_rng, per_rng, joint_rng, per_refit, joint_refit = as_generator(rng).spawn(5)
     train, test = split_holdout(dataset, test_fraction, rng=split_rng)
 
@@ -700,6 +701,7 @@ def choose_structure(
             method="als",
             holdout=holdout,
             gamma=gamma,
+            n_jobs=n_jobs,
             rng=stream,
         )
 

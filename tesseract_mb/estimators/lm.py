@@ -37,7 +37,6 @@ dense ALS/EM over all |U|^n entries): that is the gap this module fills.
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +44,7 @@ import scipy.linalg
 import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
 
+from .. import _parallel
 from .._validation import (
     MAX_ITER,
     MAX_RESTARTS,
@@ -55,7 +55,6 @@ from .._validation import (
     as_generator,
     check_choice,
     check_int,
-    user_stacklevel,
     validate_params,
 )
 from ..cp import CPTensor, as_cp, cp_shape
@@ -625,19 +624,17 @@ def fit_cp_lm(
         train_err, val_err = _relative(final.a, full, y, c), math.nan
     suspect = bool(val_err > max(10.0 * train_err, 1e-3))
     if not final.converged:
-        warnings.warn(
+        _parallel.warn(
             f"fit_cp_lm stopped at max_iter={max_iter} before a step changed the fitted "
             f"values by less than tol={tol:g} (relative).",
             ConvergenceWarning,
-            stacklevel=user_stacklevel(),
         )
     if suspect:
-        warnings.warn(
+        _parallel.warn(
             f"fit_cp_lm: the held-out relative error {val_err:.3g} is far above the training "
             f"error {train_err:.3g}; the fit interpolates the entries it saw (too few entries "
             "for this rank?).",
             SuspectFitWarning,
-            stacklevel=user_stacklevel(),
         )
     return LMFit(
         cp=_to_cp(final.a),

@@ -23,15 +23,16 @@ can identify (the constant tensor if even rank 1 is too much).
 
 from __future__ import annotations
 
+import functools
 import math
-import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from .. import _parallel
 from .._validation import (
     MAX_RANK,
     NONE,
@@ -43,7 +44,6 @@ from .._validation import (
     Options,
     Real,
     as_generator,
-    user_stacklevel,
     validate_params,
 )
 from ..cp import CPTensor, concatenate, constant_cp, evaluate, evaluate_fibers
@@ -230,7 +230,44 @@ class _StateFit:
     fallback: bool
 
 
-def _fit_state(
+#: A fit of one tensor, deferred so that the fits of several states (and folds) can share
+#: threads: it returns the tensor and its chosen ridge.
+_Task = Callable[[], tuple[CPTensor, float]]
+
+
+@dataclass(frozen=True, eq=False)
+class _StatePlan:
+    """One state's fits to run (`tasks`, independent) and how their results become its fit.
+
+    ``finish`` takes the tasks' results in order.
+    """
+
+    tasks: tuple[_Task, ...]
+    finish: Callable[[Sequence[tuple[CPTensor, float]]], _StateFit]
+    cost: int  # the distinct observed joint actions: what one task's time grows with
+
+    def run(self) -> _StateFit:
+        return self.finish([task() for task in self.tasks])
+
+
+def _run_plans(plans: Sequence[_StatePlan], n_jobs: int) -> list[_StateFit]:
+    """Every plan's tasks on up to ``n_jobs`` threads (the largest first), then its fit."""
+    tasks = [task for plan in plans for task in plan.tasks]
+    costs = [plan.cost for plan in plans for _ in plan.tasks]
+    results = _parallel.thread_map(lambda task: task(), tasks, n_jobs, costs=costs)
+    fits, i = [], 0
+    for plan in plans:
+        fits.append(plan.finish(results[i : i + len(plan.tasks)]))
+        i += len(plan.tasks)
+    return fits
+
+
+def _fit_state(*args: Any, **kwargs: Any) -> _StateFit:
+    """One state's fit, its tasks run here (see `_plan_state` for the parameters)."""
+    return _plan_state(*args, **kwargs).run()
+
+
+def _plan_state(
     obs: StateObservations,
     reward_rank: int,
     transition_rank: int,
@@ -242,25 +279,25 @@ def _fit_state(
     warn: bool,
     init: tuple[CPTensor | None, CPTensor | None] | None = None,
     reward_loss: str = "squared",
-) -> _StateFit:
-    """Fit one state: ridge-validated ALS for R-hat(s) and P-hat(s), or a fallback.
+) -> _StatePlan:
+    """Plan one state's fit: ridge-validated ALS for R-hat(s) and P-hat(s), or a fallback.
 
     ``init`` = (R-hat(s), P-hat(s)) of an earlier fit warm-starts each fit whose number of
     components matches (k1, and the intercept plus k2 - 1 for P-hat). With ``reward_loss``
     "huber", R-hat(s) is fitted by `fit_cp_huber` instead (IRLS over the same ridge-validated
-    ALS, no warm start).
+    ALS, no warm start). The fallback warnings are issued here, the fits' own when the
+    tasks run.
     """
     shape = obs.shape
     s = obs.state
     if obs.n_samples == 0:
         if warn:
-            warnings.warn(
+            _parallel.warn(
                 f"State {s} was never visited: R-hat({s}) is the dataset's mean reward and "
                 f"P-hat({s}) its overall next-state frequencies.",
                 InsufficientDataWarning,
-                stacklevel=user_stacklevel(),
             )
-        return _StateFit(
+        fit = _StateFit(
             _constant_reward(global_reward, shape),
             _constant_transition(global_next, shape),
             np.nan,
@@ -269,12 +306,13 @@ def _fit_state(
             1,
             True,
         )
+        return _StatePlan((), lambda _: fit, 0)
     mean_r = float(obs.reward_sum.sum() / obs.n_samples)
     marginal = obs.next_counts.sum(axis=0) / obs.n_samples
     k1, k2 = _fitted_ranks(obs, reward_rank, transition_rank)
     fallback = k1 < reward_rank or k2 < transition_rank - 1
     if fallback and warn:
-        warnings.warn(
+        _parallel.warn(
             f"State {s} has {obs.n_distinct} distinct joint actions ({obs.n_samples} samples), "
             f"fewer than the degrees of freedom of the requested ranks (D = "
             f"{degrees_of_freedom(reward_rank, len(shape), shape)} for reward rank "
@@ -282,25 +320,45 @@ def _fit_state(
             f"R-hat({s}) at rank {max(k1, 0)} and P-hat({s}) with {max(k2, 0) + 1} components "
             "(rank 0 means the constant tensor).",
             InsufficientDataWarning,
-            stacklevel=user_stacklevel(),
         )
     r_stream, p_stream = rng.spawn(2)
+    tasks: list[_Task] = []
     if k1 >= 1 and reward_loss == "huber":
-        reward = fit_cp_huber(
-            obs.coords, obs.reward_mean, shape, k1, counts=obs.counts, holdout=holdout, rng=r_stream
-        ).cp
-        r_ridge = math.nan
+
+        def reward_task() -> tuple[CPTensor, float]:
+            cv = fit_cp_huber(
+                obs.coords,
+                obs.reward_mean,
+                shape,
+                k1,
+                counts=obs.counts,
+                holdout=holdout,
+                rng=r_stream,
+            )
+            return cv.cp, math.nan
+
+        tasks.append(reward_task)
     elif k1 >= 1:
         warm_r = _warm(None if init is None else init[0], k1)
-        reward, r_ridge = _fit_cp(obs, obs.reward_mean, k1, False, holdout, r_stream, warm_r)
-    else:
-        reward, r_ridge = _constant_reward(mean_r, shape), np.inf
-    if k2 >= 1 and n_states > 1:
+        tasks.append(
+            functools.partial(_fit_cp, obs, obs.reward_mean, k1, False, holdout, r_stream, warm_r)
+        )
+    fit_p = k2 >= 1 and n_states > 1
+    if fit_p:
         warm_p = _warm(None if init is None else init[1], k2 + 1)
-        transition, p_ridge = _fit_cp(obs, obs.next_freq, k2, True, holdout, p_stream, warm_p)
-    else:
-        transition, p_ridge = _constant_transition(marginal, shape), np.inf
-    return _StateFit(reward, transition, r_ridge, p_ridge, max(k1, 0), max(k2, 0) + 1, fallback)
+        tasks.append(
+            functools.partial(_fit_cp, obs, obs.next_freq, k2, True, holdout, p_stream, warm_p)
+        )
+
+    def finish(results: Sequence[tuple[CPTensor, float]]) -> _StateFit:
+        done = list(results)
+        reward, r_ridge = done.pop(0) if k1 >= 1 else (_constant_reward(mean_r, shape), np.inf)
+        transition, p_ridge = (
+            done.pop(0) if fit_p else (_constant_transition(marginal, shape), np.inf)
+        )
+        return _StateFit(reward, transition, r_ridge, p_ridge, max(k1, 0), max(k2, 0) + 1, fallback)
+
+    return _StatePlan(tuple(tasks), finish, obs.n_distinct)
 
 
 def _warm(cp: CPTensor | None, n_components: int) -> str | CPTensor:
@@ -362,12 +420,11 @@ def _fit_state_rtpm(
     slices = [fit(sn, slice_rank, streams[sn]) for sn in range(n_states)] if obs.n_samples else []
     failed = reward is None or any(sl is None for sl in slices)
     if failed:
-        warnings.warn(
+        _parallel.warn(
             f"Whitened RTPM could not fit state {s} ({obs.n_samples} samples, "
             f"{obs.n_distinct} distinct joint actions): its pairwise moments do not have the "
             "requested rank. Using the constant fit (mean reward, next-state frequencies).",
             InsufficientDataWarning,
-            stacklevel=user_stacklevel(),
         )
     n_s = obs.n_samples
     mean_r = float(obs.reward_sum.sum() / n_s) if n_s else global_reward
@@ -427,13 +484,18 @@ class _Context:
     state_streams: tuple[np.random.Generator, ...]
     init: CPModel | None = None
     reward_loss: str = "squared"
+    n_jobs: int = 1
 
-    def fit_state(
+    def map_states(self, func: Callable[[int], _StateFit]) -> list[_StateFit]:
+        """``[func(s) for s in states]``, on up to ``n_jobs`` threads (same results)."""
+        return _parallel.thread_map(func, range(self.n_states), self.n_jobs)
+
+    def plan_state(
         self, obs: StateObservations, rng: np.random.Generator, *, warn: bool = True
-    ) -> _StateFit:
+    ) -> _StatePlan:
         s = obs.state
         init = None if self.init is None else (self.init.rewards[s], self.init.transitions[s])
-        return _fit_state(
+        return _plan_state(
             obs,
             self.reward_rank,
             self.transition_rank,
@@ -450,8 +512,8 @@ class _Context:
 
 def _fit_rtpm_states(ctx: _Context, slice_rank: int) -> list[_StateFit]:
     """``method="rtpm"``: whitened RTPM on every state's importance-weighted moments."""
-    return [
-        _fit_state_rtpm(
+    return ctx.map_states(
+        lambda s: _fit_state_rtpm(
             ctx.obs[s],
             ctx.reward_rank,
             slice_rank,
@@ -460,18 +522,22 @@ def _fit_rtpm_states(ctx: _Context, slice_rank: int) -> list[_StateFit]:
             ctx.global_reward,
             ctx.global_next,
         )
-        for s in range(ctx.n_states)
-    ]
+    )
 
 
 def _fit_als_states(ctx: _Context) -> list[_StateFit]:
     """``method="als"``: ridge-validated ALS of every state on all its data."""
-    return [ctx.fit_state(ctx.obs[s], ctx.state_streams[s]) for s in range(ctx.n_states)]
+    plans = [ctx.plan_state(ctx.obs[s], ctx.state_streams[s]) for s in range(ctx.n_states)]
+    return _run_plans(plans, ctx.n_jobs)
 
 
 #: Most median-of-means folds: each is a full fit, and the rule needs only a handful (the
 #: paper's M grows as log(1/delta)).
 MAX_FOLDS = 1000
+
+
+#: Most threads `estimate_model` runs (``n_jobs``): more than any machine it targets has.
+MAX_JOBS = 1024
 
 
 #: Largest rank ``"auto"`` considers (each state's data may cap it lower: the identifiable
@@ -534,8 +600,7 @@ def _choose_ranks(
         return evaluate(cp, coords)[:, None]
 
     candidates = range(top + 1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
+    with _parallel.suppress(ConvergenceWarning):
         r_choice = select_rank(
             fitter(False),
             entries,
@@ -564,8 +629,8 @@ def _choose_ranks(
 
 def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
     """``method="als"`` with ``"auto"`` ranks: each state's ranks chosen, then fitted."""
-    fits = []
-    for s in range(ctx.n_states):
+
+    def fit(s: int) -> _StateFit:
         choose_rng, fit_rng = ctx.state_streams[s].spawn(2)
         obs = ctx.obs[s]
         init = None if ctx.init is None else (ctx.init.rewards[s], ctx.init.transitions[s])
@@ -577,23 +642,21 @@ def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
         # The refit on all entries starts from the candidates that won the choice (fitted on
         # the training entries; a fresh start may land elsewhere, and an earlier iteration's
         # fit, if any, already competed in them).
-        init = (r_fit, p_fit)
-        fits.append(
-            _fit_state(
-                obs,
-                r,
-                t,
-                ctx.n_states,
-                ctx.holdout,
-                fit_rng,
-                ctx.global_reward,
-                ctx.global_next,
-                warn=True,
-                init=init,
-                reward_loss=ctx.reward_loss,
-            )
+        return _fit_state(
+            obs,
+            r,
+            t,
+            ctx.n_states,
+            ctx.holdout,
+            fit_rng,
+            ctx.global_reward,
+            ctx.global_next,
+            warn=True,
+            init=(r_fit, p_fit),
+            reward_loss=ctx.reward_loss,
         )
-    return fits
+
+    return ctx.map_states(fit)
 
 
 def _fit_als_mom_states(
@@ -608,20 +671,27 @@ def _fit_als_mom_states(
     """``method="als-mom"``: ALS on M folds of every state, one fit kept by the MoM rule."""
     (fold_rng,) = gen.spawn(1)
     folds = [group_observations(d) for d in _split_folds(dataset, n_folds, fold_mode, fold_rng)]
-    fits = []
+
+    plans: list[list[_StatePlan]] = []  # per state: one plan (fallback) or one per fold
     for s in range(ctx.n_states):
         streams = ctx.state_streams[s].spawn(n_folds + 1)
         o = ctx.obs[s]
         k1, k2 = _fitted_ranks(o, ctx.reward_rank, ctx.transition_rank)
         too_few = o.n_samples == 0 or k1 < ctx.reward_rank or k2 < ctx.transition_rank - 1
         if too_few:  # too little data to split further: the fallback fit on all of it
-            fits.append(ctx.fit_state(o, streams[-1]))
+            plans.append([ctx.plan_state(o, streams[-1])])
             continue
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", InsufficientDataWarning)
-            # Every fold validates its own ridges: a ridge chosen on all the data would
-            # carry the corruption of the bad folds into the good ones.
-            per_fold = [ctx.fit_state(folds[i][s], streams[i], warn=False) for i in range(n_folds)]
+        # Every fold validates its own ridges: a ridge chosen on all the data would carry
+        # the corruption of the bad folds into the good ones. (A fold short of data falls
+        # back quietly: the rule judges its fit with the others.)
+        plans.append([ctx.plan_state(folds[i][s], streams[i], warn=False) for i in range(n_folds)])
+    done = _run_plans([plan for state in plans for plan in state], ctx.n_jobs)
+    fits, i = [], 0
+    for state in plans:
+        per_fold, i = done[i : i + len(state)], i + len(state)
+        if len(per_fold) == 1:
+            fits.append(per_fold[0])
+            continue
         r_sel = select_median_of_means([p.reward for p in per_fold], rule=rule, eps=eps)
         p_sel = select_median_of_means([p.transition for p in per_fold], rule=rule, eps=eps)
         chosen_r, chosen_p = per_fold[r_sel.index], per_fold[p_sel.index]
@@ -655,6 +725,7 @@ def _fit_als_mom_states(
     project=Flag(),
     max_rank=Int(1, MAX_RANK),
     reward_loss=Options(REWARD_LOSSES),
+    n_jobs=Int(1, MAX_JOBS),
     rng=SEED,
 )
 def estimate_model(
@@ -674,6 +745,7 @@ def estimate_model(
     project: bool = True,
     max_rank: int = AUTO_MAX_RANK,
     reward_loss: str = "squared",
+    n_jobs: int = 1,
     rng: int | np.random.Generator | None = None,
 ) -> CPModel:
     """Estimate R-hat(s) and P-hat(s) for every state of ``dataset`` in CP form.
@@ -733,6 +805,11 @@ def estimate_model(
         pull of joint actions whose mean reward is grossly off (a logging fault). It acts on
         the per-joint-action means, so an outlier is diluted by the other samples of its
         joint action first. With "auto" ranks, the ranks are chosen under least squares.
+    n_jobs : int >= 1, default 1
+        Threads fitting states side by side (the fits are independent and spend their
+        time in numpy kernels that release the GIL; `tesseract_mb._parallel.thread_map`).
+        The model, its diagnostics and the warnings (their order included) are the same for
+        every ``n_jobs``. The CLI's ``--jobs`` defaults to the available cores.
     rng : int, Generator or None
 
     Returns
@@ -808,6 +885,7 @@ def estimate_model(
         state_streams=tuple(gen.spawn(ns)),
         init=init,
         reward_loss=reward_loss,
+        n_jobs=n_jobs,
     )
     if method == "rtpm":
         fits = _fit_rtpm_states(ctx, slice_rank or transition_rank)

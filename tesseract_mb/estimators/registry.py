@@ -45,7 +45,7 @@ from ..sparse import Tensor
 from .als import fit_cp_als_cv
 from .convex import estimate_square_deal, unfolding_shape
 from .joint import choose_structure, fit_joint_model
-from .model import AUTO_MAX_RANK, FOLD_MODES, REWARD_LOSSES, CPModel, estimate_model
+from .model import AUTO_MAX_RANK, FOLD_MODES, MAX_JOBS, REWARD_LOSSES, CPModel, estimate_model
 from .mom import MOM_RULES
 from .observations import StateObservations
 from .rtpm import moment_entries, whitened_rtpm
@@ -113,6 +113,9 @@ class Estimator:
         ``max_rank(action_shape) -> int``: the largest rank it can fit (None: no limit).
     warm_start : bool
         Whether ``fit`` takes ``init=`` (an earlier model of its own kind to start from).
+    threads : bool
+        Whether ``fit`` takes ``n_jobs=`` (threads fitting the states side by side, the
+        result the same for every value).
     """
 
     name: str
@@ -126,6 +129,7 @@ class Estimator:
     dense: bool = False
     max_rank: Callable[[tuple[int, ...]], int] | None = None
     warm_start: bool = False
+    threads: bool = False
 
     @property
     def option_names(self) -> tuple[str, ...]:
@@ -220,6 +224,7 @@ def _fit_als(
     reward_loss: str = "squared",
     max_rank: int = AUTO_MAX_RANK,
     init: Model | None = None,
+    n_jobs: int = 1,
 ) -> Model:
     """ALS per state, one joint fit with the state as a mode, or the better on held-out."""
     check_choice(structure, "structure", STRUCTURES, func="fit_model('als')")
@@ -241,12 +246,18 @@ def _fit_als(
     if structure == "joint":
         return fit_joint_model(dataset, rng=rng, **kw)
     if structure == "auto":
-        return choose_structure(dataset, rng=rng, **kw).model
+        return choose_structure(dataset, rng=rng, n_jobs=n_jobs, **kw).model
     init_cp = init if isinstance(init, CPModel) else None
     if reward_rank == "auto":
         kw["max_rank"] = max_rank
     return estimate_model(
-        dataset, method="als", init=init_cp, reward_loss=reward_loss, rng=rng, **kw
+        dataset,
+        method="als",
+        init=init_cp,
+        reward_loss=reward_loss,
+        n_jobs=n_jobs,
+        rng=rng,
+        **kw,
     )
 
 
@@ -354,6 +365,7 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
             needs_behaviour_prob=True,
             fit_reward=_rtpm_reward,
             max_rank=lambda shape: min(shape),  # whitening projects each mode onto k vectors
+            threads=True,
         ),
         "als": Estimator(
             "als",
@@ -384,6 +396,7 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
             ),
             fit_reward=_als_reward,
             warm_start=True,
+            threads=True,
         ),
         "als-mom": Estimator(
             "als-mom",
@@ -423,6 +436,7 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
                 ),
             ),
             warm_start=True,
+            threads=True,
         ),
         "square-deal": Estimator(
             "square-deal",
@@ -479,6 +493,7 @@ def get_estimator(name: str, *, func: str | None = None) -> Estimator:
     transition_rank=(Int(1, MAX_RANK), Options(("auto",)), NONE),
     gamma=(Real(0.0, 1.0, high_open=True), NONE),
     init=(Implements(Model, "an earlier fit (a Model) to warm-start from"), NONE),
+    n_jobs=Int(1, MAX_JOBS),
     rng=SEED,
     options=Checked("the method's own options (ESTIMATORS[method].options)"),
 )
@@ -490,6 +505,7 @@ def fit_model(
     transition_rank: int | None = None,
     gamma: float | None = None,
     init: Model | None = None,
+    n_jobs: int = 1,
     rng: int | np.random.Generator | None = None,
     **options: Any,
 ) -> Model:
@@ -508,6 +524,10 @@ def fit_model(
     init : Model, optional
         An earlier fit to warm-start from, for the methods that can
         (``Estimator.warm_start``); ignored by the others.
+    n_jobs : int >= 1, default 1
+        Threads fitting the states side by side, for the methods that can
+        (``Estimator.threads``: als, als-mom, rtpm); the model is the same for every value.
+        Ignored by the others.
     rng : int, Generator or None
     **options
         The method's own options (``ESTIMATORS[method].options``); an option the method
@@ -543,6 +563,8 @@ def fit_model(
         dataset.require_behaviour_prob(f"The estimator {method!r}")
     if init is not None and est.warm_start:
         options = {**options, "init": init}
+    if est.threads:
+        options = {**options, "n_jobs": n_jobs}
     return est.fit(
         dataset,
         reward_rank=reward_rank,

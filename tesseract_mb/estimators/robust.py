@@ -19,12 +19,12 @@ Huber guards each fit against outlying entries, median-of-means against corrupte
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .. import _parallel
 from .._validation import as_generator, check_float, check_int
 from ..cp import CPTensor, evaluate
 from .als import ConvergenceWarning, fit_cp_als_cv
@@ -142,8 +142,7 @@ def fit_cp_huber(
     def solve(weights: NDArray[np.float64], init: str | CPTensor, stream: np.random.Generator):
         # Each round is a ridge-validated fit (the ridge chosen on held-out entries, weighted
         # like the rest): without it, noisy scarce data makes any solver overfit and blow up.
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ConvergenceWarning)
+        with _parallel.suppress(ConvergenceWarning):
             # The previous round's fit only seeds the ridge path here (refine_init=False):
             # a round is a reweighted problem, not the same one with more data.
             return fit_cp_als_cv(
