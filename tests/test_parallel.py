@@ -1,0 +1,192 @@
+"""Threads: `thread_map` gives the results and warnings of a sequential run; fits on threads
+are the fits of one thread."""
+
+from __future__ import annotations
+
+import threading
+import warnings
+
+import numpy as np
+import pytest
+
+from tesseract_mb import generate_mmdp, sample_transitions, uniform_policy
+from tesseract_mb._parallel import available_cores, suppress, thread_map, warn
+from tesseract_mb.cli import main
+from tesseract_mb.estimators.als import ConvergenceWarning, _Problem, fit_cp_als_cv
+from tesseract_mb.estimators.model import InsufficientDataWarning, estimate_model
+from tesseract_mb.estimators.registry import fit_model
+
+
+class _Note(UserWarning):
+    pass
+
+
+def _noisy(x: int) -> int:
+    warn(f"item {x}", _Note)
+    if x % 2:
+        warn(f"odd {x}", ConvergenceWarning)
+    return x * x
+
+
+def test_thread_map_keeps_results_and_warnings_in_item_order() -> None:
+    items = list(range(7))
+    with warnings.catch_warnings(record=True) as seq:
+        warnings.simplefilter("always")
+        expected = thread_map(_noisy, items, 1)
+    with warnings.catch_warnings(record=True) as par:
+        warnings.simplefilter("always")
+        got = thread_map(_noisy, items, 3, costs=[1, 5, 2, 7, 0, 3, 3])
+    assert got == expected == [x * x for x in items]
+    assert [str(w.message) for w in par] == [str(w.message) for w in seq]
+    assert [w.category for w in par] == [w.category for w in seq]
+    # Re-emitted on the calling thread: they point at this file, not concurrent.futures.
+    assert {w.filename for w in par} == {__file__}
+
+
+def test_thread_map_runs_on_several_threads_and_costliest_first() -> None:
+    started: list[int] = []
+    names: set[str] = set()
+    lock = threading.Lock()
+    barrier = threading.Barrier(2, timeout=10)
+
+    def func(x: int) -> int:
+        with lock:
+            started.append(x)
+            names.add(threading.current_thread().name)
+        if x in (3, 1):  # the two costliest meet: both threads are busy at once
+            barrier.wait()
+        return x
+
+    assert thread_map(func, [0, 1, 2, 3], 2, costs=[0, 5, 1, 9]) == [0, 1, 2, 3]
+    assert started[:2] in ([3, 1], [1, 3])
+    assert len(names) == 2
+
+
+def test_suppress_reaches_the_workers_and_not_other_categories() -> None:
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        with suppress(_Note):
+            thread_map(_noisy, [0, 1, 2], 2)
+        thread_map(_noisy, [5], 2)
+    assert [str(w.message) for w in rec] == ["odd 1", "item 5", "odd 5"]
+
+
+def test_thread_map_raises_the_first_error_after_the_earlier_warnings() -> None:
+    def func(x: int) -> int:
+        warn(f"before {x}", _Note)
+        if x >= 2:
+            raise ValueError(f"bad {x}")
+        return x
+
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        with pytest.raises(ValueError, match="bad 2"):
+            thread_map(func, [0, 1, 2, 3], 2)
+    assert [str(w.message) for w in rec] == ["before 0", "before 1", "before 2"]
+
+
+def test_available_cores_is_positive() -> None:
+    assert available_cores() >= 1
+
+
+def _same(a, b) -> None:
+    for ta, tb in zip((*a.rewards, *a.transitions), (*b.rewards, *b.transitions), strict=True):
+        np.testing.assert_array_equal(ta.weights, tb.weights)
+        for fa, fb in zip(ta.factors, tb.factors, strict=True):
+            np.testing.assert_array_equal(fa, fb)
+
+
+@pytest.mark.parametrize(
+    ("method", "ranks"),
+    [("als", (2, 2)), ("als", ("auto", "auto")), ("als-mom", (2, 2)), ("rtpm", (2, 2))],
+)
+def test_estimate_model_is_the_same_on_one_or_several_threads(method, ranks) -> None:
+    m = generate_mmdp(3, 4, 4, rng=0)
+    data = sample_transitions(m, uniform_policy(4, 3, 4), 3000, rng=1)
+    kw = dict(reward_rank=ranks[0], transition_rank=ranks[1], method=method, rng=2)
+    with warnings.catch_warnings(record=True) as seq:
+        warnings.simplefilter("always")
+        one = estimate_model(data, n_jobs=1, **kw)
+    with warnings.catch_warnings(record=True) as par:
+        warnings.simplefilter("always")
+        three = estimate_model(data, n_jobs=3, **kw)
+    _same(one, three)
+    np.testing.assert_array_equal(one.diagnostics.reward_ridges, three.diagnostics.reward_ridges)
+    assert [str(w.message) for w in par] == [str(w.message) for w in seq]
+
+
+def test_fallback_warnings_survive_threads_and_point_at_the_caller() -> None:
+    m = generate_mmdp(3, 6, 3, rng=0)
+    data = sample_transitions(m, uniform_policy(3, 3, 6), 60, rng=1)  # too few for rank 3
+    with pytest.warns(InsufficientDataWarning) as rec:
+        fit_model("als", data, reward_rank=3, transition_rank=3, n_jobs=2, rng=0)
+    assert {w.filename for w in rec if w.category is InsufficientDataWarning} == {__file__}
+
+
+def test_n_jobs_is_checked() -> None:
+    m = generate_mmdp(2, 3, 2, rng=0)
+    data = sample_transitions(m, uniform_policy(2, 2, 3), 200, rng=1)
+    with pytest.raises(ValueError, match="'n_jobs' parameter of estimate_model"):
+        estimate_model(data, reward_rank=1, transition_rank=2, n_jobs=0)
+    with pytest.raises(ValueError, match="'n_jobs' parameter of fit_model"):
+        fit_model("als", data, reward_rank=1, transition_rank=2, n_jobs=10**6)
+
+
+def test_cli_jobs_gives_the_same_numbers(capsys) -> None:
+    import json
+
+    base = ["estimate", "--agents", "3", "--actions", "4", "--samples", "3000", "--json"]
+    outs = []
+    for jobs in ("1", "2"):
+        assert main([*base, "--method", "als,rtpm", "--jobs", jobs, "--quiet"]) == 0
+        rows = json.loads(capsys.readouterr().out)["results"]
+        outs.append([(r["method"], r["reward_relative"], r["transition_relative"]) for r in rows])
+    assert outs[0] == outs[1]
+    for bad in ("0", "5000"):
+        with pytest.raises(SystemExit) as exc:
+            main([*base, "--jobs", bad])
+        assert exc.value.code == 2
+        assert "argument --jobs" in capsys.readouterr().err
+
+
+def _sparse_problem(order: int, m: int, seed: int) -> _Problem:
+    rng = np.random.default_rng(seed)
+    shape = (10,) * order
+    idx = np.unique(rng.integers(0, 10, size=(m, order)), axis=0)
+    y = rng.standard_normal((idx.shape[0], 1))
+    return _Problem(idx, y, np.ones(idx.shape[0]), shape, False, False)
+
+
+def test_svd_start_is_informative_only_when_some_unfolding_gram_is_not_diagonal() -> None:
+    # 300 entries of a 10^8 tensor: no two share the other seven coordinates of any mode.
+    assert not _sparse_problem(8, 300, 0).svd_informative
+    # 3000 entries of a 10^3 tensor: columns of 10 share entries everywhere.
+    assert _sparse_problem(3, 3000, 0).svd_informative
+
+
+def test_ridge_path_does_not_fit_an_uninformative_svd_start(monkeypatch) -> None:
+    import tesseract_mb.estimators.als as als
+
+    rng = np.random.default_rng(3)
+    shape = (10,) * 8
+    factors = [rng.uniform(0.5, 1.0, (10, 2)) for _ in shape]
+    idx = np.unique(rng.integers(0, 10, size=(4000, 8)), axis=0)
+    vals = np.einsum("mk->m", np.prod([f[idx[:, i]] for i, f in enumerate(factors)], axis=0))
+    starts: list[str] = []
+    real = als._fit
+
+    def spy(pb, rank, ridge, init, *args, **kwargs):
+        starts.append(init if isinstance(init, str) else "cp")
+        return real(pb, rank, ridge, init, *args, **kwargs)
+
+    monkeypatch.setattr(als, "_fit", spy)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit = fit_cp_als_cv(idx, vals, shape, 2, rng=0)
+    assert "svd" not in starts
+    assert "random" in starts
+    pred = np.einsum(
+        "k,mk->m", fit.cp.weights, np.prod([f[idx[:, i]] for i, f in enumerate(fit.cp.factors)], 0)
+    )
+    # Still a fit: far better than the constant on the entries it saw.
+    assert np.sum((pred - vals) ** 2) < 0.1 * np.sum((vals - vals.mean()) ** 2)
