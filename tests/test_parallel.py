@@ -12,7 +12,7 @@ import pytest
 from tesseract_mb import generate_mmdp, sample_transitions, uniform_policy
 from tesseract_mb._parallel import available_cores, suppress, thread_map, warn
 from tesseract_mb.cli import main
-from tesseract_mb.estimators.als import ConvergenceWarning, _Problem, fit_cp_als_cv
+from tesseract_mb.estimators.als import ConvergenceWarning
 from tesseract_mb.estimators.model import InsufficientDataWarning, estimate_model
 from tesseract_mb.estimators.registry import fit_model
 
@@ -147,46 +147,3 @@ def test_cli_jobs_gives_the_same_numbers(capsys) -> None:
             main([*base, "--jobs", bad])
         assert exc.value.code == 2
         assert "argument --jobs" in capsys.readouterr().err
-
-
-def _sparse_problem(order: int, m: int, seed: int) -> _Problem:
-    rng = np.random.default_rng(seed)
-    shape = (10,) * order
-    idx = np.unique(rng.integers(0, 10, size=(m, order)), axis=0)
-    y = rng.standard_normal((idx.shape[0], 1))
-    return _Problem(idx, y, np.ones(idx.shape[0]), shape, False, False)
-
-
-def test_svd_start_is_informative_only_when_some_unfolding_gram_is_not_diagonal() -> None:
-    # 300 entries of a 10^8 tensor: no two share the other seven coordinates of any mode.
-    assert not _sparse_problem(8, 300, 0).svd_informative
-    # 3000 entries of a 10^3 tensor: columns of 10 share entries everywhere.
-    assert _sparse_problem(3, 3000, 0).svd_informative
-
-
-def test_ridge_path_does_not_fit_an_uninformative_svd_start(monkeypatch) -> None:
-    import tesseract_mb.estimators.als as als
-
-    rng = np.random.default_rng(3)
-    shape = (10,) * 8
-    factors = [rng.uniform(0.5, 1.0, (10, 2)) for _ in shape]
-    idx = np.unique(rng.integers(0, 10, size=(4000, 8)), axis=0)
-    vals = np.einsum("mk->m", np.prod([f[idx[:, i]] for i, f in enumerate(factors)], axis=0))
-    starts: list[str] = []
-    real = als._fit
-
-    def spy(pb, rank, ridge, init, *args, **kwargs):
-        starts.append(init if isinstance(init, str) else "cp")
-        return real(pb, rank, ridge, init, *args, **kwargs)
-
-    monkeypatch.setattr(als, "_fit", spy)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        fit = fit_cp_als_cv(idx, vals, shape, 2, rng=0)
-    assert "svd" not in starts
-    assert "random" in starts
-    pred = np.einsum(
-        "k,mk->m", fit.cp.weights, np.prod([f[idx[:, i]] for i, f in enumerate(fit.cp.factors)], 0)
-    )
-    # Still a fit: far better than the constant on the entries it saw.
-    assert np.sum((pred - vals) ** 2) < 0.1 * np.sum((vals - vals.mean()) ** 2)

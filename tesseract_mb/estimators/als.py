@@ -240,7 +240,6 @@ class _Problem:
     _sorted_yw: dict[int, NDArray[np.float64]] = field(init=False, default_factory=dict)
     _work: dict[int, _Work] = field(init=False, default_factory=dict)
     _blocks: list[tuple[tuple[int, ...], NDArray[np.intp]]] | None = field(init=False, default=None)
-    _svd_informative: bool = field(init=False, default=True)
 
     def __post_init__(self) -> None:
         self.cols = [np.ascontiguousarray(self.idx[:, i], dtype=np.intp) for i in range(self.n)]
@@ -334,33 +333,10 @@ class _Problem:
     def svd_directions(self, mode: int) -> NDArray[np.float64]:
         """Eigenvectors (descending) of the Gram matrix of the zero-filled unfolding, cached."""
         if not self._svd_dirs:
-            self._svd_grams()
+            target = self.y - self.intercept()[None, :] if self.simplex_rows else self.y
+            for j, g in enumerate(_unfolding_grams(self.cols, target, self.shape)):
+                self._svd_dirs[j] = np.linalg.eigh(g)[1][:, ::-1]
         return self._svd_dirs[mode]
-
-    @property
-    def svd_informative(self) -> bool:
-        """Whether the "svd" start says more than each action's energy: some unfolding's
-        Gram matrix is not diagonal (off-diagonal norm >= `SVD_MIN_OFFDIAG` of the diagonal's).
-
-        When no column of any unfolding holds two observed entries (data this sparse, e.g.
-        10^5 entries of a 10^10 tensor), every Gram is diagonal and its eigenvectors are
-        coordinate vectors: the start is supported on a single joint action per component,
-        which ridge ALS shrinks to zero in one sweep (measured on the n = 10 job of
-        issue 13: every such start collapsed).
-        """
-        if not self._svd_dirs:
-            self._svd_grams()
-        return self._svd_informative
-
-    def _svd_grams(self) -> None:
-        target = self.y - self.intercept()[None, :] if self.simplex_rows else self.y
-        informative = False
-        for j, g in enumerate(_unfolding_grams(self.cols, target, self.shape)):
-            self._svd_dirs[j] = np.linalg.eigh(g)[1][:, ::-1]
-            diag = np.diag(g)
-            off = np.sqrt(max(float(np.sum(g * g) - diag @ diag), 0.0))
-            informative = informative or off >= SVD_MIN_OFFDIAG * float(np.linalg.norm(diag))
-        self._svd_informative = informative
 
 
 def _check_problem(
@@ -1097,10 +1073,6 @@ class CVFit:
 #: that 30 do, or better ones; 10 lose 30 % accuracy at N = 1e5, 6 pick a tiny ridge.
 PATH_MAX_ITER = 15
 
-#: The "svd" start of the ridge path is skipped when every unfolding's Gram matrix has an
-#: off-diagonal norm below this fraction of its diagonal's (`_Problem.svd_informative`).
-SVD_MIN_OFFDIAG = 1e-2
-
 #: Default ridge grid, in units of mean(y^2) / tau^2 (tau: the typical factor entry).
 RIDGE_GRID: tuple[float, ...] = (30.0, 10.0, 3.0, 1.0, 0.3, 0.1, 0.01, 1e-9)
 
@@ -1288,12 +1260,9 @@ def _ridge_path(
         else:
             starts = [warm]
         watch = _Watch(val_pb, min(best, float(scores[0])))
-        tries = []
-        for s in starts:
-            if isinstance(s, str) and s == "svd" and not pb.svd_informative:
-                rng.spawn(1)  # its stream, drawn anyway: the other starts do not depend on it
-                continue
-            tries.append(_fit(pb, rank, float(lam), s, 1, *stop, rng, warn=False, watch=watch))
+        tries = [
+            _fit(pb, rank, float(lam), s, 1, *stop, rng, warn=False, watch=watch) for s in starts
+        ]
         if len(tries) == 2 and not isinstance(starts[0], str):
             # The earlier fit against a fresh start: kept on the held-out entries, not the
             # training loss (a fit that interpolates the training entries can be wrong
