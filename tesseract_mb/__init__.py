@@ -18,7 +18,6 @@ from __future__ import annotations
 from ._io import package_version
 from .algorithm import TesseractResult, run_tesseract
 from .checks import CheckReport, run_check
-from .cp import DenseSizeError
 from .estimators import (
     CPModel,
     ModelErrors,
@@ -31,6 +30,7 @@ from .estimators import (
 from .estimators.files import load_model, save_model
 from .estimators.heldout import heldout_report
 from .estimators.registry import ESTIMATORS, fit_model
+from .exceptions import DenseSizeError
 from .logs import read_transitions, write_transitions
 from .mmdp import MMDP, generate_mmdp, import_dense, load_mmdp, save_mmdp, tensor_game
 from .planning import (

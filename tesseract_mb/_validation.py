@@ -19,6 +19,8 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .exceptions import InvalidParameterError
+
 __all__ = [
     "MAX_EXHAUSTIVE",
     "MAX_ITER",
@@ -237,11 +239,6 @@ def as_generator(seed: int | np.random.Generator | None, name: str = "rng") -> n
 # sizes (memory estimates before allocation) stay in the body, next to the work they guard.
 # The declarations are kept on the function as ``__parameter_constraints__`` so tests (and
 # readers) can see them; every parameter of a decorated function must be declared.
-
-
-class InvalidParameterError(ValueError, TypeError):
-    """A parameter outside its declared constraints (both a ValueError and a TypeError, as
-    scikit-learn's: a wrong type and a wrong value are one mistake, the caller's)."""
 
 
 class _Rejected(Exception):

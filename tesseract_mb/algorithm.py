@@ -59,12 +59,12 @@ from ._validation import (
 )
 from .cp import CPTensor, constant_cp, evaluate
 from .environment import as_environment, collect_transitions
-from .estimators import InsufficientDataWarning, model_errors
-from .estimators.als import ConvergenceWarning
+from .estimators import model_errors
 from .estimators.heldout import heldout_metrics
 from .estimators.model import MAX_JOBS, CPModel
 from .estimators.registry import chooses_ranks, estimator_names, fit_model
 from .estimators.tabular import TabularModel
+from .exceptions import ConvergenceWarning, InsufficientDataWarning
 from .mmdp import MMDP
 from .planning import (
     MAX_BELLMAN_ITER,

@@ -38,6 +38,7 @@ from ._validation import (
 from .cp import CPTensor, to_dense
 from .estimators.model import degrees_of_freedom
 from .estimators.registry import estimator_names, fit_model
+from .exceptions import NonPositiveRowSumError
 from .mmdp import MMDP, STRUCTURES, generate_mmdp
 from .planning import bellman_iteration
 from .policies import deterministic_policy, random_policy, uniform_policy
@@ -48,7 +49,6 @@ from .theory import (
     DEFAULT_MAX_THEORY_ENTRIES,
     MAX_UNFOLDING_ORDER,
     EvaluationError,
-    NonPositiveRowSumError,
     TransitionTV,
     component_count,
     dense_q_values,

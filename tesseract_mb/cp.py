@@ -26,7 +26,6 @@ from tensorly.cp_tensor import CPTensor
 
 from ._validation import (
     Flag,
-    InvalidParameterError,
     as_array,
     as_real,
     check_finite_array,
@@ -35,6 +34,7 @@ from ._validation import (
     check_param,
     shown,
 )
+from .exceptions import DenseSizeError, InvalidParameterError
 
 if TYPE_CHECKING:
     from ._dense_cp import DenseCP
@@ -67,10 +67,6 @@ __all__ = [
 
 #: Largest number of entries that a dense reference may allocate unless told otherwise.
 DEFAULT_MAX_DENSE = 10**7
-
-
-class DenseSizeError(ValueError):
-    """Raised when an operation would allocate a dense array above the size limit."""
 
 
 def check_dense_size(

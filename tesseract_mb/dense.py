@@ -35,7 +35,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._validation import PROB_TOL, check_choice, check_int
-from .cp import DEFAULT_MAX_DENSE, CPTensor, DenseSizeError, from_dense
+from .cp import DEFAULT_MAX_DENSE, CPTensor, from_dense
+from .exceptions import DenseSizeError
 
 __all__ = ["LAYOUTS", "DenseConversion", "convert_dense"]
 

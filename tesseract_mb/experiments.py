@@ -33,10 +33,10 @@ from .algorithm import run_tesseract
 from .baselines import BASELINES, run_baseline
 from .checks import measure_instance
 from .cp import CPTensor, inner_rank1
-from .estimators.als import ConvergenceWarning
 from .estimators.errors import model_errors
-from .estimators.model import InsufficientDataWarning, degrees_of_freedom
+from .estimators.model import degrees_of_freedom
 from .estimators.registry import fit_model
+from .exceptions import ConvergenceWarning, InsufficientDataWarning
 from .mmdp import MMDP, generate_mmdp, tensor_game
 from .planning import bellman_iteration
 from .policies import random_policy, uniform_policy

@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 
 from ._io import atomic_write
 from ._validation import NONE, Checked, Instance, Int, Options, check_int, validate_params
+from .exceptions import TransitionFileError
 from .sampling import (
     DATASET_NOISES,
     MAX_ACTIONS,
@@ -81,50 +82,6 @@ _PLAIN_INT = r"^-?\d{1,19}$"
 # Integers stored as floats must convert to int64 exactly.
 _INT_LIMIT = 2.0**63
 _MAX_LISTED = 20
-
-
-class TransitionFileError(ValueError):
-    """Bad input in a transitions file.
-
-    The message names the file, the data row (1-based: the first row after the header is
-    row 1; for CSV also the line of the file), the column and what is allowed.
-
-    Attributes
-    ----------
-    path : str
-        The file.
-    row : int or None
-        1-based data row, where one applies.
-    column : str or None
-        The column as the file names it, where one applies.
-    line : int or None
-        For CSV, the line of the file where the row starts (the header is line 1).
-    """
-
-    def __init__(
-        self,
-        message: str,
-        *,
-        path: str,
-        row: int | None = None,
-        column: str | None = None,
-        line: int | None = None,
-    ) -> None:
-        super().__init__(message)
-        self.path = path
-        self.row = row
-        self.column = column
-        self.line = line
-
-    def __reduce__(self) -> tuple[Any, ...]:
-        # Keyword-only fields: pickling (process pools) must rebuild them explicitly.
-        return (_rebuild_error, (str(self), self.path, self.row, self.column, self.line))
-
-
-def _rebuild_error(
-    message: str, path: str, row: int | None, column: str | None, line: int | None
-) -> TransitionFileError:
-    return TransitionFileError(message, path=path, row=row, column=column, line=line)
 
 
 # --------------------------------------------------------------------------- parameters

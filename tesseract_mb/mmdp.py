@@ -46,8 +46,9 @@ from ._validation import (
     check_param,
     validate_params,
 )
-from .cp import DEFAULT_MAX_DENSE, CPTensor, DenseSizeError, as_cp, cp_shape, max_entry
+from .cp import DEFAULT_MAX_DENSE, CPTensor, as_cp, cp_shape, max_entry
 from .dense import DenseConversion, convert_dense
+from .exceptions import DenseSizeError
 from .protocols import check_batch
 
 __all__ = [

@@ -42,7 +42,6 @@ from ._validation import (
     Checked,
     Flag,
     Int,
-    InvalidParameterError,
     Options,
     Real,
     as_generator,
@@ -62,7 +61,7 @@ from .cp import (
     max_entry,
     norm,
 )
-from .estimators.als import ConvergenceWarning
+from .exceptions import ConvergenceWarning, InvalidParameterError
 from .policies import check_policy, deterministic_policy, mix_policies, uniform_policy
 from .protocols import CPModelMixin, Model
 

@@ -55,11 +55,11 @@ from ._validation import (
     validate_params,
 )
 from .cp import relative_error
-from .estimators.als import ConvergenceWarning
 from .estimators.errors import model_errors
 from .estimators.model import degrees_of_freedom
 from .estimators.observations import group_observations
 from .estimators.registry import estimator_names, fit_model, get_estimator
+from .exceptions import ConvergenceWarning
 from .mmdp import MMDP, generate_mmdp
 from .policies import uniform_policy
 from .sampling import MAX_ACTIONS, sample_transitions

@@ -42,6 +42,7 @@ from tqdm.auto import tqdm
 
 from ._io import atomic_write
 from ._validation import check_choice, check_int
+from .exceptions import SweepRunError
 
 if TYPE_CHECKING:
     from dask.distributed import Client
@@ -88,26 +89,6 @@ class SweepResult:
     rows: list[dict[str, str]]
     ran: int
     skipped: int
-
-
-class SweepRunError(RuntimeError):
-    """A run of a sweep raised; the original exception is ``__cause__``.
-
-    Attributes
-    ----------
-    config : dict
-        The configuration of the run.
-    replicate : int
-        Its replicate index.
-    seed : int
-        The seed it was called with.
-    """
-
-    def __init__(self, message: str, config: dict[str, Any], replicate: int, seed: int) -> None:
-        super().__init__(message)
-        self.config = config
-        self.replicate = replicate
-        self.seed = seed
 
 
 @dataclass(frozen=True)

@@ -54,6 +54,7 @@ from ._validation import (
 )
 from .cp import CPTensor, as_cp, check_dense_size, cp_shape, to_dense
 from .estimators.errors import _native
+from .exceptions import NonPositiveRowSumError
 from .mmdp import MMDP
 from .planning import as_planning_model, evaluate_policy
 from .policies import check_policy, state_transition_matrix, stationary_distribution
@@ -620,14 +621,6 @@ def _dense_q_values(
     if normalise:
         p = p * _row_f(p)[..., None]
     return _dense_values(r, p, _joint_policy(pi, shape), gamma)[0]
-
-
-class NonPositiveRowSumError(ValueError):
-    """A row of P-hat sums to zero or less, so Lemma 1's f = 1 / sum is undefined.
-
-    Lemma 1 puts every row sum within eps |S| of one, so this can only happen when
-    eps |S| >= 1, where the lemma says nothing.
-    """
 
 
 def _row_f(p: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -12,8 +12,9 @@
 
 from __future__ import annotations
 
+from ..exceptions import ConvergenceWarning, InsufficientDataWarning
 from ..sparse import SparseTensor
-from .als import ConvergenceWarning, CPFit, CVFit, fit_cp_als, fit_cp_als_cv
+from .als import CPFit, CVFit, fit_cp_als, fit_cp_als_cv
 from .convex import (
     ConvexCVFit,
     ConvexFit,
@@ -23,13 +24,7 @@ from .convex import (
     fit_square_deal_cv,
 )
 from .errors import ModelErrors, ModelEstimate, model_errors
-from .model import (
-    CPModel,
-    InsufficientDataWarning,
-    ModelDiagnostics,
-    degrees_of_freedom,
-    estimate_model,
-)
+from .model import CPModel, ModelDiagnostics, degrees_of_freedom, estimate_model
 from .mom import MoMSelection, select_median_of_means
 from .observations import Observations, StateObservations, group_observations
 from .rtpm import RTPMFit, RTPMResult, moment_entries, symmetric_rtpm, whitened_rtpm

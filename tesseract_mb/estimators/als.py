@@ -65,6 +65,7 @@ from .._validation import (
     validate_params,
 )
 from ..cp import CPTensor, as_cp, cp_shape, evaluate, evaluate_fibers, norm
+from ..exceptions import ConvergenceWarning
 from ..sparse import row_keys
 
 __all__ = [
@@ -97,10 +98,6 @@ PROBLEM_CONSTRAINTS: dict[str, Any] = dict(
 
 #: Solvers of `fit_cp_als`: alternating least squares, or Levenberg-Marquardt (lm.py).
 SOLVERS: tuple[str, ...] = ("als", "lm")
-
-
-class ConvergenceWarning(UserWarning):
-    """An iterative fit stopped at ``max_iter`` before meeting its tolerance."""
 
 
 @dataclass(frozen=True)

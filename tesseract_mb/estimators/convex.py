@@ -46,19 +46,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import _parallel
 from .._validation import as_generator, check_choice, check_float, check_int
-from ..cp import (
-    CPTensor,
-    DenseSizeError,
-    as_cp,
-    check_dense_size,
-    concatenate,
-    cp_shape,
-    from_dense,
-)
+from ..cp import CPTensor, as_cp, check_dense_size, concatenate, cp_shape, from_dense
+from ..exceptions import ConvergenceWarning, DenseSizeError
 from ..protocols import by_state, check_batch
 from ..sampling import Dataset
 from ..sparse import tensor_slice
-from .als import ConvergenceWarning
 from .observations import group_observations
 
 __all__ = [

@@ -50,11 +50,11 @@ from .._validation import (
     check_choice,
     validate_params,
 )
+from ..exceptions import ConvergenceWarning, InsufficientDataWarning
 from ..protocols import Model
 from ..sampling import Dataset
 from ..sparse import row_keys
-from .als import ConvergenceWarning
-from .model import MAX_JOBS, InsufficientDataWarning
+from .model import MAX_JOBS
 from .registry import ESTIMATORS, fit_model
 
 __all__ = [

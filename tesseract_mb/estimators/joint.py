@@ -78,8 +78,9 @@ from numpy.typing import NDArray
 from .. import _parallel
 from .._validation import as_generator, check_float, check_int
 from ..cp import CPTensor, constant_cp, evaluate_fibers
+from ..exceptions import ConvergenceWarning, InsufficientDataWarning
 from ..sampling import Dataset
-from .als import ConvergenceWarning, fit_cp_als_cv
+from .als import fit_cp_als_cv
 from .distributions import (
     BOUND_ENTRIES,
     MARGIN,
@@ -92,7 +93,6 @@ from .distributions import (
 from .model import (
     MAX_JOBS,
     CPModel,
-    InsufficientDataWarning,
     ModelDiagnostics,
     degrees_of_freedom,
     estimate_model,

@@ -58,7 +58,8 @@ from .._validation import (
     validate_params,
 )
 from ..cp import CPTensor, as_cp, cp_shape
-from .als import PROBLEM_CONSTRAINTS, ConvergenceWarning, CPFit, _check_problem, unfolding_gram
+from ..exceptions import ConvergenceWarning, SuspectFitWarning
+from .als import PROBLEM_CONSTRAINTS, CPFit, _check_problem, unfolding_gram
 
 __all__ = ["LM_INITS", "LMFit", "SuspectFitWarning", "fit_cp_lm", "lm_cost"]
 
@@ -85,10 +86,6 @@ RESTART_ITER = 60
 #: A restart whose held-out relative error is below this has found the tensor (noise-free
 #: data): the remaining restarts are skipped.
 EXACT = 1e-6
-
-
-class SuspectFitWarning(UserWarning):
-    """A completion fit matches the entries it saw far better than held-out ones."""
 
 
 @dataclass(frozen=True)

@@ -47,9 +47,10 @@ from .._validation import (
     validate_params,
 )
 from ..cp import CPTensor, concatenate, constant_cp, evaluate, evaluate_fibers
+from ..exceptions import ConvergenceWarning, InsufficientDataWarning
 from ..protocols import CPModelMixin
 from ..sampling import Dataset
-from .als import ConvergenceWarning, fit_cp_als_cv
+from .als import fit_cp_als_cv
 from .distributions import complete_rows, shrink_to_distribution
 from .mom import MOM_RULES, select_median_of_means
 from .observations import StateObservations, group_observations
@@ -73,10 +74,6 @@ CP_METHODS: tuple[str, ...] = ("als", "als-mom", "rtpm")
 FOLD_MODES: tuple[str, ...] = ("random", "contiguous", "chains")
 #: Losses of the R-hat fits (`estimate_model`'s ``reward_loss``).
 REWARD_LOSSES: tuple[str, ...] = ("squared", "huber")
-
-
-class InsufficientDataWarning(UserWarning):
-    """A state has too few samples for the requested fit; a documented fallback was used."""
 
 
 def degrees_of_freedom(rank: int, n_agents: int, n_actions: int | Sequence[int]) -> int:

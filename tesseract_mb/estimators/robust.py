@@ -27,7 +27,8 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _parallel
 from .._validation import as_generator, check_float, check_int
 from ..cp import CPTensor, evaluate
-from .als import ConvergenceWarning, fit_cp_als_cv
+from ..exceptions import ConvergenceWarning
+from .als import fit_cp_als_cv
 
 __all__ = ["HuberFit", "fit_cp_huber", "huber_weights"]
 
