@@ -80,6 +80,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Tutorial: tutorial.md
+  - Architecture: architecture.md
   - Your own data: own-data.md
   - Your own environment: own-env.md
   - Command line: cli.md
@@ -134,3 +135,4 @@ nav:
       - tesseract_mb.sweep: api/sweep.md
       - tesseract_mb.experiments: api/experiments.md
       - tesseract_mb.cli: api/cli.md
+      - tesseract_mb.exceptions: api/exceptions.md

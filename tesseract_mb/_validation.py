@@ -54,6 +54,7 @@ __all__ = [
     "check_choice",
     "check_finite_array",
     "check_float",
+    "check_index_rows",
     "check_int",
 ]
 
@@ -130,6 +131,46 @@ def as_real(value: Any, name: str, func: str | None = None) -> NDArray[np.float6
             f"{_shown(value)} instead."
         )
     return arr.astype(float, copy=False)
+
+
+def check_index_rows(
+    rows: ArrayLike,
+    shape: Sequence[int],
+    name: str,
+    func: str | None = None,
+    *,
+    min_rows: int = 0,
+) -> NDArray[np.int64]:
+    """``rows`` as an int64 (m, len(shape)) array of indices inside ``shape``, the one check
+    of every coordinate array (observed entries, joint actions, tensor indices).
+
+    One flat row of len(shape) indices, or an empty list, is read as (m, len(shape)). A
+    non-integer dtype, a wrong shape, fewer than ``min_rows`` rows or an index outside
+    ``shape`` raise `InvalidParameterError` (a ValueError and a TypeError) naming ``name``.
+    """
+    where = f"The {name!r} parameter{_where(func)}"
+    shape = tuple(int(s) for s in shape)
+    n = len(shape)
+    idx = as_array(rows, name, func)
+    if idx.size == 0 or (idx.ndim == 1 and idx.size == n):
+        idx = idx.reshape(-1, n) if n else idx
+    if idx.size and not np.issubdtype(idx.dtype, np.integer):
+        raise InvalidParameterError(f"{where} must hold integers. Got dtype {idx.dtype} instead.")
+    if idx.ndim != 2 or idx.shape[1] != n:
+        raise InvalidParameterError(
+            f"{where} must be an integer array of shape (m, {n}) for the shape {shape}. "
+            f"Got shape {idx.shape} instead."
+        )
+    if idx.shape[0] < min_rows:
+        raise InvalidParameterError(
+            f"{where} must hold at least {min_rows} row(s); {name!r} is empty."
+        )
+    if idx.size and (idx.min() < 0 or np.any(idx.max(axis=0) >= np.asarray(shape))):
+        raise InvalidParameterError(
+            f"{where} must lie inside the shape {shape}: column i in [0, shape[i] - 1]. "
+            f"Got values in [{idx.min()}, {idx.max()}] instead."
+        )
+    return idx.astype(np.int64, copy=False)
 
 
 def check_finite_array(

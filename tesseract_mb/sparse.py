@@ -21,6 +21,7 @@ from typing import Any, TypeAlias
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ._validation import check_index_rows
 from .cp import (
     CPTensor,
     as_cp,
@@ -60,19 +61,9 @@ def row_keys(rows: ArrayLike, shape: tuple[int, ...]) -> NDArray[Any]:
 
 
 def _as_rows(rows: ArrayLike, shape: tuple[int, ...], name: str) -> NDArray[np.int64]:
-    """``rows`` as an int64 (N, len(shape)) copy; one flat row or an empty list is accepted."""
-    n = len(shape)
-    raw = np.asarray(rows)
-    if raw.size and not np.issubdtype(raw.dtype, np.integer):
-        raise TypeError(f"SparseTensor {name!r} must hold integers. Got dtype {raw.dtype}.")
-    if raw.size == 0 or (raw.ndim == 1 and raw.size == n):
-        raw = raw.reshape(-1, n)
-    if raw.ndim != 2 or raw.shape[1] != n:
-        raise ValueError(
-            f"SparseTensor {name!r} must have shape (N, {n}) for the shape {shape}. "
-            f"Got shape {raw.shape}."
-        )
-    return np.array(raw, dtype=np.int64, copy=True)
+    """``rows`` as an int64 (N, len(shape)) copy inside ``shape``; one flat row or an empty
+    list is accepted."""
+    return check_index_rows(rows, shape, name, "SparseTensor").copy()
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,8 +139,6 @@ class SparseTensor:
             raise ValueError("A SparseTensor without a trailing mode has scalar values (d = 1).")
         if not (np.all(np.isfinite(values)) and np.all(np.isfinite(fill))):
             raise ValueError("SparseTensor values and fill must be finite.")
-        if coords.size and (coords.min() < 0 or np.any(coords.max(axis=0) >= np.array(shape))):
-            raise ValueError(f"SparseTensor coords must lie inside the shape {shape}.")
         keys = row_keys(coords, shape)
         if np.unique(keys).shape[0] != keys.shape[0]:
             raise ValueError("SparseTensor coords must be distinct joint actions.")
@@ -245,9 +234,7 @@ class SparseTensor:
 
     def evaluate(self, indices: ArrayLike) -> NDArray[np.float64]:
         """Values at joint actions ``indices`` (N, n): shape (N,) or (N, d) with a trailing mode."""
-        idx = _as_rows(indices, self.shape, "indices")
-        if idx.size and (idx.min() < 0 or np.any(idx.max(axis=0) >= np.array(self.shape))):
-            raise ValueError(f"SparseTensor 'indices' must lie inside the shape {self.shape}.")
+        idx = check_index_rows(indices, self.shape, "indices", "SparseTensor.evaluate")
         keys = row_keys(self.coords, self.shape)
         order = np.argsort(keys, kind="stable")
         sorted_keys = keys[order]

@@ -120,7 +120,7 @@ def test_cost_grows_with_n_u_k_not_u_to_the_n() -> None:
     ("kwargs", "match"),
     [
         ({"coords": np.zeros((3, 2), int)}, "'coords' parameter of fit_cp_lm must be an integer"),
-        ({"coords": np.full((3, 3), 9)}, "must lie inside shape"),
+        ({"coords": np.full((3, 3), 9)}, "must lie inside the shape"),
         ({"values": np.array([1.0, np.nan, 0.0])}, "NaN or infinity"),
         ({"values": np.ones((3, 2))}, "'values' parameter of fit_cp_lm must have shape"),
         ({"rank": 0}, "rank"),

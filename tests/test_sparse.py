@@ -143,7 +143,9 @@ def test_rejects_duplicate_coords_in_bytes_key_path():
     "coords", [[[0, 3]], [[3, 0]], [[-1, 0]], [[0, -2]], [[0, 0], [0, 5]]], ids=str
 )
 def test_rejects_out_of_range_coords(coords):
-    with pytest.raises(ValueError, match=r"coords must lie inside the shape \(3, 3\)"):
+    with pytest.raises(
+        ValueError, match=r"'coords' parameter of SparseTensor must lie inside the shape \(3, 3\)"
+    ):
         SparseTensor((3, 3), coords, np.ones(len(coords)), [0.0])
 
 
@@ -177,11 +179,17 @@ def test_rejects_wrong_value_shapes():
 
 def test_rejects_wrong_coords_shapes_and_types():
     # three rows of 2 indices for an order-3 shape must not be reinterpreted as two rows of 3
-    with pytest.raises(ValueError, match=r"'coords' must have shape \(N, 3\).*Got shape \(3, 2\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"'coords' parameter of SparseTensor must be an integer array of shape \(m, 3\).*Got shape \(3, 2\)",
+    ):
         SparseTensor((3, 3, 3), [[0, 1], [1, 2], [2, 2]], np.ones(2), [0.0])
-    with pytest.raises(ValueError, match=r"'coords' must have shape \(N, 2\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"'coords' parameter of SparseTensor must be an integer array of shape \(m, 2\)",
+    ):
         SparseTensor((3, 3), [0, 1, 2, 0], np.ones(2), [0.0])
-    with pytest.raises(TypeError, match="'coords' must hold integers"):
+    with pytest.raises(TypeError, match="'coords' parameter of SparseTensor must hold integers"):
         SparseTensor((3, 3), [[0.5, 1.7]], [1.0], [0.0])
 
 
@@ -292,9 +300,15 @@ def test_evaluate_off_support_returns_fill_and_validates():
     np.testing.assert_array_equal(x.evaluate([1, 2]), [[1.0, 2.0]])
     assert x.evaluate(np.zeros((0, 2), dtype=int)).shape == (0, 2)
     for bad in ([[3, 0]], [[0, 4]], [[0, -1]]):
-        with pytest.raises(ValueError, match=r"'indices' must lie inside the shape \(3, 4\)"):
+        with pytest.raises(
+            ValueError,
+            match=r"'indices' parameter of SparseTensor.evaluate must lie inside the shape \(3, 4\)",
+        ):
             x.evaluate(bad)
-    with pytest.raises(ValueError, match=r"'indices' must have shape \(N, 2\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"'indices' parameter of SparseTensor.evaluate must be an integer array of shape \(m, 2\)",
+    ):
         x.evaluate([[0, 1, 2]])
 
 
@@ -309,9 +323,13 @@ def test_evaluate_with_bytes_keys():
     others[:, 7] = (others[:, 7] + 1) % 10  # one index off: not observed (almost surely)
     assert not {tuple(r) for r in others} & {tuple(r) for r in coords}
     np.testing.assert_array_equal(x.evaluate(others), np.full(50, -0.25))
-    with pytest.raises(ValueError, match="'indices' must lie inside the shape"):
+    with pytest.raises(
+        ValueError, match="'indices' parameter of SparseTensor.evaluate must lie inside the shape"
+    ):
         x.evaluate(np.full((1, 20), 10))
-    with pytest.raises(ValueError, match="'indices' must lie inside the shape"):
+    with pytest.raises(
+        ValueError, match="'indices' parameter of SparseTensor.evaluate must lie inside the shape"
+    ):
         x.evaluate(np.full((1, 20), -1))
 
 

@@ -57,14 +57,14 @@ from .._validation import (
     Int,
     Options,
     Real,
-    as_array,
     as_generator,
     as_real,
     check_choice,
+    check_index_rows,
     check_int,
     validate_params,
 )
-from ..cp import CPTensor, as_cp, cp_shape, evaluate, evaluate_fibers, norm
+from ..cp import CPTensor, as_cp, constant_cp, cp_shape, evaluate, evaluate_fibers, norm
 from ..exceptions import ConvergenceWarning
 from ..sparse import row_keys
 
@@ -345,22 +345,8 @@ def _check_problem(
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], bool]:
     """Validated (coords, values as (m, d), counts, whether values had a trailing mode);
     errors name ``func`` (the completion solvers share this check)."""
-    idx = as_array(coords, "coords", func)
-    n = len(shape)
-    if (
-        idx.ndim != 2
-        or idx.shape[1] != n
-        or (idx.size and not np.issubdtype(idx.dtype, np.integer))
-    ):
-        raise ValueError(
-            f"The 'coords' parameter of {func} must be an integer array (m, {n}). "
-            f"Got {idx.dtype} array of shape {idx.shape}."
-        )
+    idx = check_index_rows(coords, shape, "coords", func, min_rows=1)
     m = idx.shape[0]
-    if m == 0:
-        raise ValueError(f"{func} needs at least one observed entry; 'coords' is empty.")
-    if idx.min() < 0 or np.any(idx.max(axis=0) >= np.asarray(shape)):
-        raise ValueError(f"The 'coords' parameter of {func} must lie inside shape {shape}.")
     y = as_real(values, "values", func)
     trailing = y.ndim == 2
     if y.ndim == 1:
@@ -387,7 +373,7 @@ def _check_problem(
                 f"The 'counts' parameter of {func} must be {m} finite non-negative weights, "
                 "not all zero."
             )
-    return idx.astype(np.int64, copy=False), y, c, trailing
+    return idx, y, c, trailing
 
 
 def _check_simplex(y: NDArray[np.float64], simplex_rows: bool, trailing: bool) -> None:
@@ -1339,10 +1325,9 @@ def _constant_cp(
     mean = (c @ y) / c.sum()
     if simplex_rows:
         mean = mean + (1.0 - mean.sum()) / mean.shape[0]
-    factors = [np.ones((s, 1)) for s in shape]
     if trailing:
-        return CPTensor((np.ones(1), [*factors, mean[:, None]]))
-    return CPTensor((np.array([float(mean[0])]), factors))
+        return constant_cp(1.0, shape, last=mean)
+    return constant_cp(float(mean[0]), shape)
 
 
 #: A path fit whose RMS over *all* entries exceeds this many times the largest observed

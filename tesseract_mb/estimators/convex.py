@@ -45,7 +45,7 @@ import tensorly as tl
 from numpy.typing import ArrayLike, NDArray
 
 from .. import _parallel
-from .._validation import as_generator, check_choice, check_float, check_int
+from .._validation import as_generator, check_choice, check_float, check_index_rows, check_int
 from ..cp import CPTensor, as_cp, check_dense_size, concatenate, cp_shape, from_dense
 from ..exceptions import ConvergenceWarning, DenseSizeError
 from ..protocols import by_state, check_batch
@@ -170,26 +170,7 @@ def unfolding_shape(shape: Sequence[int], split: int | None = None) -> tuple[int
 
 
 def _check_coords(coords: ArrayLike, shape: tuple[int, ...], func: str) -> NDArray[np.int64]:
-    idx = np.asarray(coords)
-    n = len(shape)
-    if idx.ndim == 1 and idx.size == n:
-        idx = idx.reshape(1, n)
-    if idx.ndim != 2 or idx.shape[1] != n:
-        raise ValueError(
-            f"The 'coords' parameter of {func} must be an integer array of shape (m, {n}). "
-            f"Got shape {idx.shape} instead."
-        )
-    if idx.size and not np.issubdtype(idx.dtype, np.integer):
-        raise TypeError(
-            f"The 'coords' parameter of {func} must hold integers. Got dtype {idx.dtype} instead."
-        )
-    idx = idx.astype(np.int64, copy=False)
-    if idx.size and (idx.min() < 0 or np.any(idx.max(axis=0) >= np.asarray(shape))):
-        raise ValueError(
-            f"The 'coords' parameter of {func} must lie inside the shape {shape}: column i in "
-            f"[0, shape[i] - 1]. Got values in [{idx.min()}, {idx.max()}] instead."
-        )
-    return idx
+    return check_index_rows(coords, shape, "coords", func)
 
 
 def _check_index_range(rows: int, cols: int, func: str) -> None:

@@ -35,6 +35,7 @@ from .._validation import (
     check_choice,
     check_finite_array,
     check_float,
+    check_index_rows,
     check_int,
 )
 from ..cp import CPTensor, check_dense_size, make_cp
@@ -247,24 +248,9 @@ def _check_entries(
     n = len(dims)
     if n == 0:
         raise ValueError(f"The 'shape' parameter of {func} must be non-empty. Got ().")
-    idx = np.asarray(coords)
-    if idx.size and not np.issubdtype(idx.dtype, np.integer):
-        raise TypeError(
-            f"The 'coords' parameter of {func} must be an integer array (m, {n}). "
-            f"Got dtype {idx.dtype} instead."
-        )
-    if idx.ndim != 2 or idx.shape[1] != n or idx.shape[0] == 0:
-        raise ValueError(
-            f"The 'coords' parameter of {func} must have shape (m, {n}) with m >= 1 for "
-            f"shape {dims}. Got shape {idx.shape} instead."
-        )
-    if idx.min() < 0 or np.any(idx.max(axis=0) >= np.asarray(dims)):
-        raise ValueError(
-            f"The 'coords' parameter of {func} must lie inside shape {dims}. "
-            f"Got values in [{idx.min()}, {idx.max()}] instead."
-        )
+    idx = check_index_rows(coords, dims, "coords", func, min_rows=1)
     y = check_finite_array(values, "values", shape=(idx.shape[0],), func=func)
-    return idx.astype(np.int64, copy=False), y, dims
+    return idx, y, dims
 
 
 def _check_contraction(
