@@ -286,60 +286,19 @@ def _plan_state(
     tasks run.
     """
     shape = obs.shape
-    s = obs.state
     if obs.n_samples == 0:
-        if warn:
-            _parallel.warn(
-                f"State {s} was never visited: R-hat({s}) is the dataset's mean reward and "
-                f"P-hat({s}) its overall next-state frequencies.",
-                InsufficientDataWarning,
-            )
-        fit = _StateFit(
-            _constant_reward(global_reward, shape),
-            _constant_transition(global_next, shape),
-            np.nan,
-            np.nan,
-            0,
-            1,
-            True,
-        )
-        return _StatePlan((), lambda _: fit, 0)
+        return _unvisited_plan(obs, global_reward, global_next, warn)
     mean_r = float(obs.reward_sum.sum() / obs.n_samples)
     marginal = obs.next_counts.sum(axis=0) / obs.n_samples
     k1, k2 = _fitted_ranks(obs, reward_rank, transition_rank)
     fallback = k1 < reward_rank or k2 < transition_rank - 1
     if fallback and warn:
-        _parallel.warn(
-            f"State {s} has {obs.n_distinct} distinct joint actions ({obs.n_samples} samples), "
-            f"fewer than the degrees of freedom of the requested ranks (D = "
-            f"{degrees_of_freedom(reward_rank, len(shape), shape)} for reward rank "
-            f"{reward_rank}): fitting "
-            f"R-hat({s}) at rank {max(k1, 0)} and P-hat({s}) with {max(k2, 0) + 1} components "
-            "(rank 0 means the constant tensor).",
-            InsufficientDataWarning,
-        )
+        _warn_fallback(obs, reward_rank, k1, k2)
     r_stream, p_stream = rng.spawn(2)
     tasks: list[_Task] = []
-    if k1 >= 1 and reward_loss == "huber":
-
-        def reward_task() -> tuple[CPTensor, float]:
-            cv = fit_cp_huber(
-                obs.coords,
-                obs.reward_mean,
-                shape,
-                k1,
-                counts=obs.counts,
-                holdout=holdout,
-                rng=r_stream,
-            )
-            return cv.cp, math.nan
-
-        tasks.append(reward_task)
-    elif k1 >= 1:
+    if k1 >= 1:
         warm_r = _warm(None if init is None else init[0], k1)
-        tasks.append(
-            functools.partial(_fit_cp, obs, obs.reward_mean, k1, False, holdout, r_stream, warm_r)
-        )
+        tasks.append(_reward_task(obs, k1, holdout, r_stream, warm_r, reward_loss))
     fit_p = k2 >= 1 and n_states > 1
     if fit_p:
         warm_p = _warm(None if init is None else init[1], k2 + 1)
@@ -356,6 +315,69 @@ def _plan_state(
         return _StateFit(reward, transition, r_ridge, p_ridge, max(k1, 0), max(k2, 0) + 1, fallback)
 
     return _StatePlan(tuple(tasks), finish, obs.n_distinct)
+
+
+def _unvisited_plan(
+    obs: StateObservations, global_reward: float, global_next: NDArray[np.float64], warn: bool
+) -> _StatePlan:
+    """A state never visited: the dataset's mean reward and next-state frequencies."""
+    s = obs.state
+    if warn:
+        _parallel.warn(
+            f"State {s} was never visited: R-hat({s}) is the dataset's mean reward and "
+            f"P-hat({s}) its overall next-state frequencies.",
+            InsufficientDataWarning,
+        )
+    fit = _StateFit(
+        _constant_reward(global_reward, obs.shape),
+        _constant_transition(global_next, obs.shape),
+        np.nan,
+        np.nan,
+        0,
+        1,
+        True,
+    )
+    return _StatePlan((), lambda _: fit, 0)
+
+
+def _warn_fallback(obs: StateObservations, reward_rank: int, k1: int, k2: int) -> None:
+    s, shape = obs.state, obs.shape
+    _parallel.warn(
+        f"State {s} has {obs.n_distinct} distinct joint actions ({obs.n_samples} samples), "
+        f"fewer than the degrees of freedom of the requested ranks (D = "
+        f"{degrees_of_freedom(reward_rank, len(shape), shape)} for reward rank "
+        f"{reward_rank}): fitting "
+        f"R-hat({s}) at rank {max(k1, 0)} and P-hat({s}) with {max(k2, 0) + 1} components "
+        "(rank 0 means the constant tensor).",
+        InsufficientDataWarning,
+    )
+
+
+def _reward_task(
+    obs: StateObservations,
+    rank: int,
+    holdout: float,
+    rng: np.random.Generator,
+    warm: str | CPTensor,
+    reward_loss: str,
+) -> _Task:
+    """The fit of R-hat(s): ridge-validated ALS, or Huber IRLS (no warm start)."""
+    if reward_loss != "huber":
+        return functools.partial(_fit_cp, obs, obs.reward_mean, rank, False, holdout, rng, warm)
+
+    def task() -> tuple[CPTensor, float]:
+        cv = fit_cp_huber(
+            obs.coords,
+            obs.reward_mean,
+            obs.shape,
+            rank,
+            counts=obs.counts,
+            holdout=holdout,
+            rng=rng,
+        )
+        return cv.cp, math.nan
+
+    return task
 
 
 def _warm(cp: CPTensor | None, n_components: int) -> str | CPTensor:
@@ -483,6 +505,33 @@ class _Context:
     reward_loss: str = "squared"
     n_jobs: int = 1
 
+    @staticmethod
+    def of(
+        dataset: Dataset,
+        gen: np.random.Generator,
+        reward_rank: int,
+        transition_rank: int,
+        holdout: float,
+        init: CPModel | None,
+        reward_loss: str,
+        n_jobs: int,
+    ) -> _Context:
+        """The context of ``dataset``: its grouped observations and one stream per state."""
+        ns = dataset.n_states
+        return _Context(
+            obs=group_observations(dataset),
+            n_states=ns,
+            reward_rank=reward_rank,
+            transition_rank=transition_rank,
+            holdout=holdout,
+            global_reward=float(dataset.rewards.mean()),
+            global_next=np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples,
+            state_streams=tuple(gen.spawn(ns)),
+            init=init,
+            reward_loss=reward_loss,
+            n_jobs=n_jobs,
+        )
+
     def map_states(self, func: Callable[[int], _StateFit]) -> list[_StateFit]:
         """``[func(s) for s in states]``, on up to ``n_jobs`` threads (same results)."""
         return _parallel.thread_map(func, range(self.n_states), self.n_jobs)
@@ -567,40 +616,11 @@ def _choose_ranks(
     top = max(_identifiable_rank(max_rank, obs.n_distinct, shape), 0)
     r_rng, p_rng = rng.spawn(2)
 
-    def fitter(simplex: bool) -> Any:
-        def fit(coords: Any, values: Any, counts: Any, rank: int, stream: Any) -> CPTensor:
-            if rank == 0:
-                mean = (counts @ (values if simplex else values[:, None])) / counts.sum()
-                if simplex:
-                    return _constant_transition(mean, shape)
-                return _constant_reward(float(mean[0]), shape)
-            prev = None if init is None else init[1 if simplex else 0]
-            warm = prev.weights.shape[0] == rank + simplex if prev is not None else False
-            return fit_cp_als_cv(
-                coords,
-                values,
-                shape,
-                rank,
-                counts=counts,
-                simplex_rows=simplex,
-                holdout=holdout,
-                init=prev if warm else "svd",
-                rng=stream,
-            ).cp
-
-        return fit
-
-    def fibres(cp: CPTensor, coords: Any) -> NDArray[np.float64]:
-        return evaluate_fibers(cp, coords, mode=-1)
-
-    def entries(cp: CPTensor, coords: Any) -> NDArray[np.float64]:
-        return evaluate(cp, coords)[:, None]
-
     candidates = range(top + 1)
     with _parallel.suppress(ConvergenceWarning):
         r_choice = select_rank(
-            fitter(False),
-            entries,
+            functools.partial(_rank_candidate, shape, holdout, init, False),
+            _entries,
             obs.coords,
             obs.reward_mean,
             obs.counts,
@@ -611,8 +631,8 @@ def _choose_ranks(
         k2, p_fit = 0, None
         if n_states > 1:
             p_choice = select_rank(
-                fitter(True),
-                fibres,
+                functools.partial(_rank_candidate, shape, holdout, init, True),
+                _fibres,
                 obs.coords,
                 obs.next_freq,
                 obs.counts,
@@ -622,6 +642,47 @@ def _choose_ranks(
             )
             k2, p_fit = p_choice.rank, p_choice.fit
     return r_choice.rank, k2, r_choice.fit, p_fit
+
+
+def _rank_candidate(
+    shape: tuple[int, ...],
+    holdout: float,
+    init: tuple[CPTensor, CPTensor] | None,
+    simplex: bool,
+    coords: Any,
+    values: Any,
+    counts: Any,
+    rank: int,
+    stream: Any,
+) -> CPTensor:
+    """One candidate of `_choose_ranks`: the constant at rank 0, else ridge-validated ALS
+    (warm-started from ``init``'s tensor of the same kind if it has the rank)."""
+    if rank == 0:
+        mean = (counts @ (values if simplex else values[:, None])) / counts.sum()
+        if simplex:
+            return _constant_transition(mean, shape)
+        return _constant_reward(float(mean[0]), shape)
+    prev = None if init is None else init[1 if simplex else 0]
+    warm = prev.weights.shape[0] == rank + simplex if prev is not None else False
+    return fit_cp_als_cv(
+        coords,
+        values,
+        shape,
+        rank,
+        counts=counts,
+        simplex_rows=simplex,
+        holdout=holdout,
+        init=prev if warm else "svd",
+        rng=stream,
+    ).cp
+
+
+def _fibres(cp: CPTensor, coords: Any) -> NDArray[np.float64]:
+    return evaluate_fibers(cp, coords, mode=-1)
+
+
+def _entries(cp: CPTensor, coords: Any) -> NDArray[np.float64]:
+    return evaluate(cp, coords)[:, None]
 
 
 def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
@@ -832,6 +893,51 @@ def estimate_model(
     >>> len(est.rewards), bool(est.diagnostics.row_sum_rms.max() < 1e-9)
     (2, True)
     """
+    auto = _check_estimate_args(
+        dataset, reward_rank, transition_rank, method, n_folds, rule, eps, init, reward_loss
+    )
+    reward_rank = max_rank if auto else reward_rank
+    transition_rank = max_rank + 1 if auto else transition_rank
+    gen = as_generator(rng)
+    ctx = _Context.of(
+        dataset, gen, reward_rank, transition_rank, holdout, init, reward_loss, n_jobs
+    )
+    if method == "rtpm":
+        fits = _fit_rtpm_states(ctx, slice_rank or transition_rank)
+    elif method == "als" and auto:
+        fits = _fit_als_auto_states(ctx, max_rank)
+    elif method == "als":
+        fits = _fit_als_states(ctx)
+    else:
+        fits = _fit_als_mom_states(ctx, dataset, n_folds, fold_mode, rule, eps, gen)
+    if auto:  # the model's ranks: the largest chosen over the states
+        reward_rank = max(1, max(fit.reward_rank for fit in fits))
+        transition_rank = max(fit.transition_rank for fit in fits)
+    if project:
+        _project(fits, ctx.obs, complete=method == "rtpm")
+    return CPModel(
+        rewards=tuple(fit.reward for fit in fits),
+        transitions=tuple(fit.transition for fit in fits),
+        method=method,
+        reward_rank=reward_rank,
+        transition_rank=transition_rank,
+        diagnostics=_diagnostics(ctx.obs, fits, gen),
+        gamma=gamma,
+    )
+
+
+def _check_estimate_args(
+    dataset: Dataset,
+    reward_rank: int | str,
+    transition_rank: int | str,
+    method: str,
+    n_folds: int,
+    rule: str,
+    eps: float | None,
+    init: CPModel | None,
+    reward_loss: str,
+) -> bool:
+    """The checks of `estimate_model` that relate its parameters; whether ranks are "auto"."""
     f = "estimate_model"
     auto = reward_rank == "auto" or transition_rank == "auto"
     if auto and (reward_rank, transition_rank) != ("auto", "auto"):
@@ -846,8 +952,6 @@ def estimate_model(
             f"{f}: reward_loss={reward_loss!r} is a loss of the ALS fits ('als', 'als-mom'); "
             "method='rtpm' estimates moments and has no loss."
         )
-    reward_rank = max_rank if auto else reward_rank
-    transition_rank = max_rank + 1 if auto else transition_rank
     if method == "als-mom" and n_folds > dataset.n_samples:
         raise ValueError(
             f"The 'n_folds' parameter of {f} must be at most the number of samples "
@@ -856,7 +960,6 @@ def estimate_model(
         )
     if rule == "cluster" and method == "als-mom" and eps is None:
         raise ValueError("The 'cluster' rule of estimate_model needs 'eps'.")
-    gen = as_generator(rng)
     ns = dataset.n_states
     if dataset.n_samples == 0:
         raise ValueError("The 'dataset' parameter of estimate_model holds no samples.")
@@ -871,50 +974,21 @@ def estimate_model(
             f"The 'init' parameter of {f} must be a CPModel of the dataset's {ns} states and "
             f"joint actions {dataset.action_shape}."
         )
-    ctx = _Context(
-        obs=group_observations(dataset),
-        n_states=ns,
-        reward_rank=reward_rank,
-        transition_rank=transition_rank,
-        holdout=holdout,
-        global_reward=float(dataset.rewards.mean()),
-        global_next=np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples,
-        state_streams=tuple(gen.spawn(ns)),
-        init=init,
-        reward_loss=reward_loss,
-        n_jobs=n_jobs,
-    )
-    if method == "rtpm":
-        fits = _fit_rtpm_states(ctx, slice_rank or transition_rank)
-    elif method == "als" and auto:
-        fits = _fit_als_auto_states(ctx, max_rank)
-    elif method == "als":
-        fits = _fit_als_states(ctx)
-    else:
-        fits = _fit_als_mom_states(ctx, dataset, n_folds, fold_mode, rule, eps, gen)
-    if auto:  # the model's ranks: the largest chosen over the states
-        reward_rank = max(1, max(fit.reward_rank for fit in fits))
-        transition_rank = max(fit.transition_rank for fit in fits)
-    if project and method == "rtpm":
-        # RTPM's slices are fitted one next state at a time: complete every row to sum to
-        # one with the state's smoothed next-state frequencies as the default, then shrink
-        # toward them where an entry would be negative.
-        for s, fit in enumerate(fits):
-            fit.transition = complete_rows(fit.transition, ctx.obs[s].smoothed_next)
-    if project:
-        for fit in fits:
-            fit.transition = shrink_to_distribution(fit.transition)[0]
-    obs = ctx.obs
-    diag = _diagnostics(obs, fits, gen)
-    return CPModel(
-        rewards=tuple(fit.reward for fit in fits),
-        transitions=tuple(fit.transition for fit in fits),
-        method=method,
-        reward_rank=reward_rank,
-        transition_rank=transition_rank,
-        diagnostics=diag,
-        gamma=gamma,
-    )
+    return auto
+
+
+def _project(fits: list[_StateFit], obs: Any, *, complete: bool) -> None:
+    """Make every P-hat(s) a certified distribution, in place (``project=True``).
+
+    RTPM's slices (``complete``) are fitted one next state at a time: every row is first
+    completed to sum to one with the state's smoothed next-state frequencies as the
+    default; then each P-hat(s) is shrunk toward its intercept where an entry would be
+    negative.
+    """
+    for s, fit in enumerate(fits):
+        if complete:
+            fit.transition = complete_rows(fit.transition, obs[s].smoothed_next)
+        fit.transition = shrink_to_distribution(fit.transition)[0]
 
 
 def _diagnostics(obs: Any, fits: list[_StateFit], rng: np.random.Generator) -> ModelDiagnostics:
