@@ -32,14 +32,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from . import _parallel
 from ._validation import (
     MAX_EXHAUSTIVE,
     MAX_RANK,
@@ -232,6 +232,24 @@ def _setup(
             f"The 'gamma' parameter of {f} is needed: the environment has no discount."
         )
     gamma = check_float(gamma, "gamma", low=0.0, high=1.0, high_open=True, func=f)
+    k1, k2 = _ranks(judge, reward_rank, transition_rank, method, method_options)
+    nu = max(environment.action_shape)
+    delta = 0.5 / nu if delta is None else delta
+    delta = check_float(delta, "delta", low=0.0, high=1.0 / nu, low_open=True, func=f)
+    check_choice(method, "method", estimator_names(), func=f)
+    return _Setup(environment, judge, gamma, k1, k2, delta, dict(method_options or {}))
+
+
+def _ranks(
+    judge: MMDP | None,
+    reward_rank: int | str | None,
+    transition_rank: int | str | None,
+    method: str,
+    method_options: Mapping[str, Any] | None,
+) -> tuple[int | str, int | str]:
+    """The fitted ranks: given, else the judge's declared ones, else "auto" where the method
+    chooses them from data, else `DEFAULT_RANK`."""
+    f = "run_tesseract"
     k1: int | str | None = reward_rank
     k2: int | str | None = transition_rank
     if judge is not None:
@@ -243,23 +261,17 @@ def _setup(
         k1_default = k2_default = DEFAULT_RANK
     k1 = k1_default if k1 is None else k1
     k2 = k2_default if k2 is None else k2
-    reward_rank, transition_rank = k1, k2
-    if "auto" in (reward_rank, transition_rank):
-        if (reward_rank, transition_rank) != ("auto", "auto") or method != "als":
-            raise ValueError(
-                f"{f}: ranks 'auto' (chosen from data every iteration) are given together, "
-                f"reward_rank='auto' and transition_rank='auto', with method='als'; got "
-                f"{reward_rank!r} and {transition_rank!r} with method={method!r}."
-            )
-        k1 = k2 = "auto"
-    else:
-        k1 = check_int(k1, "reward_rank", low=1, func=f)
-        k2 = check_int(k2, "transition_rank", low=1, func=f)
-    nu = max(environment.action_shape)
-    delta = 0.5 / nu if delta is None else delta
-    delta = check_float(delta, "delta", low=0.0, high=1.0 / nu, low_open=True, func=f)
-    check_choice(method, "method", estimator_names(), func=f)
-    return _Setup(environment, judge, gamma, k1, k2, delta, dict(method_options or {}))
+    if "auto" not in (k1, k2):
+        return check_int(k1, "reward_rank", low=1, func=f), check_int(
+            k2, "transition_rank", low=1, func=f
+        )
+    if (k1, k2) != ("auto", "auto") or method != "als":
+        raise ValueError(
+            f"{f}: ranks 'auto' (chosen from data every iteration) are given together, "
+            f"reward_rank='auto' and transition_rank='auto', with method='als'; got "
+            f"{k1!r} and {k2!r} with method={method!r}."
+        )
+    return "auto", "auto"
 
 
 #: Most environment steps a run may take (n_episodes x episode_length x n_chains): every
@@ -408,6 +420,44 @@ def run_tesseract(
     >>> len(res.history), res.history[-1].samples
     (3, 300)
     """
+    _check_run_sizes(n_episodes, episode_length, n_chains, callback)
+    cfg = _setup(
+        env, gamma, judge, reward_rank, transition_rank, delta, method, method_options, reward_noise
+    )
+    gen = as_generator(rng)
+    opt_rng, *streams = gen.spawn(1 + 3 * n_episodes)
+    run = _Run(
+        episode_length,
+        n_chains,
+        reset,
+        q_rank,
+        internal_iterations,
+        method,
+        warm_start,
+        behaviour,
+        temperature,
+        exact_max_entries,
+        n_jobs,
+        gen,
+    )
+    optimal = _optimal_values(cfg, exact_max_entries, opt_rng)
+    loop = _Loop.start(cfg, n_chains, gen)
+    history = []
+    for ep in range(n_episodes):
+        record = loop.episode(cfg, run, ep, streams[3 * ep : 3 * ep + 3], optimal)
+        history.append(record)
+        if callback is not None:
+            callback(record)
+    assert loop.model is not None
+    assert loop.q is not None
+    assert loop.data is not None
+    return TesseractResult(
+        loop.greedy, loop.acts, loop.q, loop.model, loop.data, tuple(history), optimal
+    )
+
+
+def _check_run_sizes(n_episodes: int, episode_length: int, n_chains: int, callback: Any) -> None:
+    """The limits of `run_tesseract` that relate its sizes (each is bounded on its own)."""
     f = "run_tesseract"
     steps = n_episodes * episode_length * n_chains
     if steps > MAX_TOTAL_STEPS:
@@ -426,87 +476,131 @@ def run_tesseract(
         )
     if callback is not None and not callable(callback):
         raise TypeError(f"The 'callback' parameter of {f} must be callable or None.")
-    cfg = _setup(
-        env, gamma, judge, reward_rank, transition_rank, delta, method, method_options, reward_noise
-    )
-    environment, shape = cfg.env, tuple(int(u) for u in cfg.env.action_shape)
-    ns, n = int(environment.n_states), len(shape)
-    gen = as_generator(rng)
-    opt_rng, *streams = gen.spawn(1 + 3 * n_episodes)
 
-    optimal: NDArray[np.float64] | None = None
-    if cfg.judge is not None and cfg.judge.n_joint_actions <= exact_max_entries:
-        optimal = policy_iteration(
-            cfg.judge, gamma=cfg.gamma, exact_max_entries=exact_max_entries, rng=opt_rng
-        ).evaluation.v
 
-    greedy = uniform_policy(ns, n, shape)  # no estimate yet: the first rollouts are uniform
-    rollout = greedy
-    starts = _start_weights(environment, environment.reset(n=n_chains, rng=gen))
+def _optimal_values(
+    cfg: _Setup, exact_max_entries: int, rng: np.random.Generator
+) -> NDArray[np.float64] | None:
+    """The judge's optimal values (exact policy iteration), where its joint space allows."""
+    if cfg.judge is None or cfg.judge.n_joint_actions > exact_max_entries:
+        return None
+    return policy_iteration(
+        cfg.judge, gamma=cfg.gamma, exact_max_entries=exact_max_entries, rng=rng
+    ).evaluation.v
+
+
+@dataclass(frozen=True)
+class _Run:
+    """The settings of one `run_tesseract` call that every episode reads."""
+
+    episode_length: int
+    n_chains: int
+    reset: bool
+    q_rank: int | None
+    internal_iterations: int
+    method: str
+    warm_start: bool
+    behaviour: str
+    temperature: float
+    exact_max_entries: int
+    n_jobs: int
+    gen: np.random.Generator
+
+
+@dataclass
+class _Loop:
+    """What Algorithm 1 carries from one episode to the next."""
+
+    greedy: NDArray[np.float64]  # the greedy policy (|S|, n, |U|)
+    rollout: NDArray[np.float64]  # the behaviour policy of the next rollouts
+    starts: NDArray[np.float64]  # start-state weights of the judged value
+    acts: NDArray[np.intp]
     data: Dataset | None = None
     q: tuple[CPTensor, ...] | None = None
     model: Model | None = None
-    acts = np.zeros((ns, n), dtype=np.intp)
-    end_state = False  # once an episode ends in a visited state: fit with an end state |S|
-    history = []
-    for ep in range(n_episodes):
+    end_state: bool = False  # once an episode ends in a visited state: fit with an end state
+
+    @staticmethod
+    def start(cfg: _Setup, n_chains: int, gen: np.random.Generator) -> _Loop:
+        env = cfg.env
+        shape = tuple(int(u) for u in env.action_shape)
+        ns, n = int(env.n_states), len(shape)
+        greedy = uniform_policy(ns, n, shape)  # no estimate yet: the first rollouts are uniform
+        starts = _start_weights(env, env.reset(n=n_chains, rng=gen))
+        return _Loop(greedy, greedy, starts, np.zeros((ns, n), dtype=np.intp))
+
+    def episode(
+        self,
+        cfg: _Setup,
+        run: _Run,
+        ep: int,
+        streams: Sequence[np.random.Generator],
+        optimal: NDArray[np.float64] | None,
+    ) -> EpisodeRecord:
+        """One iteration of Algorithm 1: roll out, refit, plan, improve; its record."""
         start = time.perf_counter()
-        roll_rng, fit_rng, plan_rng = streams[3 * ep : 3 * ep + 3]
-        new = collect_transitions(environment, rollout, episode_length, rng=roll_rng)
-        if reset:
-            environment.reset(n=n_chains, rng=gen)
-        seen = _unseen_scores(model, new)
-        data = new if data is None else data.concatenate(new)
-        end_state = end_state or data.ends_in_visited_states
-        fit_data = data.with_end_state() if end_state else data
-        init = model if warm_start and model is not None else None
+        roll_rng, fit_rng, plan_rng = streams
+        env = cfg.env
+        shape = tuple(int(u) for u in env.action_shape)
+        ns = int(env.n_states)
+        new = collect_transitions(env, self.rollout, run.episode_length, rng=roll_rng)
+        if run.reset:
+            env.reset(n=run.n_chains, rng=run.gen)
+        seen = _unseen_scores(self.model, new)
+        self.data = new if self.data is None else self.data.concatenate(new)
+        self.model = self._refit(cfg, run, fit_rng)
+        policy = _rows(self.greedy, self.model.n_states, shape)
+        self.q = _plan(
+            self.model, cfg.gamma, policy, self.q, run.q_rank, run.internal_iterations, plan_rng
+        )
+        all_acts, _ = greedy_actions(self.q, exact_max_entries=run.exact_max_entries, rng=plan_rng)
+        self.acts = all_acts[:ns]
+        self.greedy = deterministic_policy(self.acts, shape)
+        if run.behaviour == "softmax":
+            soft = improve_policy(
+                self.q, kind="softmax", temperature=run.temperature, actions=all_acts
+            )
+            base = soft[:ns]
+        else:
+            base = self.greedy
+        self.rollout = _behaviour(base, cfg.delta, shape)
+        greedy_all = deterministic_policy(all_acts, shape)
+        return _record(
+            cfg,
+            self.model,
+            greedy_all,
+            self.acts,
+            optimal,
+            self.starts,
+            seen,
+            new,
+            ep,
+            self.data.n_samples,
+            start,
+        )
+
+    def _refit(self, cfg: _Setup, run: _Run, rng: np.random.Generator) -> Model:
+        """R-hat and P-hat on every sample so far, warm-started from the last fit."""
+        assert self.data is not None
+        self.end_state = self.end_state or self.data.ends_in_visited_states
+        fit_data = self.data.with_end_state() if self.end_state else self.data
+        init = self.model if run.warm_start and self.model is not None else None
         if init is not None and init.n_states != fit_data.n_states:
             init = None  # the end state has just appeared
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", InsufficientDataWarning)
-            warnings.simplefilter("ignore", ConvergenceWarning)
+        # Fallback states and unconverged refits are this iteration's answer; the episode
+        # record reports the fit's errors and values instead.
+        with _parallel.suppress(InsufficientDataWarning, ConvergenceWarning):
             fitted = fit_model(
-                method,
+                run.method,
                 fit_data,
                 reward_rank=cfg.k1,
                 transition_rank=cfg.k2,
                 init=init,
-                n_jobs=n_jobs,
-                rng=fit_rng,
+                n_jobs=run.n_jobs,
+                rng=rng,
                 **cfg.options,
             )
-        model = _absorbing(fitted, fit_data.terminal_states(), cfg.gamma)
-        policy = _rows(greedy, model.n_states, shape)
-        q = _plan(model, cfg.gamma, policy, q, q_rank, internal_iterations, plan_rng)
-        all_acts, _ = greedy_actions(q, exact_max_entries=exact_max_entries, rng=plan_rng)
-        acts = all_acts[:ns]
-        greedy = deterministic_policy(acts, shape)
-        if behaviour == "softmax":
-            soft = improve_policy(q, kind="softmax", temperature=temperature, actions=all_acts)
-            base = soft[:ns]
-        else:
-            base = greedy
-        rollout = _behaviour(base, cfg.delta, shape)
-        record = _record(
-            cfg,
-            model,
-            deterministic_policy(all_acts, shape),
-            acts,
-            optimal,
-            starts,
-            seen,
-            new,
-            ep,
-            data.n_samples,
-            start,
-        )
-        history.append(record)
-        if callback is not None:
-            callback(record)
-    assert model is not None
-    assert q is not None
-    assert data is not None
-    return TesseractResult(greedy, acts, q, model, data, tuple(history), optimal)
+        return _absorbing(fitted, fit_data.terminal_states(), cfg.gamma)
 
 
 def _start_weights(env: Environment, first: NDArray[np.int64]) -> NDArray[np.float64]:
