@@ -11,7 +11,7 @@ pi(u_t | s_t) that importance weighting needs.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -85,6 +85,48 @@ def _ro(a: ArrayLike, dtype: Any) -> NDArray[Any]:
     out = np.array(src, dtype=dtype, copy=True)
     out.setflags(write=False)
     return out
+
+
+def _state_count(st: NDArray[np.int64], nx: NDArray[np.int64], n_states: int | None, f: str) -> int:
+    """|S| of logged states and next states: given (every state below it), or inferred."""
+    for name, arr in (("states", st), ("next_states", nx)):
+        _check_non_negative(arr, name, f)
+    if n_states is None:
+        _check_inferred(np.concatenate([st, nx]), "'states' / 'next_states'", "n_states", f)
+        return int(max(st.max(), nx.max())) + 1
+    ns = check_int(n_states, "n_states", low=1, high=MAX_STATES, func=f)
+    for name, arr in (("states", st), ("next_states", nx)):
+        _check_below(arr, ns, name, f, what="n_states")
+    return ns
+
+
+def _action_counts(ac: NDArray[np.int64], n_actions: Any, f: str) -> tuple[int, ...]:
+    """Every agent's |U_i| of logged joint actions: given (every action below it), or inferred."""
+    n_agents = ac.shape[1]
+    for i in range(n_agents):
+        _check_non_negative(ac[:, i], "actions", f, agent=i)
+    if n_actions is None:
+        for i in range(n_agents):
+            _check_inferred(ac[:, i], "'actions'", "n_actions", f, agent=i)
+        return tuple(int(c) + 1 for c in ac.max(axis=0))
+    counts = action_counts_of(n_agents, n_actions, f)
+    for i in range(n_agents):
+        _check_below(ac[:, i], counts[i], "actions", f, what="n_actions", agent=i)
+    return counts
+
+
+def _behaviour_column(behaviour_prob: Any, n_rows: int, f: str) -> NDArray[np.float64]:
+    """Logged behaviour probabilities, checked to lie in (0, 1]; NaN where not logged."""
+    if behaviour_prob is None:
+        return np.full(n_rows, np.nan)
+    prob = _float_column(behaviour_prob, "behaviour_prob", f, rows=n_rows)
+    bad = np.flatnonzero((prob <= 0) | (prob > 1))
+    if bad.size:
+        raise ValueError(
+            f"The 'behaviour_prob' parameter of {f} must hold probabilities in (0, 1]. "
+            f"Got {prob[bad[0]]!r} at index {bad[0]}."
+        )
+    return prob
 
 
 @dataclass(frozen=True, eq=False)
@@ -345,42 +387,14 @@ class Dataset:
         nx = _int_column(next_states, "next_states", f, rows=n_rows)
         rw = _float_column(rewards, "rewards", f, rows=n_rows)
         n_agents = ac.shape[1]
-        for name, arr in (("states", st), ("next_states", nx)):
-            _check_non_negative(arr, name, f)
-        seen_states = int(max(st.max(), nx.max())) + 1
-        if n_states is None:
-            _check_inferred(np.concatenate([st, nx]), "'states' / 'next_states'", "n_states", f)
-            ns = seen_states
-        else:
-            ns = check_int(n_states, "n_states", low=1, high=MAX_STATES, func=f)
-            for name, arr in (("states", st), ("next_states", nx)):
-                _check_below(arr, ns, name, f, what="n_states")
-        for i in range(n_agents):
-            _check_non_negative(ac[:, i], "actions", f, agent=i)
-        if n_actions is None:
-            for i in range(n_agents):
-                _check_inferred(ac[:, i], "'actions'", "n_actions", f, agent=i)
-            counts = tuple(int(c) + 1 for c in ac.max(axis=0))
-        else:
-            counts = action_counts_of(n_agents, n_actions, f)
-        if n_actions is not None:
-            for i in range(n_agents):
-                _check_below(ac[:, i], counts[i], "actions", f, what="n_actions", agent=i)
+        ns = _state_count(st, nx, n_states, f)
+        counts = _action_counts(ac, n_actions, f)
         if episode is None:
             chain = np.zeros(n_rows, dtype=np.int64)
         else:
             ep = _int_column(episode, "episode", f, rows=n_rows)
             chain = np.unique(ep, return_inverse=True)[1].ravel().astype(np.int64)
-        if behaviour_prob is None:
-            prob = np.full(n_rows, np.nan)
-        else:
-            prob = _float_column(behaviour_prob, "behaviour_prob", f, rows=n_rows)
-            bad = np.flatnonzero((prob <= 0) | (prob > 1))
-            if bad.size:
-                raise ValueError(
-                    f"The 'behaviour_prob' parameter of {f} must hold probabilities in (0, 1]. "
-                    f"Got {prob[bad[0]]!r} at index {bad[0]}."
-                )
+        prob = _behaviour_column(behaviour_prob, n_rows, f)
         check_choice(reward_noise, "reward_noise", DATASET_NOISES, func=f)
         u_max = max(counts)
         return cls(
@@ -720,71 +734,24 @@ def sample_transitions(
     >>> d.n_samples, d.actions.shape
     (500, (500, 3))
     """
-    f = "sample_transitions"
     ns, n, nu = mmdp.n_states, mmdp.n_agents, mmdp.n_actions
     pi = check_policy(policy, n_states=ns, action_counts=mmdp.action_shape)
     chains = min(n_samples, 1000) if n_chains is None else n_chains
-    if burn_in * chains > MAX_BURN_IN_TRANSITIONS:
-        raise ValueError(
-            f"{f}: 'burn_in' ({burn_in}) steps of n_chains={chains} chains are "
-            f"{burn_in * chains:.3g} discarded transitions; at most "
-            f"{MAX_BURN_IN_TRANSITIONS:.0e} (fewer chains or a shorter burn-in)."
-        )
-    # the dataset's arrays: states, actions (n), rewards, next states, behaviour
-    # probabilities, policy index and chain, 8 bytes each, and as much again while drawing
-    size = math.ceil(n_samples / chains) * chains
-    check_memory(
-        2 * 8 * (n + 6) * size,
-        f"n_samples={n_samples} in n_chains={chains} chains ({size} samples, a whole step of "
-        "every chain)",
-        f,
-    )
+    _check_sampling_size(n_samples, chains, burn_in, n)
     gen = as_generator(rng)
-    if initial_states is None:
-        state = gen.integers(0, ns, size=chains)
-    else:
-        state = np.asarray(initial_states)
-        if (
-            state.shape != (chains,)
-            or not np.issubdtype(state.dtype, np.integer)
-            or (state.min() < 0 or state.max() >= ns)
-        ):
-            raise ValueError(
-                f"The 'initial_states' parameter of {f} must be {chains} integers in [0, {ns - 1}]."
-            )
-        state = state.astype(np.int64)
-
+    state = _initial_states(initial_states, chains, ns, gen)
     cum_pi = cumulative_policy(pi, mmdp.action_shape)
-    agents = np.arange(n)[None, :]
 
     def step(s: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         acts = draw_categorical(cum_pi[s], gen.random((s.shape[0], n)))
         return acts, mmdp.sample_next_states(s, acts, gen)
 
     n_steps = math.ceil(n_samples / chains)
-    bar = tqdm(
-        total=burn_in + n_steps, desc="sampling", unit="step", disable=not progress, leave=False
-    )
-    for _ in range(burn_in):
-        _, state = step(state)
-        bar.update()
-
-    size = n_steps * chains
-    states = np.empty(size, dtype=np.int64)
-    actions = np.empty((size, n), dtype=np.int64)
-    nexts = np.empty(size, dtype=np.int64)
-    for t in range(n_steps):
-        rows = slice(t * chains, (t + 1) * chains)
-        acts, nxt = step(state)
-        states[rows], actions[rows], nexts[rows] = state, acts, nxt
-        state = nxt
-        bar.update()
-    bar.close()
+    states, actions, nexts = _run_chains(step, state, burn_in, n_steps, n, progress)
     states, actions, nexts = states[:n_samples], actions[:n_samples], nexts[:n_samples]
-
     # All the reward noise at once, after the trajectories (the streams of earlier versions).
     rewards = mmdp.observe_rewards(states, actions, gen, noise=reward_noise, scale=noise_scale)
-    behaviour = pi[states[:, None], agents, actions].prod(axis=1)
+    behaviour = pi[states[:, None], np.arange(n)[None, :], actions].prod(axis=1)
     return Dataset(
         states=states,
         actions=actions,
@@ -799,6 +766,76 @@ def sample_transitions(
         reward_noise=reward_noise,
         action_counts=mmdp.action_shape,
     )
+
+
+def _check_sampling_size(n_samples: int, chains: int, burn_in: int, n_agents: int) -> None:
+    """Refuse a burn-in or a dataset too large before drawing anything."""
+    f = "sample_transitions"
+    if burn_in * chains > MAX_BURN_IN_TRANSITIONS:
+        raise ValueError(
+            f"{f}: 'burn_in' ({burn_in}) steps of n_chains={chains} chains are "
+            f"{burn_in * chains:.3g} discarded transitions; at most "
+            f"{MAX_BURN_IN_TRANSITIONS:.0e} (fewer chains or a shorter burn-in)."
+        )
+    # the dataset's arrays: states, actions (n), rewards, next states, behaviour
+    # probabilities, policy index and chain, 8 bytes each, and as much again while drawing
+    size = math.ceil(n_samples / chains) * chains
+    check_memory(
+        2 * 8 * (n_agents + 6) * size,
+        f"n_samples={n_samples} in n_chains={chains} chains ({size} samples, a whole step of "
+        "every chain)",
+        f,
+    )
+
+
+def _initial_states(
+    initial_states: ArrayLike | None, chains: int, ns: int, gen: np.random.Generator
+) -> NDArray[np.int64]:
+    """The chains' first states: given (checked), or uniform over the states."""
+    if initial_states is None:
+        return gen.integers(0, ns, size=chains)
+    state = np.asarray(initial_states)
+    if (
+        state.shape != (chains,)
+        or not np.issubdtype(state.dtype, np.integer)
+        or (state.min() < 0 or state.max() >= ns)
+    ):
+        raise ValueError(
+            f"The 'initial_states' parameter of sample_transitions must be {chains} integers "
+            f"in [0, {ns - 1}]."
+        )
+    return state.astype(np.int64)
+
+
+def _run_chains(
+    step: Callable[[NDArray[np.int64]], tuple[NDArray[np.int64], NDArray[np.int64]]],
+    state: NDArray[np.int64],
+    burn_in: int,
+    n_steps: int,
+    n_agents: int,
+    progress: bool,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """``burn_in`` unrecorded steps of every chain, then ``n_steps`` recorded ones
+    (time-major): the states, joint actions and next states."""
+    chains = state.shape[0]
+    bar = tqdm(
+        total=burn_in + n_steps, desc="sampling", unit="step", disable=not progress, leave=False
+    )
+    for _ in range(burn_in):
+        _, state = step(state)
+        bar.update()
+    size = n_steps * chains
+    states = np.empty(size, dtype=np.int64)
+    actions = np.empty((size, n_agents), dtype=np.int64)
+    nexts = np.empty(size, dtype=np.int64)
+    for t in range(n_steps):
+        rows = slice(t * chains, (t + 1) * chains)
+        acts, nxt = step(state)
+        states[rows], actions[rows], nexts[rows] = state, acts, nxt
+        state = nxt
+        bar.update()
+    bar.close()
+    return states, actions, nexts
 
 
 _DATASET_FIELDS = (
