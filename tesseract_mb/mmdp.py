@@ -819,17 +819,9 @@ def generate_mmdp(
         return min_prob + (1.0 - ns * min_prob) * q
 
     if structure == "mixture":
-        q = distributions((ns, k2))  # (S, k2, S')
-        gates = _gate_factors(p_stream, (n, ns, u, k2), n)
-        gates[:, :, :, 0] = 1.0  # component 0 is the constant q_0
-        # Weights of the gates r >= 1 sum to less than one, so sum_r g_r(u) < 1 for every u.
-        mix = p_stream.dirichlet(np.ones(k2), size=ns)
-        t_weights = mix.copy()
-        t_weights[:, 0] = 1.0
-        nxt = q - q[:, :1, :]
-        nxt[:, 0, :] = q[:, 0, :]
-        next_state = np.transpose(nxt, (0, 2, 1))  # (S, S', k2)
-        t_factors = tuple(gates[i] for i in range(n))
+        t_weights, t_factors, next_state = _mixture_transitions(
+            p_stream, distributions((ns, k2)), n, ns, u, k2
+        )
     elif structure == "shared":
         t_weights, t_factors, next_state = _shared_transitions(
             p_stream, distributions((k2,)), n, ns, u
@@ -851,6 +843,23 @@ def generate_mmdp(
         transition_rank=k2,
         structure=structure,
     )
+
+
+def _mixture_transitions(
+    rng: np.random.Generator, q: NDArray[np.float64], n: int, ns: int, u: int, k2: int
+) -> tuple[NDArray[np.float64], tuple[NDArray[np.float64], ...], NDArray[np.float64]]:
+    """The "mixture" structure: P(s)(u, .) = q_0 + sum_{r >= 1} w_r g_r(u) (q_r - q_0), from
+    the component distributions ``q`` (S, k2, S'); weights, gate factors, next-state factors."""
+    gates = _gate_factors(rng, (n, ns, u, k2), n)
+    gates[:, :, :, 0] = 1.0  # component 0 is the constant q_0
+    # Weights of the gates r >= 1 sum to less than one, so sum_r g_r(u) < 1 for every u.
+    mix = rng.dirichlet(np.ones(k2), size=ns)
+    t_weights = mix.copy()
+    t_weights[:, 0] = 1.0
+    nxt = q - q[:, :1, :]
+    nxt[:, 0, :] = q[:, 0, :]
+    next_state = np.transpose(nxt, (0, 2, 1))  # (S, S', k2)
+    return t_weights, tuple(gates[i] for i in range(n)), next_state
 
 
 @validate_params(
