@@ -638,16 +638,7 @@ def run_sweep(
     n_seeds = check_int(seeds, "seeds", low=1, func="run_sweep")
     root = check_int(root_seed, "root_seed", low=0, func="run_sweep")
     n_workers = check_int(workers, "workers", low=1, func="run_sweep")
-    if scheduler is not None and (not isinstance(scheduler, str) or not scheduler):
-        raise TypeError(
-            "The 'scheduler' parameter of run_sweep must be a scheduler address (a non-empty "
-            f"str, e.g. 'tcp://127.0.0.1:8786') or None. Got {scheduler!r} instead."
-        )
-    if in_process and scheduler is not None:
-        raise ValueError(
-            "The 'scheduler' parameter of run_sweep must be None with in_process=True. "
-            f"Got {scheduler!r} instead."
-        )
+    _check_scheduler(scheduler, in_process)
     foreign = check_choice(foreign, "foreign", ("keep", "error"), func="run_sweep")
     path = _check_output(output)
 
@@ -666,29 +657,8 @@ def run_sweep(
     pending = [t for t in tasks if (t.index, t.replicate) not in state.done]
     skipped = len(tasks) - len(pending)
     if pending:
-        with contextlib.ExitStack() as stack:
-            if in_process:
-                runs = _run_in_process(fn, pending)
-            else:
-                client = stack.enter_context(_dask_client(scheduler, n_workers))
-                runs = _run_on_dask(client, fn, pending)
-            bar = stack.enter_context(
-                tqdm(
-                    total=len(tasks),
-                    initial=skipped,
-                    desc="sweep",
-                    unit="run",
-                    file=sys.stderr,
-                    disable=not progress or not sys.stderr.isatty(),
-                )
-            )
-            if state.cut is not None:  # only now: a file refused above is left as it was
-                _truncate(path, state.cut)
-            fh = stack.enter_context(open(path, "ab"))
-            for task, result in runs:
-                _append_run(fh, state, keys, task, result)
-                bar.update(1)
-
+        where = None if in_process else (scheduler, n_workers)
+        _run_pending(fn, pending, where, path, state, keys, (skipped, len(tasks), progress))
     header = [*keys, *RESERVED_COLUMNS, *(state.result_columns or [])]
     ordered = [state.done[t.index, t.replicate] for t in tasks] + state.others
     _rewrite(path, header, ordered)
@@ -698,6 +668,55 @@ def run_sweep(
         ran=len(pending),
         skipped=skipped,
     )
+
+
+def _check_scheduler(scheduler: Any, in_process: bool) -> None:
+    if scheduler is not None and (not isinstance(scheduler, str) or not scheduler):
+        raise TypeError(
+            "The 'scheduler' parameter of run_sweep must be a scheduler address (a non-empty "
+            f"str, e.g. 'tcp://127.0.0.1:8786') or None. Got {scheduler!r} instead."
+        )
+    if in_process and scheduler is not None:
+        raise ValueError(
+            "The 'scheduler' parameter of run_sweep must be None with in_process=True. "
+            f"Got {scheduler!r} instead."
+        )
+
+
+def _run_pending(
+    fn: Callable[..., Any],
+    pending: list[_Task],
+    where: tuple[str | None, int] | None,
+    path: Path,
+    state: _FileState,
+    keys: list[str],
+    bar_counts: tuple[int, int, bool],
+) -> None:
+    """Run the pending tasks (in this process if ``where`` is None, else on Dask at
+    (scheduler, workers)), appending each row to ``path`` as its run finishes."""
+    skipped, total, progress = bar_counts
+    with contextlib.ExitStack() as stack:
+        if where is None:
+            runs = _run_in_process(fn, pending)
+        else:
+            client = stack.enter_context(_dask_client(*where))
+            runs = _run_on_dask(client, fn, pending)
+        bar = stack.enter_context(
+            tqdm(
+                total=total,
+                initial=skipped,
+                desc="sweep",
+                unit="run",
+                file=sys.stderr,
+                disable=not progress or not sys.stderr.isatty(),
+            )
+        )
+        if state.cut is not None:  # only now: a file refused above is left as it was
+            _truncate(path, state.cut)
+        fh = stack.enter_context(open(path, "ab"))
+        for task, result in runs:
+            _append_run(fh, state, keys, task, result)
+            bar.update(1)
 
 
 @dataclass
