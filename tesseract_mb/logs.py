@@ -290,34 +290,7 @@ def _layout(header: Sequence[str], mapping: Mapping[str, str], path: str) -> lis
     for i, name in enumerate(header):
         positions.setdefault(name, []).append(i)
 
-    mapped_actions = sorted(
-        (k for k in mapping if _ACTION.fullmatch(k)), key=lambda k: int(k[len("action_") :])
-    )
-    if mapped_actions:
-        actions = mapped_actions
-    else:
-        found = sorted(
-            (n for n in positions if _ACTION.fullmatch(n)), key=lambda n: int(n[len("action_") :])
-        )
-        if not found:
-            raise TransitionFileError(
-                f"{where} has no action columns: it needs action_0, action_1, ... (one per "
-                f"agent, consecutive from 0). {has}; map your own names with "
-                "columns={'action_0': 'yours', ...} (CLI: --columns action_0=yours,...).",
-                path=path,
-            )
-        indices = [int(n[len("action_") :]) for n in found]
-        if indices != list(range(len(indices))):
-            gap = min(set(range(indices[-1] + 1)) - set(indices))
-            raise TransitionFileError(
-                f"{where} has the action columns {', '.join(found)}: action columns must be "
-                f"consecutive from action_0 (action_{gap} is missing). {has}; map your own "
-                "names with columns={'action_0': 'yours', ...} (CLI: --columns "
-                "action_0=yours,...).",
-                path=path,
-            )
-        actions = found
-
+    actions = _action_roles(positions, mapping, where, has, path)
     roles = [*_REQUIRED[:1], *actions, *_REQUIRED[1:], *_OPTIONAL]
     missing = [r for r in roles if r not in mapping and r in _REQUIRED and r not in positions]
     if missing:
@@ -330,6 +303,52 @@ def _layout(header: Sequence[str], mapping: Mapping[str, str], path: str) -> lis
             path=path,
             column=missing[0],
         )
+    return _resolve(roles, positions, mapping, where, has, path)
+
+
+def _action_roles(
+    positions: Mapping[str, list[int]], mapping: Mapping[str, str], where: str, has: str, path: str
+) -> list[str]:
+    """The action columns' roles action_0, action_1, ...: as mapped, or found in the file
+    (consecutive from 0)."""
+    mapped_actions = sorted(
+        (k for k in mapping if _ACTION.fullmatch(k)), key=lambda k: int(k[len("action_") :])
+    )
+    if mapped_actions:
+        return mapped_actions
+    found = sorted(
+        (n for n in positions if _ACTION.fullmatch(n)), key=lambda n: int(n[len("action_") :])
+    )
+    if not found:
+        raise TransitionFileError(
+            f"{where} has no action columns: it needs action_0, action_1, ... (one per "
+            f"agent, consecutive from 0). {has}; map your own names with "
+            "columns={'action_0': 'yours', ...} (CLI: --columns action_0=yours,...).",
+            path=path,
+        )
+    indices = [int(n[len("action_") :]) for n in found]
+    if indices != list(range(len(indices))):
+        gap = min(set(range(indices[-1] + 1)) - set(indices))
+        raise TransitionFileError(
+            f"{where} has the action columns {', '.join(found)}: action columns must be "
+            f"consecutive from action_0 (action_{gap} is missing). {has}; map your own "
+            "names with columns={'action_0': 'yours', ...} (CLI: --columns "
+            "action_0=yours,...).",
+            path=path,
+        )
+    return found
+
+
+def _resolve(
+    roles: Sequence[str],
+    positions: Mapping[str, list[int]],
+    mapping: Mapping[str, str],
+    where: str,
+    has: str,
+    path: str,
+) -> list[_Col]:
+    """Each role's column of the file: its mapped name or its own, present and unique, and
+    no column read as two roles; optional roles the file lacks are left out."""
     cols: list[_Col] = []
     used: dict[str, str] = {}
     for role in roles:
@@ -776,44 +795,62 @@ def _check_table(
             )
         return
     if first is None and stop is not None:
-        line = stop.line
-        if stop.col is None:
-            raise TransitionFileError(
-                f"{_subject(p, stop.row, line, None)} has {stop.got} fields, but the header "
-                f"has {table.width}; every row must have one field per header column.",
-                path=p,
-                row=stop.row + 1,
-                line=line,
-            )
-        if fmt == "csv" and line is None:
-            line, _ = _csv_locate(path, stop.row, stop.col.index)
-        allowed = _allowed(stop.col, n_states, n_actions)[0]
+        _raise_parse_stop(table, stop, path, fmt, n_states, n_actions)
+    if first is not None:
+        _raise_bad_cell(table, first, path, fmt)
+
+
+def _raise_parse_stop(
+    table: _Table,
+    stop: _Stop,
+    path: Path,
+    fmt: str,
+    n_states: int | None,
+    n_actions: int | tuple[int, ...] | None,
+) -> None:
+    """The error of a problem met while parsing: a ragged row, or a cell that is no number."""
+    p, line = str(path), stop.line
+    if stop.col is None:
         raise TransitionFileError(
-            f"{_subject(p, stop.row, line, stop.col)} must hold {allowed}. "
-            f"Got {_got_text(stop.got)} instead.",
+            f"{_subject(p, stop.row, line, None)} has {stop.got} fields, but the header "
+            f"has {table.width}; every row must have one field per header column.",
             path=p,
             row=stop.row + 1,
-            column=stop.col.name,
             line=line,
         )
-    if first is not None:
-        row, _, col, allowed = first
-        line, text = _csv_locate(path, row, col.index) if fmt == "csv" else (None, None)
-        if text is not None:
-            got = _got_text(text)
-        elif col.role in table.text:
-            got = _got_text(table.text[col.role][row].as_py())
-        elif table.missing[col.role][row]:
-            got = "a missing value (null)"
-        else:
-            got = repr(table.values[col.role][row].item())
-        raise TransitionFileError(
-            f"{_subject(p, row, line, col)} must hold {allowed}. Got {got} instead.",
-            path=p,
-            row=row + 1,
-            column=col.name,
-            line=line,
-        )
+    if fmt == "csv" and line is None:
+        line, _ = _csv_locate(path, stop.row, stop.col.index)
+    allowed = _allowed(stop.col, n_states, n_actions)[0]
+    raise TransitionFileError(
+        f"{_subject(p, stop.row, line, stop.col)} must hold {allowed}. "
+        f"Got {_got_text(stop.got)} instead.",
+        path=p,
+        row=stop.row + 1,
+        column=stop.col.name,
+        line=line,
+    )
+
+
+def _raise_bad_cell(table: _Table, first: tuple[int, int, _Col, str], path: Path, fmt: str) -> None:
+    """The error of the first cell outside what its column allows, quoting the cell."""
+    p = str(path)
+    row, _, col, allowed = first
+    line, text = _csv_locate(path, row, col.index) if fmt == "csv" else (None, None)
+    if text is not None:
+        got = _got_text(text)
+    elif col.role in table.text:
+        got = _got_text(table.text[col.role][row].as_py())
+    elif table.missing[col.role][row]:
+        got = "a missing value (null)"
+    else:
+        got = repr(table.values[col.role][row].item())
+    raise TransitionFileError(
+        f"{_subject(p, row, line, col)} must hold {allowed}. Got {got} instead.",
+        path=p,
+        row=row + 1,
+        column=col.name,
+        line=line,
+    )
 
 
 # --------------------------------------------------------------------------- reading
