@@ -228,6 +228,55 @@ def _check_transitions(p: NDArray[np.float64], func: str) -> None:
         )
 
 
+def _to_tensor_layout(
+    r: NDArray[np.float64],
+    p: NDArray[np.float64],
+    layout: str,
+    counts: tuple[int, ...] | None,
+    f: str,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """R[s, u_1..u_n] and P[s, u_1..u_n, s'] from the arrays in ``layout``, checked."""
+    if layout == "mdptoolbox":
+        if counts is None:
+            raise ValueError(
+                f"The mdptoolbox layout of {f} has a flat joint action: give the agents' "
+                "'action_counts' (their product is the number of actions)."
+            )
+        return _from_mdptoolbox(r, p, counts, f)
+    if p.ndim < 3 or r.shape != p.shape[:-1] or p.shape[0] != p.shape[-1]:
+        raise ValueError(
+            f"The tensor layout of {f} needs rewards R[s, u_1..u_n] and transitions "
+            f"P[s, u_1..u_n, s'] with as many next states as states. Got {r.shape} and "
+            f"{p.shape}."
+        )
+    if counts is not None and tuple(r.shape[1:]) != counts:
+        raise ValueError(
+            f"The 'action_counts' parameter of {f} is {counts} but the arrays have joint "
+            f"actions of shape {tuple(r.shape[1:])}."
+        )
+    return r, p
+
+
+def _unit_rewards(
+    r: NDArray[np.float64], rescale: bool, f: str
+) -> tuple[NDArray[np.float64], tuple[float, float]]:
+    """Rewards in [0, 1] (the theory's bounded rewards), affinely rescaled if allowed; the
+    (low, high) that mapped onto (0, 1)."""
+    low, high = float(r.min()), float(r.max())
+    if low >= 0.0 and high <= 1.0:
+        return r, (0.0, 1.0)
+    if not rescale:
+        raise ValueError(
+            f"The 'rewards' parameter of {f} must lie in [0, 1] (the theory's bounded "
+            f"rewards); they range over [{low:.6g}, {high:.6g}]. Pass "
+            "rescale_rewards=True (--rescale-rewards) to map them affinely onto [0, 1], "
+            "which keeps the optimal policy (a discounted model that never ends: every "
+            "step gets the same shift)."
+        )
+    scale = (low, high) if high > low else (low, low + 1.0)
+    return (r - scale[0]) / (scale[1] - scale[0]), scale
+
+
 def convert_dense(
     rewards: ArrayLike,
     transitions: ArrayLike,
@@ -284,37 +333,8 @@ def convert_dense(
     _check_transitions(p, f)  # in the layout given, so the indices are the user's
     if layout == "auto":
         layout = _detect(r, p, counts, f)
-    if layout == "mdptoolbox":
-        if counts is None:
-            raise ValueError(
-                f"The mdptoolbox layout of {f} has a flat joint action: give the agents' "
-                "'action_counts' (their product is the number of actions)."
-            )
-        r, p = _from_mdptoolbox(r, p, counts, f)
-    elif p.ndim < 3 or r.shape != p.shape[:-1] or p.shape[0] != p.shape[-1]:
-        raise ValueError(
-            f"The tensor layout of {f} needs rewards R[s, u_1..u_n] and transitions "
-            f"P[s, u_1..u_n, s'] with as many next states as states. Got {r.shape} and "
-            f"{p.shape}."
-        )
-    elif counts is not None and tuple(r.shape[1:]) != counts:
-        raise ValueError(
-            f"The 'action_counts' parameter of {f} is {counts} but the arrays have joint "
-            f"actions of shape {tuple(r.shape[1:])}."
-        )
-    low, high = float(r.min()), float(r.max())
-    scale = (0.0, 1.0)
-    if low < 0.0 or high > 1.0:
-        if not rescale_rewards:
-            raise ValueError(
-                f"The 'rewards' parameter of {f} must lie in [0, 1] (the theory's bounded "
-                f"rewards); they range over [{low:.6g}, {high:.6g}]. Pass "
-                "rescale_rewards=True (--rescale-rewards) to map them affinely onto [0, 1], "
-                "which keeps the optimal policy (a discounted model that never ends: every "
-                "step gets the same shift)."
-            )
-        scale = (low, high) if high > low else (low, low + 1.0)
-        r = (r - scale[0]) / (scale[1] - scale[0])
+    r, p = _to_tensor_layout(r, p, layout, counts, f)
+    r, scale = _unit_rewards(r, rescale_rewards, f)
     ns = r.shape[0]
     r_conv = [from_dense(r[s], max_entries=None, name=f"rewards[{s}]") for s in range(ns)]
     p_conv = [from_dense(p[s], max_entries=None, name=f"transitions[{s}]") for s in range(ns)]
