@@ -106,10 +106,24 @@ def to_pettingzoo(
     check_choice(reward_noise, "reward_noise", ("bernoulli", "gaussian", "none"), func=f)
     if render_mode is not None:
         raise ValueError(f"The 'render_mode' parameter of {f} must be None (nothing renders).")
-    parallel = _import("pettingzoo.utils.env").ParallelEnv
-    spaces = _import("gymnasium.spaces")
 
-    class MMDPParallelEnv(parallel):  # type: ignore[misc, valid-type]
+    class MMDPParallelEnv(_parallel_env_class()):  # type: ignore[misc]
+        """A tesseract-mb MMDP as a PettingZoo ParallelEnv (`to_pettingzoo`); the class
+        makes the same environment again when called with no arguments."""
+
+        def __init__(self) -> None:
+            super().__init__(mmdp, length, reward_noise, noise_scale)
+
+    return MMDPParallelEnv()
+
+
+@functools.cache
+def _parallel_env_class() -> type:
+    """`MMDPParallelEnv`: PettingZoo's ``ParallelEnv`` with `_ParallelMMDP`'s methods (built
+    on first use, so PettingZoo is imported only when an MMDP is exported)."""
+    parallel = _import("pettingzoo.utils.env").ParallelEnv
+
+    class MMDPParallelEnvBase(_ParallelMMDP, parallel):  # type: ignore[misc, valid-type]
         """A tesseract-mb MMDP as a PettingZoo ParallelEnv (`to_pettingzoo`)."""
 
         metadata: dict[str, Any] = {
@@ -118,73 +132,77 @@ def to_pettingzoo(
             "is_parallelizable": True,
         }
 
-        def __init__(self) -> None:
-            self.mmdp = mmdp
-            self.episode_length = length
-            self.render_mode = None
-            self.possible_agents = [f"agent_{i}" for i in range(mmdp.n_agents)]
-            self.agents: list[str] = []
-            self.state_space = spaces.Discrete(mmdp.n_states)
-            self._obs = {a: spaces.Discrete(mmdp.n_states) for a in self.possible_agents}
-            self._act = {
-                a: spaces.Discrete(u)
-                for a, u in zip(self.possible_agents, mmdp.action_shape, strict=True)
-            }
-            self._rng = np.random.default_rng()
-            self._state = 0
-            self._t = 0
+    return MMDPParallelEnvBase
 
-        def observation_space(self, agent: str) -> Any:
-            return self._obs[agent]
 
-        def action_space(self, agent: str) -> Any:
-            return self._act[agent]
+class _ParallelMMDP:
+    """The methods of `to_pettingzoo`'s environment (see `_parallel_env_class`)."""
 
-        def state(self) -> NDArray[np.int64]:
-            return np.int64(self._state)  # type: ignore[return-value]
+    def __init__(self, mmdp: MMDP, length: int, reward_noise: str, noise_scale: float) -> None:
+        spaces = _import("gymnasium.spaces")
+        self.mmdp = mmdp
+        self.episode_length = length
+        self.render_mode = None
+        self.possible_agents = [f"agent_{i}" for i in range(mmdp.n_agents)]
+        self.agents: list[str] = []
+        self.state_space = spaces.Discrete(mmdp.n_states)
+        self._obs = {a: spaces.Discrete(mmdp.n_states) for a in self.possible_agents}
+        self._act = {
+            a: spaces.Discrete(u)
+            for a, u in zip(self.possible_agents, mmdp.action_shape, strict=True)
+        }
+        self._noise = (reward_noise, noise_scale)
+        self._rng = np.random.default_rng()
+        self._state = 0
+        self._t = 0
 
-        def _observe(self) -> dict[str, Any]:
-            return {a: np.int64(self._state) for a in self.agents}
+    def observation_space(self, agent: str) -> Any:
+        return self._obs[agent]
 
-        def reset(
-            self, seed: int | None = None, options: dict[str, Any] | None = None
-        ) -> tuple[dict[str, Any], dict[str, Any]]:
-            if seed is not None:
-                self._rng = np.random.default_rng(seed)
-            self.agents = list(self.possible_agents)
-            self._t = 0
-            self._state = int(self._rng.integers(0, self.mmdp.n_states))
-            return self._observe(), {a: {} for a in self.agents}
+    def action_space(self, agent: str) -> Any:
+        return self._act[agent]
 
-        def step(self, actions: Mapping[str, Any]) -> tuple[dict[str, Any], ...]:
-            if not self.agents:
-                raise ValueError("step() after the episode ended: call reset().")
-            missing = [a for a in self.agents if a not in actions]
-            if missing:
-                raise ValueError(f"step() needs an action for every agent; missing {missing}.")
-            joint = [int(actions[a]) for a in self.possible_agents]
-            reward, self._state = _one_step(
-                self.mmdp, self._state, joint, self._rng, reward_noise, noise_scale
-            )
-            self._t += 1
-            done = self._t >= self.episode_length
-            agents = list(self.agents)
-            obs = {a: np.int64(self._state) for a in agents}
-            rew = {a: reward for a in agents}
-            term = {a: False for a in agents}
-            trunc = {a: done for a in agents}
-            infos: dict[str, Any] = {a: {} for a in agents}
-            if done:
-                self.agents = []
-            return obs, rew, term, trunc, infos
+    def state(self) -> NDArray[np.int64]:
+        return np.int64(self._state)  # type: ignore[return-value]
 
-        def render(self) -> None:
-            return None
+    def _observe(self) -> dict[str, Any]:
+        return {a: np.int64(self._state) for a in self.agents}
 
-        def close(self) -> None:
-            return None
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self.agents = list(self.possible_agents)
+        self._t = 0
+        self._state = int(self._rng.integers(0, self.mmdp.n_states))
+        return self._observe(), {a: {} for a in self.agents}
 
-    return MMDPParallelEnv()
+    def step(self, actions: Mapping[str, Any]) -> tuple[dict[str, Any], ...]:
+        if not self.agents:
+            raise ValueError("step() after the episode ended: call reset().")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"step() needs an action for every agent; missing {missing}.")
+        joint = [int(actions[a]) for a in self.possible_agents]
+        reward, self._state = _one_step(self.mmdp, self._state, joint, self._rng, *self._noise)
+        self._t += 1
+        done = self._t >= self.episode_length
+        agents = list(self.agents)
+        obs = {a: np.int64(self._state) for a in agents}
+        rew = {a: reward for a in agents}
+        term = {a: False for a in agents}
+        trunc = {a: done for a in agents}
+        infos: dict[str, Any] = {a: {} for a in agents}
+        if done:
+            self.agents = []
+        return obs, rew, term, trunc, infos
+
+    def render(self) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
 
 
 # ====================================================================== out: Gymnasium
