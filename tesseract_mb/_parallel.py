@@ -9,7 +9,8 @@ whatever order the threads ran, and a ``warnings.catch_warnings`` on one worker 
 with the others. So the package warns through `warn` and silences through `suppress`: on a
 worker both act on the task's own record, which `thread_map` re-emits on the calling thread
 in the order of the tasks once they are done, exactly as a sequential run would have.
-The standard library's ``concurrent.futures`` has no such hook; this module is that gap.
+`collect` keeps them instead, for a caller that reports them in its own results. The
+standard library's ``concurrent.futures`` has no such hook; this module is that gap.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import TypeVar
 
 from ._validation import user_stacklevel
 
-__all__ = ["available_cores", "suppress", "thread_map", "warn"]
+__all__ = ["available_cores", "collect", "suppress", "thread_map", "warn"]
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -42,6 +43,10 @@ def warn(message: str, category: type[Warning]) -> None:
     """
     if issubclass(category, _suppressed()):
         return
+    for wanted, caught in reversed(getattr(_local, "collectors", ())):
+        if issubclass(category, wanted):
+            caught.append(message)
+            return
     record = getattr(_local, "record", None)
     if record is not None:
         record.append((message, category))
@@ -59,6 +64,21 @@ def suppress(*categories: type[Warning]) -> Iterator[None]:
         yield
     finally:
         _local.suppressed = before
+
+
+@contextlib.contextmanager
+def collect(*categories: type[Warning]) -> Iterator[list[str]]:
+    """Keep the messages of the package's own warnings of ``categories`` raised in this
+    block (through `warn`, on this thread or on the `thread_map` workers it starts) in the
+    list yielded, instead of showing them: for a caller that reports them in its results.
+    """
+    caught: list[str] = []
+    before = getattr(_local, "collectors", ())
+    _local.collectors = (*before, (categories, caught))
+    try:
+        yield caught
+    finally:
+        _local.collectors = before
 
 
 def available_cores() -> int:

@@ -33,7 +33,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -154,6 +154,10 @@ class TesseractResult:
     history : tuple of EpisodeRecord
     optimal_value : float array (|S|,) or None
         V* of the judge, when there is one and it is computable.
+    fit_warnings : tuple of (int, str)
+        (episode, message) of every `InsufficientDataWarning` and `ConvergenceWarning` of
+        the refits (states fitted by a fallback, fits stopped at their iteration cap):
+        reported here instead of shown, since every iteration refits.
     """
 
     policy: NDArray[np.float64]
@@ -163,6 +167,7 @@ class TesseractResult:
     dataset: Dataset
     history: tuple[EpisodeRecord, ...]
     optimal_value: NDArray[np.float64] | None
+    fit_warnings: tuple[tuple[int, str], ...] = ()
 
     def history_columns(self) -> dict[str, list[float]]:
         """The history as columns (JSON- and CSV-ready)."""
@@ -452,7 +457,14 @@ def run_tesseract(
     assert loop.q is not None
     assert loop.data is not None
     return TesseractResult(
-        loop.greedy, loop.acts, loop.q, loop.model, loop.data, tuple(history), optimal
+        loop.greedy,
+        loop.acts,
+        loop.q,
+        loop.model,
+        loop.data,
+        tuple(history),
+        optimal,
+        tuple(loop.fit_warnings),
     )
 
 
@@ -519,6 +531,7 @@ class _Loop:
     q: tuple[CPTensor, ...] | None = None
     model: Model | None = None
     end_state: bool = False  # once an episode ends in a visited state: fit with an end state
+    fit_warnings: list[tuple[int, str]] = field(default_factory=list)  # (episode, message)
 
     @staticmethod
     def start(cfg: _Setup, n_chains: int, gen: np.random.Generator) -> _Loop:
@@ -548,7 +561,7 @@ class _Loop:
             env.reset(n=run.n_chains, rng=run.gen)
         seen = _unseen_scores(self.model, new)
         self.data = new if self.data is None else self.data.concatenate(new)
-        self.model = self._refit(cfg, run, fit_rng)
+        self.model = self._refit(cfg, run, fit_rng, ep)
         policy = _rows(self.greedy, self.model.n_states, shape)
         self.q = _plan(
             self.model, cfg.gamma, policy, self.q, run.q_rank, run.internal_iterations, plan_rng
@@ -579,7 +592,7 @@ class _Loop:
             start,
         )
 
-    def _refit(self, cfg: _Setup, run: _Run, rng: np.random.Generator) -> Model:
+    def _refit(self, cfg: _Setup, run: _Run, rng: np.random.Generator, ep: int) -> Model:
         """R-hat and P-hat on every sample so far, warm-started from the last fit."""
         assert self.data is not None
         self.end_state = self.end_state or self.data.ends_in_visited_states
@@ -587,9 +600,9 @@ class _Loop:
         init = self.model if run.warm_start and self.model is not None else None
         if init is not None and init.n_states != fit_data.n_states:
             init = None  # the end state has just appeared
-        # Fallback states and unconverged refits are this iteration's answer; the episode
-        # record reports the fit's errors and values instead.
-        with _parallel.suppress(InsufficientDataWarning, ConvergenceWarning):
+        # Fallback states and unconverged refits are this iteration's answer: reported in the
+        # result (fit_warnings), not shown every iteration.
+        with _parallel.collect(InsufficientDataWarning, ConvergenceWarning) as caught:
             fitted = fit_model(
                 run.method,
                 fit_data,
@@ -600,6 +613,7 @@ class _Loop:
                 rng=rng,
                 **cfg.options,
             )
+        self.fit_warnings.extend((ep, message) for message in caught)
         return _absorbing(fitted, fit_data.terminal_states(), cfg.gamma)
 
 

@@ -147,3 +147,29 @@ def test_cli_jobs_gives_the_same_numbers(capsys) -> None:
             main([*base, "--jobs", bad])
         assert exc.value.code == 2
         assert "argument --jobs" in capsys.readouterr().err
+
+
+def test_collect_keeps_the_messages_instead_of_showing_them_also_from_workers() -> None:
+    from tesseract_mb._parallel import collect
+
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        with collect(ConvergenceWarning) as caught:
+            thread_map(_noisy, [1, 2, 3], 2)
+    assert caught == ["odd 1", "odd 3"]
+    assert [str(w.message) for w in rec] == ["item 1", "item 2", "item 3"]
+
+
+def test_run_tesseract_reports_its_fit_warnings_in_the_result() -> None:
+    from tesseract_mb import run_tesseract, tensor_game
+
+    game = tensor_game(3, 6, 3, rng=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InsufficientDataWarning)  # none may be shown
+        res = run_tesseract(
+            game, n_episodes=2, episode_length=1, n_chains=20, reward_rank=3,
+            transition_rank=1, reward_noise="none", rng=0,
+        )  # fmt: skip
+    assert res.fit_warnings, "20 samples of 216 joint actions cannot fit rank 3"
+    assert all(ep in (0, 1) for ep, _ in res.fit_warnings)
+    assert any("fewer than the degrees of freedom" in m for _, m in res.fit_warnings)
