@@ -719,6 +719,47 @@ def _describe(res: SamplesNeeded) -> str:
     )
 
 
+def _check_sweep_args(
+    methods: Any, axis: str, fixed: int, values: Any, progress: Any
+) -> tuple[tuple[str, ...], int, tuple[int, ...]]:
+    """The methods (distinct, in order), the fixed size and the swept values (sorted,
+    distinct) of `scaling_sweep`, checked together."""
+    f = "scaling_sweep"
+    if isinstance(methods, str) or not isinstance(methods, Sequence) or not methods:
+        raise ValueError(
+            f"The 'methods' parameter of {f} must be a non-empty sequence of "
+            f"{_measurable()}. Got {methods!r} instead."
+        )
+    meths = tuple(dict.fromkeys(check_choice(m, "methods", _measurable(), func=f) for m in methods))
+    # |U| (axis "actions") or n (axis "agents") is what the values give; the other is fixed.
+    value_high, fixed_high = (MAX_ACTIONS, MAX_SCALING_AGENTS)
+    if axis == "agents":
+        value_high, fixed_high = fixed_high, value_high
+    fixed = check_int(fixed, "fixed", low=2, high=fixed_high, func=f)
+    if isinstance(values, str) or not isinstance(values, Sequence):
+        raise TypeError(
+            f"The 'values' parameter of {f} must be a sequence of ints. Got {values!r} instead."
+        )
+    if len(values) > 10 * MAX_SWEEP_VALUES:  # before converting each of them
+        raise ValueError(
+            f"The 'values' parameter of {f} must hold at most {MAX_SWEEP_VALUES} distinct "
+            f"ints. Got {len(values)} values instead."
+        )
+    vals = tuple(sorted({check_int(v, "values", low=2, high=value_high, func=f) for v in values}))
+    if not 2 <= len(vals) <= MAX_SWEEP_VALUES:
+        got = repr(values) if len(vals) < 2 else f"{len(vals)} distinct values"
+        raise ValueError(
+            f"The 'values' parameter of {f} must hold 2 to {MAX_SWEEP_VALUES} distinct ints "
+            f">= 2. Got {got} instead."
+        )
+    if progress is not None and not callable(progress):
+        raise TypeError(
+            f"The 'progress' parameter of {f} must be a callable(str) or None. "
+            f"Got {progress!r} instead."
+        )
+    return meths, fixed, vals
+
+
 @validate_params(
     axis=Options(SCALING_AXES),
     values=Checked(f"a sequence of 2 to {MAX_SWEEP_VALUES} distinct ints >= 2"),
@@ -791,38 +832,7 @@ def scaling_sweep(
     (1.0, 2.0, [4, 9])
     """
     f = "scaling_sweep"
-    if isinstance(methods, str) or not isinstance(methods, Sequence) or not methods:
-        raise ValueError(
-            f"The 'methods' parameter of {f} must be a non-empty sequence of "
-            f"{_measurable()}. Got {methods!r} instead."
-        )
-    meths = tuple(dict.fromkeys(check_choice(m, "methods", _measurable(), func=f) for m in methods))
-    # |U| (axis "actions") or n (axis "agents") is what the values give; the other is fixed.
-    value_high, fixed_high = (MAX_ACTIONS, MAX_SCALING_AGENTS)
-    if axis == "agents":
-        value_high, fixed_high = fixed_high, value_high
-    fixed = check_int(fixed, "fixed", low=2, high=fixed_high, func=f)
-    if isinstance(values, str) or not isinstance(values, Sequence):
-        raise TypeError(
-            f"The 'values' parameter of {f} must be a sequence of ints. Got {values!r} instead."
-        )
-    if len(values) > 10 * MAX_SWEEP_VALUES:  # before converting each of them
-        raise ValueError(
-            f"The 'values' parameter of {f} must hold at most {MAX_SWEEP_VALUES} distinct "
-            f"ints. Got {len(values)} values instead."
-        )
-    vals = tuple(sorted({check_int(v, "values", low=2, high=value_high, func=f) for v in values}))
-    if not 2 <= len(vals) <= MAX_SWEEP_VALUES:
-        got = repr(values) if len(vals) < 2 else f"{len(vals)} distinct values"
-        raise ValueError(
-            f"The 'values' parameter of {f} must hold 2 to {MAX_SWEEP_VALUES} distinct ints "
-            f">= 2. Got {got} instead."
-        )
-    if progress is not None and not callable(progress):
-        raise TypeError(
-            f"The 'progress' parameter of {f} must be a callable(str) or None. "
-            f"Got {progress!r} instead."
-        )
+    meths, fixed, vals = _check_sweep_args(methods, axis, fixed, values, progress)
     # Every measurement's sizes, before any of them runs.
     for m in meths:
         for v in vals:
