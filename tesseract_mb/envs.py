@@ -66,13 +66,14 @@ def _import(name: str) -> Any:
         ) from exc
 
 
-def _check_model(model: Any, func: str) -> MMDP:
-    if not isinstance(model, MMDP):
+def _check_model(value: object, func: str) -> MMDP:
+    """The 'model' parameter of an export, which must be an MMDP (any value is checked)."""
+    if not isinstance(value, MMDP):
         raise TypeError(
             f"The 'model' parameter of {func} must be an MMDP (or a tensor game). "
-            f"Got {type(model).__name__}."
+            f"Got {type(value).__name__}."
         )
-    return model
+    return value
 
 
 # ====================================================================== out: PettingZoo
