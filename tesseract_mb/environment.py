@@ -23,7 +23,7 @@ from ._validation import as_generator, check_choice, check_float, check_int
 from .mmdp import MMDP, draw_categorical
 from .policies import check_policy, cumulative_policy
 from .protocols import Environment
-from .sampling import REWARD_NOISES, Dataset, sample_transitions
+from .sampling import REWARD_NOISES, Dataset, _under_policy, sample_transitions
 
 __all__ = ["MMDPEnvironment", "as_environment", "check_environment", "collect_transitions"]
 
@@ -253,15 +253,12 @@ def collect_transitions(
         ended = np.flatnonzero(done)
         episode[ended] = episode.max() + 1 + np.arange(ended.size)
         state = np.asarray(env.states, dtype=np.int64)
-    behaviour = pi[states[:, None], np.arange(n_agents)[None, :], actions].prod(axis=1)
-    return Dataset(
-        states=states,
-        actions=actions,
-        rewards=rewards,
-        next_states=nexts,
-        behaviour_prob=behaviour,
-        policies=pi[None],
-        policy_index=np.zeros(size, np.int64),
+    return _under_policy(
+        pi,
+        states,
+        actions,
+        rewards,
+        nexts,
         chain=chain,
         n_states=int(env.n_states),
         n_actions=nu,

@@ -751,20 +751,43 @@ def sample_transitions(
     states, actions, nexts = states[:n_samples], actions[:n_samples], nexts[:n_samples]
     # All the reward noise at once, after the trajectories (the streams of earlier versions).
     rewards = mmdp.observe_rewards(states, actions, gen, noise=reward_noise, scale=noise_scale)
-    behaviour = pi[states[:, None], np.arange(n)[None, :], actions].prod(axis=1)
-    return Dataset(
-        states=states,
-        actions=actions,
-        rewards=rewards,
-        next_states=nexts,
-        behaviour_prob=behaviour,
-        policies=pi[None],
-        policy_index=np.zeros(n_samples, np.int64),
+    return _under_policy(
+        pi,
+        states,
+        actions,
+        rewards,
+        nexts,
         chain=np.tile(np.arange(chains), n_steps)[:n_samples],
         n_states=ns,
         n_actions=nu,
         reward_noise=reward_noise,
         action_counts=mmdp.action_shape,
+    )
+
+
+def _under_policy(
+    pi: NDArray[np.float64],
+    states: NDArray[np.int64],
+    actions: NDArray[np.int64],
+    rewards: NDArray[np.float64],
+    next_states: NDArray[np.int64],
+    **fields: Any,
+) -> Dataset:
+    """The `Dataset` of transitions drawn under one factorised policy ``pi``: each sample's
+    behaviour probability prod_i pi_i(u_i | s), and ``pi`` as its only policy.
+
+    ``fields`` are the other `Dataset` fields (chain, n_states, n_actions, ...).
+    """
+    agents = np.arange(actions.shape[1])[None, :]
+    return Dataset(
+        states=states,
+        actions=actions,
+        rewards=rewards,
+        next_states=next_states,
+        behaviour_prob=pi[states[:, None], agents, actions].prod(axis=1),
+        policies=pi[None],
+        policy_index=np.zeros(states.shape[0], np.int64),
+        **fields,
     )
 
 
