@@ -181,7 +181,8 @@ def test_rejects_wrong_coords_shapes_and_types():
     # three rows of 2 indices for an order-3 shape must not be reinterpreted as two rows of 3
     with pytest.raises(
         ValueError,
-        match=r"'coords' parameter of SparseTensor must be an integer array of shape \(m, 3\).*Got shape \(3, 2\)",
+        match=r"'coords' parameter of SparseTensor must be an integer array of shape \(m, 3\)"
+        r".*Got shape \(3, 2\)",
     ):
         SparseTensor((3, 3, 3), [[0, 1], [1, 2], [2, 2]], np.ones(2), [0.0])
     with pytest.raises(
@@ -302,12 +303,14 @@ def test_evaluate_off_support_returns_fill_and_validates():
     for bad in ([[3, 0]], [[0, 4]], [[0, -1]]):
         with pytest.raises(
             ValueError,
-            match=r"'indices' parameter of SparseTensor.evaluate must lie inside the shape \(3, 4\)",
+            match=r"'indices' parameter of SparseTensor.evaluate must lie inside the shape "
+            r"\(3, 4\)",
         ):
             x.evaluate(bad)
     with pytest.raises(
         ValueError,
-        match=r"'indices' parameter of SparseTensor.evaluate must be an integer array of shape \(m, 2\)",
+        match=r"'indices' parameter of SparseTensor.evaluate must be an integer array of "
+        r"shape \(m, 2\)",
     ):
         x.evaluate([[0, 1, 2]])
 

@@ -21,9 +21,10 @@ MAX_MODULE = 700
 
 def _docstring_lines(node: ast.AST) -> set[int]:
     body = getattr(node, "body", None)
-    if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
-        if isinstance(body[0].value.value, str):
-            return set(range(body[0].lineno, body[0].end_lineno + 1))
+    first = body[0] if body else None
+    is_doc = isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant)
+    if is_doc and isinstance(first.value.value, str):
+        return set(range(first.lineno, (first.end_lineno or first.lineno) + 1))
     return set()
 
 
