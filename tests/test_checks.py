@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 from tesseract_mb import checks
-from tesseract_mb.checks import CHECK_NAMES, run_check
+from tesseract_mb.checks import CHECK_NAMES, AxisSweep, SweepGrid, run_check
+from tesseract_mb.checks import instances as check_instances
+from tesseract_mb.checks import runners as check_runners
 from tesseract_mb.cli import main
 from tesseract_mb.theory import lemma1_bound
 
@@ -84,7 +86,9 @@ def test_theorem3_with_the_first_term_and_the_horizon_dropped_is_caught() -> Non
 
 def test_theorem2_with_a_zero_exponent_is_caught(monkeypatch: pytest.MonkeyPatch) -> None:
     """Claiming that the samples needed do not grow with |U| at all must be a violation."""
-    monkeypatch.setitem(checks.THEOREM2_SWEEPS, "quick", ((("actions", (3, 6), 3),), 1))
+    monkeypatch.setitem(
+        checks.THEOREM2_SWEEPS, "quick", SweepGrid((AxisSweep("actions", (3, 6), 3),), seeds=1)
+    )
     right = run_check("theorem2", quick=True)
     assert right.passed, right.summary()
     wrong = run_check("theorem2", quick=True, bound=lambda sweep: -1.0, exponent_tol=0.0)
@@ -108,7 +112,7 @@ def test_cli_check_exits_one_on_a_violation_and_names_the_seed(
     args += ["--states", "4"]
     assert main(args) == 0
     monkeypatch.setattr(
-        checks, "_default_bound", lambda name: lambda m: m.reward_rank + m.transition_rank
+        check_runners, "_default_bound", lambda name: lambda m: m.reward_rank + m.transition_rank
     )
     capsys.readouterr()
     assert main(args) == 1
@@ -193,7 +197,7 @@ def test_theorem2_counts_a_size_never_reached_as_a_violation(
     """Leaving a censored size out of the fit would bias the exponent down."""
     import dataclasses
 
-    real = checks.scaling_sweep
+    real = check_runners.scaling_sweep
 
     def censored(*args: object, **kwargs: object) -> object:
         sw = real(*args, **kwargs)
@@ -201,9 +205,11 @@ def test_theorem2_counts_a_size_never_reached_as_a_violation(
         pts[-1] = dataclasses.replace(pts[-1], needed=None)
         return dataclasses.replace(sw, points={**sw.points, "als": tuple(pts)})
 
-    monkeypatch.setitem(checks.THEOREM2_SWEEPS, "quick", ((("actions", (3, 4, 6), 3),), 1))
+    monkeypatch.setitem(
+        checks.THEOREM2_SWEEPS, "quick", SweepGrid((AxisSweep("actions", (3, 4, 6), 3),), seeds=1)
+    )
     assert run_check("theorem2", quick=True).passed
-    monkeypatch.setattr(checks, "scaling_sweep", censored)
+    monkeypatch.setattr(check_runners, "scaling_sweep", censored)
     rep = run_check("theorem2", quick=True)
     assert rep.violations == 1, rep.summary()
 
@@ -240,8 +246,8 @@ def test_run_check_refuses_what_would_exhaust_memory_or_time_before_any_work(
     def never(*args: object, **kw: object) -> None:
         raise AssertionError("an instance was built before the grid was checked")
 
-    monkeypatch.setattr(checks, "generate_mmdp", never)
-    monkeypatch.setattr(checks, "scaling_sweep", never)
+    monkeypatch.setattr(check_instances, "generate_mmdp", never)
+    monkeypatch.setattr(check_runners, "scaling_sweep", never)
     with pytest.raises(ValueError, match=pattern):
         run_check(name, **kwargs)
 
