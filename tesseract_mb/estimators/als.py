@@ -964,45 +964,11 @@ def _fit(
     best: tuple[_State, list[float], bool, int, float] | None = None
     for r, stream in enumerate(rng.spawn(n_restarts)):
         st = _init_state(init if r == 0 else "random", pb, rank, stream)
-        loss, pred, _ = _objective(st, pb, ridge, ws)
-        losses = [loss]
-        converged = False
-        beta, beta_max = 0.5, 1.0
-        above = 0
-        for _ in range(max_iter):
-            prev = _copy_state(st) if accelerate else None
-            loss, new, free = _sweep(st, pb, ridge, ws)
-            if prev is not None:
-                # Extrapolation (Ang & Gillis' HER): try st + beta (st - prev); keep it only
-                # if it lowers the objective, so the loss still never increases. It shortens
-                # the swamps of ALS on nearly collinear factors.
-                trial = _extrapolate(st, prev, beta)
-                t_loss, t_pred, t_free = _objective(trial, pb, ridge, ws)
-                if t_loss < loss:
-                    st, loss, new, free = trial, t_loss, t_pred, t_free
-                    beta = min(beta_max, 1.05 * beta)
-                    beta_max = min(1.0, 1.01 * beta_max)
-                else:
-                    beta_max = beta
-                    beta = beta / 1.5
-            losses.append(loss)
-            # Stop on the relative change of the fitted values: with noisy data the loss is
-            # dominated by the noise and barely moves while the fit still does. (The fitted
-            # values are weighted by sqrt(c): these are the count-weighted sums.)
-            pred -= new
-            change = float(np.vdot(pred, pred))
-            pred = new
-            # A fit whose free components died (their fitted power is at rounding level) sits
-            # at a fixed point of ridge ALS: the next sweeps keep it there.
-            if change <= tol * tol * float(np.vdot(new, new)) or free <= 1e-20 * pb.free_power:
-                converged = True
-                break
-            if watch is not None:
-                above = above + 1 if watch.held_out(st) > watch.above else 0
-                if above >= watch.sweeps:
-                    break
+        st, losses, converged, power = _descend(
+            st, pb, ridge, ws, (max_iter, tol), accelerate, watch
+        )
         if best is None or losses[-1] < best[1][-1]:
-            best = (st, losses, converged, r, float(np.vdot(pred, pred)))
+            best = (st, losses, converged, r, power)
     assert best is not None  # n_restarts >= 1
     st, losses, converged, r, power = best
     if not converged and warn:
@@ -1020,6 +986,61 @@ def _fit(
         restart=r,
     )
     return _Run(fit, power, math.nan if watch is None else watch.held_out(st))
+
+
+def _descend(
+    st: _State,
+    pb: _Problem,
+    ridge: float,
+    ws: _Work,
+    stop: tuple[int, float],
+    accelerate: bool,
+    watch: _Watch | None,
+) -> tuple[_State, list[float], bool, float]:
+    """One restart of `_fit`: sweeps to ``stop`` (max_iter, tol); state, losses, converged, power.
+
+    The power is sum_j c_j ||T(u_j, .)||^2 of the final fitted values; a ``watch`` may end
+    the sweeps early.
+    """
+    max_iter, tol = stop
+    loss, pred, _ = _objective(st, pb, ridge, ws)
+    losses = [loss]
+    converged = False
+    beta, beta_max = 0.5, 1.0
+    above = 0
+    for _ in range(max_iter):
+        prev = _copy_state(st) if accelerate else None
+        loss, new, free = _sweep(st, pb, ridge, ws)
+        if prev is not None:
+            # Extrapolation (Ang & Gillis' HER): try st + beta (st - prev); keep it only
+            # if it lowers the objective, so the loss still never increases. It shortens
+            # the swamps of ALS on nearly collinear factors.
+            trial = _extrapolate(st, prev, beta)
+            t_loss, t_pred, t_free = _objective(trial, pb, ridge, ws)
+            if t_loss < loss:
+                st, loss, new, free = trial, t_loss, t_pred, t_free
+                beta = min(beta_max, 1.05 * beta)
+                beta_max = min(1.0, 1.01 * beta_max)
+            else:
+                beta_max = beta
+                beta = beta / 1.5
+        losses.append(loss)
+        # Stop on the relative change of the fitted values: with noisy data the loss is
+        # dominated by the noise and barely moves while the fit still does. (The fitted
+        # values are weighted by sqrt(c): these are the count-weighted sums.)
+        pred -= new
+        change = float(np.vdot(pred, pred))
+        pred = new
+        # A fit whose free components died (their fitted power is at rounding level) sits
+        # at a fixed point of ridge ALS: the next sweeps keep it there.
+        if change <= tol * tol * float(np.vdot(new, new)) or free <= 1e-20 * pb.free_power:
+            converged = True
+            break
+        if watch is not None:
+            above = above + 1 if watch.held_out(st) > watch.above else 0
+            if above >= watch.sweeps:
+                break
+    return st, losses, converged, float(np.vdot(pred, pred))
 
 
 @dataclass(frozen=True)
@@ -1151,16 +1172,7 @@ def fit_cp_als_cv(
     f = "fit_cp_als_cv"
     shape = tuple(check_int(s, "shape", low=1, func=f) for s in shape)
     idx, y, c, trailing = _check_problem(coords, values, shape, counts)
-    order = len(shape) + (1 if trailing else 0)
-    if ridges is None:
-        # With simplex rows the free components fit y - q_0, so that is the signal's scale.
-        target = y - (c @ y)[None, :] / c.sum() if simplex_rows else y
-        unit = ridge_unit(target if trailing else target[:, 0], c, rank, order)
-        grid = np.array(RIDGE_GRID) * unit
-    else:
-        grid = np.sort(np.asarray(ridges, dtype=float))[::-1]
-        if grid.ndim != 1 or grid.size == 0 or not np.all(np.isfinite(grid)) or grid.min() < 0:
-            raise ValueError(f"The 'ridges' parameter of {f} must be non-negative finite numbers.")
+    grid = _ridge_grid(ridges, y, c, shape, rank, trailing, simplex_rows)
     _check_simplex(y, simplex_rows, trailing)
     if isinstance(init, str):
         check_choice(init, "init", INITS, func=f)
@@ -1187,19 +1199,57 @@ def fit_cp_als_cv(
     )
     best = int(np.argmin(scores))
     all_ridges = np.concatenate([[np.inf], grid])
-    chosen = candidates[best]
-    if isinstance(chosen, CPFit):
-        fit = _fit(
-            full_pb, rank, float(all_ridges[best]), chosen.cp, 1, max_iter, tol, fit_rng, warn=True
-        ).fit
-        if _extrapolates(fit.cp, float(np.abs(y).max())):
-            fit = chosen  # the refit drifted into a wild extrapolation: keep the validated fit
-    else:
-        full = _constant_cp(y, c, shape, trailing, simplex_rows)
-        fit = CPFit(
-            cp=full, n_iter=0, losses=np.array([np.nan]), converged=True, ridge=math.inf, restart=0
+    ridge = float(all_ridges[best])
+    fit = _refit(full_pb, rank, ridge, candidates[best], (max_iter, tol), fit_rng)
+    return CVFit(fit, all_ridges, scores, ridge)
+
+
+def _ridge_grid(
+    ridges: ArrayLike | None,
+    y: NDArray[np.float64],
+    c: NDArray[np.float64],
+    shape: tuple[int, ...],
+    rank: int,
+    trailing: bool,
+    simplex_rows: bool,
+) -> NDArray[np.float64]:
+    """The ridges of `fit_cp_als_cv`, descending: the given ones (checked), or the default grid."""
+    if ridges is None:
+        order = len(shape) + (1 if trailing else 0)
+        # With simplex rows the free components fit y - q_0, so that is the signal's scale.
+        target = y - (c @ y)[None, :] / c.sum() if simplex_rows else y
+        unit = ridge_unit(target if trailing else target[:, 0], c, rank, order)
+        return np.array(RIDGE_GRID) * unit
+    grid = np.sort(np.asarray(ridges, dtype=float))[::-1]
+    if grid.ndim != 1 or grid.size == 0 or not np.all(np.isfinite(grid)) or grid.min() < 0:
+        raise ValueError(
+            "The 'ridges' parameter of fit_cp_als_cv must be non-negative finite numbers."
         )
-    return CVFit(fit, all_ridges, scores, float(all_ridges[best]))
+    return grid
+
+
+def _refit(
+    pb: _Problem,
+    rank: int,
+    ridge: float,
+    chosen: CPTensor | CPFit | None,
+    stop: tuple[int, float],
+    rng: np.random.Generator,
+) -> CPFit:
+    """The winner of the ridge path refitted on every observation (``stop``: max_iter, tol).
+
+    A path fit is warm-started at its ridge; the constant tensor (candidate 0) is its own
+    fit on all the data.
+    """
+    if isinstance(chosen, CPFit):
+        fit = _fit(pb, rank, ridge, chosen.cp, 1, *stop, rng, warn=True).fit
+        if _extrapolates(fit.cp, float(np.abs(pb.y).max())):
+            fit = chosen  # the refit drifted into a wild extrapolation: keep the validated fit
+        return fit
+    full = _constant_cp(pb.y, pb.c, pb.shape, pb.trailing, pb.simplex_rows)
+    return CPFit(
+        cp=full, n_iter=0, losses=np.array([np.nan]), converged=True, ridge=math.inf, restart=0
+    )
 
 
 def _ridge_path(
