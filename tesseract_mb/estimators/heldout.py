@@ -255,6 +255,35 @@ def heldout_metrics(model: Model, test: Dataset, *, method: str = "") -> Heldout
 _RANK = (Int(1, MAX_RANK), Options(("auto",)), NONE)
 
 
+def _check_methods(methods: Any, options: Mapping[str, Any] | None, f: str) -> None:
+    """Check that ``methods`` are registered names and ``options`` map such names to mappings."""
+    if isinstance(methods, str | bytes) or not isinstance(methods, Sequence):
+        raise TypeError(
+            f"The 'methods' parameter of {f} must be a sequence of registered estimator names. "
+            f"Got {methods!r} instead."
+        )
+    names = tuple(ESTIMATORS)
+    if len(methods) == 0:
+        raise ValueError(
+            f"The 'methods' parameter of {f} must name at least one estimator (the tabular "
+            "baseline is always scored beside them)."
+        )
+    for name in methods:
+        check_choice(name, "methods", names, func=f)
+    for name, opts in (options or {}).items():
+        if name not in names:
+            raise ValueError(
+                f"The 'options' parameter of {f} must map registered methods (one of "
+                f"{', '.join(repr(n) for n in names)}) to their options. Got options for "
+                f"{name!r} instead."
+            )
+        if not isinstance(opts, Mapping):
+            raise TypeError(
+                f"The 'options' parameter of {f} must map each method to a mapping of its "
+                f"options. Got {opts!r} for {name!r} instead."
+            )
+
+
 @validate_params(
     dataset=_DATASET,
     methods=Checked("a sequence of registered estimator names"),
@@ -310,31 +339,7 @@ def heldout_report(
     (['als', 'baseline'], 300)
     """
     f = "heldout_report"
-    if isinstance(methods, str | bytes) or not isinstance(methods, Sequence):
-        raise TypeError(
-            f"The 'methods' parameter of {f} must be a sequence of registered estimator names. "
-            f"Got {methods!r} instead."
-        )
-    names = tuple(ESTIMATORS)
-    if len(methods) == 0:
-        raise ValueError(
-            f"The 'methods' parameter of {f} must name at least one estimator (the tabular "
-            "baseline is always scored beside them)."
-        )
-    for name in methods:
-        check_choice(name, "methods", names, func=f)
-    for name, opts in (options or {}).items():
-        if name not in names:
-            raise ValueError(
-                f"The 'options' parameter of {f} must map registered methods (one of "
-                f"{', '.join(repr(n) for n in names)}) to their options. Got options for "
-                f"{name!r} instead."
-            )
-        if not isinstance(opts, Mapping):
-            raise TypeError(
-                f"The 'options' parameter of {f} must map each method to a mapping of its "
-                f"options. Got {opts!r} for {name!r} instead."
-            )
+    _check_methods(methods, options, f)
     _test_count(dataset.n_samples, holdout, "holdout", f)  # before any fit
     gen = as_generator(rng)
     # One stream per registered method (and the baseline), so a method's fit does not depend
