@@ -318,7 +318,48 @@ def fit_joint_model(
     gen = as_generator(rng)
     r_stream, p_stream = gen.spawn(2)
     data = _joint_data(dataset)
-    ns, shape = data.shape[0], data.shape[1:]
+    fit_k1, fit_k2 = _joint_ranks(data, k1, k2)
+    mean_r = float(dataset.rewards.mean())
+    global_next = np.bincount(dataset.next_states, minlength=data.shape[0]) / dataset.n_samples
+    fallback = (mean_r, global_next)
+    (reward, r_ridge), (trans, p_ridge) = _joint_fits(
+        data, (fit_k1, fit_k2), fallback, holdout, (r_stream, p_stream)
+    )
+    unvisited = tuple(int(s) for s in np.flatnonzero(data.state_counts == 0))
+    if unvisited:
+        _parallel.warn(
+            f"States {list(unvisited)} were never visited: their R-hat(s) is the dataset's mean "
+            "reward and their P-hat(s) its overall next-state frequencies.",
+            InsufficientDataWarning,
+        )
+    rewards, transitions, projections = _state_parts(
+        reward, trans, data.shape, unvisited, fallback, project
+    )
+    diagnostics = _joint_diagnostics(
+        data,
+        transitions,
+        unvisited,
+        (fit_k1, fit_k2 + 1, r_ridge, p_ridge),
+        projections,
+        gen,
+    )
+    return CPModel(
+        rewards=tuple(rewards),
+        transitions=tuple(transitions),
+        method="als-joint",
+        reward_rank=k1,
+        transition_rank=k2,
+        diagnostics=diagnostics,
+        gamma=gamma,
+    )
+
+
+def _joint_ranks(data: _JointData, k1: int, k2: int) -> tuple[int, int]:
+    """The ranks the distinct observed (s, u) identify: R-hat's, and P-hat's free components.
+
+    Warns (InsufficientDataWarning) when they are below the requested ones.
+    """
+    ns = data.shape[0]
     m = int(data.coords.shape[0])
     fit_k1 = _identifiable(k1, m, data.shape)
     want_k2 = k2 - 1 if ns > 1 else 0  # one state: every row is the distribution (1,)
@@ -330,25 +371,48 @@ def fit_joint_model(
             f"and P-hat with {max(fit_k2, 0) + 1} components (rank 0 means the constant).",
             InsufficientDataWarning,
         )
-    mean_r = float(dataset.rewards.mean())
-    global_next = np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples
+    return fit_k1, fit_k2
+
+
+def _joint_fits(
+    data: _JointData,
+    ranks: tuple[int, int],
+    fallback: tuple[float, NDArray[np.float64]],
+    holdout: float,
+    streams: tuple[np.random.Generator, np.random.Generator],
+) -> tuple[tuple[CPTensor, float], tuple[CPTensor, float]]:
+    """The joint R-hat and P-hat with their ridges; at rank 0 the fallback's constant (ridge inf).
+
+    ``ranks`` are R-hat's rank and P-hat's free components; the fallback is (mean reward,
+    overall next-state frequencies).
+    """
+    (fit_k1, fit_k2), (mean_r, global_next) = ranks, fallback
     if fit_k1 >= 1:
-        reward, r_ridge = _fit_joint_tensor(
-            data, data.reward_mean, fit_k1, False, holdout, r_stream
-        )
+        reward = _fit_joint_tensor(data, data.reward_mean, fit_k1, False, holdout, streams[0])
     else:
-        reward, r_ridge = constant_cp(mean_r, data.shape), math.inf
+        reward = constant_cp(mean_r, data.shape), math.inf
     if fit_k2 >= 1:
-        trans, p_ridge = _fit_joint_tensor(data, data.next_freq, fit_k2, True, holdout, p_stream)
+        trans = _fit_joint_tensor(data, data.next_freq, fit_k2, True, holdout, streams[1])
     else:
-        trans, p_ridge = constant_cp(1.0, data.shape, last=global_next), math.inf
-    unvisited = tuple(int(s) for s in np.flatnonzero(data.state_counts == 0))
-    if unvisited:
-        _parallel.warn(
-            f"States {list(unvisited)} were never visited: their R-hat(s) is the dataset's mean "
-            "reward and their P-hat(s) its overall next-state frequencies.",
-            InsufficientDataWarning,
-        )
+        trans = constant_cp(1.0, data.shape, last=global_next), math.inf
+    return reward, trans
+
+
+def _state_parts(
+    reward: CPTensor,
+    trans: CPTensor,
+    joint_shape: tuple[int, ...],
+    unvisited: tuple[int, ...],
+    fallback: tuple[float, NDArray[np.float64]],
+    project: bool,
+) -> tuple[list[CPTensor], list[CPTensor], list[Projection]]:
+    """Every state's R-hat, P-hat and projection: slices of the joint fits, or the fallback.
+
+    ``joint_shape`` is (|S|, |U_1|, ..., |U_n|); the fallback (at unvisited states) is (mean
+    reward, overall next-state frequencies).
+    """
+    ns, shape = joint_shape[0], joint_shape[1:]
+    mean_r, global_next = fallback
     rewards, transitions, projections = [], [], []
     for s in range(ns):
         if s in unvisited:
@@ -367,23 +431,7 @@ def fit_joint_model(
             proj = Projection("none", -1, np.zeros(0), low, low, b.exact)
         transitions.append(raw)
         projections.append(proj)
-    diagnostics = _joint_diagnostics(
-        data,
-        transitions,
-        unvisited,
-        (fit_k1, fit_k2 + 1, r_ridge, p_ridge),
-        projections,
-        gen,
-    )
-    return CPModel(
-        rewards=tuple(rewards),
-        transitions=tuple(transitions),
-        method="als-joint",
-        reward_rank=k1,
-        transition_rank=k2,
-        diagnostics=diagnostics,
-        gamma=gamma,
-    )
+    return rewards, transitions, projections
 
 
 def _probe_fibres(
@@ -669,10 +717,45 @@ def choose_structure(
     (True, 600)
     """
     # heldout imports the registry, which may import this module: import it when used.
-    from .heldout import heldout_metrics, split_holdout
+    from .heldout import split_holdout
 
     f = "choose_structure"
     k1, k2, holdout, gamma = _check_common(f, dataset, reward_rank, transition_rank, holdout, gamma)
+    jk1, jk2, test_fraction, n_jobs = _check_structure_args(
+        f, (k1, k2), (joint_reward_rank, joint_transition_rank), test_fraction, refit, n_jobs
+    )
+    split_rng, per_rng, joint_rng, per_refit, joint_refit = as_generator(rng).spawn(5)
+    train, test = split_holdout(dataset, test_fraction, rng=split_rng)
+    fits = _Candidates(k1, k2, jk1, jk2, holdout, gamma, n_jobs)
+    scores, transitions, rewards = fits.compare(train, test, (per_rng, joint_rng))
+    p_winner, r_winner = transitions.winner, rewards.winner
+    model: CPModel | None = None
+    refit_seconds = 0.0
+    if refit:
+        model, refit_seconds = fits.refit(dataset, p_winner, r_winner, (per_refit, joint_refit))
+    return StructureChoice(
+        transition_structure=p_winner,
+        reward_structure=r_winner,
+        scores=tuple(scores),
+        transitions=transitions,
+        rewards=rewards,
+        n_train=train.n_samples,
+        n_test=test.n_samples,
+        refit_seconds=refit_seconds,
+        model=model,
+    )
+
+
+def _check_structure_args(
+    f: str,
+    ranks: tuple[int, int],
+    joint_ranks: tuple[Any, Any],
+    test_fraction: Any,
+    refit: Any,
+    n_jobs: Any,
+) -> tuple[int, int, float, int]:
+    """Check `choose_structure`'s own arguments; the joint ranks default to the per-state ones."""
+    (k1, k2), (joint_reward_rank, joint_transition_rank) = ranks, joint_ranks
     jk1 = (
         k1
         if joint_reward_rank is None
@@ -689,71 +772,98 @@ def choose_structure(
     if not isinstance(refit, bool):
         raise TypeError(f"The 'refit' parameter of {f} must be a bool. Got {refit!r} instead.")
     n_jobs = check_int(n_jobs, "n_jobs", low=1, high=MAX_JOBS, func=f)
-    split_rng, per_rng, joint_rng, per_refit, joint_refit = as_generator(rng).spawn(5)
-    train, test = split_holdout(dataset, test_fraction, rng=split_rng)
+    return jk1, jk2, test_fraction, n_jobs
 
-    def per_state(data: Dataset, stream: np.random.Generator) -> tuple[CPModel, float]:
+
+@dataclass(frozen=True)
+class _Candidates:
+    """The per-state and the joint fit of `choose_structure`, with their settings."""
+
+    k1: int
+    k2: int
+    jk1: int
+    jk2: int
+    holdout: float
+    gamma: float | None
+    n_jobs: int
+
+    def fit(
+        self, structure: str, data: Dataset, stream: np.random.Generator
+    ) -> tuple[CPModel, float]:
+        """The fit of ``structure`` ("per-state" or "joint") on ``data``, and its seconds."""
+        if structure == "joint":
+            return _quiet_fit(
+                fit_joint_model,
+                data,
+                reward_rank=self.jk1,
+                transition_rank=self.jk2,
+                holdout=self.holdout,
+                gamma=self.gamma,
+                rng=stream,
+            )
         return _quiet_fit(
             estimate_model,
             data,
-            reward_rank=k1,
-            transition_rank=k2,
+            reward_rank=self.k1,
+            transition_rank=self.k2,
             method="als",
-            holdout=holdout,
-            gamma=gamma,
-            n_jobs=n_jobs,
+            holdout=self.holdout,
+            gamma=self.gamma,
+            n_jobs=self.n_jobs,
             rng=stream,
         )
 
-    def joint(data: Dataset, stream: np.random.Generator) -> tuple[CPModel, float]:
-        return _quiet_fit(
-            fit_joint_model,
-            data,
-            reward_rank=jk1,
-            transition_rank=jk2,
-            holdout=holdout,
-            gamma=gamma,
-            rng=stream,
-        )
+    def compare(
+        self,
+        train: Dataset,
+        test: Dataset,
+        streams: tuple[np.random.Generator, np.random.Generator],
+    ) -> tuple[list[Any], Comparison, Comparison]:
+        """Fit both structures on ``train``, score them on ``test``: metrics and comparisons.
 
-    scores, loglik, sq_err = [], [], []
-    for name, fit, stream in (("per-state", per_state, per_rng), ("joint", joint, joint_rng)):
-        candidate, seconds = fit(train, stream)
-        scores.append(replace(heldout_metrics(candidate, test, method=name), fit_seconds=seconds))
-        ll, sq = _per_transition(candidate, test)
-        loglik.append(ll)
-        sq_err.append(sq)
-    shape = (dataset.n_states, *dataset.action_shape)
-    ns = dataset.n_states
-    # Degrees of freedom: |S| per-state tensors against one tensor with a state mode.
-    r_dof = (ns * degrees_of_freedom(k1, len(shape) - 1, shape[1:]), _dof(jk1, shape))
-    p_dof = (
-        ns * degrees_of_freedom(k2, len(shape), (*shape[1:], ns)),
-        _dof(jk2, (*shape, ns)),
-    )
-    transitions = _compare("next_state_loglik", loglik[1] - loglik[0], p_dof, higher=True)
-    rewards = _compare("reward_mse", sq_err[1] - sq_err[0], r_dof, higher=False)
-    p_winner, r_winner = transitions.winner, rewards.winner
-    model: CPModel | None = None
-    refit_seconds = 0.0
-    if refit:
+        Per-state first, then joint (``streams`` in that order); returns their
+        `HeldoutMetrics` and the transition and the reward `Comparison`.
+        """
+        from .heldout import heldout_metrics  # see choose_structure
+
+        scores, loglik, sq_err = [], [], []
+        for name, stream in (("per-state", streams[0]), ("joint", streams[1])):
+            candidate, seconds = self.fit(name, train, stream)
+            scored = heldout_metrics(candidate, test, method=name)
+            scores.append(replace(scored, fit_seconds=seconds))
+            ll, sq = _per_transition(candidate, test)
+            loglik.append(ll)
+            sq_err.append(sq)
+        shape = (train.n_states, *train.action_shape)
+        ns = train.n_states
+        # Degrees of freedom: |S| per-state tensors against one tensor with a state mode.
+        r_dof = (ns * degrees_of_freedom(self.k1, len(shape) - 1, shape[1:]), _dof(self.jk1, shape))
+        p_dof = (
+            ns * degrees_of_freedom(self.k2, len(shape), (*shape[1:], ns)),
+            _dof(self.jk2, (*shape, ns)),
+        )
+        transitions = _compare("next_state_loglik", loglik[1] - loglik[0], p_dof, higher=True)
+        rewards = _compare("reward_mse", sq_err[1] - sq_err[0], r_dof, higher=False)
+        return scores, transitions, rewards
+
+    def refit(
+        self,
+        dataset: Dataset,
+        p_winner: str,
+        r_winner: str,
+        streams: tuple[np.random.Generator, np.random.Generator],
+    ) -> tuple[CPModel, float]:
+        """Refit the winners on all of ``dataset``: the model and the refits' seconds.
+
+        P-hat comes from the transition winner, R-hat from the reward winner (`_combine`
+        when they differ); ``streams`` are the per-state and the joint refit's.
+        """
         fitted = {}
+        refit_seconds = 0.0
         for name in dict.fromkeys((p_winner, r_winner)):
-            fit, stream = (joint, joint_refit) if name == "joint" else (per_state, per_refit)
-            fitted[name], seconds = fit(dataset, stream)
+            stream = streams[1] if name == "joint" else streams[0]
+            fitted[name], seconds = self.fit(name, dataset, stream)
             refit_seconds += seconds
         if p_winner == r_winner:
-            model = fitted[p_winner]
-        else:
-            model = _combine(fitted[r_winner], fitted[p_winner], r_winner)
-    return StructureChoice(
-        transition_structure=p_winner,
-        reward_structure=r_winner,
-        scores=tuple(scores),
-        transitions=transitions,
-        rewards=rewards,
-        n_train=train.n_samples,
-        n_test=test.n_samples,
-        refit_seconds=refit_seconds,
-        model=model,
-    )
+            return fitted[p_winner], refit_seconds
+        return _combine(fitted[r_winner], fitted[p_winner], r_winner), refit_seconds
