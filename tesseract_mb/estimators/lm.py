@@ -221,58 +221,88 @@ def _lm(
     pred, jac = _partials(a, lay)
     resid = y - pred
     power = float(w @ (y * y)) or 1.0
-
-    def objective(res: NDArray[np.float64], params: NDArray[np.float64]) -> float:
-        return 0.5 * float(w @ (res * res)) + 0.5 * ridge * float(params @ params)
-
-    loss = objective(resid, x)
-    losses = [2.0 * loss]
-    mu, nu = 1e-3, 2.0
+    it = _Iterate(a, x, pred, resid, _objective(w, ridge, resid, x), jac)
+    losses = [2.0 * it.loss]
     converged = False
-    h, grad = _normal_equations(jac, w, resid, lay)
+    h, grad = _normal_equations(it.jac, w, it.resid, lay)
     for _ in range(max_iter):
-        if 2.0 * loss <= tol * tol * power:  # the entries are interpolated
+        if 2.0 * it.loss <= tol * tol * power:  # the entries are interpolated
             converged = True
             break
-        g = grad - ridge * x
-        diag = np.diag(h).copy()
-        floor = 1e-12 * max(float(diag.max()), 1e-300)
-        damp = np.maximum(diag, floor)
-        stepped = False
-        while mu < 1e16:
-            lhs = h + np.diag(ridge + mu * damp)
-            try:
-                delta = scipy.linalg.cho_solve(scipy.linalg.cho_factor(lhs), g)
-            except np.linalg.LinAlgError:
-                mu *= nu
-                nu *= 2.0
-                continue
-            predicted = 0.5 * float(delta @ (g + mu * damp * delta))
-            trial = _unflat(x + delta, lay)
-            t_pred, _ = _partials(trial, lay)
-            t_resid = y - t_pred
-            t_loss = objective(t_resid, x + delta)
-            rho = (loss - t_loss) / predicted if predicted > 0 else -1.0
-            if rho > 0 and t_loss < loss:
-                change = float(w @ ((t_pred - pred) ** 2))
-                size = float(w @ (t_pred * t_pred)) or 1.0
-                _rebalance(trial)
-                a, x, pred, resid, loss = trial, _flat(trial), t_pred, t_resid, t_loss
-                jac = _partials(a, lay)[1]  # rebalancing rescaled the Jacobian's blocks
-                mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu = 2.0
-                stepped = True
-                if change <= tol * tol * size:
-                    converged = True
-                break
-            mu *= nu
-            nu *= 2.0
-        losses.append(2.0 * loss)
+        stepped, converged = _damped_step(it, h, grad - ridge * it.x, lay, y, w, ridge, tol)
+        losses.append(2.0 * it.loss)
         if converged or not stepped:
             converged = converged or not stepped  # no descent left: a stationary point
             break
-        h, grad = _normal_equations(jac, w, resid, lay)
-    return _Run(a, losses, converged)
+        h, grad = _normal_equations(it.jac, w, it.resid, lay)
+    return _Run(it.a, losses, converged)
+
+
+@dataclass
+class _Iterate:
+    """The current LM point (factors, parameters, fit, residuals, objective, Jacobian), damping."""
+
+    a: list[NDArray[np.float64]]
+    x: NDArray[np.float64]
+    pred: NDArray[np.float64]
+    resid: NDArray[np.float64]
+    loss: float
+    jac: NDArray[np.float64]
+    mu: float = 1e-3
+    nu: float = 2.0
+
+
+def _objective(
+    w: NDArray[np.float64], ridge: float, res: NDArray[np.float64], params: NDArray[np.float64]
+) -> float:
+    """LM's objective: half the weighted squared residuals plus half the ridge penalty."""
+    return 0.5 * float(w @ (res * res)) + 0.5 * ridge * float(params @ params)
+
+
+def _damped_step(
+    it: _Iterate,
+    h: NDArray[np.float64],
+    g: NDArray[np.float64],
+    lay: _Layout,
+    y: NDArray[np.float64],
+    w: NDArray[np.float64],
+    ridge: float,
+    tol: float,
+) -> tuple[bool, bool]:
+    """Raise the damping until a step lowers the objective, then take it (``it`` in place).
+
+    Returns whether a step was taken, and whether it changed the fitted values by less than
+    ``tol`` (relative).
+    """
+    diag = np.diag(h).copy()
+    floor = 1e-12 * max(float(diag.max()), 1e-300)
+    damp = np.maximum(diag, floor)
+    while it.mu < 1e16:
+        lhs = h + np.diag(ridge + it.mu * damp)
+        try:
+            delta = scipy.linalg.cho_solve(scipy.linalg.cho_factor(lhs), g)
+        except np.linalg.LinAlgError:
+            it.mu *= it.nu
+            it.nu *= 2.0
+            continue
+        predicted = 0.5 * float(delta @ (g + it.mu * damp * delta))
+        trial = _unflat(it.x + delta, lay)
+        t_pred, _ = _partials(trial, lay)
+        t_resid = y - t_pred
+        t_loss = _objective(w, ridge, t_resid, it.x + delta)
+        rho = (it.loss - t_loss) / predicted if predicted > 0 else -1.0
+        if rho > 0 and t_loss < it.loss:
+            change = float(w @ ((t_pred - it.pred) ** 2))
+            size = float(w @ (t_pred * t_pred)) or 1.0
+            _rebalance(trial)
+            it.a, it.x, it.pred, it.resid, it.loss = trial, _flat(trial), t_pred, t_resid, t_loss
+            it.jac = _partials(it.a, lay)[1]  # rebalancing rescaled the Jacobian's blocks
+            it.mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            it.nu = 2.0
+            return True, change <= tol * tol * size
+        it.mu *= it.nu
+        it.nu *= 2.0
+    return False, False
 
 
 def _initial(
@@ -559,6 +589,46 @@ def fit_cp_lm(
     """
     f = "fit_cp_lm"
     shape = tuple(check_int(s, "shape", low=1, func=f) for s in shape)
+    idx, y, c, init = _check_lm_problem(coords, values, shape, counts, init, f)
+    sp = _Spec(idx, y, c, shape, rank, ridge, max_iter, tol)
+    gen = as_generator(rng)
+    split_rng, *streams = gen.spawn(n_restarts + 1)
+    full = _Layout(idx, shape, rank)
+    m = idx.shape[0]
+    n_val = int(round(holdout * m)) if n_restarts > 1 else 0
+    errors = np.full(n_restarts, np.nan)
+    if n_val >= 1 and m - n_val >= 1:
+        perm = split_rng.permutation(m)
+        best, final, losses, train_err, val_err = _restart_search(
+            sp, init, full, (perm[:n_val], perm[n_val:]), streams, errors
+        )
+    else:
+        best, val_err = 0, math.nan
+        final, losses, train_err = _single_start(sp, init, full, streams[0])
+    suspect = _warn_lm(final, train_err, val_err, max_iter, tol)
+    return LMFit(
+        cp=_to_cp(final.a),
+        n_iter=len(losses) - 1,
+        losses=np.asarray(losses),
+        converged=final.converged,
+        ridge=ridge,
+        restart=best,
+        train_error=train_err,
+        heldout_error=val_err,
+        restart_errors=errors,
+        suspect=suspect,
+    )
+
+
+def _check_lm_problem(
+    coords: ArrayLike,
+    values: ArrayLike,
+    shape: tuple[int, ...],
+    counts: ArrayLike | None,
+    init: str | CPTensor,
+    f: str,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], str | CPTensor]:
+    """Validated entries, scalar values and weights, and the start that "auto" stands for."""
     idx, y2, c, trailing = _check_problem(coords, values, shape, counts, f)
     if trailing:
         raise ValueError(
@@ -571,54 +641,92 @@ def fit_cp_lm(
     if isinstance(init, str) and init == "auto":
         # signed data: the sign-solving start; nonnegative: the SVD one
         init = "signs" if bool(np.any(y < 0)) else "svd"
-    gen = as_generator(rng)
-    split_rng, *streams = gen.spawn(n_restarts + 1)
-    full = _Layout(idx, shape, rank)
-    m = idx.shape[0]
-    n_val = int(round(holdout * m)) if n_restarts > 1 else 0
-    errors = np.full(n_restarts, np.nan)
-    if n_val >= 1 and m - n_val >= 1:
-        perm = split_rng.permutation(m)
-        val, train = perm[:n_val], perm[n_val:]
-        lay_t, lay_v = full.subset(train, idx), full.subset(val, idx)
-        runs = []
-        for r, stream in enumerate(streams):
-            if init == "signs":
-                eps = SIGN_EPS[r % len(SIGN_EPS)]
-                it, yt, ct = idx[train], y[train], c[train]
-                run = _sign_start(it, yt, ct, shape, rank, lay_t, ridge, stream, eps, tol)
-            else:
-                start = _initial(
-                    init if r == 0 else "random",
-                    idx[train],
-                    y[train],
-                    c[train],
-                    shape,
-                    rank,
-                    stream,
-                )
-                run = _lm(start, lay_t, y[train], c[train], ridge, min(max_iter, RESTART_ITER), tol)
-            errors[r] = _relative(run.a, lay_v, y[val], c[val])
-            runs.append(run)
-            if errors[r] <= EXACT:  # predicts unseen entries exactly: no restart can beat it
-                break
-        best = int(np.nanargmin(np.where(np.isfinite(errors), errors, np.inf)))
-        train_err = _relative(runs[best].a, lay_t, y[train], c[train])
-        val_err = float(errors[best])
-        final = _lm(runs[best].a, full, y, c, ridge, max_iter, tol)
-        losses = runs[best].losses + final.losses[1:]
-    elif init == "signs":
-        best = 0
-        run = _sign_start(idx, y, c, shape, rank, full, ridge, streams[0], SIGN_EPS[0], tol)
-        final = _lm(run.a, full, y, c, ridge, max_iter, tol)
+    return idx, y, c, init
+
+
+@dataclass(frozen=True, eq=False)
+class _Spec:
+    """A validated `fit_cp_lm` problem (entries, values, weights, shape, rank) and its settings."""
+
+    idx: NDArray[np.int64]
+    y: NDArray[np.float64]
+    c: NDArray[np.float64]
+    shape: tuple[int, ...]
+    rank: int
+    ridge: float
+    max_iter: int
+    tol: float
+
+
+def _restart_search(
+    sp: _Spec,
+    init: str | CPTensor,
+    full: _Layout,
+    split: tuple[NDArray[np.intp], NDArray[np.intp]],
+    streams: list[np.random.Generator],
+    errors: NDArray[np.float64],
+) -> tuple[int, _Run, list[float], float, float]:
+    """Restarts on the training entries, the winner on held-out ones, refined on all entries.
+
+    ``split`` is (held-out, training) rows; ``errors`` receives every restart's held-out
+    relative error. Returns the winner, its refinement, the losses of both, and the winner's
+    training and held-out errors.
+    """
+    val, train = split
+    lay_t, lay_v = full.subset(train, sp.idx), full.subset(val, sp.idx)
+    runs = []
+    for r, stream in enumerate(streams):
+        run = _restart(sp, init, r, train, lay_t, stream)
+        errors[r] = _relative(run.a, lay_v, sp.y[val], sp.c[val])
+        runs.append(run)
+        if errors[r] <= EXACT:  # predicts unseen entries exactly: no restart can beat it
+            break
+    best = int(np.nanargmin(np.where(np.isfinite(errors), errors, np.inf)))
+    train_err = _relative(runs[best].a, lay_t, sp.y[train], sp.c[train])
+    val_err = float(errors[best])
+    final = _lm(runs[best].a, full, sp.y, sp.c, sp.ridge, sp.max_iter, sp.tol)
+    return best, final, runs[best].losses + final.losses[1:], train_err, val_err
+
+
+def _restart(
+    sp: _Spec,
+    init: str | CPTensor,
+    r: int,
+    train: NDArray[np.intp],
+    lay_t: _Layout,
+    stream: np.random.Generator,
+) -> _Run:
+    """Restart ``r`` of the search, on the training entries (at most `RESTART_ITER` LM steps)."""
+    idx_t, yt, ct = sp.idx[train], sp.y[train], sp.c[train]
+    if init == "signs":
+        eps = SIGN_EPS[r % len(SIGN_EPS)]
+        return _sign_start(idx_t, yt, ct, sp.shape, sp.rank, lay_t, sp.ridge, stream, eps, sp.tol)
+    start = _initial(init if r == 0 else "random", idx_t, yt, ct, sp.shape, sp.rank, stream)
+    return _lm(start, lay_t, yt, ct, sp.ridge, min(sp.max_iter, RESTART_ITER), sp.tol)
+
+
+def _single_start(
+    sp: _Spec, init: str | CPTensor, full: _Layout, stream: np.random.Generator
+) -> tuple[_Run, list[float], float]:
+    """The fit from one start on every entry (one restart, or too few entries to hold out).
+
+    Returns the final run, its losses and its relative training error.
+    """
+    if init == "signs":
+        run = _sign_start(
+            sp.idx, sp.y, sp.c, sp.shape, sp.rank, full, sp.ridge, stream, SIGN_EPS[0], sp.tol
+        )
+        final = _lm(run.a, full, sp.y, sp.c, sp.ridge, sp.max_iter, sp.tol)
         losses = run.losses + final.losses[1:]
-        train_err, val_err = _relative(final.a, full, y, c), math.nan
     else:
-        best = 0
-        start = _initial(init, idx, y, c, shape, rank, streams[0])
-        final = _lm(start, full, y, c, ridge, max_iter, tol)
+        start = _initial(init, sp.idx, sp.y, sp.c, sp.shape, sp.rank, stream)
+        final = _lm(start, full, sp.y, sp.c, sp.ridge, sp.max_iter, sp.tol)
         losses = final.losses
-        train_err, val_err = _relative(final.a, full, y, c), math.nan
+    return final, losses, _relative(final.a, full, sp.y, sp.c)
+
+
+def _warn_lm(final: _Run, train_err: float, val_err: float, max_iter: int, tol: float) -> bool:
+    """Warn if the final refinement did not converge or the fit is suspect; whether it is."""
     suspect = bool(val_err > max(10.0 * train_err, 1e-3))
     if not final.converged:
         _parallel.warn(
@@ -633,15 +741,4 @@ def fit_cp_lm(
             "for this rank?).",
             SuspectFitWarning,
         )
-    return LMFit(
-        cp=_to_cp(final.a),
-        n_iter=len(losses) - 1,
-        losses=np.asarray(losses),
-        converged=final.converged,
-        ridge=ridge,
-        restart=best,
-        train_error=train_err,
-        heldout_error=val_err,
-        restart_errors=errors,
-        suspect=suspect,
-    )
+    return suspect
