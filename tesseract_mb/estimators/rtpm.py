@@ -23,7 +23,8 @@ section 8).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -498,17 +499,40 @@ def whitened_rtpm(
     if n == 2:
         return _svd_fit(cols, y, dims, rank, values_kind, c)
 
-    # v3: the entries of T3 (contracted over modes 4..n); weighted: contracted over all modes.
+    v3, weighted = _contracted_entries(y, c, cols)
+    pair = functools.partial(_pair_moment, cols, weighted, c, dims)
+    a3, res, d = _third_view(pair, cols, v3, dims, rank, (n_restarts, n_iter, tol), gen)
+    factors = _other_views(a3, pair, n)
+    weights = _fit_weights(factors, cols, y, values_kind)
+    return RTPMFit(make_cp(weights, factors), res.eigenvalues, d.copy(), c, "rtpm")
+
+
+def _contracted_entries(
+    y: NDArray[np.float64], c: tuple[NDArray[np.float64], ...], cols: list[NDArray[np.int64]]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The entries of T3 (contracted over modes 4..n), and the entries contracted over all modes."""
     v3 = y.copy()
     for ci, col in zip(c[3:], cols[3:], strict=True):
         v3 *= np.take(ci, col)
     weighted = v3.copy()
     for ci, col in zip(c[:3], cols[:3], strict=True):
         weighted *= np.take(ci, col)
+    return v3, weighted
 
-    def pair(a: int, b: int) -> NDArray[np.float64]:
-        return _pair_moment(cols, weighted, c, dims, a, b)
 
+def _third_view(
+    pair: Callable[[int, int], NDArray[np.float64]],
+    cols: list[NDArray[np.int64]],
+    v3: NDArray[np.float64],
+    dims: tuple[int, ...],
+    rank: int,
+    power: tuple[int, int, float],
+    gen: np.random.Generator,
+) -> tuple[NDArray[np.float64], RTPMResult, NDArray[np.float64]]:
+    """Steps 2-3 of `whitened_rtpm`: A_3 (scaled), the RTPM result and the whitening eigenvalues.
+
+    ``pair(a, b)`` is the pairwise moment M_ab; ``power`` is (n_restarts, n_iter, tol).
+    """
     m12, m13, m23 = pair(0, 1), pair(0, 2), pair(1, 2)
     m32_m12p = m23.T @ _pinv_rank(m12, rank, "M12")  # (|U3|, |U1|)
     m31_m21p = m13.T @ _pinv_rank(m12.T, rank, "M21")  # (|U3|, |U2|)
@@ -521,9 +545,15 @@ def whitened_rtpm(
     root = np.sqrt(np.maximum(np.abs(d), np.finfo(float).tiny))
     w = u / root
     s3w = _whitened_third_moment(cols, v3, m32_m12p.T @ w, m31_m21p.T @ w, w, dims)
-    res = _rtpm(_symmetrise(s3w), rank, n_restarts, n_iter, tol, gen)
+    res = _rtpm(_symmetrise(s3w), rank, *power, gen)
     a3 = (u * root) @ res.eigenvectors * res.eigenvalues[None, :]
+    return a3, res, d
 
+
+def _other_views(
+    a3: NDArray[np.float64], pair: Callable[[int, int], NDArray[np.float64]], n: int
+) -> list[NDArray[np.float64]]:
+    """Step 4 of `whitened_rtpm`: every mode's normalised factor, from A_3 and the moments M_j3."""
     factors: list[NDArray[np.float64]] = []
     for j in range(n):
         if j == 2:
@@ -533,8 +563,7 @@ def whitened_rtpm(
         mj3 = pair(j, 2)
         aj = np.linalg.lstsq(a3, mj3.T, rcond=None)[0].T
         factors.append(_normalise_columns(aj))
-    weights = _fit_weights(factors, cols, y, values_kind)
-    return RTPMFit(make_cp(weights, factors), res.eigenvalues, d.copy(), c, "rtpm")
+    return factors
 
 
 # ---------------------------------------------------------------------- observations
