@@ -173,3 +173,15 @@ def test_run_tesseract_reports_its_fit_warnings_in_the_result() -> None:
     assert res.fit_warnings, "20 samples of 216 joint actions cannot fit rank 3"
     assert all(ep in (0, 1) for ep, _ in res.fit_warnings)
     assert any("fewer than the degrees of freedom" in m for _, m in res.fit_warnings)
+
+
+def test_heldout_report_reports_its_fit_warnings() -> None:
+    from tesseract_mb.estimators.heldout import heldout_report
+
+    m = generate_mmdp(3, 6, 3, rng=0)
+    data = sample_transitions(m, uniform_policy(3, 3, 6), 80, rng=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InsufficientDataWarning)  # none may be shown
+        rep = heldout_report(data, ["als"], reward_rank=3, transition_rank=3, rng=0)
+    assert rep.fit_warnings
+    assert {method for method, _ in rep.fit_warnings} == {"als"}

@@ -118,12 +118,16 @@ class HeldoutReport:
         Transitions in the training and held-out splits.
     holdout : float
         The fraction held out.
+    fit_warnings : tuple of (str, str)
+        (method, message) of every `InsufficientDataWarning` and `ConvergenceWarning` of
+        the fits on the training split: reported here instead of shown.
     """
 
     metrics: tuple[HeldoutMetrics, ...]
     n_train: int
     n_test: int
     holdout: float
+    fit_warnings: tuple[tuple[str, str], ...] = ()
 
     def get(self, method: str) -> HeldoutMetrics:
         """The metrics of ``method``."""
@@ -348,6 +352,7 @@ def heldout_report(
     train, test = split_holdout(dataset, holdout, rng=split_rng)
     options = options or {}
     scored = []
+    warned: list[tuple[str, str]] = []
     for label in [*dict.fromkeys(methods), BASELINE]:
         opts: dict[str, Any]
         if label == BASELINE:
@@ -356,8 +361,9 @@ def heldout_report(
             name, fit_rng = label, streams[list(ESTIMATORS).index(label)]
             opts = dict(options.get(name, {}))
         start = time.perf_counter()
-        with _parallel.suppress(InsufficientDataWarning, ConvergenceWarning):
-            # Fallback states and unconverged refits are this method's answer on this split.
+        # Fallback states and unconverged refits are this method's answer on this split:
+        # reported in the report (fit_warnings), not shown.
+        with _parallel.collect(InsufficientDataWarning, ConvergenceWarning) as caught:
             model = fit_model(
                 name,
                 train,
@@ -369,4 +375,5 @@ def heldout_report(
             )
         seconds = time.perf_counter() - start
         scored.append(replace(heldout_metrics(model, test, method=label), fit_seconds=seconds))
-    return HeldoutReport(tuple(scored), train.n_samples, test.n_samples, holdout)
+        warned.extend((label, message) for message in caught)
+    return HeldoutReport(tuple(scored), train.n_samples, test.n_samples, holdout, tuple(warned))
