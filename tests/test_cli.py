@@ -584,12 +584,12 @@ def test_run_json_is_strict_when_regret_is_unknown(capsys: pytest.CaptureFixture
 def test_errors_are_one_line_with_distinct_statuses_unless_debug(
     error: BaseException, status: int, says: str, monkeypatch: pytest.MonkeyPatch, capsys
 ) -> None:
-    import tesseract_mb.cli as cli
+    from tesseract_mb.cli import generate
 
     def boom(args: object) -> int:
         raise error
 
-    monkeypatch.setattr(cli, "_cmd_generate", boom)
+    monkeypatch.setattr(generate, "_cmd_generate", boom)
     assert main(["generate", "--agents", "2", "--actions", "2"]) == status
     err = capsys.readouterr().err
     assert says in err

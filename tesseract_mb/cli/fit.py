@@ -1,0 +1,175 @@
+"""The ``fit`` command: a model fitted to logged transitions, reported on and saved."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+from ..estimators.files import save_model
+from ..estimators.registry import chooses_ranks, fit_model, get_estimator
+from ._options import _add_common, _add_data_options, _add_estimator_options, _method_options
+from ._shared import (
+    DEFAULT_FIT_RANK,
+    PROG,
+    _check_auto_ranks,
+    _check_output,
+    _describe_data,
+    _emit,
+    _fit_stream,
+    _heldout,
+    _heldout_table,
+    _jobs,
+    _quiet_fits,
+    _read_data,
+    _runnable,
+)
+from ._types import METHODS, _float_in, _rank_or_auto
+
+
+def add_parser(sub: Any) -> None:
+    """The ``fit`` command's options, added to the subcommands ``sub``."""
+    p = sub.add_parser(
+        "fit",
+        help="fit R-hat and P-hat to logged transitions, report held-out metrics, save the model",
+        description="Fit a model to transitions logged from your own system (CSV, Parquet or "
+        "a dataset .npz), with no ground truth: a random --holdout fraction is set aside, the "
+        "method and the tabular baseline are fitted on the rest and scored on it (reward "
+        "RMSE, next-state log-likelihood, next-state TV error), then the method is refitted "
+        "on all transitions and saved to --output for 'plan'.",
+    )
+    p.add_argument(
+        "--data", "-d", type=Path, required=True, help="transitions: .csv, .parquet or .npz"
+    )
+    p.add_argument(
+        "--output", "-o", type=Path, required=True, help="where to write the fitted model (.npz)"
+    )
+    _add_data_options(p)
+    g = p.add_argument_group("fit")
+    g.add_argument(
+        "--method",
+        choices=METHODS,
+        default="als",
+        help="estimator (als); see 'tesseract-mb estimate --help' for all",
+    )
+    g.add_argument(
+        "--reward-rank",
+        type=_rank_or_auto,
+        default=None,
+        help=f"CP rank of R-hat(s), or auto (als, with --transition-rank auto): each "
+        f"state's ranks chosen on held-out entries, up to --fit-max-rank (default: auto for als "
+        f"when "
+        f"neither rank is given, otherwise {DEFAULT_FIT_RANK})",
+    )
+    g.add_argument(
+        "--transition-rank",
+        type=_rank_or_auto,
+        default=None,
+        help="CP components of P-hat(s), intercept included, or auto (default: as --reward-rank)",
+    )
+    g.add_argument(
+        "--holdout",
+        type=_float_in(0.0, 0.5),
+        default=0.1,
+        help="fraction of transitions held out for the report (0.1)",
+    )
+    g.add_argument(
+        "--gamma",
+        type=_float_in(0.0, 1.0, high_open=True),
+        default=None,
+        help="discount to store with the model, for 'plan' (default: none; plan asks for it)",
+    )
+    _add_estimator_options(p.add_argument_group("estimator options"))
+    _add_common(p)
+    p.set_defaults(func=_cmd_fit)
+
+
+def _default_ranks(
+    method: str, k1: int | str | None, k2: int | str | None, options: dict[str, Any]
+) -> tuple[int | str, int | str]:
+    """``fit``'s ranks where not given: chosen from data (auto) when neither is given and the
+    method can (`chooses_ranks`); a rank left out follows the other if that is auto, else
+    `DEFAULT_FIT_RANK`."""
+    if k1 is None and k2 is None:
+        auto = chooses_ranks(method, options)
+        return ("auto", "auto") if auto else (DEFAULT_FIT_RANK, DEFAULT_FIT_RANK)
+    if k1 is None:
+        k1 = "auto" if k2 == "auto" else DEFAULT_FIT_RANK
+    if k2 is None:
+        k2 = "auto" if k1 == "auto" else DEFAULT_FIT_RANK
+    return k1, k2
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    _check_output(args.output, inputs=[args.data], suffixes=[".npz"])
+    method = args.method
+    options = _method_options(args, [method])
+    data = _read_data(args)
+    est = get_estimator(method)
+    _, skipped = _runnable([method], data, options)
+    if skipped:
+        raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
+    k1, k2 = _default_ranks(method, args.reward_rank, args.transition_rank, options[method])
+    _check_auto_ranks(k1, k2, [method], "--reward-rank", "--transition-rank")
+    rep, _ = _heldout(args, data, [method], options, k1, k2)
+    start = time.perf_counter()
+    with _quiet_fits():
+        model = fit_model(
+            method,
+            data,
+            reward_rank=k1,
+            transition_rank=k2,
+            gamma=args.gamma,
+            n_jobs=_jobs(args),
+            rng=_fit_stream(args.seed, method),
+            **options[method],
+        )
+    seconds = time.perf_counter() - start
+    meta = {
+        "command": "fit",
+        "data": str(args.data),
+        "options": options[method],
+        "heldout": rep.summary(),
+    }
+    path = save_model(model, args.output, n_samples=data.n_samples, seed=args.seed, metadata=meta)
+    ranks = f"ranks {k1}/{k2}" if est.uses_ranks else "no ranks"
+    if k1 == "auto":
+        chosen = model.diagnostics  # type: ignore[attr-defined]
+        ranks = (
+            f"ranks chosen per state: R-hat {chosen.reward_ranks.tolist()}, P-hat "
+            f"{chosen.transition_ranks.tolist()} components"
+        )
+    plan = f"{PROG} plan --model {path}" + ("" if args.gamma is not None else " --gamma 0.9")
+    lines = [
+        _describe_data(data, args.data),
+        f"held out {rep.n_test} transitions (--holdout {args.holdout:g}), fitted on {rep.n_train}:",
+        _heldout_table(rep),
+        rep.comparison(method),
+        f"wrote {path}: {method} ({ranks}) refitted on all {data.n_samples} transitions in "
+        f"{seconds:.2f} s; plan on it with: {plan}",
+    ]
+    payload = {
+        "command": "fit",
+        "seed": args.seed,
+        "config": {
+            "data": str(args.data),
+            "method": method,
+            "reward_rank": k1,
+            "transition_rank": k2,
+            "holdout": args.holdout,
+            "gamma": args.gamma,
+            "options": options[method],
+        },
+        "data": {
+            "n_samples": data.n_samples,
+            "n_states": data.n_states,
+            "action_counts": list(data.action_shape),
+            "has_behaviour_prob": data.has_behaviour_prob,
+        },
+        "heldout": rep.summary(),
+        "output": str(path),
+        "seconds": seconds,
+    }
+    _emit(args, payload, "\n".join(line for line in lines if line))
+    return 0
