@@ -8,11 +8,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm.auto import tqdm
 
 from ..estimators import model_errors
 from ..estimators.registry import fit_model, get_estimator
-from ..mmdp import load_mmdp
+from ..mmdp import MMDP, load_mmdp
 from ..sampling import Dataset
 from ._options import (
     _add_common,
@@ -88,41 +89,38 @@ def add_parser(sub: Any) -> None:
     p.set_defaults(func=_cmd_estimate)
 
 
-def _cmd_estimate(args: argparse.Namespace) -> int:
-    options = _method_options(args, args.method)
-    _check_auto_ranks(
-        args.fit_reward_rank,
-        args.fit_transition_rank,
-        list(args.method),
-        "--fit-reward-rank",
-        "--fit-transition-rank",
-    )
-    if args.data is not None and args.model is None:
-        return _estimate_heldout(args, _read_data(args), options)
-    model_rng, sample_rng = _streams(args.seed, 2)
-    mmdp = load_mmdp(args.model) if args.model is not None else _make_model(args, model_rng)
-    if args.data is not None:
-        data = _read_data(args, mmdp)
-        if (data.n_states, data.action_shape) != (mmdp.n_states, mmdp.action_shape):
-            raise ValueError(
-                f"--data {args.data} has |S| = {data.n_states} and joint actions "
-                f"{data.action_shape} but --model has {mmdp.n_states} and {mmdp.action_shape}."
-            )
-    else:
-        data = _sample(args, mmdp, sample_rng)
+def _estimate_data(args: argparse.Namespace, mmdp: MMDP, rng: np.random.Generator) -> Dataset:
+    """--data (sized like the model, else an error), or transitions sampled from the model."""
+    if args.data is None:
+        return _sample(args, mmdp, rng)
+    data = _read_data(args, mmdp)
+    if (data.n_states, data.action_shape) != (mmdp.n_states, mmdp.action_shape):
+        raise ValueError(
+            f"--data {args.data} has |S| = {data.n_states} and joint actions "
+            f"{data.action_shape} but --model has {mmdp.n_states} and {mmdp.action_shape}."
+        )
+    return data
 
-    rows = []
-    k1 = args.fit_reward_rank or mmdp.reward_rank
-    k2 = args.fit_transition_rank or int(mmdp.transition_weights.shape[1])
-    for method, opts in options.items():  # options whose default comes from the true model
+
+def _true_model_defaults(options: dict[str, dict[str, Any]], mmdp: MMDP) -> None:
+    """The options whose default comes from the true model, set where not given."""
+    for method, opts in options.items():
         for opt in get_estimator(method).options:
             if opt.default_from is not None:
                 opts.setdefault(opt.name, getattr(mmdp, opt.default_from))
-    methods, skipped = _runnable(args.method, data, options)
-    if not methods:
-        raise ValueError(
-            "every method was skipped: " + "; ".join(" ".join(x.split()) for x in skipped)
-        )
+
+
+def _estimate_rows(
+    args: argparse.Namespace,
+    mmdp: MMDP,
+    data: Dataset,
+    methods: Sequence[str],
+    options: dict[str, dict[str, Any]],
+) -> list[dict[str, Any]]:
+    """Each method fitted to ``data`` and judged on the true model: a row of errors each."""
+    rows = []
+    k1 = args.fit_reward_rank or mmdp.reward_rank
+    k2 = args.fit_transition_rank or int(mmdp.transition_weights.shape[1])
     bar = tqdm(methods, desc="estimating", unit="method", disable=not _progress(args), leave=False)
     for method in bar:
         bar.set_postfix_str(method)
@@ -148,6 +146,30 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
                 "diagnostics": diag,
             }
         )
+    return rows
+
+
+def _cmd_estimate(args: argparse.Namespace) -> int:
+    options = _method_options(args, args.method)
+    _check_auto_ranks(
+        args.fit_reward_rank,
+        args.fit_transition_rank,
+        list(args.method),
+        "--fit-reward-rank",
+        "--fit-transition-rank",
+    )
+    if args.data is not None and args.model is None:
+        return _estimate_heldout(args, _read_data(args), options)
+    model_rng, sample_rng = _streams(args.seed, 2)
+    mmdp = load_mmdp(args.model) if args.model is not None else _make_model(args, model_rng)
+    data = _estimate_data(args, mmdp, sample_rng)
+    _true_model_defaults(options, mmdp)
+    methods, skipped = _runnable(args.method, data, options)
+    if not methods:
+        raise ValueError(
+            "every method was skipped: " + "; ".join(" ".join(x.split()) for x in skipped)
+        )
+    rows = _estimate_rows(args, mmdp, data, methods, options)
     payload = {
         "command": "estimate",
         "seed": args.seed,

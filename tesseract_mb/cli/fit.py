@@ -8,7 +8,9 @@ from pathlib import Path
 from typing import Any
 
 from ..estimators.files import save_model
-from ..estimators.registry import chooses_ranks, fit_model, get_estimator
+from ..estimators.registry import Estimator, chooses_ranks, fit_model, get_estimator
+from ..protocols import Model
+from ..sampling import Dataset
 from ._options import _add_common, _add_data_options, _add_estimator_options, _method_options
 from ._shared import (
     DEFAULT_FIT_RANK,
@@ -101,6 +103,43 @@ def _default_ranks(
     return k1, k2
 
 
+def _ranks_text(est: Estimator, k1: int | str, k2: int | str, model: Model) -> str:
+    """The ranks of the saved model: given, chosen per state (auto), or none."""
+    ranks = f"ranks {k1}/{k2}" if est.uses_ranks else "no ranks"
+    if k1 == "auto":
+        chosen = model.diagnostics  # type: ignore[attr-defined]
+        ranks = (
+            f"ranks chosen per state: R-hat {chosen.reward_ranks.tolist()}, P-hat "
+            f"{chosen.transition_ranks.tolist()} components"
+        )
+    return ranks
+
+
+def _fit_config(
+    args: argparse.Namespace, k1: int | str, k2: int | str, options: dict[str, Any]
+) -> dict[str, Any]:
+    """The "config" entry of fit's JSON."""
+    return {
+        "data": str(args.data),
+        "method": args.method,
+        "reward_rank": k1,
+        "transition_rank": k2,
+        "holdout": args.holdout,
+        "gamma": args.gamma,
+        "options": options,
+    }
+
+
+def _data_summary(data: Dataset) -> dict[str, Any]:
+    """The "data" entry of fit's JSON: the sizes read from the log."""
+    return {
+        "n_samples": data.n_samples,
+        "n_states": data.n_states,
+        "action_counts": list(data.action_shape),
+        "has_behaviour_prob": data.has_behaviour_prob,
+    }
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     _check_output(args.output, inputs=[args.data], suffixes=[".npz"])
     method = args.method
@@ -133,13 +172,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         "heldout": rep.summary(),
     }
     path = save_model(model, args.output, n_samples=data.n_samples, seed=args.seed, metadata=meta)
-    ranks = f"ranks {k1}/{k2}" if est.uses_ranks else "no ranks"
-    if k1 == "auto":
-        chosen = model.diagnostics  # type: ignore[attr-defined]
-        ranks = (
-            f"ranks chosen per state: R-hat {chosen.reward_ranks.tolist()}, P-hat "
-            f"{chosen.transition_ranks.tolist()} components"
-        )
+    ranks = _ranks_text(est, k1, k2, model)
     plan = f"{PROG} plan --model {path}" + ("" if args.gamma is not None else " --gamma 0.9")
     lines = [
         _describe_data(data, args.data),
@@ -152,21 +185,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     payload = {
         "command": "fit",
         "seed": args.seed,
-        "config": {
-            "data": str(args.data),
-            "method": method,
-            "reward_rank": k1,
-            "transition_rank": k2,
-            "holdout": args.holdout,
-            "gamma": args.gamma,
-            "options": options[method],
-        },
-        "data": {
-            "n_samples": data.n_samples,
-            "n_states": data.n_states,
-            "action_counts": list(data.action_shape),
-            "has_behaviour_prob": data.has_behaviour_prob,
-        },
+        "config": _fit_config(args, k1, k2, options[method]),
+        "data": _data_summary(data),
         "heldout": rep.summary(),
         "output": str(path),
         "seconds": seconds,

@@ -103,6 +103,58 @@ def _plan_model(args: argparse.Namespace, rng: np.random.Generator) -> tuple[Mod
     return model, float(gamma)
 
 
+def _plan_policy(args: argparse.Namespace, model: Model, rng: np.random.Generator) -> np.ndarray:
+    """The factorised policy --policy names: uniform, or random with an action floor."""
+    ns, shape = model.n_states, tuple(model.action_shape)
+    n, nu = len(shape), max(shape)
+    if args.policy == "uniform":
+        return uniform_policy(ns, n, shape)
+    return random_policy(ns, n, shape, delta=0.5 / nu, rng=rng)
+
+
+def _plan_iteration(
+    args: argparse.Namespace, model: Model, pi: np.ndarray, gamma: float, rng: np.random.Generator
+) -> tuple[dict[str, Any], str]:
+    """Q <- Pi_k T^pi Q at rank --rank: its JSON entry and its line."""
+    it = bellman_iteration(model, pi, args.rank, gamma=gamma, n_iter=args.iterations, rng=rng)
+    entry = {
+        "rank": args.rank,
+        "errors": it.errors.tolist(),
+        "changes": it.changes.tolist(),
+        "projection_errors": it.projection_errors.tolist(),
+    }
+    line = (
+        f"Q <- Pi_{args.rank} T^pi Q, {it.n_iter} iterations: ||Q_t - Q^pi|| from "
+        f"{it.errors[0]:.4g} to {it.errors[-1]:.4g} (largest relative Pi_k error "
+        f"{it.projection_errors.max():.3g})"
+    )
+    return entry, line
+
+
+def _plan_improve(
+    model: Model, gamma: float, rng: np.random.Generator
+) -> tuple[Any, dict[str, Any], list[str]]:
+    """Policy iteration: its result, its JSON entry and its lines (the actions of each state)."""
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        pi_res = policy_iteration(model, gamma=gamma, rng=rng)
+    exact = math.prod(tuple(model.action_shape)) <= 10**6
+    entry = {
+        "values": pi_res.evaluation.v.tolist(),
+        "actions": pi_res.actions.tolist(),
+        "iterations": pi_res.n_iter,
+        "converged": pi_res.converged,
+        "exact_greedy": exact,
+        "seconds": time.perf_counter() - start,
+    }
+    how = "exact greedy steps" if exact else "best-response greedy steps (local optimum)"
+    lines = [f"policy iteration ({pi_res.n_iter} steps, {how}): V = " + _vec(pi_res.evaluation.v)]
+    for s in range(model.n_states):
+        lines.append(f"  state {s}: joint action {pi_res.actions[s].tolist()}")
+    return pi_res, entry, lines
+
+
 def _cmd_plan(args: argparse.Namespace) -> int:
     model_rng, policy_rng, plan_rng = _streams(args.seed, 3)
     if args.policy_output is not None:
@@ -110,12 +162,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         if args.no_improve:
             raise ValueError("--policy-output writes the greedy policy; drop --no-improve.")
     model, gamma = _plan_model(args, model_rng)
-    ns, shape = model.n_states, tuple(model.action_shape)
-    n, nu = len(shape), max(shape)
-    if args.policy == "uniform":
-        pi = uniform_policy(ns, n, shape)
-    else:
-        pi = random_policy(ns, n, shape, delta=0.5 / nu, rng=policy_rng)
+    pi = _plan_policy(args, model, policy_rng)
     start = time.perf_counter()
     ev = evaluate_policy(model, pi, gamma=gamma)
     payload: dict[str, Any] = {
@@ -141,41 +188,15 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         f"{max(int(q.weights.shape[0]) for q in ev.q)}): " + _vec(ev.v),
     ]
     if args.rank is not None:
-        it = bellman_iteration(
-            model, pi, args.rank, gamma=gamma, n_iter=args.iterations, rng=plan_rng
-        )
-        payload["iteration"] = {
-            "rank": args.rank,
-            "errors": it.errors.tolist(),
-            "changes": it.changes.tolist(),
-            "projection_errors": it.projection_errors.tolist(),
-        }
-        lines.append(
-            f"Q <- Pi_{args.rank} T^pi Q, {it.n_iter} iterations: ||Q_t - Q^pi|| from "
-            f"{it.errors[0]:.4g} to {it.errors[-1]:.4g} (largest relative Pi_k error "
-            f"{it.projection_errors.max():.3g})"
-        )
+        entry, line = _plan_iteration(args, model, pi, gamma, plan_rng)
+        payload["iteration"] = entry
+        lines.append(line)
     if not args.no_improve:
-        start = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            pi_res = policy_iteration(model, gamma=gamma, rng=plan_rng)
-        exact = math.prod(shape) <= 10**6
-        payload["policy_iteration"] = {
-            "values": pi_res.evaluation.v.tolist(),
-            "actions": pi_res.actions.tolist(),
-            "iterations": pi_res.n_iter,
-            "converged": pi_res.converged,
-            "exact_greedy": exact,
-            "seconds": time.perf_counter() - start,
-        }
-        how = "exact greedy steps" if exact else "best-response greedy steps (local optimum)"
-        lines.append(
-            f"policy iteration ({pi_res.n_iter} steps, {how}): V = " + _vec(pi_res.evaluation.v)
-        )
-        for s in range(ns):
-            lines.append(f"  state {s}: joint action {pi_res.actions[s].tolist()}")
+        pi_res, entry, improved = _plan_improve(model, gamma, plan_rng)
+        payload["policy_iteration"] = entry
+        lines.extend(improved)
         if args.policy_output is not None:
+            shape = tuple(model.action_shape)
             out = _write_policy(
                 args.policy_output, pi_res.policy, pi_res.actions, pi_res.evaluation.v, shape
             )

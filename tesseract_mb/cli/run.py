@@ -59,6 +59,26 @@ def add_parser(sub: Any) -> None:
         "the fitted model predicts and the observed mean episode return.",
     )
     p.add_argument("--model", "-m", type=Path, default=None, help="MMDP file (else generated)")
+    _add_env_options(p)
+    _add_run_outputs(p)
+    p.add_argument(
+        "--game",
+        choices=("tensor",),
+        default=None,
+        help="play the stateless tensor game of Appendix C.3 (same as --structure game; "
+        "--states, --transition-rank and --gamma do not apply)",
+    )
+    _add_model_options(p)
+    g = p.add_argument_group("algorithm 1")
+    _add_iteration_options(g)
+    _add_behaviour_options(g)
+    _add_estimator_options(p.add_argument_group("estimator options"))
+    _add_common(p)
+    p.set_defaults(func=_cmd_run)
+
+
+def _add_env_options(p: argparse.ArgumentParser) -> None:
+    """``--env``, your environment, and how its states and team reward are read."""
     p.add_argument(
         "--env",
         default=None,
@@ -85,6 +105,10 @@ def add_parser(sub: Any) -> None:
         default="sum",
         help="PettingZoo: the team reward from the agents' rewards (sum)",
     )
+
+
+def _add_run_outputs(p: argparse.ArgumentParser) -> None:
+    """Where the final fitted model and greedy policy are written."""
     p.add_argument(
         "--save-model",
         type=Path,
@@ -100,15 +124,10 @@ def add_parser(sub: Any) -> None:
         help="write the final greedy policy (.npz or .csv; actions numbered 0..|U_i|-1 and "
         "states 0..|S|-1 as Algorithm 1 sees them)",
     )
-    p.add_argument(
-        "--game",
-        choices=("tensor",),
-        default=None,
-        help="play the stateless tensor game of Appendix C.3 (same as --structure game; "
-        "--states, --transition-rank and --gamma do not apply)",
-    )
-    _add_model_options(p)
-    g = p.add_argument_group("algorithm 1")
+
+
+def _add_iteration_options(g: Any) -> None:
+    """The episodic iterations: episodes, fit ranks, internal iterations, action floor."""
     g.add_argument("--episodes", type=_int_at_least(1), default=10, help="episodic iterations (10)")
     g.add_argument(
         "--episode-length", type=_int_at_least(1), default=10, help="steps per episode L (10)"
@@ -138,6 +157,10 @@ def add_parser(sub: Any) -> None:
         default=None,
         help="probability floor of every action in the behaviour policy (1/(2|U|))",
     )
+
+
+def _add_behaviour_options(g: Any) -> None:
+    """The estimator, resets, warm starts, the behaviour policy and the reward noise."""
     g.add_argument(
         "--method",
         choices=METHODS,
@@ -176,9 +199,6 @@ def add_parser(sub: Any) -> None:
         default=None,
         help="observation noise of rewards (none for a tensor game, else bernoulli)",
     )
-    _add_estimator_options(p.add_argument_group("estimator options"))
-    _add_common(p)
-    p.set_defaults(func=_cmd_run)
 
 
 def _model_for(args: argparse.Namespace, rng: np.random.Generator) -> MMDP:
@@ -300,16 +320,20 @@ def _run_rows(res: Any, judged: bool) -> tuple[tuple[str, ...], list[tuple[str, 
     return head, rows
 
 
-def _cmd_run(args: argparse.Namespace) -> int:
-    _check_auto_ranks(
-        args.fit_reward_rank,
-        args.fit_transition_rank,
-        [args.method],
-        "--fit-reward-rank",
-        "--fit-transition-rank",
-    )
-    method_options = _method_options(args, [args.method])[args.method]
-    model_rng, run_rng = _streams(args.seed, 2)
+@dataclasses.dataclass(frozen=True)
+class _Target:
+    """What ``run`` acts in (an MMDP or your environment) and how its rows are shown."""
+
+    env: Any
+    gamma: float
+    noise: str | None  # the reward noise; None: the environment reports its own rewards
+    described: str
+    config: Any  # the "model" entry of the JSON config: the model options, a file or --env
+    judged: bool  # rows judged on the true model (an MMDP), else what can be seen
+
+
+def _check_run_args(args: argparse.Namespace) -> None:
+    """Fail before the work: unwritable outputs, options of --env without it."""
     for path, suffixes in ((args.save_model, [".npz"]), (args.save_policy, [".npz", ".csv"])):
         if path is not None:
             _check_output(path, inputs=[args.model], suffixes=suffixes)
@@ -326,25 +350,34 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise ValueError(f"{', '.join(env_only)}: only with --env.")
     if (args.n_states is None) != (args.state_fn is None):
         raise ValueError("--state-fn and --n-states go together (the states it numbers).")
+
+
+def _run_target(args: argparse.Namespace, rng: np.random.Generator) -> _Target:
+    """Your environment (--env), or the MMDP of `_model_for`."""
     if args.env is not None:
         if args.model is not None or args.game is not None:
             raise ValueError("--env runs your environment; it excludes --model and --game.")
-        target: Any = _user_environment(args)
+        env: Any = _user_environment(args)
         gamma = 0.9 if args.gamma is None else args.gamma
-        noise = None  # the environment reports its own rewards
         described = (
-            f"{type(target).__name__}: {target.n_agents} agents x {list(target.action_shape)} "
-            f"actions, {target.n_states} states, gamma={gamma}"
+            f"{type(env).__name__}: {env.n_agents} agents x {list(env.action_shape)} "
+            f"actions, {env.n_states} states, gamma={gamma}"
         )
         model_cfg: Any = {"env": args.env, "env_kwargs": args.env_kwargs}
-        judged = False
-    else:
-        target = _model_for(args, model_rng)
-        gamma = target.gamma
-        noise = args.reward_noise or ("none" if target.structure == "game" else "bernoulli")
-        described = _describe(target)
-        model_cfg = _model_config(args) if args.model is None else str(args.model)
-        judged = True
+        return _Target(env, gamma, None, described, model_cfg, judged=False)
+    mmdp = _model_for(args, rng)
+    noise = args.reward_noise or ("none" if mmdp.structure == "game" else "bernoulli")
+    model_cfg = _model_config(args) if args.model is None else str(args.model)
+    return _Target(mmdp, mmdp.gamma, noise, _describe(mmdp), model_cfg, judged=True)
+
+
+def _run_algorithm(
+    args: argparse.Namespace,
+    target: _Target,
+    method_options: dict[str, Any],
+    rng: np.random.Generator,
+) -> Any:
+    """Algorithm 1 on the target, with a progress bar of its episodic iterations."""
     bar = tqdm(
         total=args.episodes,
         desc="algorithm 1",
@@ -355,13 +388,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     def tick(rec: EpisodeRecord) -> None:
         bar.update(1)
-        shown = rec.value if judged else rec.predicted_value
+        shown = rec.value if target.judged else rec.predicted_value
         bar.set_postfix_str(f"samples={rec.samples} value={shown:.4g}")
 
     try:
-        res = run_tesseract(
-            target,
-            gamma=gamma,
+        return run_tesseract(
+            target.env,
+            gamma=target.gamma,
             n_episodes=args.episodes,
             episode_length=args.episode_length,
             n_chains=args.chains,
@@ -376,42 +409,44 @@ def _cmd_run(args: argparse.Namespace) -> int:
             warm_start=args.warm_start,
             behaviour=args.behaviour,
             temperature=args.temperature,
-            reward_noise=noise or "bernoulli",
+            reward_noise=target.noise or "bernoulli",
             n_jobs=_jobs(args),
-            rng=run_rng,
+            rng=rng,
             callback=tick,
         )
     finally:
         bar.close()
-    payload: dict[str, Any] = {
-        "command": "run",
-        "seed": args.seed,
-        "config": {
-            "model": model_cfg,
-            "episodes": args.episodes,
-            "episode_length": args.episode_length,
-            "chains": args.chains,
-            "reset": args.reset,
-            "fit_reward_rank": args.fit_reward_rank,
-            "fit_transition_rank": args.fit_transition_rank,
-            "q_rank": args.q_rank,
-            "internal_iterations": args.internal_iterations,
-            "delta": args.delta,
-            "method": args.method,
-            "method_options": method_options,
-            "warm_start": args.warm_start,
-            "behaviour": args.behaviour,
-            "temperature": args.temperature,
-            "reward_noise": noise,
-            "gamma": gamma,
-        },
-        "model": target.config() if isinstance(target, MMDP) else None,
-        "history": res.history_columns(),
-        "final_actions": res.actions.tolist(),
-        "optimal_values": None if res.optimal_value is None else res.optimal_value.tolist(),
+
+
+def _run_config(
+    args: argparse.Namespace, target: _Target, method_options: dict[str, Any]
+) -> dict[str, Any]:
+    """The "config" entry of run's JSON (also the saved model's metadata)."""
+    return {
+        "model": target.config,
+        "episodes": args.episodes,
+        "episode_length": args.episode_length,
+        "chains": args.chains,
+        "reset": args.reset,
+        "fit_reward_rank": args.fit_reward_rank,
+        "fit_transition_rank": args.fit_transition_rank,
+        "q_rank": args.q_rank,
+        "internal_iterations": args.internal_iterations,
+        "delta": args.delta,
+        "method": args.method,
+        "method_options": method_options,
+        "warm_start": args.warm_start,
+        "behaviour": args.behaviour,
+        "temperature": args.temperature,
+        "reward_noise": target.noise,
+        "gamma": target.gamma,
     }
-    head, rows = _run_rows(res, judged)
-    lines = [described, _grid(head, rows)]
+
+
+def _save_run(
+    args: argparse.Namespace, res: Any, gamma: float, payload: dict[str, Any], lines: list[str]
+) -> None:
+    """--save-model and --save-policy: each file written, named in the payload and the text."""
     if args.save_model is not None:
         out = save_model(
             res.model,
@@ -429,5 +464,32 @@ def _cmd_run(args: argparse.Namespace) -> int:
         )
         payload["saved_policy"] = str(out)
         lines.append(f"wrote the greedy policy to {out} (values: the fitted model's)")
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    _check_auto_ranks(
+        args.fit_reward_rank,
+        args.fit_transition_rank,
+        [args.method],
+        "--fit-reward-rank",
+        "--fit-transition-rank",
+    )
+    method_options = _method_options(args, [args.method])[args.method]
+    model_rng, run_rng = _streams(args.seed, 2)
+    _check_run_args(args)
+    target = _run_target(args, model_rng)
+    res = _run_algorithm(args, target, method_options, run_rng)
+    payload: dict[str, Any] = {
+        "command": "run",
+        "seed": args.seed,
+        "config": _run_config(args, target, method_options),
+        "model": target.env.config() if isinstance(target.env, MMDP) else None,
+        "history": res.history_columns(),
+        "final_actions": res.actions.tolist(),
+        "optimal_values": None if res.optimal_value is None else res.optimal_value.tolist(),
+    }
+    head, rows = _run_rows(res, target.judged)
+    lines = [target.described, _grid(head, rows)]
+    _save_run(args, res, target.gamma, payload, lines)
     _emit(args, payload, "\n".join(lines))
     return 0
