@@ -15,8 +15,6 @@ from ._types import _Parser
 
 #: Exit statuses of `main` (also in ``--help`` and docs/cli.md).
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_MEMORY, EXIT_OVERFLOW, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
-
-
 EXIT_CODES_HELP = """exit status:
   0    success
   1    a run failed (a sweep's run, a theory check's violation)

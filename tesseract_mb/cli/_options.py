@@ -1,4 +1,4 @@
-"""Option groups that several commands take, each declared once."""
+"""Option groups that several commands take, each declared once; estimator options read back."""
 
 from __future__ import annotations
 

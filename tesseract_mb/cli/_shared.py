@@ -29,12 +29,8 @@ from ..sampling import Dataset, sample_transitions
 from ._types import METHODS
 
 PROG = "tesseract-mb"
-
-
 #: Format tag of the greedy-policy files that ``plan --policy-output`` writes.
 POLICY_FORMAT = "tesseract-mb/policy"
-
-
 #: What ``fit`` and ``estimate --data`` without a model fit when no ranks are given.
 DEFAULT_FIT_RANK = 2
 
