@@ -22,9 +22,9 @@ MAX_MODULE = 700
 def _docstring_lines(node: ast.AST) -> set[int]:
     body = getattr(node, "body", None)
     first = body[0] if body else None
-    value = first.value if isinstance(first, ast.Expr) else None
-    if isinstance(value, ast.Constant) and isinstance(value.value, str):
-        return set(range(first.lineno, first.end_lineno + 1))
+    is_doc = isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant)
+    if is_doc and isinstance(first.value.value, str):
+        return set(range(first.lineno, (first.end_lineno or first.lineno) + 1))
     return set()
 
 
