@@ -453,19 +453,7 @@ def run_tesseract(
         history.append(record)
         if callback is not None:
             callback(record)
-    assert loop.model is not None
-    assert loop.q is not None
-    assert loop.data is not None
-    return TesseractResult(
-        loop.greedy,
-        loop.acts,
-        loop.q,
-        loop.model,
-        loop.data,
-        tuple(history),
-        optimal,
-        tuple(loop.fit_warnings),
-    )
+    return loop.result(tuple(history), optimal)
 
 
 def _check_run_sizes(n_episodes: int, episode_length: int, n_chains: int, callback: Any) -> None:
@@ -590,6 +578,24 @@ class _Loop:
             ep,
             self.data.n_samples,
             start,
+        )
+
+    def result(
+        self, history: tuple[EpisodeRecord, ...], optimal: NDArray[np.float64] | None
+    ) -> TesseractResult:
+        """The `TesseractResult` after the last episode."""
+        assert self.model is not None
+        assert self.q is not None
+        assert self.data is not None
+        return TesseractResult(
+            self.greedy,
+            self.acts,
+            self.q,
+            self.model,
+            self.data,
+            history,
+            optimal,
+            tuple(self.fit_warnings),
         )
 
     def _refit(self, cfg: _Setup, run: _Run, rng: np.random.Generator, ep: int) -> Model:

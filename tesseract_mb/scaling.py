@@ -30,7 +30,6 @@ Bernoulli rewards at joint actions drawn from the uniform behaviour policy. The 
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -38,6 +37,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from . import _parallel
 from ._validation import (
     MAX_RANK,
     NONE,
@@ -391,10 +391,9 @@ def _relative_error(
     pi = uniform_policy(1, mmdp.n_agents, mmdp.n_actions)
     data = sample_transitions(mmdp, pi, n_samples, burn_in=0, rng=sample_rng)
     est = get_estimator(method)
-    with warnings.catch_warnings():
-        # What is measured is the accuracy of the fit returned; an ALS refit that stops at
-        # max_iter is still that estimator's answer at this N.
-        warnings.simplefilter("ignore", ConvergenceWarning)
+    # What is measured is the accuracy of the fit returned; an ALS refit that stops at
+    # max_iter is still that estimator's answer at this N.
+    with _parallel.suppress(ConvergenceWarning):
         if est.fit_reward is None:
             model = fit_model(method, data, reward_rank=rank, transition_rank=1, rng=fit_rng)
             return float(model_errors(mmdp, model).reward_relative)

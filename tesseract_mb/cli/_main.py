@@ -8,7 +8,7 @@ import sys
 from collections.abc import Sequence
 
 from .. import __version__
-from ..sweep import SweepRunError
+from ..exceptions import SweepRunError
 from . import check, estimate, experiment, fit, generate, imports, plan, run, sample
 from ._shared import PROG
 from ._types import _Parser

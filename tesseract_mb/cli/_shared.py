@@ -7,20 +7,19 @@ import contextlib
 import json
 import math
 import sys
-import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .. import __version__
+from .. import __version__, _parallel
 from .._io import atomic_write, check_replaceable
 from .._parallel import available_cores
-from ..estimators.als import ConvergenceWarning
 from ..estimators.heldout import HeldoutReport, heldout_report
-from ..estimators.model import MAX_JOBS, InsufficientDataWarning
+from ..estimators.model import MAX_JOBS
 from ..estimators.registry import get_estimator
+from ..exceptions import ConvergenceWarning, InsufficientDataWarning
 from ..logs import read_transitions, transition_format
 from ..mmdp import MMDP, generate_mmdp, tensor_game
 from ..policies import random_policy, uniform_policy
@@ -194,9 +193,7 @@ def _check_output(
 def _quiet_fits() -> Iterator[None]:
     """Fits with their per-state fallback and convergence warnings silenced: fallback
     states are listed in the JSON diagnostics; the table is not the place."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", InsufficientDataWarning)
-        warnings.simplefilter("ignore", ConvergenceWarning)
+    with _parallel.suppress(InsufficientDataWarning, ConvergenceWarning):
         yield
 
 

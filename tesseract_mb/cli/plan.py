@@ -6,14 +6,14 @@ import argparse
 import dataclasses
 import math
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..estimators.als import ConvergenceWarning
+from .. import _parallel
 from ..estimators.files import load_model
+from ..exceptions import ConvergenceWarning
 from ..mmdp import MMDP
 from ..planning import bellman_iteration, evaluate_policy, policy_iteration
 from ..policies import random_policy, uniform_policy
@@ -136,8 +136,7 @@ def _plan_improve(
 ) -> tuple[Any, dict[str, Any], list[str]]:
     """Policy iteration: its result, its JSON entry and its lines (the actions of each state)."""
     start = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
+    with _parallel.suppress(ConvergenceWarning):  # reported in the JSON ("converged")
         pi_res = policy_iteration(model, gamma=gamma, rng=rng)
     exact = math.prod(tuple(model.action_shape)) <= 10**6
     entry = {

@@ -4,12 +4,12 @@ samples for tabular, RTPM, ALS and ALS + median-of-means, with the parametric fl
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
+from .. import _parallel
 from ..cp import CPTensor, inner_rank1
 from ..estimators.errors import model_errors
 from ..estimators.model import degrees_of_freedom
@@ -43,9 +43,7 @@ def _model(config: dict[str, Any]) -> MMDP:
 
 
 def _quiet_fit(method: str, data: Any, rank: int, rng: np.random.Generator) -> Model:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", InsufficientDataWarning)
-        warnings.simplefilter("ignore", ConvergenceWarning)
+    with _parallel.suppress(InsufficientDataWarning, ConvergenceWarning):
         return fit_model(method, data, reward_rank=rank, transition_rank=rank, rng=rng)
 
 
