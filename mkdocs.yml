@@ -125,6 +125,7 @@ nav:
           - errors: api/estimators-errors.md
           - registry: api/estimators-registry.md
           - heldout: api/estimators-heldout.md
+          - judge: api/estimators-judge.md
           - files: api/estimators-files.md
       - tesseract_mb.planning: api/planning.md
       - tesseract_mb.algorithm: api/algorithm.md

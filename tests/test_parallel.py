@@ -185,3 +185,23 @@ def test_heldout_report_reports_its_fit_warnings() -> None:
         rep = heldout_report(data, ["als"], reward_rank=3, transition_rank=3, rng=0)
     assert rep.fit_warnings
     assert {method for method, _ in rep.fit_warnings} == {"als"}
+
+
+def test_fit_and_judge_is_fit_model_then_model_errors_with_warnings_reported() -> None:
+    from tesseract_mb.estimators.errors import model_errors
+    from tesseract_mb.estimators.judge import fit_and_judge
+
+    m = generate_mmdp(3, 6, 3, rng=0)
+    data = sample_transitions(m, uniform_policy(3, 3, 6), 80, rng=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InsufficientDataWarning)  # reported, not shown
+        judged = fit_and_judge("als", data, m, reward_rank=3, transition_rank=3, rng=4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", InsufficientDataWarning)
+        direct = fit_model("als", data, reward_rank=3, transition_rank=3, rng=4)
+    _same(judged.model, direct)
+    assert judged.errors.summary() == model_errors(m, direct).summary()
+    assert judged.fit_warnings
+    assert judged.seconds > 0
+    with pytest.raises(ValueError, match="'truth' parameter of fit_and_judge"):
+        fit_and_judge("als", data, direct, reward_rank=3, transition_rank=3)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -11,8 +10,8 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..estimators import model_errors
-from ..estimators.registry import fit_model, get_estimator
+from ..estimators.judge import fit_and_judge
+from ..estimators.registry import get_estimator
 from ..mmdp import MMDP, load_mmdp
 from ..sampling import Dataset
 from ._options import (
@@ -38,7 +37,6 @@ from ._shared import (
     _make_model,
     _model_config,
     _progress,
-    _quiet_fits,
     _read_data,
     _runnable,
     _sample,
@@ -124,25 +122,24 @@ def _estimate_rows(
     bar = tqdm(methods, desc="estimating", unit="method", disable=not _progress(args), leave=False)
     for method in bar:
         bar.set_postfix_str(method)
-        start = time.perf_counter()
-        with _quiet_fits():
-            estimate = fit_model(
-                method,
-                data,
-                reward_rank=k1,
-                transition_rank=k2,
-                n_jobs=_jobs(args),
-                rng=_fit_stream(args.seed, method),
-                **options[method],
-            )
-        errors = model_errors(mmdp, estimate)
+        judged = fit_and_judge(
+            method,
+            data,
+            mmdp,
+            reward_rank=k1,
+            transition_rank=k2,
+            n_jobs=_jobs(args),
+            rng=_fit_stream(args.seed, method),
+            **options[method],
+        )
+        estimate = judged.model
         diag = estimate.diagnostics.summary() if hasattr(estimate, "diagnostics") else None
         rows.append(
             {
                 "method": method,
                 "samples": data.n_samples,
-                **errors.summary(),
-                "seconds": time.perf_counter() - start,
+                **judged.errors.summary(),
+                "seconds": judged.seconds,
                 "diagnostics": diag,
             }
         )

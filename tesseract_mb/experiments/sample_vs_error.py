@@ -9,15 +9,11 @@ from typing import Any
 
 import numpy as np
 
-from .. import _parallel
 from ..cp import CPTensor, inner_rank1
-from ..estimators.errors import model_errors
+from ..estimators.judge import fit_and_judge
 from ..estimators.model import degrees_of_freedom
-from ..estimators.registry import fit_model
-from ..exceptions import ConvergenceWarning, InsufficientDataWarning
 from ..mmdp import MMDP, generate_mmdp
 from ..policies import uniform_policy
-from ..protocols import Model
 from ..sampling import sample_transitions
 from ..sparse import frobenius_norm
 from ..sweep import run_seed
@@ -40,11 +36,6 @@ def _model(config: dict[str, Any]) -> MMDP:
         gamma=float(config.get("gamma", 0.9)),
         rng=int(config["model_seed"]),
     )
-
-
-def _quiet_fit(method: str, data: Any, rank: int, rng: np.random.Generator) -> Model:
-    with _parallel.suppress(InsufficientDataWarning, ConvergenceWarning):
-        return fit_model(method, data, reward_rank=rank, transition_rank=rank, rng=rng)
 
 
 def _bernoulli_variance(r: CPTensor) -> float:
@@ -71,8 +62,14 @@ def sample_vs_error_run(config: dict[str, Any], seed: int) -> dict[str, Any]:
     data = sample_transitions(
         m, uniform_policy(ns, n, u), n_samples, rng=np.random.default_rng(data_seq)
     )
-    est = _quiet_fit(str(config["method"]), data, k, np.random.default_rng(seed))
-    err = model_errors(m, est)
+    err = fit_and_judge(
+        str(config["method"]),
+        data,
+        m,
+        reward_rank=k,
+        transition_rank=k,
+        rng=np.random.default_rng(seed),
+    ).errors
     d = degrees_of_freedom(k, n, u)
     counts = np.maximum(data.state_counts(), 1)
     var = np.array([_bernoulli_variance(m.reward(s)) for s in range(ns)])
