@@ -60,12 +60,6 @@ def row_keys(rows: ArrayLike, shape: tuple[int, ...]) -> NDArray[Any]:
     return be.view(np.dtype((np.void, 8 * r.shape[1]))).ravel()
 
 
-def _as_rows(rows: ArrayLike, shape: tuple[int, ...], name: str) -> NDArray[np.int64]:
-    """``rows`` as an int64 (N, len(shape)) copy inside ``shape``; one flat row or an empty
-    list is accepted."""
-    return check_index_rows(rows, shape, name, "SparseTensor").copy()
-
-
 @dataclass(frozen=True, eq=False)
 class SparseTensor:
     """A tensor equal to ``values[j]`` at joint action ``coords[j]`` and ``fill`` elsewhere.
@@ -120,7 +114,7 @@ class SparseTensor:
         shape = tuple(int(s) for s in self.shape)
         if not shape or min(shape) < 1:
             raise ValueError(f"SparseTensor 'shape' must be non-empty positive sizes. Got {shape}.")
-        coords = _as_rows(self.coords, shape, "coords")
+        coords = check_index_rows(self.coords, shape, "coords", "SparseTensor").copy()
         values = np.array(self.values, dtype=float, copy=True)
         if values.ndim == 1:
             values = values[:, None]

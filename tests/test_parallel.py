@@ -118,6 +118,13 @@ def test_estimate_model_is_the_same_on_one_or_several_threads(method, ranks) -> 
 def test_fallback_warnings_survive_threads_and_point_at_the_caller() -> None:
     m = generate_mmdp(3, 6, 3, rng=0)
     data = sample_transitions(m, uniform_policy(3, 3, 6), 60, rng=1)  # too few for rank 3
+    # RTPM's states are fitted on the workers, and it warns there (states it cannot fit).
+    with pytest.warns(InsufficientDataWarning, match="Whitened RTPM could not fit") as rec:
+        fit_model("rtpm", data, reward_rank=3, transition_rank=3, n_jobs=2, rng=0)
+    ours = [w for w in rec if w.category is InsufficientDataWarning]
+    assert len(ours) >= 2
+    assert {w.filename for w in ours} == {__file__}
+    # ALS warns while planning its tasks, on the calling thread: the same place.
     with pytest.warns(InsufficientDataWarning) as rec:
         fit_model("als", data, reward_rank=3, transition_rank=3, n_jobs=2, rng=0)
     assert {w.filename for w in rec if w.category is InsufficientDataWarning} == {__file__}

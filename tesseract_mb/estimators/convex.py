@@ -169,10 +169,6 @@ def unfolding_shape(shape: Sequence[int], split: int | None = None) -> tuple[int
     return math.prod(shape[:j]), math.prod(shape[j:])
 
 
-def _check_coords(coords: ArrayLike, shape: tuple[int, ...], func: str) -> NDArray[np.int64]:
-    return check_index_rows(coords, shape, "coords", func)
-
-
 def _check_index_range(rows: int, cols: int, func: str) -> None:
     if rows * cols >= 2**63:
         raise ValueError(
@@ -201,7 +197,7 @@ def unfolding_index(
     j = _check_split(split, shape, f)
     rows, cols = math.prod(shape[:j]), math.prod(shape[j:])
     _check_index_range(rows, cols, f)
-    idx = _check_coords(coords, shape, f)
+    idx = check_index_rows(coords, shape, "coords", f)
     if idx.shape[0] == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     r = np.ravel_multi_index(tuple(idx[:, :j].T), shape[:j]).astype(np.int64)
@@ -445,7 +441,7 @@ def _check_problem(
     j = square_unfolding_split(shape)
     mshape = unfolding_shape(shape, j)
     check_dense_size(mshape, max_entries, what=f"square unfolding (split {j}) in {func}")
-    idx = _check_coords(coords, shape, func)
+    idx = check_index_rows(coords, shape, "coords", func)
     m = idx.shape[0]
     if m == 0:
         raise ValueError(f"The 'coords' parameter of {func} is empty: no observed entry.")

@@ -259,11 +259,6 @@ def _run_plans(plans: Sequence[_StatePlan], n_jobs: int) -> list[_StateFit]:
     return fits
 
 
-def _fit_state(*args: Any, **kwargs: Any) -> _StateFit:
-    """One state's fit, its tasks run here (see `_plan_state` for the parameters)."""
-    return _plan_state(*args, **kwargs).run()
-
-
 def _plan_state(
     obs: StateObservations,
     reward_rank: int,
@@ -700,7 +695,7 @@ def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
         # The refit on all entries starts from the candidates that won the choice (fitted on
         # the training entries; a fresh start may land elsewhere, and an earlier iteration's
         # fit, if any, already competed in them).
-        return _fit_state(
+        return _plan_state(
             obs,
             r,
             t,
@@ -712,7 +707,7 @@ def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
             warn=True,
             init=(r_fit, p_fit),
             reward_loss=ctx.reward_loss,
-        )
+        ).run()
 
     return ctx.map_states(fit)
 
