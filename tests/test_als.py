@@ -200,11 +200,17 @@ def test_planted_success_rate_table() -> None:
 
 
 # ---------------------------------------------------------------------- small problems
-def small_problem(seed: int = 0, *, trailing: int = 0, noise: float = 0.05) -> dict[str, Any]:
-    """A noisy rank-2 problem on shape (5, 4, 3) (plus a trailing mode of size ``trailing``)."""
+def small_problem(
+    seed: int = 0,
+    *,
+    trailing: int = 0,
+    noise: float = 0.05,
+    shape: tuple[int, ...] = (5, 4, 3),
+    samples: int = 45,
+) -> dict[str, Any]:
+    """A noisy rank-2 problem on ``shape`` (plus a trailing mode of size ``trailing``)."""
     rng = np.random.default_rng(seed)
-    shape = (5, 4, 3)
-    coords = np.unique(np.column_stack([rng.integers(0, s, 45) for s in shape]), axis=0)
+    coords = np.unique(np.column_stack([rng.integers(0, s, samples) for s in shape]), axis=0)
     counts = rng.integers(1, 5, coords.shape[0])
     m = coords.shape[0]
     if trailing:
@@ -232,10 +238,15 @@ def simplex_problem(seed: int, d: int = 4, noise: float = 0.05) -> dict[str, Any
     }
 
 
+BLOCK_SHAPE = (40, 40, 3, 2)
+
 VARIANTS: dict[str, Callable[[], dict[str, Any]]] = {
     "scalar": lambda: small_problem(0),
     "trailing": lambda: small_problem(1, trailing=3),
     "simplex": lambda: simplex_problem(2),
+    # Sweeps take blocks of modes whose joint actions number <= 4096: (40, 40) and (3, 2).
+    "blocks": lambda: small_problem(3, shape=BLOCK_SHAPE, samples=150),
+    "blocks-trailing": lambda: small_problem(4, trailing=3, shape=BLOCK_SHAPE, samples=150),
 }
 
 
@@ -809,7 +820,7 @@ def plain_dense(
 
 SWEEP_CASES = [
     pytest.param(variant, k, ridge, id=f"{variant}-k{k}-ridge{ridge:g}")
-    for variant in ("scalar", "trailing", "simplex")
+    for variant in ("scalar", "trailing", "simplex", "blocks", "blocks-trailing")
     for k in (1, 2, 3, 4)
     for ridge in (1e-3, 0.3)
     if not (variant == "simplex" and k == 4)  # (5, 5, 5): k <= 3 free components fit
@@ -819,7 +830,7 @@ SWEEP_CASES = [
 @pytest.mark.parametrize(("variant", "k", "ridge"), SWEEP_CASES)
 def test_sweeps_match_the_plain_reference(variant: str, k: int, ridge: float) -> None:
     pb = VARIANTS[variant]()
-    trailing, simplex = variant != "scalar", variant == "simplex"
+    trailing, simplex = pb["values"].ndim == 2, variant == "simplex"
     d = pb["values"].shape[1] if trailing else 1
     rng = np.random.default_rng(k)
     a = [rng.uniform(0.2, 1.0, (s, k)) for s in pb["shape"]]
@@ -859,25 +870,34 @@ def test_objective_is_monotone_at_higher_rank(k: int) -> None:
         assert rises.size == 0, f"k={k}, ridge={ridge}: objective rose at sweeps {rises[:5]}"
 
 
-def test_training_split_inherits_the_grouping() -> None:
-    """A subset's per-mode segments hold the rows a fresh sort of the subset would give."""
+@pytest.mark.parametrize("rank", [2, 4])  # blocks of modes, and one mode per block
+@pytest.mark.parametrize("variant", ["trailing", "blocks"])
+def test_training_split_inherits_the_grouping(variant: str, rank: int) -> None:
+    """A subset's per-block segments hold the rows a fresh sort of the subset would give."""
     from tesseract_mb.estimators.als import _Problem
 
-    pb = VARIANTS["trailing"]()
+    pb = VARIANTS[variant]()
     coords = pb["coords"].astype(np.int64)
     y, c = pb["values"], pb["counts"].astype(float)
-    full = _Problem(coords, y, c, pb["shape"], True, False)
+    trailing = y.ndim == 2
+    full = _Problem(coords, y, c, pb["shape"], trailing, False)
     rows = np.random.default_rng(0).permutation(coords.shape[0])[:30]
     sub, fresh = (
         full.subset(rows),
-        _Problem(coords[rows], y[rows], c[rows], pb["shape"], True, False),
+        _Problem(coords[rows], y[rows], c[rows], pb["shape"], trailing, False),
     )
-    for mode, (g, h) in enumerate(zip(sub.groups, fresh.groups, strict=True)):
-        np.testing.assert_array_equal(g.actions, h.actions)
-        np.testing.assert_array_equal(g.starts, h.starts)
-        for lo, hi in zip(g.starts, g.stops, strict=True):
-            assert set(g.perm[lo:hi]) == set(h.perm[lo:hi]), f"mode {mode}"
-            assert np.all(sub.cols[mode][g.perm[lo:hi]] == sub.cols[mode][g.perm[lo]])
+    pairs = zip(sub.sweep_blocks(rank), fresh.sweep_blocks(rank), strict=True)
+    for b, (g, h) in enumerate(pairs):
+        assert g.modes == h.modes
+        np.testing.assert_array_equal(g.groups.actions, h.groups.actions)
+        np.testing.assert_array_equal(g.groups.starts, h.groups.starts)
+        for digits, other in zip(g.digits, h.digits, strict=True):
+            np.testing.assert_array_equal(digits, other)
+        for lo, hi in zip(g.groups.starts, g.groups.stops, strict=True):
+            assert set(g.groups.perm[lo:hi]) == set(h.groups.perm[lo:hi]), f"block {b}"
+            assert np.all(g.col[g.groups.perm[lo:hi]] == g.col[g.groups.perm[lo]])
+    if rank == 2:
+        assert len(sub.sweep_blocks(rank)) < len(pb["shape"])  # some block has several modes
     np.testing.assert_array_equal(sub.yw, fresh.yw)
 
 

@@ -7,18 +7,22 @@ This is Jain & Oh's (2014) alternating minimisation for tensor completion extend
 
 over the m distinct observed joint actions u_j with visit counts c_j and mean observations
 y_j (a scalar reward, or a whole next-state fibre for a transition tensor). A full factor
-matrix is updated at a time by |U| independent k x k ridge systems whose normal equations are
-per-action segment sums over the observations sorted by that mode, solved as one stacked
-array: with prefix and suffix row products a sweep costs O(m n k^2 + n |U| k^3), never
-|U|^n. After every update the components are rebalanced across modes (same tensor, smallest
-ridge penalty), and an extrapolated step is kept only when it lowers the objective, so the
-objective decreases monotonically.
+matrix is updated at a time by |U| independent k x k ridge systems, solved as one stacked
+array. Their normal equations are sums over the observations of each action; consecutive
+modes whose joint actions number at most 4096 form a block whose rows are summed per joint
+action (cell) once, while the other blocks' row products stay fixed, and each of its modes
+then sums over the cells only. With prefix and suffix products over the blocks a sweep costs
+O(m b k^2 + n |U| k^3) for b blocks (b = 4 at n = 10, |U| = 10), never |U|^n. After every
+update the components are rebalanced across modes (same tensor, smallest ridge penalty), and
+an extrapolated step is kept only when it lowers the objective, so the objective decreases
+monotonically.
 
-Speed (ALGORITHMS.md sec. 9): the per-mode sort of the observations is built once per
-problem (a counting sort) and inherited by the training and held-out splits of
-`fit_cp_als_cv`, so every sweep, restart and ridge shares it; the (k, m) work arrays are
-allocated once per problem and rank; rebalancing touches only k x k numbers (its multipliers
-are folded into the next normal equations); everything per observation is vectorised
+Speed (ALGORITHMS.md sec. 9): the per-block sort of the observations is built once per
+problem (a counting sort) and inherited by the training split of `fit_cp_als_cv`, so every
+sweep, restart and ridge shares it (a block sweep gives the per-mode sweep's updates up to
+rounding, in fewer passes); the (k, m) work arrays are allocated once per problem and
+rank; rebalancing touches only k x k numbers (its multipliers are folded into the next
+normal equations); everything per observation is vectorised
 (``np.take``, segment sums with ``np.add.reduceat``), with Python loops over modes and
 actions only. `fit_cp_als_cv` ranks its ridges by one warm-started path of short fits and
 stops the path once the held-out error keeps rising.
@@ -181,6 +185,31 @@ class _Groups:
         return _Groups._segments(p[p >= 0], col, self.size)
 
 
+@dataclass(frozen=True, eq=False)
+class _Block:
+    """Consecutive modes swept together, their rows grouped by the modes' joint action (cell).
+
+    The other modes' row products are fixed while a block's modes are updated in turn
+    (Gauss-Seidel order), so their sums of z z^T and z t per cell are taken in one pass over
+    the observations per block; each mode's normal equations are then sums over the cells,
+    weighted by the block's other factor rows (|cells| <= 4096, not m). At n = 10, |U| = 10
+    a sweep makes 4 passes instead of 10; a one-mode block is the plain per-mode update.
+    """
+
+    modes: tuple[int, ...]
+    sizes: tuple[int, ...]
+    col: NDArray[np.intp]  # (m,) the joint index over the block's modes, row-major
+    groups: _Groups  # rows cell by cell; groups.actions are the observed cells
+    digits: tuple[NDArray[np.intp], ...]  # per mode of the block: each observed cell's action
+
+    @staticmethod
+    def of(
+        modes: tuple[int, ...], sizes: tuple[int, ...], col: NDArray[np.intp], g: _Groups
+    ) -> _Block:
+        digits = np.unravel_index(g.actions, sizes) if len(modes) > 1 else (g.actions,)
+        return _Block(modes, sizes, col, g, tuple(np.asarray(d, dtype=np.intp) for d in digits))
+
+
 #: Largest rank whose per-action Gram matrices are summed from the k (k + 1) / 2 products
 #: of factor rows (one ``np.add.reduceat`` for all actions); above it one small GEMM per
 #: action is faster (measured at m = 6 10^4: 10 % faster pairwise at k = 2, 25 % slower at 4).
@@ -234,7 +263,10 @@ class _Problem:
     w: NDArray[np.float64] = field(init=False)
     yw: NDArray[np.float64] = field(init=False)
     _svd_dirs: dict[int, NDArray[np.float64]] = field(init=False, default_factory=dict)
-    _sorted_yw: dict[int, NDArray[np.float64]] = field(init=False, default_factory=dict)
+    _sorted_yw: dict[tuple[bool, int], NDArray[np.float64]] = field(
+        init=False, default_factory=dict
+    )
+    _sweep_blocks: dict[bool, list[_Block]] = field(init=False, default_factory=dict)
     _work: dict[int, _Work] = field(init=False, default_factory=dict)
     _blocks: list[tuple[tuple[int, ...], NDArray[np.intp]]] | None = field(init=False, default=None)
 
@@ -243,15 +275,30 @@ class _Problem:
         self.w = np.sqrt(self.c)
         self.yw = np.ascontiguousarray(self.y.T * self.w[None, :])  # (d, m)
 
-    @functools.cached_property
-    def groups(self) -> list[_Groups]:
-        """Every mode's `_Groups`, built when first needed (never for held-out entries,
-        which are only scored): inherited from the parent problem's order, or sorted."""
-        if self._parent is not None:
-            parent, new_row = self._parent
-            self._parent = None  # the parent's arrays need not outlive this
-            return [g.subset(new_row, col) for g, col in zip(parent.groups, self.cols, strict=True)]
-        return [_Groups.build(col, s) for col, s in zip(self.cols, self.shape, strict=True)]
+    def sweep_blocks(self, rank: int) -> list[_Block]:
+        """The `_Block` s of a sweep at ``rank``: `blocks` up to rank `_PAIRWISE_MAX_RANK`,
+        one mode each above it. Built when first needed (never for held-out entries, which
+        are only scored): inherited from the parent problem's order, or sorted."""
+        joint = rank <= _PAIRWISE_MAX_RANK
+        if joint not in self._sweep_blocks:
+            layout = self.blocks() if joint else [((j,), c) for j, c in enumerate(self.cols)]
+            sizes = [tuple(self.shape[i] for i in modes) for modes, _ in layout]
+            if self._parent is not None:
+                parent, new_row = self._parent
+                groups = [
+                    b.groups.subset(new_row, col)
+                    for b, (_, col) in zip(parent.sweep_blocks(rank), layout, strict=True)
+                ]
+            else:
+                groups = [
+                    _Groups.build(col, math.prod(sz))
+                    for (_, col), sz in zip(layout, sizes, strict=True)
+                ]
+            self._sweep_blocks[joint] = [
+                _Block.of(modes, sz, col, g)
+                for (modes, col), sz, g in zip(layout, sizes, groups, strict=True)
+            ]
+        return self._sweep_blocks[joint]
 
     @property
     def n(self) -> int:
@@ -301,11 +348,12 @@ class _Problem:
                 i += len(modes)
         return self._blocks
 
-    def sorted_yw(self, mode: int) -> NDArray[np.float64]:
-        """w y in mode ``mode``'s action order, (1, m): a scalar tensor's fixed right-hand side."""
-        if mode not in self._sorted_yw:
-            self._sorted_yw[mode] = self.yw[:, self.groups[mode].perm]
-        return self._sorted_yw[mode]
+    def sorted_yw(self, rank: int, b: int) -> NDArray[np.float64]:
+        """w y in block ``b``'s cell order, (1, m): a scalar tensor's fixed right-hand side."""
+        key = (rank <= _PAIRWISE_MAX_RANK, b)
+        if key not in self._sorted_yw:
+            self._sorted_yw[key] = self.yw[:, self.sweep_blocks(rank)[b].groups.perm]
+        return self._sorted_yw[key]
 
     def intercept(self) -> NDArray[np.float64]:
         """q_0 of the constant fit: the count-weighted mean row (renormalised)."""
@@ -393,51 +441,89 @@ def _gather(f: NDArray[np.float64], col: NDArray[np.intp], out: NDArray[np.float
     _table(f).take(col, axis=1, out=out, mode="clip")
 
 
-def _update_mode(
-    g: _Groups,
-    z: NDArray[np.float64],
-    t: NDArray[np.float64],
-    ws: _Work,
-    scale: NDArray[np.float64],
-    ctc: NDArray[np.float64] | None,
-    ridge: float,
-) -> NDArray[np.float64]:
-    """The mode's new factor: per action a, (sum_j z_j z_j^T * S + ridge I)^-1 sum_j z_j * t_j.
+def _cell_sums(
+    blk: _Block, o: NDArray[np.float64], t: NDArray[np.float64], ws: _Work
+) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+    """Per observed cell of the block: the sums of the products z_p z_q (p <= q) and z_p t_p
+    of its rows, (P, cells) in `_Work.pairs` order then the k right-hand sides.
 
-    The sums run over the rows of action a; ``z`` is (k, m) in row order, ``t`` (k, m) or
-    (1, m) already in ``g.perm`` order, and the true row products are ``scale * z`` (the
-    rebalancing multipliers, applied to the k x k sums instead), S = C^T C with a trailing
-    mode (``ctc``) and ones without. One gather puts z in action order; the sums are then
-    segment sums, O(m k^2), and the |U| systems are solved as one stacked array.
+    ``o`` (k, m) holds the other blocks' row products in row order, ``t`` (k, m) or (1, m)
+    the right-hand side already in ``blk.groups.perm`` order. One gather puts ``o`` in cell
+    order; the sums are then segment sums, O(m k^2). Above rank `_PAIRWISE_MAX_RANK` (one
+    mode per block) the sums are the k right-hand sides only and the Gram blocks, returned
+    second (else None), come from one small GEMM per cell, (cells, k, k).
     """
-    k = z.shape[0]
+    g = blk.groups
+    k = o.shape[0]
     zs, prods = ws.zs, ws.prods
-    z.take(g.perm, axis=1, out=zs, mode="clip")
-    weight = np.outer(scale, scale)
-    if ctc is not None:
-        weight *= ctc
-    out = np.zeros((g.size, k))  # an action never observed gets a zero row
+    o.take(g.perm, axis=1, out=zs, mode="clip")
     if k <= _PAIRWISE_MAX_RANK:
         npair = len(ws.pairs)
         for i, (p, q) in enumerate(ws.pairs):
             np.multiply(zs[p], zs[q], out=prods[i])
         np.multiply(zs, t, out=prods[npair:])
-        sums = np.add.reduceat(prods, g.starts, axis=1)  # (P, observed actions)
-        rhs = sums[npair:] * scale[:, None]  # (k, observed actions)
-        if k <= 2 and ridge > 0:
-            out[g.actions] = _solve_small(sums[:npair] * weight[ws.iu, ws.ju][:, None], rhs, ridge)
-            return out
-        gram = sums[ws.full].T.reshape(-1, k, k) * weight
+        return np.add.reduceat(prods, g.starts, axis=1), None
+    gram = np.empty((g.actions.shape[0], k, k))
+    for i, (lo, hi) in enumerate(zip(g.starts.tolist(), g.stops.tolist(), strict=True)):
+        seg = zs[:, lo:hi]
+        np.matmul(seg, seg.T, out=gram[i])
+    np.multiply(zs, t, out=prods)
+    return np.add.reduceat(prods, g.starts, axis=1), gram
+
+
+def _update_mode(
+    blk: _Block,
+    pos: int,
+    sums: tuple[NDArray[np.float64], NDArray[np.float64] | None],
+    others: list[NDArray[np.float64]],
+    ws: _Work,
+    scale: NDArray[np.float64],
+    ctc: NDArray[np.float64] | None,
+    ridge: float,
+) -> NDArray[np.float64]:
+    """Mode ``blk.modes[pos]``'s new factor: per action a, (sum z z^T * S + ridge I)^-1 sum z t.
+
+    The true row products are z = h * (scale * o): ``h`` the current rows of the block's
+    other modes (``others``, their factors) at each cell, ``o`` the other blocks' products
+    whose cell sums `_cell_sums` took (``sums``), ``scale`` their rebalancing multipliers
+    since they were gathered (applied to the k x k sums instead); S = C^T C with a trailing
+    mode (``ctc``) and ones without. The sums over an action's cells are a bincount over
+    the cells, and the |U| systems are solved as one stacked array.
+    """
+    k = scale.shape[0]
+    size = blk.sizes[pos]
+    weight = np.outer(scale, scale)
+    if ctc is not None:
+        weight *= ctc
+    out = np.zeros((size, k))  # an action never observed gets a zero row
+    cell, cell_gram = sums
+    pairwise = cell_gram is None
+    npair = len(ws.pairs) if pairwise else 0
+    if len(blk.modes) == 1:
+        actions, agg = blk.groups.actions, cell
     else:
-        gram = np.empty((g.actions.shape[0], k, k))
-        for i, (lo, hi) in enumerate(zip(g.starts.tolist(), g.stops.tolist(), strict=True)):
-            seg = zs[:, lo:hi]
-            np.matmul(seg, seg.T, out=gram[i])
-        gram *= weight
-        np.multiply(zs, t, out=prods)
-        rhs = np.add.reduceat(prods, g.starts, axis=1) * scale[:, None]
+        h = np.ones((k, cell.shape[1]))
+        for q, f in enumerate(others):
+            if q != pos:
+                h *= _table(f).take(blk.digits[q], axis=1)
+        wsum = np.empty_like(cell)
+        for i, (p, q) in enumerate(ws.pairs):
+            np.multiply(cell[i], h[p] * h[q], out=wsum[i])
+        np.multiply(cell[npair:], h, out=wsum[npair:])
+        dig = blk.digits[pos]
+        counts = np.bincount(dig, minlength=size)
+        actions = np.flatnonzero(counts)
+        agg = np.stack([np.bincount(dig, weights=row, minlength=size)[actions] for row in wsum])
+    rhs = agg[npair:] * scale[:, None]  # (k, observed actions)
+    if pairwise:
+        if k <= 2 and ridge > 0:
+            out[actions] = _solve_small(agg[:npair] * weight[ws.iu, ws.ju][:, None], rhs, ridge)
+            return out
+        gram = agg[ws.full].T.reshape(-1, k, k) * weight
+    else:
+        gram = cell_gram * weight
     gram.reshape(-1, k * k)[:, :: k + 1] += ridge
-    out[g.actions] = np.linalg.solve(gram, rhs.T[..., None])[..., 0]
+    out[actions] = np.linalg.solve(gram, rhs.T[..., None])[..., 0]
     return out
 
 
@@ -494,9 +580,7 @@ def _objective(
     and the power of their free part."""
     x = ws.z
     for b, (modes, col) in enumerate(pb.blocks()):
-        f = st.a[modes[0]]
-        for i in modes[1:]:  # the group's table: row-major products of its modes' rows
-            f = (f[:, None, :] * st.a[i][None, :, :]).reshape(-1, f.shape[1])
+        f = _block_table(st.a, modes)
         if b == 0:
             _gather(f, col, x)
         else:
@@ -524,23 +608,25 @@ def _loss(
 def _sweep(
     st: _State, pb: _Problem, ridge: float, ws: _Work
 ) -> tuple[float, NDArray[np.float64], float]:
-    """One ALS sweep over every mode; returns `_loss` after it.
+    """One ALS sweep over every mode, block by block (`_Block`); returns `_loss` after it.
 
-    The row products prod_{i != j} A_i[cols_i] come from a prefix (updated factors, modes < j)
-    and a suffix (factors at the start of the sweep, modes > j) product, so a sweep gathers
-    O(m n k) values, not O(m n^2 k). After every update the components are rebalanced; the
-    multipliers are not applied to the (k, m) products nor to the other factors but tracked
-    per mode (``acc``) and folded into the k x k normal equations, so rebalancing costs
-    O(n k) per update.
+    The other blocks' row products come from a prefix (updated blocks) and a suffix (blocks
+    at the start of the sweep) product of gathered block tables, so a sweep gathers
+    O(m (blocks) k) values. After every update the components are rebalanced; the
+    multipliers are not applied to the gathered (k, m) products but tracked per mode
+    (``acc``: since the mode's last gather) and folded into the k x k normal equations, so
+    rebalancing costs O(n k) per update.
     """
-    cols, w, n = pb.cols, pb.w, pb.n
+    w, n = pb.w, pb.n
     k, m = st.c.shape[1], pb.m
     trailing = pb.trailing
+    blocks = pb.sweep_blocks(k)
+    nb = len(blocks)
     norms = np.array([_col_norms(f) for f in st.a + ([st.c] if trailing else [])])
     # acc[i]: the rebalancing multipliers not yet applied to factor i, nor to its gathered
-    # values (row n, trailing: to C and to t).
+    # values (row n, trailing: to C and to t). True factor i = st.a[i] * acc[i].
     acc = np.ones_like(norms)
-    _suffixes(st, pb, ws)
+    _suffixes(st, blocks, w, ws)
     ctc = None
     if trailing:
         ctc = st.c.T @ st.c
@@ -548,34 +634,47 @@ def _sweep(
         if pb.simplex_rows:
             ws.t -= np.outer(st.q0 @ st.c, w)
     x = ws.z
-    for j in range(n):
-        sfx = w[None, :] if j == n - 1 else ws.suffix[j]
-        # The (k, m) row product prod_{i != j} A_i[cols_i], weighted by w.
-        z = np.broadcast_to(sfx, (k, m)) if j == 0 else np.multiply(ws.prefix, sfx, out=ws.z)
+    for b, blk in enumerate(blocks):
+        # The (k, m) product of the other blocks' rows, weighted by w.
+        if nb == 1:
+            o = np.broadcast_to(w[None, :], (k, m))
+        elif b == 0:
+            o = ws.suffix[0]
+        elif b == nb - 1:
+            o = np.multiply(ws.prefix, w, out=ws.z)
+        else:
+            o = np.multiply(ws.prefix, ws.suffix[b], out=ws.z)
         if trailing:
-            ws.t.take(pb.groups[j].perm, axis=1, out=ws.ts, mode="clip")
+            ws.t.take(blk.groups.perm, axis=1, out=ws.ts, mode="clip")
             rhs = ws.ts
         else:
-            rhs = pb.sorted_yw(j)
-        # z_j leaves mode j out: the multipliers of every other mode since its gather.
-        dj = acc[:j].prod(axis=0) * acc[j + 1 :].prod(axis=0)
-        st.a[j] = _update_mode(pb.groups[j], z, rhs, ws, dj, ctc, ridge)
-        norms[j] = _col_norms(st.a[j])
-        acc[j] = 1.0
-        scales = _balance(norms)
-        norms *= scales
-        acc *= scales
-        st.a[j] *= acc[j]  # applied to the new factor before it is gathered
-        acc[j] = 1.0
-        if j == 0:
-            _gather(st.a[0], cols[0], ws.prefix)
-            if n == 1:
+            rhs = pb.sorted_yw(k, b)
+        sums = _cell_sums(blk, o, rhs, ws)
+        # The multipliers of o (every mode outside the block) and, with a trailing mode, of
+        # C and t (row n of acc) since they were gathered.
+        outside = [i for i in range(acc.shape[0]) if i not in blk.modes]
+        for pos, j in enumerate(blk.modes):
+            others = [st.a[i] * acc[i] for i in blk.modes]
+            dj = acc[outside].prod(axis=0)
+            st.a[j] = _update_mode(blk, pos, sums, others, ws, dj, ctc, ridge)
+            norms[j] = _col_norms(st.a[j])
+            acc[j] = 1.0
+            scales = _balance(norms)
+            norms *= scales
+            acc *= scales
+        for i in blk.modes:  # applied to the block's factors before their table is gathered
+            st.a[i] *= acc[i]
+            acc[i] = 1.0
+        table = _block_table(st.a, blk.modes)
+        if b == 0:
+            _gather(table, blk.col, ws.prefix)
+            if nb == 1:
                 np.multiply(ws.prefix, w, out=x)
         else:
-            _gather(st.a[j], cols[j], ws.gath)
-            if j < n - 1:
+            _gather(table, blk.col, ws.gath)
+            if b < nb - 1:
                 ws.prefix *= ws.gath
-            else:  # z (prefix * w) times the last mode: the full row product
+            else:  # o (prefix * w) times the last block: the full row product
                 x *= ws.gath
     d_all = acc[:n].prod(axis=0)  # x times d_all is the product of the current factors
     if trailing:
@@ -586,13 +685,21 @@ def _sweep(
     return _loss(pb, fitted, st.q0, ridge * float(np.sum(norms * norms)))
 
 
-def _suffixes(st: _State, pb: _Problem, ws: _Work) -> None:
-    """ws.suffix[j] = w * prod_{i > j} A_i[cols_i] for j < n - 1, from the current factors."""
-    run = pb.w[None, :]
-    for i in range(pb.n - 1, 0, -1):
-        _gather(st.a[i], pb.cols[i], ws.gath)
-        np.multiply(run, ws.gath, out=ws.suffix[i - 1])
-        run = ws.suffix[i - 1]
+def _block_table(a: list[NDArray[np.float64]], modes: tuple[int, ...]) -> NDArray[np.float64]:
+    """The rows of a block's cells: row-major products of its modes' factor rows, (cells, k)."""
+    f = a[modes[0]]
+    for i in modes[1:]:
+        f = (f[:, None, :] * a[i][None, :, :]).reshape(-1, f.shape[1])
+    return f
+
+
+def _suffixes(st: _State, blocks: list[_Block], w: NDArray[np.float64], ws: _Work) -> None:
+    """ws.suffix[b] = w * prod_{b' > b} (block b' table)[cols] for b < blocks - 1."""
+    run = w[None, :]
+    for b in range(len(blocks) - 1, 0, -1):
+        _gather(_block_table(st.a, blocks[b].modes), blocks[b].col, ws.gath)
+        np.multiply(run, ws.gath, out=ws.suffix[b - 1])
+        run = ws.suffix[b - 1]
 
 
 def _update_trailing(
