@@ -247,6 +247,12 @@ VARIANTS: dict[str, Callable[[], dict[str, Any]]] = {
     # Sweeps take blocks of modes whose joint actions number <= 4096: (40, 40) and (3, 2).
     "blocks": lambda: small_problem(3, shape=BLOCK_SHAPE, samples=150),
     "blocks-trailing": lambda: small_problem(4, trailing=3, shape=BLOCK_SHAPE, samples=150),
+    # With blocks of at most 12 cells: (5,), (4, 3) and (3, 2), a middle block of two modes.
+    "three-blocks": lambda: {
+        **small_problem(5, shape=(5, 4, 3, 3, 2), samples=120),
+        "block_cells": 12,
+        "block_modes": [(0,), (1, 2), (3, 4)],
+    },
 }
 
 
@@ -820,7 +826,7 @@ def plain_dense(
 
 SWEEP_CASES = [
     pytest.param(variant, k, ridge, id=f"{variant}-k{k}-ridge{ridge:g}")
-    for variant in ("scalar", "trailing", "simplex", "blocks", "blocks-trailing")
+    for variant in ("scalar", "trailing", "simplex", "blocks", "blocks-trailing", "three-blocks")
     for k in (1, 2, 3, 4)
     for ridge in (1e-3, 0.3)
     if not (variant == "simplex" and k == 4)  # (5, 5, 5): k <= 3 free components fit
@@ -828,8 +834,24 @@ SWEEP_CASES = [
 
 
 @pytest.mark.parametrize(("variant", "k", "ridge"), SWEEP_CASES)
-def test_sweeps_match_the_plain_reference(variant: str, k: int, ridge: float) -> None:
+def test_sweeps_match_the_plain_reference(
+    variant: str, k: int, ridge: float, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import tesseract_mb.estimators.als as als_module
+
     pb = VARIANTS[variant]()
+    if "block_cells" in pb:
+        monkeypatch.setattr(als_module, "_BLOCK_CELLS", pb["block_cells"])
+        layout = als_module._Problem(
+            pb["coords"].astype(np.int64),
+            pb["values"],
+            pb["counts"].astype(float),
+            pb["shape"],
+            False,
+            False,
+        ).sweep_blocks(k)
+        want = pb["block_modes"] if k <= 3 else [(j,) for j in range(len(pb["shape"]))]
+        assert [b.modes for b in layout] == want
     trailing, simplex = pb["values"].ndim == 2, variant == "simplex"
     d = pb["values"].shape[1] if trailing else 1
     rng = np.random.default_rng(k)
@@ -898,6 +920,8 @@ def test_training_split_inherits_the_grouping(variant: str, rank: int) -> None:
             assert np.all(g.col[g.groups.perm[lo:hi]] == g.col[g.groups.perm[lo]])
     if rank == 2:
         assert len(sub.sweep_blocks(rank)) < len(pb["shape"])  # some block has several modes
+    else:  # above _PAIRWISE_MAX_RANK: one mode per block
+        assert [b.modes for b in sub.sweep_blocks(rank)] == [(j,) for j in range(len(pb["shape"]))]
     np.testing.assert_array_equal(sub.yw, fresh.yw)
 
 

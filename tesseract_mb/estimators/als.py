@@ -46,6 +46,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.sparse
+import tensorly as tl
 from numpy.typing import ArrayLike, NDArray
 
 from .. import _parallel
@@ -201,18 +202,33 @@ class _Block:
     col: NDArray[np.intp]  # (m,) the joint index over the block's modes, row-major
     groups: _Groups  # rows cell by cell; groups.actions are the observed cells
     digits: tuple[NDArray[np.intp], ...]  # per mode of the block: each observed cell's action
+    seen: tuple[NDArray[np.intp], ...]  # per mode of the block: its actions in some cell
+    yw: NDArray[np.float64] | None  # w y in cell order (1, m) for scalar values, else None
 
     @staticmethod
     def of(
-        modes: tuple[int, ...], sizes: tuple[int, ...], col: NDArray[np.intp], g: _Groups
+        modes: tuple[int, ...],
+        sizes: tuple[int, ...],
+        col: NDArray[np.intp],
+        g: _Groups,
+        yw: NDArray[np.float64] | None,
     ) -> _Block:
-        digits = np.unravel_index(g.actions, sizes) if len(modes) > 1 else (g.actions,)
-        return _Block(modes, sizes, col, g, tuple(np.asarray(d, dtype=np.intp) for d in digits))
+        raw = np.unravel_index(g.actions, sizes) if len(modes) > 1 else (g.actions,)
+        digits = tuple(np.asarray(d, dtype=np.intp) for d in raw)
+        seen = tuple(np.unique(d) for d in digits)
+        return _Block(modes, sizes, col, g, digits, seen, None if yw is None else yw[:, g.perm])
+
+
+#: Most joint actions (cells) of a block of modes swept together (`_Block`) and of a group
+#: whose row products are gathered from one table (`_Problem.blocks`).
+_BLOCK_CELLS = 4096
 
 
 #: Largest rank whose per-action Gram matrices are summed from the k (k + 1) / 2 products
 #: of factor rows (one ``np.add.reduceat`` for all actions); above it one small GEMM per
 #: action is faster (measured at m = 6 10^4: 10 % faster pairwise at k = 2, 25 % slower at 4).
+#: Above it a sweep also takes one mode per block: a GEMM per cell of a block (up to
+#: `_BLOCK_CELLS` of them, a Python loop) would cost more than it saves.
 _PAIRWISE_MAX_RANK = 3
 
 
@@ -263,9 +279,6 @@ class _Problem:
     w: NDArray[np.float64] = field(init=False)
     yw: NDArray[np.float64] = field(init=False)
     _svd_dirs: dict[int, NDArray[np.float64]] = field(init=False, default_factory=dict)
-    _sorted_yw: dict[tuple[bool, int], NDArray[np.float64]] = field(
-        init=False, default_factory=dict
-    )
     _sweep_blocks: dict[bool, list[_Block]] = field(init=False, default_factory=dict)
     _work: dict[int, _Work] = field(init=False, default_factory=dict)
     _blocks: list[tuple[tuple[int, ...], NDArray[np.intp]]] | None = field(init=False, default=None)
@@ -294,8 +307,9 @@ class _Problem:
                     _Groups.build(col, math.prod(sz))
                     for (_, col), sz in zip(layout, sizes, strict=True)
                 ]
+            yw = None if self.trailing else self.yw
             self._sweep_blocks[joint] = [
-                _Block.of(modes, sz, col, g)
+                _Block.of(modes, sz, col, g, yw)
                 for (modes, col), sz, g in zip(layout, sizes, groups, strict=True)
             ]
         return self._sweep_blocks[joint]
@@ -328,32 +342,28 @@ class _Problem:
         return self._work[rank]
 
     def blocks(self) -> list[tuple[tuple[int, ...], NDArray[np.intp]]]:
-        """Consecutive modes grouped while their joint actions number at most 4096, each
-        group with its joint index (row-major over the group's modes).
+        """Consecutive modes grouped while their joint actions number at most `_BLOCK_CELLS`,
+        each group with its joint index (row-major over the group's modes).
 
-        A full row product from the small table of a group (at most 4096 x k) gathers once
-        per group instead of once per mode: 4 gathers instead of 10 at n = 10, |U| = 10.
+        A full row product from the small table of a group (at most `_BLOCK_CELLS` x k)
+        gathers once per group instead of once per mode: 4 gathers instead of 10 at n = 10,
+        |U| = 10.
         """
         if self._blocks is None:
             self._blocks = []
             i = 0
             while i < self.n:
                 modes, size, joint = [i], self.shape[i], self.cols[i]
-                while i + len(modes) < self.n and size * self.shape[i + len(modes)] <= 4096:
+                while i + len(modes) < self.n:
                     nxt = i + len(modes)
+                    if size * self.shape[nxt] > _BLOCK_CELLS:
+                        break
                     joint = joint * self.shape[nxt] + self.cols[nxt]
                     size *= self.shape[nxt]
                     modes.append(nxt)
                 self._blocks.append((tuple(modes), joint))
                 i += len(modes)
         return self._blocks
-
-    def sorted_yw(self, rank: int, b: int) -> NDArray[np.float64]:
-        """w y in block ``b``'s cell order, (1, m): a scalar tensor's fixed right-hand side."""
-        key = (rank <= _PAIRWISE_MAX_RANK, b)
-        if key not in self._sorted_yw:
-            self._sorted_yw[key] = self.yw[:, self.sweep_blocks(rank)[b].groups.perm]
-        return self._sorted_yw[key]
 
     def intercept(self) -> NDArray[np.float64]:
         """q_0 of the constant fit: the count-weighted mean row (renormalised)."""
@@ -484,9 +494,10 @@ def _update_mode(
     """Mode ``blk.modes[pos]``'s new factor: per action a, (sum z z^T * S + ridge I)^-1 sum z t.
 
     The true row products are z = h * (scale * o): ``h`` the current rows of the block's
-    other modes (``others``, their factors) at each cell, ``o`` the other blocks' products
-    whose cell sums `_cell_sums` took (``sums``), ``scale`` their rebalancing multipliers
-    since they were gathered (applied to the k x k sums instead); S = C^T C with a trailing
+    other modes (``others``, the block's factors; empty for a one-mode block) at each cell,
+    ``o`` the other blocks' products whose cell sums `_cell_sums` took (``sums``), ``scale``
+    their rebalancing multipliers since they were gathered (applied to the k x k sums
+    instead); S = C^T C with a trailing
     mode (``ctc``) and ones without. The sums over an action's cells are a bincount over
     the cells, and the |U| systems are solved as one stacked array.
     """
@@ -510,9 +521,7 @@ def _update_mode(
         for i, (p, q) in enumerate(ws.pairs):
             np.multiply(cell[i], h[p] * h[q], out=wsum[i])
         np.multiply(cell[npair:], h, out=wsum[npair:])
-        dig = blk.digits[pos]
-        counts = np.bincount(dig, minlength=size)
-        actions = np.flatnonzero(counts)
+        dig, actions = blk.digits[pos], blk.seen[pos]
         agg = np.stack([np.bincount(dig, weights=row, minlength=size)[actions] for row in wsum])
     rhs = agg[npair:] * scale[:, None]  # (k, observed actions)
     if pairwise:
@@ -580,7 +589,7 @@ def _objective(
     and the power of their free part."""
     x = ws.z
     for b, (modes, col) in enumerate(pb.blocks()):
-        f = _block_table(st.a, modes)
+        f = tl.tenalg.khatri_rao([st.a[i] for i in modes])  # the group's rows, row-major
         if b == 0:
             _gather(f, col, x)
         else:
@@ -648,13 +657,15 @@ def _sweep(
             ws.t.take(blk.groups.perm, axis=1, out=ws.ts, mode="clip")
             rhs = ws.ts
         else:
-            rhs = pb.sorted_yw(k, b)
+            assert blk.yw is not None  # built for scalar values
+            rhs = blk.yw
         sums = _cell_sums(blk, o, rhs, ws)
         # The multipliers of o (every mode outside the block) and, with a trailing mode, of
         # C and t (row n of acc) since they were gathered.
         outside = [i for i in range(acc.shape[0]) if i not in blk.modes]
+        several = len(blk.modes) > 1
         for pos, j in enumerate(blk.modes):
-            others = [st.a[i] * acc[i] for i in blk.modes]
+            others = [st.a[i] * acc[i] for i in blk.modes] if several else []
             dj = acc[outside].prod(axis=0)
             st.a[j] = _update_mode(blk, pos, sums, others, ws, dj, ctc, ridge)
             norms[j] = _col_norms(st.a[j])
@@ -665,7 +676,7 @@ def _sweep(
         for i in blk.modes:  # applied to the block's factors before their table is gathered
             st.a[i] *= acc[i]
             acc[i] = 1.0
-        table = _block_table(st.a, blk.modes)
+        table = tl.tenalg.khatri_rao([st.a[i] for i in blk.modes])
         if b == 0:
             _gather(table, blk.col, ws.prefix)
             if nb == 1:
@@ -685,19 +696,13 @@ def _sweep(
     return _loss(pb, fitted, st.q0, ridge * float(np.sum(norms * norms)))
 
 
-def _block_table(a: list[NDArray[np.float64]], modes: tuple[int, ...]) -> NDArray[np.float64]:
-    """The rows of a block's cells: row-major products of its modes' factor rows, (cells, k)."""
-    f = a[modes[0]]
-    for i in modes[1:]:
-        f = (f[:, None, :] * a[i][None, :, :]).reshape(-1, f.shape[1])
-    return f
-
-
 def _suffixes(st: _State, blocks: list[_Block], w: NDArray[np.float64], ws: _Work) -> None:
-    """ws.suffix[b] = w * prod_{b' > b} (block b' table)[cols] for b < blocks - 1."""
+    """ws.suffix[b] = w * prod_{b' > b} (block b' table)[cols] for b < blocks - 1; a block's
+    table holds its cells' rows, the Khatri-Rao product of its factors (row-major)."""
     run = w[None, :]
     for b in range(len(blocks) - 1, 0, -1):
-        _gather(_block_table(st.a, blocks[b].modes), blocks[b].col, ws.gath)
+        table = tl.tenalg.khatri_rao([st.a[i] for i in blocks[b].modes])
+        _gather(table, blocks[b].col, ws.gath)
         np.multiply(run, ws.gath, out=ws.suffix[b - 1])
         run = ws.suffix[b - 1]
 
