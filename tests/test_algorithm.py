@@ -54,17 +54,23 @@ def test_tensor_game_rank_2_approximation() -> None:
     assert float(np.mean(finals)) >= 0.9, finals
 
 
-def test_warm_started_auto_ranks_keep_an_exact_fit() -> None:
-    """Ranks chosen every iteration, each fit warm-started from the last: once R-hat is
-    exact it stays so. The CLI's seed-1 run (`run --game tensor --agents 5 --actions 10
-    --reward-rank 8 --fit-reward-rank auto --fit-transition-rank auto --fit-max-rank 10
-    --warm-start --chains 500 --episode-length 1`) was exact at 2000 samples (relative
-    error 3e-6) and lost it at 2500 (0.21) before two fixes: exact candidates tie in the
-    rank choice (rank 9 no longer beats rank 8 on rounding noise), and the previous fit
-    starts a fit at the smallest ridge instead of only at the largest."""
+@pytest.mark.parametrize("seed", [0, 1])
+def test_warm_started_auto_ranks_keep_an_exact_fit(seed: int) -> None:
+    """Ranks chosen every iteration, each fit warm-started from the last: the model error
+    never grows 10x between iterations, and once R-hat is exact it stays so.
+
+    The CLI's runs (`run --game tensor --agents 5 --actions 10 --reward-rank 8
+    --fit-reward-rank auto --fit-transition-rank auto --fit-max-rank 10 --chains 500
+    --episode-length 1 --seed S`) jumped before the fixes: seed 1 from 0.55 to 7.7 at 1500
+    samples (the refit on all entries chose its ridge again, and its winner was a swamp fit
+    extrapolating wildly; the refit now keeps the ridge the rank's candidate was validated
+    at), seed 0 from 1e-5 to 0.10 at 2500 (a rank-7 candidate "within one standard error"
+    of an exact rank-8 one: an exact best now decides the rank choice). Earlier: rank 9
+    beating rank 8 on rounding noise (exact candidates tie), and the previous fit starting
+    only at the largest ridge."""
     from tesseract_mb.cli import _streams
 
-    game_rng, run_rng = _streams(1, 2)
+    game_rng, run_rng = _streams(seed, 2)
     game = tensor_game(5, 10, 8, rng=game_rng)
     res = run_tesseract(
         game,
@@ -79,6 +85,7 @@ def test_warm_started_auto_ranks_keep_an_exact_fit() -> None:
         rng=run_rng,
     )
     errors = [h.reward_error for h in res.history]
+    assert max(b / a for a, b in zip(errors, errors[1:], strict=False)) < 10.0, errors
     first = next(i for i, e in enumerate(errors) if e < 1e-4)
     assert first <= 4, errors
     assert max(errors[first:]) < 1e-4, errors

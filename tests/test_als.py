@@ -25,8 +25,10 @@ from tensorly.base import unfold
 from tesseract_mb import generate_mmdp
 from tesseract_mb.cp import (
     CPTensor,
+    constant_cp,
     cp_rank,
     evaluate,
+    evaluate_fibers,
     random_cp,
     relative_error,
     to_dense,
@@ -39,6 +41,7 @@ from tesseract_mb.estimators.als import (
     CVFit,
     fit_cp_als,
     fit_cp_als_cv,
+    refit_cp_als,
     ridge_unit,
     unfolding_gram,
 )
@@ -666,6 +669,56 @@ def test_cv_noise_free_picks_tiny_ridge_and_recovers(seed: int) -> None:
     assert err < RECOVERY_TOL, f"seed {seed}: CV fit error {err:.2e}; scores {cv.scores}"
     # The final refit keeps all k components (a collapsed one is a fixed point of ALS).
     assert np.all(np.abs(cv.cp.weights) > 1e-3 * np.abs(cv.cp.weights).max())
+
+
+@pytest.mark.parametrize("simplex", [False, True])
+def test_refit_keeps_the_validated_ridge_and_uses_every_entry(simplex: bool) -> None:
+    """A fit validated on 80 % of the entries, refitted on all of them at its ridge: the
+    ridge and validation curve are kept, the refit (warm-started) fits every entry at least
+    as well as the candidate, and the candidate is what a drifted refit falls back to."""
+    rng = np.random.default_rng(4)
+    shape, k = (6, 5, 4), 2
+    if simplex:
+        truth = random_cp((*shape, 3), k, rng=rng, nonnegative=True)
+        coords = np.unique(rng.integers(0, shape, size=(100, 3)), axis=0)
+        values = evaluate_fibers(truth, coords, mode=-1)
+        values = values / values.sum(axis=1, keepdims=True)
+        values = values + 0.02 * rng.standard_normal(values.shape)
+        values = np.abs(values) / np.abs(values).sum(axis=1, keepdims=True)
+    else:
+        truth = random_cp(shape, k, rng=rng, nonnegative=True)
+        coords = np.unique(rng.integers(0, shape, size=(100, 3)), axis=0)
+        values = evaluate(truth, coords) * (1.0 + 0.02 * rng.standard_normal(coords.shape[0]))
+    m = coords.shape[0]
+    c = rng.integers(1, 4, m).astype(float)
+    train = rng.permutation(m)[: int(0.8 * m)]
+    kw: dict[str, Any] = {"simplex_rows": simplex, "max_iter": 3000}
+    cand = fit_cp_als_cv(coords[train], values[train], shape, k, counts=c[train], rng=0, **kw)
+    assert np.isfinite(cand.ridge), cand.scores
+    out = refit_cp_als(coords, values, shape, cand, counts=c, rng=1, **kw)
+    assert out.ridge == cand.ridge
+    assert out.fit.ridge == cand.ridge
+    np.testing.assert_array_equal(out.scores, cand.scores)
+    assert out.cp.weights.shape == cand.cp.weights.shape
+
+    def loss(cp: CPTensor) -> float:
+        pred = evaluate_fibers(cp, coords, mode=-1) if simplex else evaluate(cp, coords)
+        return float(c @ ((pred - values) ** 2).reshape(m, -1).sum(axis=1))
+
+    assert loss(out.cp) < loss(cand.cp)
+    # The constant candidate (ridge inf) is recomputed on all the entries.
+    const = CVFit(
+        CPFit(constant_cp(0.0, shape), 0, np.array([np.nan]), True, np.inf, 0),
+        cand.ridges,
+        cand.scores,
+        np.inf,
+    )
+    if not simplex:
+        out0 = refit_cp_als(coords, values, shape, const, counts=c, rng=1)
+        np.testing.assert_allclose(evaluate(out0.cp, coords[:3]), (c @ values) / c.sum())
+        assert out0.ridge == np.inf
+    with pytest.raises(TypeError, match="'chosen' parameter of refit_cp_als must be a CVFit"):
+        refit_cp_als(coords, values, shape, cand.cp, counts=c)
 
 
 # ---------------------------------------------------------------------- noisy recovery

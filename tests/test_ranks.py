@@ -54,6 +54,29 @@ def test_exact_candidates_tie_and_the_smallest_wins() -> None:
     assert one_standard_error(ranks, list(errors.values()), w, scale=0.02).rank == 9
 
 
+def test_an_exact_best_decides_against_a_heavy_tailed_miss() -> None:
+    # Measured in Algorithm 1 (tests/test_algorithm.py): a rank-7 fit of noise-free entries
+    # near-exact on most of them and off on a few, an exact rank-8 fit; the behaviour
+    # policy's greedy joint action holds most of the samples, so the effective sample size
+    # is small. The paired standard error of rank 7's difference is then its own
+    # heavy-tailed spread, above its mean, and the rule alone takes rank 7; an exact best
+    # admits only exact ties.
+    w = np.ones(400)
+    w[0] = 300.0  # the greedy joint action
+    rng = np.random.default_rng(1)
+    miss = 1e-8 * rng.random(400)
+    miss[1:4] = 1e-2 * (1.0 + rng.random(3))  # three entries missed badly
+    errors = {7: miss, 8: 1e-14 * rng.random(400), 9: 1e-14 * rng.random(400)}
+    ranks, per_entry = list(errors), list(errors.values())
+    plain = one_standard_error(ranks, per_entry, w)  # no scale: the standard-error rule
+    assert plain.rank == 7
+    assert plain.errors[0] - plain.errors[1] <= plain.standard_errors[0]
+    assert one_standard_error(ranks, per_entry, w, scale=0.05).rank == 8
+    # Not exact (held-out noise): the standard-error rule applies as before.
+    noisy = {k: e + 1e-3 * (1.0 + rng.random(400)) for k, e in errors.items()}
+    assert one_standard_error(list(noisy), list(noisy.values()), w, scale=0.05).rank == 7
+
+
 def _fit(coords, values, counts, rank, rng):
     if rank == 0:
         from tesseract_mb.cp import CPTensor

@@ -82,6 +82,7 @@ __all__ = [
     "ConvergenceWarning",
     "fit_cp_als",
     "fit_cp_als_cv",
+    "refit_cp_als",
     "ridge_unit",
     "unfolding_gram",
 ]
@@ -1314,6 +1315,46 @@ def fit_cp_als_cv(
     ridge = float(all_ridges[best])
     fit = _refit(full_pb, rank, ridge, candidates[best], (max_iter, tol), fit_rng)
     return CVFit(fit, all_ridges, scores, ridge)
+
+
+def refit_cp_als(
+    coords: ArrayLike,
+    values: ArrayLike,
+    shape: tuple[int, ...],
+    chosen: CVFit,
+    *,
+    counts: ArrayLike | None = None,
+    simplex_rows: bool = False,
+    max_iter: int = 300,
+    tol: float = 1e-7,
+    rng: int | np.random.Generator | None = None,
+) -> CVFit:
+    """A validated fit refitted on more entries at the ridge it was validated at.
+
+    ``chosen`` is a `fit_cp_als_cv` result on part of these entries (the training side of a
+    rank choice, `tesseract_mb.estimators.ranks.select_rank`). Its ridge is kept: choosing
+    it again by a second split of all the entries would validate a second time what the
+    first split already did, and at a tiny ridge the second path's winner can be a swamp
+    fit that interpolates the behaviour policy's entries and extrapolates wildly elsewhere
+    (measured in Algorithm 1 on the rank-8 tensor game, docs/planning.md: a whole-tensor
+    error of 7.4 from a candidate at 0.14). The refit starts from ``chosen``'s tensor; as
+    in `fit_cp_als_cv`, one that drifts into a wild extrapolation is replaced by it. The
+    constant tensor (ridge ``inf``) is recomputed on all the entries.
+    """
+    f = "refit_cp_als"
+    if not isinstance(chosen, CVFit):
+        raise TypeError(
+            f"The 'chosen' parameter of {f} must be a CVFit (a fit_cp_als_cv result); "
+            f"got {type(chosen).__name__}."
+        )
+    shape = tuple(check_int(s, "shape", low=1, func=f) for s in shape)
+    idx, y, c, trailing = _check_problem(coords, values, shape, counts)
+    _check_simplex(y, simplex_rows, trailing)
+    pb = _Problem(idx, y, c, shape, trailing, simplex_rows)
+    rank = int(chosen.cp.weights.shape[0]) - (1 if simplex_rows else 0)
+    winner = chosen.fit if math.isfinite(chosen.ridge) else None
+    fit = _refit(pb, rank, chosen.ridge, winner, (max_iter, tol), as_generator(rng))
+    return CVFit(fit, chosen.ridges, chosen.scores, chosen.ridge)
 
 
 def _ridge_grid(

@@ -50,7 +50,7 @@ from ..cp import CPTensor, concatenate, constant_cp, evaluate, evaluate_fibers
 from ..exceptions import ConvergenceWarning, InsufficientDataWarning
 from ..protocols import CPModelMixin
 from ..sampling import Dataset
-from .als import fit_cp_als_cv
+from .als import CVFit, fit_cp_als_cv, refit_cp_als
 from .distributions import complete_rows, shrink_to_distribution
 from .mom import MOM_RULES, select_median_of_means
 from .observations import StateObservations, group_observations
@@ -375,9 +375,13 @@ def _reward_task(
     return task
 
 
-def _warm(cp: CPTensor | None, n_components: int) -> str | CPTensor:
-    """An earlier fit as a warm start if it has the components asked for, else "svd"."""
-    return cp if cp is not None and cp.weights.shape[0] == n_components else "svd"
+def _warm(cp: CPTensor | CVFit | None, n_components: int) -> str | CPTensor | CVFit:
+    """An earlier fit as a warm start if it has the components asked for, else "svd".
+
+    A `CVFit` (a rank candidate validated on part of the data) is refitted at its ridge.
+    """
+    tensor = cp.cp if isinstance(cp, CVFit) else cp
+    return cp if tensor is not None and tensor.weights.shape[0] == n_components else "svd"
 
 
 def _fit_cp(
@@ -387,9 +391,21 @@ def _fit_cp(
     simplex_rows: bool,
     holdout: float,
     rng: np.random.Generator,
-    init: str | CPTensor = "svd",
+    init: str | CPTensor | CVFit = "svd",
 ) -> tuple[CPTensor, float]:
-    """Ridge-CV ALS over the default grid: the fitted tensor and the chosen ridge."""
+    """Ridge-CV ALS over the default grid: the fitted tensor and the chosen ridge (a
+    validated `CVFit` as ``init``: refitted at its ridge, `refit_cp_als`)."""
+    if isinstance(init, CVFit):
+        cv = refit_cp_als(
+            obs.coords,
+            values,
+            obs.shape,
+            init,
+            counts=obs.counts,
+            simplex_rows=simplex_rows,
+            rng=rng,
+        )
+        return cv.cp, cv.ridge
     cv = fit_cp_als_cv(
         obs.coords,
         values,
@@ -649,7 +665,7 @@ def _rank_candidate(
     counts: Any,
     rank: int,
     stream: Any,
-) -> CPTensor:
+) -> CPTensor | CVFit:
     """One candidate of `_choose_ranks`: the constant at rank 0, else ridge-validated ALS
     (warm-started from ``init``'s tensor of the same kind if it has the rank)."""
     if rank == 0:
@@ -669,15 +685,15 @@ def _rank_candidate(
         holdout=holdout,
         init=prev if warm else "svd",
         rng=stream,
-    ).cp
+    )
 
 
-def _fibres(cp: CPTensor, coords: Any) -> NDArray[np.float64]:
-    return evaluate_fibers(cp, coords, mode=-1)
+def _fibres(fit: CPTensor | CVFit, coords: Any) -> NDArray[np.float64]:
+    return evaluate_fibers(fit.cp if isinstance(fit, CVFit) else fit, coords, mode=-1)
 
 
-def _entries(cp: CPTensor, coords: Any) -> NDArray[np.float64]:
-    return evaluate(cp, coords)[:, None]
+def _entries(fit: CPTensor | CVFit, coords: Any) -> NDArray[np.float64]:
+    return evaluate(fit.cp if isinstance(fit, CVFit) else fit, coords)[:, None]
 
 
 def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
@@ -694,7 +710,7 @@ def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
         t = ctx.transition_rank if k2 is None else k2 + 1
         # The refit on all entries starts from the candidates that won the choice (fitted on
         # the training entries; a fresh start may land elsewhere, and an earlier iteration's
-        # fit, if any, already competed in them).
+        # fit, if any, already competed in them), at the ridges validated with them.
         return _plan_state(
             obs,
             r,

@@ -11,7 +11,9 @@ of the entry-by-entry difference between a candidate's errors and the best's. Bo
 same held-out noise, which cancels in the difference; the standard error of either mean
 alone is dominated by that noise and hides gains well below it (measured: on 2 x 10^4
 Bernoulli rewards it let the constant beat every rank, benchmarks/bench_auto_rank.py;
-ALGORITHMS.md sec. 9, "Ranks from data").
+ALGORITHMS.md sec. 9, "Ranks from data"). Noise-free entries are the exception: when the
+best candidate interpolates the held-out entries to rounding error, only candidates that do
+too tie with it (a miss on a few entries has a standard error as large as its mean).
 """
 
 from __future__ import annotations
@@ -20,11 +22,10 @@ import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-
-from ..cp import CPTensor
 
 __all__ = ["EXACT_TIE", "RankChoice", "one_standard_error", "select_rank"]
 
@@ -32,12 +33,13 @@ __all__ = ["EXACT_TIE", "RankChoice", "one_standard_error", "select_rank"]
 #: are ties (a relative RMS error of 1e-5: rounding error of an interpolating fit).
 EXACT_TIE = 1e-10
 
-#: fit(coords, values, counts, rank, rng) -> CP tensor; predict(cp, coords) -> (m, d) values
+#: fit(coords, values, counts, rank, rng) -> a fit (a CP tensor, or a result holding one);
+#: predict(fit, coords) -> (m, d) values
 Fit = Callable[
     [NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], int, np.random.Generator],
-    CPTensor,
+    Any,
 ]
-Predict = Callable[[CPTensor, NDArray[np.int64]], NDArray[np.float64]]
+Predict = Callable[[Any, NDArray[np.int64]], NDArray[np.float64]]
 
 
 @dataclass(frozen=True)
@@ -90,6 +92,8 @@ def one_standard_error(
     `EXACT_TIE` ``* scale`` of the best are ties (every candidate that interpolates
     noise-free entries to rounding error is as good as the best, so the smallest wins; the
     standard error of an exact fit's errors is itself rounding noise).
+    When the best is itself exact, the standard error is not used: a candidate that is not
+    exact on noise-free entries is wrong, however few entries it misses.
     """
     order = np.argsort(np.asarray(ranks))
     rk = np.asarray(ranks, dtype=np.int64)[order]
@@ -105,7 +109,15 @@ def one_standard_error(
     diff = e - e[best]
     var = ((diff - (err - err[best])[:, None]) ** 2) @ w / total
     se = np.sqrt(var / n_eff) if n_eff > 1 else np.full(len(rk), math.inf)
-    within = np.flatnonzero(err - err[best] <= np.maximum(se, EXACT_TIE * scale))
+    tie = EXACT_TIE * scale
+    # An exact best (noise-free held-out entries interpolated to rounding error) is
+    # decisive: only other exact candidates tie with it. The standard error of a worse
+    # candidate's difference is then that candidate's own error spread, heavy-tailed when
+    # it misses a few entries badly (measured in Algorithm 1 on the rank-8 tensor game: a
+    # rank-7 fit at 6e-5 "within one standard error" of an exact rank-8 one, and the
+    # model error jumping from 1e-5 to 0.1; docs/planning.md).
+    tol = tie if scale > 0.0 and err[best] <= tie else np.maximum(se, tie)
+    within = np.flatnonzero(err - err[best] <= tol)
     chosen = int(within.min())
     return RankChoice(int(rk[chosen]), rk, err, se, int(rk[best]))
 
