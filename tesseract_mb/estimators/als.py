@@ -645,15 +645,7 @@ def _sweep(
             ws.t -= np.outer(st.q0 @ st.c, w)
     x = ws.z
     for b, blk in enumerate(blocks):
-        # The (k, m) product of the other blocks' rows, weighted by w.
-        if nb == 1:
-            o = np.broadcast_to(w[None, :], (k, m))
-        elif b == 0:
-            o = ws.suffix[0]
-        elif b == nb - 1:
-            o = np.multiply(ws.prefix, w, out=ws.z)
-        else:
-            o = np.multiply(ws.prefix, ws.suffix[b], out=ws.z)
+        o = _outside_rows(b, nb, w, ws, (k, m))
         if trailing:
             ws.t.take(blk.groups.perm, axis=1, out=ws.ts, mode="clip")
             rhs = ws.ts
@@ -677,17 +669,7 @@ def _sweep(
         for i in blk.modes:  # applied to the block's factors before their table is gathered
             st.a[i] *= acc[i]
             acc[i] = 1.0
-        table = tl.tenalg.khatri_rao([st.a[i] for i in blk.modes])
-        if b == 0:
-            _gather(table, blk.col, ws.prefix)
-            if nb == 1:
-                np.multiply(ws.prefix, w, out=x)
-        else:
-            _gather(table, blk.col, ws.gath)
-            if b < nb - 1:
-                ws.prefix *= ws.gath
-            else:  # o (prefix * w) times the last block: the full row product
-                x *= ws.gath
+        _advance_prefix(b, nb, tl.tenalg.khatri_rao([st.a[i] for i in blk.modes]), blk, w, ws)
     d_all = acc[:n].prod(axis=0)  # x times d_all is the product of the current factors
     if trailing:
         d_all = _update_trailing(st, pb, x, d_all, ridge, norms, acc)
@@ -695,6 +677,42 @@ def _sweep(
         f *= sc
     fitted = (st.c * d_all[None, :]) @ x
     return _loss(pb, fitted, st.q0, ridge * float(np.sum(norms * norms)))
+
+
+def _outside_rows(
+    b: int, nb: int, w: NDArray[np.float64], ws: _Work, shape: tuple[int, int]
+) -> NDArray[np.float64]:
+    """The (k, m) product of the rows of every block but ``b``, weighted by w: the prefix
+    (blocks already updated this sweep) times the suffix (blocks after ``b``)."""
+    if nb == 1:
+        return np.broadcast_to(w[None, :], shape)
+    if b == 0:
+        return ws.suffix[0]
+    if b == nb - 1:
+        return np.multiply(ws.prefix, w, out=ws.z)
+    return np.multiply(ws.prefix, ws.suffix[b], out=ws.z)
+
+
+def _advance_prefix(
+    b: int,
+    nb: int,
+    table: NDArray[np.float64],
+    blk: _Block,
+    w: NDArray[np.float64],
+    ws: _Work,
+) -> None:
+    """Fold block ``b``'s updated table (its joint rows, gathered) into the prefix; after
+    the last block ``ws.z`` holds the full weighted row product."""
+    if b == 0:
+        _gather(table, blk.col, ws.prefix)
+        if nb == 1:
+            np.multiply(ws.prefix, w, out=ws.z)
+    else:
+        _gather(table, blk.col, ws.gath)
+        if b < nb - 1:
+            ws.prefix *= ws.gath
+        else:  # o (prefix * w, in ws.z) times the last block: the full row product
+            ws.z *= ws.gath
 
 
 def _suffixes(st: _State, blocks: list[_Block], w: NDArray[np.float64], ws: _Work) -> None:
