@@ -21,7 +21,7 @@ from tesseract_mb.cp import (
     scale,
     to_dense,
 )
-from tesseract_mb.estimators import convex
+from tesseract_mb.estimators import _convex_solvers, convex
 from tesseract_mb.estimators.als import ConvergenceWarning
 from tesseract_mb.estimators.convex import (
     CVXPY_MAX_ENTRIES,
@@ -232,7 +232,7 @@ def test_truncated_svd_path_matches_dense(monkeypatch):
     y = evaluate(truth, coords) + 0.01 * rng.standard_normal(coords.shape[0])
     lam = 0.05 * lam_max(coords, y, shape)
     dense = fit_square_deal(coords, y, shape, lam=lam, solver="soft-impute", tol=1e-10)
-    monkeypatch.setattr(convex, "DENSE_SVD_MAX_DIM", 8)
+    monkeypatch.setattr(_convex_solvers, "DENSE_SVD_MAX_DIM", 8)
     trunc = fit_square_deal(coords, y, shape, lam=lam, solver="soft-impute", tol=1e-10, rng=3)
     assert dense.backend == "svd"
     assert trunc.backend == "svds"
@@ -306,7 +306,7 @@ def test_max_iter_warns():
 
 
 def test_inaccurate_cvxpy_solution_warns(monkeypatch):
-    monkeypatch.setattr(convex, "SCS_MAX_ITERS", 5)
+    monkeypatch.setattr(_convex_solvers, "SCS_MAX_ITERS", 5)
     shape = (4, 4, 4, 4)
     rng = np.random.default_rng(0)
     truth = random_cp(shape, 1, rng=rng, nonnegative=True)
