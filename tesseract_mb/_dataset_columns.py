@@ -15,10 +15,6 @@ from numpy.typing import ArrayLike, NDArray
 from ._validation import as_array, check_int
 from .policies import action_counts_of
 
-#: Largest number of states a dataset declares: every policy it holds is an (|S|, n, |U|)
-#: array.
-MAX_STATES = 10**8
-
 #: Largest |S| and per-agent |U_i| a dataset may declare: models hold arrays of these sizes
 #: (next-state factors are |S| long per component, factors |U_i| long), never their product.
 MAX_STATES = 100_000
