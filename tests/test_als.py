@@ -890,11 +890,13 @@ SWEEP_CASES = [
 def test_sweeps_match_the_plain_reference(
     variant: str, k: int, ridge: float, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    import tesseract_mb.estimators._als_problem as problem_module
     import tesseract_mb.estimators.als as als_module
 
     pb = VARIANTS[variant]()
     if "block_cells" in pb:
-        monkeypatch.setattr(als_module, "_BLOCK_CELLS", pb["block_cells"])
+        # _BLOCK_CELLS is read by _Problem.blocks, in _als_problem since the split of als.py
+        monkeypatch.setattr(problem_module, "_BLOCK_CELLS", pb["block_cells"])
         layout = als_module._Problem(
             pb["coords"].astype(np.int64),
             pb["values"],

@@ -1,0 +1,411 @@
+"""The observations of a CP-ALS problem, validated and laid out once for every sweep.
+
+`_check_problem` (shared with lm.py), the per-block counting sort of the rows (`_Groups`,
+`_Block`), the reused (k, m) buffers (`_Work`), `_Problem` holding them, and the Gram
+matrices of the zero-filled unfoldings behind the SVD start (`unfolding_gram`). Used by
+`tesseract_mb.estimators.als` (which re-exports the public names) and its private modules.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse
+from numpy.typing import ArrayLike, NDArray
+
+from .._validation import MAX_RANK, SHAPE, Checked, Int, as_real, check_index_rows
+from ..sparse import row_keys
+
+__all__ = [
+    "MAX_ABS_VALUE",
+    "PROBLEM_CONSTRAINTS",
+    "_PAIRWISE_MAX_RANK",
+    "_Block",
+    "_Problem",
+    "_Work",
+    "_check_problem",
+    "_check_simplex",
+    "unfolding_gram",
+]
+
+#: Largest |value| a fit accepts: sums of squares over 10^10 samples stay finite (1e144^2 *
+#: 1e10 < 1.8e308), and no reward or probability comes near it.
+MAX_ABS_VALUE = 1e144
+
+#: The constraints of a completion problem's parameters (coords, values, shape, rank, counts),
+#: shared by the solvers' `validate_params` declarations; `_check_problem` checks them.
+PROBLEM_CONSTRAINTS: dict[str, Any] = dict(
+    coords=Checked("an int array (m, n) of entries inside shape"),
+    values=Checked("m finite values, shape (m,) or (m, d)"),
+    shape=SHAPE,
+    rank=Int(1, MAX_RANK),
+    counts=Checked("m finite non-negative weights, not all zero, or None"),
+)
+
+
+@dataclass(frozen=True, eq=False)
+class _Groups:
+    """The observations of one mode listed action by action: the scatter-sum layout.
+
+    ``perm`` holds the rows sorted by that mode's action (a counting sort, once per problem);
+    ``actions`` are the observed actions and ``starts`` / ``stops`` their segments in ``perm``
+    order, so per-action sums are contiguous segment sums (``np.add.reduceat``). A subset of
+    the rows (a training split) inherits the order without sorting again.
+    """
+
+    perm: NDArray[np.intp]
+    actions: NDArray[np.intp]
+    starts: NDArray[np.intp]
+    stops: NDArray[np.intp]
+    size: int
+
+    @staticmethod
+    def build(col: NDArray[np.intp], size: int) -> _Groups:
+        # A 16-bit key makes numpy's stable argsort a radix sort: O(m), not O(m log m).
+        key = col.astype(np.uint16) if size <= 2**16 else col
+        return _Groups._segments(np.argsort(key, kind="stable"), col, size)
+
+    @staticmethod
+    def _segments(perm: NDArray[np.intp], col: NDArray[np.intp], size: int) -> _Groups:
+        counts = np.bincount(col, minlength=size)
+        stops = np.cumsum(counts)
+        actions = np.flatnonzero(counts)
+        return _Groups(
+            perm.astype(np.intp, copy=False),
+            actions,
+            (stops - counts)[actions],
+            stops[actions],
+            size,
+        )
+
+    def subset(self, new_row: NDArray[np.intp], col: NDArray[np.intp]) -> _Groups:
+        """The grouping of a subset of rows; ``new_row[r]`` is row r's index in it, or -1."""
+        p = new_row[self.perm]
+        return _Groups._segments(p[p >= 0], col, self.size)
+
+
+@dataclass(frozen=True, eq=False)
+class _Block:
+    """Consecutive modes swept together, their rows grouped by the modes' joint action (cell).
+
+    The other modes' row products are fixed while a block's modes are updated in turn
+    (Gauss-Seidel order), so their sums of z z^T and z t per cell are taken in one pass over
+    the observations per block; each mode's normal equations are then sums over the cells,
+    weighted by the block's other factor rows (|cells| <= 4096, not m). At n = 10, |U| = 10
+    a sweep makes 4 passes instead of 10; a one-mode block is the plain per-mode update.
+    """
+
+    modes: tuple[int, ...]
+    sizes: tuple[int, ...]
+    col: NDArray[np.intp]  # (m,) the joint index over the block's modes, row-major
+    groups: _Groups  # rows cell by cell; groups.actions are the observed cells
+    digits: tuple[NDArray[np.intp], ...]  # per mode of the block: each observed cell's action
+    seen: tuple[NDArray[np.intp], ...]  # per mode of the block: its actions in some cell
+    yw: NDArray[np.float64] | None  # w y in cell order (1, m) for scalar values, else None
+
+    @staticmethod
+    def of(
+        modes: tuple[int, ...],
+        sizes: tuple[int, ...],
+        col: NDArray[np.intp],
+        g: _Groups,
+        yw: NDArray[np.float64] | None,
+    ) -> _Block:
+        raw = np.unravel_index(g.actions, sizes) if len(modes) > 1 else (g.actions,)
+        digits = tuple(np.asarray(d, dtype=np.intp) for d in raw)
+        seen = tuple(np.unique(d) for d in digits)
+        return _Block(modes, sizes, col, g, digits, seen, None if yw is None else yw[:, g.perm])
+
+
+#: Most joint actions (cells) of a block of modes swept together (`_Block`) and of a group
+#: whose row products are gathered from one table (`_Problem.blocks`).
+_BLOCK_CELLS = 4096
+
+#: Largest rank whose per-action Gram matrices are summed from the k (k + 1) / 2 products
+#: of factor rows (one ``np.add.reduceat`` for all actions); above it one small GEMM per
+#: action is faster (measured at m = 6 10^4: 10 % faster pairwise at k = 2, 25 % slower at 4).
+#: Above it a sweep also takes one mode per block: a GEMM per cell of a block (up to
+#: `_BLOCK_CELLS` of them, a Python loop) would cost more than it saves.
+_PAIRWISE_MAX_RANK = 3
+
+
+class _Work:
+    """The (k, m) buffers of one problem and rank, reused by every sweep, restart and ridge.
+
+    Allocating them per sweep costs more than the arithmetic at m ~ 10^5: every fresh large
+    array is page-faulted in again.
+    """
+
+    def __init__(self, n: int, k: int, m: int, trailing: bool) -> None:
+        self.pairs = [(p, q) for p in range(k) for q in range(p, k)]
+        # Entry (p, q) of a k x k Gram block is pairwise product number full[p k + q].
+        self.iu = np.array([p for p, _ in self.pairs], dtype=np.intp)
+        self.ju = np.array([q for _, q in self.pairs], dtype=np.intp)
+        index = {pq: i for i, pq in enumerate(self.pairs)}
+        self.full = np.array(
+            [index[(min(p, q), max(p, q))] for p in range(k) for q in range(k)], dtype=np.intp
+        )
+        self.suffix = np.empty((max(n - 1, 1), k, m))
+        self.prefix = np.empty((k, m))
+        self.z = np.empty((k, m))
+        self.zs = np.empty((k, m))
+        self.gath = np.empty((k, m))
+        self.t = np.empty((k, m)) if trailing else self.gath[:0]
+        self.ts = np.empty((k, m)) if trailing else self.gath[:0]
+        rows = len(self.pairs) + k if k <= _PAIRWISE_MAX_RANK else k
+        self.prods = np.empty((rows, m))
+
+
+@dataclass
+class _Problem:
+    """Validated observations, with everything the sweeps reuse built once.
+
+    Every (m,) quantity is held weighted by w = sqrt(c): the objective is then the plain
+    squared distance ||w y - w T(u)||^2, and the count weights never need a pass of their own.
+    """
+
+    idx: NDArray[np.int64]
+    y: NDArray[np.float64]
+    c: NDArray[np.float64]
+    shape: tuple[int, ...]
+    trailing: bool
+    simplex_rows: bool
+    #: How to group a subset from its parent's groups (parent, new_row), instead of sorting.
+    _parent: tuple[_Problem, NDArray[np.intp]] | None = None
+    cols: list[NDArray[np.intp]] = field(init=False)
+    w: NDArray[np.float64] = field(init=False)
+    yw: NDArray[np.float64] = field(init=False)
+    _svd_dirs: dict[int, NDArray[np.float64]] = field(init=False, default_factory=dict)
+    _sweep_blocks: dict[bool, list[_Block]] = field(init=False, default_factory=dict)
+    _work: dict[int, _Work] = field(init=False, default_factory=dict)
+    _blocks: list[tuple[tuple[int, ...], NDArray[np.intp]]] | None = field(init=False, default=None)
+
+    def __post_init__(self) -> None:
+        self.cols = [np.ascontiguousarray(self.idx[:, i], dtype=np.intp) for i in range(self.n)]
+        self.w = np.sqrt(self.c)
+        self.yw = np.ascontiguousarray(self.y.T * self.w[None, :])  # (d, m)
+
+    def sweep_blocks(self, rank: int) -> list[_Block]:
+        """The `_Block` s of a sweep at ``rank``: `blocks` up to rank `_PAIRWISE_MAX_RANK`,
+        one mode each above it. Built when first needed (never for held-out entries, which
+        are only scored): inherited from the parent problem's order, or sorted."""
+        joint = rank <= _PAIRWISE_MAX_RANK
+        if joint not in self._sweep_blocks:
+            layout = self.blocks() if joint else [((j,), c) for j, c in enumerate(self.cols)]
+            sizes = [tuple(self.shape[i] for i in modes) for modes, _ in layout]
+            if self._parent is not None:
+                parent, new_row = self._parent
+                groups = [
+                    b.groups.subset(new_row, col)
+                    for b, (_, col) in zip(parent.sweep_blocks(rank), layout, strict=True)
+                ]
+            else:
+                groups = [
+                    _Groups.build(col, math.prod(sz))
+                    for (_, col), sz in zip(layout, sizes, strict=True)
+                ]
+            yw = None if self.trailing else self.yw
+            self._sweep_blocks[joint] = [
+                _Block.of(modes, sz, col, g, yw)
+                for (modes, col), sz, g in zip(layout, sizes, groups, strict=True)
+            ]
+        return self._sweep_blocks[joint]
+
+    @property
+    def n(self) -> int:
+        return len(self.shape)
+
+    @property
+    def m(self) -> int:
+        return int(self.idx.shape[0])
+
+    def subset(self, rows: NDArray[np.intp]) -> _Problem:
+        """The problem on ``rows`` (in that order), its groupings inherited, not re-sorted."""
+        new_row = np.full(self.m, -1, dtype=np.intp)
+        new_row[rows] = np.arange(rows.shape[0])
+        return _Problem(
+            self.idx[rows],
+            self.y[rows],
+            self.c[rows],
+            self.shape,
+            self.trailing,
+            self.simplex_rows,
+            (self, new_row),
+        )
+
+    def work(self, rank: int) -> _Work:
+        if rank not in self._work:
+            self._work[rank] = _Work(self.n, rank, self.m, self.trailing)
+        return self._work[rank]
+
+    def blocks(self) -> list[tuple[tuple[int, ...], NDArray[np.intp]]]:
+        """Consecutive modes grouped while their joint actions number at most `_BLOCK_CELLS`,
+        each group with its joint index (row-major over the group's modes).
+
+        A full row product from the small table of a group (at most `_BLOCK_CELLS` x k)
+        gathers once per group instead of once per mode: 4 gathers instead of 10 at n = 10,
+        |U| = 10.
+        """
+        if self._blocks is None:
+            self._blocks = []
+            i = 0
+            while i < self.n:
+                modes, size, joint = [i], self.shape[i], self.cols[i]
+                while i + len(modes) < self.n:
+                    nxt = i + len(modes)
+                    if size * self.shape[nxt] > _BLOCK_CELLS:
+                        break
+                    joint = joint * self.shape[nxt] + self.cols[nxt]
+                    size *= self.shape[nxt]
+                    modes.append(nxt)
+                self._blocks.append((tuple(modes), joint))
+                i += len(modes)
+        return self._blocks
+
+    def intercept(self) -> NDArray[np.float64]:
+        """q_0 of the constant fit: the count-weighted mean row (renormalised)."""
+        q0 = (self.c @ self.y) / self.c.sum()
+        return q0 + (1.0 - q0.sum()) / q0.shape[0]
+
+    @functools.cached_property
+    def start(self) -> tuple[NDArray[np.float64], float]:
+        """The starting q_0 (the intercept, or zeros) and the rms of the rest of the data."""
+        d = self.y.shape[1]
+        q0 = self.intercept() if self.simplex_rows else np.zeros(d)
+        target = self.y - q0[None, :]
+        rms = float(np.sqrt(np.average(np.sum(target**2, axis=1), weights=self.c) / max(d, 1)))
+        return q0, rms or 1.0
+
+    @functools.cached_property
+    def free_power(self) -> float:
+        """sum_j c_j ||y_j - q_0||^2 (q_0 the starting intercept, zero without simplex rows)."""
+        q0 = self.start[0]
+        return float(np.sum(self.c @ (self.y - q0[None, :]) ** 2))
+
+    def svd_directions(self, mode: int) -> NDArray[np.float64]:
+        """Eigenvectors (descending) of the Gram matrix of the zero-filled unfolding, cached."""
+        if not self._svd_dirs:
+            target = self.y - self.intercept()[None, :] if self.simplex_rows else self.y
+            for j, g in enumerate(_unfolding_grams(self.cols, target, self.shape)):
+                self._svd_dirs[j] = np.linalg.eigh(g)[1][:, ::-1]
+        return self._svd_dirs[mode]
+
+
+def _check_problem(
+    coords: ArrayLike,
+    values: ArrayLike,
+    shape: tuple[int, ...],
+    counts: ArrayLike | None,
+    func: str = "fit_cp_als",
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], bool]:
+    """Validated (coords, values as (m, d), counts, whether values had a trailing mode);
+    errors name ``func`` (the completion solvers share this check)."""
+    idx = check_index_rows(coords, shape, "coords", func, min_rows=1)
+    m = idx.shape[0]
+    y = as_real(values, "values", func)
+    trailing = y.ndim == 2
+    if y.ndim == 1:
+        y = y[:, None]
+    if y.ndim != 2 or y.shape[0] != m:
+        raise ValueError(
+            f"The 'values' parameter of {func} must have shape ({m},) or ({m}, d). "
+            f"Got {np.shape(values)}."
+        )
+    if not np.all(np.isfinite(y)):
+        raise ValueError(f"The 'values' parameter of {func} contains NaN or infinity.")
+    if np.max(np.abs(y)) > MAX_ABS_VALUE:
+        raise ValueError(
+            f"The 'values' parameter of {func} must lie in [-{MAX_ABS_VALUE:.0e}, "
+            f"{MAX_ABS_VALUE:.0e}] (their squares, summed over the samples, enter the normal "
+            f"equations). Got {float(np.max(np.abs(y))):.3g}; rescale them."
+        )
+    if counts is None:
+        c = np.ones(m)
+    else:
+        c = as_real(counts, "counts", func)
+        if c.shape != (m,) or not np.all(np.isfinite(c)) or c.min() < 0 or not c.sum() > 0:
+            raise ValueError(
+                f"The 'counts' parameter of {func} must be {m} finite non-negative weights, "
+                "not all zero."
+            )
+    return idx, y, c, trailing
+
+
+def _check_simplex(y: NDArray[np.float64], simplex_rows: bool, trailing: bool) -> None:
+    if simplex_rows and not trailing:
+        raise ValueError("simplex_rows=True needs values of shape (m, d) with a trailing mode.")
+    if simplex_rows and np.abs(y.sum(axis=1) - 1.0).max() > 1e-9:
+        raise ValueError("simplex_rows=True needs every observed row of 'values' to sum to one.")
+
+
+def unfolding_gram(
+    coords: NDArray[np.int64], values: NDArray[np.float64], shape: tuple[int, ...], mode: int
+) -> NDArray[np.float64]:
+    """Gram matrix X_(mode) X_(mode)^T of the mode-``mode`` unfolding of a sparse tensor.
+
+    The zero-filled tensor has ``values`` (m,) or (m, d) at ``coords``; with a trailing
+    dimension it is order n+1 and ``mode = n`` unfolds the trailing mode. Entries are grouped
+    on the other modes' keys (one sort), O(m log m + m |U|): an |U| x |U| matrix, never the
+    |U|^(n-1) columns. A column holding one entry only adds to the diagonal (a bincount);
+    the sparse product runs over the columns holding several, few when the data are sparse.
+    """
+    y = values if values.ndim == 2 else values[:, None]
+    n = len(shape)
+    if mode == n:
+        return y.T @ y
+    others = [i for i in range(n) if i != mode]
+    sizes = tuple(shape[i] for i in others)
+    if math.prod(sizes) >= 2**62:  # byte keys
+        keys: NDArray[Any] = row_keys(coords[:, others], sizes)
+    else:  # the row-major index over the other modes
+        keys = np.zeros(coords.shape[0], dtype=np.int64)
+        for i, size in zip(others, sizes, strict=True):
+            keys *= size
+            keys += coords[:, i]
+    return _mode_gram(coords[:, mode], keys, y, shape[mode])
+
+
+def _unfolding_grams(
+    cols: list[NDArray[np.intp]], y: NDArray[np.float64], shape: tuple[int, ...]
+) -> list[NDArray[np.float64]]:
+    """`unfolding_gram` of every joint-action mode, the column keys from one linear index."""
+    n = len(shape)
+    if math.prod(shape) >= 2**62 or n == 1:
+        idx = np.stack(cols, axis=1)
+        return [unfolding_gram(idx, y, shape, j) for j in range(n)]
+    strides = [math.prod(shape[i + 1 :]) for i in range(n)]
+    full = np.zeros(cols[0].shape[0], dtype=np.int64)
+    for col, stride in zip(cols, strides, strict=True):
+        full += col * stride
+    return [_mode_gram(cols[j], full - cols[j] * strides[j], y, shape[j]) for j in range(n)]
+
+
+def _mode_gram(
+    act: NDArray[Any], keys: NDArray[Any], y: NDArray[np.float64], size: int
+) -> NDArray[np.float64]:
+    """sum over columns (equal ``keys``) of x x^T, x the column's values at rows ``act``."""
+    if keys.dtype == np.int64:
+        srt = np.sort(keys)
+        repeated = srt[1:][srt[1:] == srt[:-1]]
+        shared = np.isin(keys, repeated) if repeated.size else np.zeros(keys.shape[0], bool)
+    else:  # byte keys (more than 2^62 columns)
+        _, inv, per = np.unique(keys, return_inverse=True, return_counts=True)
+        shared = per[inv.ravel()] > 1
+    out = np.zeros((size, size))
+    sq = np.einsum("ij,ij->i", y, y)
+    sq[shared] = 0.0
+    out[np.diag_indices(size)] = np.bincount(act, weights=sq, minlength=size)
+    if shared.any():
+        d = y.shape[1]
+        _, sub = np.unique(keys[shared], return_inverse=True)
+        n_cols = int(sub.max()) + 1
+        # Columns (other-mode key, t): duplicates are summed by the COO -> CSR conversion.
+        keys_t = (sub.ravel()[:, None] * d + np.arange(d)[None, :]).ravel()
+        rows_t = np.repeat(act[shared], d)
+        x = scipy.sparse.csr_matrix((y[shared].ravel(), (rows_t, keys_t)), shape=(size, n_cols * d))
+        out += (x @ x.T).toarray()
+    return out
