@@ -64,22 +64,18 @@ from ..cp import CPTensor
 from ..exceptions import ConvergenceWarning
 
 # The layout, the sweep, the descent at one ridge and the ridge path live in private
-# modules (issue 16); what other files import from here still comes from here, re-exported
-# (the "as" form) or used here (CPFit, PROBLEM_CONSTRAINTS, _check_problem and
-# unfolding_gram by lm.py, _Problem by the tests).
+# modules (issue 16). What other files import from here still comes from here: the names
+# in __all__ (CPFit, unfolding_gram), and the others re-exported explicitly ("as" form).
 from ._als_descent import WATCH_SWEEPS as WATCH_SWEEPS  # re-exported
 from ._als_descent import CPFit, _fit
 from ._als_path import EXTRAPOLATION_GUARD as EXTRAPOLATION_GUARD  # re-exported
 from ._als_path import _extrapolates as _extrapolates  # re-exported (tests)
 from ._als_path import _refit, _ridge_path
 from ._als_problem import MAX_ABS_VALUE as MAX_ABS_VALUE  # re-exported
-from ._als_problem import (
-    PROBLEM_CONSTRAINTS,
-    _check_problem,
-    _check_simplex,
-    _Problem,
-    unfolding_gram,
-)
+from ._als_problem import PROBLEM_CONSTRAINTS as PROBLEM_CONSTRAINTS  # re-exported (lm.py)
+from ._als_problem import _check_problem as _check_problem  # re-exported (lm.py)
+from ._als_problem import _check_simplex, unfolding_gram
+from ._als_problem import _Problem as _Problem  # re-exported (tests)
 
 __all__ = [
     "INITS",
