@@ -15,6 +15,11 @@ components for |S| >= 2 and Q^pi(s) can exceed rank k1 + k2), or the ``"shared"`
 share their action and next-state factors), and `tensor_game` (Appendix C.3).
 """
 
+# size: not split (issue 16). Moved verbatim, MMDP needs import_dense (MMDP.from_dense calls
+# it) and generate_mmdp (MMDP.step's example calls it) in its own module, over 750 lines, as
+# both call MMDP (a module of theirs imported there would be a cycle). One import line added
+# to that example would allow the split into model, generators and files.
+
 from __future__ import annotations
 
 import math
