@@ -33,6 +33,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _parallel
+
+# re-exported: the greedy steps and Pi_k (with its limits) moved to private modules
+from ._planning_greedy import IMPROVEMENTS, greedy_actions, improve_policy
+from ._planning_projection import MAX_PLAN_RANK, ProjectionResult, _check_projectable, project_rank
+from ._planning_projection import PROJECT_MAX_COMPONENTS as PROJECT_MAX_COMPONENTS
 from ._validation import (
     MAX_EXHAUSTIVE,
     MAX_ITER,
@@ -42,32 +47,17 @@ from ._validation import (
     Checked,
     Flag,
     Int,
-    Options,
     Real,
     as_generator,
     as_real,
     check_float,
-    shown,
     validate_params,
 )
-from .cp import (
-    CPTensor,
-    as_cp,
-    concatenate,
-    constant_cp,
-    cp_rank,
-    cp_shape,
-    distance,
-    max_entry,
-    norm,
-)
+from .cp import CPTensor, as_cp, concatenate, constant_cp, cp_rank, cp_shape, distance
 from .exceptions import ConvergenceWarning, InvalidParameterError
-from .policies import check_policy, deterministic_policy, mix_policies, uniform_policy
+from .policies import check_policy, deterministic_policy, uniform_policy
 from .protocols import CPModelMixin, Model
 
-#: Largest rank of Pi_k: Q^pi(s) has rank at most k1 + k2 |S| (Theorem 1), and a projection
-#: onto more components than that is the identity; far above, the request is a mistake.
-MAX_PLAN_RANK = 10**6
 #: Largest ``n_iter`` of `bellman_iteration`: an iteration of even a two-state model costs about
 #: 2 ms (a backup and a Pi_k projection per state), so 10^4 take tens of seconds, and Q_t
 #: converges as gamma^t (10^4 iterations reach 4.5e-5 at gamma = 0.999).
@@ -94,10 +84,6 @@ __all__ = [
     "q_distance",
     "state_values",
 ]
-
-IMPROVEMENTS: tuple[str, ...] = ("greedy", "epsilon-greedy", "softmax")
-#: Largest number of input components `project_rank` accepts (its Gram matrices are K x K).
-PROJECT_MAX_COMPONENTS = 4096
 
 
 # ---------------------------------------------------------------------- the model
@@ -190,16 +176,6 @@ def _check_q(q: Sequence[CPTensor], pm: PlanningModel, name: str = "q") -> tuple
         if cp_shape(x) != pm.action_shape:
             raise ValueError(f"'{name}[{s}]' has shape {cp_shape(x)}; expected {pm.action_shape}.")
     return out
-
-
-def _q_states(q: Sequence[CPTensor], func: str) -> tuple[CPTensor, ...]:
-    """Q as one CP tensor per state, checked (no model to compare the count with)."""
-    if isinstance(q, (CPTensor, str, bytes)) or not isinstance(q, Sequence) or len(q) == 0:
-        raise InvalidParameterError(
-            f"The 'q' parameter of {func} must be a non-empty sequence of CP tensors (one per "
-            f"state). Got {shown(q)} instead."
-        )
-    return tuple(as_cp(x, name=f"q[{s}]") for s, x in enumerate(q))
 
 
 # ---------------------------------------------------------------------- Bellman operator
@@ -354,207 +330,6 @@ def _state_weights(weights: ArrayLike | None, n_states: int, name: str) -> NDArr
     return rho
 
 
-# ---------------------------------------------------------------------- Pi_k
-@dataclass(frozen=True, eq=False)
-class ProjectionResult:
-    """Result of `project_rank`.
-
-    Attributes
-    ----------
-    cp : CPTensor
-        The rank-k approximation (the input itself if its rank is at most k).
-    error : float
-        ||cp - input||_F.
-    relative_error : float
-        error / ||input||_F.
-    n_iter : int
-    converged : bool
-    """
-
-    cp: CPTensor
-    error: float
-    relative_error: float
-    n_iter: int
-    converged: bool
-
-
-def _merge_parallel(t: CPTensor, tol: float = 1e-13) -> CPTensor:
-    """The same tensor with parallel components (equal up to scale) merged into one.
-
-    Components r, q are parallel when the cosine prod_i <a_ri, a_qi> / (|a_ri| |a_qi|) of
-    their rank-1 terms is +-1 (to ``tol``); e.g. Bellman backups of a CP Q repeat the action
-    factors of P(s) state after state. O(K^2 n |U|). Zero components are dropped.
-    """
-    norms = np.prod([np.linalg.norm(f, axis=0) for f in t.factors], axis=0)
-    w = t.weights * norms
-    live = np.flatnonzero(np.abs(w) > 0)
-    if live.size == 0:
-        return CPTensor((np.zeros(1), [f[:, :1].copy() for f in t.factors]))
-    unit = [f[:, live] / np.linalg.norm(f[:, live], axis=0) for f in t.factors]
-    cos = np.prod([u.T @ u for u in unit], axis=0)
-    taken = np.zeros(live.size, dtype=bool)
-    keep, weights = [], []
-    for r in range(live.size):
-        if taken[r]:
-            continue
-        group = (~taken) & (np.abs(np.abs(cos[r]) - 1.0) <= tol)
-        taken |= group
-        keep.append(r)
-        weights.append(float(np.sum(w[live][group] * np.sign(cos[r][group]))))
-    return CPTensor((np.array(weights), [u[:, keep].copy() for u in unit]))
-
-
-def _projection_init(
-    t: CPTensor, rank: int, rng: np.random.Generator, random: bool
-) -> list[NDArray[np.float64]]:
-    k_in = cp_rank(t)
-    if random:
-        return [rng.standard_normal((f.shape[0], rank)) for f in t.factors]
-    # The `rank` heaviest components (weight times factor norms), the rest random and small.
-    size = np.abs(t.weights) * np.prod([np.linalg.norm(f, axis=0) for f in t.factors], axis=0)
-    top = np.argsort(size)[::-1][: min(rank, k_in)]
-    factors = [f[:, top].copy() for f in t.factors]
-    factors[0] = factors[0] * t.weights[top][None, :]
-    if rank > top.size:
-        factors = [
-            np.hstack([f, 1e-3 * rng.standard_normal((f.shape[0], rank - top.size))])
-            for f in factors
-        ]
-    return factors
-
-
-def _project_als(
-    t: CPTensor, factors: list[NDArray[np.float64]], max_iter: int, tol: float
-) -> tuple[list[NDArray[np.float64]], int, bool]:
-    """ALS for min ||X - T||_F over rank-k X: A_j = T_j diag(w) H_j (G_j)^+, Gram-matrix MTTKRP.
-
-    H_j = prod_{i != j} (T_i^T X_i) (K x k) and G_j = prod_{i != j} (X_i^T X_i) (k x k): a
-    mode update costs O(n |U| k K + k^3).
-    """
-    n = len(factors)
-    cross = [tf.T @ xf for tf, xf in zip(t.factors, factors, strict=True)]  # (K, k)
-    gram = [xf.T @ xf for xf in factors]
-    t_sq = float(
-        (np.outer(t.weights, t.weights) * np.prod([f.T @ f for f in t.factors], axis=0)).sum()
-    )
-    prev = math.inf
-    for it in range(1, max_iter + 1):
-        for j in range(n):
-            h = np.prod([cross[i] for i in range(n) if i != j], axis=0)
-            g = np.prod([gram[i] for i in range(n) if i != j], axis=0)
-            rhs = t.factors[j] @ (t.weights[:, None] * h)  # (|U_j|, k)
-            # lstsq: G is singular when components vanish or duplicate.
-            factors[j] = np.linalg.lstsq(g, rhs.T, rcond=None)[0].T
-            cross[j] = t.factors[j].T @ factors[j]
-            gram[j] = factors[j].T @ factors[j]
-        # ||X - T||^2 = ||X||^2 - 2 <X, T> + ||T||^2, all through the Gram matrices.
-        x_sq = float(np.prod(gram, axis=0).sum())
-        xt = float((t.weights[:, None] * np.prod(cross, axis=0)).sum())
-        err_sq = max(x_sq - 2 * xt + t_sq, 0.0)
-        if abs(prev - err_sq) <= tol * max(t_sq, 1e-300):
-            return factors, it, True
-        prev = err_sq
-    return factors, max_iter, False
-
-
-def _check_projectable(components: int, what: str, func: str) -> None:
-    """Pi_k compares every pair of its input's K components: refuse K above the limit."""
-    if components > PROJECT_MAX_COMPONENTS:
-        raise ValueError(
-            f"{what} of {func} has {components} components; Pi_k compares every pair of them "
-            f"(K x K Gram matrices), which is refused above {PROJECT_MAX_COMPONENTS}. The exact "
-            "CP form of a tabular model has one component per observed joint action: evaluate "
-            "its policies exactly (no rank), or plan on a CP model."
-        )
-
-
-@validate_params(
-    cp=Checked("a CP tensor"),
-    rank=Int(1, MAX_PLAN_RANK),
-    init=Checked("a CP tensor of rank components, or None"),
-    n_restarts=Int(1, MAX_RESTARTS),
-    max_iter=Int(1, MAX_ITER),
-    tol=Real(0.0, low_open=True),
-    rng=SEED,
-)
-def project_rank(
-    cp: CPTensor,
-    rank: int,
-    *,
-    init: CPTensor | None = None,
-    n_restarts: int = 1,
-    max_iter: int = 500,
-    tol: float = 1e-14,
-    rng: int | np.random.Generator | None = None,
-) -> ProjectionResult:
-    """Pi_k: a rank-``rank`` approximation of a CP tensor by ALS on its factors, never densified.
-
-    A tensor with at most ``rank`` components is returned as it is (its own best rank-k
-    approximation), and so is one whose parallel components, once merged, are at most
-    ``rank``. Otherwise the first fit starts from ``init`` (a warm start of ``rank``
-    components, e.g. the previous Bellman iterate) or from the ``rank`` heaviest input
-    components; further restarts start at random; the smallest error wins.
-
-    Parameters
-    ----------
-    cp : CPTensor
-    rank : int >= 1
-    init : CPTensor, optional
-    n_restarts : int >= 1, default 1
-    max_iter : int >= 1, default 500
-    tol : float > 0, default 1e-14
-        Stop when the squared error changes by less than ``tol * ||cp||^2`` in a sweep.
-    rng : int, Generator or None
-
-    Returns
-    -------
-    ProjectionResult
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> from tesseract_mb.cp import random_cp, concatenate
-    >>> t = random_cp((5, 5, 5), 2, rng=np.random.default_rng(0))
-    >>> res = project_rank(concatenate(t, t), 2)  # 4 components, rank 2 really
-    >>> res.cp.weights.shape[0], bool(res.relative_error < 1e-7)
-    (2, True)
-    """
-    f = "project_rank"
-    t = as_cp(cp)
-    if cp_rank(t) <= rank:
-        return ProjectionResult(t, 0.0, 0.0, 0, True)
-    _check_projectable(cp_rank(t), "The 'cp' parameter", f)
-    original = t
-    t_norm = norm(original)
-    merged = _merge_parallel(t)
-    if cp_rank(merged) <= rank:
-        err = distance(merged, original)
-        return ProjectionResult(merged, err, err / t_norm if t_norm > 0 else 0.0, 0, True)
-    t = merged
-    gen = as_generator(rng)
-    best: ProjectionResult | None = None
-    for r, stream in enumerate(gen.spawn(n_restarts)):
-        if r == 0 and init is not None:
-            w = as_cp(init, name="init")
-            if cp_shape(w) != cp_shape(t) or cp_rank(w) != rank:
-                raise ValueError(
-                    f"The 'init' of {f} must have shape {cp_shape(t)} and {rank} components. "
-                    f"Got {cp_shape(w)} with {cp_rank(w)}."
-                )
-            factors = [x.copy() for x in w.factors]
-            factors[0] = factors[0] * w.weights[None, :]
-        else:
-            factors = _projection_init(t, rank, stream, random=r > 0)
-        factors, it, conv = _project_als(t, factors, max_iter, tol)
-        x = CPTensor((np.ones(rank), factors))
-        err = distance(x, original)  # against the input, not the merged tensor
-        res = ProjectionResult(x, err, err / t_norm if t_norm > 0 else 0.0, it, conv)
-        if best is None or res.error < best.error:
-            best = res
-    assert best is not None
-    return best
-
-
 # ---------------------------------------------------------------------- iteration
 @dataclass(frozen=True, eq=False)
 class IterationResult:
@@ -682,153 +457,6 @@ def bellman_iteration(
 
 
 # ---------------------------------------------------------------------- improvement
-def _best_responses(
-    cp: CPTensor, start: NDArray[np.intp], max_rounds: int
-) -> tuple[NDArray[np.intp], float]:
-    """Coordinate ascent over agents from ``start``: each agent takes its best action given
-    the others, until no agent changes (a local maximum); O(n k |U|) per agent update."""
-    u = start.copy()
-    n = len(cp.factors)
-    rows = np.array([cp.factors[i][u[i]] for i in range(n)])  # (n, k)
-    for _ in range(max_rounds):
-        changed = False
-        for i in range(n):
-            others = cp.weights * np.prod(np.delete(rows, i, axis=0), axis=0)
-            scores = cp.factors[i] @ others
-            a = int(np.argmax(scores))
-            if scores[a] > scores[u[i]] + 1e-15 * max(abs(scores[a]), 1.0):
-                u[i] = a
-                rows[i] = cp.factors[i][a]
-                changed = True
-        if not changed:
-            break
-    value = float((cp.weights * np.prod(rows, axis=0)).sum())
-    return u, value
-
-
-@validate_params(
-    q=Checked("a non-empty sequence of CP tensors, one per state"),
-    exact_max_entries=Int(1, MAX_EXHAUSTIVE),
-    n_restarts=Int(1, MAX_RESTARTS),
-    max_rounds=Int(1, MAX_ITER),
-    rng=SEED,
-)
-def greedy_actions(
-    q: Sequence[CPTensor],
-    *,
-    exact_max_entries: int = 10**6,
-    n_restarts: int = 16,
-    max_rounds: int = 100,
-    rng: int | np.random.Generator | None = None,
-) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
-    """argmax_u Q(s)(u) for every state: the joint actions (|S|, n) and their values (|S|,).
-
-    Exact (an exhaustive search in chunks, `max_entry`) when the
-    joint space has at most ``exact_max_entries`` entries; otherwise alternating per-agent
-    best responses from the heaviest component's per-agent argmax and ``n_restarts - 1``
-    random joint actions, the best local maximum kept (not guaranteed global).
-    """
-    f = "greedy_actions"
-    q = _q_states(q, f)
-    gen = as_generator(rng)
-    acts, vals = [], []
-    for cp in q:
-        shape = cp_shape(cp)
-        if math.prod(shape) <= exact_max_entries:
-            value, index = max_entry(cp, max_entries=exact_max_entries)
-            acts.append(np.array(index, dtype=np.intp))
-            vals.append(value)
-            continue
-        # Start 0: per agent, the argmax of the heaviest component (exact for rank 1 with
-        # nonnegative factors); the other starts are random joint actions.
-        size = np.abs(cp.weights) * np.prod([np.abs(a).max(axis=0) for a in cp.factors], axis=0)
-        heavy = int(np.argmax(size))
-        sign = 1.0 if cp.weights[heavy] >= 0 else -1.0
-        first = [
-            int(np.argmax((sign if i == 0 else 1.0) * a[:, heavy]))
-            for i, a in enumerate(cp.factors)
-        ]
-        starts = [np.array(first, dtype=np.intp)]
-        starts += [gen.integers(0, np.array(shape)).astype(np.intp) for _ in range(n_restarts - 1)]
-        best_u, best_v = None, -math.inf
-        for st in starts:
-            u, v = _best_responses(cp, st, max_rounds)
-            if v > best_v:
-                best_u, best_v = u, v
-        assert best_u is not None
-        acts.append(best_u)
-        vals.append(best_v)
-    return np.array(acts, dtype=np.intp), np.array(vals)
-
-
-@validate_params(
-    q=Checked("a non-empty sequence of CP tensors, one per state"),
-    kind=Options(IMPROVEMENTS),
-    epsilon=Real(0.0, 1.0),
-    temperature=Real(0.0, low_open=True),
-    exact_max_entries=Int(1, MAX_EXHAUSTIVE),
-    n_restarts=Int(1, MAX_RESTARTS),
-    actions=Checked("greedy joint actions, an int array (|S|, n), or None"),
-    rng=SEED,
-)
-def improve_policy(
-    q: Sequence[CPTensor],
-    *,
-    kind: str = "greedy",
-    epsilon: float = 0.1,
-    temperature: float = 1.0,
-    exact_max_entries: int = 10**6,
-    n_restarts: int = 16,
-    actions: ArrayLike | None = None,
-    rng: int | np.random.Generator | None = None,
-) -> NDArray[np.float64]:
-    """A factorised policy (|S|, n, |U|) from Q: greedy, epsilon-greedy or softmax.
-
-    ``actions`` (|S|, n), if given, are the greedy joint actions to build on (e.g. from a
-    `greedy_actions` call already made); otherwise they are searched for.
-
-    - ``"greedy"``: every agent plays its part of the greedy joint action (deterministic).
-    - ``"epsilon-greedy"``: each agent plays it with probability 1 - epsilon and a uniform
-      action otherwise, so every action keeps probability at least epsilon / |U|.
-    - ``"softmax"``: agent i plays a with probability proportional to
-      exp(Q(s)(a, u*_{-i}) / temperature), the other agents at the greedy joint action u*
-      (the factorised analogue of a Boltzmann policy).
-    """
-    f = "improve_policy"
-    q = _q_states(q, f)
-    shape = cp_shape(q[0])
-    if actions is None:
-        acts, _ = greedy_actions(
-            q, exact_max_entries=exact_max_entries, n_restarts=n_restarts, rng=rng
-        )
-    else:
-        acts = np.asarray(actions)
-        if (
-            acts.shape != (len(q), len(shape))
-            or not np.issubdtype(acts.dtype, np.integer)
-            or acts.min() < 0
-            or np.any(acts >= np.array(shape))
-        ):
-            raise ValueError(
-                f"The 'actions' parameter of {f} must be {len(q)} joint actions of shape "
-                f"{shape} (int array ({len(q)}, {len(shape)}))."
-            )
-    greedy = deterministic_policy(acts, shape)
-    if kind == "greedy":
-        return greedy
-    if kind == "epsilon-greedy":
-        ns, n = acts.shape
-        return mix_policies(greedy, uniform_policy(ns, n, shape), epsilon)
-    out = np.zeros_like(greedy)
-    for s, x in enumerate(q):
-        cp = as_cp(x, name="q")
-        rows = np.array([cp.factors[i][acts[s, i]] for i in range(len(shape))])
-        for i in range(len(shape)):
-            scores = cp.factors[i] @ (cp.weights * np.prod(np.delete(rows, i, axis=0), axis=0))
-            z = (scores - scores.max()) / temperature
-            e = np.exp(z)
-            out[s, i, : e.shape[0]] = e / e.sum()
-    return out
 
 
 @dataclass(frozen=True, eq=False)

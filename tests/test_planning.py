@@ -37,6 +37,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from tensorly.decomposition import parafac
 
+import tesseract_mb._planning_greedy as greedy_mod
 import tesseract_mb.cp as cp_mod
 import tesseract_mb.planning as planning_mod
 from tesseract_mb import (
@@ -149,7 +150,7 @@ def forbid_dense(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(tensorly, "cp_to_tensor", refuse)
     monkeypatch.setattr(cp_mod, "check_dense_size", refuse)
     monkeypatch.setattr(cp_mod, "to_dense", refuse)
-    monkeypatch.setattr(planning_mod, "max_entry", refuse)  # the exact greedy search
+    monkeypatch.setattr(greedy_mod, "max_entry", refuse)  # the exact greedy search
 
 
 def small_mmdp(n, nu, ns, *, k1=2, k2=2, gamma=0.9, structure="mixture", seed=0, min_prob=1e-3):
