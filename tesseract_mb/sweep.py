@@ -23,29 +23,36 @@ processes by default, or an existing cluster reached through its scheduler addre
 from __future__ import annotations
 
 import contextlib
-import csv
 import hashlib
-import io
 import json
-import logging
-import numbers
 import os
 import sys
-import threading
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from ._io import atomic_write
+from ._sweep_csv import (
+    _append,
+    _check_key,
+    _csv_line,
+    _format_value,
+    _read_rows,
+    _rewrite,
+    _truncate,
+)
+from ._sweep_runs import (
+    RunFn,  # re-exported (in __all__)
+    _dask_client,
+    _run_in_process,
+    _run_on_dask,
+    _Task,
+)
 from ._validation import check_choice, check_int
 from .exceptions import SweepRunError
-
-if TYPE_CHECKING:
-    from dask.distributed import Client
 
 __all__ = [
     "RunFn",
@@ -56,15 +63,8 @@ __all__ = [
     "run_sweep",
 ]
 
-RunFn = Callable[[dict[str, Any], int], dict[str, Any]]
-"""A run: ``fn(config, seed) -> {field: value}``, a top-level (picklable) function."""
-
 RESERVED_COLUMNS = ("replicate", "seed")
 """The columns `run_sweep` adds between a configuration's fields and a run's results."""
-
-# Dask runs one task per single-threaded worker process; a multi-threaded BLAS in each of them
-# would oversubscribe the cores.
-_WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 @dataclass(frozen=True)
@@ -91,51 +91,7 @@ class SweepResult:
     skipped: int
 
 
-@dataclass(frozen=True)
-class _Task:
-    index: int  # position of the configuration in the grid
-    replicate: int
-    seed: int
-    config: dict[str, Any]
-    fields: list[str]  # the configuration's CSV fields, in column order
-
-    def describe(self) -> str:
-        return (
-            f"configs[{self.index}] = {self.config!r}, replicate {self.replicate} "
-            f"(seed {self.seed})"
-        )
-
-
 # ---------------------------------------------------------------------- values and seeds
-def _format_value(value: Any, where: str) -> str:
-    """The CSV field of one value: repr for floats (it round-trips), str for the rest."""
-    if value is None:
-        return ""
-    if isinstance(value, bool | np.bool_):
-        return str(bool(value))
-    if isinstance(value, numbers.Integral):
-        return str(int(value))
-    if isinstance(value, numbers.Real):
-        return repr(float(value))
-    if isinstance(value, str):
-        if "\n" in value or "\r" in value:
-            # One run is one line of the file: resuming relies on it.
-            raise ValueError(f"{where} must not contain a line break. Got {value!r} instead.")
-        return str(value)
-    raise TypeError(
-        f"{where} must be a str, int, float, bool or None (it becomes a CSV field). "
-        f"Got {type(value).__name__} {value!r} instead."
-    )
-
-
-def _check_key(key: Any, where: str) -> str:
-    if not isinstance(key, str) or not key:
-        raise TypeError(f"The keys of {where} must be non-empty strings. Got {key!r} instead.")
-    if "\n" in key or "\r" in key:
-        raise ValueError(f"The keys of {where} must not contain a line break. Got {key!r}.")
-    return key
-
-
 def _config_fields(config: Any, where: str) -> dict[str, str]:
     """A configuration's CSV fields, keyed as given; checks keys and value types."""
     if not isinstance(config, Mapping):
@@ -240,51 +196,6 @@ def example_run(config: dict[str, Any], seed: int) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- the CSV file
-def _csv_line(fields: Iterable[str]) -> str:
-    buf = io.StringIO()
-    csv.writer(buf, lineterminator="\n").writerow(list(fields))
-    return buf.getvalue()
-
-
-def _read_rows(path: Path) -> tuple[list[str] | None, list[list[str]], int | None]:
-    """Header and rows of an existing output file, and its length without an incomplete line.
-
-    A line is complete once its newline is written; anything after the last newline is what
-    a killed append left behind (the third value is then the length to truncate to, else
-    None), and that run is redone.
-    """
-    if not path.exists():
-        return None, [], None
-    if not path.is_file():
-        raise ValueError(f"The output {str(path)!r} exists and is not a file.")
-    data = path.read_bytes()
-    end = data.rfind(b"\n") + 1
-    cut = end if end < len(data) else None
-    data = data[:end]
-    if not data:
-        return None, [], cut
-    try:
-        lines = data.decode("utf-8").split("\n")[:-1]
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"The output file {str(path)!r} is not UTF-8 text: {exc}") from exc
-    parsed = [next(csv.reader([line]), []) for line in lines]
-    header, rows = parsed[0], parsed[1:]
-    for lineno, row in enumerate(rows, start=2):
-        if len(row) != len(header):
-            raise ValueError(
-                f"Line {lineno} of the output file {str(path)!r} has {len(row)} fields but its "
-                f"header has {len(header)}; the file was not written by run_sweep, or was edited."
-            )
-    return header, rows, cut
-
-
-def _truncate(path: Path, length: int) -> None:
-    with open(path, "r+b") as fh:
-        fh.truncate(length)
-        fh.flush()
-        os.fsync(fh.fileno())
-
-
 def _check_header(header: list[str], config_keys: list[str], path: Path) -> list[str]:
     """Check an existing file's header against the sweep's; return its result columns."""
     prefix = [*config_keys, *RESERVED_COLUMNS]
@@ -309,24 +220,6 @@ def _check_header(header: list[str], config_keys: list[str], path: Path) -> list
     )
 
 
-def _append(fh: IO[bytes], text: str) -> None:
-    # One write, then flush and fsync: a run is on disk before the next one is written.
-    fh.write(text.encode("utf-8"))
-    fh.flush()
-    os.fsync(fh.fileno())
-
-
-def _rewrite(path: Path, header: list[str], rows: list[list[str]]) -> None:
-    text = _csv_line(header) + "".join(_csv_line(row) for row in rows)
-
-    def write(fh: IO[bytes]) -> None:
-        fh.write(text.encode("utf-8"))
-        fh.flush()
-        os.fsync(fh.fileno())
-
-    atomic_write(path, write)
-
-
 def _result_fields(result: Any, columns: list[str] | None, task: _Task) -> dict[str, str]:
     where = f"the result of the run of {task.describe()}"
     if not isinstance(result, Mapping):
@@ -346,124 +239,6 @@ def _result_fields(result: Any, columns: list[str] | None, task: _Task) -> dict[
             f"unexpected {extra})."
         )
     return fields
-
-
-# ---------------------------------------------------------------------- executing runs
-def _run_in_process(fn: RunFn, tasks: list[_Task]) -> Iterator[tuple[_Task, Any]]:
-    for task in tasks:
-        try:
-            result = fn(dict(task.config), task.seed)
-        except Exception as exc:
-            raise _run_error(task, exc) from exc
-        yield task, result
-
-
-def _run_on_dask(client: Client, fn: RunFn, tasks: list[_Task]) -> Iterator[tuple[_Task, Any]]:
-    from dask.distributed import as_completed
-
-    futures = {client.submit(fn, dict(t.config), t.seed, pure=False): t for t in tasks}
-    for future in as_completed(futures):  # type: ignore[no-untyped-call]
-        task = futures.pop(future)
-        try:
-            result = future.result()
-        except Exception as exc:
-            raise _run_error(task, exc) from exc
-        future.release()
-        yield task, result
-
-
-def _run_error(task: _Task, exc: Exception) -> SweepRunError:
-    return SweepRunError(
-        f"The run of {task.describe()} raised {type(exc).__name__}: {exc}",
-        task.config,
-        task.replicate,
-        task.seed,
-    )
-
-
-@contextlib.contextmanager
-def _environ(values: Mapping[str, str]) -> Iterator[None]:
-    saved = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for key, old in saved.items():
-            if old is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = old
-
-
-#: Seconds allowed to connect to an existing scheduler.
-_CONNECT_TIMEOUT = 20
-
-
-def _connect(client_type: Any, scheduler: str) -> Any:
-    """``Client(scheduler)`` with a bounded handshake.
-
-    An address that accepts connections but is not a Dask scheduler must fail with a clear
-    error, not hang (``Client``'s own timeout covers the TCP connection, not the handshake)
-    or crash while deserialising a foreign reply. The attempt runs in a daemon thread so a
-    stuck handshake cannot keep the process alive.
-    """
-    box: dict[str, Any] = {}
-
-    def attempt() -> None:
-        try:
-            box["client"] = client_type(scheduler, timeout=_CONNECT_TIMEOUT)
-        except BaseException as exc:  # noqa: BLE001 - reported below, whatever it is
-            box["error"] = exc
-
-    thread = threading.Thread(target=attempt, daemon=True, name="dask-connect")
-    thread.start()
-    thread.join(_CONNECT_TIMEOUT + 5)
-    if "client" in box:
-        return box["client"]
-    why = box.get("error")
-    detail = (
-        f"{type(why).__name__}: {why}" if why is not None else f"no answer in {_CONNECT_TIMEOUT} s"
-    )
-    raise OSError(
-        f"Could not connect to the Dask scheduler at {scheduler!r} (is it a Dask scheduler?): "
-        f"{detail}"
-    )
-
-
-@contextlib.contextmanager
-def _dask_client(scheduler: str | None, workers: int) -> Iterator[Client]:
-    # Imported here: dask.distributed takes a while to import and in-process sweeps skip it.
-    from dask.distributed import Client, LocalCluster
-
-    if scheduler is not None:
-        client = _connect(Client, scheduler)
-        try:
-            yield client
-        finally:
-            client.close()
-        return
-    # The worker processes are spawned while the variables are set (so they hold before the
-    # workers import numpy) and get them again from the nanny's env on a restart.
-    with _environ(_WORKER_ENV):
-        cluster = LocalCluster(  # type: ignore[no-untyped-call]
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
-            env=dict(_WORKER_ENV),
-            # The scheduler serves HTTP routes even without a dashboard, by default on port
-            # 8787, and warns when another cluster has it: a free local port instead.
-            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-        )
-    try:
-        client = Client(cluster)  # type: ignore[no-untyped-call]
-        try:
-            yield client
-        finally:
-            client.close()  # type: ignore[no-untyped-call]
-    finally:
-        cluster.close()
 
 
 # ---------------------------------------------------------------------- the sweep

@@ -187,9 +187,9 @@ def test_a_scheduler_address_that_is_not_dask_fails_fast(
     import socket
     import time
 
-    from tesseract_mb import sweep
+    from tesseract_mb import _sweep_runs
 
-    monkeypatch.setattr(sweep, "_CONNECT_TIMEOUT", 2)
+    monkeypatch.setattr(_sweep_runs, "_CONNECT_TIMEOUT", 2)
     server = socket.socket()
     server.bind(("127.0.0.1", 0))
     server.listen()
