@@ -23,6 +23,7 @@ from ..exceptions import ConvergenceWarning, InsufficientDataWarning, NonPositiv
 from ..mmdp import MMDP, generate_mmdp
 from ..planning import bellman_iteration
 from ..policies import deterministic_policy, random_policy
+from ..protocols import Model
 from ..sampling import sample_transitions
 from ..theory import (
     EvaluationError,
@@ -166,7 +167,7 @@ def _sup(q: Sequence[CPTensor], dense: np.ndarray) -> float:
     return float(max(np.abs(to_dense(x) - dense[s]).max() for s, x in enumerate(q)))
 
 
-def _estimate(config: dict[str, Any], seed: int) -> tuple[MMDP, Any, np.random.Generator]:
+def _estimate(config: dict[str, Any], seed: int) -> tuple[MMDP, Model, np.random.Generator]:
     """The instance's MMDP, data and estimate, and a generator for its target policy.
 
     The MMDP, the samples and the target policy depend on the configuration without the
@@ -210,7 +211,7 @@ def _estimate(config: dict[str, Any], seed: int) -> tuple[MMDP, Any, np.random.G
     return m, est, rng
 
 
-def _vacuous(m: MMDP, est: Any, name: str) -> Outcome:
+def _vacuous(m: MMDP, est: Model, name: str) -> Outcome:
     """An estimate with a row summing to <= 0: outside Lemma 1 only if eps |S| >= 1."""
     eps = model_eps(m, est)[1]
     keys = (
