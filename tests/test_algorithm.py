@@ -85,7 +85,9 @@ def test_warm_started_auto_ranks_keep_an_exact_fit(seed: int) -> None:
         rng=run_rng,
     )
     errors = [h.reward_error for h in res.history]
-    assert max(b / a for a, b in zip(errors, errors[1:], strict=False)) < 10.0, errors
+    # The bound is 10x; measured at most 2.34x over seeds 0-9 (docs/planning.md). 3x
+    # also catches the refit fix alone (seed 0: 9.0x), not only the old code.
+    assert max(b / a for a, b in zip(errors, errors[1:], strict=False)) < 3.0, errors
     first = next(i for i, e in enumerate(errors) if e < 1e-4)
     assert first <= 4, errors
     assert max(errors[first:]) < 1e-4, errors

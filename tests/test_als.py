@@ -717,8 +717,28 @@ def test_refit_keeps_the_validated_ridge_and_uses_every_entry(simplex: bool) -> 
         out0 = refit_cp_als(coords, values, shape, const, counts=c, rng=1)
         np.testing.assert_allclose(evaluate(out0.cp, coords[:3]), (c @ values) / c.sum())
         assert out0.ridge == np.inf
-    with pytest.raises(TypeError, match="'chosen' parameter of refit_cp_als must be a CVFit"):
+    with pytest.raises(TypeError, match="'chosen' parameter of refit_cp_als must be a fit_cp"):
         refit_cp_als(coords, values, shape, cand.cp, counts=c)
+    other = (*shape[:-1], shape[-1] + 1)
+    with pytest.raises(ValueError, match="'chosen' parameter of refit_cp_als must be a fit of"):
+        refit_cp_als(coords, values, other, cand, counts=c, **kw)
+    # Warm-started: one sweep from the candidate stays next to it (a fresh start does not).
+    with pytest.warns(ConvergenceWarning):
+        one = refit_cp_als(coords, values, shape, cand, counts=c, rng=1, **{**kw, "max_iter": 1})
+    assert loss(one.cp) <= loss(cand.cp) * (1 + 1e-9)
+
+
+def test_refit_that_drifts_into_a_wild_extrapolation_keeps_the_candidate(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from tesseract_mb.estimators import _als_path
+
+    p = planted(3, 6, 2, 4, 0, nonnegative=True)
+    train = np.arange(p.coords.shape[0]) % 5 != 0
+    cand = fit_cp_als_cv(p.coords[train], p.values[train], p.shape, 2, max_iter=3000, rng=0)
+    monkeypatch.setattr(_als_path, "_extrapolates", lambda cp, y_max: True)
+    out = refit_cp_als(p.coords, p.values, p.shape, cand, rng=0)
+    assert out.fit is cand.fit
 
 
 # ---------------------------------------------------------------------- noisy recovery

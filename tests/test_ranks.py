@@ -201,3 +201,32 @@ def test_cli_fit_with_auto_ranks(tmp_path, capsys) -> None:
         main([*args, "--reward-rank", "two"])
     assert info.value.code == 2
     assert "int >= 1 or 'auto'" in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings(
+    "ignore::tesseract_mb.estimators.als.ConvergenceWarning",
+    "ignore::tesseract_mb.estimators.model.InsufficientDataWarning",
+)
+@pytest.mark.parametrize("seed", [1, 6])
+def test_auto_ranks_refit_every_chosen_candidate_at_its_ridge(
+    seed: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With ranks "auto" the refit on all entries never chooses a ridge again, also when the
+    winning candidate's own ridge path chose the constant tensor at rank >= 2 (seeds 1 and
+    6: scarce Bernoulli rewards); such a state is fitted and reported as the constant."""
+    from tesseract_mb import generate_mmdp, sample_transitions
+    from tesseract_mb.estimators import _state_fits, estimate_model
+
+    def second_path(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the refit ran a second ridge path")
+
+    monkeypatch.setattr(_state_fits, "fit_cp_als_cv", second_path)
+    m = generate_mmdp(3, 4, 3, reward_rank=2, transition_rank=2, rng=seed)
+    data = sample_transitions(m, np.full((3, 3, 4), 0.25), 300, reward_noise="bernoulli", rng=seed)
+    fit = estimate_model(data, reward_rank="auto", transition_rank="auto", max_rank=4, rng=seed)
+    d = fit.diagnostics
+    for s in range(3):
+        if not np.isfinite(d.reward_ridges[s]):  # the constant tensor
+            assert d.reward_ranks[s] == 1
+            assert fit.rewards[s].weights.shape == (1,)
+    assert not np.all(np.isfinite(d.reward_ridges)), "no constant state: the case is not met"

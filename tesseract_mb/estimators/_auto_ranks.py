@@ -40,7 +40,9 @@ def _choose_ranks(
     ``init`` (an earlier fit's R-hat(s), P-hat(s)) warm-starts the candidate of its own rank
     (competing with a fresh start on held-out entries), so a rank that fitted well before
     is not lost to a bad fresh start. Returns (k1, k2 free, the chosen candidates' fits on
-    the training entries), with None where there is nothing to choose (no samples).
+    the training entries: `CVFit` results, refitted at their ridges, or the constant tensor
+    at rank 0), with None where there is nothing to choose (no samples). A candidate whose
+    ridge path chose the constant counts as the constant (`_effective_rank`).
     """
     if obs.n_samples == 0:
         return None, None, None, None
@@ -72,8 +74,17 @@ def _choose_ranks(
                 holdout=holdout,
                 rng=p_rng,
             )
-            k2, p_fit = p_choice.rank, p_choice.fit
-    return r_choice.rank, k2, r_choice.fit, p_fit
+            k2, p_fit = _effective_rank(p_choice.rank, p_choice.fit, 0), p_choice.fit
+    return _effective_rank(r_choice.rank, r_choice.fit, 1), k2, r_choice.fit, p_fit
+
+
+def _effective_rank(rank: int, fit: object, constant: int) -> int:
+    """The rank a chosen candidate really has: a candidate whose own ridge path chose the
+    constant tensor (ridge inf) is the constant (rank 1 for R-hat, no free component for
+    P-hat), and is refitted and reported as one."""
+    if isinstance(fit, CVFit) and not np.isfinite(fit.ridge):
+        return min(rank, constant)
+    return rank
 
 
 def _rank_candidate(

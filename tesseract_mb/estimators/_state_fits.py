@@ -129,13 +129,15 @@ def _plan_state(
     global_reward: float,
     global_next: NDArray[np.float64],
     warn: bool,
-    init: tuple[CPTensor | None, CPTensor | None] | None = None,
+    init: tuple[CPTensor | CVFit | None, CPTensor | CVFit | None] | None = None,
     reward_loss: str = "squared",
 ) -> _StatePlan:
     """Plan one state's fit: ridge-validated ALS for R-hat(s) and P-hat(s), or a fallback.
 
     ``init`` = (R-hat(s), P-hat(s)) of an earlier fit warm-starts each fit whose number of
-    components matches (k1, and the intercept plus k2 - 1 for P-hat). With ``reward_loss``
+    components matches (k1, and the intercept plus k2 - 1 for P-hat); a `CVFit` there (the
+    candidate an "auto" rank choice validated) is refitted at its ridge instead of choosing
+    one again (`_warm`, `refit_cp_als`). With ``reward_loss``
     "huber", R-hat(s) is fitted by `fit_cp_huber` instead (IRLS over the same ridge-validated
     ALS, no warm start). The fallback warnings are issued here, the fits' own when the
     tasks run.
@@ -213,10 +215,11 @@ def _reward_task(
     rank: int,
     holdout: float,
     rng: np.random.Generator,
-    warm: str | CPTensor,
+    warm: str | CPTensor | CVFit,
     reward_loss: str,
 ) -> _Task:
-    """The fit of R-hat(s): ridge-validated ALS, or Huber IRLS (no warm start)."""
+    """The fit of R-hat(s): ridge-validated ALS, or Huber IRLS (no warm start, its own ridge
+    choice: a validated `CVFit` in ``warm`` is not used)."""
     if reward_loss != "huber":
         return functools.partial(_fit_cp, obs, obs.reward_mean, rank, False, holdout, rng, warm)
 
@@ -238,8 +241,12 @@ def _reward_task(
 def _warm(cp: CPTensor | CVFit | None, n_components: int) -> str | CPTensor | CVFit:
     """An earlier fit as a warm start if it has the components asked for, else "svd".
 
-    A `CVFit` (a rank candidate validated on part of the data) is refitted at its ridge.
+    A `CVFit` (a rank candidate validated on part of the data) is refitted at its ridge;
+    one whose ridge path chose the constant tensor (ridge inf) is the constant whatever
+    the components asked for.
     """
+    if isinstance(cp, CVFit) and not math.isfinite(cp.ridge):
+        return cp
     tensor = cp.cp if isinstance(cp, CVFit) else cp
     return cp if tensor is not None and tensor.weights.shape[0] == n_components else "svd"
 

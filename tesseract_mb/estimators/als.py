@@ -52,6 +52,7 @@ from .._validation import (
     SEED,
     Checked,
     Flag,
+    Instance,
     Int,
     Options,
     Real,
@@ -401,6 +402,14 @@ def fit_cp_als_cv(
     return CVFit(fit, all_ridges, scores, ridge)
 
 
+@validate_params(
+    **{k: v for k, v in PROBLEM_CONSTRAINTS.items() if k != "rank"},  # the rank is chosen's
+    chosen=Instance(CVFit, "a fit_cp_als_cv result (CVFit) of the same shape"),
+    simplex_rows=Flag(),
+    max_iter=Int(1, MAX_ITER),
+    tol=Real(0.0, low_open=True),
+    rng=SEED,
+)
 def refit_cp_als(
     coords: ArrayLike,
     values: ArrayLike,
@@ -423,17 +432,32 @@ def refit_cp_als(
     (measured in Algorithm 1 on the rank-8 tensor game, docs/planning.md: a whole-tensor
     error of 7.4 from a candidate at 0.14). The refit starts from ``chosen``'s tensor; as
     in `fit_cp_als_cv`, one that drifts into a wild extrapolation is replaced by it. The
-    constant tensor (ridge ``inf``) is recomputed on all the entries.
+    constant tensor (ridge ``inf``) is recomputed on all the entries. ``chosen`` must have
+    been fitted with the same ``simplex_rows``.
+
+    Parameters not listed below are those of `fit_cp_als_cv`.
+
+    Parameters
+    ----------
+    chosen : CVFit
+        The validated fit, on (part of) the same joint-action space.
+
+    Returns
+    -------
+    CVFit
+        The refit, with ``chosen``'s ridge and validation curve.
     """
     f = "refit_cp_als"
-    if not isinstance(chosen, CVFit):
-        raise TypeError(
-            f"The 'chosen' parameter of {f} must be a CVFit (a fit_cp_als_cv result); "
-            f"got {type(chosen).__name__}."
-        )
     shape = tuple(check_int(s, "shape", low=1, func=f) for s in shape)
     idx, y, c, trailing = _check_problem(coords, values, shape, counts)
     _check_simplex(y, simplex_rows, trailing)
+    want = shape + ((y.shape[1],) if trailing else ())
+    got = tuple(int(m.shape[0]) for m in chosen.cp.factors)
+    if got != want:
+        raise ValueError(
+            f"The 'chosen' parameter of {f} must be a fit of shape {want} (the data's); "
+            f"got a fit of shape {got}."
+        )
     pb = _Problem(idx, y, c, shape, trailing, simplex_rows)
     rank = int(chosen.cp.weights.shape[0]) - (1 if simplex_rows else 0)
     winner = chosen.fit if math.isfinite(chosen.ridge) else None

@@ -324,7 +324,9 @@ def _fit_als_auto_states(ctx: _Context, max_rank: int) -> list[_StateFit]:
         t = ctx.transition_rank if k2 is None else k2 + 1
         # The refit on all entries starts from the candidates that won the choice (fitted on
         # the training entries; a fresh start may land elsewhere, and an earlier iteration's
-        # fit, if any, already competed in them), at the ridges validated with them.
+        # fit, if any, already competed in them), at the ridges validated with them (R-hat
+        # under the Huber loss excepted: `fit_cp_huber` chooses its own ridge, at the rank
+        # chosen under least squares).
         return _plan_state(
             obs,
             r,

@@ -56,8 +56,9 @@ class RankChoice:
     best : int
         The candidate with the lowest held-out error (``rank <= best``).
     fit : object or None
-        `select_rank`: the chosen candidate's fit on the training entries (a warm start
-        for the refit on all of them); None where nothing was fitted.
+        `select_rank`: the chosen candidate's fit on the training entries, as ``fit``
+        returned it (in `estimate_model`, a `fit_cp_als_cv` result: refitted on all the
+        entries at its ridge); None where nothing was fitted.
     """
 
     rank: int
