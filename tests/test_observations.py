@@ -291,3 +291,76 @@ def test_moment_test_has_power(moment_experiment: dict[str, Any]) -> None:
     """Without the 1/pi weights (the empirical mean times pi(u)) the same check must fail."""
     z = z_scores(moment_experiment["plain_r"], moment_experiment["true_r"])
     assert z.max() > 20, f"the unbiasedness check cannot tell IPW from plain means: {z.max()}"
+
+
+# ---------------------------------------------------------------------- chunked grouping
+def _same_grouping(a: Observations, b: Observations, rtol: float) -> None:
+    assert (a.n_states, a.shape) == (b.n_states, b.shape)
+    for sa, sb in zip(a.states, b.states, strict=True):
+        np.testing.assert_array_equal(sa.coords, sb.coords)
+        np.testing.assert_array_equal(sa.counts, sb.counts)
+        np.testing.assert_array_equal(sa.next_counts, sb.next_counts)
+        assert sa.counts.dtype == sb.counts.dtype == np.int64
+        for field in ("reward_sum", "reward_sq_sum", "inv_prob_sum", "reward_ipw_sum"):
+            np.testing.assert_allclose(getattr(sa, field), getattr(sb, field), rtol=rtol)
+        np.testing.assert_allclose(sa.next_ipw_sum, sb.next_ipw_sum, rtol=rtol)
+
+
+@pytest.mark.parametrize("name", sorted(DATASETS))
+@pytest.mark.parametrize("n_chunks", [1, 2, 7])
+def test_chunked_grouping_equals_the_grouping_of_all_rows(name: str, n_chunks: int) -> None:
+    from tesseract_mb.estimators.observations import group_observations_chunked
+
+    data = DATASETS[name]()
+    whole = group_observations(data)
+    cuts = np.sort(np.random.default_rng(n_chunks).integers(0, data.n_samples, n_chunks - 1))
+    pieces = [data.subset(ix) for ix in np.split(np.arange(data.n_samples), cuts)]
+    chunked = group_observations_chunked(iter(pieces))
+    _same_grouping(chunked, whole, rtol=1e-13)
+    if n_chunks == 1:
+        for sa, sb in zip(chunked.states, whole.states, strict=True):  # the same sums
+            np.testing.assert_array_equal(sa.reward_sum, sb.reward_sum)
+
+
+def test_merge_is_order_free_and_keeps_unknown_behaviour_probabilities() -> None:
+    from tesseract_mb.estimators.observations import merge_observations
+
+    data = sampled(3, 4, 3, 600, seed=4)
+    rng = np.random.default_rng(0)
+    part_of = rng.integers(0, 3, data.n_samples)  # a random (not contiguous) partition
+    parts = [group_observations(data.subset(part_of == i)) for i in range(3)]
+    whole = group_observations(data)
+    _same_grouping(merge_observations(parts), whole, rtol=1e-13)
+    _same_grouping(merge_observations(parts[::-1]), whole, rtol=1e-13)
+    nested = merge_observations([merge_observations(parts[:2]), parts[2]])
+    _same_grouping(nested, whole, rtol=1e-13)
+    # Logged data without behaviour probabilities: the importance-weighted sums stay NaN.
+    logged = Dataset.from_arrays(
+        states=data.states,
+        actions=data.actions,
+        rewards=data.rewards,
+        next_states=data.next_states,
+        n_states=data.n_states,
+        n_actions=data.n_actions,
+    )
+    halves = [group_observations(logged.subset(part_of == i)) for i in range(3)]
+    merged = merge_observations(halves)
+    for s in merged.states:
+        assert np.all(np.isnan(s.inv_prob_sum))
+        np.testing.assert_array_equal(s.counts, group_observations(logged).states[s.state].counts)
+
+
+def test_merge_refuses_mismatched_or_empty_parts() -> None:
+    from tesseract_mb.estimators.observations import (
+        group_observations_chunked,
+        merge_observations,
+    )
+
+    a = group_observations(sampled(2, 3, 3, 100, seed=0))
+    b = group_observations(sampled(2, 4, 3, 100, seed=1))
+    with pytest.raises(ValueError, match="'parts' parameter of merge_observations"):
+        merge_observations([a, b])
+    with pytest.raises(ValueError, match="'parts' parameter of merge_observations"):
+        merge_observations([])
+    with pytest.raises(ValueError, match="'chunks' parameter of group_observations_chunked"):
+        group_observations_chunked(iter([]))

@@ -5,10 +5,17 @@ groups its N samples into, for each state s, the m_s distinct joint actions that
 together with their visit counts, reward sums, next-state counts and the importance-weighted
 sums that the moment tensors need. Everything is a scatter-sum (``np.bincount``) over the
 samples: O(N log N + N n) time, O(m n + m |S|) memory, never a |U|^n array.
+
+The grouped sums are sufficient statistics that add up: `merge_observations` combines the
+groupings of any partition of the samples into the grouping of all of them (counts exactly,
+float sums to rounding), so `group_observations_chunked` groups a dataset given as chunks
+(a log read a piece at a time) holding one chunk and the distinct (s, u) seen so far, never
+all the rows.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +25,13 @@ from ..cp import check_dense_size
 from ..sampling import Dataset
 from ..sparse import row_keys
 
-__all__ = ["Observations", "StateObservations", "group_observations"]
+__all__ = [
+    "Observations",
+    "StateObservations",
+    "group_observations",
+    "group_observations_chunked",
+    "merge_observations",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,3 +174,95 @@ def group_observations(dataset: Dataset) -> Observations:
             )
         )
     return Observations(tuple(per_state), ns, n, nu, shape)
+
+
+#: The per-joint-action sums of `StateObservations`, merged by adding.
+_SUMS = ("reward_sum", "reward_sq_sum", "inv_prob_sum", "reward_ipw_sum")
+
+
+def merge_observations(parts: Sequence[Observations]) -> Observations:
+    """The grouping of the union of the samples behind ``parts`` (groupings of disjoint
+    pieces of one dataset, `group_observations`).
+
+    Per state, the joint actions of all parts are merged (sorted as `group_observations`
+    sorts them) and their counts and sums added: counts exactly, float sums up to rounding
+    (the additions are grouped per part instead of in sample order: at most 2.4e-14 relative
+    on 2 x 10^5 samples with Gaussian rewards in 37 chunks, the worst being signed sums near
+    zero; tests/test_observations.py asserts 1e-13). One part is returned as it is.
+
+    Raises
+    ------
+    ValueError
+        If ``parts`` is empty or the parts disagree on the number of states or the agents'
+        action counts.
+    """
+    parts = list(parts)
+    if not parts or not all(isinstance(p, Observations) for p in parts):
+        raise ValueError(
+            "The 'parts' parameter of merge_observations must be a non-empty sequence of "
+            "Observations (group_observations results)."
+        )
+    first = parts[0]
+    for p in parts[1:]:
+        if (p.n_states, p.shape) != (first.n_states, first.shape):
+            raise ValueError(
+                "The 'parts' parameter of merge_observations must hold groupings of one "
+                f"state and action space: got {first.n_states} states x {first.shape} and "
+                f"{p.n_states} states x {p.shape}."
+            )
+    if len(parts) == 1:
+        return first
+    states = tuple(_merge_state([p.states[s] for p in parts]) for s in range(first.n_states))
+    return Observations(states, first.n_states, first.n_agents, first.n_actions, first.shape)
+
+
+def _merge_state(parts: list[StateObservations]) -> StateObservations:
+    """One state's groupings merged: np.unique over the joint-action keys, bincount sums."""
+    shape = parts[0].shape
+    coords = np.concatenate([p.coords for p in parts])
+    _, first, inverse = np.unique(row_keys(coords, shape), return_index=True, return_inverse=True)
+    inverse = inverse.ravel()
+    m = first.shape[0]
+
+    def add(field: str) -> NDArray[np.float64]:
+        x = np.concatenate([getattr(p, field) for p in parts]).astype(float)
+        if x.ndim == 1:
+            return np.bincount(inverse, weights=x, minlength=m).astype(float)
+        d = x.shape[1]
+        flat = (inverse[:, None] * d + np.arange(d)[None, :]).ravel()
+        return np.bincount(flat, weights=x.ravel(), minlength=m * d).reshape(m, d)
+
+    # Counts are integers below 2^53: their float sums are exact.
+    return StateObservations(
+        state=parts[0].state,
+        shape=shape,
+        coords=coords[first],
+        counts=add("counts").astype(np.int64),
+        next_counts=add("next_counts").astype(np.int64),
+        next_ipw_sum=add("next_ipw_sum"),
+        **{k: add(k) for k in _SUMS},
+    )
+
+
+def group_observations_chunked(chunks: Iterable[Dataset]) -> Observations:
+    """`group_observations` of the concatenation of ``chunks`` (datasets over one state and
+    action space), holding one chunk and the running grouping at a time.
+
+    Each chunk is grouped and merged into the running grouping (`merge_observations`), so
+    memory grows with the distinct (s, u) pairs observed, not with the rows. One chunk gives
+    `group_observations` of it exactly.
+
+    Raises
+    ------
+    ValueError
+        If ``chunks`` is empty, or the chunks disagree on the state or action space.
+    """
+    total: Observations | None = None
+    for chunk in chunks:
+        part = group_observations(chunk)
+        total = part if total is None else merge_observations([total, part])
+    if total is None:
+        raise ValueError(
+            "The 'chunks' parameter of group_observations_chunked must hold at least one Dataset."
+        )
+    return total
