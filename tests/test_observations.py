@@ -307,7 +307,7 @@ def _same_grouping(a: Observations, b: Observations, rtol: float) -> None:
 
 
 @pytest.mark.parametrize("name", sorted(DATASETS))
-@pytest.mark.parametrize("n_chunks", [1, 2, 7])
+@pytest.mark.parametrize("n_chunks", [1, 2, 7, 33])
 def test_chunked_grouping_equals_the_grouping_of_all_rows(name: str, n_chunks: int) -> None:
     from tesseract_mb.estimators.observations import group_observations_chunked
 
@@ -362,5 +362,7 @@ def test_merge_refuses_mismatched_or_empty_parts() -> None:
         merge_observations([a, b])
     with pytest.raises(ValueError, match="'parts' parameter of merge_observations"):
         merge_observations([])
+    with pytest.raises(TypeError, match="'parts' parameter of merge_observations"):
+        merge_observations([a, a.states[0]])  # type: ignore[list-item]
     with pytest.raises(ValueError, match="'chunks' parameter of group_observations_chunked"):
         group_observations_chunked(iter([]))

@@ -141,14 +141,13 @@ class _Work:
     """
 
     def __init__(self, n: int, k: int, m: int, trailing: bool) -> None:
-        self.pairs = [(p, q) for p in range(k) for q in range(p, k)]
-        # Entry (p, q) of a k x k Gram block is pairwise product number full[p k + q].
-        self.iu = np.array([p for p, _ in self.pairs], dtype=np.intp)
-        self.ju = np.array([q for _, q in self.pairs], dtype=np.intp)
-        index = {pq: i for i, pq in enumerate(self.pairs)}
-        self.full = np.array(
-            [index[(min(p, q), max(p, q))] for p in range(k) for q in range(k)], dtype=np.intp
-        )
+        # The pairs p <= q in row-major order; entry (p, q) of a k x k Gram block is pairwise
+        # product number full[p k + q].
+        self.iu, self.ju = np.triu_indices(k)
+        self.pairs = list(zip(self.iu.tolist(), self.ju.tolist(), strict=True))
+        number = np.empty((k, k), dtype=np.intp)
+        number[self.iu, self.ju] = number[self.ju, self.iu] = np.arange(self.iu.size)
+        self.full = number.ravel()
         self.suffix = np.empty((max(n - 1, 1), k, m))
         self.prefix = np.empty((k, m))
         self.z = np.empty((k, m))

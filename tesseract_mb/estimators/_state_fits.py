@@ -241,12 +241,10 @@ def _reward_task(
 def _warm(cp: CPTensor | CVFit | None, n_components: int) -> str | CPTensor | CVFit:
     """An earlier fit as a warm start if it has the components asked for, else "svd".
 
-    A `CVFit` (a rank candidate validated on part of the data) is refitted at its ridge;
-    one whose ridge path chose the constant tensor (ridge inf) is the constant whatever
-    the components asked for.
+    A `CVFit` (a rank candidate validated on part of the data) is refitted at its ridge
+    (one whose ridge path chose the constant has one component: `_choose_ranks` reports it
+    at rank 1).
     """
-    if isinstance(cp, CVFit) and not math.isfinite(cp.ridge):
-        return cp
     tensor = cp.cp if isinstance(cp, CVFit) else cp
     return cp if tensor is not None and tensor.weights.shape[0] == n_components else "svd"
 

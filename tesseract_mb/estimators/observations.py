@@ -197,11 +197,13 @@ def merge_observations(parts: Sequence[Observations]) -> Observations:
         action counts.
     """
     parts = list(parts)
-    if not parts or not all(isinstance(p, Observations) for p in parts):
-        raise ValueError(
-            "The 'parts' parameter of merge_observations must be a non-empty sequence of "
-            "Observations (group_observations results)."
+    if not all(isinstance(p, Observations) for p in parts):
+        raise TypeError(
+            "The 'parts' parameter of merge_observations must hold Observations "
+            "(group_observations results)."
         )
+    if not parts:
+        raise ValueError("The 'parts' parameter of merge_observations must not be empty.")
     first = parts[0]
     for p in parts[1:]:
         if (p.n_states, p.shape) != (first.n_states, first.shape):
@@ -248,21 +250,31 @@ def group_observations_chunked(chunks: Iterable[Dataset]) -> Observations:
     """`group_observations` of the concatenation of ``chunks`` (datasets over one state and
     action space), holding one chunk and the running grouping at a time.
 
-    Each chunk is grouped and merged into the running grouping (`merge_observations`), so
-    memory grows with the distinct (s, u) pairs observed, not with the rows. One chunk gives
-    `group_observations` of it exactly.
+    Each chunk is grouped and merged (`merge_observations`) as a binary counter does: a
+    part is merged into the one below it on the stack while that one is at most twice its
+    size (distinct (s, u) pairs), so every pair takes part in O(log chunks) merges and the
+    stack holds a few times the distinct pairs seen, never the rows. (Merging every chunk
+    into one running total re-sorts it each time: its cost grows with the square of the
+    number of chunks.) One chunk gives `group_observations` of it exactly.
 
     Raises
     ------
     ValueError
         If ``chunks`` is empty, or the chunks disagree on the state or action space.
     """
-    total: Observations | None = None
+    stack: list[Observations] = []
     for chunk in chunks:
-        part = group_observations(chunk)
-        total = part if total is None else merge_observations([total, part])
-    if total is None:
+        stack.append(group_observations(chunk))
+        while len(stack) > 1 and _size(stack[-2]) <= 2 * _size(stack[-1]):
+            top = stack.pop()
+            stack[-1] = merge_observations([stack[-1], top])
+    if not stack:
         raise ValueError(
             "The 'chunks' parameter of group_observations_chunked must hold at least one Dataset."
         )
-    return total
+    return merge_observations(stack)
+
+
+def _size(obs: Observations) -> int:
+    """Distinct (s, u) pairs of a grouping: what its memory grows with."""
+    return sum(s.n_distinct for s in obs.states)
