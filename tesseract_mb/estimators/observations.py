@@ -225,6 +225,9 @@ def _merge_state(parts: list[StateObservations]) -> StateObservations:
     _, first, inverse = np.unique(row_keys(coords, shape), return_index=True, return_inverse=True)
     inverse = inverse.ravel()
     m = first.shape[0]
+    # As in group_observations: the next-state counts are dense over |S|, guarded.
+    ns = parts[0].next_counts.shape[1]
+    check_dense_size((m, ns), 10**8, what="next-state count table (distinct (s, u) x |S|)")
 
     def add(field: str) -> NDArray[np.float64]:
         x = np.concatenate([getattr(p, field) for p in parts]).astype(float)
