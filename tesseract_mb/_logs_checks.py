@@ -125,22 +125,23 @@ def _raise_parse_stop(
 ) -> None:
     """The error of a problem met while parsing: a ragged row, or a cell that is no number."""
     p, line = str(path), stop.line
+    at = stop.row + table.offset
     if stop.col is None:
         raise TransitionFileError(
-            f"{_subject(p, stop.row, line, None)} has {stop.got} fields, but the header "
+            f"{_subject(p, at, line, None)} has {stop.got} fields, but the header "
             f"has {table.width}; every row must have one field per header column.",
             path=p,
-            row=stop.row + 1,
+            row=at + 1,
             line=line,
         )
     if fmt == "csv" and line is None:
         line, _ = _csv_locate(path, stop.row, stop.col.index)
     allowed = _allowed(stop.col, n_states, n_actions)[0]
     raise TransitionFileError(
-        f"{_subject(p, stop.row, line, stop.col)} must hold {allowed}. "
+        f"{_subject(p, at, line, stop.col)} must hold {allowed}. "
         f"Got {_got_text(stop.got)} instead.",
         path=p,
-        row=stop.row + 1,
+        row=at + 1,
         column=stop.col.name,
         line=line,
     )
@@ -160,9 +161,9 @@ def _raise_bad_cell(table: _Table, first: tuple[int, int, _Col, str], path: Path
     else:
         got = repr(table.values[col.role][row].item())
     raise TransitionFileError(
-        f"{_subject(p, row, line, col)} must hold {allowed}. Got {got} instead.",
+        f"{_subject(p, row + table.offset, line, col)} must hold {allowed}. Got {got} instead.",
         path=p,
-        row=row + 1,
+        row=row + table.offset + 1,
         column=col.name,
         line=line,
     )

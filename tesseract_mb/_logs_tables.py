@@ -64,7 +64,7 @@ class _Table:
     ``missing`` marks null cells. ``stop`` is a problem found while parsing at data row
     ``stop.row``: only the rows before it are kept, and it is reported unless one of them has
     a problem of its own. ``text`` keeps Parquet string columns (to quote a bad cell);
-    ``width`` is the number of header columns.
+    ``width`` is the number of header columns; errors name row ``offset + row + 1``.
     """
 
     values: dict[str, NDArray[Any]]
@@ -73,6 +73,7 @@ class _Table:
     stop: _Stop | None = None
     text: dict[str, Any] = field(default_factory=dict)
     width: int = 0
+    offset: int = 0  # data rows of the file before this table (a chunk of a streamed file)
 
     def truncate(self, stop: _Stop) -> None:
         """Keep the rows before ``stop`` and record it as the problem found while parsing."""

@@ -8,26 +8,25 @@ from pathlib import Path
 from typing import Any
 
 from ..estimators.files import save_model
+from ..estimators.heldout import score_heldout
 from ..estimators.registry import Estimator, chooses_ranks, fit_model, get_estimator
 from ..protocols import Model
-from ..sampling import Dataset
+from ._fit_data import load_fit_data
 from ._options import _add_common, _add_data_options, _add_estimator_options, _method_options
 from ._shared import (
     DEFAULT_FIT_RANK,
     PROG,
     _check_auto_ranks,
     _check_output,
-    _describe_data,
     _emit,
     _fit_stream,
-    _heldout,
     _heldout_table,
     _jobs,
     _quiet_fits,
-    _read_data,
+    _report_stream,
     _runnable,
 )
-from ._types import METHODS, _float_in, _rank_or_auto
+from ._types import METHODS, _float_in, _int_at_least, _rank_or_auto
 
 
 def add_parser(sub: Any) -> None:
@@ -42,12 +41,18 @@ def add_parser(sub: Any) -> None:
         "on all transitions and saved to --output for 'plan'.",
     )
     p.add_argument(
-        "--data", "-d", type=Path, required=True, help="transitions: .csv, .parquet or .npz"
+        "--data",
+        "-d",
+        type=Path,
+        required=True,
+        help="transitions: .csv, .parquet or .npz; Parquet may be a quoted glob of files read "
+        "as one log ('logs/*.parquet')",
     )
     p.add_argument(
         "--output", "-o", type=Path, required=True, help="where to write the fitted model (.npz)"
     )
     _add_data_options(p)
+    _add_scale_options(p)
     g = p.add_argument_group("fit")
     g.add_argument(
         "--method",
@@ -85,6 +90,34 @@ def add_parser(sub: Any) -> None:
     _add_estimator_options(p.add_argument_group("estimator options"))
     _add_common(p)
     p.set_defaults(func=_cmd_fit)
+
+
+def _add_scale_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group(
+        "large logs (Parquet, methods fitting from grouped sums: tabular, rtpm, als)",
+        "A Parquet log is read a chunk at a time and grouped per (state, joint action); the "
+        "fit then runs on the grouped sums. See docs/large-datasets.md.",
+    )
+    g.add_argument(
+        "--chunk-rows",
+        type=_int_at_least(1),
+        default=None,
+        help="rows read and grouped at a time (default: what fits in 1 GiB, "
+        "about 2 million rows for 6 agents); the model is the same for every value",
+    )
+    g.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="group the row groups on this Dask cluster (e.g. tcp://10.0.0.5:8786); its "
+        "workers must see the files at the same paths",
+    )
+    g.add_argument(
+        "--workers",
+        type=_int_at_least(1),
+        default=None,
+        help="group the row groups on a local Dask cluster of this many worker processes",
+    )
 
 
 def _default_ranks(
@@ -130,33 +163,33 @@ def _fit_config(
     }
 
 
-def _data_summary(data: Dataset) -> dict[str, Any]:
-    """The "data" entry of fit's JSON: the sizes read from the log."""
-    return {
-        "n_samples": data.n_samples,
-        "n_states": data.n_states,
-        "action_counts": list(data.action_shape),
-        "has_behaviour_prob": data.has_behaviour_prob,
-    }
-
-
 def _cmd_fit(args: argparse.Namespace) -> int:
     _check_output(args.output, inputs=[args.data], suffixes=[".npz"])
     method = args.method
     options = _method_options(args, [method])
-    data = _read_data(args)
     est = get_estimator(method)
-    _, skipped = _runnable([method], data, options)
-    if skipped:
-        raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
     k1, k2 = _default_ranks(method, args.reward_rank, args.transition_rank, options[method])
     _check_auto_ranks(k1, k2, [method], "--reward-rank", "--transition-rank")
-    rep, _ = _heldout(args, data, [method], options, k1, k2)
+    data = load_fit_data(args, method, options[method])
+    _, skipped = _runnable([method], data.train, options)
+    if skipped:
+        raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
+    rep = score_heldout(
+        data.train,
+        data.test,
+        [method],
+        holdout=args.holdout,
+        reward_rank=k1,
+        transition_rank=k2,
+        options=options,
+        n_jobs=_jobs(args),
+        rng=_report_stream(args.seed),
+    )
     start = time.perf_counter()
     with _quiet_fits():
         model = fit_model(
             method,
-            data,
+            data.whole,
             reward_rank=k1,
             transition_rank=k2,
             gamma=args.gamma,
@@ -175,7 +208,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     ranks = _ranks_text(est, k1, k2, model)
     plan = f"{PROG} plan --model {path}" + ("" if args.gamma is not None else " --gamma 0.9")
     lines = [
-        _describe_data(data, args.data),
+        data.describe,
         f"held out {rep.n_test} transitions (--holdout {args.holdout:g}), fitted on {rep.n_train}:",
         _heldout_table(rep),
         rep.comparison(method),
@@ -186,7 +219,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         "command": "fit",
         "seed": args.seed,
         "config": _fit_config(args, k1, k2, options[method]),
-        "data": _data_summary(data),
+        "data": data.summary,
         "heldout": rep.summary(),
         "output": str(path),
         "seconds": seconds,

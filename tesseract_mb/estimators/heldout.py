@@ -55,6 +55,7 @@ from ..protocols import Model
 from ..sampling import Dataset
 from ..sparse import row_keys
 from .model import MAX_JOBS
+from .observations import Observations
 from .registry import ESTIMATORS, fit_model
 
 __all__ = [
@@ -66,6 +67,7 @@ __all__ = [
     "HeldoutReport",
     "heldout_metrics",
     "heldout_report",
+    "score_heldout",
     "split_holdout",
 ]
 
@@ -216,20 +218,34 @@ def _clipped_rows(p: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[
     return q / q.sum(axis=1, keepdims=True), bad
 
 
+_SAMPLES = Instance((Dataset, Observations), "a Dataset, or its grouping (Observations)")
+
+
 @validate_params(
     model=Implements(Model, "a Model (an MMDP or a fitted model)"),
-    test=_DATASET,
+    test=_SAMPLES,
     method=Instance(str, "a str"),
 )
-def heldout_metrics(model: Model, test: Dataset, *, method: str = "") -> HeldoutMetrics:
-    """Score ``model`` on the transitions of ``test`` (see the module docstring)."""
+def heldout_metrics(
+    model: Model, test: Dataset | Observations, *, method: str = ""
+) -> HeldoutMetrics:
+    """Score ``model`` on the transitions of ``test`` (see the module docstring).
+
+    ``test`` may be their grouping (`Observations`, e.g. of a log streamed in chunks): the
+    same metrics from the per-(s, u) sums (the reward RMSE's squares summed per (s, u) as
+    sum r^2 - 2 R-hat sum r + N R-hat^2, equal to the per-sample sum up to rounding).
+    """
     if test.n_samples == 0:
         raise ValueError("The 'test' parameter of heldout_metrics holds no transitions.")
-    if (model.n_states, tuple(model.action_shape)) != (test.n_states, test.action_shape):
+    shape = tuple(test.shape if isinstance(test, Observations) else test.action_shape)
+    if (model.n_states, tuple(model.action_shape)) != (test.n_states, shape):
         raise ValueError(
             f"The model has {model.n_states} states and joint actions {model.action_shape}; "
-            f"the test data have {test.n_states} and {test.action_shape}."
+            f"the test data have {test.n_states} and {shape}."
         )
+    label = method or getattr(model, "method", type(model).__name__)
+    if isinstance(test, Observations):
+        return _grouped_metrics(model, test, label)
     r_hat = model.reward_at(test.states, test.actions)
     rmse = float(np.sqrt(np.mean((test.rewards - r_hat) ** 2)))
     p, clipped = _clipped_rows(model.next_state_probs(test.states, test.actions))
@@ -248,11 +264,34 @@ def heldout_metrics(model: Model, test: Dataset, *, method: str = "") -> Heldout
     freq = hits.reshape(counts.size, ns) / counts[:, None]
     tv = 0.5 * np.abs(p[first] - freq).sum(axis=1)
     return HeldoutMetrics(
-        method=method or getattr(model, "method", type(model).__name__),
+        method=label,
         reward_rmse=rmse,
         next_state_loglik=loglik,
         next_state_tv=float(np.sum(tv * counts) / counts.sum()),
         clipped_fraction=float(np.mean(clipped)),
+    )
+
+
+def _grouped_metrics(model: Model, test: Observations, label: str) -> HeldoutMetrics:
+    """`heldout_metrics` from the per-(s, u) sums of the held-out transitions."""
+    sq = loglik = tv = clipped = 0.0
+    for o in test.states:
+        if o.n_distinct == 0:
+            continue
+        st = np.full(o.n_distinct, o.state, dtype=np.int64)
+        r_hat = np.asarray(model.reward_at(st, o.coords), dtype=float)
+        sq += float(np.sum(o.reward_sq_sum - 2.0 * r_hat * o.reward_sum + o.counts * r_hat**2))
+        p, bad = _clipped_rows(model.next_state_probs(st, o.coords))
+        loglik += float(np.sum(o.next_counts * np.log(p)))
+        tv += float(np.sum(0.5 * np.abs(p - o.next_freq).sum(axis=1) * o.counts))
+        clipped += float(np.sum(bad * o.counts))
+    n = test.n_samples
+    return HeldoutMetrics(
+        method=label,
+        reward_rmse=math.sqrt(max(sq, 0.0) / n),
+        next_state_loglik=loglik / n,
+        next_state_tv=tv / n,
+        clipped_fraction=clipped / n,
     )
 
 
@@ -350,6 +389,65 @@ def heldout_report(
     # on which others are asked for.
     split_rng, *streams = gen.spawn(2 + len(ESTIMATORS))
     train, test = split_holdout(dataset, holdout, rng=split_rng)
+    return _score(
+        train, test, methods, holdout, reward_rank, transition_rank, options, n_jobs, streams
+    )
+
+
+@validate_params(
+    train=_SAMPLES,
+    test=_SAMPLES,
+    methods=Checked("a sequence of registered estimator names"),
+    holdout=_FRACTION,
+    reward_rank=_RANK,
+    transition_rank=_RANK,
+    options=(Instance(Mapping, "a mapping of method name to its options"), NONE),
+    n_jobs=Int(1, MAX_JOBS),
+    rng=SEED,
+)
+def score_heldout(
+    train: Dataset | Observations,
+    test: Dataset | Observations,
+    methods: Sequence[str],
+    *,
+    holdout: float,
+    reward_rank: int | str | None = None,
+    transition_rank: int | str | None = None,
+    options: Mapping[str, Mapping[str, Any]] | None = None,
+    n_jobs: int = 1,
+    rng: int | np.random.Generator | None = None,
+) -> HeldoutReport:
+    """`heldout_report` on a split made elsewhere: ``methods`` and the baseline fitted on
+    ``train`` and scored on ``test``, either of which may be a grouping (`Observations`,
+    e.g. `tesseract_mb.estimators.streaming.group_split` of a log streamed in chunks; the
+    methods must then be grouped ones, ``Estimator.grouped``).
+
+    ``holdout`` is the fraction the split was made with (reported); ``rng`` drives the fits
+    as `heldout_report`'s does (the same stream per method).
+    """
+    f = "score_heldout"
+    _check_methods(methods, options, f)
+    for name, part in (("train", train), ("test", test)):
+        if part.n_samples == 0:
+            raise ValueError(f"The {name!r} parameter of {f} holds no transitions.")
+    _, *streams = as_generator(rng).spawn(2 + len(ESTIMATORS))
+    return _score(
+        train, test, methods, holdout, reward_rank, transition_rank, options, n_jobs, streams
+    )
+
+
+def _score(
+    train: Dataset | Observations,
+    test: Dataset | Observations,
+    methods: Sequence[str],
+    holdout: float,
+    reward_rank: int | str | None,
+    transition_rank: int | str | None,
+    options: Mapping[str, Mapping[str, Any]] | None,
+    n_jobs: int,
+    streams: Sequence[np.random.Generator],
+) -> HeldoutReport:
+    """Fit every method and the baseline on ``train`` (one stream each), score on ``test``."""
     options = options or {}
     scored = []
     warned: list[tuple[str, str]] = []

@@ -60,7 +60,7 @@ from ._state_fits import (  # re-exported: degrees_of_freedom
 )
 from .distributions import complete_rows, shrink_to_distribution
 from .mom import MOM_RULES, select_median_of_means
-from .observations import StateObservations, group_observations
+from .observations import Observations, StateObservations, group_observations
 
 __all__ = [
     "CP_METHODS",
@@ -226,7 +226,7 @@ class _Context:
 
     @staticmethod
     def of(
-        dataset: Dataset,
+        dataset: Dataset | Observations,
         gen: np.random.Generator,
         reward_rank: int,
         transition_rank: int,
@@ -235,16 +235,20 @@ class _Context:
         reward_loss: str,
         n_jobs: int,
     ) -> _Context:
-        """The context of ``dataset``: its grouped observations and one stream per state."""
+        """The context of ``dataset`` (or its grouping): its grouped observations and one
+        stream per state. The fallbacks' global mean reward and next-state frequencies come
+        from the grouped sums, so a grouping streamed in chunks gives the same context."""
         ns = dataset.n_states
+        obs = group_observations(dataset)
+        n = obs.n_samples
         return _Context(
-            obs=group_observations(dataset),
+            obs=obs,
             n_states=ns,
             reward_rank=reward_rank,
             transition_rank=transition_rank,
             holdout=holdout,
-            global_reward=float(dataset.rewards.mean()),
-            global_next=np.bincount(dataset.next_states, minlength=ns) / dataset.n_samples,
+            global_reward=obs.reward_total() / n,
+            global_next=obs.next_state_counts() / n,
             state_streams=tuple(gen.spawn(ns)),
             init=init,
             reward_loss=reward_loss,
@@ -395,7 +399,7 @@ def _fit_als_mom_states(
 
 
 @validate_params(
-    dataset=Instance(Dataset, "a Dataset"),
+    dataset=Instance((Dataset, Observations), "a Dataset, or its grouping (Observations)"),
     reward_rank=(Int(1, MAX_RANK), Options(("auto",))),
     transition_rank=(Int(1, MAX_RANK), Options(("auto",))),
     method=Options(CP_METHODS),
@@ -414,7 +418,7 @@ def _fit_als_mom_states(
     rng=SEED,
 )
 def estimate_model(
-    dataset: Dataset,
+    dataset: Dataset | Observations,
     *,
     reward_rank: int | str,
     transition_rank: int | str,
@@ -437,7 +441,10 @@ def estimate_model(
 
     Parameters
     ----------
-    dataset : Dataset
+    dataset : Dataset or Observations
+        The samples, or their grouping (`group_observations`, `merge_observations`: a log
+        grouped in chunks); a Dataset is grouped first, so both give the same model.
+        ``"als-mom"`` needs the Dataset (it splits the samples into folds).
     reward_rank : int >= 1
         k1, the CP rank of every R-hat(s).
     transition_rank : int >= 1
@@ -553,8 +560,13 @@ def estimate_model(
     )
 
 
+def _shape_of(data: Dataset | Observations) -> tuple[int, ...]:
+    """(|U_1|, ..., |U_n|) of a dataset or of its grouping."""
+    return tuple(data.shape if isinstance(data, Observations) else data.action_shape)
+
+
 def _check_estimate_args(
-    dataset: Dataset,
+    dataset: Dataset | Observations,
     reward_rank: int | str,
     transition_rank: int | str,
     method: str,
@@ -579,6 +591,12 @@ def _check_estimate_args(
             f"{f}: reward_loss={reward_loss!r} is a loss of the ALS fits ('als', 'als-mom'); "
             "method='rtpm' estimates moments and has no loss."
         )
+    if method == "als-mom" and isinstance(dataset, Observations):
+        raise ValueError(
+            f"The 'dataset' parameter of {f} must be a Dataset with method='als-mom' (it "
+            "splits the samples into folds); got their grouping (Observations), which keeps "
+            "only per-joint-action sums."
+        )
     if method == "als-mom" and n_folds > dataset.n_samples:
         raise ValueError(
             f"The 'n_folds' parameter of {f} must be at most the number of samples "
@@ -595,11 +613,11 @@ def _check_estimate_args(
     if init is not None and (
         not isinstance(init, CPModel)
         or init.n_states != ns
-        or tuple(init.action_shape) != dataset.action_shape
+        or tuple(init.action_shape) != _shape_of(dataset)
     ):
         raise ValueError(
             f"The 'init' parameter of {f} must be a CPModel of the dataset's {ns} states and "
-            f"joint actions {dataset.action_shape}."
+            f"joint actions {_shape_of(dataset)}."
         )
     return auto
 

@@ -121,6 +121,38 @@ class Observations:
         """N_s for every state."""
         return np.array([o.n_samples for o in self.states], dtype=np.int64)
 
+    @property
+    def n_samples(self) -> int:
+        """N, the samples grouped."""
+        return int(sum(o.n_samples for o in self.states))
+
+    @property
+    def has_behaviour_prob(self) -> bool:
+        """Whether every sample's behaviour probability was known (a NaN one makes its
+        joint action's importance-weighted sums NaN)."""
+        return all(bool(np.all(np.isfinite(o.inv_prob_sum))) for o in self.states)
+
+    def require_behaviour_prob(self, what: str) -> None:
+        """Raise a clear error if ``what`` (a method needing pi(u_t | s_t)) cannot run."""
+        if not self.has_behaviour_prob:
+            raise ValueError(
+                f"{what} needs the behaviour probabilities pi(u_t | s_t) of the samples "
+                "(importance weights); some of the grouped samples have none. Log them (a "
+                "'behaviour_prob' column) or use a method that does not need them (als, "
+                "tabular)."
+            )
+
+    def reward_total(self) -> float:
+        """The sum of every sample's reward."""
+        return float(sum(float(o.reward_sum.sum()) for o in self.states))
+
+    def next_state_counts(self) -> NDArray[np.int64]:
+        """How often each next state followed, over all samples: (|S|,)."""
+        out = np.zeros(self.n_states, dtype=np.int64)
+        for o in self.states:
+            out += o.next_counts.sum(axis=0)
+        return out
+
     def __getitem__(self, s: int) -> StateObservations:
         return self.states[s]
 
@@ -128,8 +160,13 @@ class Observations:
         return len(self.states)
 
 
-def group_observations(dataset: Dataset) -> Observations:
-    """Group a dataset's samples by state and joint action (one sort, then scatter-sums)."""
+def group_observations(dataset: Dataset | Observations) -> Observations:
+    """Group a dataset's samples by state and joint action (one sort, then scatter-sums).
+
+    A grouping (`Observations`, e.g. of a log streamed in chunks) is returned as it is.
+    """
+    if isinstance(dataset, Observations):
+        return dataset
     if not isinstance(dataset, Dataset):
         raise TypeError(
             f"The 'dataset' parameter must be a Dataset. Got {type(dataset).__name__} instead."
@@ -265,17 +302,37 @@ def group_observations_chunked(chunks: Iterable[Dataset]) -> Observations:
     ValueError
         If ``chunks`` is empty, or the chunks disagree on the state or action space.
     """
-    stack: list[Observations] = []
+    merger = _Merger()
     for chunk in chunks:
-        stack.append(group_observations(chunk))
-        while len(stack) > 1 and _size(stack[-2]) <= 2 * _size(stack[-1]):
-            top = stack.pop()
-            stack[-1] = merge_observations([stack[-1], top])
-    if not stack:
+        merger.add(group_observations(chunk))
+    if merger.empty:
         raise ValueError(
             "The 'chunks' parameter of group_observations_chunked must hold at least one Dataset."
         )
-    return merge_observations(stack)
+    return merger.result()
+
+
+class _Merger:
+    """Groupings added one at a time and merged as a binary counter (see
+    `group_observations_chunked`)."""
+
+    def __init__(self) -> None:
+        self._stack: list[Observations] = []
+
+    @property
+    def empty(self) -> bool:
+        return not self._stack
+
+    def add(self, obs: Observations) -> None:
+        stack = self._stack
+        stack.append(obs)
+        while len(stack) > 1 and _size(stack[-2]) <= 2 * _size(stack[-1]):
+            top = stack.pop()
+            stack[-1] = merge_observations([stack[-1], top])
+
+    def result(self) -> Observations:
+        """The merge of everything added (one grouping: itself)."""
+        return merge_observations(self._stack)
 
 
 def _size(obs: Observations) -> int:

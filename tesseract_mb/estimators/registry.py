@@ -47,7 +47,7 @@ from .convex import estimate_square_deal, unfolding_shape
 from .joint import choose_structure, fit_joint_model
 from .model import AUTO_MAX_RANK, FOLD_MODES, MAX_JOBS, REWARD_LOSSES, CPModel, estimate_model
 from .mom import MOM_RULES
-from .observations import StateObservations
+from .observations import Observations, StateObservations
 from .rtpm import moment_entries, whitened_rtpm
 from .tabular import REWARD_FILLS, TRANSITION_FILLS, fit_tabular
 
@@ -116,6 +116,10 @@ class Estimator:
     threads : bool
         Whether ``fit`` takes ``n_jobs=`` (threads fitting the states side by side, the
         result the same for every value).
+    grouped : bool
+        Whether ``fit`` also takes the grouping of the samples (`Observations`, e.g. of a log
+        streamed in chunks) in place of a Dataset, with the same result: what it fits from
+        is the per-(s, u) counts and sums. (als: its per-state structure.)
     """
 
     name: str
@@ -130,6 +134,7 @@ class Estimator:
     max_rank: Callable[[tuple[int, ...]], int] | None = None
     warm_start: bool = False
     threads: bool = False
+    grouped: bool = False
 
     @property
     def option_names(self) -> tuple[str, ...]:
@@ -165,7 +170,7 @@ class Estimator:
 
 # ---------------------------------------------------------------------- the fits
 def _fit_tabular(
-    dataset: Dataset,
+    dataset: Dataset | Observations,
     *,
     reward_rank: int | None = None,
     transition_rank: int | None = None,
@@ -182,7 +187,7 @@ def _fit_tabular(
 
 def _cp_fit(method: str) -> Callable[..., Model]:
     def fit(
-        dataset: Dataset,
+        dataset: Dataset | Observations,
         *,
         reward_rank: int,
         transition_rank: int,
@@ -213,7 +218,7 @@ RTPM_ROWS: tuple[str, ...] = ("distribution", "as-fitted")
 
 
 def _fit_als(
-    dataset: Dataset,
+    dataset: Dataset | Observations,
     *,
     reward_rank: int | str,
     transition_rank: int,
@@ -243,6 +248,11 @@ def _fit_als(
     kw: dict[str, Any] = dict(
         reward_rank=reward_rank, transition_rank=transition_rank, holdout=holdout, gamma=gamma
     )
+    if structure != "per-state" and isinstance(dataset, Observations):
+        raise ValueError(
+            f"fit_model('als'): structure={structure!r} needs the samples (a Dataset); its "
+            "grouping (Observations) is fitted with structure='per-state' only."
+        )
     if structure == "joint":
         return fit_joint_model(dataset, rng=rng, **kw)
     if structure == "auto":
@@ -335,6 +345,7 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
             ),
             uses_ranks=False,
             sample_scale="joint",
+            grouped=True,
         ),
         "rtpm": Estimator(
             "rtpm",
@@ -366,6 +377,7 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
             fit_reward=_rtpm_reward,
             max_rank=lambda shape: min(shape),  # whitening projects each mode onto k vectors
             threads=True,
+            grouped=True,
         ),
         "als": Estimator(
             "als",
@@ -397,6 +409,7 @@ ESTIMATORS: Mapping[str, Estimator] = MappingProxyType(
             fit_reward=_als_reward,
             warm_start=True,
             threads=True,
+            grouped=True,
         ),
         "als-mom": Estimator(
             "als-mom",
@@ -488,7 +501,7 @@ def get_estimator(name: str, *, func: str | None = None) -> Estimator:
 
 @validate_params(
     method=Checked("a registered estimator's name (ESTIMATORS)"),
-    dataset=Instance(Dataset, "a Dataset"),
+    dataset=Instance((Dataset, Observations), "a Dataset, or its grouping (Observations)"),
     reward_rank=(Int(1, MAX_RANK), Options(("auto",)), NONE),
     transition_rank=(Int(1, MAX_RANK), Options(("auto",)), NONE),
     gamma=(Real(0.0, 1.0, high_open=True), NONE),
@@ -499,7 +512,7 @@ def get_estimator(name: str, *, func: str | None = None) -> Estimator:
 )
 def fit_model(
     method: str,
-    dataset: Dataset,
+    dataset: Dataset | Observations,
     *,
     reward_rank: int | str | None = None,
     transition_rank: int | None = None,
@@ -515,7 +528,9 @@ def fit_model(
     ----------
     method : str
         A name of `ESTIMATORS`.
-    dataset : Dataset
+    dataset : Dataset or Observations
+        The samples, or their grouping for the methods that fit from one
+        (``Estimator.grouped``: a log grouped in chunks, the same model).
     reward_rank, transition_rank : int >= 1
         Needed by the methods that use ranks (``Estimator.uses_ranks``), ignored by the
         others.
@@ -558,6 +573,12 @@ def fit_model(
     if est.uses_ranks and (reward_rank is None or transition_rank is None):
         raise ValueError(
             f"The estimator {method!r} needs 'reward_rank' and 'transition_rank' (ints >= 1)."
+        )
+    if isinstance(dataset, Observations) and not est.grouped:
+        can = ", ".join(n for n, e in ESTIMATORS.items() if e.grouped)
+        raise ValueError(
+            f"The estimator {method!r} needs the samples (a Dataset), not their grouping "
+            f"(Observations); the estimators that fit from a grouping are: {can}."
         )
     if est.needs_behaviour_prob:
         dataset.require_behaviour_prob(f"The estimator {method!r}")

@@ -20,7 +20,7 @@ from ..cp import CPTensor
 from ..protocols import by_state, check_batch
 from ..sampling import Dataset
 from ..sparse import SparseTensor
-from .observations import group_observations
+from .observations import Observations, group_observations
 
 __all__ = ["REWARD_FILLS", "TRANSITION_FILLS", "TabularModel", "fit_tabular"]
 
@@ -101,13 +101,13 @@ class TabularModel:
 
 
 @validate_params(
-    dataset=Instance(Dataset, "a Dataset"),
+    dataset=Instance((Dataset, Observations), "a Dataset, or its grouping (Observations)"),
     reward_fill=(Options(REWARD_FILLS), Real()),
     transition_fill=Options(TRANSITION_FILLS),
     gamma=(Real(0.0, 1.0, high_open=True), NONE),
 )
 def fit_tabular(
-    dataset: Dataset,
+    dataset: Dataset | Observations,
     *,
     reward_fill: str | float = "zero",
     transition_fill: str = "uniform",

@@ -1,0 +1,199 @@
+"""``fit``'s data: a log read whole, streamed from Parquet in chunks, or grouped on Dask.
+
+A grouped method (``Estimator.grouped``) fits from the per-(s, u) sums of the log, so a
+Parquet log is streamed (`tesseract_mb.chunks`, `tesseract_mb.estimators.streaming`) and a
+log read whole is grouped as one chunk: the same split, the same sums, the same model. The
+others need the samples and read the log whole.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from ..chunks import chunk_rows_for, expand_paths, open_parquet
+from ..estimators.observations import Observations
+from ..estimators.registry import ESTIMATORS, get_estimator
+from ..estimators.streaming import (
+    group_split,
+    group_split_dask,
+    holdout_mask,
+    split_key,
+)
+from ..logs import transition_format
+from ..sampling import Dataset
+from ._shared import _describe_data, _progress, _read_data
+
+STREAM_OPTIONS = ("--chunk-rows", "--scheduler", "--workers")
+
+
+@dataclass
+class FitData:
+    """What ``fit`` fits and scores on: the training and held-out parts and all of it."""
+
+    describe: str
+    summary: dict[str, Any]
+    train: Dataset | Observations
+    test: Dataset | Observations
+    whole: Dataset | Observations = field(repr=False)
+
+    @property
+    def n_samples(self) -> int:
+        return self.whole.n_samples
+
+
+def _grouped(method: str, options: dict[str, Any]) -> bool:
+    """Whether ``method`` (with its options) fits from the grouped sums."""
+    return get_estimator(method).grouped and options.get("structure", "per-state") == "per-state"
+
+
+def _streaming_asked(args: argparse.Namespace) -> list[str]:
+    asked = [args.chunk_rows, args.scheduler, args.workers]
+    return [name for name, v in zip(STREAM_OPTIONS, asked, strict=True) if v is not None]
+
+
+def load_fit_data(args: argparse.Namespace, method: str, options: dict[str, Any]) -> FitData:
+    """The log of ``--data``, split by the per-row hash of ``--seed`` (``--holdout``)."""
+    paths = expand_paths(args.data)
+    parquet = all(transition_format(p) == "parquet" for p in paths)
+    asked = _streaming_asked(args)
+    grouped = _grouped(method, options)
+    if args.scheduler is not None and args.workers is not None:
+        raise ValueError("Give --scheduler (an existing Dask cluster) or --workers (a local "
+                         "one), not both.")  # fmt: skip
+    if parquet and grouped:
+        return _streamed(args, paths)
+    if asked:
+        can = ", ".join(n for n, e in ESTIMATORS.items() if e.grouped)
+        why = (
+            f"--method {method} needs the samples in memory"
+            if not grouped
+            else "the data are not Parquet"
+        )
+        raise ValueError(
+            f"{'/'.join(asked)} stream Parquet logs for the methods that fit from grouped "
+            f"sums ({can}; als with --fit-structure per-state); {why}. Leave "
+            f"{'/'.join(asked)} out to read the log whole."
+        )
+    if len(paths) > 1:
+        raise ValueError(
+            f"--data {str(args.data)!r} names {len(paths)} files; several files are read as "
+            "one log only as Parquet, streamed (a grouped method)."
+        )
+    data = _read_data(args)
+    test_mask = holdout_mask(np.arange(data.n_samples), args.holdout, split_key(args.seed))
+    _check_split(int(test_mask.sum()), data.n_samples, args.holdout)
+    summary = _summary(data.n_samples, data.n_states, data.action_shape, data.has_behaviour_prob)
+    if grouped:
+        split = group_split([(0, data)], args.holdout, split_key(args.seed))
+        return FitData(_describe_data(data, args.data), summary, split.train, split.test, split.all)
+    return FitData(
+        _describe_data(data, args.data),
+        summary,
+        data.subset(~test_mask),
+        data.subset(test_mask),
+        data,
+    )
+
+
+def _check_split(n_test: int, n: int, fraction: float) -> None:
+    if n_test < 1 or n_test >= n:
+        raise ValueError(
+            f"--holdout {fraction:g} holds out {n_test} of {n} transitions; both the training "
+            "and the held-out part need at least one (raise or lower --holdout)."
+        )
+
+
+def _summary(n: int, ns: int, shape: Any, has_prob: bool) -> dict[str, Any]:
+    return {
+        "n_samples": int(n),
+        "n_states": int(ns),
+        "action_counts": [int(u) for u in shape],
+        "has_behaviour_prob": bool(has_prob),
+    }
+
+
+def _streamed(args: argparse.Namespace, paths: tuple[Any, ...]) -> FitData:
+    """A Parquet log grouped a chunk at a time, here or on Dask."""
+    n_actions = args.n_actions
+    if n_actions is not None and len(n_actions) == 1:
+        n_actions = n_actions[0]
+    start = time.perf_counter()
+    src = open_parquet(
+        paths, columns=args.columns, n_states=args.n_states, n_actions=n_actions,
+        chunk_rows=args.chunk_rows,
+    )  # fmt: skip
+    rows = args.chunk_rows or chunk_rows_for(src.n_columns)
+    key = split_key(args.seed)
+    with tqdm(
+        total=src.n_rows, desc="grouping", unit="rows", unit_scale=True,
+        disable=not _progress(args), leave=False,
+    ) as bar:  # fmt: skip
+        if args.scheduler is None and args.workers is None:
+            split = group_split(src.datasets(rows), args.holdout, key, progress=bar.update)
+            how = (
+                f"streamed in {split.n_chunks} chunk{'s' * (split.n_chunks != 1)} of <= {rows} rows"
+            )
+        else:
+            with _dask_client(args) as (client, where):
+                src, split = group_split_dask(src, client, args.holdout, key, progress=bar.update)
+            how = f"grouped on Dask ({where}) in {split.n_chunks} row groups"
+    seconds = time.perf_counter() - start
+    n = src.n_rows
+    _check_split(split.test.n_samples, n, args.holdout)
+    whole = split.all
+    shape = src.action_shape
+    acts = f"{shape[0]} actions" if len(set(shape)) == 1 else f"{list(shape)} actions"
+    name = str(args.data)
+    describe = (
+        f"{name}: {n} transitions, {src.n_states} states, {src.n_agents} agents x {acts}; "
+        f"{how}, {seconds:.2f} s ({n / max(seconds, 1e-9):.3g} rows/s)"
+    )
+    summary = _summary(n, src.n_states, shape, src.has_behaviour_prob)
+    summary.update(
+        files=len(src.files),
+        chunks=split.n_chunks,
+        chunk_rows=None if args.scheduler or args.workers else rows,
+        grouping_seconds=seconds,
+        rows_per_second=n / max(seconds, 1e-9),
+        distinct_pairs=int(sum(o.n_distinct for o in whole.states)),
+    )
+    return FitData(describe, summary, split.train, split.test, whole)
+
+
+@contextlib.contextmanager
+def _dask_client(args: argparse.Namespace) -> Iterator[tuple[Any, str]]:
+    """A Dask client of ``--scheduler``, or of a local cluster of ``--workers`` processes."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise ValueError(
+            "--scheduler / --workers need Dask's distributed scheduler: pip install "
+            "'tesseract-mb[dask]' (dask and distributed)."
+        ) from None
+    if args.scheduler is not None:
+        try:
+            client = Client(args.scheduler, timeout=30)
+        except (OSError, TimeoutError) as exc:
+            raise ValueError(
+                f"--scheduler {args.scheduler!r}: no Dask scheduler answered ({exc})."
+            ) from None
+        with client:
+            yield client, args.scheduler
+        return
+    with (
+        LocalCluster(
+            n_workers=args.workers, threads_per_worker=1, processes=True,
+            dashboard_address=None, silence_logs=logging.ERROR,
+        ) as cluster,
+        Client(cluster) as client,
+    ):  # fmt: skip
+        yield client, f"{args.workers} local worker{'s' * (args.workers != 1)}"

@@ -1,0 +1,223 @@
+"""Fits of logs larger than memory: grouped statistics computed a chunk at a time, or on Dask.
+
+Everything the grouped estimators (``Estimator.grouped``: tabular, rtpm and per-state als)
+fit from is the per-(s, u) counts and sums of `group_observations`: ALS's normal equations of
+every sweep, the ridge paths, the rank choice, the moment tensors of RTPM and the tabular
+means are functions of them alone. Those sums add up over any partition of the samples
+(`merge_observations`), so one pass over the log (map: group a chunk; reduce: merge)
+gives the statistics of every sweep at once, and the fit afterwards touches the m distinct
+observed (s, u) only (m <= min(N, |S| prod_i |U_i|)), never the N rows again. The
+in-memory fit is the one-chunk case of the same code.
+
+The held-out split must not depend on how the log is cut into chunks either: row t of the
+log (0-based, in recording order) is held out when a hash of (key, t) falls below the
+fraction (`holdout_mask`, SplitMix64), so any chunking, and any order in which Dask
+workers finish, holds out the same rows.
+
+- `group_split(chunks, fraction, key)`: chunks in turn (a `tesseract_mb.chunks.ParquetSource`
+  streamed, or one in-memory Dataset), the groupings of both parts merged as a binary counter
+  (`group_observations_chunked`'s rule).
+- `group_split_dask(source, client, fraction, key)`: one task per row group where the workers
+  can read it; the parts merged by a balanced tree of tasks in piece order, so the result
+  does not depend on scheduling (and a task lost with its worker is recomputed by Dask, from
+  the file, to the same value).
+
+Counts agree exactly whatever the chunking; float sums to rounding (their additions are
+grouped per chunk).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..sampling import Dataset
+from .observations import Observations, _Merger, group_observations, merge_observations
+
+__all__ = ["GroupedSplit", "group_split", "group_split_dask", "holdout_mask", "split_key"]
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+
+
+def split_key(seed: int) -> int:
+    """The 64-bit key of `holdout_mask` for an integer seed (a SeedSequence draw)."""
+    return int(np.random.SeedSequence([int(seed), 0x5EED]).generate_state(1, np.uint64)[0])
+
+
+def holdout_mask(rows: NDArray[np.int64], fraction: float, key: int) -> NDArray[np.bool_]:
+    """Which of the log rows ``rows`` are held out: SplitMix64(key + t * golden) / 2^64 below
+    ``fraction``, a function of (key, t) alone (written by hand: numpy's generators give a
+    stream, not a value per index)."""
+    t = np.asarray(rows, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        z = np.uint64(key) + (t + np.uint64(1)) * _GOLDEN
+        z = (z ^ (z >> np.uint64(30))) * _M1
+        z = (z ^ (z >> np.uint64(27))) * _M2
+        z = z ^ (z >> np.uint64(31))
+    u = (z >> np.uint64(11)).astype(np.float64) * 2.0**-53
+    return u < fraction
+
+
+@dataclass(frozen=True, eq=False)
+class GroupedSplit:
+    """The groupings of the training and held-out rows of a log.
+
+    Attributes
+    ----------
+    train, test : Observations
+    n_chunks : int
+        Chunks (or pieces) the log was read in.
+    """
+
+    train: Observations
+    test: Observations
+    n_chunks: int = 1
+
+    @property
+    def all(self) -> Observations:
+        """The grouping of every row (the refit's input)."""
+        if self.test.n_samples == 0:
+            return self.train
+        return merge_observations([self.train, self.test])
+
+
+def _split_chunk(offset: int, chunk: Dataset, fraction: float, key: int) -> tuple[Any, Any]:
+    """(train grouping, test grouping) of one chunk starting at log row ``offset``."""
+    test = holdout_mask(np.arange(offset, offset + chunk.n_samples), fraction, key)
+    return group_observations(chunk.subset(~test)), group_observations(chunk.subset(test))
+
+
+def group_split(
+    chunks: Iterable[tuple[int, Dataset]],
+    fraction: float,
+    key: int,
+    *,
+    progress: Callable[[int], None] | None = None,
+) -> GroupedSplit:
+    """The grouped training and held-out parts of a log given as (offset, Dataset) chunks.
+
+    Parameters
+    ----------
+    chunks : iterable of (int, Dataset)
+        Every chunk with the log row it starts at, e.g. ``ParquetSource.datasets(rows)``,
+        or ``[(0, dataset)]`` for a log in memory.
+    fraction : float in [0, 1)
+        Rows held out (`holdout_mask`); 0 holds out none.
+    key : int
+        The split's key (`split_key`).
+    progress : callable(rows), optional
+        Called after each chunk with its number of rows.
+
+    Examples
+    --------
+    >>> from tesseract_mb import generate_mmdp, sample_transitions, uniform_policy
+    >>> m = generate_mmdp(3, 4, 2, rng=0)
+    >>> d = sample_transitions(m, uniform_policy(2, 3, 4), 1000, rng=1)
+    >>> whole = group_split([(0, d)], 0.1, split_key(0))
+    >>> idx = np.arange(1000)
+    >>> parts = [(a, d.subset((idx >= a) & (idx < a + 300))) for a in range(0, 1000, 300)]
+    >>> cut = group_split(parts, 0.1, split_key(0))
+    >>> whole.test.n_samples == cut.test.n_samples, cut.n_chunks
+    (True, 4)
+    """
+    train, test = _Merger(), _Merger()
+    n = 0
+    for offset, chunk in chunks:
+        a, b = _split_chunk(offset, chunk, fraction, key)
+        train.add(a)
+        test.add(b)
+        n += 1
+        if progress is not None:
+            progress(chunk.n_samples)
+    if n == 0:
+        raise ValueError("The 'chunks' parameter of group_split must hold at least one chunk.")
+    return GroupedSplit(train.result(), test.result(), n)
+
+
+# ------------------------------------------------------------------------------ Dask
+
+
+def _piece_split(source: Any, piece: Any, fraction: float, key: int) -> tuple[Any, Any]:
+    """A worker's task: read one row group, split it and group both parts."""
+    return _split_chunk(piece.offset, source.read_piece(piece).dataset(), fraction, key)
+
+
+def _piece_labels(source: Any, piece: Any) -> dict[str, NDArray[np.int64]]:
+    """A worker's task: the distinct state and action labels of one row group."""
+    return source.read_piece(piece, roles=("state", "next_state")).labels()
+
+
+def _merge_pair(a: tuple[Any, Any], b: tuple[Any, Any]) -> tuple[Any, Any]:
+    return merge_observations([a[0], b[0]]), merge_observations([a[1], b[1]])
+
+
+def _union_labels(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for role, lab in b.items():
+        out[role] = lab if role not in out else np.union1d(out[role], lab)
+    return out
+
+
+def _tree(client: Any, futures: Sequence[Any], pair: Callable[[Any, Any], Any]) -> Any:
+    """The future of ``futures`` reduced pairwise, in order, by tasks on the cluster: a fixed
+    tree, so the result is the same whichever tasks finish first."""
+    level = list(futures)
+    while len(level) > 1:
+        nxt = [
+            client.submit(pair, level[i], level[i + 1], pure=False)
+            for i in range(0, len(level) - 1, 2)
+        ]
+        if len(level) % 2:
+            nxt.append(level[-1])
+        level = nxt
+    return level[0]
+
+
+def group_split_dask(
+    source: Any,
+    client: Any,
+    fraction: float,
+    key: int,
+    *,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[Any, GroupedSplit]:
+    """`group_split` of a `tesseract_mb.chunks.ParquetSource` on a Dask cluster.
+
+    Each row group is read, checked, split and grouped by a task on a worker (the workers
+    must see the files at the same paths); the groupings are merged by a balanced tree of
+    tasks in row-group order. If |S| or a |U_i| is not known yet, a first round of tasks
+    collects the distinct labels (`ParquetSource.with_labels`).
+
+    Returns
+    -------
+    (ParquetSource, GroupedSplit)
+        The source with its sizes known, and the grouped split (equal to `group_split`'s
+        to rounding: counts exactly, sums grouped per row group).
+    """
+    from distributed import as_completed
+
+    pieces = source.pieces()
+    if source.n_states is None or source.action_counts is None:
+        futures = client.map(_piece_labels, [source] * len(pieces), pieces, pure=False)
+        source = source.with_labels(_tree(client, futures, _union_labels).result())
+    futures = client.map(
+        _piece_split,
+        [source] * len(pieces),
+        pieces,
+        [fraction] * len(pieces),
+        [key] * len(pieces),
+        pure=False,
+    )
+    total = _tree(client, futures, _merge_pair)
+    if progress is not None:
+        rows = {f.key: p.n_rows for f, p in zip(futures, pieces, strict=True)}
+        for done in as_completed(futures):
+            progress(rows[done.key])
+    train, test = total.result()
+    return source, GroupedSplit(train, test, len(pieces))
