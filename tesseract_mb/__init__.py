@@ -28,7 +28,7 @@ from .estimators import (
     model_errors,
 )
 from .estimators.files import load_model, save_model
-from .estimators.heldout import heldout_report
+from .estimators.heldout import heldout_report, score_heldout
 from .estimators.registry import ESTIMATORS, fit_model
 from .exceptions import DenseSizeError
 from .logs import read_transitions, write_transitions
@@ -112,6 +112,7 @@ __all__ = [
     "samples_to_accuracy",
     "save_dataset",
     "save_mmdp",
+    "score_heldout",
     "save_model",
     "scaling_sweep",
     "state_transition_matrix",

@@ -2016,6 +2016,37 @@ def _api_targets() -> dict[str, Target]:
             "dataset": ("holdout",),
         },
     )
+    t["score_heldout"] = Target(
+        _tm("score_heldout"),
+        {
+            "train": ctx("dataset"),
+            "test": ctx("dataset"),
+            "methods": ["tabular"],
+            "holdout": 0.1,
+            "reward_rank": None,
+            "transition_rank": None,
+            "options": None,
+            "n_jobs": 1,
+            "rng": 0,
+        },
+        {
+            "train": DATASET,
+            "test": DATASET,
+            "methods": t["heldout_report"].params["methods"],
+            "holdout": Fl(0.0, 1.0, lo_open=True, hi_open=True),
+            "reward_rank": I(1, optional=True),
+            "transition_rank": I(1, optional=True),
+            "options": t["heldout_report"].params["options"],
+            "n_jobs": I(1, 1024),
+            "rng": RNG,
+        },
+        related={
+            "options": ("reward_fill", "foo", "methods"),
+            "methods": ("method", "reward_rank", "transition_rank"),
+            "train": ("test",),
+            "test": ("train",),
+        },
+    )
     rng = np.random.default_rng(0)
     r = rng.random((2, 2, 2))
     p = rng.random((2, 2, 2, 2))

@@ -294,7 +294,8 @@ def test_moment_test_has_power(moment_experiment: dict[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------- chunked grouping
-def _same_grouping(a: Observations, b: Observations, rtol: float) -> None:
+def _same_grouping(a: Observations, b: Observations) -> None:
+    """Equal groupings, float sums included: they are exact sums rounded once."""
     assert (a.n_states, a.shape) == (b.n_states, b.shape)
     for sa, sb in zip(a.states, b.states, strict=True):
         np.testing.assert_array_equal(sa.coords, sb.coords)
@@ -302,8 +303,8 @@ def _same_grouping(a: Observations, b: Observations, rtol: float) -> None:
         np.testing.assert_array_equal(sa.next_counts, sb.next_counts)
         assert sa.counts.dtype == sb.counts.dtype == np.int64
         for field in ("reward_sum", "reward_sq_sum", "inv_prob_sum", "reward_ipw_sum"):
-            np.testing.assert_allclose(getattr(sa, field), getattr(sb, field), rtol=rtol)
-        np.testing.assert_allclose(sa.next_ipw_sum, sb.next_ipw_sum, rtol=rtol)
+            np.testing.assert_array_equal(getattr(sa, field), getattr(sb, field))
+        np.testing.assert_array_equal(sa.next_ipw_sum, sb.next_ipw_sum)
 
 
 @pytest.mark.parametrize("name", sorted(DATASETS))
@@ -316,7 +317,7 @@ def test_chunked_grouping_equals_the_grouping_of_all_rows(name: str, n_chunks: i
     cuts = np.sort(np.random.default_rng(n_chunks).integers(0, data.n_samples, n_chunks - 1))
     pieces = [data.subset(ix) for ix in np.split(np.arange(data.n_samples), cuts)]
     chunked = group_observations_chunked(iter(pieces))
-    _same_grouping(chunked, whole, rtol=1e-13)
+    _same_grouping(chunked, whole)
     if n_chunks == 1:
         for sa, sb in zip(chunked.states, whole.states, strict=True):  # the same sums
             np.testing.assert_array_equal(sa.reward_sum, sb.reward_sum)
@@ -330,10 +331,10 @@ def test_merge_is_order_free_and_keeps_unknown_behaviour_probabilities() -> None
     part_of = rng.integers(0, 3, data.n_samples)  # a random (not contiguous) partition
     parts = [group_observations(data.subset(part_of == i)) for i in range(3)]
     whole = group_observations(data)
-    _same_grouping(merge_observations(parts), whole, rtol=1e-13)
-    _same_grouping(merge_observations(parts[::-1]), whole, rtol=1e-13)
+    _same_grouping(merge_observations(parts), whole)
+    _same_grouping(merge_observations(parts[::-1]), whole)
     nested = merge_observations([merge_observations(parts[:2]), parts[2]])
-    _same_grouping(nested, whole, rtol=1e-13)
+    _same_grouping(nested, whole)
     # Logged data without behaviour probabilities: the importance-weighted sums stay NaN.
     logged = Dataset.from_arrays(
         states=data.states,

@@ -21,6 +21,7 @@ import tesseract_mb as tm
 from tesseract_mb.cli import main
 from tesseract_mb.estimators.files import load_model, read_model_metadata
 from tesseract_mb.estimators.registry import fit_model
+from tesseract_mb.estimators.streaming import holdout_mask, split_key
 from tesseract_mb.logs import read_transitions
 from tesseract_mb.theory import dense_model
 
@@ -108,7 +109,11 @@ def test_fit_from_csv_and_parquet_equals_estimate(
         meta = read_model_metadata(out)
         assert meta["method"] == "als"
         assert meta["n_samples"] == 100_000
-        assert meta["heldout"]["n_test"] == 10_000
+        # fit's split: row t held out when the hash of (seed 0, t) falls below 0.1
+        n_test = int(holdout_mask(np.arange(100_000), 0.1, split_key(0)).sum())
+        assert abs(n_test - 10_000) < 400  # the hash is uniform: binomial sd 95
+        assert meta["heldout"]["n_test"] == n_test
+        assert meta["heldout"]["n_train"] == 100_000 - n_test
 
 
 def test_plan_on_the_saved_model_equals_planning_in_memory(
@@ -327,11 +332,18 @@ def test_fit_reports_the_options_it_saves(
     from tesseract_mb.cli import _report_stream
 
     data = read_transitions(logs["csv"])
-    ref = tm.heldout_report(
-        data, ["tabular"], options={"tabular": {"reward_fill": "mean"}}, rng=_report_stream(0)
+    test = holdout_mask(np.arange(data.n_samples), 0.1, split_key(0))
+    ref = tm.score_heldout(
+        data.subset(~test), data.subset(test), ["tabular"], holdout=0.1,
+        options={"tabular": {"reward_fill": "mean"}}, rng=_report_stream(0),
+    )  # fmt: skip
+    # fit scores from the grouped split, the reference sample by sample: the same to rounding
+    assert rows["tabular"]["reward_rmse"] == pytest.approx(
+        ref.get("tabular").reward_rmse, rel=1e-12
     )
-    assert rows["tabular"]["reward_rmse"] == ref.get("tabular").reward_rmse
-    assert rows["tabular"]["next_state_loglik"] == ref.get("tabular").next_state_loglik
+    assert rows["tabular"]["next_state_loglik"] == pytest.approx(
+        ref.get("tabular").next_state_loglik, rel=1e-12
+    )
     assert read_model_metadata(out)["options"] == {"reward_fill": "mean"}
     saved = load_model(out)
     s0 = data.states == 0

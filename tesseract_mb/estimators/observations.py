@@ -7,16 +7,17 @@ sums that the moment tensors need. Everything is a scatter-sum (``np.bincount``)
 samples: O(N log N + N n) time, O(m n + m |S|) memory, never a |U|^n array.
 
 The grouped sums are sufficient statistics that add up: `merge_observations` combines the
-groupings of any partition of the samples into the grouping of all of them (counts exactly,
-float sums to rounding), so `group_observations_chunked` groups a dataset given as chunks
-(a log read a piece at a time) holding one chunk and the distinct (s, u) seen so far, never
-all the rows.
+groupings of any partition of the samples into the grouping of all of them (counts and
+float sums alike: the float sums are exact sums rounded once, `_exact_sums`), so
+`group_observations_chunked` groups a dataset given as chunks (a log read a piece at a
+time) holding one chunk and the distinct (s, u) seen so far, never all the rows.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,6 +25,7 @@ from numpy.typing import NDArray
 from ..cp import check_dense_size
 from ..sampling import Dataset
 from ..sparse import row_keys
+from ._exact_sums import add_double_doubles, exact_bincount
 
 __all__ = [
     "Observations",
@@ -59,6 +61,11 @@ class StateObservations:
         sum_t r_t / pi(u_t | s).
     next_ipw_sum : float array (m, |S|)
         sum_t 1[s_{t+1} = s'] / pi(u_t | s).
+    residuals : dict of str to float array, optional
+        For each float sum above, what rounding it once left (exact sum = value +
+        residual): the float sums are exact sums rounded once, so that a grouping merged
+        from chunks (`merge_observations`) has the same values whatever the chunks
+        (`tesseract_mb.estimators._exact_sums`). None: all zero.
     """
 
     state: int
@@ -71,6 +78,13 @@ class StateObservations:
     inv_prob_sum: NDArray[np.float64]
     reward_ipw_sum: NDArray[np.float64]
     next_ipw_sum: NDArray[np.float64]
+    residuals: dict[str, NDArray[np.float64]] | None = field(default=None, repr=False)
+
+    def residual(self, name: str) -> NDArray[np.float64]:
+        """The residual of the float sum ``name`` (zeros if none was kept)."""
+        if self.residuals is None or name not in self.residuals:
+            return np.zeros_like(getattr(self, name))
+        return self.residuals[name]
 
     @property
     def n_samples(self) -> int:
@@ -184,16 +198,18 @@ def group_observations(dataset: Dataset | Observations) -> Observations:
     inverse = inverse.ravel()
     r = dataset.rewards
     inv_p = 1.0 / dataset.behaviour_prob
-    # np.bincount returns int64 for an empty input even with weights: cast the float sums.
-    sums = {
-        "reward_sum": np.bincount(inverse, weights=r, minlength=m).astype(float),
-        "reward_sq_sum": np.bincount(inverse, weights=r * r, minlength=m).astype(float),
-        "inv_prob_sum": np.bincount(inverse, weights=inv_p, minlength=m).astype(float),
-        "reward_ipw_sum": np.bincount(inverse, weights=r * inv_p, minlength=m).astype(float),
+    # Exact sums rounded once (value, residual): the same values however the samples are
+    # chunked and merged (see _exact_sums).
+    pairs = {
+        "reward_sum": exact_bincount(inverse, r, m),
+        "reward_sq_sum": exact_bincount(inverse, r * r, m),
+        "inv_prob_sum": exact_bincount(inverse, inv_p, m),
+        "reward_ipw_sum": exact_bincount(inverse, r * inv_p, m),
     }
     flat = inverse * ns + dataset.next_states
     next_counts = np.bincount(flat, minlength=m * ns).reshape(m, ns)
-    next_ipw = np.bincount(flat, weights=inv_p, minlength=m * ns).astype(float).reshape(m, ns)
+    nv, nr = exact_bincount(flat, inv_p, m * ns)
+    pairs["next_ipw_sum"] = (nv.reshape(m, ns), nr.reshape(m, ns))
     key_state = dataset.states[first]  # unique keys are sorted by state first
     bounds = np.searchsorted(key_state, np.arange(ns + 1))
     per_state = []
@@ -206,8 +222,8 @@ def group_observations(dataset: Dataset | Observations) -> Observations:
                 coords=dataset.actions[first[sl]],
                 counts=counts[sl].astype(np.int64),
                 next_counts=next_counts[sl].astype(np.int64),
-                next_ipw_sum=next_ipw[sl],
-                **{k: v[sl] for k, v in sums.items()},
+                **{k: v[sl] for k, (v, _) in pairs.items()},
+                residuals={k: res[sl] for k, (_, res) in pairs.items()},
             )
         )
     return Observations(tuple(per_state), ns, n, nu, shape)
@@ -222,10 +238,11 @@ def merge_observations(parts: Sequence[Observations]) -> Observations:
     pieces of one dataset, `group_observations`).
 
     Per state, the joint actions of all parts are merged (sorted as `group_observations`
-    sorts them) and their counts and sums added: counts exactly, float sums up to rounding
-    (the additions are grouped per part instead of in sample order: at most 2.4e-14 relative
-    on 2 x 10^5 samples with Gaussian rewards in 37 chunks, the worst being signed sums near
-    zero; tests/test_observations.py asserts 1e-13). One part is returned as it is.
+    sorts them) and their counts and sums added: counts exactly, and float sums as the
+    double-doubles `group_observations` keeps (value + residual), so the merged values are
+    the exact sums rounded once, as grouping all the samples at once gives them, whatever
+    the parts and their order (tests/test_observations.py asserts equality). One part is
+    returned as it is.
 
     Raises
     ------
@@ -266,23 +283,35 @@ def _merge_state(parts: list[StateObservations]) -> StateObservations:
     ns = parts[0].next_counts.shape[1]
     check_dense_size((m, ns), 10**8, what="next-state count table (distinct (s, u) x |S|)")
 
-    def add(field: str) -> NDArray[np.float64]:
-        x = np.concatenate([getattr(p, field) for p in parts]).astype(float)
+    def flat_index(x: NDArray[Any]) -> tuple[NDArray[np.int64], int]:
         if x.ndim == 1:
-            return np.bincount(inverse, weights=x, minlength=m).astype(float)
+            return inverse, m
         d = x.shape[1]
-        flat = (inverse[:, None] * d + np.arange(d)[None, :]).ravel()
-        return np.bincount(flat, weights=x.ravel(), minlength=m * d).reshape(m, d)
+        return (inverse[:, None] * d + np.arange(d)[None, :]).ravel(), m * d
 
-    # Counts are integers below 2^53: their float sums are exact.
+    def count(name: str) -> NDArray[np.int64]:
+        x = np.concatenate([getattr(p, name) for p in parts])
+        index, size = flat_index(x)
+        # Counts are integers below 2^53: their float sums are exact.
+        out = np.bincount(index, weights=x.ravel().astype(float), minlength=size)
+        return out.astype(np.int64).reshape((m, *x.shape[1:]))
+
+    def add(name: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        x = np.concatenate([getattr(p, name) for p in parts]).astype(float)
+        res = np.concatenate([p.residual(name) for p in parts]).astype(float)
+        index, size = flat_index(x)
+        value, residual = add_double_doubles(index, x.ravel(), res.ravel(), size)
+        return value.reshape((m, *x.shape[1:])), residual.reshape((m, *x.shape[1:]))
+
+    pairs = {k: add(k) for k in (*_SUMS, "next_ipw_sum")}
     return StateObservations(
         state=parts[0].state,
         shape=shape,
         coords=coords[first],
-        counts=add("counts").astype(np.int64),
-        next_counts=add("next_counts").astype(np.int64),
-        next_ipw_sum=add("next_ipw_sum"),
-        **{k: add(k) for k in _SUMS},
+        counts=count("counts"),
+        next_counts=count("next_counts"),
+        **{k: v for k, (v, _) in pairs.items()},
+        residuals={k: res for k, (_, res) in pairs.items()},
     )
 
 

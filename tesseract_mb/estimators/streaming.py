@@ -22,8 +22,9 @@ workers finish, holds out the same rows.
   does not depend on scheduling (and a task lost with its worker is recomputed by Dask, from
   the file, to the same value).
 
-Counts agree exactly whatever the chunking; float sums to rounding (their additions are
-grouped per chunk).
+Counts agree exactly whatever the chunking, and so do the float sums: they are kept as
+exact sums rounded once (`tesseract_mb.estimators._exact_sums`), so the model fitted from a
+log streamed in any chunks, or grouped on Dask, is the model of the log in memory.
 """
 
 from __future__ import annotations
@@ -197,8 +198,8 @@ def group_split_dask(
     Returns
     -------
     (ParquetSource, GroupedSplit)
-        The source with its sizes known, and the grouped split (equal to `group_split`'s
-        to rounding: counts exactly, sums grouped per row group).
+        The source with its sizes known, and the grouped split (equal to `group_split`'s,
+        counts and sums).
     """
     from distributed import as_completed
 
