@@ -12,7 +12,7 @@ import argparse
 import contextlib
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,6 +23,7 @@ from ..chunks import chunk_rows_for, expand_paths, open_parquet
 from ..estimators.observations import Observations
 from ..estimators.registry import ESTIMATORS, get_estimator
 from ..estimators.streaming import (
+    GroupedSplit,
     group_split,
     group_split_dask,
     holdout_mask,
@@ -33,21 +34,32 @@ from ..sampling import Dataset
 from ._shared import _describe_data, _progress, _read_data
 
 STREAM_OPTIONS = ("--chunk-rows", "--scheduler", "--workers")
+#: Seconds to wait for the scheduler of --scheduler to answer.
+SCHEDULER_TIMEOUT = 30.0
 
 
 @dataclass
 class FitData:
-    """What ``fit`` fits and scores on: the training and held-out parts and all of it."""
+    """What ``fit`` fits and scores on: the training and held-out parts, then all of it.
+
+    `take_whole` returns the whole log (the refit's input) and drops the parts, so a grouped
+    log is held at most twice at any time (the parts, then their merge), not three times.
+    """
 
     describe: str
     summary: dict[str, Any]
     train: Dataset | Observations
     test: Dataset | Observations
-    whole: Dataset | Observations = field(repr=False)
+    n_samples: int
+    merge: Callable[[], Dataset | Observations] = field(repr=False)
 
-    @property
-    def n_samples(self) -> int:
-        return self.whole.n_samples
+    def take_whole(self) -> Dataset | Observations:
+        """All of the log (computed on first call); the parts are released."""
+        whole = self.merge()
+        # Dropping the closure and the parts lets the parts be freed before the refit.
+        self.merge = lambda: whole
+        self.train = self.test = whole
+        return whole
 
 
 def _grouped(method: str, options: dict[str, Any]) -> bool:
@@ -92,16 +104,14 @@ def load_fit_data(args: argparse.Namespace, method: str, options: dict[str, Any]
     test_mask = holdout_mask(np.arange(data.n_samples), args.holdout, split_key(args.seed))
     _check_split(int(test_mask.sum()), data.n_samples, args.holdout)
     summary = _summary(data.n_samples, data.n_states, data.action_shape, data.has_behaviour_prob)
+    describe, n = _describe_data(data, args.data), data.n_samples
     if grouped:
         split = group_split([(0, data)], args.holdout, split_key(args.seed))
-        return FitData(_describe_data(data, args.data), summary, split.train, split.test, split.all)
-    return FitData(
-        _describe_data(data, args.data),
-        summary,
-        data.subset(~test_mask),
-        data.subset(test_mask),
-        data,
-    )
+        parts = (split.train, split.test)
+        del data  # the log read whole is not kept: its grouping is
+        return FitData(describe, summary, *parts, n, lambda: GroupedSplit(*parts).all)
+    parts = (data.subset(~test_mask), data.subset(test_mask))
+    return FitData(describe, summary, *parts, n, lambda: data)
 
 
 def _check_split(n_test: int, n: int, fraction: float) -> None:
@@ -149,7 +159,6 @@ def _streamed(args: argparse.Namespace, paths: tuple[Any, ...]) -> FitData:
     seconds = time.perf_counter() - start
     n = src.n_rows
     _check_split(split.test.n_samples, n, args.holdout)
-    whole = split.all
     shape = src.action_shape
     acts = f"{shape[0]} actions" if len(set(shape)) == 1 else f"{list(shape)} actions"
     name = str(args.data)
@@ -164,9 +173,15 @@ def _streamed(args: argparse.Namespace, paths: tuple[Any, ...]) -> FitData:
         chunk_rows=None if args.scheduler or args.workers else rows,
         grouping_seconds=seconds,
         rows_per_second=n / max(seconds, 1e-9),
-        distinct_pairs=int(sum(o.n_distinct for o in whole.states)),
+        distinct_pairs=None,  # set by the merge: the (s, u) pairs of the whole log
     )
-    return FitData(describe, summary, split.train, split.test, whole)
+
+    def merge() -> Observations:
+        whole = split.all
+        summary["distinct_pairs"] = int(sum(o.n_distinct for o in whole.states))
+        return whole
+
+    return FitData(describe, summary, split.train, split.test, n, merge)
 
 
 @contextlib.contextmanager
@@ -177,11 +192,11 @@ def _dask_client(args: argparse.Namespace) -> Iterator[tuple[Any, str]]:
     except ImportError:
         raise ValueError(
             "--scheduler / --workers need Dask's distributed scheduler: pip install "
-            "'tesseract-mb[dask]' (dask and distributed)."
+            "'dask[distributed]'."
         ) from None
     if args.scheduler is not None:
         try:
-            client = Client(args.scheduler, timeout=30)
+            client = Client(args.scheduler, timeout=SCHEDULER_TIMEOUT)
         except (OSError, TimeoutError) as exc:
             raise ValueError(
                 f"--scheduler {args.scheduler!r}: no Dask scheduler answered ({exc})."

@@ -189,7 +189,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     with _quiet_fits():
         model = fit_model(
             method,
-            data.whole,
+            data.take_whole(),
             reward_rank=k1,
             transition_rank=k2,
             gamma=args.gamma,
