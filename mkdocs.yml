@@ -82,6 +82,7 @@ nav:
   - Tutorial: tutorial.md
   - Architecture: architecture.md
   - Your own data: own-data.md
+  - Large datasets: large-datasets.md
   - Your own environment: own-env.md
   - Command line: cli.md
   - Estimators: estimators.md
@@ -108,9 +109,11 @@ nav:
       - tesseract_mb.environment: api/environment.md
       - tesseract_mb.envs: api/envs.md
       - tesseract_mb.logs: api/logs.md
+      - tesseract_mb.chunks: api/chunks.md
       - tesseract_mb.estimators:
           - api/estimators.md
           - observations: api/estimators-observations.md
+          - streaming: api/estimators-streaming.md
           - tabular: api/estimators-tabular.md
           - als: api/estimators-als.md
           - lm: api/estimators-lm.md

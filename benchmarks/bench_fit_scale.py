@@ -170,7 +170,8 @@ def model_difference(a: str, b: str) -> float:
             x, y = x.astype(float), y.astype(float)
             same = (x == y) | (np.isnan(x) & np.isnan(y))  # equal infinities and NaNs: 0
             scale = float(np.linalg.norm(np.where(np.isfinite(y), y, 0.0)))
-            diff = float(np.linalg.norm(np.where(same, 0.0, x - y)))
+            with np.errstate(invalid="ignore"):  # inf - inf, masked by ``same``
+                diff = float(np.linalg.norm(np.where(same, 0.0, x - y)))
             worst = max(worst, diff / scale if scale > 0 else diff)
         return worst
 

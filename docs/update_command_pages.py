@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 DOCS = Path(__file__).resolve().parent
-COMMAND_PAGES = ("own-data.md", "own-env.md")
+COMMAND_PAGES = ("own-data.md", "own-env.md", "large-datasets.md")
 FENCE = re.compile(r"^```(\w+)[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
 
 

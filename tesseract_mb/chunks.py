@@ -43,10 +43,13 @@ from .sampling import MAX_STATES, Dataset
 
 __all__ = ["ParquetSource", "Piece", "chunk_rows_for", "expand_paths", "open_parquet"]
 
-#: Bytes per converted row and column that a chunk costs at its peak (the Arrow batch, the
+#: Bytes per converted row and column that a chunk may cost at its peak (the Arrow batch, the
 #: float64/int64 arrays and missing masks of the checks, the Dataset's int64 columns, and
-#: the sort keys and scatter-sum buffers of the grouping); measured with
-#: benchmarks/bench_fit_scale.py's peak resident set, rounded up.
+#: the sort keys and scatter-sums of the grouping). An upper bound with headroom: the
+#: measured cost is about 15 (peak resident set of `fit --method tabular` of a 10-column,
+#: 10^6-row log, --chunk-rows 10^6 against 5 x 10^4: +144 MiB for 950000 rows); pyarrow
+#: decodes a whole row group at once, which a chunk smaller than a row group does not bound.
+#: The grouped sums are held besides, about 240 bytes per distinct (s, u) pair and part.
 BYTES_PER_CELL = 48
 
 

@@ -71,6 +71,7 @@ runner = _load_runner()
 COMMAND_PAGES = runner.COMMAND_PAGES
 FENCE = runner.FENCE
 SECONDS = re.compile(r"\d+\.\d+ s\b")
+RATE = re.compile(r"[\d.]+(e[+-]\d+)? rows/s\b")
 
 
 def normalise(text: str) -> list[str]:
@@ -78,7 +79,7 @@ def normalise(text: str) -> list[str]:
     out: list[str] = []
     timed = False
     for raw in text.splitlines():
-        line = SECONDS.sub("<t> s", raw).strip()
+        line = RATE.sub("<r> rows/s", SECONDS.sub("<t> s", raw)).strip()
         if not line or set(line) == {"-"}:
             continue
         words = line.split()
@@ -95,6 +96,9 @@ def normalise(text: str) -> list[str]:
 def test_normalise_masks_timings() -> None:
     got = normalise("m  a  seconds\n------\nals  0.5  1.23\nfit in 4.56 s; done\n")
     assert got == ["m a seconds", "als 0.5", "fit in <t> s; done"]
+    assert normalise("pass 1.50 s (2.3e+05 rows/s), 8.1 rows/s") == [
+        "pass <t> s (<r> rows/s), <r> rows/s"
+    ]
 
 
 def run_command_page(page: Path, workdir: Path) -> list[tuple[str, list[str], list[str]]]:

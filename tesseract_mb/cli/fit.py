@@ -11,7 +11,7 @@ from ..estimators.files import save_model
 from ..estimators.heldout import score_heldout
 from ..estimators.registry import Estimator, chooses_ranks, fit_model, get_estimator
 from ..protocols import Model
-from ._fit_data import load_fit_data
+from ._fit_data import FitData, load_fit_data
 from ._options import _add_common, _add_data_options, _add_estimator_options, _method_options
 from ._shared import (
     DEFAULT_FIT_RANK,
@@ -28,17 +28,22 @@ from ._shared import (
 )
 from ._types import METHODS, _float_in, _int_at_least, _rank_or_auto
 
+DESCRIPTION = (
+    "Fit a model to transitions logged from your own system (CSV, Parquet or a dataset "
+    ".npz), with no ground truth: about a --holdout fraction of the rows is set aside (each "
+    "row by a hash of its place in the log and --seed, so the split is the same however the "
+    "log is read), the method and the tabular baseline are fitted on the rest and scored on "
+    "it (reward RMSE, next-state log-likelihood, next-state TV error), then the method is "
+    "refitted on all transitions and saved to --output for 'plan'."
+)
+
 
 def add_parser(sub: Any) -> None:
     """The ``fit`` command's options, added to the subcommands ``sub``."""
     p = sub.add_parser(
         "fit",
         help="fit R-hat and P-hat to logged transitions, report held-out metrics, save the model",
-        description="Fit a model to transitions logged from your own system (CSV, Parquet or "
-        "a dataset .npz), with no ground truth: a random --holdout fraction is set aside, the "
-        "method and the tabular baseline are fitted on the rest and scored on it (reward "
-        "RMSE, next-state log-likelihood, next-state TV error), then the method is refitted "
-        "on all transitions and saved to --output for 'plan'.",
+        description=DESCRIPTION,
     )
     p.add_argument(
         "--data",
@@ -103,7 +108,7 @@ def _add_scale_options(p: argparse.ArgumentParser) -> None:
         type=_int_at_least(1),
         default=None,
         help="rows read and grouped at a time (default: what fits in 1 GiB, "
-        "about 2 million rows for 6 agents); the model is the same for every value",
+        "about 1.6 million rows for 6 agents); the model is the same for every value",
     )
     g.add_argument(
         "--scheduler",
@@ -163,6 +168,30 @@ def _fit_config(
     }
 
 
+def _refit(
+    args: argparse.Namespace,
+    method: str,
+    data: FitData,
+    k1: int | str,
+    k2: int | str,
+    options: dict[str, Any],
+) -> tuple[Model, float]:
+    """The method refitted on all of the log, and its seconds."""
+    start = time.perf_counter()
+    with _quiet_fits():
+        model = fit_model(
+            method,
+            data.take_whole(),
+            reward_rank=k1,
+            transition_rank=k2,
+            gamma=args.gamma,
+            n_jobs=_jobs(args),
+            rng=_fit_stream(args.seed, method),
+            **options,
+        )
+    return model, time.perf_counter() - start
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     _check_output(args.output, inputs=[args.data], suffixes=[".npz"])
     method = args.method
@@ -185,19 +214,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         n_jobs=_jobs(args),
         rng=_report_stream(args.seed),
     )
-    start = time.perf_counter()
-    with _quiet_fits():
-        model = fit_model(
-            method,
-            data.take_whole(),
-            reward_rank=k1,
-            transition_rank=k2,
-            gamma=args.gamma,
-            n_jobs=_jobs(args),
-            rng=_fit_stream(args.seed, method),
-            **options[method],
-        )
-    seconds = time.perf_counter() - start
+    model, seconds = _refit(args, method, data, k1, k2, options[method])
     meta = {
         "command": "fit",
         "data": str(args.data),
