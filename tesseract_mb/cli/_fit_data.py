@@ -27,6 +27,7 @@ from ..estimators.streaming import (
     group_split,
     group_split_dask,
     holdout_mask,
+    merge_taking,
     split_key,
 )
 from ..logs import transition_format
@@ -55,8 +56,12 @@ class FitData:
 
     def take_whole(self) -> Dataset | Observations:
         """All of the log (computed on first call); the parts are released."""
-        whole = self.merge()
-        # Dropping the closure and the parts lets the parts be freed before the refit.
+        merge = self.merge
+        # Dropping the parts (and, below, the closure) lets the merge free them state by
+        # state (`merge_taking`).
+        self.train = self.test = None  # type: ignore[assignment]
+        whole = merge()
+        del merge
         self.merge = lambda: whole
         self.train = self.test = whole
         return whole
@@ -107,9 +112,8 @@ def load_fit_data(args: argparse.Namespace, method: str, options: dict[str, Any]
     describe, n = _describe_data(data, args.data), data.n_samples
     if grouped:
         split = group_split([(0, data)], args.holdout, split_key(args.seed))
-        parts = (split.train, split.test)
         del data  # the log read whole is not kept: its grouping is
-        return FitData(describe, summary, *parts, n, lambda: GroupedSplit(*parts).all)
+        return FitData(describe, summary, split.train, split.test, n, _merger(split))
     parts = (data.subset(~test_mask), data.subset(test_mask))
     return FitData(describe, summary, *parts, n, lambda: data)
 
@@ -176,12 +180,22 @@ def _streamed(args: argparse.Namespace, paths: tuple[Any, ...]) -> FitData:
         distinct_pairs=None,  # set by the merge: the (s, u) pairs of the whole log
     )
 
+    return FitData(describe, summary, split.train, split.test, n, _merger(split, summary))
+
+
+def _merger(split: GroupedSplit, summary: dict[str, Any] | None = None) -> Callable[[], Any]:
+    """The merge of ``split``'s parts for `FitData.take_whole`; it holds the only other
+    references to them, and lets them go as it merges. It fills ``summary``'s
+    distinct_pairs (the (s, u) pairs of the whole log)."""
+    held = [split.train, split.test]
+
     def merge() -> Observations:
-        whole = split.all
-        summary["distinct_pairs"] = int(sum(o.n_distinct for o in whole.states))
+        whole = merge_taking(held)
+        if summary is not None:
+            summary["distinct_pairs"] = int(sum(o.n_distinct for o in whole.states))
         return whole
 
-    return FitData(describe, summary, split.train, split.test, n, merge)
+    return merge
 
 
 @contextlib.contextmanager

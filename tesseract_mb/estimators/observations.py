@@ -15,7 +15,7 @@ time) holding one chunk and the distinct (s, u) seen so far, never all the rows.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -251,6 +251,16 @@ def merge_observations(parts: Sequence[Observations]) -> Observations:
         action counts.
     """
     parts = list(parts)
+    _check_parts(parts)
+    if len(parts) == 1:
+        return parts[0]
+    first = parts[0]
+    states = tuple(_merge_state([p.states[s] for p in parts]) for s in range(first.n_states))
+    return Observations(states, first.n_states, first.n_agents, first.n_actions, first.shape)
+
+
+def _check_parts(parts: list[Observations]) -> None:
+    """merge_observations' checks of its parts."""
     if not all(isinstance(p, Observations) for p in parts):
         raise TypeError(
             "The 'parts' parameter of merge_observations must hold Observations "
@@ -266,10 +276,6 @@ def merge_observations(parts: Sequence[Observations]) -> Observations:
                 f"state and action space: got {first.n_states} states x {first.shape} and "
                 f"{p.n_states} states x {p.shape}."
             )
-    if len(parts) == 1:
-        return first
-    states = tuple(_merge_state([p.states[s] for p in parts]) for s in range(first.n_states))
-    return Observations(states, first.n_states, first.n_agents, first.n_actions, first.shape)
 
 
 def _merge_state(parts: list[StateObservations]) -> StateObservations:
@@ -283,25 +289,32 @@ def _merge_state(parts: list[StateObservations]) -> StateObservations:
     ns = parts[0].next_counts.shape[1]
     check_dense_size((m, ns), 10**8, what="next-state count table (distinct (s, u) x |S|)")
 
-    def flat_index(x: NDArray[Any]) -> tuple[NDArray[np.int64], int]:
-        if x.ndim == 1:
-            return inverse, m
-        d = x.shape[1]
-        return (inverse[:, None] * d + np.arange(d)[None, :]).ravel(), m * d
+    # One column at a time (the next-state tables have |S| of them), so that the scatter
+    # buffers are the size of one column of the merged parts, not of the whole table.
+    def columns(name: str) -> Iterator[tuple[Any, NDArray[Any], NDArray[Any] | None]]:
+        two_d = getattr(parts[0], name).ndim == 2
+        for j in range(ns) if two_d else [None]:
+            at = (slice(None), j) if two_d else slice(None)
+            x = np.concatenate([getattr(p, name)[at] for p in parts])
+            res = None
+            if name not in ("counts", "next_counts"):
+                res = np.concatenate([p.residual(name)[at] for p in parts]).astype(float)
+            yield at, x, res
 
     def count(name: str) -> NDArray[np.int64]:
-        x = np.concatenate([getattr(p, name) for p in parts])
-        index, size = flat_index(x)
-        # Counts are integers below 2^53: their float sums are exact.
-        out = np.bincount(index, weights=x.ravel().astype(float), minlength=size)
-        return out.astype(np.int64).reshape((m, *x.shape[1:]))
+        out = np.zeros((m, *getattr(parts[0], name).shape[1:]), dtype=np.int64)
+        for at, x, _ in columns(name):
+            # Counts are integers below 2^53: their float sums are exact.
+            out[at] = np.bincount(inverse, weights=x.astype(float), minlength=m)
+        return out
 
     def add(name: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        x = np.concatenate([getattr(p, name) for p in parts]).astype(float)
-        res = np.concatenate([p.residual(name) for p in parts]).astype(float)
-        index, size = flat_index(x)
-        value, residual = add_double_doubles(index, x.ravel(), res.ravel(), size)
-        return value.reshape((m, *x.shape[1:])), residual.reshape((m, *x.shape[1:]))
+        value = np.zeros((m, *getattr(parts[0], name).shape[1:]))
+        residual = np.zeros_like(value)
+        for at, x, res in columns(name):
+            assert res is not None
+            value[at], residual[at] = add_double_doubles(inverse, x.astype(float), res, m)
+        return value, residual
 
     pairs = {k: add(k) for k in (*_SUMS, "next_ipw_sum")}
     return StateObservations(
@@ -356,12 +369,31 @@ class _Merger:
         stack = self._stack
         stack.append(obs)
         while len(stack) > 1 and _size(stack[-2]) <= 2 * _size(stack[-1]):
-            top = stack.pop()
-            stack[-1] = merge_observations([stack[-1], top])
+            pair = [stack.pop(), stack.pop()]  # top, below: no other reference kept
+            pair.reverse()
+            stack.append(_merge_consuming(pair))
 
     def result(self) -> Observations:
-        """The merge of everything added (one grouping: itself)."""
-        return merge_observations(self._stack)
+        """The merge of everything added (one grouping: itself); the parts are let go."""
+        stack, self._stack = self._stack, []
+        return _merge_consuming(stack)
+
+
+def _merge_consuming(parts: list[Observations]) -> Observations:
+    """`merge_observations` of ``parts``, which it empties: each state's parts are let go
+    once that state is merged, so the parts and the merge are held at once for one state
+    only (the caller must hold no other reference to them)."""
+    _check_parts(parts)
+    if len(parts) == 1:
+        return parts.pop()
+    sizes = (parts[0].n_states, parts[0].n_agents, parts[0].n_actions, parts[0].shape)
+    per_state = [[p.states[s] for p in parts] for s in range(sizes[0])]
+    parts.clear()
+    merged = []
+    for s in range(sizes[0]):
+        merged.append(_merge_state(per_state[s]))
+        per_state[s] = []
+    return Observations(tuple(merged), *sizes)
 
 
 def _size(obs: Observations) -> int:

@@ -37,7 +37,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..sampling import Dataset
-from .observations import Observations, _Merger, group_observations, merge_observations
+from .observations import (
+    Observations,
+    _merge_consuming,
+    _Merger,
+    group_observations,
+    merge_observations,
+)
 
 __all__ = ["GroupedSplit", "group_split", "group_split_dask", "holdout_mask", "split_key"]
 
@@ -86,6 +92,14 @@ class GroupedSplit:
         if self.test.n_samples == 0:
             return self.train
         return merge_observations([self.train, self.test])
+
+
+def merge_taking(parts: list[Observations]) -> Observations:
+    """`merge_observations` of ``parts``, emptying the list: each state's parts are let go
+    as soon as that state is merged, so a caller holding no other reference to them never
+    holds the parts and their merge at once (e.g. the training and held-out groupings
+    merged for the refit on all rows)."""
+    return _merge_consuming(parts)
 
 
 def _split_chunk(offset: int, chunk: Dataset, fraction: float, key: int) -> tuple[Any, Any]:
