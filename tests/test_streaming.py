@@ -314,7 +314,9 @@ def test_dask_grouping_survives_a_lost_worker(logs, cluster) -> None:
             os.kill(pid, signal.SIGKILL)
             killed.append(pid)
 
-    _, got = group_split_dask(src, client, 0.1, split_key(4), progress=kill_once)
+    _, got = group_split_dask(
+        src, client, 0.1, split_key(4), tasks_per_worker=4, progress=kill_once
+    )
     assert killed
     same_grouping(got.train, want.train)
     same_grouping(got.test, want.test)

@@ -200,7 +200,7 @@ def _merger(split: GroupedSplit, summary: dict[str, Any] | None = None) -> Calla
 
 @contextlib.contextmanager
 def _dask_client(args: argparse.Namespace) -> Iterator[tuple[Any, str]]:
-    """A Dask client of ``--scheduler``, or of a local cluster of ``--workers`` processes."""
+    """A Dask client of ``--scheduler``, or of a local cluster of ``--workers`` workers."""
     try:
         from distributed import Client, LocalCluster
     except ImportError:
@@ -218,9 +218,13 @@ def _dask_client(args: argparse.Namespace) -> Iterator[tuple[Any, str]]:
         with client:
             yield client, args.scheduler
         return
+    # Workers in this process (one thread each; numpy's sorts and scatter-sums run outside
+    # the GIL): their groupings reach the client without a copy. Worker processes would
+    # send them over a socket (~130 MB/s on the 2-core machine of bench_fit_scale.py: the
+    # groupings of a 10^7-row log took 14 s to arrive), more than the parallel pass gains.
     with (
         LocalCluster(
-            n_workers=args.workers, threads_per_worker=1, processes=True,
+            n_workers=args.workers, threads_per_worker=1, processes=False,
             dashboard_address=None, silence_logs=logging.ERROR,
         ) as cluster,
         Client(cluster) as client,

@@ -121,7 +121,8 @@ def _add_scale_options(p: argparse.ArgumentParser) -> None:
         "--workers",
         type=_int_at_least(1),
         default=None,
-        help="group the row groups on a local Dask cluster of this many worker processes",
+        help="group the row groups on a local Dask cluster of this many workers (threads of "
+        "this process: no copies between them)",
     )
 
 

@@ -39,22 +39,71 @@ def _two_sum(
     return s, e
 
 
+class Bins:
+    """Which bins of an index hold one entry and which several: computed once and shared by
+    every sum over the same index (a grouping's or a merge's fields)."""
+
+    def __init__(self, index: NDArray[np.int64], size: int) -> None:
+        idx = np.asarray(index, dtype=np.int64)
+        counts = np.bincount(idx, minlength=size)
+        self.size = size
+        self.one = counts[idx] == 1
+        self.at = idx[self.one]
+        many = counts > 1
+        self.many = np.flatnonzero(many)
+        self.local = (np.cumsum(many) - 1)[idx[~self.one]] if self.many.size else idx[:0]
+
+
 def exact_bincount(
-    index: NDArray[np.int64], values: NDArray[np.float64], size: int
+    index: NDArray[np.int64],
+    values: NDArray[np.float64],
+    size: int,
+    *,
+    bins: Bins | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per-bin sums of ``values`` as (value, residual) double-doubles, order-independent.
 
     ``value`` is the exact sum of each bin rounded to float64 (barring exact sums within
     ~2^-100 of their size of a rounding tie), ``residual`` what rounding left. A bin holding
-    a NaN or an infinity is NaN (residual 0).
+    a NaN or an infinity is NaN (residual 0). ``bins`` (`Bins` of ``index``) may be given
+    when several sums share one index.
 
-    Each level extracts the high parts of the values still to add at a sigma of their own
-    maximum; a bin leaves once what remains in it cannot move its sum by 2^-80 of itself
-    (so bins whose values are far smaller than other bins' get levels of their own, and an
-    exact cancellation to zero leaves nothing to add). Typical data take three levels.
+    A bin of one value is that value (residual 0). The others are summed by levels: each
+    extracts the high parts of the values still to add at a sigma of their own maximum; a
+    bin leaves once what remains in it cannot move its sum by 2^-80 of itself (so bins whose
+    values are far smaller than other bins' get levels of their own, and an exact
+    cancellation to zero leaves nothing to add). Typical data take three levels.
     """
     x = np.asarray(values, dtype=float)
-    idx = np.asarray(index, dtype=np.int64)
+    return _by_multiplicity(bins or Bins(index, size), x, None)
+
+
+def _by_multiplicity(
+    b: Bins, x: NDArray[np.float64], res: NDArray[np.float64] | None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Bins of one entry copied (a value, or a double-double value + residual, is its own
+    exact sum), the bins of several summed by `_levels` on a compacted index: sparse
+    groupings and their merges are mostly such singletons."""
+    value = np.zeros(b.size)
+    residual = np.zeros(b.size)
+    value[b.at] = x[b.one] + 0.0  # + 0.0: a -0.0 is summed to +0.0, as by _levels
+    if res is not None:
+        residual[b.at] = res[b.one]
+    bad = b.at[~np.isfinite(value[b.at])]
+    value[bad], residual[bad] = np.nan, 0.0
+    if b.many.size:
+        local, rest = b.local, x[~b.one]
+        if res is not None:
+            local, rest = np.concatenate([local, local]), np.concatenate([rest, res[~b.one]])
+        value[b.many], residual[b.many] = _levels(local, rest, b.many.size)
+    return value, residual
+
+
+def _levels(
+    idx: NDArray[np.int64], x: NDArray[np.float64], size: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """`exact_bincount` by extraction levels (see the module docstring)."""
+    index = idx
     finite = np.isfinite(x)
     all_finite = bool(finite.all())
     if not all_finite:
@@ -96,10 +145,12 @@ def add_double_doubles(
     values: NDArray[np.float64],
     residuals: NDArray[np.float64],
     size: int,
+    *,
+    bins: Bins | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per-bin sums of double-doubles (values[i] + residuals[i]), as double-doubles: the
     exact sum of all 2 len(values) floats, rounded once. Equal to summing the parts' samples
     at once unless the parts' sums cancel (their residuals are themselves rounded, to
     2^-53 of a residual)."""
-    idx = np.asarray(index, dtype=np.int64)
-    return exact_bincount(np.concatenate([idx, idx]), np.concatenate([values, residuals]), size)
+    x, res = np.asarray(values, dtype=float), np.asarray(residuals, dtype=float)
+    return _by_multiplicity(bins or Bins(index, size), x, res)

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from ..cp import check_dense_size
 from ..sampling import Dataset
 from ..sparse import row_keys
-from ._exact_sums import add_double_doubles, exact_bincount
+from ._exact_sums import Bins, add_double_doubles, exact_bincount
 
 __all__ = [
     "Observations",
@@ -200,11 +200,12 @@ def group_observations(dataset: Dataset | Observations) -> Observations:
     inv_p = 1.0 / dataset.behaviour_prob
     # Exact sums rounded once (value, residual): the same values however the samples are
     # chunked and merged (see _exact_sums).
+    b = Bins(inverse, m)
     pairs = {
-        "reward_sum": exact_bincount(inverse, r, m),
-        "reward_sq_sum": exact_bincount(inverse, r * r, m),
-        "inv_prob_sum": exact_bincount(inverse, inv_p, m),
-        "reward_ipw_sum": exact_bincount(inverse, r * inv_p, m),
+        "reward_sum": exact_bincount(inverse, r, m, bins=b),
+        "reward_sq_sum": exact_bincount(inverse, r * r, m, bins=b),
+        "inv_prob_sum": exact_bincount(inverse, inv_p, m, bins=b),
+        "reward_ipw_sum": exact_bincount(inverse, r * inv_p, m, bins=b),
     }
     flat = inverse * ns + dataset.next_states
     next_counts = np.bincount(flat, minlength=m * ns).reshape(m, ns)
@@ -308,12 +309,14 @@ def _merge_state(parts: list[StateObservations]) -> StateObservations:
             out[at] = np.bincount(inverse, weights=x.astype(float), minlength=m)
         return out
 
+    b = Bins(inverse, m)
+
     def add(name: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         value = np.zeros((m, *getattr(parts[0], name).shape[1:]))
         residual = np.zeros_like(value)
         for at, x, res in columns(name):
             assert res is not None
-            value[at], residual[at] = add_double_doubles(inverse, x.astype(float), res, m)
+            value[at], residual[at] = add_double_doubles(inverse, x, res, m, bins=b)
         return value, residual
 
     pairs = {k: add(k) for k in (*_SUMS, "next_ipw_sum")}

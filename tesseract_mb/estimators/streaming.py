@@ -17,10 +17,10 @@ workers finish, holds out the same rows.
 - `group_split(chunks, fraction, key)`: chunks in turn (a `tesseract_mb.chunks.ParquetSource`
   streamed, or one in-memory Dataset), the groupings of both parts merged as a binary counter
   (`group_observations_chunked`'s rule).
-- `group_split_dask(source, client, fraction, key)`: one task per row group where the workers
-  can read it; the parts merged by a balanced tree of tasks in piece order, so the result
-  does not depend on scheduling (and a task lost with its worker is recomputed by Dask, from
-  the file, to the same value).
+- `group_split_dask(source, client, fraction, key)`: runs of consecutive row groups, a few
+  per worker, each grouped by one task where the workers can read the files, the runs'
+  groupings merged on the client as they arrive; a task lost with its worker is rerun by Dask from
+  the files, and the exact sums make the result independent of scheduling.
 
 Counts agree exactly whatever the chunking, and so do the float sums: they are kept as
 exact sums rounded once (`tesseract_mb.estimators._exact_sums`), so the model fitted from a
@@ -158,9 +158,16 @@ def group_split(
 # ------------------------------------------------------------------------------ Dask
 
 
-def _piece_split(source: Any, piece: Any, fraction: float, key: int) -> tuple[Any, Any]:
-    """A worker's task: read one row group, split it and group both parts."""
-    return _split_chunk(piece.offset, source.read_piece(piece).dataset(), fraction, key)
+def _batch_split(source: Any, pieces: Sequence[Any], fraction: float, key: int) -> tuple[Any, Any]:
+    """A worker's task: read a run of row groups in turn, split each and group both parts,
+    merged as `group_split` merges chunks."""
+    train, test = _Merger(), _Merger()
+    for piece in pieces:
+        a, b = _split_chunk(piece.offset, source.read_piece(piece).dataset(), fraction, key)
+        train.add(a)
+        test.add(b)
+        del a, b
+    return train.result(), test.result()
 
 
 def _piece_labels(source: Any, piece: Any) -> dict[str, NDArray[np.int64]]:
@@ -168,30 +175,23 @@ def _piece_labels(source: Any, piece: Any) -> dict[str, NDArray[np.int64]]:
     return source.read_piece(piece, roles=("state", "next_state")).labels()
 
 
-def _merge_pair(a: tuple[Any, Any], b: tuple[Any, Any]) -> tuple[Any, Any]:
-    return merge_observations([a[0], b[0]]), merge_observations([a[1], b[1]])
-
-
-def _union_labels(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
-    out = dict(a)
-    for role, lab in b.items():
-        out[role] = lab if role not in out else np.union1d(out[role], lab)
+def _union_labels(parts: Iterable[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for labels in parts:
+        for role, lab in labels.items():
+            out[role] = lab if role not in out else np.union1d(out[role], lab)
     return out
 
 
-def _tree(client: Any, futures: Sequence[Any], pair: Callable[[Any, Any], Any]) -> Any:
-    """The future of ``futures`` reduced pairwise, in order, by tasks on the cluster: a fixed
-    tree, so the result is the same whichever tasks finish first."""
-    level = list(futures)
-    while len(level) > 1:
-        nxt = [
-            client.submit(pair, level[i], level[i + 1], pure=False)
-            for i in range(0, len(level) - 1, 2)
-        ]
-        if len(level) % 2:
-            nxt.append(level[-1])
-        level = nxt
-    return level[0]
+def _runs(pieces: Sequence[Any], n: int) -> list[list[Any]]:
+    """``pieces`` cut into at most ``n`` runs of consecutive pieces of about equal rows."""
+    total = sum(p.n_rows for p in pieces)
+    runs: list[list[Any]] = [[] for _ in range(max(1, min(n, len(pieces))))]
+    seen = 0
+    for p in pieces:
+        runs[min(len(runs) - 1, seen * len(runs) // max(total, 1))].append(p)
+        seen += p.n_rows
+    return [r for r in runs if r]
 
 
 def group_split_dask(
@@ -200,39 +200,44 @@ def group_split_dask(
     fraction: float,
     key: int,
     *,
+    tasks_per_worker: int = 2,
     progress: Callable[[int], None] | None = None,
 ) -> tuple[Any, GroupedSplit]:
     """`group_split` of a `tesseract_mb.chunks.ParquetSource` on a Dask cluster.
 
-    Each row group is read, checked, split and grouped by a task on a worker (the workers
-    must see the files at the same paths); the groupings are merged by a balanced tree of
-    tasks in row-group order. If |S| or a |U_i| is not known yet, a first round of tasks
-    collects the distinct labels (`ParquetSource.with_labels`).
+    The row groups are cut into runs of consecutive row groups, ``tasks_per_worker`` per
+    worker; each run is read, checked, split and grouped by one task on a worker (the
+    workers must see the files at the same paths), as `group_split` does a chunk at a time,
+    and the client merges the runs' groupings as they arrive. If |S| or a |U_i| is not known yet, a
+    first round of tasks collects the distinct labels (`ParquetSource.with_labels`). A task
+    lost with its worker is rerun by Dask from the files; the sums are exact, so neither
+    that nor the order in which tasks finish changes the result.
 
     Returns
     -------
     (ParquetSource, GroupedSplit)
         The source with its sizes known, and the grouped split (equal to `group_split`'s,
-        counts and sums).
+        counts and sums). Its ``n_chunks`` counts the row groups.
     """
     from distributed import as_completed
 
     pieces = source.pieces()
     if source.n_states is None or source.action_counts is None:
         futures = client.map(_piece_labels, [source] * len(pieces), pieces, pure=False)
-        source = source.with_labels(_tree(client, futures, _union_labels).result())
-    futures = client.map(
-        _piece_split,
-        [source] * len(pieces),
-        pieces,
-        [fraction] * len(pieces),
-        [key] * len(pieces),
-        pure=False,
-    )
-    total = _tree(client, futures, _merge_pair)
-    if progress is not None:
-        rows = {f.key: p.n_rows for f, p in zip(futures, pieces, strict=True)}
-        for done in as_completed(futures):
-            progress(rows[done.key])
-    train, test = total.result()
-    return source, GroupedSplit(train, test, len(pieces))
+        source = source.with_labels(_union_labels(client.gather(futures)))
+    n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+    runs = _runs(pieces, n_workers * max(1, tasks_per_worker))
+    futures = [client.submit(_batch_split, source, run, fraction, key, pure=False) for run in runs]
+    rows = {f.key: sum(p.n_rows for p in run) for f, run in zip(futures, runs, strict=True)}
+    # Merged on the client as they arrive (exact sums: the order does not matter), so the
+    # client holds about two runs' groupings at a time, not all of them.
+    train, test = _Merger(), _Merger()
+    for future in as_completed(futures):
+        part = future.result()
+        future.release()
+        train.add(part[0])
+        test.add(part[1])
+        del part
+        if progress is not None:
+            progress(rows[future.key])
+    return source, GroupedSplit(train.result(), test.result(), len(pieces))
