@@ -2021,13 +2021,7 @@ def _api_targets() -> dict[str, Target]:
         {
             "train": ctx("dataset"),
             "test": ctx("dataset"),
-            "methods": ["tabular"],
-            "holdout": 0.1,
-            "reward_rank": None,
-            "transition_rank": None,
-            "options": None,
-            "n_jobs": 1,
-            "rng": 0,
+            **{k: v for k, v in t["heldout_report"].base.items() if k != "dataset"},
         },
         {
             "train": DATASET,
@@ -2041,8 +2035,7 @@ def _api_targets() -> dict[str, Target]:
             "rng": RNG,
         },
         related={
-            "options": ("reward_fill", "foo", "methods"),
-            "methods": ("method", "reward_rank", "transition_rank"),
+            **{k: t["heldout_report"].related[k] for k in ("options", "methods")},
             "train": ("test",),
             "test": ("train",),
         },

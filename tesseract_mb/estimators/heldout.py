@@ -327,16 +327,19 @@ def _check_methods(methods: Any, options: Mapping[str, Any] | None, f: str) -> N
             )
 
 
-@validate_params(
-    dataset=_DATASET,
-    methods=Checked("a sequence of registered estimator names"),
-    holdout=_FRACTION,
-    reward_rank=_RANK,
-    transition_rank=_RANK,
-    options=(Instance(Mapping, "a mapping of method name to its options"), NONE),
-    n_jobs=Int(1, MAX_JOBS),
-    rng=SEED,
-)
+#: The constraints `heldout_report` and `score_heldout` share.
+_REPORT_PARAMS: dict[str, Any] = {
+    "methods": Checked("a sequence of registered estimator names"),
+    "holdout": _FRACTION,
+    "reward_rank": _RANK,
+    "transition_rank": _RANK,
+    "options": (Instance(Mapping, "a mapping of method name to its options"), NONE),
+    "n_jobs": Int(1, MAX_JOBS),
+    "rng": SEED,
+}
+
+
+@validate_params(dataset=_DATASET, **_REPORT_PARAMS)
 def heldout_report(
     dataset: Dataset,
     methods: Sequence[str],
@@ -394,17 +397,7 @@ def heldout_report(
     )
 
 
-@validate_params(
-    train=_SAMPLES,
-    test=_SAMPLES,
-    methods=Checked("a sequence of registered estimator names"),
-    holdout=_FRACTION,
-    reward_rank=_RANK,
-    transition_rank=_RANK,
-    options=(Instance(Mapping, "a mapping of method name to its options"), NONE),
-    n_jobs=Int(1, MAX_JOBS),
-    rng=SEED,
-)
+@validate_params(train=_SAMPLES, test=_SAMPLES, **_REPORT_PARAMS)
 def score_heldout(
     train: Dataset | Observations,
     test: Dataset | Observations,
