@@ -22,7 +22,7 @@ relative difference ||a - b|| / ||b|| over the arrays of the saved model against
 in-memory model (bit-identical models give 0). The log-log slope of the pass seconds against
 N and the peak memory ratio from the smallest to the largest N are printed with the targets.
 
-    python benchmarks/bench_fit_scale.py                  # N = 1e6, 1e7, 2e7 (about 30 min)
+    python benchmarks/bench_fit_scale.py                  # N = 1e6, 1e7, 2e7 (about 35 min)
     python benchmarks/bench_fit_scale.py --quick          # N = 1e5, 2e5 (CI)
     python benchmarks/bench_fit_scale.py --method tabular # the pass without the ALS fits
 
