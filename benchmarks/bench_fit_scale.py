@@ -11,16 +11,20 @@ to one Parquet file per N (row groups of ``--row-group`` rows, the toolkit's own
 - ``in-memory``: ``--chunk-rows N``, the whole log converted and grouped as one chunk (the
   path a log read whole takes: one chunk is the in-memory case);
 - ``streaming``: ``--chunk-rows C`` (``--stream-rows``, default 200000);
-- ``dask``: ``--workers 2``, a local cluster of 2 worker processes, one task per row group.
+- ``dask``: ``--workers 2``, a local cluster of 2 worker threads in the command's process,
+  runs of consecutive row groups, two per worker.
 
-Reported per (N, mode): wall seconds of the command, seconds and rows per second of the one
-pass that reads, splits and groups the log (``grouping_seconds`` of the command's JSON),
-seconds of the fits (held-out fit plus refit on all rows), the peak resident set of the
-whole process tree (the command and, for Dask, its scheduler and workers: RSS summed over
-the tree, sampled every 50 ms), the distinct (state, joint action) pairs, and the largest
-relative difference ||a - b|| / ||b|| over the arrays of the saved model against the
-in-memory model (bit-identical models give 0). The log-log slope of the pass seconds against
-N and the peak memory ratio from the smallest to the largest N are printed with the targets.
+Reported per (N, mode): wall seconds of the command; seconds and rows per second of reading
+the log (``grouping_seconds`` of the command's JSON: opening the files, the pass over the
+state and action columns that infers |S| and |U_i|, which the benchmark does not give, and
+the pass that reads, splits and groups the log; for Dask also starting the cluster); seconds
+of the fits (the held-out fit, the merge of the parts and the refit on all rows); the peak
+resident set of the process tree (RSS summed over it, sampled every 50 ms); the distinct
+(state, joint action) pairs; and the largest relative difference ||a - b|| / ||b|| over the
+arrays of the saved model against the first mode's (the in-memory one by default;
+bit-identical models give 0, a NaN where the other has a number gives inf). The log-log
+slope of the pass seconds against N and the peak memory ratio from the smallest to the
+largest N are printed with the targets.
 
     python benchmarks/bench_fit_scale.py                  # N = 1e6, 1e7, 2e7 (about 35 min)
     python benchmarks/bench_fit_scale.py --quick          # N = 1e5, 2e5 (CI)
@@ -71,7 +75,8 @@ def write_log(path: Path, n_rows: int, row_group: int, seed: int) -> None:
     tmp = path.with_suffix(".part")
     writer = None
     episodes = 0
-    with tempfile.TemporaryDirectory() as scratch:
+    with contextlib.ExitStack() as stack:
+        scratch = stack.enter_context(tempfile.TemporaryDirectory())
         for i, stream in enumerate(streams):
             rows = min(PIECE, n_rows - i * PIECE)
             piece = tm.sample_transitions(mmdp, policy, rows, rng=stream)
@@ -83,10 +88,8 @@ def write_log(path: Path, n_rows: int, row_group: int, seed: int) -> None:
                 table.schema.get_field_index("episode"), "episode", pa.array(ep)
             )
             if writer is None:
-                writer = pq.ParquetWriter(tmp, table.schema)
+                writer = stack.enter_context(pq.ParquetWriter(tmp, table.schema))
             writer.write_table(table, row_group_size=row_group)
-    assert writer is not None
-    writer.close()
     tmp.replace(path)
 
 
@@ -168,6 +171,8 @@ def model_difference(a: str, b: str) -> float:
             if x.shape != y.shape:
                 return float("inf")
             x, y = x.astype(float), y.astype(float)
+            if not np.array_equal(np.isnan(x), np.isnan(y)):
+                return float("inf")
             same = (x == y) | (np.isnan(x) & np.isnan(y))  # equal infinities and NaNs: 0
             scale = float(np.linalg.norm(np.where(np.isfinite(y), y, 0.0)))
             with np.errstate(invalid="ignore"):  # inf - inf, masked by ``same``
@@ -194,6 +199,8 @@ def main() -> None:
     args = ap.parse_args()
     sizes = args.sizes or (QUICK_N if args.quick else FULL_N)
     args.row_group = args.row_group or (20_000 if args.quick else 1_000_000)
+    if PIECE % args.row_group:
+        ap.error(f"--row-group must divide {PIECE} (the rows sampled and written at a time)")
     args.stream_rows = args.stream_rows or (20_000 if args.quick else 200_000)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     with tempfile.TemporaryDirectory() as scratch:
@@ -275,7 +282,7 @@ def report(rows: list[dict[str, Any]], args: argparse.Namespace, sizes: Any) -> 
             f"{summary['dask_over_stream']:.2f}x (target <= 1)"
         )
     worst = max(r["relative_difference"] for r in rows)
-    print(f"largest relative difference of a saved model from the in-memory one: {worst:.1e}")
+    print(f"largest relative difference of a saved model from the {args.modes[0]} one: {worst:.1e}")
 
 
 if __name__ == "__main__":

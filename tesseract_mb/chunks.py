@@ -9,7 +9,8 @@ counts come from the files' metadata. The returned `ParquetSource` then yields t
 - ``source.chunks(chunk_rows)``: in recording order, at most ``chunk_rows`` rows converted at
   a time (pyarrow's ``iter_batches``; it decodes one row group at a time), or
 - ``source.pieces()`` and ``source.read_piece(piece)``: one row group each, for workers that
-  read their own part of the files (the Dask fit of `tesseract_mb.estimators.streaming`).
+  read their own part of the files (the Dask fit of `tesseract_mb.estimators.streaming`
+  gives each task a run of consecutive row groups).
 
 Every chunk passes the checks of `tesseract_mb.logs.read_transitions`, and its errors name
 the file and the row of that file (1-based), as reading the file whole would. |S| and every
@@ -145,16 +146,23 @@ class ParquetSource:
                 try:
                     batches = pf.iter_batches(batch_size=chunk_rows, columns=[c.name for c in cols])
                     for batch in batches:
-                        if batch.num_rows:
-                            yield self._chunk(batch, cols, i, offset)
-                            offset += batch.num_rows
+                        rows = batch.num_rows
+                        if rows:
+                            chunk = self._chunk(batch, cols, i, offset)
+                            del batch  # only the converted chunk is held while it is used
+                            yield chunk
+                            del chunk
+                            offset += rows
                 except _arrow_errors() as exc:
                     raise _unreadable(path, exc) from exc
 
     def datasets(self, chunk_rows: int) -> Iterator[tuple[int, Dataset]]:
         """(offset, Dataset) for every chunk of at most ``chunk_rows`` rows, in order."""
         for chunk in self.chunks(chunk_rows):
-            yield chunk.offset, chunk.dataset()
+            offset, data = chunk.offset, chunk.dataset()
+            del chunk  # its tables are not held beside the Dataset
+            yield offset, data
+            del data
 
     def pieces(self) -> list[Piece]:
         """Every row group of every file, with its offset in the log."""

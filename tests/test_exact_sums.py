@@ -126,3 +126,11 @@ def test_values_near_the_float_limit_are_summed(big: float) -> None:
     values = np.array([big, 1.0, -big / 2])
     value, _ = exact_bincount(np.zeros(3, dtype=np.int64), values, 1)
     assert value[0] == pytest.approx(big / 2, rel=1e-15)
+
+
+def test_a_sum_past_the_float_range_is_nan_without_warnings() -> None:
+    # filterwarnings = error: an overflow warning would fail here
+    value, residual = exact_bincount(np.array([0, 0, 1]), np.array([1.7e308, 1.7e308, 2.0]), 2)
+    assert np.isnan(value[0])
+    assert residual[0] == 0.0
+    assert (value[1], residual[1]) == (2.0, 0.0)

@@ -309,8 +309,15 @@ def _same_grouping(a: Observations, b: Observations) -> None:
 
 @pytest.mark.parametrize("name", sorted(DATASETS))
 @pytest.mark.parametrize("n_chunks", [1, 2, 7, 33])
-def test_chunked_grouping_equals_the_grouping_of_all_rows(name: str, n_chunks: int) -> None:
+@pytest.mark.parametrize("tables", ["by column", "flat"])
+def test_chunked_grouping_equals_the_grouping_of_all_rows(
+    name: str, n_chunks: int, tables: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tesseract_mb.estimators import observations
     from tesseract_mb.estimators.observations import group_observations_chunked
+
+    if tables == "flat":  # the merges' one-call path for the next-state tables of many states
+        monkeypatch.setattr(observations, "_FEW_COLUMNS", 0)
 
     data = DATASETS[name]()
     whole = group_observations(data)

@@ -89,9 +89,10 @@ def saved_arrays(path: Path) -> dict[str, np.ndarray]:
         return {k: f[k] for k in f.files if f[k].dtype.kind in "biuf"}
 
 
-def assert_same_model(a: Path, b: Path, rtol: float = 1e-9) -> None:
-    """Every numeric array of two saved models agrees to ``rtol`` (metadata strings, which
-    name the files and carry timings, are not compared)."""
+def assert_same_model(a: Path, b: Path, rtol: float = 0.0) -> None:
+    """Every numeric array of two saved models agrees to ``rtol`` (default 0: equal, which
+    is more than the issue's 1e-9); metadata strings, which name the files and carry
+    timings, are not compared."""
     x, y = saved_arrays(a), saved_arrays(b)
     assert x.keys() == y.keys()
     assert len(x) >= 3
@@ -120,15 +121,18 @@ def test_chunked_fit_saves_the_unchunked_model(capsys, tmp_path, logs, method) -
     )
     assert (whole["data"]["chunks"], cut["data"]["chunks"]) == (1, 3)
     assert whole["data"]["distinct_pairs"] == cut["data"]["distinct_pairs"] > 0
-    assert whole["heldout"] == cut["heldout"] or _same_scores(whole["heldout"], cut["heldout"])
+    same_scores(whole["heldout"], cut["heldout"])
     assert_same_model(tmp_path / "whole.npz", tmp_path / "cut.npz")
 
 
-def _same_scores(a: dict, b: dict) -> bool:
+def same_scores(a: dict, b: dict) -> None:
+    """Two held-out reports agree: the split's sizes exactly, the scores to 1e-12 (their
+    seconds differ)."""
+    assert (a["n_train"], a["n_test"]) == (b["n_train"], b["n_test"])
+    assert [m["method"] for m in a["metrics"]] == [m["method"] for m in b["metrics"]]
     for ma, mb in zip(a["metrics"], b["metrics"], strict=True):
         for k in ("reward_rmse", "next_state_loglik", "next_state_tv"):
             assert ma[k] == pytest.approx(mb[k], rel=1e-12), k
-    return (a["n_train"], a["n_test"]) == (b["n_train"], b["n_test"])
 
 
 def test_csv_npz_glob_and_odd_chunks_fit_the_parquet_model(capsys, tmp_path, logs) -> None:
@@ -149,8 +153,8 @@ def test_csv_npz_glob_and_odd_chunks_fit_the_parquet_model(capsys, tmp_path, log
         other = fit_json(capsys, "-d", logs[name], "-o", out, *ALS, *extra)
         assert other["heldout"]["n_test"] == n_test, name
         assert_same_model(out, ref)
-    glob = fit_json(capsys, "-d", logs["glob"], "-o", tmp_path / "g.npz", *ALS)
-    assert (glob["data"]["files"], glob["data"]["n_samples"]) == (3, N_ROWS)
+        if name == "glob":
+            assert (other["data"]["files"], other["data"]["n_samples"]) == (3, N_ROWS)
 
 
 def test_another_seed_holds_out_other_rows(capsys, tmp_path, logs) -> None:
@@ -218,7 +222,9 @@ def test_chunks_never_exceed_chunk_rows_and_name_the_file_row(tmp_path, logs) ->
     assert sum(sizes) == N_ROWS
     offsets = [o for o, _ in src.datasets(5_000)]
     assert offsets == list(np.cumsum([0, *sizes[:-1]]))
-    assert chunk_rows_for(10) * 48 * 14 <= 2**30 < (chunk_rows_for(10) + 1) * 48 * 14
+    # the default chunk shrinks with the columns and never goes below one row
+    assert chunk_rows_for(10) > chunk_rows_for(20) >= 1
+    assert chunk_rows_for(10, budget=1) == 1
     # a bad state in the second chunk (row 25001 of the file, 1-based) of the second file
     table = pq.read_table(logs["parquet"])
     states = table.column("state").to_numpy().copy()
@@ -295,29 +301,35 @@ def test_dask_fit_saves_the_streamed_model(capsys, tmp_path, logs, cluster) -> N
         c.scheduler_address,
     )  # fmt: skip
     assert doc["data"]["chunks"] == 7 + 2 + 8  # row groups of 4000: 25000, 6000, 29000 rows
-    _same_scores(ref["heldout"], doc["heldout"])
+    same_scores(ref["heldout"], doc["heldout"])
     assert_same_model(tmp_path / "dask.npz", tmp_path / "ref.npz")
 
 
 def test_dask_grouping_survives_a_lost_worker(logs, cluster) -> None:
-    """A worker killed while the row groups are grouped: Dask reruns its tasks on the other
-    (or its restarted) worker and the grouping is the one `group_split` gives."""
+    """A worker killed while it runs a task: Dask reruns that task on the other (or the
+    restarted) worker, and the grouping is the one `group_split` gives."""
     _, client = cluster
     src = open_parquet(logs["parquet"])
     want = group_split(src.datasets(10_000), 0.1, split_key(4))
     pids = client.run(os.getpid)
-    killed: list[int] = []
+    killed: list[tuple[str, tuple[str, ...]]] = []
 
     def kill_once(rows: int) -> None:
-        if not killed:
-            pid = next(iter(pids.values()))
-            os.kill(pid, signal.SIGKILL)
-            killed.append(pid)
+        if killed:
+            return
+        busy = {w: keys for w, keys in client.processing().items() if keys}
+        if busy:  # a worker in the middle of a task: that task must be rerun
+            worker, keys = next(iter(busy.items()))
+            os.kill(pids[worker], signal.SIGKILL)
+            killed.append((worker, tuple(keys)))
 
-    _, got = group_split_dask(
-        src, client, 0.1, split_key(4), tasks_per_worker=4, progress=kill_once
-    )
-    assert killed
+    try:
+        got = group_split_dask(
+            src, client, 0.1, split_key(4), tasks_per_worker=4, progress=kill_once
+        )
+    finally:
+        client.wait_for_workers(2, timeout=60)
+    assert killed, "no worker was running a task when the first run arrived"
+    assert all(k.startswith("_batch_split") for k in killed[0][1])
     same_grouping(got.train, want.train)
     same_grouping(got.test, want.test)
-    client.wait_for_workers(2, timeout=60)

@@ -20,14 +20,13 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ..chunks import chunk_rows_for, expand_paths, open_parquet
-from ..estimators.observations import Observations
+from ..estimators.observations import Observations, merge_taking
 from ..estimators.registry import ESTIMATORS, get_estimator
 from ..estimators.streaming import (
     GroupedSplit,
     group_split,
     group_split_dask,
     holdout_mask,
-    merge_taking,
     split_key,
 )
 from ..logs import transition_format
@@ -43,8 +42,9 @@ SCHEDULER_TIMEOUT = 30.0
 class FitData:
     """What ``fit`` fits and scores on: the training and held-out parts, then all of it.
 
-    `take_whole` returns the whole log (the refit's input) and drops the parts, so a grouped
-    log is held at most twice at any time (the parts, then their merge), not three times.
+    `take_whole` returns the whole log (the refit's input) and drops the parts; a grouped
+    log's parts are then let go state by state while their merge is built
+    (`merge_taking`), so they and the merge are not all held at once.
     """
 
     describe: str
@@ -56,12 +56,9 @@ class FitData:
 
     def take_whole(self) -> Dataset | Observations:
         """All of the log (computed on first call); the parts are released."""
-        merge = self.merge
-        # Dropping the parts (and, below, the closure) lets the merge free them state by
-        # state (`merge_taking`).
+        # The merge holds the only other references to the parts (and lets them go).
         self.train = self.test = None  # type: ignore[assignment]
-        whole = merge()
-        del merge
+        whole = self.merge()
         self.merge = lambda: whole
         self.train = self.test = whole
         return whole
@@ -158,7 +155,7 @@ def _streamed(args: argparse.Namespace, paths: tuple[Any, ...]) -> FitData:
             )
         else:
             with _dask_client(args) as (client, where):
-                src, split = group_split_dask(src, client, args.holdout, key, progress=bar.update)
+                split = group_split_dask(src, client, args.holdout, key, progress=bar.update)
             how = f"grouped on Dask ({where}) in {split.n_chunks} row groups"
     seconds = time.perf_counter() - start
     n = src.n_rows
@@ -174,7 +171,7 @@ def _streamed(args: argparse.Namespace, paths: tuple[Any, ...]) -> FitData:
     summary.update(
         files=len(src.files),
         chunks=split.n_chunks,
-        chunk_rows=None if args.scheduler or args.workers else rows,
+        chunk_rows=rows if args.scheduler is None and args.workers is None else None,
         grouping_seconds=seconds,
         rows_per_second=n / max(seconds, 1e-9),
         distinct_pairs=None,  # set by the merge: the (s, u) pairs of the whole log
@@ -218,10 +215,11 @@ def _dask_client(args: argparse.Namespace) -> Iterator[tuple[Any, str]]:
         with client:
             yield client, args.scheduler
         return
-    # Workers in this process (one thread each; numpy's sorts and scatter-sums run outside
-    # the GIL): their groupings reach the client without a copy. Worker processes would
-    # send them over a socket (~130 MB/s on the 2-core machine of bench_fit_scale.py: the
-    # groupings of a 10^7-row log took 14 s to arrive), more than the parallel pass gains.
+    # Workers in this process, one thread each: their groupings reach the client without a
+    # copy, and numpy's sorts release the GIL (np.bincount barely does), so two threads
+    # still group a 10^7-row log in 21 s against 35 s streamed (tabular, bench_fit_scale.py).
+    # Worker processes send the groupings over a socket: 131 MB/s measured on that 2-core
+    # machine, 19 s for the four runs of that log, more than the parallel pass gains.
     with (
         LocalCluster(
             n_workers=args.workers, threads_per_worker=1, processes=False,

@@ -108,7 +108,7 @@ def _add_scale_options(p: argparse.ArgumentParser) -> None:
         type=_int_at_least(1),
         default=None,
         help="rows read and grouped at a time (default: what fits in 1 GiB, "
-        "about 1.6 million rows for 6 agents); the model is the same for every value",
+        "about 1.5 million rows for 6 agents); the model is the same for every value",
     )
     g.add_argument(
         "--scheduler",

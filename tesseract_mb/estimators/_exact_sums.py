@@ -16,6 +16,10 @@ in any order); x - q is exact too and at most 2^-53 sigma. Extraction goes on, p
 what is left is below 2^-80 of the bin's sum (three levels for values of one magnitude), so
 the leftover's rounded sum is far below the last bit of the bin's value. numpy has no
 compensated or exact bincount; this fills that gap.
+
+Limits: values within 2^(bitlen(n) + 2) of the float range (about 1e300 for 10^7 values;
+squared rewards of |r| >~ 1e150) leave no room for sigma, and what is left when one
+appears is summed plainly, in sample order; a sum that overflows is NaN.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from numpy.typing import NDArray
 
 #: A bin is settled when what is left to add in it is below 2^-_SETTLE of its sum so far.
 _SETTLE = 80
-#: Extractions at most (float64 spans 2^-1074..2^1024; each level takes ~50 bits of range).
+#: Extractions at most (float64 spans 2^-1074..2^1024; a level takes 52 - bitlen(n) bits).
 _MAX_LEVELS = 64
 
 
@@ -115,7 +119,8 @@ def _levels(
         if x.size == 0:
             break
         top = float(np.max(np.abs(x)))
-        sigma = np.ldexp(1.0, int(np.frexp(top)[1]) + int(x.size).bit_length() + 1)
+        with np.errstate(over="ignore"):  # inf sigma: handled below
+            sigma = np.ldexp(1.0, int(np.frexp(top)[1]) + int(x.size).bit_length() + 1)
         if top == 0.0 or not np.isfinite(sigma):  # nothing left / |x| near the float limit
             break
         q = (sigma + x) - sigma
@@ -132,7 +137,10 @@ def _levels(
             x, idx = x[keep], idx[keep]
     if x.size:
         leftover += np.bincount(idx, weights=x, minlength=size)
-    value, residual = _two_sum(hi, lo + leftover)
+    with np.errstate(over="ignore", invalid="ignore"):  # a sum past the float range
+        value, residual = _two_sum(hi, lo + leftover)
+    overflow = ~np.isfinite(value)
+    value[overflow], residual[overflow] = np.nan, 0.0
     if not all_finite:
         bad = np.bincount(index, weights=(~finite).astype(float), minlength=size) > 0
         value[bad] = np.nan

@@ -223,8 +223,10 @@ def group_observations(dataset: Dataset | Observations) -> Observations:
                 coords=dataset.actions[first[sl]],
                 counts=counts[sl].astype(np.int64),
                 next_counts=next_counts[sl].astype(np.int64),
-                **{k: v[sl] for k, (v, _) in pairs.items()},
-                residuals={k: res[sl] for k, (_, res) in pairs.items()},
+                # copies, not views of the whole chunk's arrays: a merge can then let
+                # each state's parts go on its own (merge_taking)
+                **{k: v[sl].copy() for k, (v, _) in pairs.items()},
+                residuals={k: res[sl].copy() for k, (_, res) in pairs.items()},
             )
         )
     return Observations(tuple(per_state), ns, n, nu, shape)
@@ -242,8 +244,9 @@ def merge_observations(parts: Sequence[Observations]) -> Observations:
     sorts them) and their counts and sums added: counts exactly, and float sums as the
     double-doubles `group_observations` keeps (value + residual), so the merged values are
     the exact sums rounded once, as grouping all the samples at once gives them, whatever
-    the parts and their order (tests/test_observations.py asserts equality). One part is
-    returned as it is.
+    the parts and their order (tests/test_observations.py asserts equality), barring a bin
+    whose parts' sums cancel to far below their size (`_exact_sums.add_double_doubles`).
+    One part is returned as it is; `merge_taking` is the same merge, letting the parts go.
 
     Raises
     ------
@@ -251,13 +254,7 @@ def merge_observations(parts: Sequence[Observations]) -> Observations:
         If ``parts`` is empty or the parts disagree on the number of states or the agents'
         action counts.
     """
-    parts = list(parts)
-    _check_parts(parts)
-    if len(parts) == 1:
-        return parts[0]
-    first = parts[0]
-    states = tuple(_merge_state([p.states[s] for p in parts]) for s in range(first.n_states))
-    return Observations(states, first.n_states, first.n_agents, first.n_actions, first.shape)
+    return merge_taking(list(parts))
 
 
 def _check_parts(parts: list[Observations]) -> None:
@@ -279,6 +276,17 @@ def _check_parts(parts: list[Observations]) -> None:
             )
 
 
+#: Entries of a merged next-state table above which it is summed a column at a time.
+_COLUMN_WISE = 2**22
+#: Next-state tables of at most this many columns (|S|) are always summed column-wise.
+_FEW_COLUMNS = 16
+
+
+def _flat(inverse: NDArray[np.int64], ns: int) -> NDArray[np.int64]:
+    """The flat index into an (m, ns) table of each row's ns entries."""
+    return (inverse[:, None] * ns + np.arange(ns)[None, :]).ravel()
+
+
 def _merge_state(parts: list[StateObservations]) -> StateObservations:
     """One state's groupings merged: np.unique over the joint-action keys, bincount sums."""
     shape = parts[0].shape
@@ -289,34 +297,40 @@ def _merge_state(parts: list[StateObservations]) -> StateObservations:
     # As in group_observations: the next-state counts are dense over |S|, guarded.
     ns = parts[0].next_counts.shape[1]
     check_dense_size((m, ns), 10**8, what="next-state count table (distinct (s, u) x |S|)")
+    # A next-state table (m x |S|) is summed a column at a time, sharing the rows' Bins
+    # (the scatter buffers, a merge's peak memory, the size of one column), unless |S| is
+    # large and the table small: then in one call over its flat index, so that the |S|
+    # states do not make |S|^2 calls.
+    rows = (inverse, Bins(inverse, m))
+    by_column = ns <= _FEW_COLUMNS or m * ns > _COLUMN_WISE
+    if not by_column:
+        flat_index = _flat(inverse, ns)
+        flat = (flat_index, Bins(flat_index, m * ns))
 
-    # One column at a time (the next-state tables have |S| of them), so that the scatter
-    # buffers are the size of one column of the merged parts, not of the whole table.
-    def columns(name: str) -> Iterator[tuple[Any, NDArray[Any], NDArray[Any] | None]]:
-        two_d = getattr(parts[0], name).ndim == 2
-        for j in range(ns) if two_d else [None]:
-            at = (slice(None), j) if two_d else slice(None)
-            x = np.concatenate([getattr(p, name)[at] for p in parts])
-            res = None
-            if name not in ("counts", "next_counts"):
-                res = np.concatenate([p.residual(name)[at] for p in parts]).astype(float)
-            yield at, x, res
+    def blocks(name: str) -> Iterator[tuple[Any, NDArray[Any], NDArray[Any], Bins]]:
+        """(where in the output, the parts' values there, the index, its Bins)."""
+        if getattr(parts[0], name).ndim == 1:
+            yield slice(None), *_gather(parts, name, slice(None)), *rows
+        elif not by_column:
+            yield slice(None), *_gather(parts, name, slice(None)), *flat
+        else:
+            for j in range(ns):
+                yield (slice(None), j), *_gather(parts, name, (slice(None), j)), *rows
 
     def count(name: str) -> NDArray[np.int64]:
         out = np.zeros((m, *getattr(parts[0], name).shape[1:]), dtype=np.int64)
-        for at, x, _ in columns(name):
+        for at, x, _, index, b in blocks(name):
             # Counts are integers below 2^53: their float sums are exact.
-            out[at] = np.bincount(inverse, weights=x.astype(float), minlength=m)
+            total = np.bincount(index, weights=x.ravel().astype(float), minlength=b.size)
+            out[at] = total.reshape(out[at].shape)
         return out
-
-    b = Bins(inverse, m)
 
     def add(name: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         value = np.zeros((m, *getattr(parts[0], name).shape[1:]))
         residual = np.zeros_like(value)
-        for at, x, res in columns(name):
-            assert res is not None
-            value[at], residual[at] = add_double_doubles(inverse, x, res, m, bins=b)
+        for at, x, res, index, b in blocks(name):
+            v, r = add_double_doubles(index, x.ravel(), res.ravel(), b.size, bins=b)
+            value[at], residual[at] = v.reshape(value[at].shape), r.reshape(value[at].shape)
         return value, residual
 
     pairs = {k: add(k) for k in (*_SUMS, "next_ipw_sum")}
@@ -329,6 +343,16 @@ def _merge_state(parts: list[StateObservations]) -> StateObservations:
         **{k: v for k, (v, _) in pairs.items()},
         residuals={k: res for k, (_, res) in pairs.items()},
     )
+
+
+def _gather(
+    parts: list[StateObservations], name: str, at: Any
+) -> tuple[NDArray[Any], NDArray[np.float64]]:
+    """The parts' ``name`` at ``at``, concatenated, and their residuals (zeros for counts)."""
+    x = np.concatenate([getattr(p, name)[at] for p in parts])
+    if name in ("counts", "next_counts"):
+        return x, np.zeros(0)
+    return x, np.concatenate([p.residual(name)[at] for p in parts])
 
 
 def group_observations_chunked(chunks: Iterable[Dataset]) -> Observations:
@@ -371,18 +395,19 @@ class _Merger:
     def add(self, obs: Observations) -> None:
         stack = self._stack
         stack.append(obs)
+        del obs  # the stack holds the only reference the merges below may let go
         while len(stack) > 1 and _size(stack[-2]) <= 2 * _size(stack[-1]):
             pair = [stack.pop(), stack.pop()]  # top, below: no other reference kept
             pair.reverse()
-            stack.append(_merge_consuming(pair))
+            stack.append(merge_taking(pair))
 
     def result(self) -> Observations:
         """The merge of everything added (one grouping: itself); the parts are let go."""
         stack, self._stack = self._stack, []
-        return _merge_consuming(stack)
+        return merge_taking(stack)
 
 
-def _merge_consuming(parts: list[Observations]) -> Observations:
+def merge_taking(parts: list[Observations]) -> Observations:
     """`merge_observations` of ``parts``, which it empties: each state's parts are let go
     once that state is merged, so the parts and the merge are held at once for one state
     only (the caller must hold no other reference to them)."""

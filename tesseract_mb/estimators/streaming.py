@@ -23,8 +23,9 @@ workers finish, holds out the same rows.
   the files, and the exact sums make the result independent of scheduling.
 
 Counts agree exactly whatever the chunking, and so do the float sums: they are kept as
-exact sums rounded once (`tesseract_mb.estimators._exact_sums`), so the model fitted from a
-log streamed in any chunks, or grouped on Dask, is the model of the log in memory.
+exact sums rounded once (`tesseract_mb.estimators._exact_sums`; barring a bin whose parts
+cancel to far below their size, and values near the float range), so the model fitted
+from a log streamed in any chunks, or grouped on Dask, is the model of the log in memory.
 """
 
 from __future__ import annotations
@@ -37,13 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..sampling import Dataset
-from .observations import (
-    Observations,
-    _merge_consuming,
-    _Merger,
-    group_observations,
-    merge_observations,
-)
+from .observations import Observations, _Merger, group_observations, merge_observations
 
 __all__ = ["GroupedSplit", "group_split", "group_split_dask", "holdout_mask", "split_key"]
 
@@ -94,18 +89,26 @@ class GroupedSplit:
         return merge_observations([self.train, self.test])
 
 
-def merge_taking(parts: list[Observations]) -> Observations:
-    """`merge_observations` of ``parts``, emptying the list: each state's parts are let go
-    as soon as that state is merged, so a caller holding no other reference to them never
-    holds the parts and their merge at once (e.g. the training and held-out groupings
-    merged for the refit on all rows)."""
-    return _merge_consuming(parts)
+class _SplitMerger:
+    """The training and held-out groupings of chunks, each merged as a binary counter
+    (`group_observations_chunked`'s rule); it takes the only reference to what it adds."""
+
+    def __init__(self) -> None:
+        self.train, self.test = _Merger(), _Merger()
+
+    def add(self, pair: list[Observations]) -> None:
+        """Add [train, test] groupings of one chunk (the list is emptied)."""
+        self.test.add(pair.pop())
+        self.train.add(pair.pop())
+
+    def result(self, n_chunks: int) -> GroupedSplit:
+        return GroupedSplit(self.train.result(), self.test.result(), n_chunks)
 
 
-def _split_chunk(offset: int, chunk: Dataset, fraction: float, key: int) -> tuple[Any, Any]:
-    """(train grouping, test grouping) of one chunk starting at log row ``offset``."""
+def _split_chunk(offset: int, chunk: Dataset, fraction: float, key: int) -> list[Observations]:
+    """[train grouping, test grouping] of one chunk starting at log row ``offset``."""
     test = holdout_mask(np.arange(offset, offset + chunk.n_samples), fraction, key)
-    return group_observations(chunk.subset(~test)), group_observations(chunk.subset(test))
+    return [group_observations(chunk.subset(~test)), group_observations(chunk.subset(test))]
 
 
 def group_split(
@@ -141,46 +144,30 @@ def group_split(
     >>> whole.test.n_samples == cut.test.n_samples, cut.n_chunks
     (True, 4)
     """
-    train, test = _Merger(), _Merger()
+    parts = _SplitMerger()
     n = 0
     for offset, chunk in chunks:
-        a, b = _split_chunk(offset, chunk, fraction, key)
-        train.add(a)
-        test.add(b)
+        rows = chunk.n_samples
+        parts.add(_split_chunk(offset, chunk, fraction, key))
+        del chunk  # not held while the next one is read
         n += 1
         if progress is not None:
-            progress(chunk.n_samples)
+            progress(rows)
     if n == 0:
         raise ValueError("The 'chunks' parameter of group_split must hold at least one chunk.")
-    return GroupedSplit(train.result(), test.result(), n)
+    return parts.result(n)
 
 
 # ------------------------------------------------------------------------------ Dask
 
 
-def _batch_split(source: Any, pieces: Sequence[Any], fraction: float, key: int) -> tuple[Any, Any]:
+def _batch_split(source: Any, pieces: Sequence[Any], fraction: float, key: int) -> GroupedSplit:
     """A worker's task: read a run of row groups in turn, split each and group both parts,
     merged as `group_split` merges chunks."""
-    train, test = _Merger(), _Merger()
+    parts = _SplitMerger()
     for piece in pieces:
-        a, b = _split_chunk(piece.offset, source.read_piece(piece).dataset(), fraction, key)
-        train.add(a)
-        test.add(b)
-        del a, b
-    return train.result(), test.result()
-
-
-def _piece_labels(source: Any, piece: Any) -> dict[str, NDArray[np.int64]]:
-    """A worker's task: the distinct state and action labels of one row group."""
-    return source.read_piece(piece, roles=("state", "next_state")).labels()
-
-
-def _union_labels(parts: Iterable[dict[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for labels in parts:
-        for role, lab in labels.items():
-            out[role] = lab if role not in out else np.union1d(out[role], lab)
-    return out
+        parts.add(_split_chunk(piece.offset, source.read_piece(piece).dataset(), fraction, key))
+    return parts.result(len(pieces))
 
 
 def _runs(pieces: Sequence[Any], n: int) -> list[list[Any]]:
@@ -202,42 +189,37 @@ def group_split_dask(
     *,
     tasks_per_worker: int = 2,
     progress: Callable[[int], None] | None = None,
-) -> tuple[Any, GroupedSplit]:
-    """`group_split` of a `tesseract_mb.chunks.ParquetSource` on a Dask cluster.
+) -> GroupedSplit:
+    """`group_split` of a `tesseract_mb.chunks.ParquetSource` (its sizes known, as
+    `tesseract_mb.chunks.open_parquet` returns it) on a Dask cluster.
 
     The row groups are cut into runs of consecutive row groups, ``tasks_per_worker`` per
     worker; each run is read, checked, split and grouped by one task on a worker (the
     workers must see the files at the same paths), as `group_split` does a chunk at a time,
-    and the client merges the runs' groupings as they arrive. If |S| or a |U_i| is not known yet, a
-    first round of tasks collects the distinct labels (`ParquetSource.with_labels`). A task
-    lost with its worker is rerun by Dask from the files; the sums are exact, so neither
-    that nor the order in which tasks finish changes the result.
+    and the client merges the runs' groupings as they arrive. A task lost with its worker is
+    rerun by Dask from the files; the sums are exact, so neither that nor the order in which
+    tasks finish changes the result.
 
     Returns
     -------
-    (ParquetSource, GroupedSplit)
-        The source with its sizes known, and the grouped split (equal to `group_split`'s,
-        counts and sums). Its ``n_chunks`` counts the row groups.
+    GroupedSplit
+        Equal to `group_split`'s, counts and sums; its ``n_chunks`` counts the row groups.
     """
     from distributed import as_completed
 
     pieces = source.pieces()
-    if source.n_states is None or source.action_counts is None:
-        futures = client.map(_piece_labels, [source] * len(pieces), pieces, pure=False)
-        source = source.with_labels(_union_labels(client.gather(futures)))
     n_workers = max(1, len(client.scheduler_info().get("workers", {})))
     runs = _runs(pieces, n_workers * max(1, tasks_per_worker))
     futures = [client.submit(_batch_split, source, run, fraction, key, pure=False) for run in runs]
     rows = {f.key: sum(p.n_rows for p in run) for f, run in zip(futures, runs, strict=True)}
-    # Merged on the client as they arrive (exact sums: the order does not matter), so the
-    # client holds about two runs' groupings at a time, not all of them.
-    train, test = _Merger(), _Merger()
+    # Merged on the client as they arrive (exact sums: the order does not matter): the
+    # binary counter holds O(log runs) groupings, not all of them.
+    parts = _SplitMerger()
     for future in as_completed(futures):
-        part = future.result()
+        run = future.result()
         future.release()
-        train.add(part[0])
-        test.add(part[1])
-        del part
+        parts.add([run.train, run.test])
+        del run
         if progress is not None:
             progress(rows[future.key])
-    return source, GroupedSplit(train.result(), test.result(), len(pieces))
+    return parts.result(len(pieces))
