@@ -50,7 +50,8 @@ __all__ = ["ParquetSource", "Piece", "chunk_rows_for", "expand_paths", "open_par
 #: measured cost is about 15 (peak resident set of `fit --method tabular` of a 10-column,
 #: 10^6-row log, --chunk-rows 10^6 against 5 x 10^4: +144 MiB for 950000 rows); pyarrow
 #: decodes a whole row group at once, which a chunk smaller than a row group does not bound.
-#: The grouped sums are held besides, about 240 bytes per distinct (s, u) pair and part.
+#: The grouped sums are held besides, 8 (n + 1 + |S|) + 32 bytes per distinct (s, u) pair
+#: and part (16 (2 + |S|) more with rtpm's importance-weighted sums).
 BYTES_PER_CELL = 48
 
 

@@ -28,6 +28,7 @@ from tesseract_mb.estimators.observations import (
     StateObservations,
     group_observations,
 )
+from tesseract_mb.estimators.registry import fit_model
 
 
 # ---------------------------------------------------------------------- datasets
@@ -356,6 +357,37 @@ def test_merge_is_order_free_and_keeps_unknown_behaviour_probabilities() -> None
     for s in merged.states:
         assert np.all(np.isnan(s.inv_prob_sum))
         np.testing.assert_array_equal(s.counts, group_observations(logged).states[s.state].counts)
+
+
+@pytest.mark.parametrize("n_chunks", [1, 5])
+def test_grouping_without_ipw_sums_keeps_the_rest(n_chunks: int) -> None:
+    """ipw=False leaves out the importance-weighted sums only: every other field equals the
+    full grouping's, chunked or not; a merge with a part lacking them lacks them; and the
+    moment methods refuse such a grouping by name."""
+    from tesseract_mb.estimators.observations import (
+        group_observations_chunked,
+        merge_observations,
+    )
+    from tesseract_mb.estimators.rtpm import moment_entries
+
+    data = sampled(3, 4, 3, 900, seed=6)
+    full = group_observations(data)
+    pieces = [data.subset(ix) for ix in np.array_split(np.arange(data.n_samples), n_chunks)]
+    lean = group_observations_chunked(iter(pieces), ipw=False)
+    assert (full.has_ipw, full.has_behaviour_prob) == (True, True)
+    assert (lean.has_ipw, lean.has_behaviour_prob) == (False, False)
+    for sa, sb in zip(lean.states, full.states, strict=True):
+        assert (sa.inv_prob_sum, sa.reward_ipw_sum, sa.next_ipw_sum) == (None, None, None)
+        for field in ("coords", "counts", "next_counts", "reward_sum", "reward_sq_sum"):
+            np.testing.assert_array_equal(getattr(sa, field), getattr(sb, field))
+    mixed = merge_observations([group_observations(pieces[0]), lean])
+    assert not mixed.has_ipw
+    with pytest.raises(ValueError, match="without them"):
+        lean.require_behaviour_prob("rtpm")
+    with pytest.raises(ValueError, match="'state_obs' parameter of moment_entries"):
+        moment_entries(lean.states[0])
+    with pytest.raises(ValueError, match="importance-weighted"):
+        fit_model("rtpm", lean, reward_rank=2, transition_rank=2, rng=0)
 
 
 def test_merge_refuses_mismatched_or_empty_parts() -> None:

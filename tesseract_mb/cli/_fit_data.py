@@ -83,8 +83,11 @@ def load_fit_data(args: argparse.Namespace, method: str, options: dict[str, Any]
     if args.scheduler is not None and args.workers is not None:
         raise ValueError("Give --scheduler (an existing Dask cluster) or --workers (a local "
                          "one), not both.")  # fmt: skip
+    # The importance-weighted sums are grouped only for a method that uses them (rtpm):
+    # for the others they would be 2 + |S| of the 4 + |S| float sums per (s, u) pair.
+    ipw = get_estimator(method).needs_behaviour_prob
     if parquet and grouped:
-        return _streamed(args, paths)
+        return _streamed(args, paths, ipw)
     if asked:
         can = ", ".join(n for n, e in ESTIMATORS.items() if e.grouped)
         why = (
@@ -108,7 +111,7 @@ def load_fit_data(args: argparse.Namespace, method: str, options: dict[str, Any]
     summary = _summary(data.n_samples, data.n_states, data.action_shape, data.has_behaviour_prob)
     describe, n = _describe_data(data, args.data), data.n_samples
     if grouped:
-        split = group_split([(0, data)], args.holdout, split_key(args.seed))
+        split = group_split([(0, data)], args.holdout, split_key(args.seed), ipw=ipw)
         del data  # the log read whole is not kept: its grouping is
         return FitData(describe, summary, split.train, split.test, n, _merger(split))
     parts = (data.subset(~test_mask), data.subset(test_mask))
@@ -132,7 +135,7 @@ def _summary(n: int, ns: int, shape: Any, has_prob: bool) -> dict[str, Any]:
     }
 
 
-def _streamed(args: argparse.Namespace, paths: tuple[Any, ...]) -> FitData:
+def _streamed(args: argparse.Namespace, paths: tuple[Any, ...], ipw: bool) -> FitData:
     """A Parquet log grouped a chunk at a time, here or on Dask."""
     n_actions = args.n_actions
     if n_actions is not None and len(n_actions) == 1:
@@ -149,13 +152,15 @@ def _streamed(args: argparse.Namespace, paths: tuple[Any, ...]) -> FitData:
         disable=not _progress(args), leave=False,
     ) as bar:  # fmt: skip
         if args.scheduler is None and args.workers is None:
-            split = group_split(src.datasets(rows), args.holdout, key, progress=bar.update)
+            split = group_split(src.datasets(rows), args.holdout, key, ipw=ipw, progress=bar.update)
             how = (
                 f"streamed in {split.n_chunks} chunk{'s' * (split.n_chunks != 1)} of <= {rows} rows"
             )
         else:
             with _dask_client(args) as (client, where):
-                split = group_split_dask(src, client, args.holdout, key, progress=bar.update)
+                split = group_split_dask(
+                    src, client, args.holdout, key, ipw=ipw, progress=bar.update
+                )
             how = f"grouped on Dask ({where}) in {split.n_chunks} row groups"
     seconds = time.perf_counter() - start
     n = src.n_rows

@@ -53,13 +53,14 @@ class StateObservations:
         Sums of the observed rewards and of their squares.
     next_counts : int array (m, |S|)
         How often each next state followed.
-    inv_prob_sum : float array (m,)
+    inv_prob_sum : float array (m,), or None
         sum_t 1 / pi(u_t | s) over the samples of each joint action (NaN where a sample's
         behaviour probability is not known, as in logged data without it; so are the other
-        importance-weighted sums).
-    reward_ipw_sum : float array (m,)
+        importance-weighted sums). None, as the other two, in a grouping made without
+        them (``group_observations(..., ipw=False)``: for the methods that do not use them).
+    reward_ipw_sum : float array (m,), or None
         sum_t r_t / pi(u_t | s).
-    next_ipw_sum : float array (m, |S|)
+    next_ipw_sum : float array (m, |S|), or None
         sum_t 1[s_{t+1} = s'] / pi(u_t | s).
     residuals : dict of str to float array, optional
         For each float sum above, what rounding it once left (exact sum = value +
@@ -75,9 +76,9 @@ class StateObservations:
     reward_sum: NDArray[np.float64]
     reward_sq_sum: NDArray[np.float64]
     next_counts: NDArray[np.int64]
-    inv_prob_sum: NDArray[np.float64]
-    reward_ipw_sum: NDArray[np.float64]
-    next_ipw_sum: NDArray[np.float64]
+    inv_prob_sum: NDArray[np.float64] | None = None
+    reward_ipw_sum: NDArray[np.float64] | None = None
+    next_ipw_sum: NDArray[np.float64] | None = None
     residuals: dict[str, NDArray[np.float64]] | None = field(default=None, repr=False)
 
     def residual(self, name: str) -> NDArray[np.float64]:
@@ -85,6 +86,11 @@ class StateObservations:
         if self.residuals is None or name not in self.residuals:
             return np.zeros_like(getattr(self, name))
         return self.residuals[name]
+
+    @property
+    def has_ipw(self) -> bool:
+        """Whether the importance-weighted sums were kept (see ``inv_prob_sum``)."""
+        return self.inv_prob_sum is not None
 
     @property
     def n_samples(self) -> int:
@@ -141,13 +147,24 @@ class Observations:
         return int(sum(o.n_samples for o in self.states))
 
     @property
+    def has_ipw(self) -> bool:
+        """Whether the importance-weighted sums were kept (``group_observations(ipw=True)``)."""
+        return all(o.has_ipw for o in self.states)
+
+    @property
     def has_behaviour_prob(self) -> bool:
         """Whether every sample's behaviour probability was known (a NaN one makes its
-        joint action's importance-weighted sums NaN)."""
-        return all(bool(np.all(np.isfinite(o.inv_prob_sum))) for o in self.states)
+        joint action's importance-weighted sums NaN) and the sums were kept."""
+        return self.has_ipw and all(bool(np.all(np.isfinite(o.inv_prob_sum))) for o in self.states)
 
     def require_behaviour_prob(self, what: str) -> None:
         """Raise a clear error if ``what`` (a method needing pi(u_t | s_t)) cannot run."""
+        if not self.has_ipw:
+            raise ValueError(
+                f"{what} needs the importance-weighted sums of the samples, and this grouping "
+                "was made without them (group_observations(..., ipw=False)); group the "
+                "samples with ipw=True."
+            )
         if not self.has_behaviour_prob:
             raise ValueError(
                 f"{what} needs the behaviour probabilities pi(u_t | s_t) of the samples "
@@ -174,10 +191,13 @@ class Observations:
         return len(self.states)
 
 
-def group_observations(dataset: Dataset | Observations) -> Observations:
+def group_observations(dataset: Dataset | Observations, *, ipw: bool = True) -> Observations:
     """Group a dataset's samples by state and joint action (one sort, then scatter-sums).
 
     A grouping (`Observations`, e.g. of a log streamed in chunks) is returned as it is.
+    ``ipw=False`` leaves out the importance-weighted sums (``inv_prob_sum``,
+    ``reward_ipw_sum``, ``next_ipw_sum``: None), which only the moment methods (rtpm) use:
+    2 + |S| of the 4 + |S| float sums per (s, u) pair, their memory and their merges.
     """
     if isinstance(dataset, Observations):
         return dataset
@@ -197,20 +217,21 @@ def group_observations(dataset: Dataset | Observations) -> Observations:
     check_dense_size((m, ns), 10**8, what="next-state count table (distinct (s, u) x |S|)")
     inverse = inverse.ravel()
     r = dataset.rewards
-    inv_p = 1.0 / dataset.behaviour_prob
     # Exact sums rounded once (value, residual): the same values however the samples are
     # chunked and merged (see _exact_sums).
     b = Bins(inverse, m)
     pairs = {
         "reward_sum": exact_bincount(inverse, r, m, bins=b),
         "reward_sq_sum": exact_bincount(inverse, r * r, m, bins=b),
-        "inv_prob_sum": exact_bincount(inverse, inv_p, m, bins=b),
-        "reward_ipw_sum": exact_bincount(inverse, r * inv_p, m, bins=b),
     }
     flat = inverse * ns + dataset.next_states
     next_counts = np.bincount(flat, minlength=m * ns).reshape(m, ns)
-    nv, nr = exact_bincount(flat, inv_p, m * ns)
-    pairs["next_ipw_sum"] = (nv.reshape(m, ns), nr.reshape(m, ns))
+    if ipw:
+        inv_p = 1.0 / dataset.behaviour_prob
+        pairs["inv_prob_sum"] = exact_bincount(inverse, inv_p, m, bins=b)
+        pairs["reward_ipw_sum"] = exact_bincount(inverse, r * inv_p, m, bins=b)
+        nv, nr = exact_bincount(flat, inv_p, m * ns)
+        pairs["next_ipw_sum"] = (nv.reshape(m, ns), nr.reshape(m, ns))
     key_state = dataset.states[first]  # unique keys are sorted by state first
     bounds = np.searchsorted(key_state, np.arange(ns + 1))
     per_state = []
@@ -232,8 +253,10 @@ def group_observations(dataset: Dataset | Observations) -> Observations:
     return Observations(tuple(per_state), ns, n, nu, shape)
 
 
-#: The per-joint-action sums of `StateObservations`, merged by adding.
-_SUMS = ("reward_sum", "reward_sq_sum", "inv_prob_sum", "reward_ipw_sum")
+#: The float sums of `StateObservations`, merged by adding: always, and the importance-
+#: weighted ones (kept with ``ipw=True``).
+_SUMS = ("reward_sum", "reward_sq_sum")
+_IPW_SUMS = ("inv_prob_sum", "reward_ipw_sum", "next_ipw_sum")
 
 
 def merge_observations(parts: Sequence[Observations]) -> Observations:
@@ -247,6 +270,8 @@ def merge_observations(parts: Sequence[Observations]) -> Observations:
     the parts and their order (tests/test_observations.py asserts equality), barring a bin
     whose parts' sums cancel to far below their size (`_exact_sums.add_double_doubles`).
     One part is returned as it is; `merge_taking` is the same merge, letting the parts go.
+    The importance-weighted sums are merged if every part kept them (``ipw=True``), else
+    left out.
 
     Raises
     ------
@@ -333,7 +358,9 @@ def _merge_state(parts: list[StateObservations]) -> StateObservations:
             value[at], residual[at] = v.reshape(value[at].shape), r.reshape(value[at].shape)
         return value, residual
 
-    pairs = {k: add(k) for k in (*_SUMS, "next_ipw_sum")}
+    # The importance-weighted sums are merged when every part kept them.
+    ipw = all(p.has_ipw for p in parts)
+    pairs = {k: add(k) for k in (*_SUMS, *(_IPW_SUMS if ipw else ()))}
     return StateObservations(
         state=parts[0].state,
         shape=shape,
@@ -355,7 +382,7 @@ def _gather(
     return x, np.concatenate([p.residual(name)[at] for p in parts])
 
 
-def group_observations_chunked(chunks: Iterable[Dataset]) -> Observations:
+def group_observations_chunked(chunks: Iterable[Dataset], *, ipw: bool = True) -> Observations:
     """`group_observations` of the concatenation of ``chunks`` (datasets over one state and
     action space), holding one chunk and the running grouping at a time.
 
@@ -364,7 +391,8 @@ def group_observations_chunked(chunks: Iterable[Dataset]) -> Observations:
     size (distinct (s, u) pairs), so every pair takes part in O(log chunks) merges and the
     stack holds a few times the distinct pairs seen, never the rows. (Merging every chunk
     into one running total re-sorts it each time: its cost grows with the square of the
-    number of chunks.) One chunk gives `group_observations` of it exactly.
+    number of chunks.) One chunk gives `group_observations` of it exactly; ``ipw`` is
+    `group_observations`'.
 
     Raises
     ------
@@ -373,7 +401,7 @@ def group_observations_chunked(chunks: Iterable[Dataset]) -> Observations:
     """
     merger = _Merger()
     for chunk in chunks:
-        merger.add(group_observations(chunk))
+        merger.add(group_observations(chunk, ipw=ipw))
     if merger.empty:
         raise ValueError(
             "The 'chunks' parameter of group_observations_chunked must hold at least one Dataset."

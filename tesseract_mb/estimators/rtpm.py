@@ -622,6 +622,13 @@ def moment_entries(
             f"The 'state_obs' parameter of {f} has no samples in state {state_obs.state}; "
             "its moment is undefined."
         )
+    if not state_obs.has_ipw:
+        raise ValueError(
+            f"The 'state_obs' parameter of {f} was grouped without the importance-weighted "
+            "sums (group_observations(..., ipw=False)); group with ipw=True."
+        )
+    assert state_obs.reward_ipw_sum is not None
+    assert state_obs.next_ipw_sum is not None
     if isinstance(target, str):
         check_choice(target, "target", ("reward",), func=f)
         values = state_obs.reward_ipw_sum / n_samples

@@ -105,10 +105,15 @@ class _SplitMerger:
         return GroupedSplit(self.train.result(), self.test.result(), n_chunks)
 
 
-def _split_chunk(offset: int, chunk: Dataset, fraction: float, key: int) -> list[Observations]:
+def _split_chunk(
+    offset: int, chunk: Dataset, fraction: float, key: int, ipw: bool
+) -> list[Observations]:
     """[train grouping, test grouping] of one chunk starting at log row ``offset``."""
     test = holdout_mask(np.arange(offset, offset + chunk.n_samples), fraction, key)
-    return [group_observations(chunk.subset(~test)), group_observations(chunk.subset(test))]
+    return [
+        group_observations(chunk.subset(~test), ipw=ipw),
+        group_observations(chunk.subset(test), ipw=ipw),
+    ]
 
 
 def group_split(
@@ -116,6 +121,7 @@ def group_split(
     fraction: float,
     key: int,
     *,
+    ipw: bool = True,
     progress: Callable[[int], None] | None = None,
 ) -> GroupedSplit:
     """The grouped training and held-out parts of a log given as (offset, Dataset) chunks.
@@ -129,6 +135,8 @@ def group_split(
         Rows held out (`holdout_mask`); 0 holds out none.
     key : int
         The split's key (`split_key`).
+    ipw : bool, default True
+        Keep the importance-weighted sums (`group_observations`); only rtpm uses them.
     progress : callable(rows), optional
         Called after each chunk with its number of rows.
 
@@ -148,7 +156,7 @@ def group_split(
     n = 0
     for offset, chunk in chunks:
         rows = chunk.n_samples
-        parts.add(_split_chunk(offset, chunk, fraction, key))
+        parts.add(_split_chunk(offset, chunk, fraction, key, ipw))
         del chunk  # not held while the next one is read
         n += 1
         if progress is not None:
@@ -161,12 +169,15 @@ def group_split(
 # ------------------------------------------------------------------------------ Dask
 
 
-def _batch_split(source: Any, pieces: Sequence[Any], fraction: float, key: int) -> GroupedSplit:
+def _batch_split(
+    source: Any, pieces: Sequence[Any], fraction: float, key: int, ipw: bool
+) -> GroupedSplit:
     """A worker's task: read a run of row groups in turn, split each and group both parts,
     merged as `group_split` merges chunks."""
     parts = _SplitMerger()
     for piece in pieces:
-        parts.add(_split_chunk(piece.offset, source.read_piece(piece).dataset(), fraction, key))
+        chunk = source.read_piece(piece).dataset()
+        parts.add(_split_chunk(piece.offset, chunk, fraction, key, ipw))
     return parts.result(len(pieces))
 
 
@@ -187,6 +198,7 @@ def group_split_dask(
     fraction: float,
     key: int,
     *,
+    ipw: bool = True,
     tasks_per_worker: int = 2,
     progress: Callable[[int], None] | None = None,
 ) -> GroupedSplit:
@@ -198,7 +210,7 @@ def group_split_dask(
     workers must see the files at the same paths), as `group_split` does a chunk at a time,
     and the client merges the runs' groupings as they arrive. A task lost with its worker is
     rerun by Dask from the files; the sums are exact, so neither that nor the order in which
-    tasks finish changes the result.
+    tasks finish changes the result. ``ipw`` is `group_split`'s.
 
     Returns
     -------
@@ -210,7 +222,9 @@ def group_split_dask(
     pieces = source.pieces()
     n_workers = max(1, len(client.scheduler_info().get("workers", {})))
     runs = _runs(pieces, n_workers * max(1, tasks_per_worker))
-    futures = [client.submit(_batch_split, source, run, fraction, key, pure=False) for run in runs]
+    futures = [
+        client.submit(_batch_split, source, run, fraction, key, ipw, pure=False) for run in runs
+    ]
     rows = {f.key: sum(p.n_rows for p in run) for f, run in zip(futures, runs, strict=True)}
     # Merged on the client as they arrive (exact sums: the order does not matter): the
     # binary counter holds O(log runs) groupings, not all of them.
