@@ -291,6 +291,7 @@ def cluster():
         yield c, client
 
 
+@pytest.mark.xdist_group("dask-cluster")  # one xdist worker, so the cluster starts once
 def test_dask_fit_saves_the_streamed_model(capsys, tmp_path, logs, cluster) -> None:
     """``fit --scheduler`` on a running 2-worker cluster, of the three-file glob (12 row
     groups): the model and the scores of the streamed fit of the single file."""
@@ -305,6 +306,7 @@ def test_dask_fit_saves_the_streamed_model(capsys, tmp_path, logs, cluster) -> N
     assert_same_model(tmp_path / "dask.npz", tmp_path / "ref.npz")
 
 
+@pytest.mark.xdist_group("dask-cluster")
 def test_dask_grouping_survives_a_lost_worker(logs, cluster) -> None:
     """A worker killed while it runs a task: Dask reruns that task on the other (or the
     restarted) worker, and the grouping is the one `group_split` gives."""

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from .._memory import release_memory
 from ..chunks import chunk_rows_for, expand_paths, open_parquet
 from ..estimators.observations import Observations, merge_taking
 from ..estimators.registry import ESTIMATORS, get_estimator
@@ -59,6 +60,7 @@ class FitData:
         # The merge holds the only other references to the parts (and lets them go).
         self.train = self.test = None  # type: ignore[assignment]
         whole = self.merge()
+        release_memory()  # the parts' and the held-out fits' freed arrays, before the refit
         self.merge = lambda: whole
         self.train = self.test = whole
         return whole
@@ -113,6 +115,7 @@ def load_fit_data(args: argparse.Namespace, method: str, options: dict[str, Any]
     if grouped:
         split = group_split([(0, data)], args.holdout, split_key(args.seed), ipw=ipw)
         del data  # the log read whole is not kept: its grouping is
+        release_memory()
         return FitData(describe, summary, split.train, split.test, n, _merger(split))
     parts = (data.subset(~test_mask), data.subset(test_mask))
     return FitData(describe, summary, *parts, n, lambda: data)
@@ -162,6 +165,7 @@ def _streamed(args: argparse.Namespace, paths: tuple[Any, ...], ipw: bool) -> Fi
                     src, client, args.holdout, key, ipw=ipw, progress=bar.update
                 )
             how = f"grouped on Dask ({where}) in {split.n_chunks} row groups"
+    release_memory()  # what the pass's merges freed, before the fits (see _memory)
     seconds = time.perf_counter() - start
     n = src.n_rows
     _check_split(split.test.n_samples, n, args.holdout)

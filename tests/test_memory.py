@@ -1,0 +1,42 @@
+"""release_memory hands the heap's freed pages back to the OS (glibc malloc_trim)."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from tesseract_mb._memory import _malloc_trim, release_memory
+
+
+def _rss() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or _malloc_trim() is None, reason="glibc only"
+)
+def test_release_memory_returns_the_freed_heap() -> None:
+    # Freeing a large (mmapped) array lifts glibc's mmap threshold above 1 MiB, so the
+    # 1 MiB arrays below come from the heap; every other one is kept, so the freed ones are
+    # holes that cannot merge into the heap's top: their pages stay resident until trimmed.
+    big = np.ones(2**21)  # 16 MiB (glibc lifts the threshold up to 32 MiB only)
+    del big
+    arrays = [np.ones(2**17) for _ in range(300)]  # 300 x 1 MiB, touched
+    keep = arrays[1::2]
+    del arrays
+    before = _rss()
+    assert release_memory()
+    freed = before - _rss()
+    assert freed > 100 * 2**20, f"only {freed / 2**20:.0f} of 150 MiB freed returned"
+    assert all(a.sum() == 2**17 for a in keep)  # the live arrays are untouched
+
+
+def test_release_memory_is_harmless_without_glibc(monkeypatch: pytest.MonkeyPatch) -> None:
+    from tesseract_mb import _memory
+
+    monkeypatch.setattr(_memory, "_malloc_trim", lambda: None)
+    assert release_memory() is False
