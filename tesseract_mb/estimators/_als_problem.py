@@ -184,7 +184,10 @@ class _Problem:
     _blocks: list[tuple[tuple[int, ...], NDArray[np.intp]]] | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
-        self.cols = [np.ascontiguousarray(self.idx[:, i], dtype=np.intp) for i in range(self.n)]
+        # Views of idx's columns, not copies (8 n bytes per entry saved): only the set-up
+        # reads them (block indices, counting sorts, unfolding Grams); what the sweeps
+        # gather through is each block's own contiguous index (`blocks`, `sweep_blocks`).
+        self.cols = [self.idx[:, i].astype(np.intp, copy=False) for i in range(self.n)]
         self.w = np.sqrt(self.c)
         self.yw = np.ascontiguousarray(self.y.T * self.w[None, :])  # (d, m)
 
@@ -194,7 +197,11 @@ class _Problem:
         are only scored): inherited from the parent problem's order, or sorted."""
         joint = rank <= _PAIRWISE_MAX_RANK
         if joint not in self._sweep_blocks:
-            layout = self.blocks() if joint else [((j,), c) for j, c in enumerate(self.cols)]
+            layout = (
+                self.blocks()
+                if joint
+                else [((j,), np.ascontiguousarray(c)) for j, c in enumerate(self.cols)]
+            )
             sizes = [tuple(self.shape[i] for i in modes) for modes, _ in layout]
             if self._parent is not None:
                 parent, new_row = self._parent
@@ -261,7 +268,7 @@ class _Problem:
                     joint = joint * self.shape[nxt] + self.cols[nxt]
                     size *= self.shape[nxt]
                     modes.append(nxt)
-                self._blocks.append((tuple(modes), joint))
+                self._blocks.append((tuple(modes), np.ascontiguousarray(joint)))
                 i += len(modes)
         return self._blocks
 
