@@ -226,9 +226,9 @@ def _dask_client(args: argparse.Namespace) -> Iterator[tuple[Any, str]]:
         return
     # Workers in this process, one thread each: their groupings reach the client without a
     # copy, and numpy's sorts release the GIL (np.bincount barely does), so two threads
-    # still group a 10^7-row log in 21 s against 35 s streamed (tabular, bench_fit_scale.py).
-    # Worker processes send the groupings over a socket: 131 MB/s measured on that 2-core
-    # machine, 19 s for the four runs of that log, more than the parallel pass gains.
+    # still group a 10^7-row log in 10.7 s against 19.3 s streamed (tabular,
+    # bench_fit_scale.py). Worker processes send the groupings over a socket: 131 MB/s
+    # measured on that 2-core machine, about what the parallel pass gains for that log.
     with (
         LocalCluster(
             n_workers=args.workers, threads_per_worker=1, processes=False,
