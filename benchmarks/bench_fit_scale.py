@@ -17,7 +17,8 @@ to one Parquet file per N (row groups of ``--row-group`` rows, the toolkit's own
 Reported per (N, mode): wall seconds of the command; seconds and rows per second of reading
 the log (``grouping_seconds`` of the command's JSON: opening the files, the pass over the
 state and action columns that infers |S| and |U_i|, which the benchmark does not give, and
-the pass that reads, splits and groups the log; for Dask also starting the cluster); seconds
+the pass that reads, splits and groups the log, and handing freed memory back; for Dask
+also starting the cluster); seconds
 of the fits (the held-out fit, the merge of the parts and the refit on all rows); the peak
 resident set of the process tree (RSS summed over it, sampled every 50 ms); the distinct
 (state, joint action) pairs; and the largest relative difference ||a - b|| / ||b|| over the

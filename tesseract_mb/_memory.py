@@ -16,7 +16,6 @@ again). Elsewhere than glibc it does nothing.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import functools
 import sys
 
@@ -28,15 +27,18 @@ def _malloc_trim() -> ctypes._CFuncPtr | None:  # type: ignore[name-defined]
     if not sys.platform.startswith("linux"):
         return None
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        return libc.malloc_trim  # type: ignore[no-any-return]
+        trim = ctypes.CDLL(None).malloc_trim  # the process's own symbols: its libc's
     except (OSError, AttributeError):  # not glibc (e.g. musl): nothing to trim
         return None
+    trim.argtypes = [ctypes.c_size_t]
+    trim.restype = ctypes.c_int
+    return trim  # type: ignore[no-any-return]
 
 
 def release_memory() -> bool:
     """Hand the allocator's free pages back to the OS (glibc ``malloc_trim(0)``) and
-    pyarrow's pool's unused memory, if pyarrow is loaded. Returns whether malloc_trim ran.
+    pyarrow's pool's unused memory, if pyarrow is loaded. Returns whether malloc_trim ran
+    (with another allocator preloaded, e.g. jemalloc, it runs but has nothing to trim).
     """
     trim = _malloc_trim()
     if trim is not None:

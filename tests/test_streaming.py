@@ -125,6 +125,28 @@ def test_chunked_fit_saves_the_unchunked_model(capsys, tmp_path, logs, method) -
     assert_same_model(tmp_path / "whole.npz", tmp_path / "cut.npz")
 
 
+@pytest.mark.parametrize(("method", "ipw"), [("tabular", False), ("als", False), ("rtpm", True)])
+def test_fit_groups_the_importance_weighted_sums_for_rtpm_only(
+    capsys, tmp_path, logs, monkeypatch, method, ipw
+) -> None:
+    """The grouping a fit makes, streamed or read whole, keeps the importance-weighted sums
+    exactly when the method uses them."""
+    from tesseract_mb.estimators import streaming
+
+    seen: list[bool] = []
+    real = streaming.group_observations
+
+    def spy(data, *, ipw):
+        seen.append(ipw)
+        return real(data, ipw=ipw)
+
+    monkeypatch.setattr(streaming, "group_observations", spy)
+    for data in (logs["parquet"], logs["csv"]):
+        fit_json(capsys, "-d", data, "-o", tmp_path / "m.npz", "--method", method, *ALS[2:])
+    assert seen
+    assert set(seen) == {ipw}
+
+
 def same_scores(a: dict, b: dict) -> None:
     """Two held-out reports agree: the split's sizes exactly, the scores to 1e-12 (their
     seconds differ)."""

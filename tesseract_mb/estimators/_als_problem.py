@@ -184,9 +184,11 @@ class _Problem:
     _blocks: list[tuple[tuple[int, ...], NDArray[np.intp]]] | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
-        # Views of idx's columns, not copies (8 n bytes per entry saved): only the set-up
-        # reads them (block indices, counting sorts, unfolding Grams); what the sweeps
-        # gather through is each block's own contiguous index (`blocks`, `sweep_blocks`).
+        # Views of idx's columns, not copies: only the set-up reads them (block indices,
+        # counting sorts, unfolding Grams); what the sweeps gather through is each block's
+        # own contiguous index (`blocks`, `sweep_blocks`), a copy of the column only for a
+        # block of one mode. Blocks of several modes (n = 6, |U| = 10: two blocks of three)
+        # save 8 bytes per entry and mode.
         self.cols = [self.idx[:, i].astype(np.intp, copy=False) for i in range(self.n)]
         self.w = np.sqrt(self.c)
         self.yw = np.ascontiguousarray(self.y.T * self.w[None, :])  # (d, m)

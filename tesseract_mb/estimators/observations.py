@@ -83,8 +83,11 @@ class StateObservations:
 
     def residual(self, name: str) -> NDArray[np.float64]:
         """The residual of the float sum ``name`` (zeros if none was kept)."""
+        value = getattr(self, name)
+        if value is None:
+            raise ValueError(f"This grouping has no {name!r}: it was made with ipw=False.")
         if self.residuals is None or name not in self.residuals:
-            return np.zeros_like(getattr(self, name))
+            return np.zeros_like(value)
         return self.residuals[name]
 
     @property
@@ -194,10 +197,11 @@ class Observations:
 def group_observations(dataset: Dataset | Observations, *, ipw: bool = True) -> Observations:
     """Group a dataset's samples by state and joint action (one sort, then scatter-sums).
 
-    A grouping (`Observations`, e.g. of a log streamed in chunks) is returned as it is.
-    ``ipw=False`` leaves out the importance-weighted sums (``inv_prob_sum``,
-    ``reward_ipw_sum``, ``next_ipw_sum``: None), which only the moment methods (rtpm) use:
-    2 + |S| of the 4 + |S| float sums per (s, u) pair, their memory and their merges.
+    A grouping (`Observations`, e.g. of a log streamed in chunks) is returned as it is,
+    with or without the importance-weighted sums, whatever ``ipw``. ``ipw=False`` leaves
+    out the importance-weighted sums (``inv_prob_sum``, ``reward_ipw_sum``,
+    ``next_ipw_sum``: None), which only the moment methods (rtpm) use: 2 + |S| of the
+    4 + |S| float sums per (s, u) pair, their memory and their merges.
     """
     if isinstance(dataset, Observations):
         return dataset

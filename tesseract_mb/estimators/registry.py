@@ -148,6 +148,11 @@ class Estimator:
     def skip_reason(self, dataset: Dataset, options: Mapping[str, Any] | None = None) -> str | None:
         """Why the method cannot run on ``dataset`` (None: it can): behaviour probabilities
         it needs and the data lack, or a joint space too large for a dense method."""
+        if self.needs_behaviour_prob and not getattr(dataset, "has_ipw", True):
+            return (
+                f"{self.name} skipped: the grouping was made without the importance-weighted "
+                "sums (ipw=False)"
+            )
         if self.needs_behaviour_prob and not dataset.has_behaviour_prob:
             return (
                 f"{self.name} skipped: the data have no behaviour probabilities (importance "
