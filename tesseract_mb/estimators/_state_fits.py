@@ -160,7 +160,7 @@ def _plan_state(
     if fit_p:
         warm_p = _warm(None if init is None else init[1], k2 + 1)
         tasks.append(
-            functools.partial(_fit_cp, obs, obs.next_freq, k2, True, holdout, p_stream, warm_p)
+            functools.partial(_fit_cp, obs, "next_freq", k2, True, holdout, p_stream, warm_p)
         )
 
     def finish(results: Sequence[tuple[CPTensor, float]]) -> _StateFit:
@@ -221,7 +221,7 @@ def _reward_task(
     """The fit of R-hat(s): ridge-validated ALS, or Huber IRLS (no warm start, its own ridge
     choice: a validated `CVFit` in ``warm`` is not used)."""
     if reward_loss != "huber":
-        return functools.partial(_fit_cp, obs, obs.reward_mean, rank, False, holdout, rng, warm)
+        return functools.partial(_fit_cp, obs, "reward_mean", rank, False, holdout, rng, warm)
 
     def task() -> tuple[CPTensor, float]:
         cv = fit_cp_huber(
@@ -251,15 +251,19 @@ def _warm(cp: CPTensor | CVFit | None, n_components: int) -> str | CPTensor | CV
 
 def _fit_cp(
     obs: StateObservations,
-    values: NDArray[np.float64],
+    target: str,
     rank: int,
     simplex_rows: bool,
     holdout: float,
     rng: np.random.Generator,
     init: str | CPTensor | CVFit = "svd",
 ) -> tuple[CPTensor, float]:
-    """Ridge-CV ALS over the default grid: the fitted tensor and the chosen ridge (a
-    validated `CVFit` as ``init``: refitted at its ridge, `refit_cp_als`)."""
+    """Ridge-CV ALS over the default grid of ``obs``'s ``target`` ("reward_mean" or
+    "next_freq"): the fitted tensor and the chosen ridge (a validated `CVFit` as ``init``:
+    refitted at its ridge, `refit_cp_als`). The values are computed here, when the task
+    runs, not when it is planned: every state's tasks are planned at once, and the (m, |S|)
+    next-state frequencies of all of them would be held until the last task ends."""
+    values = getattr(obs, target)
     if isinstance(init, CVFit):
         cv = refit_cp_als(
             obs.coords,
