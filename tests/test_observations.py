@@ -388,7 +388,7 @@ def test_grouping_without_ipw_sums_keeps_the_rest(n_chunks: int) -> None:
         moment_entries(lean.states[0])
     with pytest.raises(ValueError, match="importance-weighted"):
         fit_model("rtpm", lean, reward_rank=2, transition_rank=2, rng=0)
-    with pytest.raises(ValueError, match="'inv_prob_sum': it was made with ipw=False"):
+    with pytest.raises(ValueError, match=r"residual\('inv_prob_sum'\) needs"):
         lean.states[0].residual("inv_prob_sum")
     assert "ipw=False" in str(get_estimator("rtpm").skip_reason(lean))
     assert get_estimator("rtpm").skip_reason(full) is None

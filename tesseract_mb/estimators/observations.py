@@ -85,7 +85,7 @@ class StateObservations:
         """The residual of the float sum ``name`` (zeros if none was kept)."""
         value = getattr(self, name)
         if value is None:
-            raise ValueError(f"This grouping has no {name!r}: it was made with ipw=False.")
+            self.require_ipw(f"residual({name!r})")
         if self.residuals is None or name not in self.residuals:
             return np.zeros_like(value)
         return self.residuals[name]
@@ -94,6 +94,16 @@ class StateObservations:
     def has_ipw(self) -> bool:
         """Whether the importance-weighted sums were kept (see ``inv_prob_sum``)."""
         return self.inv_prob_sum is not None
+
+    def require_ipw(self, what: str) -> None:
+        """Raise a clear error if the importance-weighted sums that ``what`` needs were not
+        kept (the one check behind every consumer of them)."""
+        if not self.has_ipw:
+            raise ValueError(
+                f"{what} needs the importance-weighted sums of the samples, and this grouping "
+                "was made without them (group_observations(..., ipw=False)); group the "
+                "samples with ipw=True."
+            )
 
     @property
     def n_samples(self) -> int:
@@ -162,12 +172,8 @@ class Observations:
 
     def require_behaviour_prob(self, what: str) -> None:
         """Raise a clear error if ``what`` (a method needing pi(u_t | s_t)) cannot run."""
-        if not self.has_ipw:
-            raise ValueError(
-                f"{what} needs the importance-weighted sums of the samples, and this grouping "
-                "was made without them (group_observations(..., ipw=False)); group the "
-                "samples with ipw=True."
-            )
+        for o in self.states:
+            o.require_ipw(what)
         if not self.has_behaviour_prob:
             raise ValueError(
                 f"{what} needs the behaviour probabilities pi(u_t | s_t) of the samples "

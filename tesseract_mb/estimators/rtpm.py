@@ -622,11 +622,7 @@ def moment_entries(
             f"The 'state_obs' parameter of {f} has no samples in state {state_obs.state}; "
             "its moment is undefined."
         )
-    if not state_obs.has_ipw:
-        raise ValueError(
-            f"The 'state_obs' parameter of {f} was grouped without the importance-weighted "
-            "sums (group_observations(..., ipw=False)); group with ipw=True."
-        )
+    state_obs.require_ipw(f"The 'state_obs' parameter of {f}")
     assert state_obs.reward_ipw_sum is not None
     assert state_obs.next_ipw_sum is not None
     if isinstance(target, str):
