@@ -906,13 +906,17 @@ SWEEP_CASES = [
 ]
 
 
+@pytest.mark.parametrize("piece_rows", [None, 7], ids=["one-piece", "pieces-of-7"])
 @pytest.mark.parametrize(("variant", "k", "ridge"), SWEEP_CASES)
 def test_sweeps_match_the_plain_reference(
-    variant: str, k: int, ridge: float, monkeypatch: pytest.MonkeyPatch
+    variant: str, k: int, ridge: float, piece_rows: int | None, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """With pieces of 7 rows the sweeps sum every normal equation over the pieces."""
     import tesseract_mb.estimators._als_problem as problem_module
     import tesseract_mb.estimators.als as als_module
 
+    if piece_rows is not None:
+        monkeypatch.setattr(problem_module, "PIECE_ROWS", piece_rows)
     pb = VARIANTS[variant]()
     if "block_cells" in pb:
         # _BLOCK_CELLS is read by _Problem.blocks, in _als_problem since the split of als.py
@@ -924,7 +928,7 @@ def test_sweeps_match_the_plain_reference(
             pb["shape"],
             False,
             False,
-        ).sweep_blocks(k)
+        ).cells(k)
         want = pb["block_modes"] if k <= 3 else [(j,) for j in range(len(pb["shape"]))]
         assert [b.modes for b in layout] == want
     trailing, simplex = pb["values"].ndim == 2, variant == "simplex"
@@ -998,6 +1002,80 @@ def test_training_split_inherits_the_grouping(variant: str, rank: int) -> None:
     else:  # above _PAIRWISE_MAX_RANK: one mode per block
         assert [b.modes for b in sub.sweep_blocks(rank)] == [(j,) for j in range(len(pb["shape"]))]
     np.testing.assert_array_equal(sub.yw, fresh.yw)
+
+
+@pytest.mark.parametrize("variant", ["trailing", "blocks", "three-blocks"])
+def test_a_cut_problem_is_cut_into_consecutive_pieces_and_subsets_inherit_them(
+    variant: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Pieces are views of consecutive rows; a subset's pieces are those of its parent's
+    pieces, grouped as a fresh sort of each would group them; the union of the cells."""
+    import tesseract_mb.estimators._als_problem as problem_module
+    from tesseract_mb.estimators.als import _Problem
+
+    pb = VARIANTS[variant]()
+    if "block_cells" in pb:
+        monkeypatch.setattr(problem_module, "_BLOCK_CELLS", pb["block_cells"])
+    monkeypatch.setattr(problem_module, "PIECE_ROWS", 16)
+    coords = pb["coords"].astype(np.int64)
+    y, c = pb["values"], pb["counts"].astype(float)
+    trailing = y.ndim == 2
+    full = _Problem(coords, y, c, pb["shape"], trailing, False)
+    m = coords.shape[0]
+    assert [p.m for p in full.pieces] == [16] * (m // 16) + ([m % 16] if m % 16 else [])
+    assert all(np.shares_memory(p.idx, full.idx) for p in full.pieces)
+    np.testing.assert_array_equal(full.yw, np.ascontiguousarray(y.reshape(m, -1).T * np.sqrt(c)))
+    rows = np.random.default_rng(0).permutation(m)[: m // 2]
+    sub = full.subset(rows)
+    piece_of = rows // 16
+    kept = np.argsort(piece_of, kind="stable")
+    np.testing.assert_array_equal(sub.idx, coords[rows[kept]])
+    assert [p.m for p in sub.pieces] == np.bincount(piece_of)[np.unique(piece_of)].tolist()
+    lo = 0
+    for piece in sub.pieces:
+        fresh = _Problem(
+            sub.idx[lo : lo + piece.m],
+            sub.y[lo : lo + piece.m],
+            sub.c[lo : lo + piece.m],
+            pb["shape"],
+            trailing,
+            False,
+        )
+        lo += piece.m
+        for g, h in zip(piece.sweep_blocks(2), fresh.sweep_blocks(2), strict=True):
+            np.testing.assert_array_equal(g.groups.actions, h.groups.actions)
+            for a, b in zip(g.groups.starts, g.groups.stops, strict=True):
+                assert set(g.groups.perm[a:b]) == set(h.groups.perm[a:b])
+    for b, cells in enumerate(sub.cells(2)):
+        union = np.unique(np.concatenate([p.sweep_blocks(2)[b].groups.actions for p in sub.pieces]))
+        np.testing.assert_array_equal(cells.actions, union)
+
+
+@pytest.mark.parametrize("variant", ["scalar", "simplex", "blocks-trailing"])
+def test_fits_of_a_cut_problem_are_those_of_the_uncut_one(
+    variant: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """fit_cp_als and fit_cp_als_cv with pieces of 9 rows: the same fit up to rounding."""
+    import tesseract_mb.estimators._als_problem as problem_module
+    from tesseract_mb.estimators.als import fit_cp_als_cv
+
+    pb = VARIANTS[variant]()
+    kw = dict(counts=pb["counts"], simplex_rows=pb.get("simplex", False), rng=3)
+    args = (pb["coords"], pb["values"], pb["shape"], 2)
+    whole = fit_quietly(pb, 2, ridge=1e-3, max_iter=60, rng=3)
+    whole_cv = fit_cp_als_cv(*args, **kw)
+    monkeypatch.setattr(problem_module, "PIECE_ROWS", 9)
+    cut = fit_quietly(pb, 2, ridge=1e-3, max_iter=60, rng=3)
+    cut_cv = fit_cp_als_cv(*args, **kw)
+    assert cut.n_iter == whole.n_iter
+    np.testing.assert_allclose(cut.losses, whole.losses, rtol=1e-9)
+    np.testing.assert_allclose(to_dense(cut.cp), to_dense(whole.cp), rtol=1e-7, atol=1e-9)
+    # The split's rows are regrouped piece by piece: the same entries, another order.
+    np.testing.assert_allclose(cut_cv.scores, whole_cv.scores, rtol=1e-7)
+    if variant == "simplex":  # fits at the largest ridges collapse onto the constant: a tie
+        return
+    assert cut_cv.ridge == whole_cv.ridge
+    np.testing.assert_allclose(to_dense(cut_cv.cp), to_dense(whole_cv.cp), rtol=1e-6, atol=1e-8)
 
 
 def test_unfolding_gram_sums_repeated_entries_and_shared_columns() -> None:

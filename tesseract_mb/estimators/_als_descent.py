@@ -242,17 +242,25 @@ def _descend(
         losses.append(loss)
         # Stop on the relative change of the fitted values: with noisy data the loss is
         # dominated by the noise and barely moves while the fit still does. (The fitted
-        # values are weighted by sqrt(c): these are the count-weighted sums.)
-        pred -= new
-        change = float(np.vdot(pred, pred))
+        # values are weighted by sqrt(c): these are the count-weighted sums; one array
+        # per piece of the problem.)
+        change = 0.0
+        for p, q in zip(pred, new, strict=True):
+            p -= q
+            change += float(np.vdot(p, p))
         pred = new
         # A fit whose free components died (their fitted power is at rounding level) sits
         # at a fixed point of ridge ALS: the next sweeps keep it there.
-        if change <= tol * tol * float(np.vdot(new, new)) or free <= 1e-20 * pb.free_power:
+        if change <= tol * tol * _power(new) or free <= 1e-20 * pb.free_power:
             converged = True
             break
         if watch is not None:
             above = above + 1 if watch.held_out(st) > watch.above else 0
             if above >= watch.sweeps:
                 break
-    return st, losses, converged, float(np.vdot(pred, pred))
+    return st, losses, converged, _power(pred)
+
+
+def _power(parts: list[NDArray[np.float64]]) -> float:
+    """The squared norm of the pieces' arrays, summed."""
+    return sum(float(np.vdot(p, p)) for p in parts)

@@ -59,7 +59,7 @@ def _ridge_path(
     ``stop`` is the (max_iter, tol) of the path fits. Scores past an early stop are inf.
     """
     trailing, simplex_rows = pb.trailing, pb.simplex_rows
-    data_norm = float(np.vdot(pb.yw, pb.yw))
+    data_norm = pb.data_power
     # Candidate 0 is the constant tensor (the mean, or q_0 for simplex rows): a rank-1
     # estimate that scarce data can always afford, and the fallback when every ALS fit
     # overfits or collapses towards zero (a fixed point of ridge ALS).

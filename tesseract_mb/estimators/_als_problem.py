@@ -22,11 +22,14 @@ from ..sparse import row_keys
 
 __all__ = [
     "MAX_ABS_VALUE",
+    "PIECE_ROWS",
     "PROBLEM_CONSTRAINTS",
     "_PAIRWISE_MAX_RANK",
     "_Block",
+    "_Cells",
     "_Problem",
     "_Work",
+    "_add_up",
     "_check_problem",
     "_check_simplex",
     "unfolding_gram",
@@ -133,11 +136,22 @@ _BLOCK_CELLS = 4096
 _PAIRWISE_MAX_RANK = 3
 
 
+#: Most observations a sweep handles at once: a problem of more is cut into pieces of
+#: consecutive rows, each with its own per-block sort, whose normal equations are summed
+#: (`_Problem.pieces`). The (k, m) work buffers are one piece long and shared by the pieces,
+#: so they cost O(k PIECE_ROWS), not O(k m); a problem of at most PIECE_ROWS rows is its own
+#: one piece, and its sweeps are those of an uncut problem to the last bit (a subset of a
+#: cut problem, such as its training split, keeps its parent's pieces, however small).
+#: 2^17 rows: the buffers of a rank-2 sweep are about 20 MB.
+PIECE_ROWS = 2**17
+
+
 class _Work:
     """The (k, m) buffers of one problem and rank, reused by every sweep, restart and ridge.
 
     Allocating them per sweep costs more than the arithmetic at m ~ 10^5: every fresh large
-    array is page-faulted in again.
+    array is page-faulted in again. ``m`` is the largest piece of the problem; `sized` gives
+    the C-contiguous buffers of a piece of ``mp`` rows, carved from the same memory.
     """
 
     def __init__(self, n: int, k: int, m: int, trailing: bool) -> None:
@@ -148,15 +162,56 @@ class _Work:
         number = np.empty((k, k), dtype=np.intp)
         number[self.iu, self.ju] = number[self.ju, self.iu] = np.arange(self.iu.size)
         self.full = number.ravel()
-        self.suffix = np.empty((max(n - 1, 1), k, m))
-        self.prefix = np.empty((k, m))
-        self.z = np.empty((k, m))
-        self.zs = np.empty((k, m))
-        self.gath = np.empty((k, m))
-        self.t = np.empty((k, m)) if trailing else self.gath[:0]
-        self.ts = np.empty((k, m)) if trailing else self.gath[:0]
+        self.k, self.m, self.trailing = k, m, trailing
         rows = len(self.pairs) + k if k <= _PAIRWISE_MAX_RANK else k
-        self.prods = np.empty((rows, m))
+        self._rows = {"suffix": k, "prefix": k, "z": k, "zs": k, "gath": k, "prods": rows}
+        if trailing:
+            self._rows.update(t=k, ts=k)
+        self._flat = np.empty(sum(self._rows.values()) * m)
+        self._sized: dict[int, _Work] = {}
+        self._suffixes: NDArray[np.float64] | None = None
+        self._carve(m)
+
+    def suffixes(self, blocks: int) -> NDArray[np.float64]:
+        """The (blocks - 1, k, m) suffix products a one-piece sweep keeps (made on first use:
+        a cut problem's sweeps take them again per block instead)."""
+        need = max(blocks - 1, 1)
+        if self._suffixes is None or self._suffixes.shape[0] < need:
+            self._suffixes = np.empty((need, self.k, self.m))
+        return self._suffixes
+
+    def _carve(self, mp: int) -> None:
+        off = 0
+        for name, rows in self._rows.items():
+            setattr(self, name, self._flat[off : off + rows * mp].reshape(rows, mp))
+            off += rows * mp
+        if not self.trailing:
+            self.t = self.ts = self.gath[:0]
+
+    def sized(self, mp: int) -> _Work:
+        """The buffers of a piece of ``mp`` <= m rows (views of this work's memory)."""
+        if mp == self.m:
+            return self
+        if mp not in self._sized:
+            view = object.__new__(_Work)
+            view.__dict__.update({k: v for k, v in self.__dict__.items() if k not in ("_sized",)})
+            view._sized, view.m, view._suffixes = {}, mp, None
+            view._carve(mp)
+            self._sized[mp] = view
+        return self._sized[mp]
+
+
+@dataclass(frozen=True, eq=False)
+class _Cells:
+    """A block's observed cells over every piece of a problem: what its mode updates read."""
+
+    modes: tuple[int, ...]
+    sizes: tuple[int, ...]
+    actions: NDArray[np.intp]  # the observed cells, ascending
+    digits: tuple[NDArray[np.intp], ...]  # per mode of the block: each observed cell's action
+    seen: tuple[NDArray[np.intp], ...]  # per mode of the block: its actions in some cell
+    #: Per piece, where its observed cells sit in ``actions`` (None for a one-piece problem).
+    where: tuple[NDArray[np.intp], ...] | None
 
 
 @dataclass
@@ -165,6 +220,9 @@ class _Problem:
 
     Every (m,) quantity is held weighted by w = sqrt(c): the objective is then the plain
     squared distance ||w y - w T(u)||^2, and the count weights never need a pass of their own.
+    A problem of more than `PIECE_ROWS` rows is cut into ``pieces`` (problems of consecutive
+    rows, views of this one's arrays) whose normal equations the sweeps sum; a smaller one
+    is its own one piece.
     """
 
     idx: NDArray[np.int64]
@@ -175,11 +233,13 @@ class _Problem:
     simplex_rows: bool
     #: How to group a subset from its parent's groups (parent, new_row), instead of sorting.
     _parent: tuple[_Problem, NDArray[np.intp]] | None = None
+    #: A subset of a cut problem: its pieces' (start, stop, parent link), one per parent piece.
+    _cuts: list[tuple[int, int, tuple[_Problem, NDArray[np.intp]]]] | None = None
     cols: list[NDArray[np.intp]] = field(init=False)
-    w: NDArray[np.float64] = field(init=False)
-    yw: NDArray[np.float64] = field(init=False)
+    _pieces: list[_Problem] | None = field(init=False, default=None)  # None: one piece
     _svd_dirs: dict[int, NDArray[np.float64]] = field(init=False, default_factory=dict)
     _sweep_blocks: dict[bool, list[_Block]] = field(init=False, default_factory=dict)
+    _cells: dict[bool, list[_Cells]] = field(init=False, default_factory=dict)
     _work: dict[int, _Work] = field(init=False, default_factory=dict)
     _blocks: list[tuple[tuple[int, ...], NDArray[np.intp]]] | None = field(init=False, default=None)
 
@@ -190,13 +250,63 @@ class _Problem:
         # block of one mode. Blocks of several modes (n = 6, |U| = 10: two blocks of three)
         # save 8 bytes per entry and mode.
         self.cols = [self.idx[:, i].astype(np.intp, copy=False) for i in range(self.n)]
-        self.w = np.sqrt(self.c)
-        self.yw = np.ascontiguousarray(self.y.T * self.w[None, :])  # (d, m)
+        m, cuts = self.m, self._cuts
+        if cuts is None and m > PIECE_ROWS:
+            cuts = [(lo, min(lo + PIECE_ROWS, m), None) for lo in range(0, m, PIECE_ROWS)]
+        if cuts is not None and len(cuts) <= 1:  # one piece (or no rows): itself
+            self._parent, cuts = (cuts[0][2] if cuts else None), None
+        if cuts is None:
+            return
+        self._pieces = [
+            _Problem(
+                self.idx[lo:hi],
+                self.y[lo:hi],
+                self.c[lo:hi],
+                self.shape,
+                self.trailing,
+                self.simplex_rows,
+                link,
+            )
+            for lo, hi, link in cuts
+        ]
+
+    @property
+    def pieces(self) -> list[_Problem]:
+        """The problem's pieces: itself, or problems of consecutive rows (views)."""
+        # Built per call for one piece: a stored [self] would be a reference cycle, keeping
+        # a training split and its buffers alive until the garbage collector runs.
+        return [self] if self._pieces is None else self._pieces
+
+    @functools.cached_property
+    def w(self) -> NDArray[np.float64]:
+        """sqrt(c), (m,)."""
+        if len(self.pieces) > 1:
+            return np.concatenate([p.w for p in self.pieces])
+        return np.sqrt(self.c)
+
+    @functools.cached_property
+    def yw(self) -> NDArray[np.float64]:
+        """w y as a C-contiguous (d, m) array."""
+        if len(self.pieces) > 1:
+            return np.concatenate([p.yw for p in self.pieces], axis=1)
+        return np.ascontiguousarray(self.y.T * self.w[None, :])
+
+    @functools.cached_property
+    def yw_w(self) -> NDArray[np.float64]:
+        """sum_j c_j y_j (d,), summed over the pieces (as w y w)."""
+        return _add_up([p.yw @ p.w for p in self.pieces])
+
+    @functools.cached_property
+    def data_power(self) -> float:
+        """||w y||^2, summed over the pieces."""
+        return sum(float(np.vdot(p.yw, p.yw)) for p in self.pieces)
 
     def sweep_blocks(self, rank: int) -> list[_Block]:
         """The `_Block` s of a sweep at ``rank``: `blocks` up to rank `_PAIRWISE_MAX_RANK`,
         one mode each above it. Built when first needed (never for held-out entries, which
-        are only scored): inherited from the parent problem's order, or sorted."""
+        are only scored): inherited from the parent problem's order, or sorted. A piece's
+        own (a cut problem's sweeps take them piece by piece, `cells` their union)."""
+        assert len(self.pieces) == 1, "a cut problem's blocks are its pieces'"
         joint = rank <= _PAIRWISE_MAX_RANK
         if joint not in self._sweep_blocks:
             layout = (
@@ -223,6 +333,27 @@ class _Problem:
             ]
         return self._sweep_blocks[joint]
 
+    def cells(self, rank: int) -> list[_Cells]:
+        """Per block of a sweep at ``rank``, the cells observed in any piece (`_Cells`)."""
+        joint = rank <= _PAIRWISE_MAX_RANK
+        if joint not in self._cells:
+            per_piece = [p.sweep_blocks(rank) for p in self.pieces]
+            out = []
+            for b, blk in enumerate(per_piece[0]):
+                if len(per_piece) == 1:
+                    out.append(
+                        _Cells(blk.modes, blk.sizes, blk.groups.actions, blk.digits, blk.seen, None)
+                    )
+                    continue
+                acts = np.unique(np.concatenate([bl[b].groups.actions for bl in per_piece]))
+                raw = np.unravel_index(acts, blk.sizes) if len(blk.modes) > 1 else (acts,)
+                digits = tuple(np.asarray(d, dtype=np.intp) for d in raw)
+                where = tuple(np.searchsorted(acts, bl[b].groups.actions) for bl in per_piece)
+                seen = tuple(np.unique(d) for d in digits)
+                out.append(_Cells(blk.modes, blk.sizes, acts, digits, seen, where))
+            self._cells[joint] = out
+        return self._cells[joint]
+
     @property
     def n(self) -> int:
         return len(self.shape)
@@ -232,9 +363,30 @@ class _Problem:
         return int(self.idx.shape[0])
 
     def subset(self, rows: NDArray[np.intp]) -> _Problem:
-        """The problem on ``rows`` (in that order), its groupings inherited, not re-sorted."""
-        new_row = np.full(self.m, -1, dtype=np.intp)
-        new_row[rows] = np.arange(rows.shape[0])
+        """The problem on ``rows``, its groupings inherited, not re-sorted.
+
+        In the given order for a one-piece problem; for a cut one, the rows of each piece
+        (in the given order) follow those of the pieces before, and make one piece.
+        """
+        link: tuple[_Problem, NDArray[np.intp]] | None = None
+        cuts: list[tuple[int, int, tuple[_Problem, NDArray[np.intp]]]] | None = None
+        if len(self.pieces) == 1:
+            new_row = np.full(self.m, -1, dtype=np.intp)
+            new_row[rows] = np.arange(rows.shape[0])
+            link = (self, new_row)
+        else:
+            starts = np.cumsum([0] + [p.m for p in self.pieces])
+            which = np.searchsorted(starts[1:], rows, side="right")  # each row's piece
+            order = np.argsort(which, kind="stable")
+            rows, which = rows[order], which[order]
+            counts = np.bincount(which, minlength=len(self.pieces))
+            cuts, lo = [], 0
+            for j, (piece, cnt) in enumerate(zip(self.pieces, counts.tolist(), strict=True)):
+                if cnt:
+                    new_row = np.full(piece.m, -1, dtype=np.intp)
+                    new_row[rows[lo : lo + cnt] - starts[j]] = np.arange(cnt)
+                    cuts.append((lo, lo + cnt, (piece, new_row)))
+                    lo += cnt
         return _Problem(
             self.idx[rows],
             self.y[rows],
@@ -242,12 +394,15 @@ class _Problem:
             self.shape,
             self.trailing,
             self.simplex_rows,
-            (self, new_row),
+            link,
+            cuts,
         )
 
     def work(self, rank: int) -> _Work:
+        """The shared work buffers at ``rank``, one (largest) piece long (`_Work.sized`)."""
         if rank not in self._work:
-            self._work[rank] = _Work(self.n, rank, self.m, self.trailing)
+            rows = max(p.m for p in self.pieces)
+            self._work[rank] = _Work(self.n, rank, rows, self.trailing)
         return self._work[rank]
 
     def blocks(self) -> list[tuple[tuple[int, ...], NDArray[np.intp]]]:
@@ -301,6 +456,14 @@ class _Problem:
             for j, g in enumerate(_unfolding_grams(self.cols, target, self.shape)):
                 self._svd_dirs[j] = np.linalg.eigh(g)[1][:, ::-1]
         return self._svd_dirs[mode]
+
+
+def _add_up(parts: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """The pieces' sums added in order (one piece: its own array, to the last bit)."""
+    total = parts[0]
+    for part in parts[1:]:
+        total = total + part
+    return total
 
 
 def _check_problem(

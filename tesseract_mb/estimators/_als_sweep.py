@@ -13,7 +13,7 @@ import numpy as np
 import tensorly as tl
 from numpy.typing import NDArray
 
-from ._als_problem import _PAIRWISE_MAX_RANK, _Block, _Problem, _Work
+from ._als_problem import _PAIRWISE_MAX_RANK, _add_up, _Block, _Cells, _Problem, _Work
 
 __all__ = ["_State", "_objective", "_rebalance", "_sweep"]
 
@@ -68,7 +68,7 @@ def _cell_sums(
 
 
 def _update_mode(
-    blk: _Block,
+    cells: _Cells,
     pos: int,
     sums: tuple[NDArray[np.float64], NDArray[np.float64] | None],
     others: list[NDArray[np.float64]],
@@ -77,18 +77,18 @@ def _update_mode(
     ctc: NDArray[np.float64] | None,
     ridge: float,
 ) -> NDArray[np.float64]:
-    """Mode ``blk.modes[pos]``'s new factor: per action a, (sum z z^T * S + ridge I)^-1 sum z t.
+    """Mode ``cells.modes[pos]``'s new factor: per action a, (sum z z^T * S + ridge I)^-1 sum z t.
 
     The true row products are z = h * (scale * o): ``h`` the current rows of the block's
     other modes (``others``, the block's factors; empty for a one-mode block) at each cell,
-    ``o`` the other blocks' products whose cell sums `_cell_sums` took (``sums``), ``scale``
-    their rebalancing multipliers since they were gathered (applied to the k x k sums
-    instead); S = C^T C with a trailing
+    ``o`` the other blocks' products whose cell sums `_block_sums` took (``sums``, over
+    the block's observed ``cells``), ``scale`` their rebalancing multipliers since they were
+    gathered (applied to the k x k sums instead); S = C^T C with a trailing
     mode (``ctc``) and ones without. The sums over an action's cells are a bincount over
     the cells, and the |U| systems are solved as one stacked array.
     """
     k = scale.shape[0]
-    size = blk.sizes[pos]
+    size = cells.sizes[pos]
     weight = np.outer(scale, scale)
     if ctc is not None:
         weight *= ctc
@@ -96,18 +96,18 @@ def _update_mode(
     cell, cell_gram = sums
     pairwise = cell_gram is None
     npair = len(ws.pairs) if pairwise else 0
-    if len(blk.modes) == 1:
-        actions, agg = blk.groups.actions, cell
+    if len(cells.modes) == 1:
+        actions, agg = cells.actions, cell
     else:
         h = np.ones((k, cell.shape[1]))
         for q, f in enumerate(others):
             if q != pos:
-                h *= _table(f).take(blk.digits[q], axis=1)
+                h *= _table(f).take(cells.digits[q], axis=1)
         wsum = np.empty_like(cell)
         for i, (p, q) in enumerate(ws.pairs):
             np.multiply(cell[i], h[p] * h[q], out=wsum[i])
         np.multiply(cell[npair:], h, out=wsum[npair:])
-        dig, actions = blk.digits[pos], blk.seen[pos]
+        dig, actions = cells.digits[pos], cells.seen[pos]
         agg = np.stack([np.bincount(dig, weights=row, minlength=size)[actions] for row in wsum])
     rhs = agg[npair:] * scale[:, None]  # (k, observed actions)
     if pairwise:
@@ -168,172 +168,313 @@ def _rebalance(st: _State, trailing: bool) -> None:
         f *= sc
 
 
+def _tables(st: _State, cells: list[_Cells]) -> list[NDArray[np.float64]]:
+    """Each block's table: the rows of its cells, the Khatri-Rao product of its factors."""
+    return [tl.tenalg.khatri_rao([st.a[i] for i in c.modes]) for c in cells]
+
+
 def _objective(
     st: _State, pb: _Problem, ridge: float, ws: _Work
-) -> tuple[float, NDArray[np.float64], float]:
-    """`_loss` of the state from scratch: objective, weighted fitted values w T(u_j, .) (d, m)
-    and the power of their free part."""
-    x = ws.z
-    for b, (modes, col) in enumerate(pb.blocks()):
-        f = tl.tenalg.khatri_rao([st.a[i] for i in modes])  # the group's rows, row-major
-        if b == 0:
-            _gather(f, col, x)
-        else:
-            _gather(f, col, ws.gath)
-            x *= ws.gath
-    x *= pb.w
+) -> tuple[float, list[NDArray[np.float64]], float]:
+    """`_piece_loss` of the state from scratch, summed over the pieces: objective, weighted
+    fitted values w T(u_j, .) (d, m) of each piece and the power of their free part."""
+    layout = pb.pieces[0].blocks()
+    tables = [tl.tenalg.khatri_rao([st.a[i] for i in modes]) for modes, _ in layout]
+    resid, free, fits = 0.0, 0.0, []
+    for piece in pb.pieces:
+        wsp = ws.sized(piece.m)
+        x = wsp.z
+        for b, (_, col) in enumerate(piece.blocks()):
+            if b == 0:
+                _gather(tables[b], col, x)
+            else:
+                _gather(tables[b], col, wsp.gath)
+                x *= wsp.gath
+        x *= piece.w
+        fitted = st.c @ x
+        r, f = _piece_loss(piece, fitted, st.q0)
+        resid, free = resid + r, free + f
+        fits.append(fitted)
     pen = sum(float(np.vdot(f, f)) for f in st.a)
     if pb.trailing:
         pen += float(np.vdot(st.c, st.c))
-    return _loss(pb, st.c @ x, st.q0, ridge * pen)
+    return resid + ridge * pen, fits, free
 
 
-def _loss(
-    pb: _Problem, fitted: NDArray[np.float64], q0: NDArray[np.float64], penalty: float
-) -> tuple[float, NDArray[np.float64], float]:
-    """Objective, weighted fitted values and the power of their free part, given C z weighted
-    (d, m) and the intercept (the free part is C z: without q_0)."""
+def _piece_loss(
+    piece: _Problem, fitted: NDArray[np.float64], q0: NDArray[np.float64]
+) -> tuple[float, float]:
+    """Squared residual and the power of the free part of one piece, given C z weighted
+    (d, m) and the intercept (the free part is C z: without q_0, added to ``fitted`` here)."""
     free = float(np.vdot(fitted, fitted))
-    if pb.simplex_rows:
-        fitted += q0[:, None] * pb.w[None, :]
-    resid = pb.yw - fitted
-    return float(np.vdot(resid, resid)) + penalty, fitted, free
+    if piece.simplex_rows:
+        fitted += q0[:, None] * piece.w[None, :]
+    resid = piece.yw - fitted
+    return float(np.vdot(resid, resid)), free
 
 
 def _sweep(
     st: _State, pb: _Problem, ridge: float, ws: _Work
-) -> tuple[float, NDArray[np.float64], float]:
-    """One ALS sweep over every mode, block by block (`_Block`); returns `_loss` after it.
+) -> tuple[float, list[NDArray[np.float64]], float]:
+    """One ALS sweep over every mode, block by block (`_Block`); returns `_objective`'s
+    triple after it.
 
-    The other blocks' row products come from a prefix (updated blocks) and a suffix (blocks
-    at the start of the sweep) product of gathered block tables, so a sweep gathers
-    O(m (blocks) k) values. After every update the components are rebalanced; the
-    multipliers are not applied to the gathered (k, m) products but tracked per mode
-    (``acc``: since the mode's last gather) and folded into the k x k normal equations, so
-    rebalancing costs O(n k) per update.
+    Per block, the other blocks' row products of each piece come from a prefix (updated
+    blocks) and a suffix (blocks not yet updated) product of gathered block tables, and the
+    pieces' cell sums are added (`_block_sums`). After every update the components are
+    rebalanced; the multipliers are not applied to the gathered products but tracked per
+    mode (``acc``: since the mode's table was last taken) and folded into the k x k normal
+    equations, so rebalancing costs O(n k) per update.
     """
-    w, n = pb.w, pb.n
-    k, m = st.c.shape[1], pb.m
+    n = pb.n
+    k = st.c.shape[1]
     trailing = pb.trailing
-    blocks = pb.sweep_blocks(k)
-    nb = len(blocks)
+    cells = pb.cells(k)
     norms = np.array([_col_norms(f) for f in st.a + ([st.c] if trailing else [])])
     # acc[i]: the rebalancing multipliers not yet applied to factor i, nor to its gathered
     # values (row n, trailing: to C and to t). True factor i = st.a[i] * acc[i].
     acc = np.ones_like(norms)
-    _suffixes(st, blocks, w, ws)
-    ctc = None
-    if trailing:
-        ctc = st.c.T @ st.c
-        np.matmul(st.c.T, pb.yw, out=ws.t)  # C^T (w y - w q_0), (k, m)
-        if pb.simplex_rows:
-            ws.t -= np.outer(st.q0 @ st.c, w)
-    x = ws.z
-    for b, blk in enumerate(blocks):
-        o = _outside_rows(b, nb, w, ws, (k, m))
-        if trailing:
-            ws.t.take(blk.groups.perm, axis=1, out=ws.ts, mode="clip")
-            rhs = ws.ts
-        else:
-            assert blk.yw is not None  # built for scalar values
-            rhs = blk.yw
-        sums = _cell_sums(blk, o, rhs, ws)
+    tables = _tables(st, cells)
+    ctc = st.c.T @ st.c if trailing else None
+    # One piece: its t and the other blocks' products are taken once per sweep and kept
+    # (the suffixes at the start, the prefix grown block by block), as an uncut problem's
+    # sweep does. Several pieces share the buffers, so each block takes them again.
+    one = len(pb.pieces) == 1
+    if one:
+        _start_one_piece(st, pb, tables, ws)
+    for b, cl in enumerate(cells):
+        sums = _block_sums(st, pb, b, tables, ws, one)
         # The multipliers of o (every mode outside the block) and, with a trailing mode, of
         # C and t (row n of acc) since they were gathered.
-        outside = [i for i in range(acc.shape[0]) if i not in blk.modes]
-        several = len(blk.modes) > 1
-        for pos, j in enumerate(blk.modes):
-            others = [st.a[i] * acc[i] for i in blk.modes] if several else []
+        outside = [i for i in range(acc.shape[0]) if i not in cl.modes]
+        several = len(cl.modes) > 1
+        for pos, j in enumerate(cl.modes):
+            others = [st.a[i] * acc[i] for i in cl.modes] if several else []
             dj = acc[outside].prod(axis=0)
-            st.a[j] = _update_mode(blk, pos, sums, others, ws, dj, ctc, ridge)
+            st.a[j] = _update_mode(cl, pos, sums, others, ws, dj, ctc, ridge)
             norms[j] = _col_norms(st.a[j])
             acc[j] = 1.0
             scales = _balance(norms)
             norms *= scales
             acc *= scales
-        for i in blk.modes:  # applied to the block's factors before their table is gathered
+        for i in cl.modes:  # applied to the block's factors before their table is taken
             st.a[i] *= acc[i]
             acc[i] = 1.0
-        _advance_prefix(b, nb, tl.tenalg.khatri_rao([st.a[i] for i in blk.modes]), blk, w, ws)
+        tables[b] = tl.tenalg.khatri_rao([st.a[i] for i in cl.modes])
+        if one:
+            _advance_prefix(b, tables[b], pb, ws)
     d_all = acc[:n].prod(axis=0)  # x times d_all is the product of the current factors
+    rows = _Rows(pb, tables, ws, one)
     if trailing:
-        d_all = _update_trailing(st, pb, x, d_all, ridge, norms, acc)
+        d_all = _update_trailing(st, pb, rows, d_all, ridge, norms, acc)
     for f, sc in zip(st.a + ([st.c] if trailing else []), acc, strict=True):
         f *= sc
-    fitted = (st.c * d_all[None, :]) @ x
-    return _loss(pb, fitted, st.q0, ridge * float(np.sum(norms * norms)))
+    coef = st.c * d_all[None, :]
+    resid, free, fits = 0.0, 0.0, []
+    for j in rows.order():
+        fitted = coef @ rows.x(j)
+        r, f = _piece_loss(pb.pieces[j], fitted, st.q0)
+        resid, free = resid + r, free + f
+        fits.append(fitted)
+    if rows.reversed:
+        fits.reverse()
+    return resid + ridge * float(np.sum(norms * norms)), fits, free
 
 
-def _outside_rows(
-    b: int, nb: int, w: NDArray[np.float64], ws: _Work, shape: tuple[int, int]
-) -> NDArray[np.float64]:
-    """The (k, m) product of the rows of every block but ``b``, weighted by w: the prefix
-    (blocks already updated this sweep) times the suffix (blocks after ``b``)."""
+class _Rows:
+    """The full weighted row products x (k, m) of each piece after a sweep's block updates.
+
+    The pieces share one buffer, ``ws.z``: x of the piece taken last is still there (of a
+    one-piece problem, `_advance_prefix` leaves it), the others' are gathered again.
+    ``order`` lists the pieces so that the one held comes first on a second pass.
+    """
+
+    def __init__(
+        self, pb: _Problem, tables: list[NDArray[np.float64]], ws: _Work, one: bool
+    ) -> None:
+        self.pb, self.tables, self.ws = pb, tables, ws
+        self.held: int | None = 0 if one else None  # the piece whose x is in ws.z
+        self.reversed = False
+
+    def order(self) -> list[int]:
+        """The pieces, the last first if its x is held (then ``reversed`` is set)."""
+        idx = list(range(len(self.pb.pieces)))
+        self.reversed = self.held == idx[-1]
+        return idx[::-1] if self.reversed else idx
+
+    def x(self, j: int) -> NDArray[np.float64]:
+        piece = self.pb.pieces[j]
+        wsp = self.ws.sized(piece.m)
+        if self.held == j:
+            return wsp.z
+        blocks = piece.sweep_blocks(self.tables[0].shape[1])
+        nb = len(blocks)
+        # As `_advance_prefix` forms it: the prefix of every block but the last, times w,
+        # times the last block's rows.
+        _gather(self.tables[0], blocks[0].col, wsp.prefix)
+        for bb in range(1, nb - 1):
+            _gather(self.tables[bb], blocks[bb].col, wsp.gath)
+            wsp.prefix *= wsp.gath
+        np.multiply(wsp.prefix, piece.w, out=wsp.z)
+        if nb > 1:
+            _gather(self.tables[nb - 1], blocks[nb - 1].col, wsp.gath)
+            wsp.z *= wsp.gath
+        self.held = j
+        return wsp.z
+
+
+def _block_sums(
+    st: _State,
+    pb: _Problem,
+    b: int,
+    tables: list[NDArray[np.float64]],
+    ws: _Work,
+    one: bool,
+) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+    """`_cell_sums` of block ``b`` added over the pieces, over the block's observed cells
+    (``one``: a one-piece problem's kept products and t, `_start_one_piece`)."""
+    k = st.c.shape[1]
+    cl = pb.cells(k)[b]
+    cell_total: NDArray[np.float64] | None = None
+    gram_total: NDArray[np.float64] | None = None
+    for j, piece in enumerate(pb.pieces):
+        blk = piece.sweep_blocks(k)[b]
+        wsp = ws.sized(piece.m)
+        o = (
+            _kept_outside(b, len(tables), piece.w, wsp)
+            if one
+            else _outside_rows(piece, b, tables, wsp)
+        )
+        if pb.trailing:
+            if not one:
+                _trailing_rhs(st, piece, wsp)
+            wsp.t.take(blk.groups.perm, axis=1, out=wsp.ts, mode="clip")
+            rhs = wsp.ts
+        else:
+            assert blk.yw is not None  # built for scalar values
+            rhs = blk.yw
+        cell, gram = _cell_sums(blk, o, rhs, wsp)
+        if cl.where is None:  # one piece
+            return cell, gram
+        if cell_total is None:
+            cell_total = np.zeros((cell.shape[0], cl.actions.shape[0]))
+            if gram is not None:
+                gram_total = np.zeros((cl.actions.shape[0], k, k))
+        cell_total[:, cl.where[j]] += cell
+        if gram_total is not None:
+            gram_total[cl.where[j]] += gram
+    assert cell_total is not None  # a problem has a piece
+    return cell_total, gram_total
+
+
+def _trailing_rhs(st: _State, piece: _Problem, ws: _Work) -> None:
+    """ws.t = C^T (w y - w q_0) of a piece, (k, m)."""
+    np.matmul(st.c.T, piece.yw, out=ws.t)
+    if piece.simplex_rows:
+        ws.t -= np.outer(st.q0 @ st.c, piece.w)
+
+
+def _start_one_piece(
+    st: _State, pb: _Problem, tables: list[NDArray[np.float64]], ws: _Work
+) -> None:
+    """At the start of a one-piece sweep: its t, and ws.suffixes[b] = w * prod_{b' > b}
+    (block b' table)[cols] for b < blocks - 1 (blocks not yet updated)."""
+    piece = pb.pieces[0]
+    if pb.trailing:
+        _trailing_rhs(st, piece, ws)
+    blocks = piece.sweep_blocks(st.c.shape[1])
+    suffixes = ws.suffixes(len(blocks))
+    run = piece.w[None, :]
+    for b in range(len(blocks) - 1, 0, -1):
+        _gather(tables[b], blocks[b].col, ws.gath)
+        np.multiply(run, ws.gath, out=suffixes[b - 1])
+        run = suffixes[b - 1]
+
+
+def _kept_outside(b: int, nb: int, w: NDArray[np.float64], ws: _Work) -> NDArray[np.float64]:
+    """`_outside_rows` of a one-piece sweep from its kept prefix and suffixes."""
     if nb == 1:
-        return np.broadcast_to(w[None, :], shape)
+        return np.broadcast_to(w[None, :], ws.z.shape)
     if b == 0:
-        return ws.suffix[0]
+        return ws.suffixes(nb)[0]
     if b == nb - 1:
         return np.multiply(ws.prefix, w, out=ws.z)
-    return np.multiply(ws.prefix, ws.suffix[b], out=ws.z)
+    return np.multiply(ws.prefix, ws.suffixes(nb)[b], out=ws.z)
 
 
-def _advance_prefix(
-    b: int,
-    nb: int,
-    table: NDArray[np.float64],
-    blk: _Block,
-    w: NDArray[np.float64],
-    ws: _Work,
-) -> None:
-    """Fold block ``b``'s updated table (its joint rows, gathered) into the prefix; after
-    the last block ``ws.z`` holds the full weighted row product."""
+def _advance_prefix(b: int, table: NDArray[np.float64], pb: _Problem, ws: _Work) -> None:
+    """Fold block ``b``'s updated table into a one-piece sweep's prefix; after the last
+    block ``ws.z`` holds the full weighted row product x."""
+    piece = pb.pieces[0]
+    blocks = piece.sweep_blocks(table.shape[1])
+    nb, col = len(blocks), blocks[b].col
     if b == 0:
-        _gather(table, blk.col, ws.prefix)
+        _gather(table, col, ws.prefix)
         if nb == 1:
-            np.multiply(ws.prefix, w, out=ws.z)
+            np.multiply(ws.prefix, piece.w, out=ws.z)
     else:
-        _gather(table, blk.col, ws.gath)
+        _gather(table, col, ws.gath)
         if b < nb - 1:
             ws.prefix *= ws.gath
         else:  # o (prefix * w, in ws.z) times the last block: the full row product
             ws.z *= ws.gath
 
 
-def _suffixes(st: _State, blocks: list[_Block], w: NDArray[np.float64], ws: _Work) -> None:
-    """ws.suffix[b] = w * prod_{b' > b} (block b' table)[cols] for b < blocks - 1; a block's
-    table holds its cells' rows, the Khatri-Rao product of its factors (row-major)."""
-    run = w[None, :]
-    for b in range(len(blocks) - 1, 0, -1):
-        table = tl.tenalg.khatri_rao([st.a[i] for i in blocks[b].modes])
-        _gather(table, blocks[b].col, ws.gath)
-        np.multiply(run, ws.gath, out=ws.suffix[b - 1])
-        run = ws.suffix[b - 1]
+def _outside_rows(
+    piece: _Problem, b: int, tables: list[NDArray[np.float64]], ws: _Work
+) -> NDArray[np.float64]:
+    """The (k, m) product of one piece's rows of every block but ``b``, weighted by w: the
+    prefix (blocks already updated this sweep) times the suffix (blocks after ``b``)."""
+    blocks = piece.sweep_blocks(tables[0].shape[1])
+    nb, w = len(blocks), piece.w
+    if nb == 1:
+        return np.broadcast_to(w[None, :], ws.z.shape)
+    if b < nb - 1:  # the suffix, w times the tables of blocks nb - 1, ..., b + 1
+        _gather(tables[nb - 1], blocks[nb - 1].col, ws.gath)
+        np.multiply(w[None, :], ws.gath, out=ws.suffix)
+        for bb in range(nb - 2, b, -1):
+            _gather(tables[bb], blocks[bb].col, ws.gath)
+            np.multiply(ws.suffix, ws.gath, out=ws.suffix)
+        if b == 0:
+            return ws.suffix
+    _gather(tables[0], blocks[0].col, ws.prefix)  # the prefix, tables of blocks 0, ..., b - 1
+    for bb in range(1, b):
+        _gather(tables[bb], blocks[bb].col, ws.gath)
+        ws.prefix *= ws.gath
+    if b == nb - 1:
+        return np.multiply(ws.prefix, w, out=ws.z)
+    return np.multiply(ws.prefix, ws.suffix, out=ws.z)
 
 
 def _update_trailing(
     st: _State,
     pb: _Problem,
-    x: NDArray[np.float64],
+    rows: _Rows,
     d_all: NDArray[np.float64],
     ridge: float,
     norms: NDArray[np.float64],
     acc: NDArray[np.float64],
 ) -> NDArray[np.float64]:
-    """The trailing factor C (and q_0 with simplex rows) given the full row product.
+    """The trailing factor C (and q_0 with simplex rows) given the full row products.
 
-    ``x * d_all`` is the weighted product of the action factors (k, m). Rebalances after the
-    update and returns the new ``d_all``; ``norms`` and ``acc`` are updated in place.
+    ``rows.x(j) * d_all`` is the weighted product of the action factors (k, m) of piece j.
+    Rebalances after the update and returns the new ``d_all``; ``norms`` and ``acc`` are
+    updated in place.
     """
     n = pb.n
     k = st.c.shape[1]
-    gram = (x @ x.T) * (d_all[:, None] * d_all[None, :])
-    xw = (x @ pb.w) * d_all  # sum_j c_j z_j
-    rhs = (pb.yw @ x.T) * d_all[None, :] - np.outer(st.q0, xw)  # (d, k)
+    terms = []
+    for j in rows.order():
+        x, piece = rows.x(j), pb.pieces[j]
+        terms.append((x @ x.T, x @ piece.w, piece.yw @ x.T))
+    xx, xw, yx = (_add_up([t[i] for t in terms]) for i in range(3))
+    gram = xx * (d_all[:, None] * d_all[None, :])
+    xw = xw * d_all  # sum_j c_j z_j
+    rhs = yx * d_all[None, :] - np.outer(st.q0, xw)  # (d, k)
     st.c = np.asarray(np.linalg.solve(gram + ridge * np.eye(k), rhs.T).T, dtype=float)
     if pb.simplex_rows:
         st.c -= st.c.mean(axis=0, keepdims=True)
-        st.q0 = (pb.yw @ pb.w - st.c @ xw) / float(np.sum(pb.c))
+        st.q0 = (pb.yw_w - st.c @ xw) / float(np.sum(pb.c))
         st.q0 += (1.0 - st.q0.sum()) / st.q0.shape[0]
     acc[n] = 1.0
     norms[n] = _col_norms(st.c)

@@ -21,8 +21,11 @@ Speed (ALGORITHMS.md sec. 9): the per-block sort of the observations is built on
 problem (a counting sort) and inherited by the training split of `fit_cp_als_cv`, so every
 sweep, restart and ridge shares it (a block sweep gives the per-mode sweep's updates up to
 rounding, in fewer passes); the (k, m) work arrays are allocated once per problem and
-rank; rebalancing touches only k x k numbers (its multipliers are folded into the next
-normal equations); everything per observation is vectorised
+rank, and are at most ``PIECE_ROWS`` (2^17) long: a larger problem is cut into pieces of
+consecutive observations, each sorted once, whose normal equations, trailing-mode sums and
+losses are added (a problem of at most 2^17 observations is one piece); rebalancing
+touches only k x k numbers (its multipliers are folded into the next normal equations);
+everything per observation is vectorised
 (``np.take``, segment sums with ``np.add.reduceat``), with Python loops over modes and
 actions only. `fit_cp_als_cv` ranks its ridges by one warm-started path of short fits and
 stops the path once the held-out error keeps rising.
