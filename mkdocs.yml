@@ -114,6 +114,7 @@ nav:
           - api/estimators.md
           - observations: api/estimators-observations.md
           - streaming: api/estimators-streaming.md
+          - stored: api/estimators-stored.md
           - tabular: api/estimators-tabular.md
           - als: api/estimators-als.md
           - lm: api/estimators-lm.md

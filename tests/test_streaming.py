@@ -191,6 +191,37 @@ def test_another_seed_holds_out_other_rows(capsys, tmp_path, logs) -> None:
     assert_same_model(tmp_path / "a.npz", tmp_path / "b.npz", rtol=0)
 
 
+def test_a_pass_spilling_its_merges_groups_as_one_in_memory(logs, tmp_path) -> None:
+    """Merges above the threshold go to files, their inputs' files removed; the result is
+    the in-memory pass's grouping, read back from files."""
+    from tesseract_mb.estimators.stored import Spiller, StoredStateObservations
+
+    data = tm.read_transitions(logs["data"])
+    key = split_key(3)
+    idx = np.arange(data.n_samples)
+    pieces = [(a, data.subset((idx >= a) & (idx < a + 4_000))) for a in range(0, idx.size, 4_000)]
+    want = group_split(pieces, 0.2, key)
+    spiller = Spiller(tmp_path, threshold=20)
+    got = group_split(pieces, 0.2, key, spiller=spiller)
+    for part, ref in ((got.train, want.train), (got.test, want.test)):
+        assert all(isinstance(st, StoredStateObservations) for st in part.states)
+        same_grouping(part, ref)
+    kept = {st._dir.parent for st in (*got.train.states, *got.test.states)}
+    assert {p for p in tmp_path.iterdir()} == kept  # every merged-away part was removed
+    assert spiller._made > len(kept)  # intermediate merges were written
+
+
+def test_fit_spilling_every_merge_saves_the_same_model(capsys, tmp_path, logs, monkeypatch):
+    import tesseract_mb.estimators.stored as stored
+
+    args = ("-d", logs["parquet"], *ALS, "--chunk-rows", "5000")
+    whole = fit_json(capsys, *args, "-o", tmp_path / "a.npz")
+    monkeypatch.setattr(stored, "SPILL_PAIRS", 100)
+    spilled = fit_json(capsys, *args, "-o", tmp_path / "b.npz")
+    same_scores(whole["heldout"], spilled["heldout"])
+    assert_same_model(tmp_path / "a.npz", tmp_path / "b.npz", rtol=0)
+
+
 @pytest.mark.parametrize("cuts", [[], [1], [9_999, 10_000], [3, 500, 31_000, 59_999]])
 def test_group_split_is_the_same_for_any_chunking(logs, cuts) -> None:
     data = tm.read_transitions(logs["data"])

@@ -11,9 +11,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -23,6 +25,7 @@ from .._memory import release_memory
 from ..chunks import chunk_rows_for, expand_paths, open_parquet
 from ..estimators.observations import Observations, merge_taking
 from ..estimators.registry import ESTIMATORS, get_estimator
+from ..estimators.stored import Spiller, merge_spilled
 from ..estimators.streaming import (
     GroupedSplit,
     group_split,
@@ -54,6 +57,13 @@ class FitData:
     test: Dataset | Observations
     n_samples: int
     merge: Callable[[], Dataset | Observations] = field(repr=False)
+    #: The temporary directory of a streamed log's stored groupings (removed with it).
+    store: tempfile.TemporaryDirectory[str] | None = field(default=None, repr=False)
+
+    def close(self) -> None:
+        """Remove the files of a streamed log's stored groupings (nothing otherwise)."""
+        if self.store is not None:
+            self.store.cleanup()
 
     def take_whole(self) -> Dataset | Observations:
         """All of the log (computed on first call); the parts are released."""
@@ -116,7 +126,8 @@ def load_fit_data(args: argparse.Namespace, method: str, options: dict[str, Any]
         split = group_split([(0, data)], args.holdout, split_key(args.seed), ipw=ipw)
         del data  # the log read whole is not kept: its grouping is
         release_memory()
-        return FitData(describe, summary, split.train, split.test, n, _merger(split))
+        merge = _merger(split.train, split.test)
+        return FitData(describe, summary, split.train, split.test, n, merge)
     parts = (data.subset(~test_mask), data.subset(test_mask))
     return FitData(describe, summary, *parts, n, lambda: data)
 
@@ -149,26 +160,22 @@ def _streamed(args: argparse.Namespace, paths: tuple[Any, ...], ipw: bool) -> Fi
         chunk_rows=args.chunk_rows,
     )  # fmt: skip
     rows = args.chunk_rows or chunk_rows_for(src.n_columns)
-    key = split_key(args.seed)
-    with tqdm(
-        total=src.n_rows, desc="grouping", unit="rows", unit_scale=True,
-        disable=not _progress(args), leave=False,
-    ) as bar:  # fmt: skip
-        if args.scheduler is None and args.workers is None:
-            split = group_split(src.datasets(rows), args.holdout, key, ipw=ipw, progress=bar.update)
-            how = (
-                f"streamed in {split.n_chunks} chunk{'s' * (split.n_chunks != 1)} of <= {rows} rows"
-            )
-        else:
-            with _dask_client(args) as (client, where):
-                split = group_split_dask(
-                    src, client, args.holdout, key, ipw=ipw, progress=bar.update
-                )
-            how = f"grouped on Dask ({where}) in {split.n_chunks} row groups"
+    # The groupings go to files (estimators.stored): the pass keeps its small parts and one
+    # state's merge in memory, and each fit reads the states it is fitting (as many as
+    # --jobs), not every state's sums. Removed when fit ends (FitData.close), or here.
+    store = tempfile.TemporaryDirectory(prefix="tesseract-mb-fit-", ignore_cleanup_errors=True)
+    try:
+        spiller = Spiller(Path(store.name), store)
+        split, how = _group_pass(args, src, rows, ipw, spiller)
+        n_chunks, train, test = split.n_chunks, split.train, split.test
+        del split
+        _check_split(test.n_samples, src.n_rows, args.holdout)
+    except BaseException:
+        store.cleanup()
+        raise
     release_memory()  # what the pass's merges freed, before the fits (see _memory)
     seconds = time.perf_counter() - start
     n = src.n_rows
-    _check_split(split.test.n_samples, n, args.holdout)
     shape = src.action_shape
     acts = f"{shape[0]} actions" if len(set(shape)) == 1 else f"{list(shape)} actions"
     name = str(args.data)
@@ -179,24 +186,55 @@ def _streamed(args: argparse.Namespace, paths: tuple[Any, ...], ipw: bool) -> Fi
     summary = _summary(n, src.n_states, shape, src.has_behaviour_prob)
     summary.update(
         files=len(src.files),
-        chunks=split.n_chunks,
+        chunks=n_chunks,
         chunk_rows=rows if args.scheduler is None and args.workers is None else None,
         grouping_seconds=seconds,
         rows_per_second=n / max(seconds, 1e-9),
         distinct_pairs=None,  # set by the merge: the (s, u) pairs of the whole log
     )
 
-    return FitData(describe, summary, split.train, split.test, n, _merger(split, summary))
+    merge = _merger(train, test, summary, (Path(store.name) / "all", store))
+    return FitData(describe, summary, train, test, n, merge, store)
 
 
-def _merger(split: GroupedSplit, summary: dict[str, Any] | None = None) -> Callable[[], Any]:
-    """The merge of ``split``'s parts for `FitData.take_whole`; it holds the only other
-    references to them, and lets them go as it merges. It fills ``summary``'s
-    distinct_pairs (the (s, u) pairs of the whole log)."""
-    held = [split.train, split.test]
+def _group_pass(
+    args: argparse.Namespace, src: Any, rows: int, ipw: bool, spiller: Spiller
+) -> tuple[GroupedSplit, str]:
+    """The grouping pass over ``src``, streamed or on Dask, and how it was made."""
+    key = split_key(args.seed)
+    with tqdm(
+        total=src.n_rows, desc="grouping", unit="rows", unit_scale=True,
+        disable=not _progress(args), leave=False,
+    ) as bar:  # fmt: skip
+        if args.scheduler is None and args.workers is None:
+            split = group_split(
+                src.datasets(rows), args.holdout, key, ipw=ipw, progress=bar.update,
+                spiller=spiller,
+            )  # fmt: skip
+            n = split.n_chunks
+            return split, f"streamed in {n} chunk{'s' * (n != 1)} of <= {rows} rows"
+        with _dask_client(args) as (client, where):
+            split = group_split_dask(
+                src, client, args.holdout, key, ipw=ipw, progress=bar.update, spiller=spiller
+            )
+        return split, f"grouped on Dask ({where}) in {split.n_chunks} row groups"
+
+
+def _merger(
+    train: Observations,
+    test: Observations,
+    summary: dict[str, Any] | None = None,
+    stored: tuple[Path, Any] | None = None,
+) -> Callable[[], Any]:
+    """The merge of the parts for `FitData.take_whole`; it holds the only other
+    references to them, and lets them go as it merges (stored a state at a time under
+    ``stored`` = (directory, owner of the files), if given: `merge_spilled`). It fills
+    ``summary``'s distinct_pairs (the (s, u) pairs of the whole log)."""
+    held = [train, test]
 
     def merge() -> Observations:
-        whole = merge_taking(held)
+        # Stored parts: their files go as each state is merged (nothing else holds them).
+        whole = merge_taking(held) if stored is None else merge_spilled(held, *stored, drop=True)
         if summary is not None:
             summary["distinct_pairs"] = int(sum(o.n_distinct for o in whole.states))
         return whole

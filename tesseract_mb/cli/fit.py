@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 from pathlib import Path
 from typing import Any
@@ -200,47 +201,51 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     est = get_estimator(method)
     k1, k2 = _default_ranks(method, args.reward_rank, args.transition_rank, options[method])
     _check_auto_ranks(k1, k2, [method], "--reward-rank", "--transition-rank")
-    data = load_fit_data(args, method, options[method])
-    _, skipped = _runnable([method], data.train, options)
-    if skipped:
-        raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
-    rep = score_heldout(
-        data.train,
-        data.test,
-        [method],
-        holdout=args.holdout,
-        reward_rank=k1,
-        transition_rank=k2,
-        options=options,
-        n_jobs=_jobs(args),
-        rng=_report_stream(args.seed),
-    )
-    model, seconds = _refit(args, method, data, k1, k2, options[method])
-    meta = {
-        "command": "fit",
-        "data": str(args.data),
-        "options": options[method],
-        "heldout": rep.summary(),
-    }
-    path = save_model(model, args.output, n_samples=data.n_samples, seed=args.seed, metadata=meta)
-    ranks = _ranks_text(est, k1, k2, model)
-    plan = f"{PROG} plan --model {path}" + ("" if args.gamma is not None else " --gamma 0.9")
-    lines = [
-        data.describe,
-        f"held out {rep.n_test} transitions (--holdout {args.holdout:g}), fitted on {rep.n_train}:",
-        _heldout_table(rep),
-        rep.comparison(method),
-        f"wrote {path}: {method} ({ranks}) refitted on all {data.n_samples} transitions in "
-        f"{seconds:.2f} s; plan on it with: {plan}",
-    ]
-    payload = {
-        "command": "fit",
-        "seed": args.seed,
-        "config": _fit_config(args, k1, k2, options[method]),
-        "data": data.summary,
-        "heldout": rep.summary(),
-        "output": str(path),
-        "seconds": seconds,
-    }
+    # closing: a streamed log's stored groupings are removed, whatever happens
+    with contextlib.closing(load_fit_data(args, method, options[method])) as data:
+        _, skipped = _runnable([method], data.train, options)
+        if skipped:
+            raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
+        rep = score_heldout(
+            data.train,
+            data.test,
+            [method],
+            holdout=args.holdout,
+            reward_rank=k1,
+            transition_rank=k2,
+            options=options,
+            n_jobs=_jobs(args),
+            rng=_report_stream(args.seed),
+        )
+        model, seconds = _refit(args, method, data, k1, k2, options[method])
+        meta = {
+            "command": "fit",
+            "data": str(args.data),
+            "options": options[method],
+            "heldout": rep.summary(),
+        }
+        path = save_model(
+            model, args.output, n_samples=data.n_samples, seed=args.seed, metadata=meta
+        )
+        ranks = _ranks_text(est, k1, k2, model)
+        plan = f"{PROG} plan --model {path}" + ("" if args.gamma is not None else " --gamma 0.9")
+        lines = [
+            data.describe,
+            f"held out {rep.n_test} transitions (--holdout {args.holdout:g}), fitted on "
+            f"{rep.n_train}:",
+            _heldout_table(rep),
+            rep.comparison(method),
+            f"wrote {path}: {method} ({ranks}) refitted on all {data.n_samples} transitions in "
+            f"{seconds:.2f} s; plan on it with: {plan}",
+        ]
+        payload = {
+            "command": "fit",
+            "seed": args.seed,
+            "config": _fit_config(args, k1, k2, options[method]),
+            "data": data.summary,
+            "heldout": rep.summary(),
+            "output": str(path),
+            "seconds": seconds,
+        }
     _emit(args, payload, "\n".join(line for line in lines if line))
     return 0

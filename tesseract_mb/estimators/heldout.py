@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
@@ -53,10 +53,11 @@ from .._validation import (
 from ..exceptions import ConvergenceWarning, InsufficientDataWarning
 from ..protocols import Model
 from ..sampling import Dataset
-from ..sparse import row_keys
+from ..sparse import SparseTensor, row_keys
 from .model import MAX_JOBS
-from .observations import Observations
+from .observations import Observations, StateObservations
 from .registry import ESTIMATORS, fit_model
+from .tabular import _state_tables
 
 __all__ = [
     "BASELINE",
@@ -274,18 +275,40 @@ def heldout_metrics(
 
 def _grouped_metrics(model: Model, test: Observations, label: str) -> HeldoutMetrics:
     """`heldout_metrics` from the per-(s, u) sums of the held-out transitions."""
-    sq = loglik = tv = clipped = 0.0
-    for o in test.states:
+
+    def predict(o: StateObservations) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        st, coords = np.full(o.n_distinct, o.state, dtype=np.int64), o.coords
+        return model.reward_at(st, coords), model.next_state_probs(st, coords)
+
+    return _metrics_of_sums(_grouped_sums(predict, test.states), test.n_samples, label)
+
+
+#: R-hat and P-hat of a held-out state's observed joint actions (coords order).
+_Predict = Callable[[StateObservations], tuple[NDArray[np.float64], NDArray[np.float64]]]
+
+
+def _grouped_sums(predict: _Predict, states: Sequence[StateObservations]) -> NDArray[np.float64]:
+    """The sums behind `_grouped_metrics` over ``states`` (held-out groupings): squared
+    reward error, next-state log-likelihood, TV and clipped, weighted by the counts."""
+    sums = np.zeros(4)
+    for o in states:
         if o.n_distinct == 0:
             continue
-        st = np.full(o.n_distinct, o.state, dtype=np.int64)
-        r_hat = np.asarray(model.reward_at(st, o.coords), dtype=float)
-        sq += float(np.sum(o.reward_sq_sum - 2.0 * r_hat * o.reward_sum + o.counts * r_hat**2))
-        p, bad = _clipped_rows(model.next_state_probs(st, o.coords))
-        loglik += float(np.sum(o.next_counts * np.log(p)))
-        tv += float(np.sum(0.5 * np.abs(p - o.next_freq).sum(axis=1) * o.counts))
-        clipped += float(np.sum(bad * o.counts))
-    n = test.n_samples
+        r_hat, probs = predict(o)
+        r_hat = np.asarray(r_hat, dtype=float)
+        counts = o.counts
+        sums[0] += float(np.sum(o.reward_sq_sum - 2.0 * r_hat * o.reward_sum + counts * r_hat**2))
+        p, bad = _clipped_rows(probs)
+        next_counts = o.next_counts
+        sums[1] += float(np.sum(next_counts * np.log(p)))
+        freq = next_counts / np.maximum(counts, 1)[:, None]  # o.next_freq, read once
+        sums[2] += float(np.sum(0.5 * np.abs(p - freq).sum(axis=1) * counts))
+        sums[3] += float(np.sum(bad * counts))
+    return sums
+
+
+def _metrics_of_sums(sums: NDArray[np.float64], n: int, label: str) -> HeldoutMetrics:
+    sq, loglik, tv, clipped = (float(x) for x in sums)
     return HeldoutMetrics(
         method=label,
         reward_rmse=math.sqrt(max(sq, 0.0) / n),
@@ -293,6 +316,28 @@ def _grouped_metrics(model: Model, test: Observations, label: str) -> HeldoutMet
         next_state_tv=tv / n,
         clipped_fraction=clipped / n,
     )
+
+
+def _grouped_baseline(train: Observations, test: Observations) -> tuple[HeldoutMetrics, float]:
+    """The baseline of two groupings fitted and scored a state at a time (and its fit's
+    seconds): a tabular table of state s depends on the samples of s alone
+    (`tesseract_mb.estimators.tabular._state_tables`), so this is `heldout_metrics` of the
+    baseline fitted on all of ``train``, to the last bit, without holding every state's
+    table (stored groupings: `tesseract_mb.estimators.stored`)."""
+    sums, seconds = np.zeros(4), 0.0
+    for s in range(train.n_states):
+        start = time.perf_counter()
+        o = train.states[s]
+        rewards, transitions = _state_tables(o, o.n_samples, train.n_states, **BASELINE_OPTIONS)
+        seconds += time.perf_counter() - start
+
+        def predict(
+            held: StateObservations, r: SparseTensor = rewards, p: SparseTensor = transitions
+        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+            return r.evaluate(held.coords), p.evaluate(held.coords)
+
+        sums += _grouped_sums(predict, [test.states[s]])
+    return _metrics_of_sums(sums, test.n_samples, BASELINE), seconds
 
 
 _RANK = (Int(1, MAX_RANK), Options(("auto",)), NONE)
@@ -451,6 +496,10 @@ def _score(
         else:
             name, fit_rng = label, streams[list(ESTIMATORS).index(label)]
             opts = dict(options.get(name, {}))
+        if label == BASELINE and isinstance(train, Observations) and isinstance(test, Observations):
+            metrics, seconds = _grouped_baseline(train, test)
+            scored.append(replace(metrics, fit_seconds=seconds))
+            continue
         start = time.perf_counter()
         # Fallback states and unconverged refits are this method's answer on this split:
         # reported in the report (fit_warnings), not shown.

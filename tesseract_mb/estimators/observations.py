@@ -15,7 +15,7 @@ time) holding one chunk and the distinct (s, u) seen so far, never all the rows.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -292,20 +292,19 @@ def merge_observations(parts: Sequence[Observations]) -> Observations:
     return merge_taking(list(parts))
 
 
-def _check_parts(parts: list[Observations]) -> None:
-    """merge_observations' checks of its parts."""
+def _check_parts(parts: list[Observations], func: str = "merge_observations") -> None:
+    """merge_observations' checks of its parts (errors name ``func``)."""
     if not all(isinstance(p, Observations) for p in parts):
         raise TypeError(
-            "The 'parts' parameter of merge_observations must hold Observations "
-            "(group_observations results)."
+            f"The 'parts' parameter of {func} must hold Observations (group_observations results)."
         )
     if not parts:
-        raise ValueError("The 'parts' parameter of merge_observations must not be empty.")
+        raise ValueError(f"The 'parts' parameter of {func} must not be empty.")
     first = parts[0]
     for p in parts[1:]:
         if (p.n_states, p.shape) != (first.n_states, first.shape):
             raise ValueError(
-                "The 'parts' parameter of merge_observations must hold groupings of one "
+                f"The 'parts' parameter of {func} must hold groupings of one "
                 f"state and action space: got {first.n_states} states x {first.shape} and "
                 f"{p.n_states} states x {p.shape}."
             )
@@ -421,10 +420,12 @@ def group_observations_chunked(chunks: Iterable[Dataset], *, ipw: bool = True) -
 
 class _Merger:
     """Groupings added one at a time and merged as a binary counter (see
-    `group_observations_chunked`)."""
+    `group_observations_chunked`); ``merge`` is `merge_taking` or one with its signature
+    (`tesseract_mb.estimators.stored.Spiller.merge`, writing large merges to files)."""
 
-    def __init__(self) -> None:
+    def __init__(self, merge: Callable[[list[Observations]], Observations] | None = None) -> None:
         self._stack: list[Observations] = []
+        self._merge = merge_taking if merge is None else merge
 
     @property
     def empty(self) -> bool:
@@ -437,12 +438,12 @@ class _Merger:
         while len(stack) > 1 and _size(stack[-2]) <= 2 * _size(stack[-1]):
             pair = [stack.pop(), stack.pop()]  # top, below: no other reference kept
             pair.reverse()
-            stack.append(merge_taking(pair))
+            stack.append(self._merge(pair))
 
     def result(self) -> Observations:
         """The merge of everything added (one grouping: itself); the parts are let go."""
         stack, self._stack = self._stack, []
-        return merge_taking(stack)
+        return self._merge(stack)
 
 
 def merge_taking(parts: list[Observations]) -> Observations:

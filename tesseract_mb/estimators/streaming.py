@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 
 from ..sampling import Dataset
 from .observations import Observations, _Merger, group_observations, merge_observations
+from .stored import Spiller
 
 __all__ = ["GroupedSplit", "group_split", "group_split_dask", "holdout_mask", "split_key"]
 
@@ -93,8 +94,16 @@ class _SplitMerger:
     """The training and held-out groupings of chunks, each merged as a binary counter
     (`group_observations_chunked`'s rule); it takes the only reference to what it adds."""
 
-    def __init__(self) -> None:
-        self.train, self.test = _Merger(), _Merger()
+    def __init__(self, spiller: Spiller | None = None, func: str = "group_split") -> None:
+        if spiller is not None and not isinstance(spiller, Spiller):
+            raise TypeError(
+                f"The 'spiller' parameter of {func} must be a "
+                "tesseract_mb.estimators.stored.Spiller or None. Got "
+                f"{type(spiller).__name__}."
+            )
+        merge = None if spiller is None else spiller.merge
+        self.train, self.test = _Merger(merge), _Merger(merge)
+        self.spiller = spiller
 
     def add(self, pair: list[Observations]) -> None:
         """Add [train, test] groupings of one chunk (the list is emptied)."""
@@ -102,7 +111,10 @@ class _SplitMerger:
         self.train.add(pair.pop())
 
     def result(self, n_chunks: int) -> GroupedSplit:
-        return GroupedSplit(self.train.result(), self.test.result(), n_chunks)
+        train, test = self.train.result(), self.test.result()
+        if self.spiller is not None:  # stored, even if a part was never merged
+            train, test = self.spiller.stored(train), self.spiller.stored(test)
+        return GroupedSplit(train, test, n_chunks)
 
 
 def _split_chunk(
@@ -123,6 +135,7 @@ def group_split(
     *,
     ipw: bool = True,
     progress: Callable[[int], None] | None = None,
+    spiller: Spiller | None = None,
 ) -> GroupedSplit:
     """The grouped training and held-out parts of a log given as (offset, Dataset) chunks.
 
@@ -139,6 +152,9 @@ def group_split(
         Keep the importance-weighted sums (`group_observations`); only rtpm uses them.
     progress : callable(rows), optional
         Called after each chunk with its number of rows.
+    spiller : `tesseract_mb.estimators.stored.Spiller`, optional
+        Write the large merges, and the result, to its files (stored groupings), so that
+        the pass holds the small parts and one state's merge, not every state's sums.
 
     Examples
     --------
@@ -152,7 +168,7 @@ def group_split(
     >>> whole.test.n_samples == cut.test.n_samples, cut.n_chunks
     (True, 4)
     """
-    parts = _SplitMerger()
+    parts = _SplitMerger(spiller)
     n = 0
     for offset, chunk in chunks:
         rows = chunk.n_samples
@@ -201,6 +217,7 @@ def group_split_dask(
     ipw: bool = True,
     tasks_per_worker: int = 2,
     progress: Callable[[int], None] | None = None,
+    spiller: Spiller | None = None,
 ) -> GroupedSplit:
     """`group_split` of a `tesseract_mb.chunks.ParquetSource` (its sizes known, as
     `tesseract_mb.chunks.open_parquet` returns it) on a Dask cluster.
@@ -210,7 +227,8 @@ def group_split_dask(
     workers must see the files at the same paths), as `group_split` does a chunk at a time,
     and the client merges the runs' groupings as they arrive. A task lost with its worker is
     rerun by Dask from the files; the sums are exact, so neither that nor the order in which
-    tasks finish changes the result. ``ipw`` is `group_split`'s.
+    tasks finish changes the result. ``ipw`` and ``spiller`` (on the client) are
+    `group_split`'s.
 
     Returns
     -------
@@ -228,7 +246,7 @@ def group_split_dask(
     rows = {f.key: sum(p.n_rows for p in run) for f, run in zip(futures, runs, strict=True)}
     # Merged on the client as they arrive (exact sums: the order does not matter): the
     # binary counter holds O(log runs) groupings, not all of them.
-    parts = _SplitMerger()
+    parts = _SplitMerger(spiller, "group_split_dask")
     for future in as_completed(futures):
         run = future.result()
         future.release()

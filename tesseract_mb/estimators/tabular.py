@@ -20,7 +20,7 @@ from ..cp import CPTensor
 from ..protocols import by_state, check_batch
 from ..sampling import Dataset
 from ..sparse import SparseTensor
-from .observations import Observations, group_observations
+from .observations import Observations, StateObservations, group_observations
 
 __all__ = ["REWARD_FILLS", "TRANSITION_FILLS", "TabularModel", "fit_tabular"]
 
@@ -137,27 +137,14 @@ def fit_tabular(
     so the cost is O(N log N + N n), whatever |U|^n is.
     """
     obs = group_observations(dataset)
-    ns, shape = obs.n_states, obs.shape
+    ns = obs.n_states
     state_counts = obs.state_counts
     rewards, transitions, visit_counts = [], [], []
     for s in range(ns):
         o = obs[s]
-        if isinstance(reward_fill, float):
-            rf = reward_fill
-        elif reward_fill == "mean" and state_counts[s]:
-            rf = float(o.reward_sum.sum()) / state_counts[s]
-        else:
-            rf = 0.0
-        if transition_fill == "marginal" and state_counts[s]:
-            tf = o.next_counts.sum(axis=0) / state_counts[s]
-        elif transition_fill == "zero":
-            tf = np.zeros(ns)
-        else:  # "uniform", or "marginal" in a state never visited
-            tf = np.full(ns, 1.0 / ns)
-        # The coords are distinct by construction (one np.unique), so skip the O(m log m)
-        # checks of the validated constructor.
-        rewards.append(SparseTensor._trusted(shape, o.coords, o.reward_mean, np.array([rf]), False))
-        transitions.append(SparseTensor._trusted(shape, o.coords, o.next_freq, tf, True))
+        r, p = _state_tables(o, int(state_counts[s]), ns, reward_fill, transition_fill)
+        rewards.append(r)
+        transitions.append(p)
         visit_counts.append(o.counts.astype(np.int64))
     return TabularModel(
         tuple(rewards),
@@ -165,4 +152,30 @@ def fit_tabular(
         tuple(visit_counts),
         state_counts.astype(np.int64),
         gamma=gamma,
+    )
+
+
+def _state_tables(
+    o: StateObservations, n_s: int, ns: int, reward_fill: str | float, transition_fill: str
+) -> tuple[SparseTensor, SparseTensor]:
+    """R-hat(s) and P-hat(s) of `fit_tabular` from state s's grouping alone (``n_s`` its
+    samples): the held-out report's baseline fits a grouping a state at a time with it."""
+    if isinstance(reward_fill, float):
+        rf = reward_fill
+    elif reward_fill == "mean" and n_s:
+        rf = float(o.reward_sum.sum()) / n_s
+    else:
+        rf = 0.0
+    if transition_fill == "marginal" and n_s:
+        tf = o.next_counts.sum(axis=0) / n_s
+    elif transition_fill == "zero":
+        tf = np.zeros(ns)
+    else:  # "uniform", or "marginal" in a state never visited
+        tf = np.full(ns, 1.0 / ns)
+    # The coords are distinct by construction (one np.unique), so skip the O(m log m)
+    # checks of the validated constructor.
+    coords = o.coords
+    return (
+        SparseTensor._trusted(o.shape, coords, o.reward_mean, np.array([rf]), False),
+        SparseTensor._trusted(o.shape, coords, o.next_freq, tf, True),
     )

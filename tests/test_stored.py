@@ -1,0 +1,190 @@
+"""Groupings kept on disk (estimators.stored): the same grouping read back from plain
+``.npy`` files, array by array when used, merged a state at a time, fitted to the same model."""
+
+from __future__ import annotations
+
+import gc
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tesseract_mb import Dataset, generate_mmdp, random_policy, sample_transitions
+from tesseract_mb.estimators.observations import (
+    Observations,
+    StateObservations,
+    group_observations,
+    merge_observations,
+)
+from tesseract_mb.estimators.registry import fit_model
+from tesseract_mb.estimators.stored import (
+    StoredStateObservations,
+    merge_spilled,
+    spill,
+    spill_state,
+)
+
+FIELDS = (
+    "coords",
+    "counts",
+    "reward_sum",
+    "reward_sq_sum",
+    "next_counts",
+    "inv_prob_sum",
+    "reward_ipw_sum",
+    "next_ipw_sum",
+)
+
+
+@pytest.fixture(scope="module")
+def data() -> Dataset:
+    mmdp = generate_mmdp(3, 4, 3, rng=0)
+    return sample_transitions(mmdp, random_policy(3, 3, 4, delta=0.05, rng=1), 4000, rng=2)
+
+
+def assert_same_state(a: StateObservations, b: StateObservations) -> None:
+    assert (a.state, a.shape, a.n_distinct, a.n_samples) == (b.state, b.shape, b.n_distinct,
+                                                            b.n_samples)  # fmt: skip
+    assert a.has_ipw == b.has_ipw
+    for name in FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None) == (y is None), name
+        if x is not None:
+            assert x.dtype == y.dtype, name
+            np.testing.assert_array_equal(x, y, err_msg=name)
+            if name not in ("coords", "counts", "next_counts"):
+                np.testing.assert_array_equal(a.residual(name), b.residual(name), err_msg=name)
+
+
+@pytest.mark.parametrize("ipw", [True, False])
+def test_a_spilled_grouping_reads_back_every_array(data, tmp_path: Path, ipw: bool) -> None:
+    obs = group_observations(data, ipw=ipw)
+    stored = spill(obs, tmp_path / "g")
+    assert isinstance(stored, Observations)
+    assert (stored.n_states, stored.shape, stored.n_samples) == (obs.n_states, obs.shape,
+                                                                 obs.n_samples)  # fmt: skip
+    assert stored.has_ipw is ipw
+    for a, b in zip(stored.states, obs.states, strict=True):
+        assert isinstance(a, StoredStateObservations)
+        assert isinstance(a, StateObservations)  # what every estimator takes
+        assert_same_state(a, b)
+        np.testing.assert_array_equal(a.next_freq, b.next_freq)
+        np.testing.assert_array_equal(a.reward_mean, b.reward_mean)
+        if not ipw:
+            with pytest.raises(ValueError, match="without them"):
+                a.residual("inv_prob_sum")
+
+
+def test_stored_arrays_are_read_per_access_from_plain_files(data, tmp_path: Path) -> None:
+    """Nothing is held between accesses; the files load with allow_pickle=False."""
+    obs = group_observations(data)
+    st = spill_state(obs.states[1], tmp_path / "s")
+    assert not any(isinstance(v, np.ndarray) for v in vars(st).values())
+    first, again = st.coords, st.coords
+    assert not np.shares_memory(first, again)
+    files = sorted(p.name for p in (tmp_path / "s").iterdir())
+    assert {"coords.npy", "residual_reward_sum.npy"} <= set(files)
+    for f in (tmp_path / "s").iterdir():
+        np.load(f, allow_pickle=False)
+    np.save(tmp_path / "s" / "counts.npy", np.zeros(3))  # a file changed underneath
+    assert st.counts.shape == (3,)
+    with pytest.raises(ValueError, match="'directory' parameter of spill_state must not exist"):
+        spill_state(obs.states[1], tmp_path / "s")  # never writes over another grouping
+
+
+def test_merge_spilled_is_merge_observations(data, tmp_path: Path) -> None:
+    """Stored or in-memory parts, the merge is merge_observations', bit for bit."""
+    cut = data.n_samples // 3
+    parts = [group_observations(data.subset(np.arange(data.n_samples) < cut)),
+             group_observations(data.subset(np.arange(data.n_samples) >= cut))]  # fmt: skip
+    want = merge_observations(parts)
+    stored = [spill(p, tmp_path / f"p{i}") for i, p in enumerate(parts)]
+    held = [stored[0], parts[1]]  # one stored, one in memory
+    got = merge_spilled(held, tmp_path / "all")
+    assert held == []  # the parts are let go
+    for a, b in zip(got.states, want.states, strict=True):
+        assert isinstance(a, StoredStateObservations)
+        assert_same_state(a, b)
+    whole = group_observations(data)
+    for a, b in zip(got.states, whole.states, strict=True):
+        assert_same_state(a, b)
+
+
+def test_a_model_fitted_from_stored_states_is_the_in_memory_one(data, tmp_path: Path) -> None:
+    obs = group_observations(data, ipw=False)
+    stored = spill(obs, tmp_path / "g")
+    for method in ("als", "tabular"):
+        a = fit_model(method, obs, reward_rank=2, transition_rank=2, rng=0)
+        b = fit_model(method, stored, reward_rank=2, transition_rank=2, rng=0)
+        coords = data.actions[:50]
+        states = data.states[:50]
+        np.testing.assert_array_equal(a.reward_at(states, coords), b.reward_at(states, coords))
+        np.testing.assert_array_equal(
+            a.next_state_probs(states, coords), b.next_state_probs(states, coords)
+        )
+
+
+def test_the_owner_lives_as_long_as_a_stored_state(data, tmp_path: Path) -> None:
+    """``fit`` passes its temporary directory: the files outlive every stored state."""
+    import weakref
+
+    class Owner:
+        pass
+
+    owner = Owner()
+    alive = weakref.ref(owner)
+    stored = spill(group_observations(data), tmp_path / "g", owner)
+    merged = merge_spilled([stored], tmp_path / "all", owner)
+    del owner, stored
+    gc.collect()
+    assert alive() is not None
+    assert merged.states[0].counts.sum() == group_observations(data).states[0].counts.sum()
+    del merged
+    gc.collect()
+    assert alive() is None
+
+
+def test_the_grouped_baseline_is_the_whole_tabular_model_scored(data, tmp_path: Path) -> None:
+    """score_heldout's baseline on groupings, fitted a state at a time, is heldout_metrics
+    of the tabular model of every state, to the last bit."""
+    from tesseract_mb.estimators.heldout import (
+        BASELINE_METHOD,
+        BASELINE_OPTIONS,
+        _grouped_baseline,
+        heldout_metrics,
+    )
+
+    test_rows = np.arange(data.n_samples) % 4 == 0
+    train = spill(group_observations(data.subset(~test_rows), ipw=False), tmp_path / "train")
+    test = group_observations(data.subset(test_rows), ipw=False)
+    model = fit_model(BASELINE_METHOD, train, **BASELINE_OPTIONS)
+    want = heldout_metrics(model, test, method="baseline")
+    got, seconds = _grouped_baseline(train, test)
+    assert seconds >= 0
+    for name in ("method", "reward_rmse", "next_state_loglik", "next_state_tv", "clipped_fraction"):
+        assert getattr(got, name) == getattr(want, name), name
+
+
+def test_merge_spilled_drops_the_stored_parts_files_when_asked(data, tmp_path: Path) -> None:
+    half = np.arange(data.n_samples) % 2 == 0
+    a = spill(group_observations(data.subset(half)), tmp_path / "a")
+    b = spill(group_observations(data.subset(~half)), tmp_path / "b")
+    kept = merge_spilled([a, b], tmp_path / "kept")
+    assert (tmp_path / "a").exists()
+    merged = merge_spilled([a, b], tmp_path / "all", drop=True)
+    assert not (tmp_path / "a").exists()
+    assert not (tmp_path / "b").exists()
+    for x, y in zip(merged.states, kept.states, strict=True):
+        assert_same_state(x, y)
+
+
+def test_bad_spillers_and_parts_are_named(data, tmp_path: Path) -> None:
+    from tesseract_mb.estimators.stored import Spiller
+    from tesseract_mb.estimators.streaming import group_split, split_key
+
+    with pytest.raises(ValueError, match="'threshold' parameter of Spiller"):
+        Spiller(tmp_path, threshold=-1)
+    with pytest.raises(TypeError, match="'spiller' parameter of group_split must be"):
+        group_split([(0, data)], 0.1, split_key(0), spiller=str(tmp_path))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="'parts' parameter of merge_spilled must not be empty"):
+        merge_spilled([], tmp_path / "x")
