@@ -11,10 +11,12 @@ docstrings of the tests that print them.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -1076,6 +1078,55 @@ def test_fits_of_a_cut_problem_are_those_of_the_uncut_one(
         return
     assert cut_cv.ridge == whole_cv.ridge
     np.testing.assert_allclose(to_dense(cut_cv.cp), to_dense(whole_cv.cp), rtol=1e-6, atol=1e-8)
+
+
+@pytest.mark.parametrize("variant", ["scalar", "simplex", "blocks-trailing"])
+def test_paged_fits_are_those_held_in_memory_to_the_last_bit(
+    variant: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """Under paged_fits, a cut problem's arrays live on files whose pages every pass hands
+    back: fit_cp_als, fit_cp_als_cv and refit_cp_als give the in-memory fits bit for bit."""
+    import tesseract_mb.estimators._als_problem as problem_module
+    from tesseract_mb._paged import Arena
+    from tesseract_mb.estimators.als import fit_cp_als_cv, paged_fits, refit_cp_als
+
+    pb = VARIANTS[variant]()
+    kw = dict(counts=pb["counts"], simplex_rows=pb.get("simplex", False), rng=3)
+    args = (pb["coords"], pb["values"], pb["shape"], 2)
+    monkeypatch.setattr(problem_module, "PIECE_ROWS", 9)
+    runs = []
+    for paged in (False, True):
+        with contextlib.ExitStack() as stack:
+            if paged:
+                assert stack.enter_context(paged_fits(tmp_path)) == Arena.available()
+                assert problem_module._ARENA is not None or not Arena.available()
+            plain = fit_quietly(pb, 2, ridge=1e-3, max_iter=60, rng=3)
+            cv = fit_cp_als_cv(*args, **kw)
+            re = refit_cp_als(*args[:3], cv, **kw)
+            if paged and Arena.available():  # the problems were paged
+                problem = problem_module._Problem(
+                    np.asarray(pb["coords"]),
+                    np.asarray(pb["values"], dtype=float).reshape(len(pb["coords"]), -1),
+                    np.ones(len(pb["coords"])),
+                    pb["shape"],
+                    False,
+                    False,
+                )
+                assert len(problem.pieces) > problem_module.RESIDENT_PIECES
+                assert Arena.holds(problem.idx)
+                assert Arena.holds(problem.pieces[-1].w)
+                assert problem.pieces[0]._kept
+                assert not problem.pieces[-1]._kept
+        runs.append((plain, cv, re))
+    assert problem_module._ARENA is None
+    assert list(tmp_path.iterdir()) == []  # the files are unlinked once mapped
+    (plain, cv, re), (p_plain, p_cv, p_re) = runs
+    np.testing.assert_array_equal(p_plain.losses, plain.losses)
+    for a, b in ((p_plain.cp, plain.cp), (p_cv.cp, cv.cp), (p_re.cp, re.cp)):
+        np.testing.assert_array_equal(a.weights, b.weights)
+        for f, g in zip(a.factors, b.factors, strict=True):
+            np.testing.assert_array_equal(f, g)
+    np.testing.assert_array_equal(p_cv.scores, cv.scores)
 
 
 def test_unfolding_gram_sums_repeated_entries_and_shared_columns() -> None:

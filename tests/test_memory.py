@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from tesseract_mb._memory import _malloc_trim, release_memory
+from tesseract_mb._paged import Arena
 
 
 def _rss() -> int:
@@ -40,3 +41,29 @@ def test_release_memory_is_harmless_without_glibc(monkeypatch: pytest.MonkeyPatc
 
     monkeypatch.setattr(_memory, "_malloc_trim", lambda: None)
     assert release_memory() is False
+
+
+@pytest.mark.skipif(not Arena.available(), reason="needs MADV_DONTNEED")
+def test_an_arena_array_hands_its_pages_back_and_keeps_its_data(tmp_path) -> None:
+    """Arena.release drops a mapped array's pages from the resident set; reading it again
+    gives the same data (the file keeps them); other arrays are never touched."""
+    arena = Arena(tmp_path)
+    a = arena.empty((2**21,))  # 16 MiB
+    a[:] = np.arange(a.size, dtype=float)
+    assert list(tmp_path.iterdir()) == []  # unlinked once mapped
+    assert Arena.holds(a)
+    assert Arena.holds(a[10:20])
+    before = _rss()
+    Arena.release(a)
+    assert before - _rss() > 12 * 2**20  # (partial pages at the ends stay)
+    np.testing.assert_array_equal(a[::4096], np.arange(0, a.size, 4096, dtype=float))
+    Arena.release(a[: a.size // 2])  # a view: its whole pages only
+    assert a[a.size // 2 - 1] == a.size // 2 - 1
+    plain = np.ones(2**20)
+    assert not Arena.holds(plain)
+    Arena.release(plain, None)  # not an arena's: left alone (not zeroed)
+    assert plain.min() == 1.0
+    copied = arena.copy(np.arange(12.0).reshape(3, 4))
+    assert Arena.holds(copied)
+    np.testing.assert_array_equal(copied, np.arange(12.0).reshape(3, 4))
+    assert arena.empty((0, 3)).shape == (0, 3)  # no map for no elements

@@ -9,20 +9,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import tesseract_mb.estimators.stored as stored_module
 from tesseract_mb import Dataset, generate_mmdp, random_policy, sample_transitions
 from tesseract_mb.estimators.observations import (
     Observations,
     StateObservations,
+    _Merger,
     group_observations,
     merge_observations,
 )
 from tesseract_mb.estimators.registry import fit_model
 from tesseract_mb.estimators.stored import (
+    Spiller,
     StoredStateObservations,
+    merge_ranges,
     merge_spilled,
     spill,
     spill_state,
 )
+from tesseract_mb.sparse import row_keys
 
 FIELDS = (
     "coords",
@@ -108,6 +113,65 @@ def test_merge_spilled_is_merge_observations(data, tmp_path: Path) -> None:
     whole = group_observations(data)
     for a, b in zip(got.states, whole.states, strict=True):
         assert_same_state(a, b)
+
+
+@pytest.mark.parametrize("ipw", [True, False])
+def test_range_merges_are_the_whole_merge_to_the_last_bit(
+    data, tmp_path: Path, ipw: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """merge_ranges in ranges of 7 rows, of stored, segmented and in-memory parts: the
+    merge of the whole parts; a segmented state reads back rows and keys as one file."""
+    monkeypatch.setattr(stored_module, "MERGE_ROWS", 7)
+    n = data.n_samples
+    bounds = [0, n // 5, n // 2, n]
+    parts = [group_observations(data.subset((np.arange(n) >= a) & (np.arange(n) < b)), ipw=ipw)
+             for a, b in zip(bounds[:-1], bounds[1:], strict=False)]  # fmt: skip
+    want = merge_observations(parts)
+    s = 1
+    first = merge_ranges([parts[0].states[s], parts[1].states[s]], tmp_path / "m1")
+    assert first._segments is not None
+    assert len(first._segments) > 2  # ranges of 7 rows
+    assert_same_state(first, merge_observations(parts[:2]).states[s])
+    stored = spill_state(parts[2].states[s], tmp_path / "p2")
+    got = merge_ranges([first, stored, parts[2].states[s]], tmp_path / "m2")  # p2 twice
+    twice = merge_observations([*parts, group_observations(
+        data.subset(np.arange(n) >= bounds[2]), ipw=ipw)]).states[s]  # fmt: skip
+    assert_same_state(got, twice)
+    one = merge_ranges([first, stored], tmp_path / "m3")
+    assert_same_state(one, want.states[s])
+    np.testing.assert_array_equal(one.keys(), row_keys(want.states[s].coords, one.shape))
+    lo, hi = 5, min(40, one.n_distinct)
+    part = one.rows(lo, hi)
+    for name in FIELDS:
+        x = getattr(want.states[s], name)
+        if x is not None:
+            np.testing.assert_array_equal(getattr(part, name), x[lo:hi], err_msg=name)
+    assert merge_ranges([one], tmp_path / "m4") is one  # nothing to merge
+    assert not (tmp_path / "m4").exists()
+
+
+def test_a_spiller_keeps_large_merges_as_runs_and_merges_them_once(
+    data, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Spiller(threshold=0): every merge writes its in-memory parts as runs (nothing is
+    merged on disk); stored() merges each state's runs once and removes their files."""
+    monkeypatch.setattr(stored_module, "MERGE_ROWS", 11)
+    chunks = [data.subset((np.arange(data.n_samples) // 500) == k) for k in range(8)]
+    sp = Spiller(tmp_path / "spill", threshold=0)
+    merger = _Merger(sp.merge)
+    for chunk in chunks:
+        merger.add(group_observations(chunk))
+    result = merger.result()
+    runs = result.states[0]
+    assert type(runs).__name__ == "_Runs"
+    assert len(runs.parts) == 8  # every chunk's grouping written once, none merged
+    final = sp.stored(result)
+    want = group_observations(data)
+    for a, b in zip(final.states, want.states, strict=True):
+        assert isinstance(a, StoredStateObservations)
+        assert_same_state(a, b)
+    left = sorted(p.name for p in (tmp_path / "spill").iterdir())
+    assert left == [final.states[0]._dir.parent.name]  # the runs' files are gone
 
 
 def test_a_model_fitted_from_stored_states_is_the_in_memory_one(data, tmp_path: Path) -> None:

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ..estimators.als import paged_fits
 from ..estimators.files import save_model
 from ..estimators.heldout import score_heldout
 from ..estimators.registry import Estimator, chooses_ranks, fit_model, get_estimator
@@ -194,6 +195,14 @@ def _refit(
     return model, time.perf_counter() - start
 
 
+def _paged(data: FitData) -> contextlib.AbstractContextManager[Any]:
+    """A streamed log's large ALS problems keep their arrays in its temporary directory,
+    beside its stored groupings (`paged_fits`), so a fit's memory does not grow with them."""
+    if data.store is None:
+        return contextlib.nullcontext()
+    return paged_fits(data.store.name)
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     _check_output(args.output, inputs=[args.data], suffixes=[".npz"])
     method = args.method
@@ -202,7 +211,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     k1, k2 = _default_ranks(method, args.reward_rank, args.transition_rank, options[method])
     _check_auto_ranks(k1, k2, [method], "--reward-rank", "--transition-rank")
     # closing: a streamed log's stored groupings are removed, whatever happens
-    with contextlib.closing(load_fit_data(args, method, options[method])) as data:
+    with contextlib.closing(load_fit_data(args, method, options[method])) as data, _paged(data):
         _, skipped = _runnable([method], data.train, options)
         if skipped:
             raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))

@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _parallel
+from .._paged import Arena
 from ..cp import CPTensor, as_cp, cp_shape
 from ..exceptions import ConvergenceWarning
 from ._als_problem import _Problem, _Work
@@ -218,22 +219,29 @@ def _descend(
     the sweeps early.
     """
     max_iter, tol = stop
-    loss, pred, _ = _objective(st, pb, ridge, ws)
+    # A paged problem's fitted values go to three sets of arrays on its arena, reused: the
+    # last sweep's (pred), this sweep's and its extrapolation's; in memory, fresh arrays.
+    slots = pb.fit_slots(3)
+    held = [0, 1, 2]  # slots[held[0]]: pred; [1]: the sweep's; [2]: the extrapolation's
+    loss, pred, _ = _objective(st, pb, ridge, ws, None if slots is None else slots[held[0]])
     losses = [loss]
     converged = False
     beta, beta_max = 0.5, 1.0
     above = 0
     for _ in range(max_iter):
         prev = _copy_state(st) if accelerate else None
-        loss, new, free = _sweep(st, pb, ridge, ws)
+        loss, new, free = _sweep(st, pb, ridge, ws, None if slots is None else slots[held[1]])
         if prev is not None:
             # Extrapolation (Ang & Gillis' HER): try st + beta (st - prev); keep it only
             # if it lowers the objective, so the loss still never increases. It shortens
             # the swamps of ALS on nearly collinear factors.
             trial = _extrapolate(st, prev, beta)
-            t_loss, t_pred, t_free = _objective(trial, pb, ridge, ws)
+            t_loss, t_pred, t_free = _objective(
+                trial, pb, ridge, ws, None if slots is None else slots[held[2]]
+            )
             if t_loss < loss:
                 st, loss, new, free = trial, t_loss, t_pred, t_free
+                held[1], held[2] = held[2], held[1]
                 beta = min(beta_max, 1.05 * beta)
                 beta_max = min(1.0, 1.01 * beta_max)
             else:
@@ -248,7 +256,9 @@ def _descend(
         for p, q in zip(pred, new, strict=True):
             p -= q
             change += float(np.vdot(p, p))
+            Arena.release(p, q)  # of a paged problem (`paged_fits`); else nothing
         pred = new
+        held[0], held[1] = held[1], held[0]
         # A fit whose free components died (their fitted power is at rounding level) sits
         # at a fixed point of ridge ALS: the next sweeps keep it there.
         if change <= tol * tol * _power(new) or free <= 1e-20 * pb.free_power:
@@ -263,4 +273,8 @@ def _descend(
 
 def _power(parts: list[NDArray[np.float64]]) -> float:
     """The squared norm of the pieces' arrays, summed."""
-    return sum(float(np.vdot(p, p)) for p in parts)
+    total = 0.0
+    for p in parts:
+        total += float(np.vdot(p, p))
+        Arena.release(p)
+    return total

@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from ..cp import CPTensor, constant_cp, evaluate, evaluate_fibers, norm
 from ._als_descent import CPFit, _fit, _Watch
-from ._als_problem import _Problem
+from ._als_problem import _Problem, abs_max
 
 __all__ = ["EXTRAPOLATION_GUARD", "_extrapolates", "_refit", "_ridge_path"]
 
@@ -34,10 +34,13 @@ def _refit(
     """
     if isinstance(chosen, CPFit):
         fit = _fit(pb, rank, ridge, chosen.cp, 1, *stop, rng, warn=True).fit
-        if _extrapolates(fit.cp, float(np.abs(pb.y).max())):
+        y_max = abs_max(pb.y)
+        pb.release()
+        if _extrapolates(fit.cp, y_max):
             fit = chosen  # the refit drifted into a wild extrapolation: keep the validated fit
         return fit
     full = _constant_cp(pb.y, pb.c, pb.shape, pb.trailing, pb.simplex_rows)
+    pb.release()
     return CPFit(
         cp=full, n_iter=0, losses=np.array([np.nan]), converged=True, ridge=math.inf, restart=0
     )
@@ -64,9 +67,11 @@ def _ridge_path(
     # estimate that scarce data can always afford, and the fallback when every ALS fit
     # overfits or collapses towards zero (a fixed point of ridge ALS).
     const = _constant_cp(pb.y, pb.c, pb.shape, trailing, simplex_rows)
-    y_max = float(np.abs(pb.y).max()) if pb.y.size else 0.0
+    y_max = abs_max(pb.y)
     scores = np.full(grid.size + 1, np.inf)
     scores[0] = _score(const, val_pb.idx, val_pb.y, val_pb.c, trailing)
+    pb.release()  # of a paged problem (`paged_fits`); else nothing
+    val_pb.release()
     candidates: list[CPTensor | CPFit | None] = [const] + [None] * grid.size
     warm: str | CPTensor = init
     last, rises = math.inf, 0  # the previous live fit's score; rises in a row since

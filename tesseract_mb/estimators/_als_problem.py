@@ -8,8 +8,12 @@ matrices of the zero-filled unfoldings behind the SVD start (`unfolding_gram`). 
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import functools
 import math
+import os
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -17,6 +21,7 @@ import numpy as np
 import scipy.sparse
 from numpy.typing import ArrayLike, NDArray
 
+from .._paged import Arena
 from .._validation import MAX_RANK, SHAPE, Checked, Int, as_real, check_index_rows
 from ..sparse import row_keys
 
@@ -32,6 +37,8 @@ __all__ = [
     "_add_up",
     "_check_problem",
     "_check_simplex",
+    "abs_max",
+    "paged_fits",
     "unfolding_gram",
 ]
 
@@ -145,6 +152,36 @@ _PAIRWISE_MAX_RANK = 3
 #: 2^17 rows: the buffers of a rank-2 sweep are about 20 MB.
 PIECE_ROWS = 2**17
 
+#: Where problems of more than one piece keep their per-observation arrays (`paged_fits`).
+_ARENA: Arena | None = None
+
+#: The first pieces of a paged problem stay in memory while it is swept (their pages are
+#: handed back only between the phases of a fit, see `_Problem.release`): a problem of at
+#: most this many pieces sweeps as fast as unpaged, a larger one holds this many pieces'
+#: arrays and pages the rest, so what it holds does not grow with its size.
+RESIDENT_PIECES = 2
+
+
+@contextlib.contextmanager
+def paged_fits(directory: str | os.PathLike[str] | None = None) -> Iterator[bool]:
+    """Within the block, CP-ALS problems of more than `PIECE_ROWS` observations keep their
+    per-observation arrays in files under ``directory`` (`tesseract_mb._paged.Arena`), and
+    each piece's pages are handed back once a sweep is done with it.
+
+    A fit then holds about one piece's arrays, however many observations it has, and reads
+    the others from the page cache (or the disk) on every pass; its results are those of
+    the same fit in memory, to the last bit. Small problems are not paged. Yields whether
+    paging is on (False where the platform cannot drop mapped pages: nothing changes).
+    Set for every thread: `fit` wraps its fits in it, with its temporary directory.
+    """
+    global _ARENA
+    before = _ARENA
+    _ARENA = Arena(directory) if Arena.available() else None
+    try:
+        yield _ARENA is not None
+    finally:
+        _ARENA = before
+
 
 class _Work:
     """The (k, m) buffers of one problem and rank, reused by every sweep, restart and ridge.
@@ -237,6 +274,12 @@ class _Problem:
     _cuts: list[tuple[int, int, tuple[_Problem, NDArray[np.intp]]]] | None = None
     cols: list[NDArray[np.intp]] = field(init=False)
     _pieces: list[_Problem] | None = field(init=False, default=None)  # None: one piece
+    #: Where a paged problem (`paged_fits`) and its pieces keep their per-observation arrays.
+    _arena: Arena | None = field(init=False, default=None)
+    _slots: list[list[NDArray[np.float64]]] = field(init=False, default_factory=list)
+    #: A paged problem's resident piece: its pages stay while sweeps pass over it (only the
+    #: whole problem's `release`, between the phases of a fit, hands them back).
+    _kept: bool = field(init=False, default=False)
     _svd_dirs: dict[int, NDArray[np.float64]] = field(init=False, default_factory=dict)
     _sweep_blocks: dict[bool, list[_Block]] = field(init=False, default_factory=dict)
     _cells: dict[bool, list[_Cells]] = field(init=False, default_factory=dict)
@@ -244,17 +287,22 @@ class _Problem:
     _blocks: list[tuple[tuple[int, ...], NDArray[np.intp]]] | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
+        m, cuts = self.m, self._cuts
+        if cuts is None and m > PIECE_ROWS:
+            cuts = [(lo, min(lo + PIECE_ROWS, m), None) for lo in range(0, m, PIECE_ROWS)]
+        if cuts is not None and len(cuts) <= 1:  # one piece (or no rows): itself
+            self._parent, cuts = (cuts[0][2] if cuts else None), None
+        if cuts is not None and _ARENA is not None:  # paged: the arrays go to files
+            arena = self._arena = _ARENA
+            self.idx, self.y, self.c = (
+                a if arena.holds(a) else arena.copy(a) for a in (self.idx, self.y, self.c)
+            )
         # Views of idx's columns, not copies: only the set-up reads them (block indices,
         # counting sorts, unfolding Grams); what the sweeps gather through is each block's
         # own contiguous index (`blocks`, `sweep_blocks`), a copy of the column only for a
         # block of one mode. Blocks of several modes (n = 6, |U| = 10: two blocks of three)
         # save 8 bytes per entry and mode.
         self.cols = [self.idx[:, i].astype(np.intp, copy=False) for i in range(self.n)]
-        m, cuts = self.m, self._cuts
-        if cuts is None and m > PIECE_ROWS:
-            cuts = [(lo, min(lo + PIECE_ROWS, m), None) for lo in range(0, m, PIECE_ROWS)]
-        if cuts is not None and len(cuts) <= 1:  # one piece (or no rows): itself
-            self._parent, cuts = (cuts[0][2] if cuts else None), None
         if cuts is None:
             return
         self._pieces = [
@@ -269,6 +317,45 @@ class _Problem:
             )
             for lo, hi, link in cuts
         ]
+        for j, piece in enumerate(self._pieces):
+            piece._arena, piece._kept = self._arena, j < RESIDENT_PIECES
+
+    def keep(self, a: NDArray[Any]) -> NDArray[Any]:
+        """``a``, or for a paged problem a copy of it on the arena (its pages handed back)."""
+        return a if self._arena is None else self._arena.copy(a)
+
+    def fit_slots(self, count: int) -> list[list[NDArray[np.float64]]] | None:
+        """For a paged problem, ``count`` sets of (d, m) arrays, one per piece, on the arena,
+        for the fitted values of its sweeps (made once, reused by every fit); else None."""
+        if self._arena is None:
+            return None
+        d = self.y.shape[1]
+        while len(self._slots) < count:
+            self._slots.append(
+                [_empty(None if p._kept else p._arena, (d, p.m)) for p in self.pieces]
+            )
+        return self._slots[:count]
+
+    def release(self, kept: bool = False) -> None:
+        """Hand back the pages of a paged problem's arrays and its pieces' (`paged_fits`);
+        the data stay in their files. Nothing for a problem held in memory; of a resident
+        piece only the observations (which its sweeps do not read), unless ``kept`` (a
+        whole problem's release includes everything)."""
+        if self._arena is None:
+            return
+        arrays: list[NDArray[Any] | None] = [self.idx, self.y, self.c]
+        if self._kept and not kept:
+            self._arena.release(*arrays)
+            return
+        arrays += [self.__dict__.get(k) for k in ("w", "yw")]
+        arrays += [col for _, col in self._blocks or ()]
+        for blocks in self._sweep_blocks.values():
+            arrays += [a for b in blocks for a in (b.col, b.groups.perm, b.yw)]
+        if self._parent is not None:
+            arrays.append(self._parent[1])
+        self._arena.release(*arrays)
+        for piece in self._pieces or ():
+            piece.release(kept=True)
 
     @property
     def pieces(self) -> list[_Problem]:
@@ -282,24 +369,31 @@ class _Problem:
         """sqrt(c), (m,)."""
         if len(self.pieces) > 1:
             return np.concatenate([p.w for p in self.pieces])
-        return np.sqrt(self.c)
+        return self.keep(np.sqrt(self.c))
 
     @functools.cached_property
     def yw(self) -> NDArray[np.float64]:
         """w y as a C-contiguous (d, m) array."""
         if len(self.pieces) > 1:
             return np.concatenate([p.yw for p in self.pieces], axis=1)
-        return np.ascontiguousarray(self.y.T * self.w[None, :])
+        return self.keep(np.ascontiguousarray(self.y.T * self.w[None, :]))
 
     @functools.cached_property
     def yw_w(self) -> NDArray[np.float64]:
         """sum_j c_j y_j (d,), summed over the pieces (as w y w)."""
-        return _add_up([p.yw @ p.w for p in self.pieces])
+        return _add_up([p.yw @ p.w for p in self.passing()])
 
     @functools.cached_property
     def data_power(self) -> float:
         """||w y||^2, summed over the pieces."""
-        return sum(float(np.vdot(p.yw, p.yw)) for p in self.pieces)
+        return sum(float(np.vdot(p.yw, p.yw)) for p in self.passing())
+
+    def passing(self) -> Iterator[_Problem]:
+        """The pieces in order, each one's pages handed back once the next is asked for
+        (or the loop ends), for a pass that is done with a piece when it moves on."""
+        for piece in self.pieces:
+            yield piece
+            piece.release()
 
     def sweep_blocks(self, rank: int) -> list[_Block]:
         """The `_Block` s of a sweep at ``rank``: `blocks` up to rank `_PAIRWISE_MAX_RANK`,
@@ -312,7 +406,7 @@ class _Problem:
             layout = (
                 self.blocks()
                 if joint
-                else [((j,), np.ascontiguousarray(c)) for j, c in enumerate(self.cols)]
+                else [((j,), self.keep(np.ascontiguousarray(c))) for j, c in enumerate(self.cols)]
             )
             sizes = [tuple(self.shape[i] for i in modes) for modes, _ in layout]
             if self._parent is not None:
@@ -321,23 +415,29 @@ class _Problem:
                     b.groups.subset(new_row, col)
                     for b, (_, col) in zip(parent.sweep_blocks(rank), layout, strict=True)
                 ]
+                parent.release(kept=True)  # a subset's parent is not swept meanwhile
             else:
                 groups = [
                     _Groups.build(col, math.prod(sz))
                     for (_, col), sz in zip(layout, sizes, strict=True)
                 ]
+            if self._arena is not None:
+                groups = [dataclasses.replace(g, perm=self.keep(g.perm)) for g in groups]
             yw = None if self.trailing else self.yw
-            self._sweep_blocks[joint] = [
+            blocks = [
                 _Block.of(modes, sz, col, g, yw)
                 for (modes, col), sz, g in zip(layout, sizes, groups, strict=True)
             ]
+            if self._arena is not None and yw is not None:
+                blocks = [dataclasses.replace(b, yw=self.keep(b.yw)) for b in blocks]
+            self._sweep_blocks[joint] = blocks
         return self._sweep_blocks[joint]
 
     def cells(self, rank: int) -> list[_Cells]:
         """Per block of a sweep at ``rank``, the cells observed in any piece (`_Cells`)."""
         joint = rank <= _PAIRWISE_MAX_RANK
         if joint not in self._cells:
-            per_piece = [p.sweep_blocks(rank) for p in self.pieces]
+            per_piece = [p.sweep_blocks(rank) for p in self.passing()]
             out = []
             for b, blk in enumerate(per_piece[0]):
                 if len(per_piece) == 1:
@@ -385,18 +485,30 @@ class _Problem:
                 if cnt:
                     new_row = np.full(piece.m, -1, dtype=np.intp)
                     new_row[rows[lo : lo + cnt] - starts[j]] = np.arange(cnt)
-                    cuts.append((lo, lo + cnt, (piece, new_row)))
+                    cuts.append((lo, lo + cnt, (piece, self.keep(new_row))))
                     lo += cnt
         return _Problem(
-            self.idx[rows],
-            self.y[rows],
-            self.c[rows],
+            self._take(self.idx, rows),
+            self._take(self.y, rows),
+            self._take(self.c, rows),
             self.shape,
             self.trailing,
             self.simplex_rows,
             link,
             cuts,
         )
+
+    def _take(self, a: NDArray[Any], rows: NDArray[np.intp]) -> NDArray[Any]:
+        """``a[rows]``; for a paged problem gathered onto the arena a piece at a time (the
+        rows of a cut problem's subset come piece by piece, see `subset`)."""
+        if self._arena is None:
+            return a[rows]
+        out = self._arena.empty((rows.shape[0], *a.shape[1:]), a.dtype)
+        for lo in range(0, rows.shape[0], PIECE_ROWS):
+            part = rows[lo : lo + PIECE_ROWS]
+            np.take(a, part, axis=0, out=out[lo : lo + PIECE_ROWS])
+            self._arena.release(out[lo : lo + PIECE_ROWS], a[part.min() : part.max() + 1])
+        return out
 
     def work(self, rank: int) -> _Work:
         """The shared work buffers at ``rank``, one (largest) piece long (`_Work.sized`)."""
@@ -425,13 +537,14 @@ class _Problem:
                     joint = joint * self.shape[nxt] + self.cols[nxt]
                     size *= self.shape[nxt]
                     modes.append(nxt)
-                self._blocks.append((tuple(modes), np.ascontiguousarray(joint)))
+                self._blocks.append((tuple(modes), self.keep(np.ascontiguousarray(joint))))
                 i += len(modes)
         return self._blocks
 
     def intercept(self) -> NDArray[np.float64]:
         """q_0 of the constant fit: the count-weighted mean row (renormalised)."""
         q0 = (self.c @ self.y) / self.c.sum()
+        self.release()
         return q0 + (1.0 - q0.sum()) / q0.shape[0]
 
     @functools.cached_property
@@ -439,23 +552,39 @@ class _Problem:
         """The starting q_0 (the intercept, or zeros) and the rms of the rest of the data."""
         d = self.y.shape[1]
         q0 = self.intercept() if self.simplex_rows else np.zeros(d)
-        target = self.y - q0[None, :]
-        rms = float(np.sqrt(np.average(np.sum(target**2, axis=1), weights=self.c) / max(d, 1)))
+        if self._pieces is None:
+            target = self.y - q0[None, :]
+            mean = np.average(np.sum(target**2, axis=1), weights=self.c)
+        else:  # piece by piece: no (m, d) temporaries
+            total = 0.0
+            for p in self.passing():
+                total += float(np.multiply(np.sum((p.y - q0[None, :]) ** 2, axis=1), p.c).sum())
+            mean = total / float(self.c.sum())
+        rms = float(np.sqrt(mean / max(d, 1)))
+        self.release()
         return q0, rms or 1.0
 
     @functools.cached_property
     def free_power(self) -> float:
         """sum_j c_j ||y_j - q_0||^2 (q_0 the starting intercept, zero without simplex rows)."""
         q0 = self.start[0]
-        return float(np.sum(self.c @ (self.y - q0[None, :]) ** 2))
+        power = 0.0
+        for p in self.passing():  # one piece: the whole problem's sum, as always
+            power += float(np.sum(p.c @ (p.y - q0[None, :]) ** 2))
+        return power
 
     def svd_directions(self, mode: int) -> NDArray[np.float64]:
         """Eigenvectors (descending) of the Gram matrix of the zero-filled unfolding, cached."""
         if not self._svd_dirs:
-            target = self.y - self.intercept()[None, :] if self.simplex_rows else self.y
-            for j, g in enumerate(_unfolding_grams(self.cols, target, self.shape)):
+            shift = self.intercept() if self.simplex_rows else None
+            for j, g in enumerate(_unfolding_grams(self.cols, self.y, self.shape, shift)):
                 self._svd_dirs[j] = np.linalg.eigh(g)[1][:, ::-1]
+            self.release()
         return self._svd_dirs[mode]
+
+
+def _empty(arena: Arena | None, shape: tuple[int, ...]) -> NDArray[np.float64]:
+    return np.empty(shape) if arena is None else arena.empty(shape)
 
 
 def _add_up(parts: list[NDArray[np.float64]]) -> NDArray[np.float64]:
@@ -488,11 +617,11 @@ def _check_problem(
         )
     if not np.all(np.isfinite(y)):
         raise ValueError(f"The 'values' parameter of {func} contains NaN or infinity.")
-    if np.max(np.abs(y)) > MAX_ABS_VALUE:
+    if abs_max(y) > MAX_ABS_VALUE:
         raise ValueError(
             f"The 'values' parameter of {func} must lie in [-{MAX_ABS_VALUE:.0e}, "
             f"{MAX_ABS_VALUE:.0e}] (their squares, summed over the samples, enter the normal "
-            f"equations). Got {float(np.max(np.abs(y))):.3g}; rescale them."
+            f"equations). Got {abs_max(y):.3g}; rescale them."
         )
     if counts is None:
         c = np.ones(m)
@@ -504,6 +633,11 @@ def _check_problem(
                 "not all zero."
             )
     return idx, y, c, trailing
+
+
+def abs_max(a: NDArray[np.float64]) -> float:
+    """max |a| (0 for no entries), without an |a| temporary as large as ``a``."""
+    return max(abs(float(a.max())), abs(float(a.min()))) if a.size else 0.0
 
 
 def _check_simplex(y: NDArray[np.float64], simplex_rows: bool, trailing: bool) -> None:
@@ -541,42 +675,89 @@ def unfolding_gram(
 
 
 def _unfolding_grams(
-    cols: list[NDArray[np.intp]], y: NDArray[np.float64], shape: tuple[int, ...]
+    cols: list[NDArray[np.intp]],
+    y: NDArray[np.float64],
+    shape: tuple[int, ...],
+    shift: NDArray[np.float64] | None = None,
 ) -> list[NDArray[np.float64]]:
-    """`unfolding_gram` of every joint-action mode, the column keys from one linear index."""
+    """`unfolding_gram` of every joint-action mode of the values ``y - shift``, the column
+    keys from one linear index (``shift`` is subtracted as rows are read, not up front)."""
     n = len(shape)
     if math.prod(shape) >= 2**62 or n == 1:
         idx = np.stack(cols, axis=1)
-        return [unfolding_gram(idx, y, shape, j) for j in range(n)]
+        target = y if shift is None else y - shift[None, :]
+        return [unfolding_gram(idx, target, shape, j) for j in range(n)]
     strides = [math.prod(shape[i + 1 :]) for i in range(n)]
     full = np.zeros(cols[0].shape[0], dtype=np.int64)
     for col, stride in zip(cols, strides, strict=True):
         full += col * stride
-    return [_mode_gram(cols[j], full - cols[j] * strides[j], y, shape[j]) for j in range(n)]
+    return [_mode_gram(cols[j], full - cols[j] * strides[j], y, shape[j], shift) for j in range(n)]
+
+
+#: Entries in columns shared with others that one sparse product of `_mode_gram` takes: the
+#: shared columns, in key order, are summed in runs of about this many entries (whole
+#: columns), so its COO and CSR arrays are O(_GRAM_CHUNK d), not O(m d). A problem with at
+#: most this many shared entries takes one product, as it did before the runs.
+_GRAM_CHUNK = 2**17
 
 
 def _mode_gram(
-    act: NDArray[Any], keys: NDArray[Any], y: NDArray[np.float64], size: int
+    act: NDArray[Any],
+    keys: NDArray[Any],
+    y: NDArray[np.float64],
+    size: int,
+    shift: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
-    """sum over columns (equal ``keys``) of x x^T, x the column's values at rows ``act``."""
+    """sum over columns (equal ``keys``) of x x^T, x the column's values (rows of y minus
+    ``shift``, if given) at rows ``act``."""
+    m, d = y.shape
     if keys.dtype == np.int64:
-        srt = np.sort(keys)
-        repeated = srt[1:][srt[1:] == srt[:-1]]
-        shared = np.isin(keys, repeated) if repeated.size else np.zeros(keys.shape[0], bool)
-    else:  # byte keys (more than 2^62 columns)
+        order = np.argsort(keys, kind="stable")
+        srt = keys[order]
+        same = srt[1:] == srt[:-1]
+        in_shared = np.zeros(m, dtype=bool)  # sorted position in a column of several
+        in_shared[1:] |= same
+        in_shared[:-1] |= same
+        del srt, same
+        ordered = order[in_shared]  # the shared entries, by key (stable: rows in order)
+        del order, in_shared
+    else:  # byte keys (more than 2^62 columns): one product, in the rows' order
         _, inv, per = np.unique(keys, return_inverse=True, return_counts=True)
-        shared = per[inv.ravel()] > 1
+        ordered = np.flatnonzero(per[inv.ravel()] > 1)
     out = np.zeros((size, size))
-    sq = np.einsum("ij,ij->i", y, y)
-    sq[shared] = 0.0
+    sq = np.empty(m)
+    for lo in range(0, m, _GRAM_CHUNK):
+        rows = _shifted(y[lo : lo + _GRAM_CHUNK], shift)
+        sq[lo : lo + _GRAM_CHUNK] = np.einsum("ij,ij->i", rows, rows)
+    sq[ordered] = 0.0
     out[np.diag_indices(size)] = np.bincount(act, weights=sq, minlength=size)
-    if shared.any():
-        d = y.shape[1]
-        _, sub = np.unique(keys[shared], return_inverse=True)
+    del sq
+    if ordered.size == 0:
+        return out
+    cuts = [0, ordered.size]
+    if keys.dtype == np.int64 and ordered.size > _GRAM_CHUNK:
+        # Runs of whole columns: cut where the key changes after about _GRAM_CHUNK entries.
+        k_sorted = keys[ordered]
+        starts = np.flatnonzero(np.r_[True, k_sorted[1:] != k_sorted[:-1]])
+        del k_sorted
+        cuts = [0]
+        while cuts[-1] < ordered.size:
+            nxt = int(np.searchsorted(starts, cuts[-1] + _GRAM_CHUNK, side="left"))
+            cuts.append(int(starts[nxt]) if nxt < starts.size else ordered.size)
+    elif keys.dtype == np.int64:  # one product, in the rows' order as it always was
+        ordered = np.sort(ordered)
+    for lo, hi in zip(cuts[:-1], cuts[1:], strict=True):
+        part = ordered[lo:hi]
+        _, sub = np.unique(keys[part], return_inverse=True)
         n_cols = int(sub.max()) + 1
         # Columns (other-mode key, t): duplicates are summed by the COO -> CSR conversion.
         keys_t = (sub.ravel()[:, None] * d + np.arange(d)[None, :]).ravel()
-        rows_t = np.repeat(act[shared], d)
-        x = scipy.sparse.csr_matrix((y[shared].ravel(), (rows_t, keys_t)), shape=(size, n_cols * d))
+        rows_t = np.repeat(act[part], d)
+        vals = _shifted(y[part], shift).ravel()
+        x = scipy.sparse.csr_matrix((vals, (rows_t, keys_t)), shape=(size, n_cols * d))
         out += (x @ x.T).toarray()
     return out
+
+
+def _shifted(rows: NDArray[np.float64], shift: NDArray[np.float64] | None) -> NDArray[np.float64]:
+    return rows if shift is None else rows - shift[None, :]

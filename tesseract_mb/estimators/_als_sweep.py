@@ -13,6 +13,7 @@ import numpy as np
 import tensorly as tl
 from numpy.typing import NDArray
 
+from .._paged import Arena
 from ._als_problem import _PAIRWISE_MAX_RANK, _add_up, _Block, _Cells, _Problem, _Work
 
 __all__ = ["_State", "_objective", "_rebalance", "_sweep"]
@@ -174,14 +175,19 @@ def _tables(st: _State, cells: list[_Cells]) -> list[NDArray[np.float64]]:
 
 
 def _objective(
-    st: _State, pb: _Problem, ridge: float, ws: _Work
+    st: _State,
+    pb: _Problem,
+    ridge: float,
+    ws: _Work,
+    out: list[NDArray[np.float64]] | None = None,
 ) -> tuple[float, list[NDArray[np.float64]], float]:
     """`_piece_loss` of the state from scratch, summed over the pieces: objective, weighted
-    fitted values w T(u_j, .) (d, m) of each piece and the power of their free part."""
+    fitted values w T(u_j, .) (d, m) of each piece (written to ``out``'s arrays, one per
+    piece, if given) and the power of their free part."""
     layout = pb.pieces[0].blocks()
     tables = [tl.tenalg.khatri_rao([st.a[i] for i in modes]) for modes, _ in layout]
     resid, free, fits = 0.0, 0.0, []
-    for piece in pb.pieces:
+    for piece in pb.passing():
         wsp = ws.sized(piece.m)
         x = wsp.z
         for b, (_, col) in enumerate(piece.blocks()):
@@ -191,10 +197,12 @@ def _objective(
                 _gather(tables[b], col, wsp.gath)
                 x *= wsp.gath
         x *= piece.w
-        fitted = st.c @ x
+        fitted = st.c @ x if out is None else np.matmul(st.c, x, out=out[len(fits)])
         r, f = _piece_loss(piece, fitted, st.q0)
         resid, free = resid + r, free + f
         fits.append(fitted)
+        if out is not None:
+            Arena.release(fitted)
     pen = sum(float(np.vdot(f, f)) for f in st.a)
     if pb.trailing:
         pen += float(np.vdot(st.c, st.c))
@@ -214,10 +222,14 @@ def _piece_loss(
 
 
 def _sweep(
-    st: _State, pb: _Problem, ridge: float, ws: _Work
+    st: _State,
+    pb: _Problem,
+    ridge: float,
+    ws: _Work,
+    out: list[NDArray[np.float64]] | None = None,
 ) -> tuple[float, list[NDArray[np.float64]], float]:
     """One ALS sweep over every mode, block by block (`_Block`); returns `_objective`'s
-    triple after it.
+    triple after it (the fitted values in ``out``'s arrays, if given).
 
     Per block, the other blocks' row products of each piece come from a prefix (updated
     blocks) and a suffix (blocks not yet updated) product of gathered block tables, and the
@@ -270,13 +282,22 @@ def _sweep(
     for f, sc in zip(st.a + ([st.c] if trailing else []), acc, strict=True):
         f *= sc
     coef = st.c * d_all[None, :]
-    resid, free, fits = 0.0, 0.0, []
+    resid, free = 0.0, 0.0
+    fits: list[NDArray[np.float64]] = [] if out is None else list(out)
     for j in rows.order():
-        fitted = coef @ rows.x(j)
-        r, f = _piece_loss(pb.pieces[j], fitted, st.q0)
+        x = rows.x(j)
+        if out is None:
+            fitted = coef @ x
+            fits.append(fitted)
+        else:
+            fitted = np.matmul(coef, x, out=out[j])
+        piece = pb.pieces[j]
+        r, f = _piece_loss(piece, fitted, st.q0)
         resid, free = resid + r, free + f
-        fits.append(fitted)
-    if rows.reversed:
+        piece.release()
+        if out is not None:
+            Arena.release(fitted)
+    if rows.reversed and out is None:
         fits.reverse()
     return resid + ridge * float(np.sum(norms * norms)), fits, free
 
@@ -337,7 +358,7 @@ def _block_sums(
     cl = pb.cells(k)[b]
     cell_total: NDArray[np.float64] | None = None
     gram_total: NDArray[np.float64] | None = None
-    for j, piece in enumerate(pb.pieces):
+    for j, piece in enumerate(pb.passing()):
         blk = piece.sweep_blocks(k)[b]
         wsp = ws.sized(piece.m)
         o = (
@@ -467,6 +488,7 @@ def _update_trailing(
     for j in rows.order():
         x, piece = rows.x(j), pb.pieces[j]
         terms.append((x @ x.T, x @ piece.w, piece.yw @ x.T))
+        piece.release()
     xx, xw, yx = (_add_up([t[i] for t in terms]) for i in range(3))
     gram = xx * (d_all[:, None] * d_all[None, :])
     xw = xw * d_all  # sum_j c_j z_j

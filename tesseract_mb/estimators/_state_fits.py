@@ -263,11 +263,13 @@ def _fit_cp(
     refitted at its ridge, `refit_cp_als`). The values are computed here, when the task
     runs, not when it is planned: every state's tasks are planned at once, and the (m, |S|)
     next-state frequencies of all of them would be held until the last task ends."""
-    values = getattr(obs, target)
+    # The arrays are passed without a name here, and to the functions unwrapped from their
+    # validation (whose frame would hold them): a paged fit (`paged_fits`) copies them to
+    # its files and lets go of them, so they are not held while it fits.
     if isinstance(init, CVFit):
-        cv = refit_cp_als(
+        cv = refit_cp_als.__wrapped__(  # type: ignore[attr-defined]
             obs.coords,
-            values,
+            getattr(obs, target),
             obs.shape,
             init,
             counts=obs.counts,
@@ -275,9 +277,9 @@ def _fit_cp(
             rng=rng,
         )
         return cv.cp, cv.ridge
-    cv = fit_cp_als_cv(
+    cv = fit_cp_als_cv.__wrapped__(  # type: ignore[attr-defined]
         obs.coords,
-        values,
+        getattr(obs, target),
         obs.shape,
         rank,
         counts=obs.counts,

@@ -76,9 +76,9 @@ from ._als_path import EXTRAPOLATION_GUARD as EXTRAPOLATION_GUARD  # re-exported
 from ._als_path import _extrapolates as _extrapolates  # re-exported (tests)
 from ._als_path import _refit, _ridge_path
 from ._als_problem import MAX_ABS_VALUE as MAX_ABS_VALUE  # re-exported
+from ._als_problem import PIECE_ROWS, _check_simplex, paged_fits, unfolding_gram
 from ._als_problem import PROBLEM_CONSTRAINTS as PROBLEM_CONSTRAINTS  # re-exported (lm.py)
 from ._als_problem import _check_problem as _check_problem  # re-exported (lm.py)
-from ._als_problem import _check_simplex, unfolding_gram
 from ._als_problem import _Problem as _Problem  # re-exported (tests)
 
 __all__ = [
@@ -90,6 +90,7 @@ __all__ = [
     "ConvergenceWarning",
     "fit_cp_als",
     "fit_cp_als_cv",
+    "paged_fits",
     "refit_cp_als",
     "ridge_unit",
     "unfolding_gram",
@@ -293,6 +294,11 @@ def ridge_unit(values: ArrayLike, counts: ArrayLike | None, rank: int, order: in
     y2 = np.sum(y * y, axis=1) if y.ndim == 2 else y * y
     c = np.ones(y2.shape[0]) if counts is None else np.asarray(counts, dtype=float)
     power = float(np.average(y2, weights=c)) if c.sum() > 0 else 0.0
+    return _unit_of_power(power, rank, order)
+
+
+def _unit_of_power(power: float, rank: int, order: int) -> float:
+    """`ridge_unit` from the count-weighted mean power of the values."""
     if power <= 0:
         return 1.0
     tau2 = (np.sqrt(power) / rank) ** (2.0 / order)
@@ -381,6 +387,9 @@ def fit_cp_als_cv(
     split_rng, fit_rng = gen.spawn(2)
     full_pb = _Problem(idx, y, c, shape, trailing, simplex_rows)
     m = idx.shape[0]
+    # A paged problem (`paged_fits`) has its own copies on files: let go of the validated
+    # arrays (a copy of the caller's when their types differ) and of the caller's, held here.
+    del idx, y, c, coords, values, counts
     n_val = int(round(holdout * m))
     if n_val < 1 or m - n_val < 1:
         fit = _fit(full_pb, rank, float(grid[-1]), init, 1, max_iter, tol, fit_rng, warn=True).fit
@@ -462,6 +471,7 @@ def refit_cp_als(
             f"got a fit of shape {got}."
         )
     pb = _Problem(idx, y, c, shape, trailing, simplex_rows)
+    del idx, y, c, coords, values, counts  # as in fit_cp_als_cv
     rank = int(chosen.cp.weights.shape[0]) - (1 if simplex_rows else 0)
     winner = chosen.fit if math.isfinite(chosen.ridge) else None
     fit = _refit(pb, rank, chosen.ridge, winner, (max_iter, tol), as_generator(rng))
@@ -481,8 +491,18 @@ def _ridge_grid(
     if ridges is None:
         order = len(shape) + (1 if trailing else 0)
         # With simplex rows the free components fit y - q_0, so that is the signal's scale.
-        target = y - (c @ y)[None, :] / c.sum() if simplex_rows else y
-        unit = ridge_unit(target if trailing else target[:, 0], c, rank, order)
+        shift = (c @ y) / c.sum() if simplex_rows else None
+        if y.shape[0] <= PIECE_ROWS:
+            target = y if shift is None else y - shift[None, :]
+            unit = ridge_unit(target if trailing else target[:, 0], c, rank, order)
+        else:  # piece by piece, without (m, d) temporaries
+            total = 0.0
+            for lo in range(0, y.shape[0], PIECE_ROWS):
+                part = y[lo : lo + PIECE_ROWS]
+                part = part if shift is None else part - shift[None, :]
+                sq = np.sum(part * part, axis=1)
+                total += float(np.multiply(sq, c[lo : lo + PIECE_ROWS]).sum())
+            unit = _unit_of_power(total / float(c.sum()) if c.sum() > 0 else 0.0, rank, order)
         return np.array(RIDGE_GRID) * unit
     grid = np.sort(np.asarray(ridges, dtype=float))[::-1]
     if grid.ndim != 1 or grid.size == 0 or not np.all(np.isfinite(grid)) or grid.min() < 0:

@@ -6,8 +6,11 @@ held-out parts while it fits every state. `spill` writes a grouping's states to 
 directory and returns an `Observations` of `StoredStateObservations`: each array is read
 from its file whenever an estimator asks for it, and let go when the estimator is done with
 it, so a fit holds the arrays of the states it is fitting (as many as its threads) and not
-those of every state. `merge_spilled` merges stored groupings a state at a time, writing
-each merged state before the next is read.
+those of every state. `merge_ranges` merges one state's parts a range of joint actions at
+a time (reading only those rows of stored parts, `StoredStateObservations.rows`), writing
+each range as a segment of the merged state's files, so a merge holds `MERGE_ROWS` rows
+whatever the size of the state; `merge_spilled` merges stored groupings a state at a time
+with it, and `Spiller` gives a streamed pass's merges to the disk.
 
 The files hold plain arrays (``np.save``; read with ``allow_pickle=False``). They are the
 caller's to remove: ``fit`` keeps them in a temporary directory removed when it exits.
@@ -23,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..sparse import row_keys
 from .observations import (
     Observations,
     StateObservations,
@@ -33,19 +37,28 @@ from .observations import (
 )
 
 __all__ = [
+    "MERGE_ROWS",
     "SPILL_PAIRS",
     "Spiller",
     "StoredStateObservations",
+    "merge_ranges",
     "merge_spilled",
     "spill",
     "spill_state",
 ]
 
-#: Merges of a streamed pass with more (s, u) pairs than this go to files (`Spiller`):
-#: 2^21 pairs are 256 MiB of grouped sums at n = 6, |S| = 5. Lower costs time: the pass of
-#: the 2 x 10^7-row log of benchmarks/bench_fit_scale.py (``fit --method tabular
-#: --chunk-rows 200000``) took 53.2 s at 2^20, 45.4 s at 2^21 and 45.3 s in memory.
-SPILL_PAIRS = 2**21
+#: Merges of a streamed pass with more (s, u) pairs than this go to files as runs
+#: (`Spiller`): 2^18 pairs are 32 MiB of grouped sums at n = 6, |S| = 5. Each pair is
+#: written and read once whatever the threshold, so a low one costs little time: the pass
+#: of the 2 x 10^7-row log of benchmarks/bench_fit_scale.py (``fit --method tabular
+#: --chunk-rows 200000``) took 38.6 s at 2^18, 35.9 s at 2^19, 34.9 s at 2^20 and 34.1 s
+#: at 2^21 (one run each, on a noisy machine).
+SPILL_PAIRS = 2**18
+
+#: Rows (of all the parts together) that `merge_ranges` merges at once: one state's parts
+#: are merged a range of joint actions at a time, so a merge holds O(MERGE_ROWS) rows
+#: whatever the size of the state (2^17 rows: about 16 MiB of sums at n = 6, |S| = 5).
+MERGE_ROWS = 2**17
 
 #: The arrays of a `StateObservations`, each kept in a file of its own (None ones are not).
 _ARRAYS = (
@@ -101,6 +114,7 @@ class StoredStateObservations(StateObservations):
         n_distinct: int,
         n_samples: int,
         owner: Any = None,
+        segments: tuple[int, ...] | None = None,
     ) -> None:
         for key, value in (
             ("_owner", owner),  # what keeps the files (a temporary directory) alive
@@ -111,6 +125,8 @@ class StoredStateObservations(StateObservations):
             ("_residual_names", frozenset(residual_names)),
             ("_n_distinct", int(n_distinct)),
             ("_n_samples", int(n_samples)),
+            # Rows of each segment file (``name.K.npy``) of a range merge; None: one file.
+            ("_segments", None if segments is None else tuple(int(r) for r in segments)),
         ):
             object.__setattr__(self, key, value)  # the parent dataclass is frozen
 
@@ -121,7 +137,39 @@ class StoredStateObservations(StateObservations):
         )
 
     def _load(self, name: str) -> NDArray[Any]:
-        return np.load(self._dir / f"{name}.npy", allow_pickle=False)
+        if self._segments is None:
+            return np.load(self._dir / f"{name}.npy", allow_pickle=False)
+        return np.concatenate([self._segment(name, k) for k in range(len(self._segments))])
+
+    def _segment(self, name: str, k: int, mmap: bool = False) -> NDArray[Any]:
+        """Segment k of ``name`` (a residual a segment did not keep: zeros)."""
+        mode = "r" if mmap else None
+        path = self._dir / f"{name}.{k}.npy"
+        if path.exists() or not name.startswith("residual_"):
+            return np.load(path, mmap_mode=mode, allow_pickle=False)
+        value = np.load(self._dir / f"{name[9:]}.{k}.npy", mmap_mode="r", allow_pickle=False)
+        return np.zeros(value.shape, dtype=value.dtype)
+
+    def rows(self, lo: int, hi: int) -> StateObservations:
+        """Rows [lo, hi) in memory, read from the pages of the files that hold them."""
+        arrays = {n: self.rows_of(n, lo, hi) if n in self._names else None for n in _ARRAYS}
+        residuals = {k: self.rows_of(f"residual_{k}", lo, hi) for k in self._residual_names}
+        return StateObservations(
+            state=self.state, shape=self.shape, residuals=residuals or None, **arrays
+        )
+
+    def rows_of(self, name: str, lo: int, hi: int) -> NDArray[Any]:
+        """Rows [lo, hi) of one array (or residual)."""
+        if self._segments is None:
+            if name.startswith("residual_") and name[9:] not in self._residual_names:
+                return np.zeros_like(self.rows_of(name[9:], lo, hi))
+            return np.array(np.load(self._dir / f"{name}.npy", mmap_mode="r")[lo:hi])
+        out = [
+            np.array(self._segment(name, k, mmap=True)[max(lo - a, 0) : min(hi, b) - a])
+            for k, (a, b) in enumerate(_spans(self._segments))
+            if a < hi and b > lo
+        ]
+        return np.concatenate(out) if out else self._segment(name, 0, mmap=True)[:0].copy()
 
     @property
     def residuals(self) -> dict[str, NDArray[np.float64]] | None:  # type: ignore[override]
@@ -142,13 +190,13 @@ class StoredStateObservations(StateObservations):
     def has_ipw(self) -> bool:
         return "inv_prob_sum" in self._names
 
-    @property
-    def n_samples(self) -> int:
-        return self._n_samples
-
-    @property
-    def n_distinct(self) -> int:
-        return self._n_distinct
+    def keys(self) -> NDArray[Any]:
+        """`tesseract_mb.sparse.row_keys` of the joint actions (sorted), read a piece of
+        rows at a time: the (m, n) coords are never held whole."""
+        return np.concatenate(
+            [row_keys(self.rows_of("coords", lo, lo + MERGE_ROWS), self.shape)
+             for lo in range(0, max(self._n_distinct, 1), MERGE_ROWS)]
+        )  # fmt: skip
 
 
 def spill_state(
@@ -211,16 +259,95 @@ def merge_spilled(
     directory = Path(directory)
     merged = []
     for s in range(sizes[0]):
-        here = list(per_state[s])
+        here = _unrun(per_state[s])
         per_state[s] = []
-        loaded = [_read(o) for o in here]
-        state = _merge_state(loaded) if len(loaded) > 1 else loaded[0]
-        del loaded
-        merged.append(spill_state(state, directory / f"state-{s}", owner))
-        del state
+        merged.append(merge_ranges(here, directory / f"state-{s}", owner))
         if drop:
-            _remove([o for o in here if isinstance(o, StoredStateObservations)])
+            _remove([o for o in here if isinstance(o, StoredStateObservations)], merged[-1])
     return Observations(tuple(merged), *sizes)
+
+
+def merge_ranges(
+    parts: Sequence[StateObservations], directory: Path, owner: Any = None
+) -> StoredStateObservations:
+    """One state's parts (in memory or stored) merged and written to ``directory``, a range
+    of joint actions at a time.
+
+    The parts' rows are sorted by joint action; cut points taken from the largest part's
+    keys split them into ranges of about `MERGE_ROWS` rows in all, and each range of every
+    part is read (rows only: `StoredStateObservations.rows`), merged (`_merge_state`) and
+    written as one segment of the result's files. A joint action lies in one range of every
+    part, so the segments together are the merge of the whole parts, to the last bit (the
+    merged sums are exact, `_exact_sums.py`): only a range is held at a time.
+    """
+    parts = list(parts)
+    total = sum(p.n_distinct for p in parts)
+    if len(parts) == 1 and isinstance(parts[0], StoredStateObservations):
+        return parts[0]  # nothing to merge
+    if total <= MERGE_ROWS:  # one range: as one merge in memory
+        loaded = [_read(p) for p in parts]
+        return spill_state(_merge_state(loaded) if len(loaded) > 1 else loaded[0], directory, owner)
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=False)
+    big = max(parts, key=lambda p: p.n_distinct)
+    keys = _keys(big)
+    n_ranges = -(-total // MERGE_ROWS)
+    bounds = np.unique(keys[(np.arange(1, n_ranges) * keys.shape[0]) // n_ranges])
+    del keys
+    cuts = []
+    for p in parts:  # each part's rows before every bound
+        cuts.append(np.r_[0, np.searchsorted(_keys(p), bounds, side="left"), p.n_distinct])
+    segments, names, kept, n_samples = [], None, set(), 0
+    for r in range(bounds.shape[0] + 1):
+        pieces = [_rows(p, int(c[r]), int(c[r + 1])) for p, c in zip(parts, cuts, strict=True)]
+        pieces = [q for q in pieces if q.n_distinct] or pieces[:1]
+        merged = _merge_state(pieces) if len(pieces) > 1 else pieces[0]
+        del pieces
+        if merged.n_distinct == 0 and segments:
+            continue
+        k = len(segments)
+        names = [n for n in _ARRAYS if getattr(merged, n) is not None]
+        for n in names:
+            np.save(directory / f"{n}.{k}.npy", np.ascontiguousarray(getattr(merged, n)))
+        for n, res in (merged.residuals or {}).items():
+            np.save(directory / f"residual_{n}.{k}.npy", np.ascontiguousarray(res))
+            kept.add(n)
+        segments.append(merged.n_distinct)
+        n_samples += merged.n_samples
+        del merged
+    first = parts[0]
+    return StoredStateObservations(
+        directory,
+        first.state,
+        first.shape,
+        tuple(names or ()),
+        tuple(sorted(kept)),
+        sum(segments),
+        n_samples,
+        owner,
+        tuple(segments),
+    )
+
+
+def _keys(obs: StateObservations) -> NDArray[Any]:
+    if isinstance(obs, StoredStateObservations):
+        return obs.keys()
+    return row_keys(obs.coords, obs.shape)
+
+
+def _rows(obs: StateObservations, lo: int, hi: int) -> StateObservations:
+    """Rows [lo, hi) of a state's grouping, in memory."""
+    if isinstance(obs, StoredStateObservations):
+        return obs.rows(lo, hi)
+    arrays = {n: None if getattr(obs, n) is None else getattr(obs, n)[lo:hi] for n in _ARRAYS}
+    residuals = {k: v[lo:hi] for k, v in (obs.residuals or {}).items()} or None
+    return StateObservations(state=obs.state, shape=obs.shape, residuals=residuals, **arrays)
+
+
+def _spans(rows: tuple[int, ...]) -> list[tuple[int, int]]:
+    """(first, stop) row of each segment."""
+    stops = np.cumsum(rows).tolist()
+    return list(zip([0, *stops[:-1]], stops, strict=True))
 
 
 def _read(obs: StateObservations) -> StateObservations:
@@ -231,8 +358,10 @@ def _read(obs: StateObservations) -> StateObservations:
     return StateObservations(state=obs.state, shape=obs.shape, residuals=obs.residuals, **arrays)
 
 
-def _remove(stored: list[StoredStateObservations]) -> None:
-    """Remove the files of stored states, and their part directories once empty."""
+def _remove(stored: list[StoredStateObservations], keep: Any = None) -> None:
+    """Remove the files of stored states (but ``keep``'s), and their part directories
+    once empty."""
+    stored = [st for st in stored if st is not keep]
     for st in stored:
         shutil.rmtree(st._dir)
     for parent in {st._dir.parent for st in stored}:
@@ -240,16 +369,44 @@ def _remove(stored: list[StoredStateObservations]) -> None:
             parent.rmdir()
 
 
+class _Runs(StateObservations):
+    """One state's parts of a streamed pass, written to files and not merged yet: `Spiller`
+    merges them once, at the end of the pass (`merge_ranges`)."""
+
+    def __init__(self, parts: list[StoredStateObservations]) -> None:  # not the dataclass's
+        object.__setattr__(self, "parts", parts)
+        object.__setattr__(self, "state", parts[0].state)
+        object.__setattr__(self, "shape", parts[0].shape)
+
+    def __repr__(self) -> str:
+        return f"_Runs(state={self.state}, parts={len(self.parts)})"
+
+    @property
+    def n_distinct(self) -> int:  # what the binary counter weighs parts by
+        return sum(p.n_distinct for p in self.parts)
+
+    @property
+    def n_samples(self) -> int:
+        return sum(p.n_samples for p in self.parts)
+
+
+def _unrun(states: Sequence[StateObservations]) -> list[StateObservations]:
+    """The parts, with every `_Runs` replaced by its stored parts."""
+    return [q for st in states for q in (st.parts if isinstance(st, _Runs) else [st])]
+
+
 class Spiller:
     """Where the merges of a streamed pass go (`tesseract_mb.estimators.streaming.group_split`).
 
-    ``merge`` (`merge_taking`'s signature) merges small in-memory parts in memory, and
-    writes a merge of more than ``threshold`` (default `SPILL_PAIRS`) (s, u) pairs, or with
-    a stored part, to a new
-    directory under ``directory`` (`merge_spilled`), removing the stored parts' files once
-    merged: the binary counter of the pass then holds its small parts in memory and one
-    state's merge at a time, and the disk its large ones. The merged values are those of
-    `merge_taking` (the same merge), so where a part lives never changes a sum.
+    ``merge`` (`merge_taking`'s signature) merges small in-memory parts in memory; a merge
+    of more than ``threshold`` (default `SPILL_PAIRS`) (s, u) pairs, or with parts on disk,
+    merges nothing: it writes its in-memory parts to new directories under ``directory``
+    as they are and keeps every state's parts as runs (`_Runs`). `stored`, at the end of
+    the pass, merges each state's runs once, a range of joint actions at a time
+    (`merge_ranges`), and removes their files. The binary counter of the pass so holds its
+    small parts in memory, the disk its large ones, and every pair is written to and read
+    from the disk once. The merged values are those of `merge_taking` (the sums are exact),
+    so where a part lives never changes a sum.
     """
 
     def __init__(self, directory: Path, owner: Any = None, threshold: int | None = None) -> None:
@@ -269,14 +426,47 @@ class Spiller:
     def merge(self, parts: list[Observations]) -> Observations:
         if len(parts) == 1:
             return parts.pop()
-        stored = any(isinstance(st, StoredStateObservations) for p in parts for st in p.states)
-        if not stored and sum(_size(p) for p in parts) <= self.threshold:
+        on_disk = any(
+            isinstance(st, StoredStateObservations | _Runs) for p in parts for st in p.states
+        )
+        if not on_disk and sum(_size(p) for p in parts) <= self.threshold:
             return merge_taking(parts)
-        # The merger held the only references to the stored parts: their files go.
-        return merge_spilled(parts, self._next(), self._owner, drop=True)
+        # Too large to merge in memory: the in-memory parts are written as they are and each
+        # state's parts kept as runs, merged once when the pass ends (`stored`), so a pair
+        # is written and read once, not at every level of the counter.
+        _check_parts(parts, "Spiller.merge")
+        first = parts[0]
+        sizes = (first.n_states, first.n_agents, first.n_actions, first.action_shape)
+        runs: list[list[StoredStateObservations]] = [[] for _ in range(sizes[0])]
+        while parts:
+            part = parts.pop(0)
+            directory = self._next()
+            for s, st in enumerate(part.states):
+                if isinstance(st, _Runs):
+                    runs[s] += st.parts
+                elif isinstance(st, StoredStateObservations):
+                    runs[s].append(st)
+                else:
+                    runs[s].append(spill_state(st, directory / f"state-{s}", self._owner))
+            del part
+        return Observations(tuple(_Runs(r) for r in runs), *sizes)
 
     def stored(self, obs: Observations) -> Observations:
-        """``obs`` as a stored grouping (itself if every state is stored already)."""
+        """``obs`` as a stored grouping (itself if every state is stored already): the runs
+        of each state merged (`merge_ranges`, their files removed), the in-memory states
+        written."""
         if all(isinstance(st, StoredStateObservations) for st in obs.states):
             return obs
-        return spill(obs, self._next(), self._owner)
+        directory = self._next()
+        states = []
+        for s, st in enumerate(obs.states):
+            if isinstance(st, _Runs):
+                states.append(merge_ranges(st.parts, directory / f"state-{s}", self._owner))
+                _remove(st.parts, states[-1])
+            elif isinstance(st, StoredStateObservations):
+                states.append(st)
+            else:
+                states.append(spill_state(st, directory / f"state-{s}", self._owner))
+        return Observations(
+            tuple(states), obs.n_states, obs.n_agents, obs.n_actions, obs.action_shape
+        )
