@@ -35,7 +35,7 @@ try:
 except ImportError:  # numpy < 2
     byte_bounds = np.byte_bounds  # noqa: NPY201
 
-__all__ = ["Arena"]
+__all__ = ["Arena", "release_read_only"]
 
 _DONTNEED = getattr(mmap, "MADV_DONTNEED", None)
 #: Each live map's start address (a release computes page offsets from it).
@@ -94,14 +94,29 @@ class Arena:
             if a is None or a.size == 0:
                 continue
             mm = _map_of(a)
-            if mm is None:
-                continue
-            start = _STARTS[mm]
-            lo, hi = byte_bounds(a)
-            first = -(-(lo - start) // mmap.PAGESIZE) * mmap.PAGESIZE
-            last = ((hi - start) // mmap.PAGESIZE) * mmap.PAGESIZE
-            if last > first:
-                mm.madvise(_DONTNEED, first, last - first)
+            if mm is not None and mm in _STARTS:
+                _drop(mm, _STARTS[mm], a)
+
+
+def release_read_only(*arrays: NDArray[Any]) -> None:
+    """`Arena.release` for views of a read-only file map (``np.load(path, mmap_mode="r")``:
+    the file holds the data, so its pages can go); views of other maps are left alone."""
+    for a in arrays:
+        mm = _map_of(a)
+        if mm is None or a.size == 0 or _DONTNEED is None:
+            continue
+        head = np.frombuffer(mm, dtype=np.uint8, count=1)
+        if not head.flags.writeable:  # ACCESS_READ: never a private, modified page
+            _drop(mm, head.ctypes.data, a)
+
+
+def _drop(mm: mmap.mmap, start: int, a: NDArray[Any]) -> None:
+    """MADV_DONTNEED on the whole pages of ``a`` inside ``mm`` (mapped at ``start``)."""
+    lo, hi = byte_bounds(a)
+    first = -(-(lo - start) // mmap.PAGESIZE) * mmap.PAGESIZE
+    last = ((hi - start) // mmap.PAGESIZE) * mmap.PAGESIZE
+    if last > first:
+        mm.madvise(_DONTNEED, first, last - first)
 
 
 def _map_of(a: NDArray[Any]) -> mmap.mmap | None:

@@ -281,7 +281,19 @@ def _sweep(
         d_all = _update_trailing(st, pb, rows, d_all, ridge, norms, acc)
     for f, sc in zip(st.a + ([st.c] if trailing else []), acc, strict=True):
         f *= sc
-    coef = st.c * d_all[None, :]
+    resid, fits, free = _final_losses(st, pb, rows, st.c * d_all[None, :], out)
+    return resid + ridge * float(np.sum(norms * norms)), fits, free
+
+
+def _final_losses(
+    st: _State,
+    pb: _Problem,
+    rows: _Rows,
+    coef: NDArray[np.float64],
+    out: list[NDArray[np.float64]] | None,
+) -> tuple[float, list[NDArray[np.float64]], float]:
+    """After a sweep: the squared residual, the fitted values ``coef`` x of each piece (in
+    ``out``'s arrays, if given) and the power of their free part, summed over the pieces."""
     resid, free = 0.0, 0.0
     fits: list[NDArray[np.float64]] = [] if out is None else list(out)
     for j in rows.order():
@@ -299,7 +311,7 @@ def _sweep(
             Arena.release(fitted)
     if rows.reversed and out is None:
         fits.reverse()
-    return resid + ridge * float(np.sum(norms * norms)), fits, free
+    return resid, fits, free
 
 
 class _Rows:

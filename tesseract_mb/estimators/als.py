@@ -23,7 +23,10 @@ sweep, restart and ridge shares it (a block sweep gives the per-mode sweep's upd
 rounding, in fewer passes); the (k, m) work arrays are allocated once per problem and
 rank, and are at most ``PIECE_ROWS`` (2^17) long: a larger problem is cut into pieces of
 consecutive observations, each sorted once, whose normal equations, trailing-mode sums and
-losses are added (a problem of at most 2^17 observations is one piece); rebalancing
+losses are added (a problem of at most 2^17 observations is one piece). Inside
+`paged_fits`, a problem of more than ``RESIDENT_PIECES`` (2) pieces keeps its arrays on
+files and hands each piece's pages back after every pass over it, so a fit holds about two
+pieces' arrays whatever its size, with the same result to the last bit; rebalancing
 touches only k x k numbers (its multipliers are folded into the next normal equations);
 everything per observation is vectorised
 (``np.take``, segment sums with ``np.add.reduceat``), with Python loops over modes and

@@ -18,14 +18,16 @@ caller's to remove: ``fit`` keeps them in a temporary directory removed when it 
 
 from __future__ import annotations
 
+import contextlib
 import shutil
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from .._paged import release_read_only
 from ..sparse import row_keys
 from .observations import (
     Observations,
@@ -52,7 +54,8 @@ __all__ = [
 #: written and read once whatever the threshold, so a low one costs little time: the pass
 #: of the 2 x 10^7-row log of benchmarks/bench_fit_scale.py (``fit --method tabular
 #: --chunk-rows 200000``) took 38.6 s at 2^18, 35.9 s at 2^19, 34.9 s at 2^20 and 34.1 s
-#: at 2^21 (one run each, on a noisy machine).
+#: at 2^21 (one run each, on a noisy machine; 32.6 s at 2^18 once `merge_ranges` mapped
+#: each run's files once per merge, `StoredStateObservations.reading`).
 SPILL_PAIRS = 2**18
 
 #: Rows (of all the parts together) that `merge_ranges` merges at once: one state's parts
@@ -143,11 +146,10 @@ class StoredStateObservations(StateObservations):
 
     def _segment(self, name: str, k: int, mmap: bool = False) -> NDArray[Any]:
         """Segment k of ``name`` (a residual a segment did not keep: zeros)."""
-        mode = "r" if mmap else None
         path = self._dir / f"{name}.{k}.npy"
         if path.exists() or not name.startswith("residual_"):
-            return np.load(path, mmap_mode=mode, allow_pickle=False)
-        value = np.load(self._dir / f"{name[9:]}.{k}.npy", mmap_mode="r", allow_pickle=False)
+            return self._mapped(path) if mmap else np.load(path, allow_pickle=False)
+        value = self._mapped(self._dir / f"{name[9:]}.{k}.npy")
         return np.zeros(value.shape, dtype=value.dtype)
 
     def rows(self, lo: int, hi: int) -> StateObservations:
@@ -159,17 +161,36 @@ class StoredStateObservations(StateObservations):
         )
 
     def rows_of(self, name: str, lo: int, hi: int) -> NDArray[Any]:
-        """Rows [lo, hi) of one array (or residual)."""
+        """Rows [lo, hi) of one array (or residual), their pages of the file let go."""
         if self._segments is None:
             if name.startswith("residual_") and name[9:] not in self._residual_names:
                 return np.zeros_like(self.rows_of(name[9:], lo, hi))
-            return np.array(np.load(self._dir / f"{name}.npy", mmap_mode="r")[lo:hi])
+            return _copied(self._mapped(self._dir / f"{name}.npy")[lo:hi])
         out = [
-            np.array(self._segment(name, k, mmap=True)[max(lo - a, 0) : min(hi, b) - a])
+            _copied(self._segment(name, k, mmap=True)[max(lo - a, 0) : min(hi, b) - a])
             for k, (a, b) in enumerate(_spans(self._segments))
             if a < hi and b > lo
         ]
         return np.concatenate(out) if out else self._segment(name, 0, mmap=True)[:0].copy()
+
+    def _mapped(self, path: Path) -> NDArray[Any]:
+        """The file mapped read-only: once per `reading` block, else on every call."""
+        maps = self.__dict__.get("_maps")
+        if maps is None:
+            return np.load(path, mmap_mode="r", allow_pickle=False)
+        if path not in maps:
+            maps[path] = np.load(path, mmap_mode="r", allow_pickle=False)
+        return maps[path]  # type: ignore[no-any-return]
+
+    @contextlib.contextmanager
+    def reading(self) -> Iterator[StoredStateObservations]:
+        """Within the block, `rows` maps each file once (a range merge reads many ranges of
+        many runs: opening every file per range would cost more than the reading)."""
+        object.__setattr__(self, "_maps", {})
+        try:
+            yield self
+        finally:
+            object.__setattr__(self, "_maps", None)
 
     @property
     def residuals(self) -> dict[str, NDArray[np.float64]] | None:  # type: ignore[override]
@@ -297,8 +318,35 @@ def merge_ranges(
     cuts = []
     for p in parts:  # each part's rows before every bound
         cuts.append(np.r_[0, np.searchsorted(_keys(p), bounds, side="left"), p.n_distinct])
-    segments, names, kept, n_samples = [], None, set(), 0
-    for r in range(bounds.shape[0] + 1):
+    with contextlib.ExitStack() as stack:  # each stored part's files mapped once
+        for p in parts:
+            if isinstance(p, StoredStateObservations):
+                stack.enter_context(p.reading())
+        segments, names, kept, n_samples = _write_ranges(parts, cuts, directory)
+    first = parts[0]
+    return StoredStateObservations(
+        directory,
+        first.state,
+        first.shape,
+        names,
+        kept,
+        sum(segments),
+        n_samples,
+        owner,
+        tuple(segments),
+    )
+
+
+def _write_ranges(
+    parts: list[StateObservations], cuts: list[NDArray[np.intp]], directory: Path
+) -> tuple[list[int], tuple[str, ...], tuple[str, ...], int]:
+    """`merge_ranges`' loop: each range of the parts merged and written as a segment; the
+    segments' rows, the arrays and residuals written, and the samples."""
+    segments: list[int] = []
+    names: list[str] = []
+    kept: set[str] = set()
+    n_samples = 0
+    for r in range(cuts[0].shape[0] - 1):
         pieces = [_rows(p, int(c[r]), int(c[r + 1])) for p, c in zip(parts, cuts, strict=True)]
         pieces = [q for q in pieces if q.n_distinct] or pieces[:1]
         merged = _merge_state(pieces) if len(pieces) > 1 else pieces[0]
@@ -315,18 +363,14 @@ def merge_ranges(
         segments.append(merged.n_distinct)
         n_samples += merged.n_samples
         del merged
-    first = parts[0]
-    return StoredStateObservations(
-        directory,
-        first.state,
-        first.shape,
-        tuple(names or ()),
-        tuple(sorted(kept)),
-        sum(segments),
-        n_samples,
-        owner,
-        tuple(segments),
-    )
+    return segments, tuple(names), tuple(sorted(kept)), n_samples
+
+
+def _copied(view: NDArray[Any]) -> NDArray[Any]:
+    """A view of a read-only file map copied to memory, its pages of the map let go."""
+    out = np.array(view)
+    release_read_only(view)
+    return out
 
 
 def _keys(obs: StateObservations) -> NDArray[Any]:
