@@ -1026,7 +1026,10 @@ def test_a_cut_problem_is_cut_into_consecutive_pieces_and_subsets_inherit_them(
     m = coords.shape[0]
     assert [p.m for p in full.pieces] == [16] * (m // 16) + ([m % 16] if m % 16 else [])
     assert all(np.shares_memory(p.idx, full.idx) for p in full.pieces)
-    np.testing.assert_array_equal(full.yw, np.ascontiguousarray(y.reshape(m, -1).T * np.sqrt(c)))
+    np.testing.assert_array_equal(
+        np.concatenate([p.yw for p in full.pieces], axis=1),
+        np.ascontiguousarray(y.reshape(m, -1).T * np.sqrt(c)),
+    )
     rows = np.random.default_rng(0).permutation(m)[: m // 2]
     sub = full.subset(rows)
     piece_of = rows // 16

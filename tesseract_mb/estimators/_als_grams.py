@@ -117,8 +117,6 @@ def _mode_gram(
         while cuts[-1] < ordered.size:
             nxt = int(np.searchsorted(starts, cuts[-1] + _GRAM_CHUNK, side="left"))
             cuts.append(int(starts[nxt]) if nxt < starts.size else ordered.size)
-    elif keys.dtype == np.int64:  # one product, in the rows' order as it always was
-        ordered = np.sort(ordered)
     for lo, hi in zip(cuts[:-1], cuts[1:], strict=True):
         part = ordered[lo:hi]
         _, sub = np.unique(keys[part], return_inverse=True)

@@ -38,6 +38,7 @@ __all__ = [
     "_check_problem",
     "_check_simplex",
     "abs_max",
+    "mean_power",
     "paged_fits",
     "unfolding_gram",
 ]
@@ -164,14 +165,16 @@ RESIDENT_PIECES = 2
 
 @contextlib.contextmanager
 def paged_fits(directory: str | os.PathLike[str] | None = None) -> Iterator[bool]:
-    """Within the block, CP-ALS problems of more than `PIECE_ROWS` observations keep their
-    per-observation arrays in files under ``directory`` (`tesseract_mb._paged.Arena`), and
-    each piece's pages are handed back once a sweep is done with it.
+    """Within the block, CP-ALS problems of more than `PIECE_ROWS` observations (more than
+    one piece) keep their per-observation arrays in files under ``directory``
+    (`tesseract_mb._paged.Arena`); the pages of each piece past the first `RESIDENT_PIECES`
+    are handed back once a pass is done with it, the others' between the phases of a fit.
 
-    A fit then holds about one piece's arrays, however many observations it has, and reads
-    the others from the page cache (or the disk) on every pass; its results are those of
-    the same fit in memory, to the last bit. Small problems are not paged. Yields whether
-    paging is on (False where the platform cannot drop mapped pages: nothing changes).
+    A fit then holds about three pieces' arrays, however many observations it has, and
+    reads the others from the page cache (or the disk) on every pass; its results are those
+    of the same fit in memory, to the last bit. Problems of one piece are not paged.
+    Yields whether paging is on (False where the platform cannot drop mapped pages:
+    nothing changes).
     Set for every thread: `fit` wraps its fits in it, with its temporary directory.
     """
     global _ARENA
@@ -366,17 +369,22 @@ class _Problem:
 
     @functools.cached_property
     def w(self) -> NDArray[np.float64]:
-        """sqrt(c), (m,)."""
-        if len(self.pieces) > 1:
-            return np.concatenate([p.w for p in self.pieces])
+        """sqrt(c), (m,): a piece's (a cut problem's sweeps take them piece by piece)."""
+        assert self._pieces is None, "a cut problem's weights are its pieces'"
         return self.keep(np.sqrt(self.c))
 
     @functools.cached_property
     def yw(self) -> NDArray[np.float64]:
-        """w y as a C-contiguous (d, m) array."""
-        if len(self.pieces) > 1:
-            return np.concatenate([p.yw for p in self.pieces], axis=1)
+        """w y as a C-contiguous (d, m) array: a piece's, as `w`."""
+        assert self._pieces is None, "a cut problem's values are its pieces'"
         return self.keep(np.ascontiguousarray(self.y.T * self.w[None, :]))
+
+    @functools.cached_property
+    def c_total(self) -> float:
+        """sum_j c_j (read once, not at every sweep)."""
+        total = float(np.sum(self.c))
+        Arena.release(self.c)
+        return total
 
     @functools.cached_property
     def yw_w(self) -> NDArray[np.float64]:
@@ -552,17 +560,9 @@ class _Problem:
         """The starting q_0 (the intercept, or zeros) and the rms of the rest of the data."""
         d = self.y.shape[1]
         q0 = self.intercept() if self.simplex_rows else np.zeros(d)
-        if self._pieces is None:
-            target = self.y - q0[None, :]
-            mean = np.average(np.sum(target**2, axis=1), weights=self.c)
-        else:  # piece by piece: no (m, d) temporaries
-            total = 0.0
-            for p in self.passing():
-                total += float(np.multiply(np.sum((p.y - q0[None, :]) ** 2, axis=1), p.c).sum())
-            mean = total / float(self.c.sum())
-        rms = float(np.sqrt(mean / max(d, 1)))
+        mean = mean_power(self.y, self.c, q0) / max(d, 1)
         self.release()
-        return q0, rms or 1.0
+        return q0, float(np.sqrt(mean)) or 1.0
 
     @functools.cached_property
     def free_power(self) -> float:
@@ -633,6 +633,23 @@ def _check_problem(
                 "not all zero."
             )
     return idx, y, c, trailing
+
+
+def mean_power(
+    y: NDArray[np.float64], c: NDArray[np.float64], shift: NDArray[np.float64] | None = None
+) -> float:
+    """sum_j c_j ||y_j - shift||^2 / sum_j c_j (0 if the weights are all zero), a piece of
+    `PIECE_ROWS` rows at a time: no (m, d) temporaries, and the pages of arrays on an arena
+    handed back as it goes. Of one piece, ``np.average``'s value (this sum divided by the
+    weights' sum) to the last bit."""
+    total = 0.0
+    for lo in range(0, y.shape[0], PIECE_ROWS):
+        part = y[lo : lo + PIECE_ROWS]
+        part = part if shift is None else part - shift[None, :]
+        total += float(np.multiply(np.sum(part * part, axis=1), c[lo : lo + PIECE_ROWS]).sum())
+        Arena.release(y[lo : lo + PIECE_ROWS], c[lo : lo + PIECE_ROWS])  # if paged
+    weight = float(c.sum())
+    return total / weight if weight > 0 else 0.0
 
 
 def abs_max(a: NDArray[np.float64]) -> float:

@@ -508,7 +508,7 @@ def _update_trailing(
     st.c = np.asarray(np.linalg.solve(gram + ridge * np.eye(k), rhs.T).T, dtype=float)
     if pb.simplex_rows:
         st.c -= st.c.mean(axis=0, keepdims=True)
-        st.q0 = (pb.yw_w - st.c @ xw) / float(np.sum(pb.c))
+        st.q0 = (pb.yw_w - st.c @ xw) / pb.c_total
         st.q0 += (1.0 - st.q0.sum()) / st.q0.shape[0]
     acc[n] = 1.0
     norms[n] = _col_norms(st.c)

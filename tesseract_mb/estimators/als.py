@@ -24,9 +24,10 @@ rounding, in fewer passes); the (k, m) work arrays are allocated once per proble
 rank, and are at most ``PIECE_ROWS`` (2^17) long: a larger problem is cut into pieces of
 consecutive observations, each sorted once, whose normal equations, trailing-mode sums and
 losses are added (a problem of at most 2^17 observations is one piece). Inside
-`paged_fits`, a problem of more than ``RESIDENT_PIECES`` (2) pieces keeps its arrays on
-files and hands each piece's pages back after every pass over it, so a fit holds about two
-pieces' arrays whatever its size, with the same result to the last bit; rebalancing
+`paged_fits`, a problem of more than one piece keeps its arrays on files and hands the
+pages of each piece past its first ``RESIDENT_PIECES`` (2) back after every pass over it,
+so a fit holds about three pieces' arrays whatever its size, with the same result to the
+last bit; rebalancing
 touches only k x k numbers (its multipliers are folded into the next normal equations);
 everything per observation is vectorised
 (``np.take``, segment sums with ``np.add.reduceat``), with Python loops over modes and
@@ -79,9 +80,9 @@ from ._als_path import EXTRAPOLATION_GUARD as EXTRAPOLATION_GUARD  # re-exported
 from ._als_path import _extrapolates as _extrapolates  # re-exported (tests)
 from ._als_path import _refit, _ridge_path
 from ._als_problem import MAX_ABS_VALUE as MAX_ABS_VALUE  # re-exported
-from ._als_problem import PIECE_ROWS, _check_simplex, paged_fits, unfolding_gram
 from ._als_problem import PROBLEM_CONSTRAINTS as PROBLEM_CONSTRAINTS  # re-exported (lm.py)
 from ._als_problem import _check_problem as _check_problem  # re-exported (lm.py)
+from ._als_problem import _check_simplex, mean_power, paged_fits, unfolding_gram
 from ._als_problem import _Problem as _Problem  # re-exported (tests)
 
 __all__ = [
@@ -294,10 +295,9 @@ def ridge_unit(values: ArrayLike, counts: ArrayLike | None, rank: int, order: in
     factor entry like one squared observation.
     """
     y = np.asarray(values, dtype=float)
-    y2 = np.sum(y * y, axis=1) if y.ndim == 2 else y * y
-    c = np.ones(y2.shape[0]) if counts is None else np.asarray(counts, dtype=float)
-    power = float(np.average(y2, weights=c)) if c.sum() > 0 else 0.0
-    return _unit_of_power(power, rank, order)
+    y = y if y.ndim == 2 else y[:, None]
+    c = np.ones(y.shape[0]) if counts is None else np.asarray(counts, dtype=float)
+    return _unit_of_power(mean_power(y, c), rank, order)
 
 
 def _unit_of_power(power: float, rank: int, order: int) -> float:
@@ -495,17 +495,7 @@ def _ridge_grid(
         order = len(shape) + (1 if trailing else 0)
         # With simplex rows the free components fit y - q_0, so that is the signal's scale.
         shift = (c @ y) / c.sum() if simplex_rows else None
-        if y.shape[0] <= PIECE_ROWS:
-            target = y if shift is None else y - shift[None, :]
-            unit = ridge_unit(target if trailing else target[:, 0], c, rank, order)
-        else:  # piece by piece, without (m, d) temporaries
-            total = 0.0
-            for lo in range(0, y.shape[0], PIECE_ROWS):
-                part = y[lo : lo + PIECE_ROWS]
-                part = part if shift is None else part - shift[None, :]
-                sq = np.sum(part * part, axis=1)
-                total += float(np.multiply(sq, c[lo : lo + PIECE_ROWS]).sum())
-            unit = _unit_of_power(total / float(c.sum()) if c.sum() > 0 else 0.0, rank, order)
+        unit = _unit_of_power(mean_power(y, c, shift), rank, order)
         return np.array(RIDGE_GRID) * unit
     grid = np.sort(np.asarray(ridges, dtype=float))[::-1]
     if grid.ndim != 1 or grid.size == 0 or not np.all(np.isfinite(grid)) or grid.min() < 0:

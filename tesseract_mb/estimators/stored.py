@@ -142,13 +142,13 @@ class StoredStateObservations(StateObservations):
     def _load(self, name: str) -> NDArray[Any]:
         if self._segments is None:
             return np.load(self._dir / f"{name}.npy", allow_pickle=False)
-        return np.concatenate([self._segment(name, k) for k in range(len(self._segments))])
+        return self.rows_of(name, 0, self._n_distinct)
 
-    def _segment(self, name: str, k: int, mmap: bool = False) -> NDArray[Any]:
-        """Segment k of ``name`` (a residual a segment did not keep: zeros)."""
+    def _segment(self, name: str, k: int) -> NDArray[Any]:
+        """Segment k of ``name``, mapped (a residual a segment did not keep: zeros)."""
         path = self._dir / f"{name}.{k}.npy"
         if path.exists() or not name.startswith("residual_"):
-            return self._mapped(path) if mmap else np.load(path, allow_pickle=False)
+            return self._mapped(path)
         value = self._mapped(self._dir / f"{name[9:]}.{k}.npy")
         return np.zeros(value.shape, dtype=value.dtype)
 
@@ -167,11 +167,11 @@ class StoredStateObservations(StateObservations):
                 return np.zeros_like(self.rows_of(name[9:], lo, hi))
             return _copied(self._mapped(self._dir / f"{name}.npy")[lo:hi])
         out = [
-            _copied(self._segment(name, k, mmap=True)[max(lo - a, 0) : min(hi, b) - a])
+            _copied(self._segment(name, k)[max(lo - a, 0) : min(hi, b) - a])
             for k, (a, b) in enumerate(_spans(self._segments))
             if a < hi and b > lo
         ]
-        return np.concatenate(out) if out else self._segment(name, 0, mmap=True)[:0].copy()
+        return np.concatenate(out) if out else self._segment(name, 0)[:0].copy()
 
     def _mapped(self, path: Path) -> NDArray[Any]:
         """The file mapped read-only: once per `reading` block, else on every call."""
