@@ -100,21 +100,27 @@ class Arena:
 
 def release_read_only(*arrays: NDArray[Any]) -> None:
     """`Arena.release` for views of a read-only file map (``np.load(path, mmap_mode="r")``:
-    the file holds the data, so its pages can go); views of other maps are left alone."""
+    the file holds the data, so its pages can go), the partial pages at their ends too (a
+    map read range by range would otherwise keep one page per range boundary); views of
+    other maps are left alone."""
     for a in arrays:
         mm = _map_of(a)
         if mm is None or a.size == 0 or _DONTNEED is None:
             continue
         head = np.frombuffer(mm, dtype=np.uint8, count=1)
         if not head.flags.writeable:  # ACCESS_READ: never a private, modified page
-            _drop(mm, head.ctypes.data, a)
+            _drop(mm, head.ctypes.data, a, outward=True)
 
 
-def _drop(mm: mmap.mmap, start: int, a: NDArray[Any]) -> None:
-    """MADV_DONTNEED on the whole pages of ``a`` inside ``mm`` (mapped at ``start``)."""
+def _drop(mm: mmap.mmap, start: int, a: NDArray[Any], outward: bool = False) -> None:
+    """MADV_DONTNEED on the pages of ``a`` inside ``mm`` (mapped at ``start``): the whole
+    ones, or with ``outward`` every page it touches (within the map)."""
     lo, hi = byte_bounds(a)
-    first = -(-(lo - start) // mmap.PAGESIZE) * mmap.PAGESIZE
-    last = ((hi - start) // mmap.PAGESIZE) * mmap.PAGESIZE
+    page = mmap.PAGESIZE
+    if outward:
+        first, last = (lo - start) // page * page, min(-(-(hi - start) // page) * page, len(mm))
+    else:
+        first, last = -(-(lo - start) // page) * page, (hi - start) // page * page
     if last > first:
         mm.madvise(_DONTNEED, first, last - first)
 

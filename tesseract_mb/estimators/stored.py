@@ -182,6 +182,11 @@ class StoredStateObservations(StateObservations):
             maps[path] = np.load(path, mmap_mode="r", allow_pickle=False)
         return maps[path]  # type: ignore[no-any-return]
 
+    def let_go(self) -> None:
+        """Drop from the process every page of the files mapped by `reading` (nothing
+        outside it): the data stay in the files."""
+        release_read_only(*(self.__dict__.get("_maps") or {}).values())
+
     @contextlib.contextmanager
     def reading(self) -> Iterator[StoredStateObservations]:
         """Within the block, `rows` maps each file once (a range merge reads many ranges of
@@ -363,6 +368,9 @@ def _write_ranges(
         segments.append(merged.n_distinct)
         n_samples += merged.n_samples
         del merged
+        for p in parts:  # whatever a range left mapped of the stored parts' files
+            if isinstance(p, StoredStateObservations):
+                p.let_go()
     return segments, tuple(names), tuple(sorted(kept)), n_samples
 
 
