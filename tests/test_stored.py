@@ -208,15 +208,23 @@ def test_the_owner_lives_as_long_as_a_stored_state(data, tmp_path: Path) -> None
     assert alive() is None
 
 
-def test_the_grouped_baseline_is_the_whole_tabular_model_scored(data, tmp_path: Path) -> None:
+@pytest.mark.parametrize("merge_rows", [None, 7])
+def test_the_grouped_baseline_is_the_whole_tabular_model_scored(
+    data, tmp_path: Path, merge_rows: int | None, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """score_heldout's baseline on groupings, fitted a state at a time, is heldout_metrics
-    of the tabular model of every state, to the last bit."""
+    of the tabular model of every state, to the last bit; with 7-row pieces too (each held
+    out piece matched against tables of 7 training rows at a time)."""
+    import tesseract_mb.estimators.heldout as heldout_module
     from tesseract_mb.estimators.heldout import (
         BASELINE_METHOD,
         BASELINE_OPTIONS,
         _grouped_baseline,
         heldout_metrics,
     )
+
+    if merge_rows is not None:
+        monkeypatch.setattr(heldout_module, "MERGE_ROWS", merge_rows)
 
     test_rows = np.arange(data.n_samples) % 4 == 0
     train = spill(group_observations(data.subset(~test_rows), ipw=False), tmp_path / "train")
@@ -227,6 +235,45 @@ def test_the_grouped_baseline_is_the_whole_tabular_model_scored(data, tmp_path: 
     assert seconds >= 0
     for name in ("method", "reward_rmse", "next_state_loglik", "next_state_tv", "clipped_fraction"):
         assert getattr(got, name) == getattr(want, name), name
+    if merge_rows is not None:  # and the pieces' sums are those of whole states, to rounding
+        monkeypatch.undo()
+        whole = heldout_metrics(model, test, method="baseline")
+        for name in ("reward_rmse", "next_state_loglik", "next_state_tv", "clipped_fraction"):
+            assert getattr(got, name) == pytest.approx(getattr(whole, name), rel=1e-12), name
+
+
+def test_rows_are_read_without_mapping_the_files(data, tmp_path: Path) -> None:
+    """A range merge reads its runs' rows with plain reads: no file of theirs is mapped
+    (a map's pages around every read stayed in the process), and the rows are the ones
+    of the arrays; a file cut short is refused naming it."""
+    obs = group_observations(data)
+    half = np.arange(data.n_samples) % 2 == 0
+    parts = [spill_state(group_observations(data.subset(h)).states[1], tmp_path / f"p{i}")
+             for i, h in enumerate((half, ~half))]  # fmt: skip
+    monkeypatch = pytest.MonkeyPatch()
+    monkeypatch.setattr(stored_module, "MERGE_ROWS", 5)
+    seen = []
+    read = StoredStateObservations._read
+
+    def spy(self, file, lo, hi):
+        maps = Path("/proc/self/maps")
+        if maps.exists():
+            seen.append(str(tmp_path) in maps.read_text())
+        return read(self, file, lo, hi)
+
+    monkeypatch.setattr(StoredStateObservations, "_read", spy)
+    merged = merge_ranges(parts, tmp_path / "m")
+    monkeypatch.undo()
+    assert merged._segments is not None
+    assert len(merged._segments) > 1
+    assert seen
+    assert not any(seen)
+    assert_same_state(merged, obs.states[1])
+    np.testing.assert_array_equal(merged.rows_of("coords", 3, 11), obs.states[1].coords[3:11])
+    path = tmp_path / "p0" / "counts.npy"
+    path.write_bytes(path.read_bytes()[:-8])
+    with pytest.raises(ValueError, match="counts.npy' ends before row"):
+        parts[0].rows_of("counts", 0, parts[0].n_distinct)
 
 
 def test_merge_spilled_drops_the_stored_parts_files_when_asked(data, tmp_path: Path) -> None:
@@ -252,3 +299,20 @@ def test_bad_spillers_and_parts_are_named(data, tmp_path: Path) -> None:
         group_split([(0, data)], 0.1, split_key(0), spiller=str(tmp_path))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="'parts' parameter of merge_spilled must not be empty"):
         merge_spilled([], tmp_path / "x")
+
+
+def test_diagnostics_read_a_stored_state_a_piece_at_a_time(
+    data, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The fitted model's diagnostics (smallest probability, f's range) over the observed
+    joint actions read 7 rows at a time are those over them all at once: mins and maxes."""
+    import tesseract_mb.estimators.model as model_module
+
+    stored = spill(group_observations(data), tmp_path / "g")
+    whole = fit_model("als", stored, reward_rank=2, transition_rank=2, rng=0).diagnostics
+    monkeypatch.setattr(model_module, "MERGE_ROWS", 7)
+    cut = fit_model("als", stored, reward_rank=2, transition_rank=2, rng=0).diagnostics
+    assert stored.states[0].n_distinct > 7
+    np.testing.assert_array_equal(cut.min_probability, whole.min_probability)
+    np.testing.assert_array_equal(cut.f_range, whole.f_range)
+    assert np.all(whole.f_range[:, 0] <= whole.f_range[:, 1])

@@ -14,7 +14,7 @@ import dataclasses
 import functools
 import math
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -40,6 +40,7 @@ __all__ = [
     "abs_max",
     "mean_power",
     "paged_fits",
+    "paged_inputs",
     "unfolding_gram",
 ]
 
@@ -603,8 +604,12 @@ def _check_problem(
     func: str = "fit_cp_als",
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], bool]:
     """Validated (coords, values as (m, d), counts, whether values had a trailing mode);
-    errors name ``func`` (the completion solvers share this check)."""
-    idx = check_index_rows(coords, shape, "coords", func, min_rows=1)
+    errors name ``func`` (the completion solvers share this check).
+
+    The entries are checked `PIECE_ROWS` rows at a time, and the pages of inputs on an
+    arena (`paged_inputs`) handed back as it goes: no temporaries as large as the inputs,
+    nor their whole files brought into memory."""
+    idx = _check_coords(coords, shape, func)
     m = idx.shape[0]
     y = as_real(values, "values", func)
     trailing = y.ndim == 2
@@ -615,24 +620,70 @@ def _check_problem(
             f"The 'values' parameter of {func} must have shape ({m},) or ({m}, d). "
             f"Got {np.shape(values)}."
         )
-    if not np.all(np.isfinite(y)):
-        raise ValueError(f"The 'values' parameter of {func} contains NaN or infinity.")
-    if abs_max(y) > MAX_ABS_VALUE:
+    c = np.ones(m) if counts is None else as_real(counts, "counts", func)
+    if c.shape != (m,):
+        raise ValueError(_counts_error(m, func))
+    largest, weight = 0.0, 0.0
+    for lo in range(0, m, PIECE_ROWS):
+        part, cp = y[lo : lo + PIECE_ROWS], c[lo : lo + PIECE_ROWS]
+        if not np.all(np.isfinite(part)):
+            raise ValueError(f"The 'values' parameter of {func} contains NaN or infinity.")
+        if not np.all(np.isfinite(cp)) or cp.min() < 0:
+            raise ValueError(_counts_error(m, func))
+        largest, weight = max(largest, abs_max(part)), weight + float(cp.sum())
+        Arena.release(part, cp)  # if paged
+    if largest > MAX_ABS_VALUE:
         raise ValueError(
             f"The 'values' parameter of {func} must lie in [-{MAX_ABS_VALUE:.0e}, "
             f"{MAX_ABS_VALUE:.0e}] (their squares, summed over the samples, enter the normal "
-            f"equations). Got {abs_max(y):.3g}; rescale them."
+            f"equations). Got {largest:.3g}; rescale them."
         )
-    if counts is None:
-        c = np.ones(m)
-    else:
-        c = as_real(counts, "counts", func)
-        if c.shape != (m,) or not np.all(np.isfinite(c)) or c.min() < 0 or not c.sum() > 0:
-            raise ValueError(
-                f"The 'counts' parameter of {func} must be {m} finite non-negative weights, "
-                "not all zero."
-            )
+    if not weight > 0:
+        raise ValueError(_counts_error(m, func))
     return idx, y, c, trailing
+
+
+def _counts_error(m: int, func: str) -> str:
+    return (
+        f"The 'counts' parameter of {func} must be {m} finite non-negative weights, not all zero."
+    )
+
+
+def _check_coords(coords: ArrayLike, shape: tuple[int, ...], func: str) -> NDArray[np.int64]:
+    """`check_index_rows` of the coords; an int64 array of more than one piece is checked
+    (and its pages on an arena handed back) a piece at a time, and returned as it is."""
+    whole = not isinstance(coords, np.ndarray) or coords.dtype != np.int64 or coords.ndim != 2
+    if whole or coords.shape[0] <= PIECE_ROWS:
+        return check_index_rows(coords, shape, "coords", func, min_rows=1)
+    for lo in range(0, coords.shape[0], PIECE_ROWS):
+        check_index_rows(coords[lo : lo + PIECE_ROWS], shape, "coords", func)
+        Arena.release(coords[lo : lo + PIECE_ROWS])
+    return coords
+
+
+def paged_inputs(
+    m: int, n: int, read: Callable[[int, int], tuple[NDArray[Any], NDArray[Any], NDArray[Any]]]
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]] | None:
+    """Inside `paged_fits`, the inputs of a problem of more than one piece written to the
+    arena's files a piece at a time: coords (m, n) int64, values (m,) or (m, d) and counts
+    (m,), from ``read(lo, hi)``'s rows [lo, hi) of the three; each piece's pages are handed
+    back once written. A fit given them (`fit_cp_als_cv`) keeps them as they are: the whole
+    inputs are never in memory. None outside `paged_fits` or for one piece (nothing to
+    page: read the inputs whole)."""
+    if _ARENA is None or m <= PIECE_ROWS:
+        return None
+    out: list[NDArray[Any]] = []
+    for lo in range(0, m, PIECE_ROWS):
+        hi = min(lo + PIECE_ROWS, m)
+        parts = read(lo, hi)
+        if not out:  # the values' shape is the first piece's
+            trail = np.shape(parts[1])[1:]
+            out = [_ARENA.empty((m, n), np.int64), _ARENA.empty((m, *trail)), _ARENA.empty(m)]
+        for whole, part in zip(out, parts, strict=True):
+            # same_kind: integer coords stay integers (floats are refused, not truncated).
+            np.copyto(whole[lo:hi], part, casting="same_kind")
+            Arena.release(whole[lo:hi])
+    return out[0], out[1], out[2]
 
 
 def mean_power(

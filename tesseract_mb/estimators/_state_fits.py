@@ -19,10 +19,12 @@ from numpy.typing import NDArray
 from .. import _parallel
 from ..cp import CPTensor, concatenate, constant_cp
 from ..exceptions import InsufficientDataWarning
+from ._als_problem import paged_inputs
 from .als import CVFit, fit_cp_als_cv, refit_cp_als
 from .observations import StateObservations
 from .robust import fit_cp_huber
 from .rtpm import moment_entries, whitened_rtpm
+from .stored import state_rows
 
 __all__ = [
     "degrees_of_freedom",
@@ -263,32 +265,44 @@ def _fit_cp(
     refitted at its ridge, `refit_cp_als`). The values are computed here, when the task
     runs, not when it is planned: every state's tasks are planned at once, and the (m, |S|)
     next-state frequencies of all of them would be held until the last task ends."""
-    # The arrays are passed without a name here, and to the functions unwrapped from their
-    # validation (whose frame would hold them): a paged fit (`paged_fits`) copies them to
-    # its files and lets go of them, so they are not held while it fits.
     if isinstance(init, CVFit):
-        cv = refit_cp_als.__wrapped__(  # type: ignore[attr-defined]
-            obs.coords,
-            getattr(obs, target),
-            obs.shape,
-            init,
-            counts=obs.counts,
-            simplex_rows=simplex_rows,
-            rng=rng,
-        )
+        cv = _call(refit_cp_als, obs, target, init, simplex_rows=simplex_rows, rng=rng)
         return cv.cp, cv.ridge
-    cv = fit_cp_als_cv.__wrapped__(  # type: ignore[attr-defined]
-        obs.coords,
-        getattr(obs, target),
-        obs.shape,
+    cv = _call(
+        fit_cp_als_cv,
+        obs,
+        target,
         rank,
-        counts=obs.counts,
         simplex_rows=simplex_rows,
         holdout=holdout,
         init=init,
         rng=rng,
     )
     return cv.cp, cv.ridge
+
+
+def _call(
+    fit: Callable[..., CVFit], obs: StateObservations, target: str, *args: Any, **kw: Any
+) -> CVFit:
+    """``fit(coords, values, obs.shape, *args, counts=..., **kw)`` on ``obs``'s ``target``.
+
+    Inside `paged_fits`, a state of more than one piece has its inputs written to the
+    arena's files a piece at a time (`paged_inputs`): its whole arrays are never in memory.
+    Otherwise the arrays are passed without a name, and to ``fit`` unwrapped from its
+    validation (whose frame would hold them): a paged fit copies them to its files and lets
+    go of them, so they are not held while it fits.
+    """
+    fn = fit.__wrapped__  # type: ignore[attr-defined]
+    paged = paged_inputs(obs.n_distinct, len(obs.shape), functools.partial(_piece, obs, target))
+    if paged is not None:
+        return fn(paged[0], paged[1], obs.shape, *args, counts=paged[2], **kw)  # type: ignore[no-any-return]
+    return fn(obs.coords, getattr(obs, target), obs.shape, *args, counts=obs.counts, **kw)  # type: ignore[no-any-return]
+
+
+def _piece(obs: StateObservations, target: str, lo: int, hi: int) -> tuple[NDArray[Any], ...]:
+    """Rows [lo, hi) of ``obs``'s coords, ``target`` and counts (read from its files)."""
+    part = state_rows(obs, lo, hi)
+    return part.coords, getattr(part, target), part.counts
 
 
 def _fit_state_rtpm(

@@ -26,6 +26,7 @@ evaluated at the held-out (s, u) only (`Model.reward_at`, `Model.next_state_prob
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -53,11 +54,12 @@ from .._validation import (
 from ..exceptions import ConvergenceWarning, InsufficientDataWarning
 from ..protocols import Model
 from ..sampling import Dataset
-from ..sparse import SparseTensor, row_keys
+from ..sparse import row_keys
 from .model import MAX_JOBS
 from .observations import Observations, StateObservations
 from .registry import ESTIMATORS, fit_model
-from .tabular import _state_tables
+from .stored import MERGE_ROWS, state_keys, state_rows
+from .tabular import _state_fills, _state_tables
 
 __all__ = [
     "BASELINE",
@@ -287,23 +289,31 @@ def _grouped_metrics(model: Model, test: Observations, label: str) -> HeldoutMet
 _Predict = Callable[[StateObservations], tuple[NDArray[np.float64], NDArray[np.float64]]]
 
 
-def _grouped_sums(predict: _Predict, states: Sequence[StateObservations]) -> NDArray[np.float64]:
+def _grouped_sums(
+    predict: _Predict,
+    states: Sequence[StateObservations],
+    sums: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
     """The sums behind `_grouped_metrics` over ``states`` (held-out groupings): squared
-    reward error, next-state log-likelihood, TV and clipped, weighted by the counts."""
-    sums = np.zeros(4)
-    for o in states:
-        if o.n_distinct == 0:
-            continue
-        r_hat, probs = predict(o)
-        r_hat = np.asarray(r_hat, dtype=float)
-        counts = o.counts
-        sums[0] += float(np.sum(o.reward_sq_sum - 2.0 * r_hat * o.reward_sum + counts * r_hat**2))
-        p, bad = _clipped_rows(probs)
-        next_counts = o.next_counts
-        sums[1] += float(np.sum(next_counts * np.log(p)))
-        freq = next_counts / np.maximum(counts, 1)[:, None]  # o.next_freq, read once
-        sums[2] += float(np.sum(0.5 * np.abs(p - freq).sum(axis=1) * counts))
-        sums[3] += float(np.sum(bad * counts))
+    reward error, next-state log-likelihood, TV and clipped, weighted by the counts; added
+    to ``sums`` (in place) if given.
+
+    A state is scored `MERGE_ROWS` rows at a time (read from its files if stored): no
+    (m, |S|) predictions of a large state are held."""
+    sums = np.zeros(4) if sums is None else sums
+    for state in states:
+        for lo in range(0, state.n_distinct, MERGE_ROWS):
+            o = state_rows(state, lo, lo + MERGE_ROWS)
+            r_hat, probs = predict(o)
+            r_hat = np.asarray(r_hat, dtype=float)
+            counts = o.counts
+            sums[0] += float(
+                np.sum(o.reward_sq_sum - 2.0 * r_hat * o.reward_sum + counts * r_hat**2)
+            )
+            p, bad = _clipped_rows(probs)
+            sums[1] += float(np.sum(o.next_counts * np.log(p)))
+            sums[2] += float(np.sum(0.5 * np.abs(p - o.next_freq).sum(axis=1) * counts))
+            sums[3] += float(np.sum(bad * counts))
     return sums
 
 
@@ -323,21 +333,49 @@ def _grouped_baseline(train: Observations, test: Observations) -> tuple[HeldoutM
     seconds): a tabular table of state s depends on the samples of s alone
     (`tesseract_mb.estimators.tabular._state_tables`), so this is `heldout_metrics` of the
     baseline fitted on all of ``train``, to the last bit, without holding every state's
-    table (stored groupings: `tesseract_mb.estimators.stored`)."""
-    sums, seconds = np.zeros(4), 0.0
+    table, nor a whole table of a large state (`_baseline_predict`; stored groupings:
+    `tesseract_mb.estimators.stored`)."""
+    sums, seconds = np.zeros(4), [0.0]
     for s in range(train.n_states):
-        start = time.perf_counter()
         o = train.states[s]
-        rewards, transitions = _state_tables(o, o.n_samples, train.n_states, **BASELINE_OPTIONS)
-        seconds += time.perf_counter() - start
+        start = time.perf_counter()
+        fills = _state_fills(o, o.n_samples, train.n_states, **BASELINE_OPTIONS)
+        keys = state_keys(o)
+        seconds[0] += time.perf_counter() - start
+        predict = functools.partial(_baseline_predict, o, fills, keys, train.n_states, seconds)
+        _grouped_sums(predict, [test.states[s]], sums)  # in the order of heldout_metrics'
+    return _metrics_of_sums(sums, test.n_samples, BASELINE), seconds[0]
 
-        def predict(
-            held: StateObservations, r: SparseTensor = rewards, p: SparseTensor = transitions
-        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-            return r.evaluate(held.coords), p.evaluate(held.coords)
 
-        sums += _grouped_sums(predict, [test.states[s]])
-    return _metrics_of_sums(sums, test.n_samples, BASELINE), seconds
+def _baseline_predict(
+    o: StateObservations,
+    fills: tuple[float, NDArray[np.float64]],
+    keys: NDArray[Any],
+    ns: int,
+    seconds: list[float],
+    held: StateObservations,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The tabular baseline of training state ``o`` (``keys`` its joint actions' keys) at
+    ``held``'s joint actions (ascending), from tables of `MERGE_ROWS` of ``o``'s rows at a
+    time: a held-out joint action observed in training lies in the range of ``o``'s rows
+    it is matched against, the others take the fills, so every value is the whole table's.
+    ``seconds`` adds up the time spent making the tables."""
+    q = row_keys(held.coords, held.shape)
+    r_hat, probs = np.empty(held.n_distinct), np.empty((held.n_distinct, ns))
+    if q.size == 0:
+        return r_hat, probs
+    a, b = int(np.searchsorted(keys, q[0])), int(np.searchsorted(keys, q[-1], side="right"))
+    starts = list(range(a, b, MERGE_ROWS)) or [a]
+    cuts = [0, *np.searchsorted(q, keys[starts[1:]]).tolist(), q.size]
+    for j, lo in enumerate(starts):
+        start = time.perf_counter()
+        part = state_rows(o, lo, min(lo + MERGE_ROWS, b))
+        rewards, transitions = _state_tables(part, o.n_samples, ns, **BASELINE_OPTIONS, fills=fills)
+        seconds[0] += time.perf_counter() - start
+        where = held.coords[cuts[j] : cuts[j + 1]]
+        r_hat[cuts[j] : cuts[j + 1]] = rewards.evaluate(where)
+        probs[cuts[j] : cuts[j + 1]] = transitions.evaluate(where)
+    return r_hat, probs
 
 
 _RANK = (Int(1, MAX_RANK), Options(("auto",)), NONE)

@@ -23,6 +23,7 @@ can identify (the constant tensor if even rank 1 is too much).
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -61,6 +62,7 @@ from ._state_fits import (  # re-exported: degrees_of_freedom
 from .distributions import complete_rows, shrink_to_distribution
 from .mom import MOM_RULES, select_median_of_means
 from .observations import Observations, StateObservations, group_observations
+from .stored import MERGE_ROWS, array_rows
 
 __all__ = [
     "CP_METHODS",
@@ -645,13 +647,20 @@ def _diagnostics(obs: Any, fits: list[_StateFit], rng: np.random.Generator) -> M
     f_rng = np.empty((ns, 2))
     for s, fit in enumerate(fits):
         row_rms[s] = row_sum_deviation(fit.transition)
-        pts = np.concatenate([obs[s].coords, probe]) if obs[s].n_distinct else probe
-        fib = evaluate_fibers(fit.transition, pts, mode=-1)
-        min_p[s] = float(fib.min())
-        sums = fib.sum(axis=1)
-        with np.errstate(divide="ignore"):
-            inv = 1.0 / sums
-        f_rng[s] = (float(inv.min()), float(inv.max()))
+        # The probe and the observed joint actions a piece at a time (mins and maxes: the
+        # same as of them all at once): no (m, |S|) fibres of a large state.
+        m = obs[s].n_distinct
+        pieces = (
+            array_rows(obs[s], "coords", lo, lo + MERGE_ROWS) for lo in range(0, m, MERGE_ROWS)
+        )
+        low, f_low, f_high = np.inf, np.inf, -np.inf
+        for pts in itertools.chain([probe], pieces):
+            fib = evaluate_fibers(fit.transition, pts, mode=-1)
+            with np.errstate(divide="ignore"):
+                inv = 1.0 / fib.sum(axis=1)
+            low = np.minimum(low, fib.min())  # NaN stays NaN, as fib.min() of them all
+            f_low, f_high = np.minimum(f_low, inv.min()), np.maximum(f_high, inv.max())
+        min_p[s], f_rng[s] = float(low), (float(f_low), float(f_high))
     counts = obs.state_counts
     return ModelDiagnostics(
         state_counts=counts,

@@ -27,7 +27,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._paged import release_read_only
 from ..sparse import row_keys
 from .observations import (
     Observations,
@@ -46,7 +45,10 @@ __all__ = [
     "merge_ranges",
     "merge_spilled",
     "spill",
+    "array_rows",
     "spill_state",
+    "state_keys",
+    "state_rows",
 ]
 
 #: Merges of a streamed pass with more (s, u) pairs than this go to files as runs
@@ -144,16 +146,8 @@ class StoredStateObservations(StateObservations):
             return np.load(self._dir / f"{name}.npy", allow_pickle=False)
         return self.rows_of(name, 0, self._n_distinct)
 
-    def _segment(self, name: str, k: int) -> NDArray[Any]:
-        """Segment k of ``name``, mapped (a residual a segment did not keep: zeros)."""
-        path = self._dir / f"{name}.{k}.npy"
-        if path.exists() or not name.startswith("residual_"):
-            return self._mapped(path)
-        value = self._mapped(self._dir / f"{name[9:]}.{k}.npy")
-        return np.zeros(value.shape, dtype=value.dtype)
-
     def rows(self, lo: int, hi: int) -> StateObservations:
-        """Rows [lo, hi) in memory, read from the pages of the files that hold them."""
+        """Rows [lo, hi) in memory, read from the files that hold them."""
         arrays = {n: self.rows_of(n, lo, hi) if n in self._names else None for n in _ARRAYS}
         residuals = {k: self.rows_of(f"residual_{k}", lo, hi) for k in self._residual_names}
         return StateObservations(
@@ -161,41 +155,59 @@ class StoredStateObservations(StateObservations):
         )
 
     def rows_of(self, name: str, lo: int, hi: int) -> NDArray[Any]:
-        """Rows [lo, hi) of one array (or residual), their pages of the file let go."""
+        """Rows [lo, hi) of one array (or residual: zeros where a file did not keep it),
+        read into memory with plain reads of its files.
+
+        Not through a map: mapping a file brings whole folios of its page cache into the
+        process around every read (hundreds of KiB on ext4), and a merge reading a range
+        of each of many runs' files held the pages of them all (300 MiB at 2 x 10^7 rows).
+        """
         if self._segments is None:
-            if name.startswith("residual_") and name[9:] not in self._residual_names:
-                return np.zeros_like(self.rows_of(name[9:], lo, hi))
-            return _copied(self._mapped(self._dir / f"{name}.npy")[lo:hi])
+            spans, files = [(0, self._n_distinct)], [f"{name}.npy"]
+        else:
+            spans = _spans(self._segments)
+            files = [f"{name}.{k}.npy" for k in range(len(spans))]
         out = [
-            _copied(self._segment(name, k)[max(lo - a, 0) : min(hi, b) - a])
-            for k, (a, b) in enumerate(_spans(self._segments))
+            self._read(file, max(lo - a, 0), min(hi, b) - a)
+            for file, (a, b) in zip(files, spans, strict=True)
             if a < hi and b > lo
         ]
-        return np.concatenate(out) if out else self._segment(name, 0)[:0].copy()
+        if len(out) == 1:
+            return out[0]
+        return np.concatenate(out) if out else self._read(files[0], 0, 0)
 
-    def _mapped(self, path: Path) -> NDArray[Any]:
-        """The file mapped read-only: once per `reading` block, else on every call."""
-        maps = self.__dict__.get("_maps")
-        if maps is None:
-            return np.load(path, mmap_mode="r", allow_pickle=False)
-        if path not in maps:
-            maps[path] = np.load(path, mmap_mode="r", allow_pickle=False)
-        return maps[path]  # type: ignore[no-any-return]
-
-    def let_go(self) -> None:
-        """Drop from the process every page of the files mapped by `reading` (nothing
-        outside it): the data stay in the files."""
-        release_read_only(*(self.__dict__.get("_maps") or {}).values())
+    def _read(self, file: str, lo: int, hi: int) -> NDArray[Any]:
+        """Rows [lo, hi) of one file (of a residual it did not keep: zeros shaped as its
+        sum's)."""
+        path = self._dir / file
+        if file.startswith("residual_") and not path.exists():
+            return np.zeros_like(self._read(file[9:], lo, hi))
+        headers = self.__dict__.get("_headers")
+        head = None if headers is None else headers.get(path)
+        if head is None:
+            head = _npy_header(path)
+            if headers is not None:
+                headers[path] = head
+        offset, shape, dtype = head
+        out = np.empty((hi - lo, *shape[1:]), dtype=dtype)
+        if out.size:
+            with open(path, "rb") as f:
+                f.seek(offset + lo * (out.nbytes // out.shape[0]))
+                got = f.readinto(memoryview(out.reshape(-1).view(np.uint8)))
+            if got != out.nbytes:
+                raise ValueError(f"{str(path)!r} ends before row {hi} of {shape[0]}.")
+        return out
 
     @contextlib.contextmanager
     def reading(self) -> Iterator[StoredStateObservations]:
-        """Within the block, `rows` maps each file once (a range merge reads many ranges of
-        many runs: opening every file per range would cost more than the reading)."""
-        object.__setattr__(self, "_maps", {})
+        """Within the block, each file's header is parsed once (a range merge reads many
+        ranges of many runs: parsing every header per range would cost more than the
+        reading)."""
+        object.__setattr__(self, "_headers", {})
         try:
             yield self
         finally:
-            object.__setattr__(self, "_maps", None)
+            object.__setattr__(self, "_headers", None)
 
     @property
     def residuals(self) -> dict[str, NDArray[np.float64]] | None:  # type: ignore[override]
@@ -316,14 +328,14 @@ def merge_ranges(
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=False)
     big = max(parts, key=lambda p: p.n_distinct)
-    keys = _keys(big)
+    keys = state_keys(big)
     n_ranges = -(-total // MERGE_ROWS)
     bounds = np.unique(keys[(np.arange(1, n_ranges) * keys.shape[0]) // n_ranges])
     del keys
     cuts = []
     for p in parts:  # each part's rows before every bound
-        cuts.append(np.r_[0, np.searchsorted(_keys(p), bounds, side="left"), p.n_distinct])
-    with contextlib.ExitStack() as stack:  # each stored part's files mapped once
+        cuts.append(np.r_[0, np.searchsorted(state_keys(p), bounds, side="left"), p.n_distinct])
+    with contextlib.ExitStack() as stack:  # each stored part's headers parsed once
         for p in parts:
             if isinstance(p, StoredStateObservations):
                 stack.enter_context(p.reading())
@@ -352,7 +364,7 @@ def _write_ranges(
     kept: set[str] = set()
     n_samples = 0
     for r in range(cuts[0].shape[0] - 1):
-        pieces = [_rows(p, int(c[r]), int(c[r + 1])) for p, c in zip(parts, cuts, strict=True)]
+        pieces = [state_rows(p, int(c[r]), int(c[r + 1])) for p, c in zip(parts, cuts, strict=True)]
         pieces = [q for q in pieces if q.n_distinct] or pieces[:1]
         merged = _merge_state(pieces) if len(pieces) > 1 else pieces[0]
         del pieces
@@ -368,27 +380,39 @@ def _write_ranges(
         segments.append(merged.n_distinct)
         n_samples += merged.n_samples
         del merged
-        for p in parts:  # whatever a range left mapped of the stored parts' files
-            if isinstance(p, StoredStateObservations):
-                p.let_go()
     return segments, tuple(names), tuple(sorted(kept)), n_samples
 
 
-def _copied(view: NDArray[Any]) -> NDArray[Any]:
-    """A view of a read-only file map copied to memory, its pages of the map let go."""
-    out = np.array(view)
-    release_read_only(view)
-    return out
+def _npy_header(path: Path) -> tuple[int, tuple[int, ...], np.dtype[Any]]:
+    """Where the data of a ``.npy`` file (C order, as ``np.save`` writes them) start, and
+    their shape and dtype."""
+    fmt = np.lib.format
+    with open(path, "rb") as f:
+        version = fmt.read_magic(f)
+        read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        shape, fortran, dtype = read(f)
+        if fortran or dtype.hasobject:
+            raise ValueError(f"{str(path)!r} does not hold a C-order array of numbers.")
+        return f.tell(), shape, dtype
 
 
-def _keys(obs: StateObservations) -> NDArray[Any]:
+def state_keys(obs: StateObservations) -> NDArray[Any]:
+    """`tesseract_mb.sparse.row_keys` of a state's joint actions (ascending: a grouping's
+    rows are sorted by joint action), read a piece at a time if stored."""
     if isinstance(obs, StoredStateObservations):
         return obs.keys()
     return row_keys(obs.coords, obs.shape)
 
 
-def _rows(obs: StateObservations, lo: int, hi: int) -> StateObservations:
-    """Rows [lo, hi) of a state's grouping, in memory."""
+def array_rows(obs: StateObservations, name: str, lo: int, hi: int) -> NDArray[Any]:
+    """Rows [lo, hi) of one array of a state's grouping (read from its files if stored)."""
+    if isinstance(obs, StoredStateObservations):
+        return obs.rows_of(name, lo, hi)
+    return getattr(obs, name)[lo:hi]  # type: ignore[no-any-return]
+
+
+def state_rows(obs: StateObservations, lo: int, hi: int) -> StateObservations:
+    """Rows [lo, hi) of a state's grouping, in memory (read from its files if stored)."""
     if isinstance(obs, StoredStateObservations):
         return obs.rows(lo, hi)
     arrays = {n: None if getattr(obs, n) is None else getattr(obs, n)[lo:hi] for n in _ARRAYS}

@@ -156,10 +156,34 @@ def fit_tabular(
 
 
 def _state_tables(
-    o: StateObservations, n_s: int, ns: int, reward_fill: str | float, transition_fill: str
+    o: StateObservations,
+    n_s: int,
+    ns: int,
+    reward_fill: str | float,
+    transition_fill: str,
+    fills: tuple[float, NDArray[np.float64]] | None = None,
 ) -> tuple[SparseTensor, SparseTensor]:
     """R-hat(s) and P-hat(s) of `fit_tabular` from state s's grouping alone (``n_s`` its
-    samples): the held-out report's baseline fits a grouping a state at a time with it."""
+    samples): the held-out report's baseline fits a grouping a state at a time with it.
+
+    With ``fills`` (`_state_fills` of the whole state), ``o`` may be a range of its rows:
+    the tables of those joint actions, to the last bit the whole tables' entries there.
+    """
+    rf, tf = fills or _state_fills(o, n_s, ns, reward_fill, transition_fill)
+    # The coords are distinct by construction (one np.unique), so skip the O(m log m)
+    # checks of the validated constructor.
+    coords = o.coords
+    return (
+        SparseTensor._trusted(o.shape, coords, o.reward_mean, np.array([rf]), False),
+        SparseTensor._trusted(o.shape, coords, o.next_freq, tf, True),
+    )
+
+
+def _state_fills(
+    o: StateObservations, n_s: int, ns: int, reward_fill: str | float, transition_fill: str
+) -> tuple[float, NDArray[np.float64]]:
+    """The values of `_state_tables` at state s's unobserved joint actions: reward and
+    next-state distribution."""
     if isinstance(reward_fill, float):
         rf = reward_fill
     elif reward_fill == "mean" and n_s:
@@ -172,10 +196,4 @@ def _state_tables(
         tf = np.zeros(ns)
     else:  # "uniform", or "marginal" in a state never visited
         tf = np.full(ns, 1.0 / ns)
-    # The coords are distinct by construction (one np.unique), so skip the O(m log m)
-    # checks of the validated constructor.
-    coords = o.coords
-    return (
-        SparseTensor._trusted(o.shape, coords, o.reward_mean, np.array([rf]), False),
-        SparseTensor._trusted(o.shape, coords, o.next_freq, tf, True),
-    )
+    return rf, tf
