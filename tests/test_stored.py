@@ -91,6 +91,11 @@ def test_stored_arrays_are_read_per_access_from_plain_files(data, tmp_path: Path
     assert {"coords.npy", "residual_reward_sum.npy"} <= set(files)
     for f in (tmp_path / "s").iterdir():
         np.load(f, allow_pickle=False)
+    for name in ("coords", "counts"):  # the sizes are kept, not read from the files
+        (tmp_path / "s" / f"{name}.npy").rename(tmp_path / f"{name}.npy")
+    assert (st.n_distinct, st.n_samples) == (obs.states[1].n_distinct, obs.states[1].n_samples)
+    for name in ("coords", "counts"):
+        (tmp_path / f"{name}.npy").rename(tmp_path / "s" / f"{name}.npy")
     np.save(tmp_path / "s" / "counts.npy", np.zeros(3))  # a file changed underneath
     assert st.counts.shape == (3,)
     with pytest.raises(ValueError, match="'directory' parameter of spill_state must not exist"):

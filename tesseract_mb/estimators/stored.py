@@ -141,6 +141,14 @@ class StoredStateObservations(StateObservations):
             f"n_distinct={self._n_distinct}, directory={str(self._dir)!r})"
         )
 
+    @property
+    def n_distinct(self) -> int:  # kept: the parent's reads the whole coords file
+        return self._n_distinct  # type: ignore[no-any-return]
+
+    @property
+    def n_samples(self) -> int:  # kept: the parent's reads the whole counts file
+        return self._n_samples  # type: ignore[no-any-return]
+
     def _load(self, name: str) -> NDArray[Any]:
         if self._segments is None:
             return np.load(self._dir / f"{name}.npy", allow_pickle=False)
