@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .._heap import trimming
 from ..estimators.als import paged_fits
 from ..estimators.files import save_model
 from ..estimators.heldout import score_heldout
@@ -211,7 +212,12 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     k1, k2 = _default_ranks(method, args.reward_rank, args.transition_rank, options[method])
     _check_auto_ranks(k1, k2, [method], "--reward-rank", "--transition-rank")
     # closing: a streamed log's stored groupings are removed, whatever happens
-    with contextlib.closing(load_fit_data(args, method, options[method])) as data, _paged(data):
+    # trimming: the pass's and the fits' freed memory handed back as they go (glibc)
+    with (
+        trimming(),
+        contextlib.closing(load_fit_data(args, method, options[method])) as data,
+        _paged(data),
+    ):
         _, skipped = _runnable([method], data.train, options)
         if skipped:
             raise ValueError(skipped[0].replace(" skipped:", " cannot run:"))
