@@ -330,7 +330,11 @@ def _parquet_file(path: Path, where: str) -> Any:
     import pyarrow.parquet as pq
 
     try:
-        return pq.ParquetFile(str(path))
+        # pre_buffer=False: pyarrow's default pre-buffering keeps the read column chunks
+        # as a pass goes on (its allocations grew from 20 to 95 MB over the 20 row groups
+        # of benchmarks/bench_fit_scale.py's 2 x 10^7-row log, read 2 x 10^5 rows at a
+        # time); without it they stay at 20 MB, in the same time on a local disk.
+        return pq.ParquetFile(str(path), pre_buffer=False)
     except (pa.ArrowException, OSError, ValueError) as exc:
         raise TransitionFileError(f"{where} is not a Parquet file: {exc}", path=str(path)) from exc
 
