@@ -1,14 +1,18 @@
-"""release_memory hands the heap's freed pages back to the OS (glibc malloc_trim)."""
+"""release_memory and trimming hand the heap's freed pages back to the OS (glibc malloc_trim)."""
 
 from __future__ import annotations
 
+import ctypes
 import os
 import sys
+import threading
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tesseract_mb._memory import _malloc_trim, release_memory
+from tesseract_mb._memory import _malloc_trim, release_memory, trimming
 from tesseract_mb._paged import Arena
 
 
@@ -67,3 +71,74 @@ def test_an_arena_array_hands_its_pages_back_and_keeps_its_data(tmp_path) -> Non
     assert Arena.holds(copied)
     np.testing.assert_array_equal(copied, np.arange(12.0).reshape(3, 4))
     assert arena.empty((0, 3)).shape == (0, 3)  # no map for no elements
+
+
+_TRIMS = pytest.mark.skipif(
+    _malloc_trim() is None or not os.path.exists("/proc/self/status"),
+    reason="needs glibc's malloc_trim and /proc",
+)
+
+
+def _anon_mib() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("RssAnon:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no RssAnon")
+
+
+def _trimmers() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name == "tesseract-mb-trim"]
+
+
+def _freed_heap(libc: ctypes.CDLL, blocks: int = 1600, size: int = 64 * 1024) -> ctypes.c_void_p:
+    """``blocks`` heap blocks written and freed, but for one allocated after them (so the
+    free memory is not at the top of the heap, where malloc itself would give it back)."""
+    libc.malloc.restype = ctypes.c_void_p
+    libc.free.argtypes = [ctypes.c_void_p]
+    ptrs = [libc.malloc(size) for _ in range(blocks)]
+    pin = libc.malloc(size)
+    for p in ptrs:
+        ctypes.memset(p, 1, size)
+    for p in ptrs:
+        libc.free(p)
+    return pin
+
+
+@_TRIMS
+def test_trimming_hands_the_freed_heap_back_and_stops_with_its_blocks() -> None:
+    libc = ctypes.CDLL(None)
+    pin = _freed_heap(libc)
+    try:
+        held = _anon_mib()
+        time.sleep(0.3)
+        assert _anon_mib() > held - 20  # nobody trims: the 100 MiB freed stay resident
+        assert _trimmers() == []
+        with trimming(every=0.05) as on, trimming(every=0.05):
+            assert on is True
+            assert len(_trimmers()) == 1  # nested blocks share one thread
+            deadline = time.monotonic() + 5
+            while _anon_mib() > held - 60 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert _anon_mib() <= held - 60
+        assert _trimmers() == []
+    finally:
+        libc.free(pin)
+
+
+@_TRIMS
+def test_overlapping_blocks_in_threads_share_one_trimmer_stopped_by_the_last() -> None:
+    entered, leave = threading.Event(), threading.Event()
+
+    def other() -> None:
+        with trimming(every=0.05):
+            entered.set()
+            leave.wait(5)
+
+    with trimming(every=0.05):
+        worker = threading.Thread(target=other)
+        worker.start()
+        assert entered.wait(5)
+    assert len(_trimmers()) == 1  # the first block ended, the other's keeps it running
+    leave.set()
+    worker.join(5)
+    assert _trimmers() == []

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .._heap import trimming
+from .._memory import trimming
 from ..estimators.als import paged_fits
 from ..estimators.files import save_model
 from ..estimators.heldout import score_heldout

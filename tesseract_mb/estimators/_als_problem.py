@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .._heap import trimming
+from .._memory import trimming
 from .._paged import Arena
 from .._validation import MAX_RANK, SHAPE, Checked, Int, as_real, check_index_rows
 from ._als_grams import _unfolding_grams, unfolding_gram
@@ -177,7 +177,7 @@ def paged_fits(directory: str | os.PathLike[str] | None = None) -> Iterator[bool
     of the same fit in memory, to the last bit. Problems of one piece are not paged.
     Yields whether paging is on (False where the platform cannot drop mapped pages:
     nothing changes). The heap's free memory is handed back to the system every second
-    within the block too (`tesseract_mb._heap.trimming`, glibc): without it the freed
+    within the block too (`tesseract_mb._memory.trimming`, glibc): without it the freed
     temporaries of the fits' threads stay resident (about 200 MiB at 2 x 10^7 rows).
     Set for every thread: `fit` wraps its fits in it, with its temporary directory.
     """
