@@ -1119,6 +1119,7 @@ def test_paged_fits_are_those_held_in_memory_to_the_last_bit(
                 assert Arena.holds(problem.idx)
                 assert Arena.holds(problem.pieces[-1].w)
                 assert problem.pieces[0]._kept
+                assert not problem.pieces[1]._kept  # more than two pieces: one resident
                 assert not problem.pieces[-1]._kept
         runs.append((plain, cv, re))
     assert problem_module._ARENA is None

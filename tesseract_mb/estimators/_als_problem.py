@@ -158,10 +158,11 @@ PIECE_ROWS = 2**17
 #: Where problems of more than one piece keep their per-observation arrays (`paged_fits`).
 _ARENA: Arena | None = None
 
-#: The first pieces of a paged problem stay in memory while it is swept (their pages are
-#: handed back only between the phases of a fit, see `_Problem.release`): a problem of at
-#: most this many pieces sweeps as fast as unpaged, a larger one holds this many pieces'
-#: arrays and pages the rest, so what it holds does not grow with its size.
+#: A paged problem of at most this many pieces keeps them all in memory while it is swept
+#: (their pages are handed back only between the phases of a fit, see `_Problem.release`),
+#: and sweeps as fast as unpaged; a larger one keeps its first piece only and pages the
+#: rest, so what it holds does not grow with its size (two pieces: the resident one and
+#: the one being swept).
 RESIDENT_PIECES = 2
 
 
@@ -169,10 +170,11 @@ RESIDENT_PIECES = 2
 def paged_fits(directory: str | os.PathLike[str] | None = None) -> Iterator[bool]:
     """Within the block, CP-ALS problems of more than `PIECE_ROWS` observations (more than
     one piece) keep their per-observation arrays in files under ``directory``
-    (`tesseract_mb._paged.Arena`); the pages of each piece past the first `RESIDENT_PIECES`
-    are handed back once a pass is done with it, the others' between the phases of a fit.
+    (`tesseract_mb._paged.Arena`); a problem of more than `RESIDENT_PIECES` pieces hands the
+    pages of every piece but its first back once a pass is done with it, the others'
+    between the phases of a fit.
 
-    A fit then holds about three pieces' arrays, however many observations it has, and
+    A fit then holds about two pieces' arrays, however many observations it has, and
     reads the others from the page cache (or the disk) on every pass; its results are those
     of the same fit in memory, to the last bit. Problems of one piece are not paged.
     Yields whether paging is on (False where the platform cannot drop mapped pages:
@@ -325,8 +327,9 @@ class _Problem:
             )
             for lo, hi, link in cuts
         ]
+        resident = RESIDENT_PIECES if len(self._pieces) <= RESIDENT_PIECES else 1
         for j, piece in enumerate(self._pieces):
-            piece._arena, piece._kept = self._arena, j < RESIDENT_PIECES
+            piece._arena, piece._kept = self._arena, j < resident
 
     def keep(self, a: NDArray[Any]) -> NDArray[Any]:
         """``a``, or for a paged problem a copy of it on the arena (its pages handed back)."""

@@ -24,10 +24,10 @@ rounding, in fewer passes); the (k, m) work arrays are allocated once per proble
 rank, and are at most ``PIECE_ROWS`` (2^17) long: a larger problem is cut into pieces of
 consecutive observations, each sorted once, whose normal equations, trailing-mode sums and
 losses are added (a problem of at most 2^17 observations is one piece). Inside
-`paged_fits`, a problem of more than one piece keeps its arrays on files and hands the
-pages of each piece past its first ``RESIDENT_PIECES`` (2) back after every pass over it,
-so a fit holds about three pieces' arrays whatever its size, with the same result to the
-last bit; rebalancing
+`paged_fits`, a problem of more than one piece keeps its arrays on files; one of more
+than ``RESIDENT_PIECES`` (2) pieces hands the pages of every piece but its first back after
+every pass over it, so a fit holds about two pieces' arrays whatever its size, with the
+same result to the last bit; rebalancing
 touches only k x k numbers (its multipliers are folded into the next normal equations);
 everything per observation is vectorised
 (``np.take``, segment sums with ``np.add.reduceat``), with Python loops over modes and

@@ -52,13 +52,14 @@ __all__ = [
 ]
 
 #: Merges of a streamed pass with more (s, u) pairs than this go to files as runs
-#: (`Spiller`): 2^18 pairs are 32 MiB of grouped sums at n = 6, |S| = 5. Each pair is
+#: (`Spiller`): 2^17 pairs are 16 MiB of grouped sums at n = 6, |S| = 5. Each pair is
 #: written and read once whatever the threshold, so a low one costs little time: the pass
 #: of the 2 x 10^7-row log of benchmarks/bench_fit_scale.py (``fit --method tabular
 #: --chunk-rows 200000``) took 38.6 s at 2^18, 35.9 s at 2^19, 34.9 s at 2^20 and 34.1 s
-#: at 2^21 (one run each, on a noisy machine; 32.6 s at 2^18 once `merge_ranges` mapped
-#: each run's files once per merge, `StoredStateObservations.reading`).
-SPILL_PAIRS = 2**18
+#: at 2^21 (one run each, on a noisy machine, when the runs' files were read through maps);
+#: with plain reads, 24.0 s at 2^18 and 25.5 s at 2^17, whose pass peaked 17 MiB lower
+#: (455 against 472 MiB: the binary counter's in-memory parts of the held-out split).
+SPILL_PAIRS = 2**17
 
 #: Rows (of all the parts together) that `merge_ranges` merges at once: one state's parts
 #: are merged a range of joint actions at a time, so a merge holds O(MERGE_ROWS) rows
