@@ -13,8 +13,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..cp import CPTensor, constant_cp, evaluate, evaluate_fibers, norm
+from ._als_checks import abs_max
 from ._als_descent import CPFit, _fit, _Watch
-from ._als_problem import _Problem, abs_max
+from ._als_problem import _Problem
 
 __all__ = ["EXTRAPOLATION_GUARD", "_extrapolates", "_refit", "_ridge_path"]
 

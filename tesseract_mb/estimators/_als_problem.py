@@ -1,8 +1,9 @@
 """The observations of a CP-ALS problem, validated and laid out once for every sweep.
 
-`_check_problem` (shared with lm.py), the per-block counting sort of the rows (`_Groups`,
-`_Block`), the reused (k, m) buffers (`_Work`), `_Problem` holding them (cut into pieces,
-and paged to files inside `paged_fits`); the Gram matrices of the zero-filled unfoldings
+The per-block counting sort of the rows (`_Groups`, `_Block`), the reused (k, m) buffers
+(`_Work`), `_Problem` holding them (cut into pieces, and paged to files inside `paged_fits`,
+whose inputs `paged_inputs` writes there a piece at a time); the inputs' checks are
+`._als_checks`' (`_check_problem`); the Gram matrices of the zero-filled unfoldings
 behind the SVD start are `._als_grams`' (`unfolding_gram`, re-exported here). Used by
 `tesseract_mb.estimators.als` (which re-exports the public names) and its private modules.
 """
@@ -19,45 +20,25 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from .._memory import trimming
 from .._paged import Arena
-from .._validation import MAX_RANK, SHAPE, Checked, Int, as_real, check_index_rows
 from ._als_grams import _unfolding_grams, unfolding_gram
 
 __all__ = [
-    "MAX_ABS_VALUE",
     "PIECE_ROWS",
-    "PROBLEM_CONSTRAINTS",
     "_PAIRWISE_MAX_RANK",
     "_Block",
     "_Cells",
     "_Problem",
     "_Work",
     "_add_up",
-    "_check_problem",
-    "_check_simplex",
-    "abs_max",
     "mean_power",
     "paged_fits",
     "paged_inputs",
     "unfolding_gram",
 ]
-
-#: Largest |value| a fit accepts: sums of squares over 10^10 samples stay finite (1e144^2 *
-#: 1e10 < 1.8e308), and no reward or probability comes near it.
-MAX_ABS_VALUE = 1e144
-
-#: The constraints of a completion problem's parameters (coords, values, shape, rank, counts),
-#: shared by the solvers' `validate_params` declarations; `_check_problem` checks them.
-PROBLEM_CONSTRAINTS: dict[str, Any] = dict(
-    coords=Checked("an int array (m, n) of entries inside shape"),
-    values=Checked("m finite values, shape (m,) or (m, d)"),
-    shape=SHAPE,
-    rank=Int(1, MAX_RANK),
-    counts=Checked("m finite non-negative weights, not all zero, or None"),
-)
 
 
 @dataclass(frozen=True, eq=False)
@@ -603,71 +584,6 @@ def _add_up(parts: list[NDArray[np.float64]]) -> NDArray[np.float64]:
     return total
 
 
-def _check_problem(
-    coords: ArrayLike,
-    values: ArrayLike,
-    shape: tuple[int, ...],
-    counts: ArrayLike | None,
-    func: str = "fit_cp_als",
-) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], bool]:
-    """Validated (coords, values as (m, d), counts, whether values had a trailing mode);
-    errors name ``func`` (the completion solvers share this check).
-
-    The entries are checked `PIECE_ROWS` rows at a time, and the pages of inputs on an
-    arena (`paged_inputs`) handed back as it goes: no temporaries as large as the inputs,
-    nor their whole files brought into memory."""
-    idx = _check_coords(coords, shape, func)
-    m = idx.shape[0]
-    y = as_real(values, "values", func)
-    trailing = y.ndim == 2
-    if y.ndim == 1:
-        y = y[:, None]
-    if y.ndim != 2 or y.shape[0] != m:
-        raise ValueError(
-            f"The 'values' parameter of {func} must have shape ({m},) or ({m}, d). "
-            f"Got {np.shape(values)}."
-        )
-    c = np.ones(m) if counts is None else as_real(counts, "counts", func)
-    if c.shape != (m,):
-        raise ValueError(_counts_error(m, func))
-    largest, weight = 0.0, 0.0
-    for lo in range(0, m, PIECE_ROWS):
-        part, cp = y[lo : lo + PIECE_ROWS], c[lo : lo + PIECE_ROWS]
-        if not np.all(np.isfinite(part)):
-            raise ValueError(f"The 'values' parameter of {func} contains NaN or infinity.")
-        if not np.all(np.isfinite(cp)) or cp.min() < 0:
-            raise ValueError(_counts_error(m, func))
-        largest, weight = max(largest, abs_max(part)), weight + float(cp.sum())
-        Arena.release(part, cp)  # if paged
-    if largest > MAX_ABS_VALUE:
-        raise ValueError(
-            f"The 'values' parameter of {func} must lie in [-{MAX_ABS_VALUE:.0e}, "
-            f"{MAX_ABS_VALUE:.0e}] (their squares, summed over the samples, enter the normal "
-            f"equations). Got {largest:.3g}; rescale them."
-        )
-    if not weight > 0:
-        raise ValueError(_counts_error(m, func))
-    return idx, y, c, trailing
-
-
-def _counts_error(m: int, func: str) -> str:
-    return (
-        f"The 'counts' parameter of {func} must be {m} finite non-negative weights, not all zero."
-    )
-
-
-def _check_coords(coords: ArrayLike, shape: tuple[int, ...], func: str) -> NDArray[np.int64]:
-    """`check_index_rows` of the coords; an int64 array of more than one piece is checked
-    (and its pages on an arena handed back) a piece at a time, and returned as it is."""
-    whole = not isinstance(coords, np.ndarray) or coords.dtype != np.int64 or coords.ndim != 2
-    if whole or coords.shape[0] <= PIECE_ROWS:
-        return check_index_rows(coords, shape, "coords", func, min_rows=1)
-    for lo in range(0, coords.shape[0], PIECE_ROWS):
-        check_index_rows(coords[lo : lo + PIECE_ROWS], shape, "coords", func)
-        Arena.release(coords[lo : lo + PIECE_ROWS])
-    return coords
-
-
 def paged_inputs(
     m: int, n: int, read: Callable[[int, int], tuple[NDArray[Any], NDArray[Any], NDArray[Any]]]
 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]] | None:
@@ -708,15 +624,3 @@ def mean_power(
         Arena.release(y[lo : lo + PIECE_ROWS], c[lo : lo + PIECE_ROWS])  # if paged
     weight = float(c.sum())
     return total / weight if weight > 0 else 0.0
-
-
-def abs_max(a: NDArray[np.float64]) -> float:
-    """max |a| (0 for no entries), without an |a| temporary as large as ``a``."""
-    return max(abs(float(a.max())), abs(float(a.min()))) if a.size else 0.0
-
-
-def _check_simplex(y: NDArray[np.float64], simplex_rows: bool, trailing: bool) -> None:
-    if simplex_rows and not trailing:
-        raise ValueError("simplex_rows=True needs values of shape (m, d) with a trailing mode.")
-    if simplex_rows and np.abs(y.sum(axis=1) - 1.0).max() > 1e-9:
-        raise ValueError("simplex_rows=True needs every observed row of 'values' to sum to one.")

@@ -70,6 +70,10 @@ from .._validation import (
 )
 from ..cp import CPTensor
 from ..exceptions import ConvergenceWarning
+from ._als_checks import MAX_ABS_VALUE as MAX_ABS_VALUE  # re-exported
+from ._als_checks import PROBLEM_CONSTRAINTS as PROBLEM_CONSTRAINTS  # re-exported (lm.py)
+from ._als_checks import _check_problem as _check_problem  # re-exported (lm.py)
+from ._als_checks import _check_simplex
 
 # The layout, the sweep, the descent at one ridge and the ridge path live in private
 # modules (issue 16). What other files import from here still comes from here: the names
@@ -79,11 +83,8 @@ from ._als_descent import CPFit, _fit
 from ._als_path import EXTRAPOLATION_GUARD as EXTRAPOLATION_GUARD  # re-exported
 from ._als_path import _extrapolates as _extrapolates  # re-exported (tests)
 from ._als_path import _refit, _ridge_path
-from ._als_problem import MAX_ABS_VALUE as MAX_ABS_VALUE  # re-exported
-from ._als_problem import PROBLEM_CONSTRAINTS as PROBLEM_CONSTRAINTS  # re-exported (lm.py)
-from ._als_problem import _check_problem as _check_problem  # re-exported (lm.py)
-from ._als_problem import _check_simplex, mean_power, paged_fits, unfolding_gram
 from ._als_problem import _Problem as _Problem  # re-exported (tests)
+from ._als_problem import mean_power, paged_fits, unfolding_gram
 
 __all__ = [
     "INITS",
