@@ -35,7 +35,7 @@ try:
 except ImportError:  # numpy < 2
     byte_bounds = np.byte_bounds  # noqa: NPY201
 
-__all__ = ["Arena", "release_read_only"]
+__all__ = ["Arena"]
 
 _DONTNEED = getattr(mmap, "MADV_DONTNEED", None)
 #: Each live map's start address (a release computes page offsets from it).
@@ -98,29 +98,11 @@ class Arena:
                 _drop(mm, _STARTS[mm], a)
 
 
-def release_read_only(*arrays: NDArray[Any]) -> None:
-    """`Arena.release` for views of a read-only file map (``np.load(path, mmap_mode="r")``:
-    the file holds the data, so its pages can go), the partial pages at their ends too (a
-    map read range by range would otherwise keep one page per range boundary); views of
-    other maps are left alone."""
-    for a in arrays:
-        mm = _map_of(a)
-        if mm is None or a.size == 0 or _DONTNEED is None:
-            continue
-        head = np.frombuffer(mm, dtype=np.uint8, count=1)
-        if not head.flags.writeable:  # ACCESS_READ: never a private, modified page
-            _drop(mm, head.ctypes.data, a, outward=True)
-
-
-def _drop(mm: mmap.mmap, start: int, a: NDArray[Any], outward: bool = False) -> None:
-    """MADV_DONTNEED on the pages of ``a`` inside ``mm`` (mapped at ``start``): the whole
-    ones, or with ``outward`` every page it touches (within the map)."""
+def _drop(mm: mmap.mmap, start: int, a: NDArray[Any]) -> None:
+    """MADV_DONTNEED on the whole pages of ``a`` inside ``mm`` (mapped at ``start``)."""
     lo, hi = byte_bounds(a)
     page = mmap.PAGESIZE
-    if outward:
-        first, last = (lo - start) // page * page, min(-(-(hi - start) // page) * page, len(mm))
-    else:
-        first, last = -(-(lo - start) // page) * page, (hi - start) // page * page
+    first, last = -(-(lo - start) // page) * page, (hi - start) // page * page
     if last > first:
         mm.madvise(_DONTNEED, first, last - first)
 
