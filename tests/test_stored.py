@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import functools
 import gc
 from pathlib import Path
 
@@ -247,6 +248,7 @@ def test_the_grouped_baseline_is_the_whole_tabular_model_scored(
             assert getattr(got, name) == pytest.approx(getattr(whole, name), rel=1e-12), name
 
 
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc/self/maps")
 def test_rows_are_read_without_mapping_the_files(data, tmp_path: Path) -> None:
     """A range merge reads its runs' rows with plain reads: no file of theirs is mapped
     (a map's pages around every read stayed in the process), and the rows are the ones
@@ -261,9 +263,7 @@ def test_rows_are_read_without_mapping_the_files(data, tmp_path: Path) -> None:
     read = StoredStateObservations._read
 
     def spy(self, file, lo, hi):
-        maps = Path("/proc/self/maps")
-        if maps.exists():
-            seen.append(str(tmp_path) in maps.read_text())
+        seen.append(str(tmp_path) in Path("/proc/self/maps").read_text())
         return read(self, file, lo, hi)
 
     monkeypatch.setattr(StoredStateObservations, "_read", spy)
@@ -321,3 +321,83 @@ def test_diagnostics_read_a_stored_state_a_piece_at_a_time(
     np.testing.assert_array_equal(cut.min_probability, whole.min_probability)
     np.testing.assert_array_equal(cut.f_range, whole.f_range)
     assert np.all(whole.f_range[:, 0] <= whole.f_range[:, 1])
+
+
+def test_a_paged_state_fit_builds_its_inputs_piece_by_piece_and_fits_as_in_memory(
+    data, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Inside paged_fits, a stored state of more than one piece has its coords, values and
+    counts written to the arena a piece at a time (paged_inputs); its fits are those of the
+    same state in memory, to the last bit."""
+    import tesseract_mb.estimators._als_problem as problem_module
+    from tesseract_mb._paged import Arena
+    from tesseract_mb.estimators._state_fits import _fit_cp
+    from tesseract_mb.estimators.als import paged_fits
+
+    if not Arena.available():
+        pytest.skip("no MADV_DONTNEED: nothing is paged")
+    obs = group_observations(data).states[1]
+    stored = spill_state(obs, tmp_path / "s")
+    monkeypatch.setattr(problem_module, "PIECE_ROWS", 9)
+    assert problem_module.paged_inputs(obs.n_distinct, 3, lambda lo, hi: ()) is None  # not paged
+    runs = []
+    for target, simplex in (("reward_mean", False), ("next_freq", True)):
+        plain = _fit_cp(obs, target, 2, simplex, 0.2, np.random.default_rng(4))
+        with paged_fits(tmp_path):
+            want = (obs.coords, getattr(obs, target), obs.counts)
+            rows = functools.partial(_rows_of, want)
+            built = problem_module.paged_inputs(obs.n_distinct, len(obs.shape), rows)
+            assert built is not None
+            assert all(Arena.holds(a) for a in built)
+            for got, want in zip(
+                built, (obs.coords, getattr(obs, target), obs.counts), strict=True
+            ):
+                np.testing.assert_array_equal(got, want)
+            paged = _fit_cp(stored, target, 2, simplex, 0.2, np.random.default_rng(4))
+            floats = functools.partial(_rows_of, (obs.coords + 0.5, obs.reward_mean, obs.counts))
+            with pytest.raises(TypeError, match="same_kind"):  # coords are never truncated
+                problem_module.paged_inputs(obs.n_distinct, len(obs.shape), floats)
+        runs.append((plain, paged))
+    for (a, ridge_a), (b, ridge_b) in runs:
+        assert ridge_a == ridge_b
+        np.testing.assert_array_equal(a.weights, b.weights)
+        for f, g in zip(a.factors, b.factors, strict=True):
+            np.testing.assert_array_equal(f, g)
+
+
+def _rows_of(arrays, lo, hi):
+    return tuple(a[lo:hi] for a in arrays)
+
+
+@pytest.mark.parametrize(
+    ("bad", "match"),
+    [
+        ("nan", "contains NaN"),
+        ("negative count", "'counts' parameter"),
+        ("coordinate", "must lie inside the shape"),
+        ("huge", "must lie in"),
+    ],
+)
+def test_checks_a_piece_at_a_time_catch_an_entry_in_the_last_piece(
+    bad: str, match: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """_check_problem reads 9-row pieces: a bad entry in the last one is still refused."""
+    import tesseract_mb.estimators._als_problem as problem_module
+    from tesseract_mb.estimators.als import _check_problem
+
+    monkeypatch.setattr(problem_module, "PIECE_ROWS", 9)
+    rng = np.random.default_rng(0)
+    coords = rng.integers(0, 4, size=(40, 3)).astype(np.int64)
+    values, counts = rng.random(40), np.ones(40)
+    idx, y, c, _ = _check_problem(coords, values, (4, 4, 4), counts)
+    assert idx is coords  # an int64 array of several pieces is checked, not copied
+    if bad == "nan":
+        values[-1] = np.nan
+    elif bad == "negative count":
+        counts[-1] = -1.0
+    elif bad == "coordinate":
+        coords[-1, 2] = 4
+    else:
+        values[-1] = 1e200
+    with pytest.raises(ValueError, match=match):
+        _check_problem(coords, values, (4, 4, 4), counts)
