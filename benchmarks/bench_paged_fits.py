@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from tesseract_mb.estimators._als_problem import PIECE_ROWS
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -93,10 +95,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="m = 3e4, pieces of 4096")
     ap.add_argument("--entries", type=float, default=9e5, help="distinct joint actions m")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--piece-rows", type=int, help="PIECE_ROWS (default the library's)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     m = 30_000 if args.quick else int(args.entries)
-    rows = 4096 if args.quick else 2**17
+    rows = args.piece_rows or (4096 if args.quick else PIECE_ROWS)
     repeats = 1 if args.quick else args.repeats
     report: dict[str, Any] = {"entries": m, "piece_rows": rows, "pieces": -(-m // rows)}
     with tempfile.TemporaryDirectory() as scratch:

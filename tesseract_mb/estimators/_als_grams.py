@@ -3,12 +3,16 @@ CP-ALS (`unfolding_gram`, re-exported by `tesseract_mb.estimators.als`).
 
 Used by `tesseract_mb.estimators._als_problem` (`_Problem.svd_directions`). Memory is
 bounded: the columns shared by several entries are summed in runs of `_GRAM_CHUNK`
-entries, and a shift (the intercept of simplex rows) is subtracted as rows are read.
+entries, and a shift (the intercept of simplex rows) is subtracted as rows are read. Rows
+sorted by joint action (a grouping's, and a cut problem's sorted splits) take
+`sorted_unfolding_grams`: runs of rows holding whole columns, `_GRAM_CHUNK` entries at a
+time, so no temporary is O(m) (a paged problem's pages are handed back run by run).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -17,7 +21,7 @@ from numpy.typing import NDArray
 
 from ..sparse import row_keys
 
-__all__ = ["_unfolding_grams", "unfolding_gram"]
+__all__ = ["_unfolding_grams", "sorted_unfolding_grams", "unfolding_gram"]
 
 
 def unfolding_gram(
@@ -132,3 +136,93 @@ def _mode_gram(
 
 def _shifted(rows: NDArray[np.float64], shift: NDArray[np.float64] | None) -> NDArray[np.float64]:
     return rows if shift is None else rows - shift[None, :]
+
+
+def sorted_unfolding_grams(
+    full: NDArray[np.int64],
+    y: NDArray[np.float64],
+    shape: tuple[int, ...],
+    shift: NDArray[np.float64] | None = None,
+    release: Callable[..., None] | None = None,
+    chunk: int | None = None,
+) -> list[NDArray[np.float64]]:
+    """`_unfolding_grams` of rows sorted by their row-major index ``full`` (strictly
+    increasing, the product of ``shape`` below 2^62), about ``chunk`` (default
+    `_GRAM_CHUNK`) entries at a time: no O(m) temporaries.
+
+    A column of mode j's unfolding fixes every other mode: its entries share the modes
+    before j (a prefix: a range of ``full``, consecutive rows) and the modes after j. So
+    whole prefixes make consecutive rows holding whole columns (`_column_runs`); a prefix
+    of more than ``chunk`` entries is cut by the index of the modes after j, each cut one
+    run of rows per action of mode j. ``release(*arrays)`` is called on the rows read of
+    ``full`` and ``y`` after each run (for arrays paged to files).
+    """
+    step = _GRAM_CHUNK if chunk is None else max(int(chunk), 1)
+    outs = []
+    for j, size in enumerate(shape):
+        stride = math.prod(shape[j + 1 :])
+        span = size * stride  # the indices of one prefix
+        out = np.zeros((size, size))
+        for runs in _column_runs(full, size, stride, step):
+            f = np.concatenate([full[a:b] for a, b in runs])
+            rows = np.concatenate([y[a:b] for a, b in runs])
+            keys = (f // span) * stride + f % stride
+            out += _mode_gram((f // stride) % size, keys, rows, size, shift)
+            del f, rows, keys
+            if release is not None:
+                for a, b in runs:
+                    release(full[a:b], y[a:b])
+        outs.append(out)
+    return outs
+
+
+def _column_runs(
+    full: NDArray[np.int64], size: int, stride: int, step: int
+) -> Iterator[list[tuple[int, int]]]:
+    """Row ranges [a, b) of rows sorted by ``full`` that together hold whole columns of the
+    unfolding of the mode of ``size`` actions and index stride ``stride``, about ``step``
+    entries per yield (see `sorted_unfolding_grams`)."""
+    m, span = full.shape[0], size * stride
+    offsets = np.arange(size, dtype=np.int64) * stride
+    p = 0  # always the first row of a prefix
+    while p < m:
+        if p + step >= m:
+            yield [(p, m)]
+            return
+        e = int(np.searchsorted(full, int(full[p + step]) // span * span))
+        if e > p:  # whole prefixes
+            yield [(p, e)]
+            p = e
+            continue
+        # one prefix of more than `step` entries: cut by the later modes' index
+        base = int(full[p]) // span * span
+        end = int(np.searchsorted(full, base + span))
+        yield from _cut_prefix(full[p:end], base + offsets, p, stride, step)
+        p = end
+
+
+def _cut_prefix(
+    part: NDArray[np.int64], at: NDArray[np.int64], first: int, stride: int, step: int
+) -> Iterator[list[tuple[int, int]]]:
+    """`_column_runs` of one prefix's rows ``part`` (starting at row ``first``; ``at`` the
+    index of each action's first joint action in it): cuts of the later modes' index l,
+    each of at least ``step`` entries (but the last), one run of rows per action."""
+
+    def firsts(l: int) -> NDArray[np.intp]:  # per action, its first row of index >= l
+        return np.searchsorted(part, at + l) + first
+
+    lo, starts = 0, firsts(0)
+    while lo < stride:
+        target = int(starts.sum()) + step
+        a, b = lo + 1, stride
+        while a < b:  # the smallest cut holding at least `step` entries
+            mid = (a + b) // 2
+            if int(firsts(mid).sum()) >= target:
+                b = mid
+            else:
+                a = mid + 1
+        stops = firsts(a)
+        runs = [(int(u), int(v)) for u, v in zip(starts, stops, strict=True) if v > u]
+        if runs:
+            yield runs
+        lo, starts = a, stops

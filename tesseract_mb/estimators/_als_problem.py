@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from .._memory import trimming
 from .._paged import Arena
-from ._als_grams import _unfolding_grams, unfolding_gram
+from ._als_grams import _unfolding_grams, sorted_unfolding_grams, unfolding_gram
 
 __all__ = [
     "PIECE_ROWS",
@@ -473,10 +473,13 @@ class _Problem:
             link = (self, new_row)
         else:
             starts = np.cumsum([0] + [p.m for p in self.pieces])
-            which = np.searchsorted(starts[1:], rows, side="right")  # each row's piece
-            order = np.argsort(which, kind="stable")
-            rows, which = rows[order], which[order]
-            counts = np.bincount(which, minlength=len(self.pieces))
+            if _increasing(rows):  # already piece by piece (a sorted split): no O(m) sort
+                counts = np.diff(np.searchsorted(rows, starts))
+            else:
+                which = np.searchsorted(starts[1:], rows, side="right")  # each row's piece
+                rows = rows[np.argsort(which, kind="stable")]
+                counts = np.bincount(which, minlength=len(self.pieces))
+                del which
             cuts, lo = [], 0
             for j, (piece, cnt) in enumerate(zip(self.pieces, counts.tolist(), strict=True)):
                 if cnt:
@@ -540,8 +543,8 @@ class _Problem:
 
     def intercept(self) -> NDArray[np.float64]:
         """q_0 of the constant fit: the count-weighted mean row (renormalised)."""
-        q0 = (self.c @ self.y) / self.c.sum()
-        self.release()
+        # piece by piece: a paged problem's pages are handed back as it goes
+        q0 = _add_up([p.c @ p.y for p in self.passing()]) / self.c_total
         return q0 + (1.0 - q0.sum()) / q0.shape[0]
 
     @functools.cached_property
@@ -566,14 +569,51 @@ class _Problem:
         """Eigenvectors (descending) of the Gram matrix of the zero-filled unfolding, cached."""
         if not self._svd_dirs:
             shift = self.intercept() if self.simplex_rows else None
-            for j, g in enumerate(_unfolding_grams(self.cols, self.y, self.shape, shift)):
+            full = self._sorted_index() if len(self.pieces) > 1 else None
+            if full is None:
+                grams = _unfolding_grams(self.cols, self.y, self.shape, shift)
+            else:  # in runs of keys (no O(m) temporaries)
+                grams = sorted_unfolding_grams(full, self.y, self.shape, shift, Arena.release)
+            del full
+            for j, g in enumerate(grams):
                 self._svd_dirs[j] = np.linalg.eigh(g)[1][:, ::-1]
             self.release()
         return self._svd_dirs[mode]
 
+    def _sorted_index(self) -> NDArray[np.int64] | None:
+        """The rows' row-major joint-action index if it strictly increases (the rows of a
+        grouping, and of its subsets, are sorted so), else None (or if it would overflow, or
+        for one mode). Built a piece at a time; on the arena for a paged problem."""
+        shape, m = self.shape, self.m
+        if self.n == 1 or math.prod(shape) >= 2**62:
+            return None
+        strides = [math.prod(shape[i + 1 :]) for i in range(self.n)]
+        full = _empty(self._arena, (m,), np.int64)
+        last = -1
+        for lo in range(0, m, PIECE_ROWS):
+            hi = min(lo + PIECE_ROWS, m)
+            part = np.zeros(hi - lo, dtype=np.int64)
+            for col, stride in zip(self.cols, strides, strict=True):
+                part += col[lo:hi] * stride
+            if part[0] <= last or bool(np.any(part[1:] <= part[:-1])):
+                return None
+            last = int(part[-1])
+            full[lo:hi] = part
+            Arena.release(full[lo:hi], self.idx[lo:hi])
+        return full
 
-def _empty(arena: Arena | None, shape: tuple[int, ...]) -> NDArray[np.float64]:
-    return np.empty(shape) if arena is None else arena.empty(shape)
+
+def _increasing(rows: NDArray[np.intp]) -> bool:
+    """Whether ``rows`` strictly increase (checked `PIECE_ROWS` at a time)."""
+    for lo in range(0, rows.shape[0], PIECE_ROWS):
+        part = rows[lo : lo + PIECE_ROWS + 1]
+        if bool(np.any(part[1:] <= part[:-1])):
+            return False
+    return True
+
+
+def _empty(arena: Arena | None, shape: tuple[int, ...], dtype: type = np.float64) -> NDArray[Any]:
+    return np.empty(shape, dtype) if arena is None else arena.empty(shape, dtype)
 
 
 def _add_up(parts: list[NDArray[np.float64]]) -> NDArray[np.float64]:

@@ -399,7 +399,10 @@ def fit_cp_als_cv(
         fit = _fit(full_pb, rank, float(grid[-1]), init, 1, max_iter, tol, fit_rng, warn=True).fit
         return CVFit(fit, grid, np.full(grid.shape, np.nan), float(grid[-1]))
     perm = split_rng.permutation(m)
-    val, train = perm[:n_val], perm[n_val:]
+    # In the rows' order: a problem's rows sorted by joint action (a grouping's) keep it,
+    # and a cut problem's subsets then need no sort (`_Problem.subset`, `svd_directions`).
+    val, train = np.sort(perm[:n_val]), np.sort(perm[n_val:])
+    del perm
     scores, candidates = _ridge_path(
         full_pb.subset(train),
         full_pb.subset(val),
