@@ -401,3 +401,22 @@ def test_checks_a_piece_at_a_time_catch_an_entry_in_the_last_piece(
         values[-1] = 1e200
     with pytest.raises(ValueError, match=match):
         _check_problem(coords, values, (4, 4, 4), counts)
+
+
+def test_the_simplex_check_a_piece_at_a_time_catches_a_row_in_the_last_piece(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """_check_simplex reads 9-row pieces: rows summing to one pass; the last row off by
+    1e-6 is refused; values without a trailing mode are refused first."""
+    import tesseract_mb.estimators._als_problem as problem_module
+    from tesseract_mb.estimators._als_checks import _check_simplex
+
+    monkeypatch.setattr(problem_module, "PIECE_ROWS", 9)
+    y = np.random.default_rng(1).dirichlet(np.ones(4), size=40)
+    _check_simplex(y, True, True)
+    _check_simplex(y * 2.0, False, True)  # not asked: nothing checked
+    y[-1, 0] += 1e-6
+    with pytest.raises(ValueError, match="sum to one"):
+        _check_simplex(y, True, True)
+    with pytest.raises(ValueError, match="trailing mode"):
+        _check_simplex(y[:, 0], True, False)

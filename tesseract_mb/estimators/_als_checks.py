@@ -113,5 +113,13 @@ def abs_max(a: NDArray[np.float64]) -> float:
 def _check_simplex(y: NDArray[np.float64], simplex_rows: bool, trailing: bool) -> None:
     if simplex_rows and not trailing:
         raise ValueError("simplex_rows=True needs values of shape (m, d) with a trailing mode.")
-    if simplex_rows and np.abs(y.sum(axis=1) - 1.0).max() > 1e-9:
-        raise ValueError("simplex_rows=True needs every observed row of 'values' to sum to one.")
+    if not simplex_rows:
+        return
+    rows = _als_problem.PIECE_ROWS
+    for lo in range(0, y.shape[0], rows):  # a piece at a time, as _check_problem
+        part = y[lo : lo + rows]
+        if np.abs(part.sum(axis=1) - 1.0).max() > 1e-9:
+            raise ValueError(
+                "simplex_rows=True needs every observed row of 'values' to sum to one."
+            )
+        Arena.release(part)  # if paged

@@ -5,8 +5,8 @@ Used by `tesseract_mb.estimators._als_problem` (`_Problem.svd_directions`). Memo
 bounded: the columns shared by several entries are summed in runs of `_GRAM_CHUNK`
 entries, and a shift (the intercept of simplex rows) is subtracted as rows are read. Rows
 sorted by joint action (a grouping's, and a cut problem's sorted splits) take
-`sorted_unfolding_grams`: runs of rows holding whole columns, `_GRAM_CHUNK` entries at a
-time, so no temporary is O(m) (a paged problem's pages are handed back run by run).
+`sorted_unfolding_grams`: runs of rows holding whole columns, `_SORTED_CHUNK` entries at
+a time, so no temporary is O(m) (a paged problem's pages are handed back run by run).
 """
 
 from __future__ import annotations
@@ -138,6 +138,13 @@ def _shifted(rows: NDArray[np.float64], shift: NDArray[np.float64] | None) -> ND
     return rows if shift is None else rows - shift[None, :]
 
 
+#: Entries per run of `sorted_unfolding_grams`: a run's sort, COO and CSR arrays take about
+#: 350 bytes per entry at d = 5, so 2^15 entries hold about 11 MiB (2^17: 45 MiB), and
+#: were the fastest of 2^13..2^17 (m = 9e5 entries of a (10,)^6 tensor, d = 5: 2.3 s
+#: against 3.4 s at 2^17 and 2.4 s for the whole-array sort; tracemalloc peaks).
+_SORTED_CHUNK = 2**15
+
+
 def sorted_unfolding_grams(
     full: NDArray[np.int64],
     y: NDArray[np.float64],
@@ -148,7 +155,7 @@ def sorted_unfolding_grams(
 ) -> list[NDArray[np.float64]]:
     """`_unfolding_grams` of rows sorted by their row-major index ``full`` (strictly
     increasing, the product of ``shape`` below 2^62), about ``chunk`` (default
-    `_GRAM_CHUNK`) entries at a time: no O(m) temporaries.
+    `_SORTED_CHUNK`) entries at a time: no O(m) temporaries.
 
     A column of mode j's unfolding fixes every other mode: its entries share the modes
     before j (a prefix: a range of ``full``, consecutive rows) and the modes after j. So
@@ -157,7 +164,7 @@ def sorted_unfolding_grams(
     run of rows per action of mode j. ``release(*arrays)`` is called on the rows read of
     ``full`` and ``y`` after each run (for arrays paged to files).
     """
-    step = _GRAM_CHUNK if chunk is None else max(int(chunk), 1)
+    step = _SORTED_CHUNK if chunk is None else max(int(chunk), 1)
     outs = []
     for j, size in enumerate(shape):
         stride = math.prod(shape[j + 1 :])

@@ -403,9 +403,11 @@ def fit_cp_als_cv(
     # and a cut problem's subsets then need no sort (`_Problem.subset`, `svd_directions`).
     val, train = np.sort(perm[:n_val]), np.sort(perm[n_val:])
     del perm
+    train_pb, val_pb = full_pb.subset(train), full_pb.subset(val)
+    del train, val  # m rows together: not held while the path runs
     scores, candidates = _ridge_path(
-        full_pb.subset(train),
-        full_pb.subset(val),
+        train_pb,
+        val_pb,
         grid,
         rank,
         init,
@@ -414,6 +416,7 @@ def fit_cp_als_cv(
         fit_rng,
         refine_init,
     )
+    del train_pb, val_pb  # their arrays (and files) go before the refit
     best = int(np.argmin(scores))
     all_ridges = np.concatenate([[np.inf], grid])
     ridge = float(all_ridges[best])
