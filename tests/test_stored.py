@@ -420,3 +420,30 @@ def test_the_simplex_check_a_piece_at_a_time_catches_a_row_in_the_last_piece(
         _check_simplex(y, True, True)
     with pytest.raises(ValueError, match="trailing mode"):
         _check_simplex(y[:, 0], True, False)
+
+
+def test_totals_are_summed_a_piece_at_a_time_and_equal_stored_or_not(
+    data, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """StateObservations.total in 7-row parts: a stored state's equals the in-memory one's
+    to the last bit without loading a whole file, and the plain sum up to rounding; the
+    Observations totals and the fits' fallbacks use it."""
+    import tesseract_mb.estimators.observations as observations_module
+
+    monkeypatch.setattr(observations_module, "TOTAL_ROWS", 7)
+    obs = group_observations(data)
+    stored = spill(obs, tmp_path / "g")
+
+    def no_whole_file(self: object, name: str) -> None:
+        raise AssertionError(f"{name} loaded whole")
+
+    monkeypatch.setattr(StoredStateObservations, "_load", no_whole_file)
+    for mem, st in zip(obs.states, stored.states, strict=True):
+        assert mem.n_distinct > 7
+        for name in ("reward_sum", "next_counts", "counts"):
+            got = st.total(name)
+            np.testing.assert_array_equal(got, mem.total(name))
+            np.testing.assert_allclose(got, getattr(mem, name).sum(axis=0), rtol=1e-13)
+    np.testing.assert_array_equal(stored.next_state_counts(), obs.next_state_counts())
+    assert stored.reward_total() == obs.reward_total()
+    assert obs.reward_total() == pytest.approx(float(data.rewards.sum()), rel=1e-12)

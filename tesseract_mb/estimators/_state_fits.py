@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _parallel
+from .._memory import release_memory
 from ..cp import CPTensor, concatenate, constant_cp
 from ..exceptions import InsufficientDataWarning
 from ._als_problem import paged_inputs
@@ -113,6 +114,9 @@ def _run_plans(plans: Sequence[_StatePlan], n_jobs: int) -> list[_StateFit]:
     """Every plan's tasks on up to ``n_jobs`` threads (the largest first), then its fit."""
     tasks = [task for plan in plans for task in plan.tasks]
     costs = [plan.cost for plan in plans for _ in plan.tasks]
+    # The set-up before (held-out scores, planning) leaves free heap pages; hand them back
+    # before the fits' own buffers are added (trimming's thread would, within a second).
+    release_memory()
     results = _parallel.thread_map(lambda task: task(), tasks, n_jobs, costs=costs)
     fits, i = [], 0
     for plan in plans:
@@ -147,8 +151,8 @@ def _plan_state(
     shape = obs.shape
     if obs.n_samples == 0:
         return _unvisited_plan(obs, global_reward, global_next, warn)
-    mean_r = float(obs.reward_sum.sum() / obs.n_samples)
-    marginal = obs.next_counts.sum(axis=0) / obs.n_samples
+    mean_r = float(obs.total("reward_sum") / obs.n_samples)  # a piece at a time if stored
+    marginal = obs.total("next_counts") / obs.n_samples
     k1, k2 = _fitted_ranks(obs, reward_rank, transition_rank)
     fallback = k1 < reward_rank or k2 < transition_rank - 1
     if fallback and warn:
@@ -342,8 +346,8 @@ def _fit_state_rtpm(
             InsufficientDataWarning,
         )
     n_s = obs.n_samples
-    mean_r = float(obs.reward_sum.sum() / n_s) if n_s else global_reward
-    marginal = obs.next_counts.sum(axis=0) / n_s if n_s else global_next
+    mean_r = float(obs.total("reward_sum") / n_s) if n_s else global_reward
+    marginal = obs.total("next_counts") / n_s if n_s else global_next
     if reward is None:
         reward = _constant_reward(mean_r, shape)
     if any(sl is None for sl in slices) or not slices:

@@ -36,6 +36,18 @@ __all__ = [
 ]
 
 
+#: Rows a `StateObservations.total` sums at a time.
+TOTAL_ROWS = 2**17
+
+
+def _total(read: Callable[[str, int, int], NDArray[Any]], name: str, m: int) -> NDArray[Any]:
+    total: Any = None
+    for lo in range(0, max(m, 1), TOTAL_ROWS):
+        part = read(name, lo, min(lo + TOTAL_ROWS, m)).sum(axis=0)
+        total = part if total is None else total + part
+    return np.asarray(total)
+
+
 @dataclass(frozen=True, eq=False)
 class StateObservations:
     """What was observed in one state s, per distinct joint action.
@@ -115,6 +127,15 @@ class StateObservations:
         """m_s, the number of distinct joint actions observed."""
         return int(self.coords.shape[0])
 
+    def total(self, name: str) -> NDArray[Any]:
+        """The sum over the joint actions of one array (e.g. "reward_sum", "next_counts"),
+        `TOTAL_ROWS` rows at a time and the parts added in order: the same bits whether
+        the grouping is in memory or stored (whose override reads a part at a time)."""
+        return _total(self._rows_of, name, self.n_distinct)
+
+    def _rows_of(self, name: str, lo: int, hi: int) -> NDArray[Any]:
+        return getattr(self, name)[lo:hi]  # type: ignore[no-any-return]
+
     @property
     def reward_mean(self) -> NDArray[np.float64]:
         """Empirical mean reward of each observed joint action."""
@@ -184,13 +205,13 @@ class Observations:
 
     def reward_total(self) -> float:
         """The sum of every sample's reward."""
-        return float(sum(float(o.reward_sum.sum()) for o in self.states))
+        return float(sum(float(o.total("reward_sum")) for o in self.states))
 
     def next_state_counts(self) -> NDArray[np.int64]:
         """How often each next state followed, over all samples: (|S|,)."""
         out = np.zeros(self.n_states, dtype=np.int64)
         for o in self.states:
-            out += o.next_counts.sum(axis=0)
+            out += o.total("next_counts")
         return out
 
     def __getitem__(self, s: int) -> StateObservations:

@@ -299,7 +299,7 @@ def _rtpm_reward(obs: StateObservations, rank: int, rng: np.random.Generator) ->
     try:
         return whitened_rtpm(coords, values, obs.shape, rank, rng=rng).cp
     except ValueError:  # pairwise moments below rank k: estimate_model's fallback
-        mean = float(obs.reward_sum.sum() / obs.n_samples)
+        mean = float(obs.total("reward_sum") / obs.n_samples)
         return constant_cp(mean, obs.shape)
 
 

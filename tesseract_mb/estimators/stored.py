@@ -150,6 +150,9 @@ class StoredStateObservations(StateObservations):
     def n_samples(self) -> int:  # kept: the parent's reads the whole counts file
         return self._n_samples  # type: ignore[no-any-return]
 
+    def _rows_of(self, name: str, lo: int, hi: int) -> NDArray[Any]:  # `total`'s reads
+        return self.rows_of(name, lo, hi)
+
     def _load(self, name: str) -> NDArray[Any]:
         if self._segments is None:
             return np.load(self._dir / f"{name}.npy", allow_pickle=False)

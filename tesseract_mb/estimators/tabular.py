@@ -187,11 +187,11 @@ def _state_fills(
     if isinstance(reward_fill, float):
         rf = reward_fill
     elif reward_fill == "mean" and n_s:
-        rf = float(o.reward_sum.sum()) / n_s
+        rf = float(o.total("reward_sum")) / n_s  # a piece at a time if stored
     else:
         rf = 0.0
     if transition_fill == "marginal" and n_s:
-        tf = o.next_counts.sum(axis=0) / n_s
+        tf = o.total("next_counts") / n_s
     elif transition_fill == "zero":
         tf = np.zeros(ns)
     else:  # "uniform", or "marginal" in a state never visited
