@@ -587,15 +587,12 @@ class _Problem:
         shape, m = self.shape, self.m
         if self.n == 1 or math.prod(shape) >= 2**62:
             return None
-        strides = [math.prod(shape[i + 1 :]) for i in range(self.n)]
         full = _empty(self._arena, (m,), np.int64)
         last = -1
         for lo in range(0, m, PIECE_ROWS):
             hi = min(lo + PIECE_ROWS, m)
-            part = np.zeros(hi - lo, dtype=np.int64)
-            for col, stride in zip(self.cols, strides, strict=True):
-                part += col[lo:hi] * stride
-            if part[0] <= last or bool(np.any(part[1:] <= part[:-1])):
+            part = np.ravel_multi_index([col[lo:hi] for col in self.cols], shape)
+            if part[0] <= last or not _increasing(part):
                 return None
             last = int(part[-1])
             full[lo:hi] = part

@@ -131,9 +131,10 @@ class StateObservations:
         """The sum over the joint actions of one array (e.g. "reward_sum", "next_counts"),
         `TOTAL_ROWS` rows at a time and the parts added in order: the same bits whether
         the grouping is in memory or stored (whose override reads a part at a time)."""
-        return _total(self._rows_of, name, self.n_distinct)
+        return _total(self.rows_of, name, self.n_distinct)
 
-    def _rows_of(self, name: str, lo: int, hi: int) -> NDArray[Any]:
+    def rows_of(self, name: str, lo: int, hi: int) -> NDArray[Any]:
+        """Rows [lo, hi) of one array (a stored state reads them from its file)."""
         return getattr(self, name)[lo:hi]  # type: ignore[no-any-return]
 
     @property

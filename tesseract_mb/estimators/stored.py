@@ -150,9 +150,6 @@ class StoredStateObservations(StateObservations):
     def n_samples(self) -> int:  # kept: the parent's reads the whole counts file
         return self._n_samples  # type: ignore[no-any-return]
 
-    def _rows_of(self, name: str, lo: int, hi: int) -> NDArray[Any]:  # `total`'s reads
-        return self.rows_of(name, lo, hi)
-
     def _load(self, name: str) -> NDArray[Any]:
         if self._segments is None:
             return np.load(self._dir / f"{name}.npy", allow_pickle=False)
@@ -418,9 +415,7 @@ def state_keys(obs: StateObservations) -> NDArray[Any]:
 
 def array_rows(obs: StateObservations, name: str, lo: int, hi: int) -> NDArray[Any]:
     """Rows [lo, hi) of one array of a state's grouping (read from its files if stored)."""
-    if isinstance(obs, StoredStateObservations):
-        return obs.rows_of(name, lo, hi)
-    return getattr(obs, name)[lo:hi]  # type: ignore[no-any-return]
+    return obs.rows_of(name, lo, hi)
 
 
 def state_rows(obs: StateObservations, lo: int, hi: int) -> StateObservations:
